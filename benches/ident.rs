@@ -1,0 +1,33 @@
+//! Criterion benchmarks of the identification kernels. The peer comparison
+//! (numpy, scipy, side by side in one run) is `fleetgeom bench`; these track
+//! our own speed over sizes.
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use fleetgeom::bench::arx_data;
+use fleetgeom::ident::gram::LagGram;
+use fleetgeom::ident::{fit_segments, Structure};
+
+fn gram_and_fit(c: &mut Criterion) {
+    let mut g = c.benchmark_group("arx_3x3_order10");
+    g.sample_size(10);
+    for n in [100_000usize, 1_000_000] {
+        let seg = arx_data(n, 1);
+        g.throughput(Throughput::Elements(n as u64));
+        g.bench_with_input(BenchmarkId::new("fit", n), &seg, |b, seg| {
+            let s = Structure::arx_scalar(3, 3, 10, 10, 1);
+            b.iter(|| fit_segments(std::slice::from_ref(seg), &s, 0.0).expect("fit"))
+        });
+        g.bench_with_input(BenchmarkId::new("gram", n), &seg, |b, seg| {
+            let z: Vec<&[f64]> = seg.y.iter().chain(&seg.u).map(|c| c.as_slice()).collect();
+            b.iter(|| {
+                let mut gr = LagGram::new(6, 10);
+                gr.add_segment(&z);
+                gr
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, gram_and_fit);
+criterion_main!(benches);

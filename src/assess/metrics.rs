@@ -1,0 +1,343 @@
+//! Error metrics of an estimated channel against the truth (thesis 3.4.2,
+//! Tables 3.3-3.4), plus MATLAB `compare`-style fit, correlation and lag.
+//!
+//! Samples where either signal is not finite (masked estimates are NaN) are
+//! left out of every figure, pair by pair.
+
+use serde::{Deserialize, Deserializer, Serialize};
+use thiserror::Error;
+
+use crate::track::bands::{en_band, Band};
+
+/// Lag search range of [`metrics`]: well beyond the thesis's 4 m phase gap
+/// (3.3.1) and short of a D1 wavelength pair.
+pub const DEFAULT_MAX_LAG_M: f64 = 20.0;
+
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum MetricsError {
+    #[error("actual has {actual} samples but estimate has {estimate}")]
+    LengthMismatch { actual: usize, estimate: usize },
+    #[error("only {0} valid sample pairs, need at least 2")]
+    TooFewPairs(usize),
+    #[error("spatial step must be positive and finite, got {0}")]
+    BadStep(f64),
+}
+
+/// Figures of one channel. Undefined ratios (flat truth, perfect estimate)
+/// are NaN in memory and `null` in JSON.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    /// Root of the mean squared error (the thesis's "MSE"), mm.
+    #[serde(deserialize_with = "nullable")]
+    pub rms_mm: f64,
+    /// 2 x RMS (thesis 3.4.2), mm.
+    #[serde(deserialize_with = "nullable")]
+    pub resolution_mm: f64,
+    /// max - min of the actual signal, mm.
+    #[serde(deserialize_with = "nullable")]
+    pub range_mm: f64,
+    /// range / resolution.
+    #[serde(deserialize_with = "nullable")]
+    pub resolving_power: f64,
+    /// 100 (1 - ||y - yhat|| / ||y - mean(y)||), as MATLAB `compare`.
+    #[serde(deserialize_with = "nullable")]
+    pub fit_percent: f64,
+    /// Pearson correlation.
+    #[serde(deserialize_with = "nullable")]
+    pub correlation: f64,
+    /// Shift of the estimate behind the actual, m: positive when a feature
+    /// appears at a larger chainage (later) in the estimate than in the truth.
+    #[serde(deserialize_with = "nullable")]
+    pub lag_m: f64,
+}
+
+/// serde_json writes non-finite floats as `null`; read them back as NaN.
+pub(crate) fn nullable<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// [`metrics_with_max_lag`] with [`DEFAULT_MAX_LAG_M`].
+pub fn metrics(actual: &[f64], estimate: &[f64], dx_m: f64) -> Result<Metrics, MetricsError> {
+    metrics_with_max_lag(actual, estimate, dx_m, DEFAULT_MAX_LAG_M)
+}
+
+/// All figures of one channel; `dx_m` is the spatial step (speed / rate for
+/// time signals) and the lag is searched within +/- `max_lag_m` (a periodic
+/// signal correlates every period: keep the search under half of one).
+pub fn metrics_with_max_lag(
+    actual: &[f64],
+    estimate: &[f64],
+    dx_m: f64,
+    max_lag_m: f64,
+) -> Result<Metrics, MetricsError> {
+    if actual.len() != estimate.len() {
+        return Err(MetricsError::LengthMismatch {
+            actual: actual.len(),
+            estimate: estimate.len(),
+        });
+    }
+    if !(dx_m > 0.0 && dx_m.is_finite()) {
+        return Err(MetricsError::BadStep(dx_m));
+    }
+    let pairs: Vec<(f64, f64)> = actual
+        .iter()
+        .zip(estimate)
+        .filter(|(a, e)| a.is_finite() && e.is_finite())
+        .map(|(a, e)| (*a, *e))
+        .collect();
+    let n = pairs.len();
+    if n < 2 {
+        return Err(MetricsError::TooFewPairs(n));
+    }
+    let nf = n as f64;
+    let sse: f64 = pairs.iter().map(|(a, e)| (a - e) * (a - e)).sum();
+    let rms = (sse / nf).sqrt();
+    let (lo, hi) = pairs
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), (a, _)| {
+            (lo.min(*a), hi.max(*a))
+        });
+    let range = hi - lo;
+    let mean_a = pairs.iter().map(|p| p.0).sum::<f64>() / nf;
+    let sst: f64 = pairs.iter().map(|(a, _)| (a - mean_a) * (a - mean_a)).sum();
+    let fit = 100.0 * (1.0 - (sse / sst).sqrt());
+    let correlation = pearson(pairs.iter().copied());
+    let max_lag = ((max_lag_m.max(0.0) / dx_m).round() as usize).min(actual.len() / 2);
+    let lag_m = lag_samples(actual, estimate, max_lag) * dx_m;
+    Ok(Metrics {
+        rms_mm: rms,
+        resolution_mm: 2.0 * rms,
+        range_mm: range,
+        resolving_power: range / (2.0 * rms),
+        fit_percent: fit,
+        correlation,
+        lag_m,
+    })
+}
+
+/// `signal` band-filtered to `band` where it has NaN gaps: the gaps are
+/// bridged linearly (held at the ends) so the filter sees no NaN, and are
+/// NaN again in the result so that masked samples stay masked.
+pub fn en_band_masked(signal: &[f64], dx_m: f64, band: Band) -> Vec<f64> {
+    let finite: Vec<usize> = (0..signal.len()).filter(|&i| signal[i].is_finite()).collect();
+    let (Some(&first), Some(&last)) = (finite.first(), finite.last()) else {
+        return vec![f64::NAN; signal.len()];
+    };
+    let mut filled = signal.to_vec();
+    filled[..first].fill(signal[first]);
+    filled[last..].fill(signal[last]);
+    for w in finite.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        for (k, v) in filled.iter_mut().enumerate().take(b).skip(a + 1) {
+            let t = (k - a) as f64 / (b - a) as f64;
+            *v = signal[a] + t * (signal[b] - signal[a]);
+        }
+    }
+    let mut out = en_band(&filled, dx_m, band);
+    for (o, s) in out.iter_mut().zip(signal) {
+        if !s.is_finite() {
+            *o = f64::NAN;
+        }
+    }
+    out
+}
+
+fn pearson(pairs: impl Iterator<Item = (f64, f64)> + Clone) -> f64 {
+    let (mut n, mut sa, mut se) = (0.0, 0.0, 0.0);
+    for (a, e) in pairs.clone() {
+        n += 1.0;
+        sa += a;
+        se += e;
+    }
+    if n < 2.0 {
+        return f64::NAN;
+    }
+    let (ma, me) = (sa / n, se / n);
+    let (mut saa, mut see, mut sae) = (0.0, 0.0, 0.0);
+    for (a, e) in pairs {
+        saa += (a - ma) * (a - ma);
+        see += (e - me) * (e - me);
+        sae += (a - ma) * (e - me);
+    }
+    sae / (saa * see).sqrt()
+}
+
+/// Lag in samples (fractional) maximising the correlation of `actual[i]`
+/// with `estimate[i + k]` over |k| <= `max_lag`, refined by a parabola
+/// through the peak and its neighbours; NaN when no lag correlates.
+fn lag_samples(actual: &[f64], estimate: &[f64], max_lag: usize) -> f64 {
+    let n = actual.len() as isize;
+    let m = max_lag as isize;
+    let r: Vec<f64> = (-m..=m)
+        .map(|k| {
+            let pairs = (0.max(-k)..n.min(n - k))
+                .map(|i| (actual[i as usize], estimate[(i + k) as usize]))
+                .filter(|(a, e)| a.is_finite() && e.is_finite());
+            pearson(pairs)
+        })
+        .collect();
+    let best = r
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| v.is_finite())
+        .max_by(|a, b| a.1.total_cmp(b.1));
+    let Some((j, &peak)) = best else {
+        return f64::NAN;
+    };
+    let mut shift = 0.0;
+    if j > 0 && j + 1 < r.len() && r[j - 1].is_finite() && r[j + 1].is_finite() {
+        let den = r[j - 1] - 2.0 * peak + r[j + 1];
+        if den < 0.0 {
+            shift = (0.5 * (r[j - 1] - r[j + 1]) / den).clamp(-0.5, 0.5);
+        }
+    }
+    j as f64 - m as f64 + shift
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use std::f64::consts::TAU;
+
+    #[test]
+    fn rms_of_known_errors() {
+        // error alternates +/-0.7 mm: RMS 0.7 exactly, resolution 1.4
+        let actual: Vec<f64> = (0..400).map(|i| (i as f64 * 0.1).sin() * 9.0).collect();
+        let est: Vec<f64> = actual
+            .iter()
+            .enumerate()
+            .map(|(i, a)| a + if i % 2 == 0 { 0.7 } else { -0.7 })
+            .collect();
+        let m = metrics(&actual, &est, 0.25).unwrap();
+        assert!((m.rms_mm - 0.7).abs() < 1e-12);
+        assert!((m.resolution_mm - 1.4).abs() < 1e-12);
+        let (lo, hi) = actual
+            .iter()
+            .fold((1e9f64, -1e9f64), |(l, h), v| (l.min(*v), h.max(*v)));
+        assert!((m.range_mm - (hi - lo)).abs() < 1e-12);
+        assert!((m.resolving_power - (hi - lo) / 1.4).abs() < 1e-9);
+        // thesis Table 3.4 arithmetic: range 18 mm, resolution 1.896 -> 9.494
+        let a2: Vec<f64> = vec![9.0, -9.0, 9.0, -9.0];
+        let e2: Vec<f64> = vec![9.948, -9.948, 9.948, -9.948];
+        let m2 = metrics(&a2, &e2, 1.0).unwrap();
+        assert!((m2.resolution_mm - 1.896).abs() < 1e-9);
+        assert!((m2.resolving_power - 9.494).abs() < 5e-4);
+    }
+
+    #[test]
+    fn shifted_sine_gives_known_lag_fit_and_correlation() {
+        let dx = 0.25;
+        let wl = 20.0; // m
+        let d = 3.0; // m: estimate lags by 12 samples
+        let n = 8000; // 100 whole wavelengths
+        let w = TAU / wl;
+        let a = 6.0;
+        let actual: Vec<f64> = (0..n).map(|i| a * (w * i as f64 * dx).sin()).collect();
+        let est: Vec<f64> = (0..n).map(|i| a * (w * (i as f64 * dx - d)).sin()).collect();
+        // a sine correlates every wavelength: search less than half of one
+        let m = metrics_with_max_lag(&actual, &est, dx, 8.0).unwrap();
+        // the overlaps at lags 11 and 13 differ slightly: 1e-5 m of bias
+        assert!((m.lag_m - d).abs() < 1e-4, "lag {}", m.lag_m);
+        let fit = 100.0 * (1.0 - 2.0 * (w * d / 2.0).sin().abs());
+        assert!((m.fit_percent - fit).abs() < 1e-6, "fit {} vs {fit}", m.fit_percent);
+        assert!((m.correlation - (w * d).cos()).abs() < 1e-9);
+        assert!((m.rms_mm - a * (1.0 - (w * d).cos()).sqrt()).abs() < 1e-9);
+        // the other way round the lag changes sign
+        let back = metrics_with_max_lag(&est, &actual, dx, 8.0).unwrap();
+        assert!((back.lag_m + d).abs() < 1e-4);
+    }
+
+    #[test]
+    fn sub_sample_lag_of_broadband_signal() {
+        // smooth random signal shifted by 2.3 samples by linear interpolation
+        let mut rng = Rng::new(11);
+        let raw: Vec<f64> = (0..3000).map(|_| rng.normal()).collect();
+        let smooth: Vec<f64> = (0..raw.len())
+            .map(|i| (i.saturating_sub(10)..(i + 10).min(raw.len())).map(|j| raw[j]).sum())
+            .collect();
+        let s = 2.3;
+        let est: Vec<f64> = (0..smooth.len())
+            .map(|i| {
+                let p = i as f64 - s;
+                if p < 0.0 {
+                    return f64::NAN;
+                }
+                let k = p.floor() as usize;
+                let f = p - k as f64;
+                smooth[k] * (1.0 - f) + smooth[(k + 1).min(smooth.len() - 1)] * f
+            })
+            .collect();
+        let m = metrics_with_max_lag(&smooth, &est, 0.5, 10.0).unwrap();
+        assert!((m.lag_m - s * 0.5).abs() < 0.05, "lag {}", m.lag_m);
+    }
+
+    #[test]
+    fn masked_pairs_are_skipped_like_removed_pairs() {
+        let mut rng = Rng::new(3);
+        let actual: Vec<f64> = (0..500).map(|i| (i as f64 * 0.05).sin() * 4.0).collect();
+        let mut est: Vec<f64> = actual.iter().map(|a| a + 0.5 * rng.normal()).collect();
+        for v in est.iter_mut().take(60) {
+            *v = f64::NAN;
+        }
+        est[300] = f64::NAN;
+        let m = metrics(&actual, &est, 0.25).unwrap();
+        let keep: Vec<usize> = (0..500).filter(|&i| est[i].is_finite()).collect();
+        let a: Vec<f64> = keep.iter().map(|&i| actual[i]).collect();
+        let e: Vec<f64> = keep.iter().map(|&i| est[i]).collect();
+        let nf = a.len() as f64;
+        let rms = (a.iter().zip(&e).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / nf).sqrt();
+        let mean = a.iter().sum::<f64>() / nf;
+        let den = a.iter().map(|x| (x - mean).powi(2)).sum::<f64>().sqrt();
+        let fit = 100.0 * (1.0 - (rms * rms * nf).sqrt() / den);
+        assert!((m.rms_mm - rms).abs() < 1e-12);
+        assert!((m.fit_percent - fit).abs() < 1e-9);
+        assert!(m.lag_m.abs() < 0.25, "noise-only error has no lag: {}", m.lag_m);
+    }
+
+    #[test]
+    fn bad_input_is_an_error_and_nan_roundtrips_as_null() {
+        assert_eq!(
+            metrics(&[1.0, 2.0], &[1.0], 0.25),
+            Err(MetricsError::LengthMismatch { actual: 2, estimate: 1 })
+        );
+        assert_eq!(
+            metrics(&[1.0, 2.0], &[f64::NAN, 2.0], 0.25),
+            Err(MetricsError::TooFewPairs(1))
+        );
+        assert!(matches!(
+            metrics(&[1.0, 2.0], &[1.0, 2.0], 0.0),
+            Err(MetricsError::BadStep(_))
+        ));
+        let perfect = metrics(&[1.0, 2.0, 4.0], &[1.0, 2.0, 4.0], 1.0).unwrap();
+        assert!(perfect.resolving_power.is_infinite());
+        let json = serde_json::to_string(&perfect).unwrap();
+        for key in [
+            "rms_mm",
+            "resolution_mm",
+            "range_mm",
+            "resolving_power",
+            "fit_percent",
+            "correlation",
+            "lag_m",
+        ] {
+            assert!(json.contains(&format!("\"{key}\"")), "{json}");
+        }
+        let back: Metrics = serde_json::from_str(&json).unwrap();
+        assert!(back.resolving_power.is_nan());
+        assert_eq!(back.rms_mm, 0.0);
+    }
+
+    #[test]
+    fn masked_band_filter_keeps_mask_and_passes_band() {
+        let dx = 0.25;
+        let s: Vec<f64> = (0..3000).map(|i| (TAU * i as f64 * dx / 10.0).sin()).collect();
+        let mut m = s.clone();
+        for v in m.iter_mut().skip(1400).take(3) {
+            *v = f64::NAN;
+        }
+        let f = en_band_masked(&m, dx, Band::D1);
+        assert!(f[1401].is_nan());
+        assert!((f[2000] - s[2000]).abs() < 0.02);
+    }
+}

@@ -1,0 +1,57 @@
+//! One error type for everything that reads or writes project files. Every
+//! variant names the file, and the column or key when there is one, so that a
+//! batch can report the fault in one line and go on.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: not a readable Parquet file ({msg})")]
+    Parquet { path: PathBuf, msg: String },
+    #[error("{path}: the file holds no rows")]
+    Empty { path: PathBuf },
+    #[error("{path}: missing column `{column}`")]
+    MissingColumn { path: PathBuf, column: String },
+    #[error("{path}: column `{column}` has type {found}, expected {expected}")]
+    BadType {
+        path: PathBuf,
+        column: String,
+        found: String,
+        expected: &'static str,
+    },
+    #[error("{path}: column `{column}` row {row}: {what}")]
+    BadValue {
+        path: PathBuf,
+        column: String,
+        row: usize,
+        what: String,
+    },
+    #[error("{path}: metadata `{key}`: {what}")]
+    BadMeta { path: PathBuf, key: String, what: String },
+}
+
+impl DataError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DataError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn parquet(path: impl Into<PathBuf>, e: impl std::fmt::Display) -> Self {
+        DataError::Parquet {
+            path: path.into(),
+            msg: e.to_string(),
+        }
+    }
+
+    pub(crate) fn meta(path: impl Into<PathBuf>, key: &str, what: impl Into<String>) -> Self {
+        DataError::BadMeta {
+            path: path.into(),
+            key: key.to_string(),
+            what: what.into(),
+        }
+    }
+}

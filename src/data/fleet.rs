@@ -1,0 +1,132 @@
+//! Fleet datasets: hive-partitioned folders of recordings,
+//! `line=<id>/date=<YYYY-MM-DD>/vehicle=<id>/<run_id>.parquet`.
+
+use super::{DataError, Recording, RecordingMeta};
+use std::path::{Path, PathBuf};
+
+/// One file of a fleet, with the keys its path carries.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct FleetEntry {
+    pub line: String,
+    pub date: String,
+    pub vehicle: String,
+    pub run_id: String,
+    pub path: PathBuf,
+}
+
+/// Filters on the partition keys; `None` keeps everything.
+#[derive(Debug, Clone, Default)]
+pub struct FleetFilter {
+    pub line: Option<String>,
+    pub date: Option<String>,
+    pub vehicle: Option<String>,
+}
+
+impl FleetFilter {
+    fn keeps(&self, e: &FleetEntry) -> bool {
+        self.line.as_ref().is_none_or(|l| *l == e.line)
+            && self.date.as_ref().is_none_or(|d| *d == e.date)
+            && self.vehicle.as_ref().is_none_or(|v| *v == e.vehicle)
+    }
+}
+
+/// A scan's result: entries in path order, and the paths that do not fit the
+/// layout with the reason (they are reported, never fatal).
+#[derive(Debug, Default)]
+pub struct FleetScan {
+    pub entries: Vec<FleetEntry>,
+    pub rejected: Vec<(PathBuf, String)>,
+}
+
+/// Walks a fleet folder. Only an unreadable root is an error.
+pub fn scan_fleet(root: &Path, filter: &FleetFilter) -> Result<FleetScan, DataError> {
+    let mut scan = FleetScan::default();
+    if !root.is_dir() {
+        return Err(DataError::io(
+            root,
+            std::io::Error::new(std::io::ErrorKind::NotFound, "not a folder"),
+        ));
+    }
+    let mut stack = vec![root.to_path_buf()];
+    let mut files = Vec::new();
+    while let Some(dir) = stack.pop() {
+        let rd = match std::fs::read_dir(&dir) {
+            Ok(rd) => rd,
+            Err(e) => {
+                scan.rejected.push((dir.clone(), e.to_string()));
+                continue;
+            }
+        };
+        for entry in rd.flatten() {
+            let p = entry.path();
+            let hidden = p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'));
+            if hidden {
+                continue;
+            }
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|e| e == "parquet") {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    for p in files {
+        match parse_entry(root, &p) {
+            Ok(e) if filter.keeps(&e) => scan.entries.push(e),
+            Ok(_) => {}
+            Err(why) => scan.rejected.push((p, why)),
+        }
+    }
+    Ok(scan)
+}
+
+fn parse_entry(root: &Path, path: &Path) -> Result<FleetEntry, String> {
+    let rel = path.strip_prefix(root).map_err(|e| e.to_string())?;
+    let parts: Vec<String> = rel.iter().map(|s| s.to_string_lossy().into_owned()).collect();
+    if parts.len() != 4 {
+        return Err("not at line=<id>/date=<YYYY-MM-DD>/vehicle=<id>/<run_id>.parquet".into());
+    }
+    let key = |s: &str, k: &str| -> Result<String, String> {
+        s.strip_prefix(&format!("{k}="))
+            .filter(|v| !v.is_empty())
+            .map(|v| v.to_string())
+            .ok_or_else(|| format!("folder `{s}` should be `{k}=<value>`"))
+    };
+    let date = key(&parts[1], "date")?;
+    if !is_date(&date) {
+        return Err(format!("date `{date}` is not YYYY-MM-DD"));
+    }
+    Ok(FleetEntry {
+        line: key(&parts[0], "line")?,
+        date,
+        vehicle: key(&parts[2], "vehicle")?,
+        run_id: parts[3].trim_end_matches(".parquet").to_string(),
+        path: path.to_path_buf(),
+    })
+}
+
+fn is_date(s: &str) -> bool {
+    let b = s.as_bytes();
+    b.len() == 10
+        && b[4] == b'-'
+        && b[7] == b'-'
+        && b.iter()
+            .enumerate()
+            .all(|(i, c)| i == 4 || i == 7 || c.is_ascii_digit())
+}
+
+/// The path a recording takes inside a fleet folder.
+pub fn fleet_path(root: &Path, meta: &RecordingMeta) -> PathBuf {
+    root.join(format!("line={}", meta.line))
+        .join(format!("date={}", meta.date))
+        .join(format!("vehicle={}", meta.vehicle_id))
+        .join(format!("{}.parquet", meta.run_id))
+}
+
+/// Writes a recording into its partition.
+pub fn write_to_fleet(root: &Path, rec: &Recording) -> Result<PathBuf, DataError> {
+    let p = fleet_path(root, &rec.meta);
+    super::write_recording(&p, rec)?;
+    Ok(p)
+}

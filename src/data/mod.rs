@@ -1,0 +1,16 @@
+//! Files in and out: Track, Recording, Estimate and Fleet formats (DESIGN.md),
+//! validation on read, resampling.
+
+mod error;
+mod fleet;
+mod recording;
+mod recording_file;
+pub mod resample;
+pub mod table;
+mod track_file;
+
+pub use error::DataError;
+pub use fleet::{fleet_path, scan_fleet, write_to_fleet, FleetEntry, FleetFilter, FleetScan};
+pub use recording::{Recording, RecordingMeta, Track, Truth};
+pub use recording_file::{read_recording, write_recording, Projection, REQUIRED_ACC, TRUTH_COLUMNS};
+pub use track_file::{read_track, write_track, TRACK_COLUMNS};

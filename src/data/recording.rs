@@ -1,0 +1,113 @@
+//! In-memory forms of the Track and Recording files (DESIGN.md, "Files").
+
+use std::collections::BTreeMap;
+
+/// The four rail positions on a uniform chainage grid, in mm (DESIGN.md sign
+/// conventions: lateral positive to the left, vertical positive up).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    /// Chainage of the first sample, m.
+    pub x0: f64,
+    /// Grid step, m.
+    pub dx: f64,
+    pub lat_left: Vec<f64>,
+    pub lat_right: Vec<f64>,
+    pub vert_left: Vec<f64>,
+    pub vert_right: Vec<f64>,
+    /// Free-form provenance written to the file's metadata (spectrum, seed, ...).
+    pub meta: BTreeMap<String, String>,
+}
+
+impl Track {
+    pub fn len(&self) -> usize {
+        self.lat_left.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.lat_left.is_empty()
+    }
+
+    /// Chainage of sample `i`, m.
+    pub fn x(&self, i: usize) -> f64 {
+        self.x0 + self.dx * i as f64
+    }
+
+    /// Linear interpolation of the four channels at chainage `x` (m), clamped
+    /// to the ends; returns `[lat_left, lat_right, vert_left, vert_right]` in mm.
+    pub fn at(&self, x: f64) -> [f64; 4] {
+        let n = self.len();
+        if n == 0 {
+            return [0.0; 4];
+        }
+        let s = ((x - self.x0) / self.dx).clamp(0.0, (n - 1) as f64);
+        let i = (s.floor() as usize).min(n.saturating_sub(2));
+        let f = if n > 1 { s - i as f64 } else { 0.0 };
+        let j = (i + 1).min(n - 1);
+        let lerp = |c: &[f64]| c[i] + f * (c[j] - c[i]);
+        [
+            lerp(&self.lat_left),
+            lerp(&self.lat_right),
+            lerp(&self.vert_left),
+            lerp(&self.vert_right),
+        ]
+    }
+}
+
+/// The truth under the leading wheelset, mm, one value per recording sample.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Truth {
+    pub lat_left: Vec<f64>,
+    pub lat_right: Vec<f64>,
+    pub vert_left: Vec<f64>,
+    pub vert_right: Vec<f64>,
+}
+
+/// File-level metadata of a Recording (DESIGN.md).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RecordingMeta {
+    pub sample_rate_hz: f64,
+    pub vehicle_id: String,
+    pub vehicle_type: String,
+    pub mass_kg: f64,
+    pub line: String,
+    pub direction: String,
+    /// `YYYY-MM-DD`.
+    pub date: String,
+    pub run_id: String,
+    /// Sensor name -> position on the floor `[x, y, z]` in m relative to the
+    /// car-body centre (x forward, y left, z up).
+    pub sensors: BTreeMap<String, [f64; 3]>,
+}
+
+/// One run of one vehicle.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Recording {
+    pub meta: RecordingMeta,
+    /// Time, s, uniform step `1 / sample_rate_hz`.
+    pub t: Vec<f64>,
+    /// True chainage of the leading wheelset, m.
+    pub x: Vec<f64>,
+    /// Chainage the train's positioning reported, m.
+    pub x_reported: Option<Vec<f64>>,
+    /// Forward speed, m/s.
+    pub speed: Vec<f64>,
+    /// Acceleration channels `acc_<direction>_<place>`, m/s^2, in name order.
+    pub acc: BTreeMap<String, Vec<f64>>,
+    /// Truth columns `irr_*`, when known.
+    pub truth: Option<Truth>,
+}
+
+impl Recording {
+    pub fn len(&self) -> usize {
+        self.t.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.t.is_empty()
+    }
+
+    /// An acceleration channel by its full column name (`acc_lat_left`).
+    pub fn channel(&self, name: &str) -> Option<&[f64]> {
+        self.acc.get(name).map(|v| v.as_slice())
+    }
+}

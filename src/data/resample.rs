@@ -1,0 +1,132 @@
+//! Changing sample rates and grids: a model fitted at 20 Hz must be able to
+//! read a 200 Hz recording, and estimates in time must land on a chainage grid.
+
+use std::f64::consts::PI;
+
+/// Half-length, in output samples, of the windowed-sinc anti-alias kernel.
+const HALF_TAPS_PER_RATIO: usize = 8;
+
+/// Resamples a uniformly sampled signal from `from_hz` to `to_hz`. Down-
+/// sampling low-passes first with a zero-phase windowed sinc (Blackman window)
+/// whose cut-off is 0.9 x the new Nyquist frequency; sample k of the output
+/// sits at time k / to_hz like sample 0 of the input.
+pub fn resample(signal: &[f64], from_hz: f64, to_hz: f64) -> Vec<f64> {
+    if signal.is_empty() || (from_hz - to_hz).abs() <= 1e-12 * from_hz {
+        return signal.to_vec();
+    }
+    let duration = (signal.len() - 1) as f64 / from_hz;
+    let n_out = (duration * to_hz + 1e-9).floor() as usize + 1;
+    let ratio = from_hz / to_hz;
+    if ratio <= 1.0 {
+        return (0..n_out).map(|k| lerp_index(signal, k as f64 * ratio)).collect();
+    }
+    let cutoff = 0.9 * 0.5 / ratio; // cycles per input sample
+    let half = (HALF_TAPS_PER_RATIO as f64 * ratio).ceil() as isize;
+    let kernel: Vec<f64> = (-half..=half)
+        .map(|i| {
+            let x = i as f64;
+            let sinc = if i == 0 {
+                2.0 * cutoff
+            } else {
+                (2.0 * PI * cutoff * x).sin() / (PI * x)
+            };
+            let w = 0.42 + 0.5 * (PI * x / half as f64).cos() + 0.08 * (2.0 * PI * x / half as f64).cos();
+            sinc * w
+        })
+        .collect();
+    let gain: f64 = kernel.iter().sum();
+    let n = signal.len() as isize;
+    (0..n_out)
+        .map(|k| {
+            let c = k as f64 * ratio;
+            let i0 = c.round() as isize;
+            // Evaluate the filtered signal at the nearest input sample, then
+            // correct the fractional offset linearly (the band is far below Nyquist).
+            let at = |j: isize| -> f64 {
+                let mut s = 0.0;
+                for (t, w) in kernel.iter().enumerate() {
+                    let idx = (j + t as isize - half).clamp(0, n - 1);
+                    s += w * signal[idx as usize];
+                }
+                s / gain
+            };
+            let frac = c - i0 as f64;
+            let y0 = at(i0.clamp(0, n - 1));
+            if frac.abs() < 1e-9 {
+                y0
+            } else {
+                let j1 = if frac > 0.0 { i0 + 1 } else { i0 - 1 };
+                let y1 = at(j1.clamp(0, n - 1));
+                y0 + frac.abs() * (y1 - y0)
+            }
+        })
+        .collect()
+}
+
+fn lerp_index(signal: &[f64], pos: f64) -> f64 {
+    let n = signal.len();
+    let p = pos.clamp(0.0, (n - 1) as f64);
+    let i = (p.floor() as usize).min(n.saturating_sub(2));
+    let f = p - i as f64;
+    if n == 1 {
+        signal[0]
+    } else {
+        signal[i] + f * (signal[i + 1] - signal[i])
+    }
+}
+
+/// Linear interpolation of `(xs, ys)` at `x`, where `xs` is non-decreasing.
+/// Outside the covered range, or inside a stretch where `ys` is NaN, gives NaN.
+pub fn interp(xs: &[f64], ys: &[f64], x: f64) -> f64 {
+    let n = xs.len();
+    if n == 0 || x < xs[0] || x > xs[n - 1] {
+        return f64::NAN;
+    }
+    let j = xs.partition_point(|v| *v <= x);
+    if j == 0 {
+        return ys[0];
+    }
+    if j >= n {
+        return ys[n - 1];
+    }
+    let (x0, x1) = (xs[j - 1], xs[j]);
+    if x1 <= x0 {
+        return ys[j];
+    }
+    let f = (x - x0) / (x1 - x0);
+    ys[j - 1] + f * (ys[j] - ys[j - 1])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn decimation_keeps_slow_sine_and_removes_fast_one() {
+        let from = 200.0;
+        let n = 4000;
+        let slow: Vec<f64> = (0..n).map(|i| (2.0 * PI * 1.0 * i as f64 / from).sin()).collect();
+        let fast: Vec<f64> = (0..n).map(|i| (2.0 * PI * 15.0 * i as f64 / from).sin()).collect();
+        let s = resample(&slow, from, 20.0);
+        let f = resample(&fast, from, 20.0);
+        assert_eq!(s.len(), 400);
+        for (k, v) in s.iter().enumerate().skip(10).take(380) {
+            let want = (2.0 * PI * 1.0 * k as f64 / 20.0).sin();
+            assert!((v - want).abs() < 0.01, "k={k} {v} vs {want}");
+        }
+        let rms = (f[10..390].iter().map(|v| v * v).sum::<f64>() / 380.0).sqrt();
+        assert!(rms < 0.01, "15 Hz leaked through a 10 Hz Nyquist: rms {rms}");
+    }
+
+    #[test]
+    fn upsampling_interpolates_and_interp_handles_edges() {
+        let s = resample(&[0.0, 1.0, 2.0], 1.0, 2.0);
+        assert_eq!(s, vec![0.0, 0.5, 1.0, 1.5, 2.0]);
+        let xs = [0.0, 1.0, 1.0, 3.0];
+        let ys = [0.0, 1.0, 5.0, 9.0];
+        assert_eq!(interp(&xs, &ys, 2.0), 7.0);
+        assert!(interp(&xs, &ys, -0.1).is_nan());
+        assert!(interp(&xs, &ys, 3.1).is_nan());
+        assert_eq!(interp(&xs, &ys, 0.5), 0.5);
+    }
+}

@@ -1,0 +1,333 @@
+//! Columnar Parquet I/O shared by the Track, Recording and Estimate files:
+//! f64 columns with file-level metadata, atomic writes, projected and
+//! row-group-parallel reads.
+
+use super::DataError;
+use arrow::array::{Array, ArrayRef, Float32Array, Float64Array};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder};
+use parquet::arrow::{ArrowWriter, ProjectionMask};
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use rayon::prelude::*;
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// Rows per row group: small enough that a 10 km run splits into several
+/// groups that decode in parallel, large enough to compress well.
+const ROW_GROUP_ROWS: usize = 65_536;
+
+/// A column to write: f64 values where `valid` is None or true, null elsewhere.
+pub struct Column<'a> {
+    pub name: &'a str,
+    pub values: &'a [f64],
+    pub valid: Option<&'a [bool]>,
+}
+
+impl<'a> Column<'a> {
+    pub fn new(name: &'a str, values: &'a [f64]) -> Self {
+        Column {
+            name,
+            values,
+            valid: None,
+        }
+    }
+}
+
+/// Writes `columns` (all of one length) with `meta` as file metadata, to a
+/// temporary file beside `path` that is renamed into place once complete.
+pub fn write_table(path: &Path, columns: &[Column], meta: &BTreeMap<String, String>) -> Result<(), DataError> {
+    let fields: Vec<Field> = columns
+        .iter()
+        .map(|c| Field::new(c.name, DataType::Float64, c.valid.is_some()))
+        .collect();
+    let meta_map: HashMap<String, String> = meta.clone().into_iter().collect();
+    let schema = Arc::new(Schema::new_with_metadata(fields, meta_map));
+    let arrays: Vec<ArrayRef> = columns
+        .iter()
+        .map(|c| {
+            let a: Float64Array = match c.valid {
+                None => Float64Array::from(c.values.to_vec()),
+                Some(v) => c.values.iter().zip(v).map(|(x, ok)| ok.then_some(*x)).collect(),
+            };
+            Arc::new(a) as ArrayRef
+        })
+        .collect();
+    let batch = RecordBatch::try_new(schema.clone(), arrays).map_err(|e| DataError::parquet(path, e))?;
+    let kv = meta
+        .iter()
+        .map(|(k, v)| parquet::file::metadata::KeyValue::new(k.clone(), v.clone()))
+        .collect();
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
+        .set_key_value_metadata(Some(kv))
+        .set_created_by("fleetgeom".to_string())
+        .build();
+    atomic_write(path, |file| {
+        let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| DataError::parquet(path, e))?;
+        w.write(&batch).map_err(|e| DataError::parquet(path, e))?;
+        w.close().map_err(|e| DataError::parquet(path, e))?;
+        Ok(())
+    })
+}
+
+/// Runs `write` on a temporary file in the target's folder, then renames it
+/// over `path`: readers see the old file or the whole new one, never half.
+pub fn atomic_write<F>(path: &Path, write: F) -> Result<(), DataError>
+where
+    F: FnOnce(File) -> Result<(), DataError>,
+{
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    let file = File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
+    let result = write(file).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| DataError::io(path, e)));
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// Writes bytes atomically (JSON, CSV, HTML outputs).
+pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
+    use std::io::Write;
+    atomic_write(path, |mut f| f.write_all(bytes).map_err(|e| DataError::io(path, e)))
+}
+
+/// The columns and metadata of a file as read: every column is f64 (f32
+/// columns are widened), nulls are NaN.
+pub struct Table {
+    pub path: PathBuf,
+    pub meta: BTreeMap<String, String>,
+    pub rows: usize,
+    columns: BTreeMap<String, Vec<f64>>,
+    nulls: BTreeMap<String, usize>,
+}
+
+impl Table {
+    /// Reads the named columns (all when `wanted` is None); columns listed in
+    /// `optional` may be absent. Row groups decode in parallel.
+    pub fn read(path: &Path, wanted: Option<&[&str]>, optional: &[&str]) -> Result<Table, DataError> {
+        let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+        let meta =
+            ArrowReaderMetadata::load(&file, ArrowReaderOptions::new()).map_err(|e| DataError::parquet(path, e))?;
+        let schema = meta.schema().clone();
+        let names: Vec<String> = match wanted {
+            None => schema.fields().iter().map(|f| f.name().clone()).collect(),
+            Some(w) => {
+                let mut names = Vec::new();
+                for n in w {
+                    if schema.field_with_name(n).is_ok() {
+                        names.push(n.to_string());
+                    } else if !optional.contains(n) {
+                        return Err(DataError::MissingColumn {
+                            path: path.to_path_buf(),
+                            column: n.to_string(),
+                        });
+                    }
+                }
+                names
+            }
+        };
+        for n in &names {
+            let f = schema.field_with_name(n).map_err(|e| DataError::parquet(path, e))?;
+            if !matches!(f.data_type(), DataType::Float64 | DataType::Float32) {
+                return Err(DataError::BadType {
+                    path: path.to_path_buf(),
+                    column: n.clone(),
+                    found: f.data_type().to_string(),
+                    expected: "f64 or f32",
+                });
+            }
+        }
+        let mut kv: BTreeMap<String, String> = schema.metadata().clone().into_iter().collect();
+        if let Some(list) = meta.metadata().file_metadata().key_value_metadata() {
+            for item in list {
+                if let Some(v) = &item.value {
+                    if item.key != "ARROW:schema" {
+                        kv.entry(item.key.clone()).or_insert_with(|| v.clone());
+                    }
+                }
+            }
+        }
+        let groups = meta.metadata().num_row_groups();
+        let rows = meta.metadata().file_metadata().num_rows() as usize;
+        let parts: Vec<Result<Vec<RecordBatch>, DataError>> = (0..groups)
+            .into_par_iter()
+            .map(|g| {
+                let file = File::open(path).map_err(|e| DataError::io(path, e))?;
+                let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta.clone());
+                let mask = ProjectionMask::columns(builder.parquet_schema(), names.iter().map(|s| s.as_str()));
+                let reader = builder
+                    .with_row_groups(vec![g])
+                    .with_projection(mask)
+                    .with_batch_size(ROW_GROUP_ROWS)
+                    .build()
+                    .map_err(|e| DataError::parquet(path, e))?;
+                reader
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| DataError::parquet(path, e))
+            })
+            .collect();
+        let mut columns: BTreeMap<String, Vec<f64>> =
+            names.iter().map(|n| (n.clone(), Vec::with_capacity(rows))).collect();
+        let mut nulls: BTreeMap<String, usize> = BTreeMap::new();
+        for part in parts {
+            for batch in part? {
+                for n in &names {
+                    let arr = batch.column_by_name(n).ok_or_else(|| DataError::MissingColumn {
+                        path: path.to_path_buf(),
+                        column: n.clone(),
+                    })?;
+                    let out = columns.get_mut(n).expect("column listed");
+                    *nulls.entry(n.clone()).or_default() += arr.null_count();
+                    append_f64(arr.as_ref(), out);
+                }
+            }
+        }
+        Ok(Table {
+            path: path.to_path_buf(),
+            meta: kv,
+            rows,
+            columns,
+            nulls,
+        })
+    }
+
+    pub fn has(&self, name: &str) -> bool {
+        self.columns.contains_key(name)
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.columns.keys().map(|s| s.as_str())
+    }
+
+    /// Takes a column out of the table; the caller has checked it exists.
+    pub fn take(&mut self, name: &str) -> Result<Vec<f64>, DataError> {
+        self.columns.remove(name).ok_or_else(|| DataError::MissingColumn {
+            path: self.path.clone(),
+            column: name.to_string(),
+        })
+    }
+
+    /// Nulls in a column (they read as NaN).
+    pub fn null_count(&self, name: &str) -> usize {
+        self.nulls.get(name).copied().unwrap_or(0)
+    }
+
+    pub fn meta_str(&self, key: &str) -> Result<&str, DataError> {
+        self.meta
+            .get(key)
+            .map(|s| s.as_str())
+            .ok_or_else(|| DataError::meta(&self.path, key, "missing"))
+    }
+
+    pub fn meta_f64(&self, key: &str) -> Result<f64, DataError> {
+        let s = self.meta_str(key)?;
+        s.trim()
+            .parse::<f64>()
+            .ok()
+            .filter(|v| v.is_finite())
+            .ok_or_else(|| DataError::meta(&self.path, key, format!("`{s}` is not a finite number")))
+    }
+
+    /// Checks `fleetgeom.kind` and `fleetgeom.schema` (this build reads schema 1).
+    pub fn expect_kind(&self, kind: &str) -> Result<(), DataError> {
+        let found = self.meta_str("fleetgeom.kind")?;
+        if found != kind {
+            return Err(DataError::meta(
+                &self.path,
+                "fleetgeom.kind",
+                format!("is `{found}`, expected `{kind}`"),
+            ));
+        }
+        let schema = self.meta_str("fleetgeom.schema")?;
+        if schema != "1" {
+            return Err(DataError::meta(
+                &self.path,
+                "fleetgeom.schema",
+                format!("unknown schema version `{schema}` (this build reads 1)"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+fn append_f64(arr: &dyn Array, out: &mut Vec<f64>) {
+    if let Some(a) = arr.as_any().downcast_ref::<Float64Array>() {
+        if a.null_count() == 0 {
+            out.extend_from_slice(a.values());
+        } else {
+            out.extend((0..a.len()).map(|i| if a.is_null(i) { f64::NAN } else { a.value(i) }));
+        }
+    } else if let Some(a) = arr.as_any().downcast_ref::<Float32Array>() {
+        out.extend((0..a.len()).map(|i| if a.is_null(i) { f64::NAN } else { a.value(i) as f64 }));
+    }
+}
+
+/// Fails on the first NaN or infinity in a column that must be complete.
+pub fn check_finite(path: &Path, column: &str, values: &[f64]) -> Result<(), DataError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(row) => Err(DataError::BadValue {
+            path: path.to_path_buf(),
+            column: column.to_string(),
+            row,
+            what: format!("value {} is not finite (null, NaN or infinity)", values[row]),
+        }),
+    }
+}
+
+/// Checks that a column rises by a constant step (to 1e-6 of the step, or
+/// `rel_tol` of it) and returns the step.
+pub fn check_uniform(path: &Path, column: &str, values: &[f64], rel_tol: f64) -> Result<f64, DataError> {
+    check_finite(path, column, values)?;
+    if values.len() < 2 {
+        return Ok(0.0);
+    }
+    let step = (values[values.len() - 1] - values[0]) / (values.len() - 1) as f64;
+    let bad = |row: usize, what: String| DataError::BadValue {
+        path: path.to_path_buf(),
+        column: column.to_string(),
+        row,
+        what,
+    };
+    for i in 1..values.len() {
+        let d = values[i] - values[i - 1];
+        if d <= 0.0 {
+            return Err(bad(
+                i,
+                format!("not increasing ({} after {})", values[i], values[i - 1]),
+            ));
+        }
+        if (d - step).abs() > rel_tol * step.abs() {
+            return Err(bad(i, format!("non-uniform step {d} (expected {step})")));
+        }
+    }
+    Ok(step)
+}
+
+/// Checks that a column never decreases (a chainage with stops).
+pub fn check_non_decreasing(path: &Path, column: &str, values: &[f64]) -> Result<(), DataError> {
+    check_finite(path, column, values)?;
+    match values.windows(2).position(|w| w[1] < w[0]) {
+        None => Ok(()),
+        Some(i) => Err(DataError::BadValue {
+            path: path.to_path_buf(),
+            column: column.to_string(),
+            row: i + 1,
+            what: format!("decreases ({} after {})", values[i + 1], values[i]),
+        }),
+    }
+}

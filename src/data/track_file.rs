@@ -1,0 +1,55 @@
+//! Track files (DESIGN.md, "Files"): `x` on a uniform grid and the four rail
+//! positions in mm.
+
+use super::table::{check_finite, check_uniform, write_table, Column, Table};
+use super::{DataError, Track};
+use std::path::Path;
+
+pub const TRACK_COLUMNS: [&str; 4] = ["lat_left", "lat_right", "vert_left", "vert_right"];
+
+pub fn write_track(path: &Path, track: &Track) -> Result<(), DataError> {
+    let x: Vec<f64> = (0..track.len()).map(|i| track.x(i)).collect();
+    let mut meta = track.meta.clone();
+    meta.insert("fleetgeom.kind".into(), "track".into());
+    meta.insert("fleetgeom.schema".into(), "1".into());
+    let cols = [
+        Column::new("x", &x),
+        Column::new("lat_left", &track.lat_left),
+        Column::new("lat_right", &track.lat_right),
+        Column::new("vert_left", &track.vert_left),
+        Column::new("vert_right", &track.vert_right),
+    ];
+    write_table(path, &cols, &meta)
+}
+
+pub fn read_track(path: &Path) -> Result<Track, DataError> {
+    let mut wanted = vec!["x"];
+    wanted.extend(TRACK_COLUMNS);
+    let mut t = Table::read(path, Some(&wanted), &[])?;
+    t.expect_kind("track")?;
+    if t.rows < 2 {
+        return Err(DataError::Empty {
+            path: path.to_path_buf(),
+        });
+    }
+    let x = t.take("x")?;
+    let dx = check_uniform(path, "x", &x, 1e-6)?;
+    let mut ch = Vec::with_capacity(4);
+    for name in TRACK_COLUMNS {
+        let v = t.take(name)?;
+        check_finite(path, name, &v)?;
+        ch.push(v);
+    }
+    let mut meta = t.meta.clone();
+    meta.retain(|k, _| !k.starts_with("fleetgeom.") && k != "ARROW:schema");
+    let mut ch = ch.into_iter();
+    Ok(Track {
+        x0: x[0],
+        dx,
+        lat_left: ch.next().unwrap_or_default(),
+        lat_right: ch.next().unwrap_or_default(),
+        vert_left: ch.next().unwrap_or_default(),
+        vert_right: ch.next().unwrap_or_default(),
+        meta,
+    })
+}

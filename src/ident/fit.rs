@@ -1,0 +1,473 @@
+//! From recordings to a model: channel transforms, resampling, chainage
+//! windows, segments, one Gram over all of them, one solve per output.
+
+use super::channels::{ChannelError, InputExpr, Output};
+use super::filter::Poly;
+use super::gram::LagGram;
+use super::model::{Model, Scales, TargetBand, Training, MODEL_FORMAT};
+use super::solve::{solve_normal, Method, POOR_CONDITION};
+use super::structure::Structure;
+use super::IdentError;
+use crate::data::resample::{interp, resample};
+use crate::data::Recording;
+use rayon::prelude::*;
+
+/// Below this speed (m/s) samples are dropped: a standing car feels no track.
+pub const MIN_SPEED_MPS: f64 = 1.0;
+
+/// One contiguous stretch of data: outputs and inputs, channel-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub y: Vec<Vec<f64>>,
+    pub u: Vec<Vec<f64>>,
+}
+
+impl Segment {
+    pub fn len(&self) -> usize {
+        self.u.first().map_or(0, |c| c.len())
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn reversed(mut self) -> Segment {
+        self.y.iter_mut().chain(self.u.iter_mut()).for_each(|c| c.reverse());
+        self
+    }
+}
+
+/// The result of a least-squares fit on segments.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CoreFit {
+    pub poly: Poly,
+    pub scales: Scales,
+    /// Mean squared residual per output in physical units.
+    pub loss: Vec<f64>,
+    pub condition: Vec<f64>,
+    pub method: Vec<Method>,
+    pub rows: usize,
+    pub segments: usize,
+}
+
+/// Standard deviation of each channel over all segments (about the mean,
+/// which is not removed from the data: MATLAB `arx` fits the data as given).
+pub fn channel_scales(segments: &[Segment]) -> (Vec<f64>, Vec<f64>) {
+    let sd = |pick: &dyn Fn(&Segment) -> &Vec<Vec<f64>>, c: usize| -> Vec<f64> {
+        (0..c)
+            .map(|k| {
+                let (mut n, mut s, mut s2) = (0usize, 0.0, 0.0);
+                for seg in segments {
+                    for v in &pick(seg)[k] {
+                        n += 1;
+                        s += v;
+                        s2 += v * v;
+                    }
+                }
+                let m = s / n.max(1) as f64;
+                (s2 / n.max(1) as f64 - m * m).max(0.0).sqrt()
+            })
+            .collect()
+    };
+    let ny = segments.first().map_or(0, |s| s.y.len());
+    let nu = segments.first().map_or(0, |s| s.u.len());
+    (sd(&|s| &s.y, ny), sd(&|s| &s.u, nu))
+}
+
+/// The lagged Gram of standardised [y; u] over all segments (parallel).
+pub fn build_gram(segments: &[Segment], max_lag: usize, sy: &[f64], su: &[f64]) -> LagGram {
+    let c = sy.len() + su.len();
+    segments
+        .par_iter()
+        .map(|seg| {
+            let z: Vec<Vec<f64>> = seg
+                .y
+                .iter()
+                .zip(sy)
+                .chain(seg.u.iter().zip(su))
+                .map(|(ch, s)| ch.iter().map(|v| v / s).collect())
+                .collect();
+            let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+            let mut g = LagGram::new(c, max_lag);
+            g.add_segment(&zr);
+            g
+        })
+        .reduce(
+            || LagGram::new(c, max_lag),
+            |mut a, b| {
+                a.merge(&b);
+                a
+            },
+        )
+}
+
+/// Least squares of `structure` on segments, standardising every channel by
+/// its standard deviation first (the scales are recorded). `ridge` adds
+/// ridge x rows to the diagonal of the standardised normal matrix.
+pub fn fit_segments(segments: &[Segment], structure: &Structure, ridge: f64) -> Result<CoreFit, IdentError> {
+    let first = segments
+        .first()
+        .ok_or_else(|| IdentError::NoData("no segments".into()))?;
+    let (ny, nu) = (first.y.len(), first.u.len());
+    structure.check(ny, nu)?;
+    let (sy, su) = channel_scales(segments);
+    for (k, s) in sy.iter().chain(&su).enumerate() {
+        if s.is_nan() || *s <= 0.0 {
+            let name = if k < ny {
+                format!("output {k}")
+            } else {
+                format!("input {}", k - ny)
+            };
+            return Err(IdentError::Constant(name));
+        }
+    }
+    let max_lag = structure.max_lag(ny, nu);
+    let gram = build_gram(segments, max_lag, &sy, &su);
+    if gram.rows == 0 {
+        return Err(IdentError::NoData(format!(
+            "every segment is shorter than the model's history ({max_lag} samples)"
+        )));
+    }
+    solve_designs(&gram, structure, ny, nu, ridge, &sy, &su)
+}
+
+/// One solve per output from a Gram (shared by the CPU and GPU Gram builds).
+pub fn solve_designs(
+    gram: &LagGram,
+    structure: &Structure,
+    ny: usize,
+    nu: usize,
+    ridge: f64,
+    sy: &[f64],
+    su: &[f64],
+) -> Result<CoreFit, IdentError> {
+    let designs = structure.designs(ny, nu);
+    let b_first = match structure {
+        Structure::Arx { nk, .. } => nk.iter().flatten().copied().min().unwrap_or(0) as i64,
+        Structure::Fir { lead, .. } => -(*lead as i64),
+    };
+    let na = match structure {
+        Structure::Arx { na, .. } => na.iter().flatten().copied().max().unwrap_or(0),
+        Structure::Fir { .. } => 0,
+    };
+    let b_last = designs
+        .iter()
+        .flat_map(|d| {
+            d.terms
+                .iter()
+                .filter(|t| t.channel >= ny)
+                .map(|t| input_lag(structure, t.lag))
+        })
+        .max()
+        .unwrap_or(b_first);
+    let mut poly = Poly {
+        ny,
+        nu,
+        a: vec![vec![0.0; ny * ny]; na],
+        b: vec![vec![0.0; ny * nu]; (b_last - b_first + 1).max(0) as usize],
+        b_first_lag: b_first,
+    };
+    let scale = |ch: usize| if ch < ny { sy[ch] } else { su[ch - ny] };
+    let (mut loss, mut condition, mut method) = (Vec::new(), Vec::new(), Vec::new());
+    for (i, d) in designs.iter().enumerate() {
+        let p = d.terms.len();
+        let idx = |t: &super::structure::Term| gram.index(t.lag, t.channel);
+        let dim = gram.dim();
+        let a: Vec<f64> = d
+            .terms
+            .iter()
+            .flat_map(|r| d.terms.iter().map(move |c| (idx(r), idx(c))))
+            .map(|(r, c)| gram.g[r * dim + c])
+            .collect();
+        let ti = idx(&d.target);
+        let b: Vec<f64> = d.terms.iter().map(|r| gram.g[idx(r) * dim + ti]).collect();
+        let yy = gram.g[ti * dim + ti];
+        let sol = solve_normal(&a, &b, yy, ridge * gram.rows as f64, None);
+        if sol.condition > POOR_CONDITION {
+            tracing::warn!(
+                "output {i}: normal matrix condition number {:.3e} is poor; consider lower orders or --ridge",
+                sol.condition
+            );
+        }
+        debug_assert_eq!(sol.theta.len(), p);
+        for (t, th) in d.terms.iter().zip(&sol.theta) {
+            let phys = th * sy[i] / scale(t.channel);
+            if t.channel < ny {
+                poly.a[t.lag - 1][i * ny + t.channel] = -phys;
+            } else {
+                let m = (input_lag(structure, t.lag) - b_first) as usize;
+                poly.b[m][i * nu + t.channel - ny] = phys;
+            }
+        }
+        loss.push(sol.rss / gram.rows as f64 * sy[i] * sy[i]);
+        condition.push(sol.condition);
+        method.push(sol.method);
+    }
+    Ok(CoreFit {
+        poly,
+        scales: Scales {
+            inputs: su.to_vec(),
+            outputs: sy.to_vec(),
+        },
+        loss,
+        condition,
+        method,
+        rows: gram.rows,
+        segments: gram.segments,
+    })
+}
+
+/// Input lag, in the output's time frame, of a term at Gram lag `lag`.
+fn input_lag(structure: &Structure, lag: usize) -> i64 {
+    match structure {
+        Structure::Arx { .. } => lag as i64,
+        Structure::Fir { lead, .. } => lag as i64 - *lead as i64,
+    }
+}
+
+/// How recordings become training data.
+#[derive(Debug, Clone)]
+pub struct FitConfig {
+    pub structure: Structure,
+    pub inputs: Vec<InputExpr>,
+    pub outputs: Vec<Output>,
+    pub reverse: bool,
+    /// Chainage window on `x`, m.
+    pub from_m: Option<f64>,
+    pub to_m: Option<f64>,
+    /// Model sample rate; None keeps the data's own.
+    pub rate_hz: Option<f64>,
+    pub target_band: TargetBand,
+    pub ridge: f64,
+    /// Remove each channel's mean per recording before fitting (recorded).
+    pub detrend: bool,
+    /// Contract the poles of an unstable fitted model inside the unit circle.
+    pub stabilise: bool,
+}
+
+/// A recording's model-rate signals.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    pub t: Vec<f64>,
+    pub x: Vec<f64>,
+    pub x_reported: Option<Vec<f64>>,
+    pub speed: Vec<f64>,
+    pub u: Vec<Vec<f64>>,
+    pub y: Option<Vec<Vec<f64>>>,
+    pub rate_hz: f64,
+}
+
+/// Evaluates the model's channels on a recording and resamples them to
+/// `rate_hz`. Outputs come from the truth when `with_truth`, band-passed in
+/// the distance domain when a target band is set.
+pub fn prepare(
+    rec: &Recording,
+    inputs: &[InputExpr],
+    outputs: &[Output],
+    rate_hz: f64,
+    band: TargetBand,
+    with_truth: bool,
+    name: &str,
+) -> Result<Prepared, IdentError> {
+    let ch_err = |source: ChannelError| IdentError::Channel {
+        file: name.to_string(),
+        source,
+    };
+    let from = rec.meta.sample_rate_hz;
+    let rs = |v: &[f64]| resample(v, from, rate_hz);
+    let u = inputs
+        .iter()
+        .map(|e| e.eval(rec).map(|v| rs(&v)))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(ch_err)?;
+    let y = if with_truth {
+        let truth = rec.truth.as_ref().ok_or_else(|| ch_err(ChannelError::NoTruth))?;
+        Some(
+            outputs
+                .iter()
+                .map(|o| {
+                    let raw = o.truth(truth);
+                    let banded = match band.wavelengths() {
+                        None => raw,
+                        Some((lo, hi)) => band_in_distance(&rec.x, &raw, lo, hi),
+                    };
+                    rs(&banded)
+                })
+                .collect(),
+        )
+    } else {
+        None
+    };
+    // Positions and speed are interpolated, not low-passed: they are smooth.
+    let resample_lin = |v: &[f64]| -> Vec<f64> {
+        if (from - rate_hz).abs() <= 1e-12 * from {
+            return v.to_vec();
+        }
+        let n_out = u.first().map_or(0, |c| c.len());
+        (0..n_out)
+            .map(|k| {
+                let pos = (k as f64 * from / rate_hz).min((v.len() - 1) as f64);
+                let i = (pos.floor() as usize).min(v.len().saturating_sub(2));
+                let f = pos - i as f64;
+                if v.len() == 1 {
+                    v[0]
+                } else {
+                    v[i] + f * (v[i + 1] - v[i])
+                }
+            })
+            .collect()
+    };
+    let t0 = rec.t.first().copied().unwrap_or(0.0);
+    let n_out = u.first().map_or(0, |c| c.len());
+    Ok(Prepared {
+        t: (0..n_out).map(|k| t0 + k as f64 / rate_hz).collect(),
+        x: resample_lin(&rec.x),
+        x_reported: rec.x_reported.as_deref().map(resample_lin),
+        speed: resample_lin(&rec.speed),
+        u,
+        y,
+        rate_hz,
+    })
+}
+
+/// Band-passes a signal sampled at chainages `x` (non-decreasing, with
+/// possible stops) by going to a uniform 0.25 m grid and back.
+pub fn band_in_distance(x: &[f64], v: &[f64], lo: f64, hi: f64) -> Vec<f64> {
+    const DX: f64 = 0.25;
+    if x.len() < 2 || x[x.len() - 1] - x[0] < 2.0 * hi {
+        return vec![0.0; v.len()];
+    }
+    let n = ((x[x.len() - 1] - x[0]) / DX).floor() as usize + 1;
+    let grid: Vec<f64> = (0..n).map(|k| interp(x, v, x[0] + k as f64 * DX)).collect();
+    let f = crate::track::bands::band_pass(&grid, DX, lo, hi);
+    let gx: Vec<f64> = (0..n).map(|k| x[0] + k as f64 * DX).collect();
+    x.iter()
+        .map(|xi| {
+            let r = interp(&gx, &f, *xi);
+            if r.is_nan() {
+                f[n - 1]
+            } else {
+                r
+            }
+        })
+        .collect()
+}
+
+/// Splits a prepared recording into segments inside the chainage window and
+/// above the minimum speed.
+pub fn segments_of(p: &Prepared, from_m: Option<f64>, to_m: Option<f64>, detrend: bool) -> Vec<Segment> {
+    let y = p.y.as_ref().expect("training data carries outputs");
+    let keep: Vec<bool> = (0..p.x.len())
+        .map(|k| from_m.is_none_or(|f| p.x[k] >= f) && to_m.is_none_or(|t| p.x[k] < t) && p.speed[k] >= MIN_SPEED_MPS)
+        .collect();
+    let mut out = Vec::new();
+    let mut k = 0;
+    while k < keep.len() {
+        if !keep[k] {
+            k += 1;
+            continue;
+        }
+        let start = k;
+        while k < keep.len() && keep[k] {
+            k += 1;
+        }
+        let cut = |c: &Vec<f64>| c[start..k].to_vec();
+        let mut seg = Segment {
+            y: y.iter().map(cut).collect(),
+            u: p.u.iter().map(cut).collect(),
+        };
+        if detrend {
+            for c in seg.y.iter_mut().chain(seg.u.iter_mut()) {
+                let m = c.iter().sum::<f64>() / c.len() as f64;
+                c.iter_mut().for_each(|v| *v -= m);
+            }
+        }
+        out.push(seg);
+    }
+    out
+}
+
+/// Fits a model to named recordings.
+pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig) -> Result<Model, IdentError> {
+    let first = recordings
+        .first()
+        .ok_or_else(|| IdentError::NoData("no recordings given".into()))?;
+    let rate = cfg.rate_hz.unwrap_or(first.1.meta.sample_rate_hz);
+    if rate.is_nan() || rate <= 0.0 {
+        return Err(IdentError::Invalid(format!("sample rate {rate} Hz must be positive")));
+    }
+    let prepared = recordings
+        .par_iter()
+        .map(|(name, rec)| prepare(rec, &cfg.inputs, &cfg.outputs, rate, cfg.target_band, true, name))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut segments: Vec<Segment> = prepared
+        .iter()
+        .flat_map(|p| segments_of(p, cfg.from_m, cfg.to_m, cfg.detrend))
+        .collect();
+    if cfg.reverse {
+        segments = segments.into_iter().map(Segment::reversed).collect();
+    }
+    if segments.is_empty() {
+        return Err(IdentError::NoData(format!(
+            "no samples inside the chainage window {:?}..{:?} m above {MIN_SPEED_MPS} m/s",
+            cfg.from_m, cfg.to_m
+        )));
+    }
+    let core = fit_segments(&segments, &cfg.structure, cfg.ridge)?;
+    let mut poly = core.poly.clone();
+    let rho = poly.spectral_radius();
+    let mut stabilised = None;
+    if rho >= 1.0 {
+        if cfg.stabilise {
+            let f = 0.995 / rho;
+            poly.contract_poles(f);
+            stabilised = Some(f);
+            tracing::warn!("fitted model is unstable (spectral radius {rho:.4}); poles contracted by {f:.4}");
+        } else {
+            tracing::warn!("fitted model is unstable (spectral radius {rho:.4}): its free run diverges; refit with --stabilise, lower orders or --ridge");
+        }
+    }
+    let mean_speed = {
+        let s: Vec<f64> = prepared
+            .iter()
+            .flat_map(|p| p.speed.iter().copied())
+            .filter(|v| *v >= MIN_SPEED_MPS)
+            .collect();
+        (!s.is_empty()).then(|| s.iter().sum::<f64>() / s.len() as f64)
+    };
+    let masses: Vec<f64> = recordings.iter().map(|(_, r)| r.meta.mass_kg).collect();
+    let mut model = Model {
+        format: MODEL_FORMAT.to_string(),
+        structure: cfg.structure.clone(),
+        reverse: cfg.reverse,
+        inputs: cfg.inputs.clone(),
+        outputs: cfg.outputs.clone(),
+        sample_rate_hz: rate,
+        target_band: cfg.target_band,
+        scales: core.scales.clone(),
+        coefficients: super::model::Coefficients {
+            a: vec![],
+            b: vec![],
+            b_first_lag: 0,
+        },
+        spectral_radius: rho,
+        stabilised,
+        nominal_mass_kg: Some(masses.iter().sum::<f64>() / masses.len() as f64),
+        nominal_speed_mps: mean_speed,
+        vehicle_type: Some(first.1.meta.vehicle_type.clone()).filter(|s| !s.is_empty()),
+        training: Training {
+            data: recordings.iter().map(|(n, _)| n.clone()).collect(),
+            segments: core.segments,
+            samples: core.rows,
+            from_m: cfg.from_m,
+            to_m: cfg.to_m,
+            loss: core.loss.clone(),
+            condition_number: core.condition.clone(),
+            method: core.method.clone(),
+            ridge: cfg.ridge,
+            detrend: cfg.detrend,
+        },
+    };
+    model.set_poly(&poly);
+    Ok(model)
+}

@@ -1,0 +1,235 @@
+//! Lagged Gram matrices of the stacked signal z = [y; u], built from their
+//! structure: with regressors ordered lag-major, block (l1, l2) equals block
+//! (l1-1, l2-1) plus two edge corrections, so only the first block row — the
+//! lagged correlations S_d = sum_t z(t) z(t-d)^T — is computed from the data.
+
+use rayon::prelude::*;
+
+/// Samples per parallel work item when summing lagged correlations: the block
+/// of all channels stays in L2 cache while every lag is taken over it.
+const BLOCK: usize = 4096;
+
+/// Gram of every (lag, channel) pair of z for lags 0..=max_lag, summed over
+/// segments, each segment contributing rows t = max_lag .. n-1.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LagGram {
+    pub channels: usize,
+    pub max_lag: usize,
+    /// Row-major, dimension `(max_lag + 1) * channels`, index `lag * channels + channel`.
+    pub g: Vec<f64>,
+    /// Scored rows over all segments.
+    pub rows: usize,
+    pub segments: usize,
+}
+
+impl LagGram {
+    pub fn new(channels: usize, max_lag: usize) -> Self {
+        let dim = (max_lag + 1) * channels;
+        LagGram {
+            channels,
+            max_lag,
+            g: vec![0.0; dim * dim],
+            rows: 0,
+            segments: 0,
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        (self.max_lag + 1) * self.channels
+    }
+
+    pub fn index(&self, lag: usize, channel: usize) -> usize {
+        lag * self.channels + channel
+    }
+
+    pub fn at(&self, a: (usize, usize), b: (usize, usize)) -> f64 {
+        self.g[self.index(a.0, a.1) * self.dim() + self.index(b.0, b.1)]
+    }
+
+    /// Adds another Gram of the same shape (segments, or machines, merge by sum).
+    pub fn merge(&mut self, other: &LagGram) {
+        assert_eq!((self.channels, self.max_lag), (other.channels, other.max_lag));
+        for (a, b) in self.g.iter_mut().zip(&other.g) {
+            *a += b;
+        }
+        self.rows += other.rows;
+        self.segments += other.segments;
+    }
+
+    /// Adds one segment given channel-major (`z[channel][t]`, equal lengths).
+    /// A segment no longer than `max_lag` has no scored row and adds nothing.
+    pub fn add_segment(&mut self, z: &[&[f64]]) {
+        assert_eq!(z.len(), self.channels);
+        let n = z.first().map_or(0, |c| c.len());
+        let lmax = self.max_lag;
+        if n <= lmax {
+            return;
+        }
+        let s = lagged_correlations(z, lmax, lmax, n);
+        self.add_from_correlations(z, &s, n);
+    }
+
+    /// Fills the Gram of one segment from its first block row `s`
+    /// (`s[(d * c + i) * c + j] = sum_{t=L}^{n-1} z_i(t) z_j(t-d)`) and the
+    /// segment's edges, and adds it. The GPU path computes `s` on the device.
+    pub fn add_from_correlations(&mut self, z: &[&[f64]], s: &[f64], n: usize) {
+        let c = self.channels;
+        let lmax = self.max_lag;
+        let dim = self.dim();
+        let mut g = vec![0.0; dim * dim];
+        for d in 0..=lmax {
+            for i in 0..c {
+                for j in 0..c {
+                    g[i * dim + d * c + j] = s[(d * c + i) * c + j];
+                }
+            }
+        }
+        for l1 in 1..=lmax {
+            for l2 in l1..=lmax {
+                for i in 0..c {
+                    for j in 0..c {
+                        let prev = g[((l1 - 1) * c + i) * dim + (l2 - 1) * c + j];
+                        let drop = z[i][n - l1] * z[j][n - l2];
+                        let gain = z[i][lmax - l1] * z[j][lmax - l2];
+                        g[(l1 * c + i) * dim + l2 * c + j] = prev - drop + gain;
+                    }
+                }
+            }
+        }
+        for a in 0..dim {
+            for b in 0..a {
+                // Blocks below the diagonal mirror those above it.
+                if b / c < a / c {
+                    g[a * dim + b] = g[b * dim + a];
+                }
+            }
+        }
+        for (acc, v) in self.g.iter_mut().zip(&g) {
+            *acc += v;
+        }
+        self.rows += n - lmax;
+        self.segments += 1;
+    }
+}
+
+/// S_d for d = 0..=max_d over rows t = first .. n-1, in parallel over time
+/// blocks; layout `[(d * c + i) * c + j]`.
+pub fn lagged_correlations(z: &[&[f64]], max_d: usize, first: usize, n: usize) -> Vec<f64> {
+    let c = z.len();
+    let size = (max_d + 1) * c * c;
+    let blocks: Vec<(usize, usize)> = (first..n).step_by(BLOCK).map(|t0| (t0, (t0 + BLOCK).min(n))).collect();
+    blocks
+        .par_iter()
+        .fold(
+            || vec![0.0; size],
+            |mut acc, &(t0, t1)| {
+                for d in 0..=max_d {
+                    for i in 0..c {
+                        let a = &z[i][t0..t1];
+                        for j in 0..c {
+                            let b = &z[j][t0 - d..t1 - d];
+                            acc[(d * c + i) * c + j] += dot(a, b);
+                        }
+                    }
+                }
+                acc
+            },
+        )
+        .reduce(
+            || vec![0.0; size],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(&b) {
+                    *x += y;
+                }
+                a
+            },
+        )
+}
+
+/// Dot product with four independent accumulators, so the compiler keeps
+/// several vector lanes busy.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let ca = a.chunks_exact(4);
+    let cb = b.chunks_exact(4);
+    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+/// The plain definition, Phi^T Phi with one row per scored sample: the
+/// reference the structured build is tested against.
+pub fn naive_gram(z: &[&[f64]], max_lag: usize) -> LagGram {
+    let mut out = LagGram::new(z.len(), max_lag);
+    let n = z.first().map_or(0, |c| c.len());
+    if n <= max_lag {
+        return out;
+    }
+    let dim = out.dim();
+    let c = z.len();
+    let mut row = vec![0.0; dim];
+    for t in max_lag..n {
+        for l in 0..=max_lag {
+            for i in 0..c {
+                row[l * c + i] = z[i][t - l];
+            }
+        }
+        for a in 0..dim {
+            for b in 0..dim {
+                out.g[a * dim + b] += row[a] * row[b];
+            }
+        }
+    }
+    out.rows = n - max_lag;
+    out.segments = 1;
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    fn random_signal(c: usize, n: usize, seed: u64) -> Vec<Vec<f64>> {
+        let mut r = Rng::new(seed);
+        (0..c).map(|_| (0..n).map(|_| r.normal() + 0.3).collect()).collect()
+    }
+
+    #[test]
+    fn structured_equals_naive() {
+        for (c, n, lag, seed) in [(3, 50, 4, 1), (6, 9000, 10, 2), (2, 6, 5, 3), (1, 7, 0, 4)] {
+            let z = random_signal(c, n, seed);
+            let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+            let mut s = LagGram::new(c, lag);
+            s.add_segment(&zr);
+            let r = naive_gram(&zr, lag);
+            assert_eq!(s.rows, r.rows);
+            let scale = r.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            for (k, (a, b)) in s.g.iter().zip(&r.g).enumerate() {
+                assert!((a - b).abs() <= 1e-12 * scale, "c={c} n={n} entry {k}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn segments_sum_and_short_ones_add_nothing() {
+        let z1 = random_signal(2, 40, 5);
+        let z2 = random_signal(2, 3, 6);
+        let r1: Vec<&[f64]> = z1.iter().map(|v| v.as_slice()).collect();
+        let r2: Vec<&[f64]> = z2.iter().map(|v| v.as_slice()).collect();
+        let mut g = LagGram::new(2, 3);
+        g.add_segment(&r1);
+        g.add_segment(&r2);
+        assert_eq!(g.segments, 1);
+        assert_eq!(g.rows, 37);
+        assert_eq!(g, {
+            let mut one = LagGram::new(2, 3);
+            one.add_segment(&r1);
+            one
+        });
+    }
+}

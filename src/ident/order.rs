@@ -1,0 +1,154 @@
+//! Order selection (thesis Table 3.2 chose orders by trial and error until
+//! the loss saturated): the losses of every nested ARX order from one
+//! factorisation, scored by validation loss, AIC, MDL and the saturation rule.
+
+use super::fit::{build_gram, channel_scales, Segment};
+use super::gram::LagGram;
+use super::solve::{nested_rss, prefix_solution};
+use super::structure::Structure;
+use super::IdentError;
+use serde::Serialize;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Criterion {
+    /// Lowest one-step loss on the validation segments.
+    Validation,
+    /// Akaike: N log V + 2 d.
+    Aic,
+    /// Rissanen's minimum description length: N log V + d log N.
+    Mdl,
+    /// Thesis rule: the first order whose next order improves the loss by
+    /// less than 1 %.
+    #[default]
+    Saturation,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OrderRow {
+    pub order: usize,
+    pub parameters: usize,
+    /// Mean squared one-step residual on the training data (standardised units, summed over outputs).
+    pub loss: f64,
+    pub validation_loss: Option<f64>,
+    pub aic: f64,
+    pub mdl: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OrderTable {
+    pub nk: usize,
+    pub rows: Vec<OrderRow>,
+    pub chosen: usize,
+    pub criterion: Criterion,
+}
+
+/// Scores ARX orders na = nb = k (k = lo..=hi, fixed nk) for every output at
+/// once. `validation` may be empty (then the validation criterion is refused).
+pub fn select_arx_order(
+    training: &[Segment],
+    validation: &[Segment],
+    lo: usize,
+    hi: usize,
+    nk: usize,
+    criterion: Criterion,
+) -> Result<OrderTable, IdentError> {
+    if lo == 0 || hi < lo {
+        return Err(IdentError::Invalid(format!(
+            "order range {lo}..{hi} must satisfy 1 <= A <= B"
+        )));
+    }
+    if criterion == Criterion::Validation && validation.is_empty() {
+        return Err(IdentError::Invalid(
+            "the validation criterion needs data outside the training window".into(),
+        ));
+    }
+    let first = training
+        .first()
+        .ok_or_else(|| IdentError::NoData("no training segments".into()))?;
+    let (ny, nu) = (first.y.len(), first.u.len());
+    let top = Structure::arx_scalar(ny, nu, hi, hi, nk);
+    let max_lag = top.max_lag(ny, nu);
+    let (sy, su) = channel_scales(training);
+    let g = build_gram(training, max_lag, &sy, &su);
+    let gv = (!validation.is_empty()).then(|| build_gram(validation, max_lag, &sy, &su));
+    if g.rows == 0 {
+        return Err(IdentError::NoData(
+            "training segments are shorter than the largest order".into(),
+        ));
+    }
+    let designs = top.designs(ny, nu);
+    let mut rows: Vec<OrderRow> = (lo..=hi)
+        .map(|k| OrderRow {
+            order: k,
+            parameters: 0,
+            loss: 0.0,
+            validation_loss: gv.as_ref().map(|_| 0.0),
+            aic: 0.0,
+            mdl: 0.0,
+        })
+        .collect();
+    for d in &designs {
+        let (a, b, yy) = extract(&g, d);
+        let rss = nested_rss(&a, &b, yy).ok_or_else(|| {
+            IdentError::Invalid(
+                "the training Gram is not positive definite at the largest order; lower the range".into(),
+            )
+        })?;
+        for row in rows.iter_mut() {
+            let p = d.order_of.iter().filter(|o| **o <= row.order).count();
+            row.parameters += p;
+            row.loss += rss[p] / g.rows as f64;
+            if let (Some(gv), Some(vl)) = (&gv, row.validation_loss.as_mut()) {
+                let sol = prefix_solution(&a, &b, yy, p);
+                let (av, bv, yyv) = extract(gv, d);
+                let mut q = yyv;
+                for i in 0..p {
+                    let s: f64 = (0..p).map(|j| av[i * b.len() + j] * sol.theta[j]).sum();
+                    q += sol.theta[i] * (s - 2.0 * bv[i]);
+                }
+                *vl += q.max(0.0) / gv.rows.max(1) as f64;
+            }
+        }
+    }
+    let n = g.rows as f64 * ny as f64;
+    for r in rows.iter_mut() {
+        let v = r.loss.max(f64::MIN_POSITIVE);
+        r.aic = n * v.ln() + 2.0 * r.parameters as f64;
+        r.mdl = n * v.ln() + r.parameters as f64 * n.ln();
+    }
+    let argmin = |f: &dyn Fn(&OrderRow) -> f64| {
+        rows.iter()
+            .min_by(|a, b| f(a).total_cmp(&f(b)))
+            .map(|r| r.order)
+            .unwrap_or(lo)
+    };
+    let chosen = match criterion {
+        Criterion::Validation => argmin(&|r| r.validation_loss.unwrap_or(f64::INFINITY)),
+        Criterion::Aic => argmin(&|r| r.aic),
+        Criterion::Mdl => argmin(&|r| r.mdl),
+        Criterion::Saturation => rows
+            .windows(2)
+            .find(|w| w[1].loss > (1.0 - 0.01) * w[0].loss)
+            .map(|w| w[0].order)
+            .unwrap_or(hi),
+    };
+    Ok(OrderTable {
+        nk,
+        rows,
+        chosen,
+        criterion,
+    })
+}
+
+fn extract(g: &LagGram, d: &super::structure::Design) -> (Vec<f64>, Vec<f64>, f64) {
+    let dim = g.dim();
+    let idx: Vec<usize> = d.terms.iter().map(|t| g.index(t.lag, t.channel)).collect();
+    let ti = g.index(d.target.lag, d.target.channel);
+    let a = idx
+        .iter()
+        .flat_map(|r| idx.iter().map(move |c| g.g[r * dim + c]))
+        .collect();
+    let b = idx.iter().map(|r| g.g[r * dim + ti]).collect();
+    (a, b, g.g[ti * dim + ti])
+}

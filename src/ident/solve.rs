@@ -1,0 +1,193 @@
+//! Normal equations, solved with faer: Cholesky when the Gram is positive
+//! definite, an eigenvalue pseudo-inverse when it is not. Matrices here are
+//! small (tens to hundreds of regressors), so faer runs sequentially inside
+//! whatever rayon task called it.
+
+use faer::linalg::solvers::Solve;
+use faer::{Mat, Side};
+
+/// Condition numbers above this make the fit untrustworthy: a warning is logged.
+pub const POOR_CONDITION: f64 = 1e10;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    Cholesky,
+    /// Rank-revealing fallback: eigen-decomposition with small eigenvalues dropped.
+    Eigen,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Solution {
+    pub theta: Vec<f64>,
+    /// Residual sum of squares (without the ridge penalty).
+    pub rss: f64,
+    /// 2-norm condition number of the (regularised) normal matrix.
+    pub condition: f64,
+    pub method: Method,
+}
+
+fn seq() {
+    faer::set_global_parallelism(faer::Par::Seq);
+}
+
+/// Solves (A + R) theta = b for symmetric A (p x p, row-major), where R is the
+/// ridge matrix (`lambda * I` when `ridge_matrix` is None), and reports the
+/// residual sum of squares `yy - 2 theta'b + theta'A theta`.
+pub fn solve_normal(a: &[f64], b: &[f64], yy: f64, ridge: f64, ridge_matrix: Option<&[f64]>) -> Solution {
+    seq();
+    let p = b.len();
+    let m = Mat::<f64>::from_fn(p, p, |i, j| {
+        let r = match ridge_matrix {
+            Some(rm) => ridge * rm[i * p + j],
+            None if i == j => ridge,
+            None => 0.0,
+        };
+        a[i * p + j] + r
+    });
+    let rhs = Mat::<f64>::from_fn(p, 1, |i, _| b[i]);
+    let eig = m.self_adjoint_eigenvalues(Side::Lower).unwrap_or_default();
+    let (lo, hi) = eig
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(*v), hi.max(v.abs())));
+    let condition = if lo > 0.0 { hi / lo } else { f64::INFINITY };
+    let (theta, method) = match m.llt(Side::Lower) {
+        Ok(llt) if condition.is_finite() && condition < 1e15 => {
+            let x = llt.solve(&rhs);
+            ((0..p).map(|i| x[(i, 0)]).collect::<Vec<_>>(), Method::Cholesky)
+        }
+        _ => (pseudo_solve(&m, b), Method::Eigen),
+    };
+    let mut quad = 0.0;
+    for i in 0..p {
+        let mut s = 0.0;
+        for j in 0..p {
+            s += a[i * p + j] * theta[j];
+        }
+        quad += theta[i] * (s - 2.0 * b[i]);
+    }
+    Solution {
+        rss: (yy + quad).max(0.0),
+        theta,
+        condition,
+        method,
+    }
+}
+
+/// Minimum-norm solution through the eigen-decomposition, dropping
+/// eigenvalues below p * eps * lambda_max (numerical rank).
+fn pseudo_solve(m: &Mat<f64>, b: &[f64]) -> Vec<f64> {
+    let p = b.len();
+    let Ok(evd) = m.self_adjoint_eigen(Side::Lower) else {
+        return vec![0.0; p];
+    };
+    let u = evd.U();
+    let s = evd.S();
+    let vals: Vec<f64> = (0..p).map(|k| s[k]).collect();
+    let top = vals.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    let tol = p as f64 * f64::EPSILON * top;
+    let mut theta = vec![0.0; p];
+    for (k, lam) in vals.iter().enumerate() {
+        if *lam <= tol {
+            continue;
+        }
+        let coef: f64 = (0..p).map(|i| u[(i, k)] * b[i]).sum::<f64>() / lam;
+        for (i, t) in theta.iter_mut().enumerate() {
+            *t += coef * u[(i, k)];
+        }
+    }
+    theta
+}
+
+/// Residual sums of squares of every nested prefix of the regressors from one
+/// Cholesky factorisation of the augmented matrix [[A, b], [b', yy]]:
+/// RSS(p) = yy - sum_{k < p} l_k^2 where l is the last row of its factor.
+/// Returns None when A is not positive definite.
+pub fn nested_rss(a: &[f64], b: &[f64], yy: f64) -> Option<Vec<f64>> {
+    seq();
+    let p = b.len();
+    let m = Mat::<f64>::from_fn(p + 1, p + 1, |i, j| match (i == p, j == p) {
+        (false, false) => a[i * p + j],
+        (true, false) => b[j],
+        (false, true) => b[i],
+        (true, true) => yy * (1.0 + 1e-13) + f64::MIN_POSITIVE,
+    });
+    let llt = m.llt(Side::Lower).ok()?;
+    let l = llt.L();
+    let mut out = Vec::with_capacity(p + 1);
+    let mut acc = yy;
+    out.push(acc);
+    for k in 0..p {
+        acc -= l[(p, k)] * l[(p, k)];
+        out.push(acc.max(0.0));
+    }
+    Some(out)
+}
+
+/// Solves the nested prefix problem of size `k` from the same normal matrix.
+pub fn prefix_solution(a: &[f64], b: &[f64], yy: f64, k: usize) -> Solution {
+    let p = b.len();
+    let sub: Vec<f64> = (0..k).flat_map(|i| (0..k).map(move |j| a[i * p + j])).collect();
+    solve_normal(&sub, &b[..k], yy, 0.0, None)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    /// A least-squares problem with a known answer: b = A theta exactly.
+    fn problem(p: usize, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let mut r = Rng::new(seed);
+        let n = 3 * p;
+        let x: Vec<f64> = (0..n * p).map(|_| r.normal()).collect();
+        let theta: Vec<f64> = (0..p).map(|_| r.normal()).collect();
+        let mut a = vec![0.0; p * p];
+        for i in 0..p {
+            for j in 0..p {
+                a[i * p + j] = (0..n).map(|t| x[t * p + i] * x[t * p + j]).sum();
+            }
+        }
+        let b = (0..p).map(|i| (0..p).map(|j| a[i * p + j] * theta[j]).sum()).collect();
+        (a, b, theta)
+    }
+
+    #[test]
+    fn cholesky_recovers_known_solution() {
+        let (a, b, theta) = problem(12, 3);
+        let yy: f64 = theta.iter().zip(&b).map(|(t, v)| t * v).sum();
+        let s = solve_normal(&a, &b, yy, 0.0, None);
+        assert_eq!(s.method, Method::Cholesky);
+        for (x, y) in s.theta.iter().zip(&theta) {
+            assert!((x - y).abs() < 1e-10);
+        }
+        assert!(s.rss < 1e-9 * yy);
+        assert!(s.condition > 1.0 && s.condition.is_finite());
+    }
+
+    #[test]
+    fn singular_matrix_falls_back_to_minimum_norm() {
+        // Two identical regressors: the minimum-norm answer splits the weight.
+        let a = vec![2.0, 2.0, 2.0, 2.0];
+        let b = vec![2.0, 2.0];
+        let s = solve_normal(&a, &b, 2.0, 0.0, None);
+        assert_eq!(s.method, Method::Eigen);
+        assert!((s.theta[0] - 0.5).abs() < 1e-12 && (s.theta[1] - 0.5).abs() < 1e-12);
+        assert!(s.rss < 1e-12);
+    }
+
+    #[test]
+    fn ridge_shrinks_and_nested_losses_match_separate_fits() {
+        let (a, b, _) = problem(6, 9);
+        let yy = 1e3;
+        let free = solve_normal(&a, &b, yy, 0.0, None);
+        let shrunk = solve_normal(&a, &b, yy, 50.0, None);
+        let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>();
+        assert!(norm(&shrunk.theta) < norm(&free.theta));
+        let nested = nested_rss(&a, &b, yy).unwrap();
+        for (k, rss) in nested.iter().enumerate().skip(1) {
+            let sep = prefix_solution(&a, &b, yy, k);
+            assert!((rss - sep.rss).abs() < 1e-8 * yy, "k={k}: {rss} vs {}", sep.rss);
+        }
+    }
+}

@@ -1,0 +1,16 @@
+//! fleetgeom: railway track irregularities estimated from the car-body
+//! accelerations of ordinary passenger trains, for a whole fleet at once.
+//!
+//! Data flow (DESIGN.md): `track` and `vehicle` feed `sim`, which writes
+//! recordings (`data`); `ident` fits inverse models from them; `assess`,
+//! `uncertainty` and `report` judge the models and the track.
+
+pub mod assess;
+pub mod batch;
+pub mod bench;
+pub mod data;
+pub mod ident;
+pub mod report;
+pub mod rng;
+pub mod track;
+pub mod uncertainty;

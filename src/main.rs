@@ -1,0 +1,606 @@
+//! The `fleetgeom` command line: argument parsing and printing over the
+//! library. Exit codes: 0 success, 1 bad input (one line naming the file,
+//! column or value at fault), 2 bad usage.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::data::{read_recording, Projection};
+use fleetgeom::ident::fit::FitConfig;
+use fleetgeom::ident::order::{select_arx_order, Criterion};
+use fleetgeom::ident::{self, InputExpr, Model, Output, Structure, TargetBand};
+use std::path::{Path, PathBuf};
+
+#[derive(Parser)]
+#[command(
+    name = "fleetgeom",
+    version,
+    about = "Estimate railway track irregularities from passenger-train car-body accelerations, fleet-wide",
+    long_about = "fleetgeom identifies inverse models (accelerations in, rail irregularities out) from \
+                  recordings, applies them to every run of a fleet, and grades the track to EN 13848.\n\n\
+                  Start with `fleetgeom demo`, which runs the whole nightly job on a built-in sample."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+    /// Hide progress bars (they are also hidden when stderr is not a terminal).
+    #[arg(long, global = true)]
+    quiet: bool,
+    /// More log output (-v info, -vv debug); FLEETGEOM_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Track irregularity files.
+    #[command(subcommand)]
+    Track(TrackCommand),
+    /// Fit an inverse model (accelerations -> irregularities) to recordings with truth columns.
+    Fit(FitArgs),
+    /// Apply a model to recordings and write one Estimate file per recording.
+    Estimate(EstimateArgs),
+    /// Singular-value uncertainty of variant models against a nominal one (thesis 4.2).
+    Uncertainty(UncertaintyArgs),
+    /// Score a model on recordings with truth: RMS, resolving power, fit, lag, warning test (thesis 3.4).
+    Validate(ValidateArgs),
+}
+
+#[derive(Subcommand)]
+enum TrackCommand {
+    /// Synthesize the four rail channels from a published spectrum (seeded, reproducible).
+    Synth(SynthArgs),
+}
+
+#[derive(Args)]
+struct SynthArgs {
+    /// Spectrum: fra1..fra6, erri-low, erri-high, china-hsr.
+    #[arg(long)]
+    spectrum: fleetgeom::track::Spectrum,
+    /// Track length, m.
+    #[arg(long)]
+    length: f64,
+    /// Grid step, m.
+    #[arg(long, default_value_t = 0.25)]
+    dx: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Shortest wavelength synthesized, m.
+    #[arg(long, default_value_t = 1.0)]
+    min_wavelength: f64,
+    /// Longest wavelength synthesized, m.
+    #[arg(long, default_value_t = 200.0)]
+    max_wavelength: f64,
+    /// TOML file with isolated defects to superimpose: [[defect]] kind = "dip", chainage_m = .., length_m = .., depth_mm = ..
+    #[arg(long)]
+    defects: Option<PathBuf>,
+    /// Track file to write (.parquet).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// Where compute runs.
+#[derive(Args, Clone)]
+struct DeviceArg {
+    /// auto: a real GPU when present, else the CPU; cpu; gpu (any adapter, the software one included).
+    #[arg(long, value_enum, default_value_t = Device::Auto)]
+    device: Device,
+}
+
+impl DeviceArg {
+    /// Until the GPU path lands every job runs on the CPU; asking for a GPU is refused.
+    fn check(&self) -> Result<()> {
+        if self.device == Device::Gpu {
+            bail!("--device gpu: this command has no GPU path yet; use --device cpu or auto");
+        }
+        Ok(())
+    }
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Device {
+    Auto,
+    Cpu,
+    Gpu,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum StructureKind {
+    Arx,
+    Fir,
+}
+
+#[derive(Args)]
+struct FitArgs {
+    /// Recording files, or folders searched for .parquet files.
+    #[arg(long, num_args = 1.., required = true)]
+    data: Vec<PathBuf>,
+    #[arg(long, value_enum, default_value_t = StructureKind::Arx)]
+    structure: StructureKind,
+    /// ARX output order (lags of every output in every equation).
+    #[arg(long, default_value_t = 10)]
+    na: usize,
+    /// ARX input order (number of input lags per input).
+    #[arg(long, default_value_t = 10)]
+    nb: usize,
+    /// ARX input delay: leading zeros of B (1 makes the first input term u(t-1)).
+    #[arg(long, default_value_t = 1)]
+    nk: usize,
+    /// Choose na = nb in A..B by --criterion instead of fixing them, e.g. 2..20.
+    #[arg(long, value_name = "A..B")]
+    orders: Option<String>,
+    #[arg(long, value_enum, default_value_t = Criterion::Saturation)]
+    criterion: Criterion,
+    /// FIR look-ahead in samples.
+    #[arg(long, default_value_t = 20)]
+    lead: usize,
+    /// FIR look-behind in samples.
+    #[arg(long, default_value_t = 20)]
+    lag: usize,
+    /// Fit and apply on time-reversed data (thesis 3.2.1), making the inverse causal.
+    #[arg(long)]
+    reverse: bool,
+    /// Training window start, chainage m (on column `x`).
+    #[arg(long)]
+    train_from: Option<f64>,
+    /// Training window end, chainage m.
+    #[arg(long)]
+    train_to: Option<f64>,
+    /// Model sample rate, Hz (default: the data's own).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Fit the raw irregularity, or its EN 13848 D1 (3-25 m) or D1+D2 (3-70 m) band.
+    #[arg(long, value_enum, default_value_t = TargetBand::Raw)]
+    target_band: TargetBand,
+    /// Ridge: adds L x rows to the diagonal of the standardised normal matrix.
+    #[arg(long, default_value_t = 0.0)]
+    ridge: f64,
+    /// Remove each channel's mean per recording before fitting.
+    #[arg(long)]
+    detrend: bool,
+    /// Contract the poles of an unstable fit inside the unit circle.
+    #[arg(long)]
+    stabilise: bool,
+    /// Input channel expressions (default: the thesis's three).
+    #[arg(long = "input", value_name = "EXPR")]
+    inputs: Vec<String>,
+    /// Output irregularities (default: I_ll I_vl I_e).
+    #[arg(long = "output", value_name = "NAME")]
+    outputs: Vec<String>,
+    /// Model file to write.
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+#[derive(Args)]
+struct EstimateArgs {
+    /// Model file.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recording files, or folders searched for .parquet files.
+    #[arg(long, num_args = 1.., required = true)]
+    data: Vec<PathBuf>,
+    /// Output folder (file names, and paths below a given folder, are kept).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+#[derive(Args)]
+struct ValidateArgs {
+    /// Model file.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recordings with truth columns, or folders of them.
+    #[arg(long, num_args = 1.., required = true)]
+    data: Vec<PathBuf>,
+    /// Validation window start, chainage m.
+    #[arg(long)]
+    from: Option<f64>,
+    /// Validation window end, chainage m.
+    #[arg(long)]
+    to: Option<f64>,
+    /// Warning slot, s at the data's mean speed (thesis: 0.25 s).
+    #[arg(long, default_value_t = 0.25)]
+    slot_s: f64,
+    /// Warning threshold for one output, e.g. --threshold I_e=1.5 (defaults: lateral 3, vertical 5, level 1 mm).
+    #[arg(long = "threshold", value_name = "OUTPUT=MM")]
+    thresholds: Vec<String>,
+    /// Report file (JSON, keys as in the README).
+    #[arg(long)]
+    json: PathBuf,
+    /// Optional HTML report with plots and warning tables.
+    #[arg(long)]
+    html: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+#[derive(Args)]
+struct UncertaintyArgs {
+    /// The nominal model.
+    #[arg(long)]
+    nominal: PathBuf,
+    /// Models fitted under varied conditions (mass, speed, ...).
+    #[arg(long, num_args = 1.., required = true)]
+    variant: Vec<PathBuf>,
+    /// Band of interest in Hz, e.g. 0.9..1.85; default: the dominant band of --data's inputs, else 0.9..1.85 (thesis).
+    #[arg(long, value_name = "LO..HI")]
+    band: Option<String>,
+    /// Recordings whose model inputs define the dominant band (central 80 % of power).
+    #[arg(long, num_args = 1..)]
+    data: Vec<PathBuf>,
+    /// Frequencies searched in the band.
+    #[arg(long, default_value_t = 200)]
+    grid: usize,
+    #[arg(long)]
+    json: PathBuf,
+    /// Singular value plot (SVG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_logs(cli.verbose);
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn init_logs(verbose: u8) {
+    let level = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("FLEETGEOM_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Track(TrackCommand::Synth(a)) => cmd_synth(a),
+        Command::Fit(a) => cmd_fit(a, cli.quiet),
+        Command::Estimate(a) => cmd_estimate(a, cli.quiet),
+        Command::Validate(a) => cmd_validate(a, cli.quiet),
+        Command::Uncertainty(a) => cmd_uncertainty(a, cli.quiet),
+    }
+}
+
+/// Prints each failed file on stderr; fails when nothing was usable.
+fn report_failures(failures: &[fleetgeom::batch::Failure], ok: usize) -> Result<()> {
+    for f in failures {
+        eprintln!("skipped {}: {}", f.path.display(), f.reason);
+    }
+    if ok == 0 {
+        bail!("no usable input: every file failed");
+    }
+    Ok(())
+}
+
+fn parse_range(s: &str) -> Result<(usize, usize)> {
+    let (a, b) = s
+        .split_once("..")
+        .with_context(|| format!("--orders `{s}`: expected A..B, e.g. 2..20"))?;
+    let p = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .with_context(|| format!("--orders `{s}`: `{v}` is not a whole number"))
+    };
+    Ok((p(a)?, p(b)?))
+}
+
+fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
+    a.device.check()?;
+    let paths = expand_paths(&a.data);
+    let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
+    report_failures(&failed, ok.len())?;
+    let recs: Vec<(String, fleetgeom::data::Recording)> =
+        ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
+    let inputs = if a.inputs.is_empty() {
+        ident::thesis_inputs()
+    } else {
+        a.inputs.iter().map(|s| InputExpr::parse(s)).collect::<Result<_, _>>()?
+    };
+    let outputs = if a.outputs.is_empty() {
+        ident::thesis_outputs()
+    } else {
+        a.outputs.iter().map(|s| Output::parse(s)).collect::<Result<_, _>>()?
+    };
+    let (ny, nu) = (outputs.len(), inputs.len());
+    let mut cfg = FitConfig {
+        structure: match a.structure {
+            StructureKind::Arx => Structure::arx_scalar(ny, nu, a.na, a.nb, a.nk),
+            StructureKind::Fir => Structure::Fir {
+                lead: a.lead,
+                lag: a.lag,
+            },
+        },
+        inputs,
+        outputs,
+        reverse: a.reverse,
+        from_m: a.train_from,
+        to_m: a.train_to,
+        rate_hz: a.rate,
+        target_band: a.target_band,
+        ridge: a.ridge,
+        detrend: a.detrend,
+        stabilise: a.stabilise,
+    };
+    if let Some(r) = &a.orders {
+        if a.structure != StructureKind::Arx {
+            bail!("--orders selects ARX orders; use it with --structure arx");
+        }
+        let (lo, hi) = parse_range(r)?;
+        let table = order_table(&recs, &cfg, lo, hi, a.nk, a.criterion)?;
+        println!("order  params  train loss   valid loss          AIC          MDL");
+        for row in &table.rows {
+            let mark = if row.order == table.chosen { " <" } else { "" };
+            let vl = row.validation_loss.map_or("-".to_string(), |v| format!("{v:.6}"));
+            println!(
+                "{:>5} {:>7} {:>11.6} {:>12} {:>12.1} {:>12.1}{mark}",
+                row.order, row.parameters, row.loss, vl, row.aic, row.mdl
+            );
+        }
+        println!("chosen order {} by {:?}", table.chosen, table.criterion);
+        cfg.structure = Structure::arx_scalar(ny, nu, table.chosen, table.chosen, a.nk);
+    }
+    let model = ident::fit(&recs, &cfg)?;
+    model.save(&a.out)?;
+    println!("wrote {} ({})", a.out.display(), model.describe());
+    println!(
+        "trained on {} samples in {} segments from {} recordings",
+        model.training.samples,
+        model.training.segments,
+        recs.len()
+    );
+    for (k, o) in model.outputs.iter().enumerate() {
+        println!(
+            "  {:<5} one-step RMS {:.4} mm   condition {:.3e}   {:?}",
+            o.symbol(),
+            model.training.loss[k].sqrt(),
+            model.training.condition_number[k],
+            model.training.method[k]
+        );
+    }
+    println!(
+        "  spectral radius {:.4}{}",
+        model.spectral_radius,
+        if model.stabilised.is_some() {
+            " (stabilised)"
+        } else {
+            ""
+        }
+    );
+    Ok(())
+}
+
+/// Prepares training and validation segments (outside the training window)
+/// and scores the nested orders.
+fn order_table(
+    recs: &[(String, fleetgeom::data::Recording)],
+    cfg: &FitConfig,
+    lo: usize,
+    hi: usize,
+    nk: usize,
+    criterion: Criterion,
+) -> Result<ident::order::OrderTable> {
+    use fleetgeom::ident::fit::{prepare, segments_of};
+    let rate = cfg.rate_hz.unwrap_or(recs[0].1.meta.sample_rate_hz);
+    let mut train = Vec::new();
+    let mut valid = Vec::new();
+    for (name, r) in recs {
+        let p = prepare(r, &cfg.inputs, &cfg.outputs, rate, cfg.target_band, true, name)?;
+        train.extend(segments_of(&p, cfg.from_m, cfg.to_m, cfg.detrend));
+        if cfg.from_m.is_some() || cfg.to_m.is_some() {
+            valid.extend(segments_of(&p, None, cfg.from_m, cfg.detrend));
+            valid.extend(segments_of(&p, cfg.to_m, None, cfg.detrend));
+        }
+    }
+    if cfg.reverse {
+        train = train.into_iter().map(ident::Segment::reversed).collect();
+        valid = valid.into_iter().map(ident::Segment::reversed).collect();
+    }
+    let criterion = if criterion == Criterion::Validation && valid.is_empty() {
+        eprintln!("note: no data outside the training window; choosing by saturation instead of validation loss");
+        Criterion::Saturation
+    } else {
+        criterion
+    };
+    Ok(select_arx_order(&train, &valid, lo, hi, nk, criterion)?)
+}
+
+fn output_path(out: &Path, roots: &[PathBuf], file: &Path) -> PathBuf {
+    for r in roots {
+        if r.is_dir() {
+            if let Ok(rel) = file.strip_prefix(r) {
+                return out.join(rel);
+            }
+        }
+    }
+    out.join(file.file_name().unwrap_or_default())
+}
+
+fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
+    a.device.check()?;
+    let model = Model::load(&a.model)?;
+    let name = a.model.display().to_string();
+    let paths = expand_paths(&a.data);
+    let (ok, failed) = run_each(&paths, "estimating", quiet, |p| -> Result<(PathBuf, usize, usize)> {
+        let rec = read_recording(p, Projection::NoTruth)?;
+        let est = model.estimate(&rec, &p.display().to_string())?;
+        let dest = output_path(&a.out, &a.data, p);
+        let mut src = std::collections::BTreeMap::new();
+        src.insert("source".to_string(), p.display().to_string());
+        ident::write_estimate(&dest, &est, &name, &src)?;
+        Ok((dest, est.t.len(), est.masked))
+    });
+    for (_, (dest, n, masked)) in &ok {
+        println!("wrote {} ({n} samples, {masked} null)", dest.display());
+    }
+    report_failures(&failed, ok.len())?;
+    println!("{} estimated, {} failed", ok.len(), failed.len());
+    Ok(())
+}
+
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DefectFile {
+    #[serde(default)]
+    defect: Vec<fleetgeom::track::Defect>,
+}
+
+fn cmd_synth(a: SynthArgs) -> Result<()> {
+    use fleetgeom::track::{apply_defects, synthesize, SynthConfig};
+    let cfg = SynthConfig {
+        spectrum: a.spectrum,
+        length_m: a.length,
+        dx_m: a.dx,
+        seed: a.seed,
+        wavelength_min_m: a.min_wavelength,
+        wavelength_max_m: a.max_wavelength,
+    };
+    let mut track = synthesize(&cfg)?;
+    if let Some(p) = &a.defects {
+        let text = std::fs::read_to_string(p).with_context(|| format!("{}", p.display()))?;
+        let file: DefectFile = toml::from_str(&text).with_context(|| format!("{}", p.display()))?;
+        apply_defects(&mut track, &file.defect).with_context(|| format!("{}", p.display()))?;
+        track
+            .meta
+            .insert("defects".into(), serde_json::to_string(&file.defect)?);
+    }
+    fleetgeom::data::write_track(&a.out, &track)?;
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    println!(
+        "wrote {} ({} samples, {} m at {} m; {} seed {})",
+        a.out.display(),
+        track.len(),
+        a.length,
+        a.dx,
+        a.spectrum,
+        a.seed
+    );
+    println!(
+        "  rms mm: lat_left {:.2}  lat_right {:.2}  vert_left {:.2}  vert_right {:.2}",
+        rms(&track.lat_left),
+        rms(&track.lat_right),
+        rms(&track.vert_left),
+        rms(&track.vert_right)
+    );
+    Ok(())
+}
+
+fn cmd_validate(a: ValidateArgs, quiet: bool) -> Result<()> {
+    a.device.check()?;
+    use fleetgeom::assess::report::thesis_comparison;
+    use fleetgeom::assess::validate::{validate, ValidateConfig};
+    let model = Model::load(&a.model)?;
+    let paths = expand_paths(&a.data);
+    let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
+    report_failures(&failed, ok.len())?;
+    let recs: Vec<(String, fleetgeom::data::Recording)> =
+        ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
+    let mut thresholds = std::collections::BTreeMap::new();
+    for t in &a.thresholds {
+        let (k, v) = t
+            .split_once('=')
+            .with_context(|| format!("--threshold `{t}`: expected OUTPUT=MM, e.g. I_e=1.5"))?;
+        let mm: f64 = v
+            .parse()
+            .with_context(|| format!("--threshold `{t}`: `{v}` is not a number"))?;
+        thresholds.insert(Output::parse(k)?.symbol().to_string(), mm);
+    }
+    let cfg = ValidateConfig {
+        from_m: a.from,
+        to_m: a.to,
+        slot_s: a.slot_s,
+        thresholds_mm: thresholds,
+    };
+    let (report, series) = validate(&model, &a.model.display().to_string(), &recs, &cfg)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    fleetgeom::data::table::write_bytes_atomic(&a.json, json.as_bytes())?;
+    print!("{}", thesis_comparison(&report));
+    println!("wrote {}", a.json.display());
+    if let Some(h) = &a.html {
+        let page = fleetgeom::report::html::validation_html(&report, &series);
+        fleetgeom::data::table::write_bytes_atomic(h, page.as_bytes())?;
+        println!("wrote {}", h.display());
+    }
+    Ok(())
+}
+
+fn parse_band(s: &str) -> Result<(f64, f64)> {
+    let (a, b) = s
+        .split_once("..")
+        .with_context(|| format!("--band `{s}`: expected LO..HI in Hz"))?;
+    let p = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .with_context(|| format!("--band `{s}`: `{v}` is not a number"))
+    };
+    let (lo, hi) = (p(a)?, p(b)?);
+    if !(lo > 0.0 && hi > lo) {
+        bail!("--band `{s}`: need 0 < LO < HI");
+    }
+    Ok((lo, hi))
+}
+
+fn cmd_uncertainty(a: UncertaintyArgs, quiet: bool) -> Result<()> {
+    use fleetgeom::uncertainty::{
+        analyse, dominant_band, format_table, log_grid, sigma_curves, sigma_plot_svg, thesis_standards_mm,
+    };
+    let nominal = Model::load(&a.nominal)?;
+    let variants = a
+        .variant
+        .iter()
+        .map(|p| Model::load(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let band = match (&a.band, a.data.is_empty()) {
+        (Some(b), _) => parse_band(b)?,
+        (None, false) => {
+            let paths = expand_paths(&a.data);
+            let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::NoTruth));
+            report_failures(&failed, ok.len())?;
+            let mut signals = Vec::new();
+            for (p, r) in &ok {
+                for e in &nominal.inputs {
+                    signals.push(e.eval(r).with_context(|| p.display().to_string())?);
+                }
+            }
+            let refs: Vec<&[f64]> = signals.iter().map(|s| s.as_slice()).collect();
+            dominant_band(&refs, ok[0].1.meta.sample_rate_hz, 0.8)?
+        }
+        (None, true) => (0.9, 1.85),
+    };
+    let np = nominal.poly_model();
+    let vps: Vec<_> = variants.iter().map(|m| m.poly_model()).collect();
+    let names: Vec<String> = a.variant.iter().map(|p| p.display().to_string()).collect();
+    let pairs: Vec<(&str, &fleetgeom::uncertainty::PolyModel)> =
+        names.iter().map(|s| s.as_str()).zip(vps.iter()).collect();
+    let nominal_name = a.nominal.display().to_string();
+    let standards = thesis_standards_mm();
+    let report = analyse((&nominal_name, &np), &pairs, band, &standards, a.grid)?;
+    fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    let outputs: Vec<String> = nominal.outputs.iter().map(|o| o.symbol().to_string()).collect();
+    print!("{}", format_table(&report, &outputs, &standards));
+    println!("wrote {}", a.json.display());
+    if let Some(p) = &a.plot {
+        let nyq = nominal.sample_rate_hz / 2.0;
+        let freqs = log_grid(0.05_f64.min(band.0 / 2.0), 0.98 * nyq, 300);
+        let curves = sigma_curves((&nominal_name, &np), &pairs, &freqs)?;
+        let svg = sigma_plot_svg(&curves, Some(band), "Singular values of G and Delta");
+        fleetgeom::data::table::write_bytes_atomic(p, svg.as_bytes())?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,275 @@
+//! Self-contained HTML validation page (no external assets, no script):
+//! per channel, actual against estimate and the error with its acceptable
+//! band (as thesis Figures 3.15-3.20), the metrics and the warning table.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+
+use super::svg::{escape, LinePlot, Marker, Series, Shade};
+use crate::assess::metrics::Metrics;
+use crate::assess::report::ValidationReport;
+use crate::assess::warning::WarningTable;
+
+/// At most this many "error outside the band" markers per plot.
+const MAX_MARKERS: usize = 60;
+
+/// Signals of one channel for the plots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelSeries {
+    /// Chainage of each sample, m.
+    pub x_m: Vec<f64>,
+    pub actual: Vec<f64>,
+    /// NaN where masked.
+    pub estimate: Vec<f64>,
+    /// Half-width of the acceptable error band, mm; see [`thesis_acceptable_mm`].
+    pub acceptable_mm: Option<f64>,
+}
+
+/// The thesis's acceptable ranges (Table 4.1, the standards its error
+/// figures are drawn against): lateral +/-4, vertical +/-7, level +/-5 mm.
+pub fn thesis_acceptable_mm(channel: &str) -> Option<f64> {
+    match channel {
+        "I_ll" | "I_lr" => Some(4.0),
+        "I_vl" | "I_vr" => Some(7.0),
+        "I_e" => Some(5.0),
+        _ => None,
+    }
+}
+
+const STYLE: &str = "body{font-family:sans-serif;margin:2em;max-width:70em}\
+table{border-collapse:collapse;margin:0.5em 0 1.5em}\
+td,th{border:1px solid #bbb;padding:0.2em 0.6em;text-align:right}\
+th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}\
+h2{border-bottom:1px solid #888;margin-top:2em}figure{margin:0.5em 0}";
+
+/// The page. Channels of the report without series get tables only.
+pub fn validation_html(report: &ValidationReport, series: &BTreeMap<String, ChannelSeries>) -> String {
+    let mut h = String::new();
+    // writing into a String cannot fail
+    let _ = write!(
+        h,
+        "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>Validation of {}</title><style>{STYLE}</style></head><body>",
+        escape(&report.model)
+    );
+    let _ = write!(
+        h,
+        "<h1>Validation of {}</h1><p>Chainage {:.1} to {:.1} m. Data: {}.</p>",
+        escape(&report.model),
+        report.from_m,
+        report.to_m,
+        escape(&report.data.join(", "))
+    );
+    for (name, ch) in &report.channels {
+        let _ = write!(h, "<h2>{}</h2>", escape(name));
+        if let Some(s) = series.get(name) {
+            h.push_str(&plots(name, s));
+        }
+        h.push_str(&metrics_table(&[
+            ("broadband", &ch.broadband),
+            ("D1 (3-25 m)", &ch.d1),
+            ("D2 (25-70 m)", &ch.d2),
+        ]));
+        h.push_str(&warning_table(&ch.warning));
+    }
+    h.push_str("</body></html>");
+    h
+}
+
+fn plots(name: &str, s: &ChannelSeries) -> String {
+    let n = s.x_m.len().min(s.actual.len()).min(s.estimate.len());
+    let x = s.x_m[..n].to_vec();
+    let err: Vec<f64> = (0..n).map(|i| s.actual[i] - s.estimate[i]).collect();
+    let mut both = LinePlot::new(
+        &format!("{name}: actual and estimate"),
+        "chainage [m]",
+        "irregularity [mm]",
+    );
+    both.series.push(Series {
+        label: "actual".into(),
+        x: x.clone(),
+        y: s.actual[..n].to_vec(),
+        color: Some("#1f77b4".into()),
+    });
+    both.series.push(Series {
+        label: "estimate".into(),
+        x: x.clone(),
+        y: s.estimate[..n].to_vec(),
+        color: Some("#d62728".into()),
+    });
+    let mut e = LinePlot::new(
+        &format!("{name}: error (actual - estimate)"),
+        "chainage [m]",
+        "error [mm]",
+    );
+    if let Some(a) = s.acceptable_mm {
+        e.shade = Some(Shade {
+            lo: -a,
+            hi: a,
+            label: format!("acceptable +/-{a} mm"),
+        });
+        e.markers = outside_band(&x, &err, a);
+    }
+    e.series.push(Series {
+        label: "error".into(),
+        x,
+        y: err,
+        color: Some("#333".into()),
+    });
+    format!("<figure>{}</figure><figure>{}</figure>", both.to_svg(), e.to_svg())
+}
+
+/// Peak of each excursion of |error| beyond the band, the largest first.
+fn outside_band(x: &[f64], err: &[f64], band: f64) -> Vec<Marker> {
+    let mut peaks: Vec<(f64, f64)> = Vec::new();
+    let mut current: Option<(f64, f64)> = None;
+    for (xi, e) in x.iter().zip(err) {
+        if e.abs() > band {
+            current = match current {
+                Some(c) if c.1.abs() >= e.abs() => Some(c),
+                _ => Some((*xi, *e)),
+            };
+        } else if let Some(c) = current.take() {
+            peaks.push(c);
+        }
+    }
+    peaks.extend(current);
+    peaks.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()));
+    peaks
+        .into_iter()
+        .take(MAX_MARKERS)
+        .map(|(x, y)| Marker {
+            x,
+            y,
+            label: format!("{y:.2} mm at {x:.1} m"),
+        })
+        .collect()
+}
+
+fn cell(v: f64, decimals: usize) -> String {
+    if v.is_finite() {
+        format!("{v:.decimals$}")
+    } else {
+        "&ndash;".to_string()
+    }
+}
+
+fn metrics_table(rows: &[(&str, &Metrics)]) -> String {
+    let mut t = String::from(
+        "<table><tr><th>band</th><th>RMS [mm]</th><th>resolution [mm]</th><th>range [mm]</th>\
+         <th>resolving power</th><th>fit [%]</th><th>correlation</th><th>lag [m]</th></tr>",
+    );
+    for (name, m) in rows {
+        let _ = write!(
+            t,
+            "<tr><td>{name}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            cell(m.rms_mm, 3),
+            cell(m.resolution_mm, 3),
+            cell(m.range_mm, 2),
+            cell(m.resolving_power, 3),
+            cell(m.fit_percent, 1),
+            cell(m.correlation, 3),
+            cell(m.lag_m, 2)
+        );
+    }
+    t.push_str("</table>");
+    t
+}
+
+fn warning_table(w: &WarningTable) -> String {
+    let pct = |a: usize, b: usize| cell(100.0 * a as f64 / b as f64, 1);
+    let (nw, wa) = (w.tn + w.fn_, w.tp + w.fp);
+    format!(
+        "<table><tr><th>warning test: &plusmn;{} mm, {} s slots</th><th>no warning</th><th>warning</th></tr>\
+         <tr><td>normal</td><td>{} ({} %)</td><td>{} ({} %)</td></tr>\
+         <tr><td>abnormal</td><td>{} ({} %)</td><td>{} ({} %)</td></tr>\
+         <tr><td>subtotal</td><td>{} ({} %)</td><td>{} ({} %)</td></tr>\
+         <tr><td>type 1 / type 2 / reliability / recall</td><td colspan=\"2\">{} / {} / {} / {}</td></tr></table>",
+        w.threshold_mm,
+        w.slot_s,
+        w.tn,
+        pct(w.tn, nw),
+        w.fp,
+        pct(w.fp, wa),
+        w.fn_,
+        pct(w.fn_, nw),
+        w.tp,
+        pct(w.tp, wa),
+        nw,
+        pct(nw, w.slots),
+        wa,
+        pct(wa, w.slots),
+        cell(w.type1_rate, 3),
+        cell(w.type2_rate, 3),
+        cell(w.reliability, 3),
+        cell(w.recall, 3)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::assess::report::channel_report;
+    use crate::assess::warning::Slot;
+    use std::f64::consts::TAU;
+
+    #[test]
+    fn page_is_self_contained_and_shows_each_channel() {
+        let dx = 0.25;
+        let n = 2000;
+        let x: Vec<f64> = (0..n).map(|i| 8000.0 + i as f64 * dx).collect();
+        let wave = |x: f64| 8.0 * (TAU * x / 12.0).sin() + 3.0 * (TAU * x / 17.3).sin();
+        let a: Vec<f64> = x.iter().map(|x| wave(*x)).collect();
+        // estimate 5 % small and 4 m late, first samples masked
+        let e: Vec<f64> = x
+            .iter()
+            .enumerate()
+            .map(|(i, x)| if i < 40 { f64::NAN } else { 0.95 * wave(x - 4.0) })
+            .collect();
+        let slot = Slot::from_length(5.0, dx, 20.0).unwrap();
+        let mut channels = BTreeMap::new();
+        let mut series = BTreeMap::new();
+        for name in ["I_e", "I_ll"] {
+            channels.insert(name.to_string(), channel_report(&a, &e, dx, slot, 3.0).unwrap());
+        }
+        series.insert(
+            "I_ll".to_string(),
+            ChannelSeries {
+                x_m: x.clone(),
+                actual: a.clone(),
+                estimate: e.clone(),
+                acceptable_mm: thesis_acceptable_mm("I_ll"),
+            },
+        );
+        let rep = ValidationReport {
+            model: "model <v1>".into(),
+            data: vec!["a.parquet".into()],
+            from_m: 8000.0,
+            to_m: 8500.0,
+            channels,
+        };
+        let html = validation_html(&rep, &series);
+        assert!(html.starts_with("<!DOCTYPE html>") && html.ends_with("</html>"));
+        assert!(html.contains("<h2>I_e</h2>") && html.contains("<h2>I_ll</h2>"));
+        assert!(html.contains("model &lt;v1&gt;"));
+        // only I_ll has series: two plots
+        assert_eq!(html.matches("<svg").count(), 2);
+        assert!(html.contains("class=\"shade\"") && html.contains("class=\"marker\""));
+        for bad in ["<script", "src=", "href=", "@import", "url("] {
+            assert!(!html.contains(bad), "{bad}");
+        }
+        let ch = &rep.channels["I_ll"];
+        assert!((ch.broadband.lag_m - 4.0).abs() < 0.02, "{}", ch.broadband.lag_m);
+        assert!(html.contains(&format!("<td>{:.2}</td>", ch.broadband.lag_m)));
+        assert!(html.contains(&format!("<td>{:.3}</td>", ch.broadband.rms_mm)));
+        assert!(html.contains(&format!("{} (", ch.warning.tp)));
+    }
+
+    #[test]
+    fn excursions_give_one_marker_each() {
+        let x: Vec<f64> = (0..10).map(|i| i as f64).collect();
+        let err = [0.0, 5.0, 6.0, 1.0, -9.0, 0.0, 0.0, 4.5, 4.6, 4.2];
+        let m = outside_band(&x, &err, 4.0);
+        let got: Vec<(f64, f64)> = m.iter().map(|m| (m.x, m.y)).collect();
+        assert_eq!(got, [(4.0, -9.0), (2.0, 6.0), (8.0, 4.6)]);
+    }
+}

@@ -1,0 +1,312 @@
+//! EN 13848 wavelength bands, a zero-phase FFT band-pass and the mid-chord
+//! versine. All take a sample step `dx_m`: in the distance domain it is the
+//! grid step, on time-domain signals `speed / sample_rate` (wavelengths are
+//! then speed / frequency).
+
+use super::fft::{fft_pow2, Complex};
+
+/// Width of each raised-cosine transition, in octaves of wavenumber, centred
+/// on the nominal band edge (gain 1/2 there). Gains are exactly 1 from a
+/// quarter octave inside each edge and exactly 0 from a quarter octave
+/// outside, and two bands sharing an edge sum to 1 across it.
+pub const TRANSITION_OCTAVES: f64 = 0.5;
+
+/// EN 13848-1 wavelength ranges for isolated defects and standard deviations
+/// (EN 13848-1:2019, wavelength ranges D1-D3; values as in
+/// /work/shared/DOMAIN.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Band {
+    D1,
+    D2,
+    /// D3 for longitudinal level.
+    D3Vertical,
+    /// D3 for alignment.
+    D3Lateral,
+}
+
+impl Band {
+    /// `(shortest, longest)` wavelength in m.
+    pub fn wavelengths(self) -> (f64, f64) {
+        match self {
+            Band::D1 => (3.0, 25.0),
+            Band::D2 => (25.0, 70.0),
+            Band::D3Vertical => (70.0, 150.0),
+            Band::D3Lateral => (70.0, 200.0),
+        }
+    }
+}
+
+/// Gain of the band-pass at wavenumber `f` (1/m). `f_lo` = 0 means no
+/// high-pass, `f_hi` = infinity no low-pass.
+fn band_gain(f: f64, f_lo: f64, f_hi: f64) -> f64 {
+    let step = |f: f64, edge: f64| {
+        // 0 below the transition, 1 above, raised cosine in log2(f) between.
+        let t = ((f / edge).log2() / TRANSITION_OCTAVES + 0.5).clamp(0.0, 1.0);
+        0.5 - 0.5 * (std::f64::consts::PI * t).cos()
+    };
+    let high_pass = if f_lo > 0.0 {
+        if f > 0.0 {
+            step(f, f_lo)
+        } else {
+            0.0
+        }
+    } else {
+        1.0
+    };
+    let low_pass = if f_hi.is_finite() {
+        if f > 0.0 {
+            1.0 - step(f, f_hi)
+        } else {
+            1.0
+        }
+    } else {
+        1.0
+    };
+    high_pass * low_pass
+}
+
+/// Sample `i` (any integer) of the signal extended by point reflection about
+/// each end, `x[-i] = 2 x[0] - x[i]` (as MATLAB's `filtfilt` extends), which
+/// keeps value and slope continuous at the ends; beyond one signal length
+/// the extension holds its last value.
+fn odd_extension(signal: &[f64], i: i64) -> f64 {
+    let n = signal.len() as i64;
+    if i < 0 {
+        let r = (-i).min(n - 1) as usize;
+        2.0 * signal[0] - signal[r]
+    } else if i >= n {
+        let r = (2 * (n - 1) - i).max(0) as usize;
+        2.0 * signal[n as usize - 1] - signal[r]
+    } else {
+        signal[i as usize]
+    }
+}
+
+/// Zero-phase band-pass keeping wavelengths between `lo_wavelength_m` and
+/// `hi_wavelength_m` (gain 1/2 at each, transitions [`TRANSITION_OCTAVES`]
+/// wide). Done in the FFT domain on the signal extended at both ends by
+/// point reflection (at least eight longest wavelengths, or the whole signal
+/// when `hi_wavelength_m` is infinite) and padded to a power of two. End
+/// effects (the extension forces the output to zero at the end samples)
+/// fade to below 1 % of an in-band sine within four longest wavelengths.
+/// `hi_wavelength_m = f64::INFINITY` gives a low-pass, `lo_wavelength_m = 0`
+/// a high-pass.
+///
+/// # Panics
+/// If `dx_m` is not positive and finite, or a wavelength is negative or NaN.
+pub fn band_pass(signal: &[f64], dx_m: f64, lo_wavelength_m: f64, hi_wavelength_m: f64) -> Vec<f64> {
+    assert!(
+        dx_m > 0.0 && dx_m.is_finite(),
+        "band_pass: dx_m = {dx_m} must be positive"
+    );
+    assert!(
+        lo_wavelength_m >= 0.0 && hi_wavelength_m >= 0.0,
+        "band_pass: wavelengths {lo_wavelength_m}, {hi_wavelength_m} must be non-negative"
+    );
+    let n = signal.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let f_hi = if lo_wavelength_m > 0.0 {
+        1.0 / lo_wavelength_m
+    } else {
+        f64::INFINITY
+    };
+    let f_lo = if hi_wavelength_m.is_finite() {
+        1.0 / hi_wavelength_m
+    } else {
+        0.0
+    };
+    let pad = if hi_wavelength_m.is_finite() {
+        (8.0 * hi_wavelength_m * 2f64.powf(TRANSITION_OCTAVES / 2.0) / dx_m).ceil() as usize
+    } else {
+        n
+    };
+    let m = (n + 2 * pad).next_power_of_two();
+    let left = (m - n) / 2;
+    let mut buf: Vec<Complex> = (0..m)
+        .map(|j| Complex::new(odd_extension(signal, j as i64 - left as i64), 0.0))
+        .collect();
+    fft_pow2(&mut buf, false);
+    let df = 1.0 / (m as f64 * dx_m);
+    for (k, v) in buf.iter_mut().enumerate() {
+        let f = k.min(m - k) as f64 * df;
+        *v = v.scale(band_gain(f, f_lo, f_hi) / m as f64);
+    }
+    fft_pow2(&mut buf, true);
+    buf[left..left + n].iter().map(|z| z.re).collect()
+}
+
+/// The signal restricted to an EN 13848 band (see [`band_pass`]).
+pub fn en_band(signal: &[f64], dx_m: f64, band: Band) -> Vec<f64> {
+    let (lo, hi) = band.wavelengths();
+    band_pass(signal, dx_m, lo, hi)
+}
+
+/// Mid-chord offset (versine) over a chord of `chord_m`:
+/// `v(x) = z(x) - (z(x - chord/2) + z(x + chord/2)) / 2`, the quantity a
+/// three-point inspection car measures (thesis 2.2.1). The half chord is
+/// rounded to whole samples; samples whose chord leaves the signal are NaN.
+pub fn versine(signal: &[f64], dx_m: f64, chord_m: f64) -> Vec<f64> {
+    let n = signal.len();
+    let h = (0.5 * chord_m / dx_m).round();
+    if !(h.is_finite() && h >= 0.0) {
+        return vec![f64::NAN; n];
+    }
+    let h = h as usize;
+    (0..n)
+        .map(|i| {
+            if i >= h && i + h < n {
+                signal[i] - 0.5 * (signal[i - h] + signal[i + h])
+            } else {
+                f64::NAN
+            }
+        })
+        .collect()
+}
+
+/// Gain of [`versine`] on a sine of `wavelength_m`: `1 - cos(pi chord / wavelength)`
+/// (2 at wavelength = chord, 0 at chord / 2, zero phase).
+pub fn versine_gain(wavelength_m: f64, chord_m: f64) -> f64 {
+    1.0 - (std::f64::consts::PI * chord_m / wavelength_m).cos()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::PI;
+
+    fn sine(n: usize, dx: f64, wavelength: f64, phase: f64) -> Vec<f64> {
+        (0..n)
+            .map(|i| (2.0 * PI * i as f64 * dx / wavelength + phase).sin())
+            .collect()
+    }
+
+    fn rms(v: &[f64]) -> f64 {
+        (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+    }
+
+    const ALL: [Band; 4] = [Band::D1, Band::D2, Band::D3Vertical, Band::D3Lateral];
+
+    #[test]
+    fn in_band_sine_passes_with_unit_gain_and_zero_phase() {
+        let dx = 0.25;
+        let n = 16_000; // 4 km
+        for band in ALL {
+            let (lo, hi) = band.wavelengths();
+            for wl in [(lo * hi).sqrt(), lo * 1.25, hi / 1.25] {
+                let x = sine(n, dx, wl, 0.3);
+                let y = en_band(&x, dx, band);
+                // Interior only (four longest wavelengths in from each end),
+                // sample by sample, so gain and phase are both checked.
+                let skip = (4.0 * hi / dx) as usize;
+                let err = (skip..n - skip).map(|i| (y[i] - x[i]).abs()).fold(0.0, f64::max);
+                assert!(err < 0.01, "{band:?} at {wl} m: max error {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn sine_an_octave_outside_is_stopped_by_20_db() {
+        let dx = 0.25;
+        let n = 16_000;
+        for band in ALL {
+            let (lo, hi) = band.wavelengths();
+            for wl in [lo / 2.0, hi * 2.0] {
+                let x = sine(n, dx, wl, 1.1);
+                let y = en_band(&x, dx, band);
+                let skip = (4.0 * hi / dx) as usize;
+                let ratio = rms(&y[skip..n - skip]) / rms(&x[skip..n - skip]);
+                assert!(ratio < 0.1, "{band:?} at {wl} m: gain {ratio}");
+            }
+        }
+    }
+
+    #[test]
+    fn gain_is_one_half_at_the_edges_and_adjacent_bands_sum_to_one() {
+        for band in ALL {
+            let (lo, hi) = band.wavelengths();
+            let (fl, fh) = (1.0 / hi, 1.0 / lo);
+            assert!((band_gain(fl, fl, fh) - 0.5).abs() < 1e-12);
+            assert!((band_gain(fh, fl, fh) - 0.5).abs() < 1e-12);
+        }
+        // D1 + D2 equals the 3-70 m band, sample by sample.
+        let dx = 0.25;
+        let n = 12_000;
+        let mut r = crate::rng::Rng::new(4);
+        let x: Vec<f64> = (0..n).map(|_| r.normal()).collect();
+        let d1 = en_band(&x, dx, Band::D1);
+        let d2 = en_band(&x, dx, Band::D2);
+        let both = band_pass(&x, dx, 3.0, 70.0);
+        let scale = rms(&both);
+        let err = (0..n).map(|i| (d1[i] + d2[i] - both[i]).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-3 * scale, "partition error {err} (rms {scale})");
+    }
+
+    /// Time-domain use: 50 m/s at 100 Hz is dx = 0.5 m; a 2.5 Hz signal is a
+    /// 20 m wavelength, inside D1.
+    #[test]
+    fn works_on_time_signals_through_dx() {
+        let (speed, rate) = (50.0, 100.0);
+        let dx = speed / rate;
+        let x: Vec<f64> = (0..20_000).map(|i| (2.0 * PI * 2.5 * i as f64 / rate).sin()).collect();
+        let y = en_band(&x, dx, Band::D1);
+        let mid = &y[5_000..15_000];
+        assert!((rms(mid) / rms(&x[5_000..15_000]) - 1.0).abs() < 0.01);
+        let z = en_band(&x, dx, Band::D2);
+        assert!(rms(&z[5_000..15_000]) < 0.01);
+    }
+
+    #[test]
+    fn low_pass_and_short_inputs() {
+        let dx = 0.5;
+        let x = sine(4000, dx, 400.0, 0.0);
+        let y = band_pass(&x, dx, 10.0, f64::INFINITY);
+        let err = (400..3600).map(|i| (y[i] - x[i]).abs()).fold(0.0, f64::max);
+        assert!(err < 0.01, "low-pass keeps 400 m: {err}");
+        assert!(band_pass(&[], dx, 3.0, 25.0).is_empty());
+        let one = band_pass(&[2.0], dx, 3.0, 25.0);
+        assert!(one.len() == 1 && one[0].abs() < 1e-12, "{one:?}");
+    }
+
+    /// Thesis 2.2.1: the 10 m versine of a 10 m sine is twice its amplitude,
+    /// of a 5 m sine zero.
+    #[test]
+    fn ten_metre_versine_of_ten_and_five_metre_sines() {
+        let dx = 0.25;
+        let n = 4000;
+        let amp = 3.0;
+        let z10: Vec<f64> = sine(n, dx, 10.0, PI / 2.0).iter().map(|v| amp * v).collect();
+        let v10 = versine(&z10, dx, 10.0);
+        let peak = v10.iter().filter(|v| v.is_finite()).fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!((peak - 2.0 * amp).abs() < 1e-3, "peak {peak}");
+        for i in 20..n - 20 {
+            assert!((v10[i] - 2.0 * z10[i]).abs() < 1e-9);
+        }
+        let z5: Vec<f64> = sine(n, dx, 5.0, 0.4).iter().map(|v| amp * v).collect();
+        let v5 = versine(&z5, dx, 10.0);
+        assert!(v5[20..n - 20].iter().all(|v| v.abs() < 1e-9));
+        assert!(v5[..20].iter().chain(&v5[n - 20..]).all(|v| v.is_nan()));
+        assert!(v5[20].is_finite() && v5[n - 21].is_finite());
+    }
+
+    #[test]
+    fn versine_gain_matches_versine_of_sines() {
+        let dx = 0.1;
+        let n = 20_000;
+        for wl in [3.0, 7.5, 10.0, 13.0, 40.0, 120.0] {
+            for chord in [10.0, 20.0] {
+                let z = sine(n, dx, wl, 0.0);
+                let v = versine(&z, dx, chord);
+                let h = (chord / (2.0 * dx)).round() as usize;
+                let inner = &v[h..n - h];
+                let ratio: f64 = inner.iter().zip(&z[h..n - h]).map(|(a, b)| a * b).sum::<f64>()
+                    / z[h..n - h].iter().map(|b| b * b).sum::<f64>();
+                let g = versine_gain(wl, chord);
+                assert!((ratio - g).abs() < 1e-9, "{wl} m, chord {chord}: {ratio} vs {g}");
+            }
+        }
+        assert!((versine_gain(10.0, 10.0) - 2.0).abs() < 1e-12);
+        assert!(versine_gain(5.0, 10.0).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,573 @@
+//! Model bank design and use (thesis section 4.3, Tables 4.4-4.5).
+//!
+//! One model covers only a limited mass and speed range (thesis: +-5 % mass,
+//! +-25 % speed), so the operating range is split into cells, one model each.
+//! [`select_cells`] automates the thesis's assignment on a 1-D grid of
+//! conditions; a 2-D bank is the product of a mass and a speed selection.
+//!
+//! Cells share their border grid point: cell k spans grid points
+//! `lo_index..=hi_index` and cell k+1 starts at `hi_index` of cell k, so every
+//! interval between adjacent grid points lies in exactly one cell, whose model
+//! was checked at both ends of it (as the thesis's Table 4.4 borders 57,300 and
+//! 62,600 kg belong to two neighbouring models).
+
+use serde::{Deserialize, Serialize};
+
+/// Why a bank could not be designed or used.
+#[derive(Debug, thiserror::Error)]
+pub enum BankError {
+    #[error("condition grid: {0}")]
+    InvalidGrid(String),
+    #[error("no model is within standards at both {lo} and {hi}: the interval cannot be covered")]
+    Uncovered { lo: f64, hi: f64 },
+    #[error("bank has no cells")]
+    Empty,
+    #[error("cell '{model}': {why}")]
+    InvalidCell { model: String, why: String },
+    #[error("{axis} ranges leave a gap or overlap near {at}")]
+    NotContiguous { axis: &'static str, at: f64 },
+    #[error("bank.json: {0}")]
+    Json(#[from] serde_json::Error),
+}
+
+/// One cell on a 1-D condition axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxisCell {
+    /// Grid index of the condition the cell's model is fitted at.
+    pub nominal_index: usize,
+    /// First grid index covered.
+    pub lo_index: usize,
+    /// Last grid index covered (shared with the next cell's `lo_index`).
+    pub hi_index: usize,
+    /// `grid[nominal_index]`.
+    pub nominal: f64,
+    /// `grid[lo_index]`.
+    pub lo: f64,
+    /// `grid[hi_index]`.
+    pub hi: f64,
+}
+
+/// Fewest cells covering `grid` (strictly increasing; ties broken towards the
+/// widest narrowest cell), where
+/// `ok(a, b)` says that the model fitted at `grid[a]` is within standards at
+/// `grid[b]`. Each cell's nominal lies inside it and its model is ok at every
+/// grid point of the cell. `ok` is called only along the contiguous run of
+/// each candidate around itself, so an expensive check is not wasted.
+pub fn select_cells(grid: &[f64], mut ok: impl FnMut(usize, usize) -> bool) -> Result<Vec<AxisCell>, BankError> {
+    let n = grid.len();
+    if n == 0 {
+        return Err(BankError::InvalidGrid("no conditions".into()));
+    }
+    if grid.iter().any(|x| !x.is_finite()) {
+        return Err(BankError::InvalidGrid("non-finite condition".into()));
+    }
+    if let Some(w) = grid.windows(2).find(|w| w[1] <= w[0]) {
+        return Err(BankError::InvalidGrid(format!(
+            "not strictly increasing at {} -> {}",
+            w[0], w[1]
+        )));
+    }
+    // Contiguous validity run [left, right] of each candidate nominal.
+    let runs: Vec<Option<(usize, usize)>> = (0..n)
+        .map(|a| {
+            if !ok(a, a) {
+                return None;
+            }
+            let mut l = a;
+            while l > 0 && ok(a, l - 1) {
+                l -= 1;
+            }
+            let mut r = a;
+            while r + 1 < n && ok(a, r + 1) {
+                r += 1;
+            }
+            Some((l, r))
+        })
+        .collect();
+    let nominal_for = |s: usize, e: usize| -> Option<usize> {
+        let mid = 0.5 * (grid[s] + grid[e]);
+        (s..=e)
+            .filter(|&a| matches!(runs[a], Some((l, r)) if l <= s && r >= e))
+            .min_by(|&x, &y| (grid[x] - mid).abs().total_cmp(&(grid[y] - mid).abs()))
+    };
+    let cell = |s: usize, e: usize, a: usize| AxisCell {
+        nominal_index: a,
+        lo_index: s,
+        hi_index: e,
+        nominal: grid[a],
+        lo: grid[s],
+        hi: grid[e],
+    };
+    if n == 1 {
+        return match runs[0] {
+            Some(_) => Ok(vec![cell(0, 0, 0)]),
+            None => Err(BankError::Uncovered {
+                lo: grid[0],
+                hi: grid[0],
+            }),
+        };
+    }
+    // count[e]: fewest cells covering grid[0..=e] with a border at e; among
+    // those, widest[e] is the largest achievable narrowest-cell width, so that
+    // ties go to even cells instead of leaving a sliver at one end.
+    let mut best: Vec<Option<(usize, usize, usize)>> = vec![None; n];
+    let mut count = vec![usize::MAX; n];
+    let mut widest = vec![f64::INFINITY; n];
+    count[0] = 0;
+    for e in 1..n {
+        for s in 0..e {
+            if count[s] == usize::MAX || count[s] + 1 > count[e] {
+                continue;
+            }
+            let w = widest[s].min(grid[e] - grid[s]);
+            if count[s] + 1 == count[e] && w <= widest[e] {
+                continue;
+            }
+            if let Some(a) = nominal_for(s, e) {
+                count[e] = count[s] + 1;
+                widest[e] = w;
+                best[e] = Some((s, e, a));
+            }
+        }
+    }
+    if count[n - 1] == usize::MAX {
+        let i = (0..n - 1).find(|&i| nominal_for(i, i + 1).is_none()).unwrap_or(0);
+        return Err(BankError::Uncovered {
+            lo: grid[i],
+            hi: grid[i + 1],
+        });
+    }
+    let mut cells = Vec::new();
+    let mut e = n - 1;
+    while let Some((s, end, a)) = best[e] {
+        cells.push(cell(s, end, a));
+        if s == 0 {
+            break;
+        }
+        e = s;
+    }
+    cells.reverse();
+    Ok(cells)
+}
+
+/// Layout of a bank.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BankKind {
+    /// Rows of mass ranges, each split into contiguous speed ranges.
+    Grid,
+}
+
+/// One model of the bank and the conditions it serves.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BankCell {
+    /// Model file name inside the bank folder.
+    pub model: String,
+    /// `[lo, hi]` in kg.
+    pub mass_kg: [f64; 2],
+    /// `[lo, hi]` in m/s.
+    pub speed_mps: [f64; 2],
+    /// Mass the model was fitted at.
+    pub nominal_mass_kg: f64,
+    /// Speed the model was fitted at.
+    pub nominal_speed_mps: f64,
+}
+
+/// `bank.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Bank {
+    /// Always `"grid"` for now.
+    pub kind: BankKind,
+    /// The cells, in any order.
+    pub cells: Vec<BankCell>,
+}
+
+/// A mass row: its range and its cells ordered by speed.
+struct Row {
+    lo: f64,
+    hi: f64,
+    cells: Vec<usize>,
+}
+
+/// Borders written and read back through JSON may differ in the last bit.
+fn same(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1.0)
+}
+
+impl Bank {
+    /// The product of a mass and a speed selection; `model_name(i, j)` names
+    /// the model of mass cell `i` and speed cell `j`.
+    pub fn from_axes(mass: &[AxisCell], speed: &[AxisCell], model_name: impl Fn(usize, usize) -> String) -> Bank {
+        let mut cells = Vec::with_capacity(mass.len() * speed.len());
+        for (i, m) in mass.iter().enumerate() {
+            for (j, s) in speed.iter().enumerate() {
+                cells.push(BankCell {
+                    model: model_name(i, j),
+                    mass_kg: [m.lo, m.hi],
+                    speed_mps: [s.lo, s.hi],
+                    nominal_mass_kg: m.nominal,
+                    nominal_speed_mps: s.nominal,
+                });
+            }
+        }
+        Bank {
+            kind: BankKind::Grid,
+            cells,
+        }
+    }
+
+    /// Parses and validates a `bank.json` text.
+    pub fn from_json_str(text: &str) -> Result<Bank, BankError> {
+        let bank: Bank = serde_json::from_str(text)?;
+        bank.validate()?;
+        Ok(bank)
+    }
+
+    /// Groups cells into mass rows (each sorted by speed).
+    fn rows(&self) -> Vec<Row> {
+        let mut order: Vec<usize> = (0..self.cells.len()).collect();
+        order.sort_by(|&a, &b| {
+            let (ca, cb) = (&self.cells[a], &self.cells[b]);
+            ca.mass_kg[0]
+                .total_cmp(&cb.mass_kg[0])
+                .then(ca.speed_mps[0].total_cmp(&cb.speed_mps[0]))
+        });
+        let mut rows: Vec<Row> = Vec::new();
+        for i in order {
+            let c = &self.cells[i];
+            match rows.last_mut() {
+                Some(r) if same(r.lo, c.mass_kg[0]) && same(r.hi, c.mass_kg[1]) => r.cells.push(i),
+                _ => rows.push(Row {
+                    lo: c.mass_kg[0],
+                    hi: c.mass_kg[1],
+                    cells: vec![i],
+                }),
+            }
+        }
+        rows
+    }
+
+    /// Checks that the mass rows, and the speed cells inside each row, follow
+    /// each other without gaps or overlaps and that nominals lie in their cells.
+    pub fn validate(&self) -> Result<(), BankError> {
+        if self.cells.is_empty() {
+            return Err(BankError::Empty);
+        }
+        for c in &self.cells {
+            let bad = |why: &str| {
+                Err(BankError::InvalidCell {
+                    model: c.model.clone(),
+                    why: why.to_string(),
+                })
+            };
+            let vals = [
+                c.mass_kg[0],
+                c.mass_kg[1],
+                c.speed_mps[0],
+                c.speed_mps[1],
+                c.nominal_mass_kg,
+                c.nominal_speed_mps,
+            ];
+            if vals.iter().any(|x| !x.is_finite()) {
+                return bad("non-finite value");
+            }
+            if c.mass_kg[0] > c.mass_kg[1] || c.speed_mps[0] > c.speed_mps[1] {
+                return bad("range with lo > hi");
+            }
+            if !(c.mass_kg[0]..=c.mass_kg[1]).contains(&c.nominal_mass_kg)
+                || !(c.speed_mps[0]..=c.speed_mps[1]).contains(&c.nominal_speed_mps)
+            {
+                return bad("nominal condition outside its range");
+            }
+        }
+        let rows = self.rows();
+        for w in rows.windows(2) {
+            if !same(w[0].hi, w[1].lo) {
+                return Err(BankError::NotContiguous {
+                    axis: "mass",
+                    at: w[0].hi,
+                });
+            }
+        }
+        for r in &rows {
+            for w in r.cells.windows(2) {
+                let (a, b) = (&self.cells[w[0]], &self.cells[w[1]]);
+                if !same(a.speed_mps[1], b.speed_mps[0]) {
+                    return Err(BankError::NotContiguous {
+                        axis: "speed",
+                        at: a.speed_mps[1],
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The mass row holding `mass_kg`: the upper row on a shared border.
+    fn row_of(rows: &[Row], mass_kg: f64) -> Option<&Row> {
+        let first = rows.first()?;
+        let last = rows.last()?;
+        if !(mass_kg >= first.lo && mass_kg <= last.hi) {
+            return None;
+        }
+        rows.iter().rev().find(|r| r.lo <= mass_kg).or(Some(first))
+    }
+
+    /// Position in `row.cells` of the cell holding `speed` (upper on a border).
+    fn pos_in_row(&self, row: &Row, speed: f64) -> Option<usize> {
+        let first = &self.cells[*row.cells.first()?];
+        let last = &self.cells[*row.cells.last()?];
+        if !(speed >= first.speed_mps[0] && speed <= last.speed_mps[1]) {
+            return None;
+        }
+        Some(
+            row.cells
+                .iter()
+                .rposition(|&i| self.cells[i].speed_mps[0] <= speed)
+                .unwrap_or(0),
+        )
+    }
+
+    /// Index of the cell serving `(mass_kg, speed_mps)`; `None` outside the bank.
+    /// A condition on a shared border goes to the upper cell.
+    pub fn select(&self, mass_kg: f64, speed_mps: f64) -> Option<usize> {
+        let rows = self.rows();
+        let row = Self::row_of(&rows, mass_kg)?;
+        Some(row.cells[self.pos_in_row(row, speed_mps)?])
+    }
+
+    /// Weights (summing to 1) of the cells to mix at `(mass_kg, speed_mps)`
+    /// for smooth switching along speed: within `zone_mps / 2` of a speed
+    /// border the two neighbours are mixed linearly (0.5 each on the border),
+    /// elsewhere the one cell serving the condition has weight 1. The zone is
+    /// narrowed where a neighbouring cell is shorter than it, so zones never
+    /// overlap. Mass is not blended: it is constant during a run. `None`
+    /// outside the bank; `zone_mps <= 0` gives hard switching.
+    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64) -> Option<Vec<(usize, f64)>> {
+        let rows = self.rows();
+        let row = Self::row_of(&rows, mass_kg)?;
+        let p = self.pos_in_row(row, speed_mps)?;
+        let cell = |q: usize| &self.cells[row.cells[q]];
+        let width = |q: usize| cell(q).speed_mps[1] - cell(q).speed_mps[0];
+        let half = |lower: usize| (0.5 * zone_mps).min(0.5 * width(lower)).min(0.5 * width(lower + 1));
+        // Mix of the pair (lower, lower + 1) around their border b.
+        let mix = |lower: usize, b: f64, h: f64| {
+            let up = (speed_mps - (b - h)) / (2.0 * h);
+            vec![(row.cells[lower], 1.0 - up), (row.cells[lower + 1], up)]
+        };
+        if p > 0 {
+            let b = cell(p).speed_mps[0];
+            let h = half(p - 1);
+            if h > 0.0 && speed_mps < b + h {
+                return Some(mix(p - 1, b, h));
+            }
+        }
+        if p + 1 < row.cells.len() {
+            let b = cell(p + 1).speed_mps[0];
+            let h = half(p);
+            if h > 0.0 && speed_mps > b - h {
+                return Some(mix(p, b, h));
+            }
+        }
+        Some(vec![(row.cells[p], 1.0)])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    fn mass_grid() -> Vec<f64> {
+        (0..=160).map(|i| 52_000.0 + 100.0 * i as f64).collect()
+    }
+
+    #[test]
+    fn thesis_mass_range_needs_three_models() {
+        // +-5 % of the nominal mass over 52-68 t (thesis section 4.3, Table 4.4).
+        let g = mass_grid();
+        let cells = select_cells(&g, |a, b| (g[b] - g[a]).abs() <= 0.05 * g[a]).unwrap();
+        assert_eq!(cells.len(), 3, "{cells:?}");
+        assert_eq!(cells[0].lo, 52_000.0);
+        assert_eq!(cells[2].hi, 68_000.0);
+        // The thesis's Table 4.4 borders and first nominal, 57,300 / 62,600 kg
+        // and 54,600 kg, come out of the even-cell tie-break.
+        assert_eq!((cells[0].hi, cells[1].hi), (57_300.0, 62_600.0));
+        assert_eq!(cells[0].nominal, 54_600.0);
+        for w in cells.windows(2) {
+            assert_eq!(w[0].hi_index, w[1].lo_index, "gap or overlap: {cells:?}");
+        }
+        for c in &cells {
+            assert!(c.lo <= c.nominal && c.nominal <= c.hi);
+            for x in &g[c.lo_index..=c.hi_index] {
+                assert!((x - c.nominal).abs() <= 0.05 * c.nominal);
+            }
+        }
+    }
+
+    /// Exhaustive search: every choice of shared borders, each cell checked
+    /// against the definition directly.
+    fn brute_force(n: usize, ok: &[Vec<bool>]) -> Option<usize> {
+        let feasible = |s: usize, e: usize| (s..=e).any(|a| (s..=e).all(|k| ok[a][k]));
+        if n == 1 {
+            return feasible(0, 0).then_some(1);
+        }
+        let inner = n - 2;
+        let mut best: Option<usize> = None;
+        for mask in 0u32..(1 << inner) {
+            let mut borders = vec![0];
+            borders.extend((0..inner).filter(|i| mask & (1 << i) != 0).map(|i| i + 1));
+            borders.push(n - 1);
+            if borders.windows(2).all(|w| feasible(w[0], w[1])) {
+                let c = borders.len() - 1;
+                best = Some(best.map_or(c, |b: usize| b.min(c)));
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn selection_is_minimal_against_brute_force() {
+        let mut rng = Rng::new(11);
+        for trial in 0..300 {
+            let n = 1 + trial % 9;
+            let g: Vec<f64> = (0..n).map(|i| i as f64).collect();
+            // Random validity intervals around each nominal, sometimes with holes.
+            let ok: Vec<Vec<bool>> = (0..n)
+                .map(|a: usize| {
+                    let l = a.saturating_sub((rng.uniform() * 3.0) as usize);
+                    let r = (a + (rng.uniform() * 3.0) as usize).min(n - 1);
+                    (0..n).map(|b| b >= l && b <= r && rng.uniform() > 0.05).collect()
+                })
+                .collect();
+            let got = select_cells(&g, |a, b| ok[a][b]);
+            match (brute_force(n, &ok), got) {
+                (Some(want), Ok(cells)) => {
+                    assert_eq!(cells.len(), want, "trial {trial}");
+                    assert_eq!(cells[0].lo_index, 0);
+                    assert_eq!(cells.last().map(|c| c.hi_index), Some(n - 1));
+                    for w in cells.windows(2) {
+                        assert_eq!(w[0].hi_index, w[1].lo_index);
+                    }
+                    for c in &cells {
+                        assert!((c.lo_index..=c.hi_index).all(|k| ok[c.nominal_index][k]));
+                        assert!(c.lo_index <= c.nominal_index && c.nominal_index <= c.hi_index);
+                    }
+                }
+                (None, Err(BankError::Uncovered { .. })) => {}
+                (want, got) => panic!("trial {trial}: brute force {want:?}, got {got:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn bad_grids_are_refused() {
+        assert!(matches!(select_cells(&[], |_, _| true), Err(BankError::InvalidGrid(_))));
+        assert!(matches!(
+            select_cells(&[1.0, 1.0], |_, _| true),
+            Err(BankError::InvalidGrid(_))
+        ));
+        let r = select_cells(&[0.0, 1.0, 2.0], |a, b| a == b);
+        assert!(matches!(r, Err(BankError::Uncovered { lo, hi }) if lo == 0.0 && hi == 1.0));
+    }
+
+    fn thesis_bank() -> Bank {
+        let g = mass_grid();
+        let mass = select_cells(&g, |a, b| (g[b] - g[a]).abs() <= 0.05 * g[a]).unwrap();
+        // 0-75 m/s (0-270 km/h) in 2.5 m/s steps, each model good for +-5 m/s.
+        let sg: Vec<f64> = (0..=30).map(|i| 2.5 * i as f64).collect();
+        let speed = select_cells(&sg, |a, b| (sg[b] - sg[a]).abs() <= 5.0).unwrap();
+        Bank::from_axes(&mass, &speed, |i, j| format!("m{i}_s{j}.json"))
+    }
+
+    #[test]
+    fn bank_covers_its_range_without_gaps_or_overlaps() {
+        let bank = thesis_bank();
+        bank.validate().unwrap();
+        let (m0, m1) = (52_000.0, 68_000.0);
+        let (v0, v1) = (0.0, 75.0);
+        let borders_m: Vec<f64> = bank.cells.iter().flat_map(|c| c.mass_kg).collect();
+        let borders_v: Vec<f64> = bank.cells.iter().flat_map(|c| c.speed_mps).collect();
+        for i in 0..=200 {
+            for j in 0..=150 {
+                let m = m0 + (m1 - m0) * i as f64 / 200.0;
+                let v = v0 + (v1 - v0) * j as f64 / 150.0;
+                let k = bank.select(m, v).unwrap_or_else(|| panic!("gap at {m} kg, {v} m/s"));
+                let c = &bank.cells[k];
+                assert!(c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1]);
+                let on_border = borders_m.contains(&m) || borders_v.contains(&v);
+                let holders = bank
+                    .cells
+                    .iter()
+                    .filter(|c| c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1])
+                    .count();
+                assert!(on_border || holders == 1, "overlap at {m} kg, {v} m/s");
+            }
+        }
+        assert_eq!(bank.select(51_999.0, 10.0), None);
+        assert_eq!(bank.select(60_000.0, 75.1), None);
+        assert_eq!(bank.select(f64::NAN, 10.0), None);
+    }
+
+    #[test]
+    fn blend_weights_sum_to_one_and_are_continuous() {
+        let bank = thesis_bank();
+        let value = |w: &[(usize, f64)]| w.iter().map(|&(i, x)| x * (1.0 + (i * i) as f64)).sum::<f64>();
+        let zone = 2.0;
+        let step = 1e-3;
+        let max_jump = |i: usize| 1.0 + (i * i) as f64;
+        let bound = max_jump(bank.cells.len()) * step / zone * 1.01 + 1e-12;
+        for m in [52_000.0, 57_000.0, 60_000.0, 68_000.0] {
+            let mut prev: Option<f64> = None;
+            let mut v = 0.0;
+            while v <= 75.0 {
+                let w = bank.blend(m, v, zone).unwrap();
+                let sum: f64 = w.iter().map(|p| p.1).sum();
+                assert!((sum - 1.0).abs() < 1e-12, "sum {sum} at {v}");
+                assert!(w.iter().all(|p| (0.0..=1.0).contains(&p.1)));
+                let x = value(&w);
+                if let Some(p) = prev {
+                    assert!((x - p).abs() <= bound, "jump {} at {m} kg {v} m/s", x - p);
+                }
+                prev = Some(x);
+                v += step;
+            }
+        }
+        // Hard switching away from borders, half-half on a border.
+        let k = bank.select(60_000.0, 30.0).unwrap();
+        let mid = 0.5 * (bank.cells[k].speed_mps[0] + bank.cells[k].speed_mps[1]);
+        assert_eq!(
+            bank.blend(60_000.0, mid, zone).unwrap(),
+            vec![(bank.select(60_000.0, mid).unwrap(), 1.0)]
+        );
+        let b = bank.cells[k].speed_mps[0];
+        if b > 0.0 {
+            let w = bank.blend(60_000.0, b, zone).unwrap();
+            assert_eq!(w.len(), 2);
+            assert!((w[0].1 - 0.5).abs() < 1e-12 && (w[1].1 - 0.5).abs() < 1e-12);
+        }
+        assert_eq!(bank.blend(60_000.0, 80.0, zone), None);
+    }
+
+    #[test]
+    fn bank_json_round_trips_and_is_validated() {
+        let bank = thesis_bank();
+        let text = serde_json::to_string(&bank).unwrap();
+        assert!(text.contains(r#""kind":"grid""#));
+        for key in ["model", "mass_kg", "speed_mps", "nominal_mass_kg", "nominal_speed_mps"] {
+            assert!(text.contains(&format!("\"{key}\"")), "{key}");
+        }
+        assert_eq!(Bank::from_json_str(&text).unwrap(), bank);
+        let mut gap = bank.clone();
+        gap.cells[1].speed_mps[0] += 1.0;
+        let gap_text = serde_json::to_string(&gap).unwrap();
+        assert!(matches!(
+            Bank::from_json_str(&gap_text),
+            Err(BankError::NotContiguous { axis: "speed", .. })
+        ));
+        let mut outside = bank;
+        outside.cells[0].nominal_mass_kg = 1.0;
+        assert!(matches!(outside.validate(), Err(BankError::InvalidCell { .. })));
+        assert!(matches!(Bank::from_json_str("{"), Err(BankError::Json(_))));
+    }
+}

@@ -1,0 +1,506 @@
+//! Additive uncertainty of variant models against a nominal one, evaluated at
+//! the worst frequency of the band of interest (thesis section 4.2, eqs.
+//! 4.3-4.5), and the report that `fleetgeom uncertainty --json` writes.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use faer::Mat;
+use serde::{Deserialize, Serialize};
+
+use super::freq::{eval_checked_model, omega_of_hz, CMatrix};
+use super::poly::PolyModel;
+use super::svd::{singular_values, svd, ComplexSvd};
+use super::UncertaintyError;
+
+/// Uncertainty report (DESIGN.md contract).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UncertaintyReport {
+    /// Name of the nominal model (usually its file name).
+    pub nominal: String,
+    /// Band of interest `[lo, hi]` in Hz.
+    pub band_hz: [f64; 2],
+    /// One entry per variant, in the order given.
+    pub variants: Vec<VariantReport>,
+}
+
+/// Worst case of one variant inside the band.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VariantReport {
+    /// Name of the variant model.
+    pub model: String,
+    /// Frequency of the largest `sigma_max(Delta)` on the band grid.
+    pub worst_freq_hz: f64,
+    /// `sigma_max(Delta)` there.
+    pub sigma_max_delta: f64,
+    /// `sigma_max(G_nominal)` at the same frequency, for scale.
+    pub sigma_max_nominal: f64,
+    /// `|sigma_max U_max|` per output (mm for irregularity outputs), keyed by
+    /// output name (thesis eq. 4.5).
+    pub deviation_mm: BTreeMap<String, f64>,
+    /// Every deviation is at most its maintenance standard.
+    pub within_standards: bool,
+}
+
+/// Everything known about a variant at its worst frequency, including the
+/// directions `U_max = svd.u[.., 0]` and `V_max = svd.v[.., 0]`.
+#[derive(Debug, Clone)]
+pub struct WorstCase {
+    /// Worst frequency on the grid, Hz.
+    pub freq_hz: f64,
+    /// `Delta(e^{jw})` there.
+    pub delta: CMatrix,
+    /// SVD of `delta`.
+    pub svd: ComplexSvd,
+    /// `sigma_max` of the nominal response there.
+    pub sigma_max_nominal: f64,
+    /// `|sigma_max U_max[i]|` for each output `i`.
+    pub deviation: Vec<f64>,
+}
+
+/// Maintenance standards of thesis Table 4.1: 4, 7 and 5 mm for the lateral
+/// (I_ll), vertical (I_vl) and level (I_e) irregularities.
+pub fn thesis_standards_mm() -> BTreeMap<String, f64> {
+    [("I_ll", 4.0), ("I_vl", 7.0), ("I_e", 5.0)]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect()
+}
+
+/// `points` logarithmically spaced frequencies from `lo` to `hi` inclusive, as
+/// MATLAB `logspace` (the thesis's `sigma` grid, Appendix C).
+pub fn log_grid(lo_hz: f64, hi_hz: f64, points: usize) -> Vec<f64> {
+    match points {
+        0 => vec![],
+        1 => vec![lo_hz],
+        _ => {
+            let (a, b) = (lo_hz.ln(), hi_hz.ln());
+            (0..points)
+                .map(|i| {
+                    if i + 1 == points {
+                        hi_hz
+                    } else {
+                        (a + (b - a) * i as f64 / (points - 1) as f64).exp()
+                    }
+                })
+                .collect()
+        }
+    }
+}
+
+pub(crate) fn check_pair(nominal: (&str, &PolyModel), variant: (&str, &PolyModel)) -> Result<(), UncertaintyError> {
+    let (n, v) = (nominal.1, variant.1);
+    let mismatch = |why: String| {
+        Err(UncertaintyError::ModelMismatch {
+            nominal: nominal.0.to_string(),
+            variant: variant.0.to_string(),
+            why,
+        })
+    };
+    n.validate()?;
+    v.validate()?;
+    if (n.ny, n.nu) != (v.ny, v.nu) {
+        return mismatch(format!("shape {}x{} vs {}x{}", v.ny, v.nu, n.ny, n.nu));
+    }
+    if n.output_names != v.output_names {
+        return mismatch(format!("outputs {:?} vs {:?}", v.output_names, n.output_names));
+    }
+    if n.input_names != v.input_names {
+        return mismatch(format!("inputs {:?} vs {:?}", v.input_names, n.input_names));
+    }
+    Ok(())
+}
+
+/// `G` at `f_hz` of an already validated model.
+pub(crate) fn response_at(m: &PolyModel, f_hz: f64) -> Result<CMatrix, UncertaintyError> {
+    eval_checked_model(m, omega_of_hz(m, f_hz)?)
+}
+
+pub(crate) fn difference(a: &CMatrix, b: &CMatrix) -> CMatrix {
+    Mat::from_fn(a.nrows(), a.ncols(), |i, j| a[(i, j)] - b[(i, j)])
+}
+
+/// Additive uncertainty `Delta(e^{jw}) = G_variant - G_nominal` at `f_hz`
+/// (thesis eq. 4.3); each model is evaluated at its own sample rate.
+pub fn additive_delta(nominal: &PolyModel, variant: &PolyModel, f_hz: f64) -> Result<CMatrix, UncertaintyError> {
+    check_pair(("nominal", nominal), ("variant", variant))?;
+    Ok(difference(&response_at(variant, f_hz)?, &response_at(nominal, f_hz)?))
+}
+
+fn check_band(band_hz: (f64, f64), models: &[&PolyModel]) -> Result<(), UncertaintyError> {
+    let nyquist = models.iter().map(|m| m.nyquist_hz()).fold(f64::INFINITY, f64::min);
+    let (lo, hi) = band_hz;
+    if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi && hi <= nyquist) {
+        return Err(UncertaintyError::InvalidBand {
+            lo_hz: lo,
+            hi_hz: hi,
+            nyquist_hz: nyquist,
+        });
+    }
+    Ok(())
+}
+
+fn band_grid(band_hz: (f64, f64), grid_points: usize) -> Result<Vec<f64>, UncertaintyError> {
+    let single = band_hz.0 == band_hz.1;
+    if grid_points == 0 || (grid_points == 1 && !single) {
+        return Err(UncertaintyError::InvalidGrid(grid_points));
+    }
+    Ok(log_grid(band_hz.0, band_hz.1, if single { 1 } else { grid_points }))
+}
+
+/// The frequency of `grid_points` log-spaced ones in `band_hz` where
+/// `sigma_max(Delta)` is largest (the first one on ties), and its SVD.
+pub fn worst_case(
+    nominal: &PolyModel,
+    variant: &PolyModel,
+    band_hz: (f64, f64),
+    grid_points: usize,
+) -> Result<WorstCase, UncertaintyError> {
+    check_pair(("nominal", nominal), ("variant", variant))?;
+    check_band(band_hz, &[nominal, variant])?;
+    worst_case_checked(nominal, variant, &band_grid(band_hz, grid_points)?)
+}
+
+fn worst_case_checked(nominal: &PolyModel, variant: &PolyModel, grid: &[f64]) -> Result<WorstCase, UncertaintyError> {
+    let mut best: Option<(f64, f64, CMatrix, CMatrix)> = None;
+    for &f in grid {
+        let g = response_at(nominal, f)?;
+        let d = difference(&response_at(variant, f)?, &g);
+        let s = singular_values(&d)?[0];
+        if best.as_ref().is_none_or(|b| s > b.1) {
+            best = Some((f, s, d, g));
+        }
+    }
+    let (freq_hz, _, delta, g) = best.ok_or(UncertaintyError::InvalidGrid(grid.len()))?;
+    let svd = svd(&delta)?;
+    let sigma_max_nominal = singular_values(&g)?[0];
+    let deviation = (0..delta.nrows())
+        .map(|i| svd.sigma[0] * svd.u[(i, 0)].norm())
+        .collect();
+    Ok(WorstCase {
+        freq_hz,
+        delta,
+        svd,
+        sigma_max_nominal,
+        deviation,
+    })
+}
+
+/// Thesis section 4.2 for each variant: worst frequency of `Delta` in the band
+/// (on `grid_points` log-spaced frequencies), the per-output deviation there,
+/// and whether every deviation is within `standards_mm` (which must name
+/// every output of the nominal model).
+pub fn analyse(
+    nominal: (&str, &PolyModel),
+    variants: &[(&str, &PolyModel)],
+    band_hz: (f64, f64),
+    standards_mm: &BTreeMap<String, f64>,
+    grid_points: usize,
+) -> Result<UncertaintyReport, UncertaintyError> {
+    nominal.1.validate()?;
+    let mut limits = Vec::with_capacity(nominal.1.ny);
+    for name in &nominal.1.output_names {
+        let value = *standards_mm
+            .get(name)
+            .ok_or_else(|| UncertaintyError::MissingStandard(name.clone()))?;
+        if !(value.is_finite() && value > 0.0) {
+            return Err(UncertaintyError::InvalidStandard {
+                name: name.clone(),
+                value,
+            });
+        }
+        limits.push(value);
+    }
+    let mut models = vec![nominal.1];
+    for &v in variants {
+        check_pair(nominal, v)?;
+        models.push(v.1);
+    }
+    check_band(band_hz, &models)?;
+    let grid = band_grid(band_hz, grid_points)?;
+    let mut out = Vec::with_capacity(variants.len());
+    for &(name, variant) in variants {
+        let w = worst_case_checked(nominal.1, variant, &grid)?;
+        let within_standards = w.deviation.iter().zip(&limits).all(|(d, l)| d <= l);
+        out.push(VariantReport {
+            model: name.to_string(),
+            worst_freq_hz: w.freq_hz,
+            sigma_max_delta: w.svd.sigma[0],
+            sigma_max_nominal: w.sigma_max_nominal,
+            deviation_mm: nominal
+                .1
+                .output_names
+                .iter()
+                .cloned()
+                .zip(w.deviation.iter().copied())
+                .collect(),
+            within_standards,
+        });
+    }
+    Ok(UncertaintyReport {
+        nominal: nominal.0.to_string(),
+        band_hz: [band_hz.0, band_hz.1],
+        variants: out,
+    })
+}
+
+/// Plain-text table like thesis Tables 4.2-4.3: one column per variant plus
+/// the standard, one row per output in `outputs` order (names absent from the
+/// report print as `-`).
+pub fn format_table(report: &UncertaintyReport, outputs: &[String], standards_mm: &BTreeMap<String, f64>) -> String {
+    let label_w = outputs.iter().map(|o| o.len() + 5).chain([18]).max().unwrap_or(18);
+    let col_w = report
+        .variants
+        .iter()
+        .map(|v| v.model.len() + 2)
+        .chain([10])
+        .max()
+        .unwrap_or(10);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "Deviations against nominal '{}', band {:.3}-{:.3} Hz",
+        report.nominal, report.band_hz[0], report.band_hz[1]
+    );
+    let _ = write!(s, "{:<label_w$}", "");
+    for v in &report.variants {
+        let _ = write!(s, "{:>col_w$}", v.model);
+    }
+    let _ = writeln!(s, "{:>col_w$}", "standard");
+    let mut row = |label: &str, cells: Vec<String>, last: String| {
+        let _ = write!(s, "{label:<label_w$}");
+        for c in cells {
+            let _ = write!(s, "{c:>col_w$}");
+        }
+        let _ = writeln!(s, "{last:>col_w$}");
+    };
+    let per = |f: &dyn Fn(&VariantReport) -> String| report.variants.iter().map(f).collect();
+    row(
+        "worst f [Hz]",
+        per(&|v| format!("{:.3}", v.worst_freq_hz)),
+        String::new(),
+    );
+    row(
+        "sigma_max Delta",
+        per(&|v| format!("{:.4}", v.sigma_max_delta)),
+        String::new(),
+    );
+    row(
+        "sigma_max G",
+        per(&|v| format!("{:.4}", v.sigma_max_nominal)),
+        String::new(),
+    );
+    for o in outputs {
+        let std = standards_mm
+            .get(o)
+            .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"));
+        row(
+            &format!("{o} [mm]"),
+            per(&|v| {
+                v.deviation_mm
+                    .get(o)
+                    .map_or_else(|| "-".to_string(), |x| format!("{x:.2}"))
+            }),
+            std,
+        );
+    }
+    row(
+        "within standards",
+        per(&|v| if v.within_standards { "yes" } else { "NO" }.to_string()),
+        String::new(),
+    );
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use faer::c64;
+
+    const FS: f64 = 100.0;
+    const F_RES: f64 = 1.2;
+
+    fn names() -> Vec<String> {
+        vec!["I_ll".into(), "I_vl".into(), "I_e".into()]
+    }
+
+    fn inputs() -> Vec<String> {
+        vec!["acc_lat_left".into(), "acc_vert_left".into(), "acc_dv".into()]
+    }
+
+    fn diag(d: [f64; 3]) -> Vec<f64> {
+        vec![d[0], 0.0, 0.0, 0.0, d[1], 0.0, 0.0, 0.0, d[2]]
+    }
+
+    /// Static gains diag(1, 2, 3): G is constant.
+    fn nominal() -> PolyModel {
+        PolyModel {
+            ny: 3,
+            nu: 3,
+            a: vec![],
+            b: vec![diag([1.0, 2.0, 3.0])],
+            b_first_lag: 0,
+            sample_rate_hz: FS,
+            output_names: names(),
+            input_names: inputs(),
+        }
+    }
+
+    /// Resonance coefficients (a1, a2, b0) of channel 0: unit DC gain, lightly
+    /// damped pole pair at F_RES.
+    fn resonance() -> (f64, f64, f64) {
+        let r: f64 = 0.99;
+        let th = 2.0 * std::f64::consts::PI * F_RES / FS;
+        let (a1, a2) = (-2.0 * r * th.cos(), r * r);
+        (a1, a2, 1.0 + a1 + a2)
+    }
+
+    /// Channel 0 resonant, channels 1 and 2 with gains 2.1 and 3.1.
+    fn variant() -> PolyModel {
+        let (a1, a2, b0) = resonance();
+        PolyModel {
+            a: vec![diag([a1, 0.0, 0.0]), diag([a2, 0.0, 0.0])],
+            b: vec![diag([b0, 2.1, 3.1])],
+            ..nominal()
+        }
+    }
+
+    /// Hand-written scalar |G_0(f) - 1| of the resonant channel.
+    fn delta0(f: f64) -> f64 {
+        let (a1, a2, b0) = resonance();
+        let w = 2.0 * std::f64::consts::PI * f / FS;
+        let z1 = c64::new(w.cos(), -w.sin());
+        let g = c64::new(b0, 0.0) / (c64::new(1.0, 0.0) + z1 * a1 + z1 * z1 * a2);
+        (g - c64::new(1.0, 0.0)).norm()
+    }
+
+    #[test]
+    fn model_against_itself_has_zero_delta() {
+        let m = variant();
+        for f in [0.5, 1.2, 7.0] {
+            let d = additive_delta(&m, &m, f).unwrap();
+            for j in 0..3 {
+                for i in 0..3 {
+                    assert_eq!(d[(i, j)], c64::new(0.0, 0.0));
+                }
+            }
+        }
+        let r = analyse(("m", &m), &[("m", &m)], (0.9, 1.85), &thesis_standards_mm(), 50).unwrap();
+        assert_eq!(r.variants[0].sigma_max_delta, 0.0);
+        assert!(r.variants[0].deviation_mm.values().all(|&x| x == 0.0));
+        assert!(r.variants[0].within_standards);
+    }
+
+    #[test]
+    fn worst_frequency_and_deviation_of_a_diagonal_variant() {
+        // Delta = diag(G_0 - 1, 0.1, 0.1): sigma_max = |G_0 - 1| where that
+        // exceeds 0.1, U_max = e_0, so the deviation is all in I_ll.
+        let grid = log_grid(0.9, 1.85, 200);
+        let (f_want, d_want) = grid
+            .iter()
+            .map(|&f| (f, delta0(f)))
+            .fold((0.0, -1.0), |b, c| if c.1 > b.1 { c } else { b });
+        let r = analyse(
+            ("nom.json", &nominal()),
+            &[("var.json", &variant())],
+            (0.9, 1.85),
+            &thesis_standards_mm(),
+            200,
+        )
+        .unwrap();
+        let v = &r.variants[0];
+        assert_eq!(v.worst_freq_hz, f_want);
+        assert!((f_want - F_RES).abs() < 0.05, "peak at {f_want}");
+        assert!((v.sigma_max_delta - d_want).abs() < 1e-9 * d_want);
+        assert!((v.sigma_max_nominal - 3.0).abs() < 1e-12);
+        assert!((v.deviation_mm["I_ll"] - d_want).abs() < 1e-9 * d_want);
+        assert!(v.deviation_mm["I_vl"] < 1e-9 && v.deviation_mm["I_e"] < 1e-9);
+        assert_eq!(v.within_standards, d_want <= 4.0);
+        // A looser lateral standard flips the verdict exactly at the deviation.
+        let mut loose = thesis_standards_mm();
+        loose.insert("I_ll".into(), d_want * 1.0001);
+        let r2 = analyse(("n", &nominal()), &[("v", &variant())], (0.9, 1.85), &loose, 200).unwrap();
+        assert!(r2.variants[0].within_standards);
+        loose.insert("I_ll".into(), d_want * 0.9999);
+        let r3 = analyse(("n", &nominal()), &[("v", &variant())], (0.9, 1.85), &loose, 200).unwrap();
+        assert!(!r3.variants[0].within_standards);
+    }
+
+    #[test]
+    fn json_keys_follow_the_contract() {
+        let r = analyse(
+            ("nom.json", &nominal()),
+            &[("var.json", &variant())],
+            (0.9, 1.85),
+            &thesis_standards_mm(),
+            20,
+        )
+        .unwrap();
+        let j: serde_json::Value = serde_json::to_value(&r).unwrap();
+        assert_eq!(j["nominal"], "nom.json");
+        assert_eq!(j["band_hz"], serde_json::json!([0.9, 1.85]));
+        let v = &j["variants"][0];
+        assert_eq!(v["model"], "var.json");
+        for k in ["worst_freq_hz", "sigma_max_delta", "sigma_max_nominal"] {
+            assert!(v[k].is_f64(), "{k}");
+        }
+        assert!(v["within_standards"].is_boolean());
+        for k in ["I_ll", "I_vl", "I_e"] {
+            assert!(v["deviation_mm"][k].is_f64(), "{k}");
+        }
+        let back: UncertaintyReport = serde_json::from_value(j).unwrap();
+        assert_eq!(back, r);
+    }
+
+    #[test]
+    fn table_lists_every_output_and_verdict() {
+        let r = analyse(
+            ("nom", &nominal()),
+            &[("var", &variant())],
+            (0.9, 1.85),
+            &thesis_standards_mm(),
+            20,
+        )
+        .unwrap();
+        let t = format_table(&r, &names(), &thesis_standards_mm());
+        for needle in [
+            "I_ll [mm]",
+            "I_vl [mm]",
+            "I_e [mm]",
+            "within standards",
+            "var",
+            "4.00",
+            "7.00",
+        ] {
+            assert!(t.contains(needle), "{needle} missing in\n{t}");
+        }
+        let ll = t.lines().find(|l| l.starts_with("I_ll")).unwrap();
+        assert!(ll.contains(&format!("{:.2}", r.variants[0].deviation_mm["I_ll"])));
+    }
+
+    #[test]
+    fn bad_requests_are_refused() {
+        let n = nominal();
+        let std = thesis_standards_mm();
+        let bad_band = analyse(("n", &n), &[("v", &variant())], (0.0, 1.0), &std, 10);
+        assert!(matches!(bad_band, Err(UncertaintyError::InvalidBand { .. })));
+        let above = analyse(("n", &n), &[("v", &variant())], (1.0, 60.0), &std, 10);
+        assert!(matches!(above, Err(UncertaintyError::InvalidBand { .. })));
+        let mut fewer = std.clone();
+        fewer.remove("I_e");
+        let missing = analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &fewer, 10);
+        assert!(matches!(missing, Err(UncertaintyError::MissingStandard(s)) if s == "I_e"));
+        let mut other = variant();
+        other.output_names.swap(0, 1);
+        let mism = analyse(("n", &n), &[("v", &other)], (1.0, 2.0), &std, 10);
+        assert!(matches!(mism, Err(UncertaintyError::ModelMismatch { .. })));
+        let grid = analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &std, 1);
+        assert!(matches!(grid, Err(UncertaintyError::InvalidGrid(1))));
+    }
+
+    #[test]
+    fn log_grid_matches_logspace() {
+        let g = log_grid(1.0, 100.0, 3);
+        assert!((g[0] - 1.0).abs() < 1e-15 && (g[1] - 10.0).abs() < 1e-12 && g[2] == 100.0);
+    }
+}
