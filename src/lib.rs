@@ -8,7 +8,10 @@
 pub mod assess;
 pub mod batch;
 pub mod bench;
+pub mod compute;
 pub mod data;
+#[cfg(feature = "gpu")]
+pub mod gpu;
 pub mod ident;
 pub mod report;
 pub mod rng;

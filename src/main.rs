@@ -5,6 +5,7 @@
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::compute::{self, Backend, DeviceRequest};
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::fit::FitConfig;
 use fleetgeom::ident::order::{select_arx_order, Criterion};
@@ -83,25 +84,17 @@ struct SynthArgs {
 #[derive(Args, Clone)]
 struct DeviceArg {
     /// auto: a real GPU when present, else the CPU; cpu; gpu (any adapter, the software one included).
-    #[arg(long, value_enum, default_value_t = Device::Auto)]
-    device: Device,
+    #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
+    device: DeviceRequest,
 }
 
 impl DeviceArg {
-    /// Until the GPU path lands every job runs on the CPU; asking for a GPU is refused.
-    fn check(&self) -> Result<()> {
-        if self.device == Device::Gpu {
-            bail!("--device gpu: this command has no GPU path yet; use --device cpu or auto");
-        }
-        Ok(())
+    /// Opens the chosen backend and says which it is (stderr, with -v).
+    fn open(&self) -> Result<Box<dyn Backend>> {
+        let b = compute::open(self.device)?;
+        tracing::info!("compute: {}", b.describe());
+        Ok(b)
     }
-}
-
-#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-enum Device {
-    Auto,
-    Cpu,
-    Gpu,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -301,7 +294,7 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
 }
 
 fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
-    a.device.check()?;
+    let backend = a.device.open()?;
     let paths = expand_paths(&a.data);
     let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
     report_failures(&failed, ok.len())?;
@@ -355,7 +348,7 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         println!("chosen order {} by {:?}", table.chosen, table.criterion);
         cfg.structure = Structure::arx_scalar(ny, nu, table.chosen, table.chosen, a.nk);
     }
-    let model = ident::fit(&recs, &cfg)?;
+    let model = ident::fit(&recs, &cfg, backend.as_ref())?;
     model.save(&a.out)?;
     println!("wrote {} ({})", a.out.display(), model.describe());
     println!(
@@ -432,24 +425,41 @@ fn output_path(out: &Path, roots: &[PathBuf], file: &Path) -> PathBuf {
 }
 
 fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
-    a.device.check()?;
+    let backend = a.device.open()?;
     let model = Model::load(&a.model)?;
     let name = a.model.display().to_string();
     let paths = expand_paths(&a.data);
-    let (ok, failed) = run_each(&paths, "estimating", quiet, |p| -> Result<(PathBuf, usize, usize)> {
-        let rec = read_recording(p, Projection::NoTruth)?;
-        let est = model.estimate(&rec, &p.display().to_string())?;
-        let dest = output_path(&a.out, &a.data, p);
-        let mut src = std::collections::BTreeMap::new();
-        src.insert("source".to_string(), p.display().to_string());
-        ident::write_estimate(&dest, &est, &name, &src)?;
-        Ok((dest, est.t.len(), est.masked))
-    });
-    for (_, (dest, n, masked)) in &ok {
-        println!("wrote {} ({n} samples, {masked} null)", dest.display());
+    let (read, mut failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::NoTruth));
+    let mut written = 0;
+    // Batches bound memory; each batch is one filter-bank call on the backend.
+    let pb = fleetgeom::batch::progress(read.len(), "estimating", quiet);
+    for chunk in read.chunks(64) {
+        let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
+        let items: Vec<(&str, &fleetgeom::data::Recording)> = names.iter().map(|n| n.as_str()).zip(chunk.iter().map(|(_, r)| r)).collect();
+        for ((p, _), est) in chunk.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
+            let dest = output_path(&a.out, &a.data, p);
+            let mut src = std::collections::BTreeMap::new();
+            src.insert("source".to_string(), p.display().to_string());
+            let done = est.map_err(anyhow::Error::from).and_then(|e| {
+                ident::write_estimate(&dest, &e, &name, &src)?;
+                Ok((e.t.len(), e.masked))
+            });
+            match done {
+                Ok((n, masked)) => {
+                    written += 1;
+                    pb.suspend(|| println!("wrote {} ({n} samples, {masked} null)", dest.display()));
+                }
+                Err(e) => failed.push(fleetgeom::batch::Failure {
+                    path: p.clone(),
+                    reason: e.to_string(),
+                }),
+            }
+            pb.inc(1);
+        }
     }
-    report_failures(&failed, ok.len())?;
-    println!("{} estimated, {} failed", ok.len(), failed.len());
+    pb.finish_and_clear();
+    report_failures(&failed, written)?;
+    println!("{written} estimated, {} failed", failed.len());
     Ok(())
 }
 
@@ -501,7 +511,6 @@ fn cmd_synth(a: SynthArgs) -> Result<()> {
 }
 
 fn cmd_validate(a: ValidateArgs, quiet: bool) -> Result<()> {
-    a.device.check()?;
     use fleetgeom::assess::report::thesis_comparison;
     use fleetgeom::assess::validate::{validate, ValidateConfig};
     let model = Model::load(&a.model)?;
@@ -526,7 +535,8 @@ fn cmd_validate(a: ValidateArgs, quiet: bool) -> Result<()> {
         slot_s: a.slot_s,
         thresholds_mm: thresholds,
     };
-    let (report, series) = validate(&model, &a.model.display().to_string(), &recs, &cfg)?;
+    let backend = a.device.open()?;
+    let (report, series) = validate(&model, &a.model.display().to_string(), &recs, &cfg, backend.as_ref())?;
     let json = serde_json::to_string_pretty(&report)?;
     fleetgeom::data::table::write_bytes_atomic(&a.json, json.as_bytes())?;
     print!("{}", thesis_comparison(&report));

@@ -4,6 +4,7 @@
 
 use super::report::{channel_report, ReportError, ValidationReport};
 use super::warning::{ChannelKind, Slot, WarningError};
+use crate::compute::Backend;
 use crate::data::resample::interp;
 use crate::data::Recording;
 use crate::ident::fit::band_in_distance;
@@ -57,7 +58,10 @@ pub fn validate(
     model_name: &str,
     recordings: &[(String, Recording)],
     cfg: &ValidateConfig,
+    backend: &dyn Backend,
 ) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
+    let items: Vec<(&str, &Recording)> = recordings.iter().map(|(n, r)| (n.as_str(), r)).collect();
+    let mut estimates = model.estimate_batch(&items, backend).into_iter();
     let ny = model.outputs.len();
     let mut actual: Vec<Vec<f64>> = vec![Vec::new(); ny];
     let mut estimate: Vec<Vec<f64>> = vec![Vec::new(); ny];
@@ -65,7 +69,7 @@ pub fn validate(
     let mut speeds = Vec::new();
     for (name, rec) in recordings {
         let truth = rec.truth.as_ref().ok_or_else(|| ValidateError::NoTruth(name.clone()))?;
-        let est = model.estimate(rec, name)?;
+        let est = estimates.next().expect("one estimate per recording")?;
         let lo = cfg.from_m.unwrap_or(f64::NEG_INFINITY).max(rec.x[0]);
         let hi = cfg.to_m.unwrap_or(f64::INFINITY).min(rec.x[rec.x.len() - 1]);
         if hi <= lo {

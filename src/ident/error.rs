@@ -18,4 +18,6 @@ pub enum IdentError {
     BadModel { path: String, what: String },
     #[error("{0}")]
     Invalid(String),
+    #[error(transparent)]
+    Compute(#[from] crate::compute::ComputeError),
 }

@@ -2,7 +2,10 @@
 //! the leading wheelset, with samples the model cannot estimate left null.
 
 use super::channels::Output;
-use super::fit::{prepare, MIN_SPEED_MPS};
+use super::fit::{prepare, Prepared, MIN_SPEED_MPS};
+use super::structure::Structure;
+use crate::compute::{Backend, BankModel, CpuBackend};
+use rayon::prelude::*;
 use super::model::Model;
 use super::IdentError;
 use crate::data::table::{write_table, Column};
@@ -27,39 +30,57 @@ impl Model {
     /// Runs the model's free simulation over a recording (reversed in time
     /// when the model is), masking the warm-up and stops.
     pub fn estimate(&self, rec: &Recording, name: &str) -> Result<Estimate, IdentError> {
-        let p = prepare(
-            rec,
-            &self.inputs,
-            &self.outputs,
-            self.sample_rate_hz,
-            self.target_band,
-            false,
-            name,
-        )?;
-        let poly = self.poly();
+        self.estimate_batch(&[(name, rec)], &CpuBackend)
+            .pop()
+            .expect("one result per recording")
+    }
+
+    /// Estimates many recordings at once: their inputs go to the backend as
+    /// one filter bank (on the GPU, one dispatch for the whole batch).
+    pub fn estimate_batch(&self, items: &[(&str, &Recording)], backend: &dyn Backend) -> Vec<Result<Estimate, IdentError>> {
+        let prepared: Vec<Result<Prepared, IdentError>> = items
+            .par_iter()
+            .map(|(name, rec)| prepare(rec, &self.inputs, &self.outputs, self.sample_rate_hz, self.target_band, false, name))
+            .collect();
+        let runs: Vec<Vec<Vec<f64>>> = prepared.iter().filter_map(|p| p.as_ref().ok()).map(|p| p.u.clone()).collect();
+        let bank = [BankModel {
+            poly: self.poly(),
+            reverse: self.reverse,
+        }];
+        let outputs = match backend.filter_bank(&bank, &runs) {
+            Ok(y) => y,
+            Err(e) => {
+                let msg = e.to_string();
+                return items
+                    .iter()
+                    .map(|_| Err(IdentError::Invalid(format!("filter bank failed: {msg}"))))
+                    .collect();
+            }
+        };
+        let mut outputs = outputs.into_iter();
+        prepared
+            .into_iter()
+            .map(|p| {
+                let p = p?;
+                let y = outputs.next().expect("one output per prepared run");
+                Ok(self.finish(p, y))
+            })
+            .collect()
+    }
+
+    /// Masks what the model cannot estimate: the warm-up at the start of the
+    /// processing direction, a look-ahead filter's missing future, stops.
+    fn finish(&self, p: Prepared, mut y: Vec<Vec<f64>>) -> Estimate {
         let n = p.t.len();
-        let mut u = p.u.clone();
-        if self.reverse {
-            u.iter_mut().for_each(|c| c.reverse());
-        }
-        let ur: Vec<&[f64]> = u.iter().map(|c| c.as_slice()).collect();
-        let mut y = poly.simulate(&ur);
-        let warm = poly.warm_up().min(n);
-        let fir_tail = match &self.structure {
-            super::structure::Structure::Fir { lead, lag } => Some((*lead, *lag)),
-            _ => None,
+        let warm = self.poly().warm_up().min(n);
+        let lead = match &self.structure {
+            Structure::Fir { lead, .. } => *lead,
+            Structure::Arx { .. } => 0,
         };
         for c in y.iter_mut() {
-            // Warm-up lies at the start of the processing direction.
-            c[..warm].iter_mut().for_each(|v| *v = f64::NAN);
-            if let Some((lead, _)) = fir_tail {
-                // A look-ahead filter lacks future input over the last `lead` samples.
-                let from = n.saturating_sub(lead);
-                c[from..].iter_mut().for_each(|v| *v = f64::NAN);
-            }
-            if self.reverse {
-                c.reverse();
-            }
+            let (head, tail) = if self.reverse { (lead, warm) } else { (warm, lead) };
+            c[..head.min(n)].iter_mut().for_each(|v| *v = f64::NAN);
+            c[n.saturating_sub(tail)..].iter_mut().for_each(|v| *v = f64::NAN);
         }
         for (k, s) in p.speed.iter().enumerate() {
             if *s < MIN_SPEED_MPS {
@@ -67,7 +88,7 @@ impl Model {
             }
         }
         let masked = y.first().map_or(0, |c| c.iter().filter(|v| v.is_nan()).count());
-        Ok(Estimate {
+        Estimate {
             t: p.t,
             x: p.x,
             x_reported: p.x_reported,
@@ -75,7 +96,7 @@ impl Model {
             outputs: self.outputs.clone(),
             values: y,
             masked,
-        })
+        }
     }
 }
 

@@ -4,6 +4,7 @@
 use super::channels::{ChannelError, InputExpr, Output};
 use super::filter::Poly;
 use super::gram::LagGram;
+use crate::compute::{Backend, CellSegment, CpuBackend};
 use super::model::{Model, Scales, TargetBand, Training, MODEL_FORMAT};
 use super::solve::{solve_normal, Method, POOR_CONDITION};
 use super::structure::Structure;
@@ -74,37 +75,51 @@ pub fn channel_scales(segments: &[Segment]) -> (Vec<f64>, Vec<f64>) {
     (sd(&|s| &s.y, ny), sd(&|s| &s.u, nu))
 }
 
-/// The lagged Gram of standardised [y; u] over all segments (parallel).
-pub fn build_gram(segments: &[Segment], max_lag: usize, sy: &[f64], su: &[f64]) -> LagGram {
+/// The lagged Gram of standardised [y; u] over all segments, on `backend`.
+pub fn build_gram(
+    backend: &dyn Backend,
+    segments: &[Segment],
+    max_lag: usize,
+    sy: &[f64],
+    su: &[f64],
+) -> Result<LagGram, IdentError> {
     let c = sy.len() + su.len();
-    segments
+    let scaled: Vec<Vec<Vec<f64>>> = segments
         .par_iter()
         .map(|seg| {
-            let z: Vec<Vec<f64>> = seg
-                .y
+            seg.y
                 .iter()
                 .zip(sy)
                 .chain(seg.u.iter().zip(su))
                 .map(|(ch, s)| ch.iter().map(|v| v / s).collect())
-                .collect();
-            let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
-            let mut g = LagGram::new(c, max_lag);
-            g.add_segment(&zr);
-            g
+                .collect()
         })
-        .reduce(
-            || LagGram::new(c, max_lag),
-            |mut a, b| {
-                a.merge(&b);
-                a
-            },
-        )
+        .collect();
+    let cell_segments: Vec<CellSegment> = scaled
+        .iter()
+        .map(|z| CellSegment {
+            cell: 0,
+            z: z.iter().map(|v| v.as_slice()).collect(),
+        })
+        .collect();
+    let mut grams = backend.gram_cells(&cell_segments, c, max_lag, 1)?;
+    Ok(grams.remove(0))
 }
 
 /// Least squares of `structure` on segments, standardising every channel by
 /// its standard deviation first (the scales are recorded). `ridge` adds
 /// ridge x rows to the diagonal of the standardised normal matrix.
 pub fn fit_segments(segments: &[Segment], structure: &Structure, ridge: f64) -> Result<CoreFit, IdentError> {
+    fit_segments_with(&CpuBackend, segments, structure, ridge)
+}
+
+/// [`fit_segments`] with the Gram built on a chosen backend.
+pub fn fit_segments_with(
+    backend: &dyn Backend,
+    segments: &[Segment],
+    structure: &Structure,
+    ridge: f64,
+) -> Result<CoreFit, IdentError> {
     let first = segments
         .first()
         .ok_or_else(|| IdentError::NoData("no segments".into()))?;
@@ -122,7 +137,7 @@ pub fn fit_segments(segments: &[Segment], structure: &Structure, ridge: f64) -> 
         }
     }
     let max_lag = structure.max_lag(ny, nu);
-    let gram = build_gram(segments, max_lag, &sy, &su);
+    let gram = build_gram(backend, segments, max_lag, &sy, &su)?;
     if gram.rows == 0 {
         return Err(IdentError::NoData(format!(
             "every segment is shorter than the model's history ({max_lag} samples)"
@@ -388,7 +403,7 @@ pub fn segments_of(p: &Prepared, from_m: Option<f64>, to_m: Option<f64>, detrend
 }
 
 /// Fits a model to named recordings.
-pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig) -> Result<Model, IdentError> {
+pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Backend) -> Result<Model, IdentError> {
     let first = recordings
         .first()
         .ok_or_else(|| IdentError::NoData("no recordings given".into()))?;
@@ -413,7 +428,7 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig) -> Result<Model,
             cfg.from_m, cfg.to_m
         )));
     }
-    let core = fit_segments(&segments, &cfg.structure, cfg.ridge)?;
+    let core = fit_segments_with(backend, &segments, &cfg.structure, cfg.ridge)?;
     let mut poly = core.poly.clone();
     let rho = poly.spectral_radius();
     let mut stabilised = None;

@@ -61,51 +61,61 @@ impl LagGram {
     pub fn add_segment(&mut self, z: &[&[f64]]) {
         assert_eq!(z.len(), self.channels);
         let n = z.first().map_or(0, |c| c.len());
-        let lmax = self.max_lag;
-        if n <= lmax {
+        if n <= self.max_lag {
             return;
         }
-        let s = lagged_correlations(z, lmax, lmax, n);
-        self.add_from_correlations(z, &s, n);
+        let s = lagged_correlations(z, self.max_lag, self.max_lag, n);
+        self.add_correlations(&s);
+        self.add_edges(z);
     }
 
-    /// Fills the Gram of one segment from its first block row `s`
-    /// (`s[(d * c + i) * c + j] = sum_{t=L}^{n-1} z_i(t) z_j(t-d)`) and the
-    /// segment's edges, and adds it. The GPU path computes `s` on the device.
-    pub fn add_from_correlations(&mut self, z: &[&[f64]], s: &[f64], n: usize) {
-        let c = self.channels;
-        let lmax = self.max_lag;
-        let dim = self.dim();
-        let mut g = vec![0.0; dim * dim];
-        for d in 0..=lmax {
-            for i in 0..c {
-                for j in 0..c {
-                    g[i * dim + d * c + j] = s[(d * c + i) * c + j];
-                }
-            }
-        }
-        for l1 in 1..=lmax {
+    /// Adds lagged correlations S_d (layout `[(d * c + i) * c + j]`,
+    /// `S_d[i][j] = sum_t z_i(t) z_j(t-d)` over scored rows) to every block
+    /// on the d-th block diagonal. S is additive over segments, so the GPU
+    /// path sums it on the device over many segments and adds it once.
+    pub fn add_correlations(&mut self, s: &[f64]) {
+        let (c, lmax, dim) = (self.channels, self.max_lag, self.dim());
+        for l1 in 0..=lmax {
             for l2 in l1..=lmax {
+                let d = l2 - l1;
                 for i in 0..c {
                     for j in 0..c {
-                        let prev = g[((l1 - 1) * c + i) * dim + (l2 - 1) * c + j];
-                        let drop = z[i][n - l1] * z[j][n - l2];
-                        let gain = z[i][lmax - l1] * z[j][lmax - l2];
-                        g[(l1 * c + i) * dim + l2 * c + j] = prev - drop + gain;
+                        let v = s[(d * c + i) * c + j];
+                        self.g[(l1 * c + i) * dim + l2 * c + j] += v;
+                        if l2 > l1 {
+                            self.g[(l2 * c + j) * dim + l1 * c + i] += v;
+                        }
                     }
                 }
             }
         }
-        for a in 0..dim {
-            for b in 0..a {
-                // Blocks below the diagonal mirror those above it.
-                if b / c < a / c {
-                    g[a * dim + b] = g[b * dim + a];
+    }
+
+    /// Adds one segment's edge corrections and counts its rows: block
+    /// (l1, l2 = l1 + d) differs from S_d by
+    /// sum_{k=1}^{l1} [z(L-k) z(L-k-d)' - z(n-k) z(n-k-d)'], which unrolls
+    /// block (l1, l2) = block (l1-1, l2-1) + one entering - one leaving row.
+    pub fn add_edges(&mut self, z: &[&[f64]]) {
+        let (c, lmax, dim) = (self.channels, self.max_lag, self.dim());
+        let n = z.first().map_or(0, |ch| ch.len());
+        if n <= lmax {
+            return;
+        }
+        for d in 0..=lmax {
+            for i in 0..c {
+                for j in 0..c {
+                    let mut acc = 0.0;
+                    for l1 in 1..=lmax - d {
+                        let k = l1;
+                        acc += z[i][lmax - k] * z[j][lmax - k - d] - z[i][n - k] * z[j][n - k - d];
+                        let l2 = l1 + d;
+                        self.g[(l1 * c + i) * dim + l2 * c + j] += acc;
+                        if d > 0 {
+                            self.g[(l2 * c + j) * dim + l1 * c + i] += acc;
+                        }
+                    }
                 }
             }
-        }
-        for (acc, v) in self.g.iter_mut().zip(&g) {
-            *acc += v;
         }
         self.rows += n - lmax;
         self.segments += 1;

@@ -4,6 +4,7 @@
 
 use super::fit::{build_gram, channel_scales, Segment};
 use super::gram::LagGram;
+use crate::compute::CpuBackend;
 use super::solve::{nested_rss, prefix_solution};
 use super::structure::Structure;
 use super::IdentError;
@@ -70,8 +71,12 @@ pub fn select_arx_order(
     let top = Structure::arx_scalar(ny, nu, hi, hi, nk);
     let max_lag = top.max_lag(ny, nu);
     let (sy, su) = channel_scales(training);
-    let g = build_gram(training, max_lag, &sy, &su);
-    let gv = (!validation.is_empty()).then(|| build_gram(validation, max_lag, &sy, &su));
+    let g = build_gram(&CpuBackend, training, max_lag, &sy, &su)?;
+    let gv = if validation.is_empty() {
+        None
+    } else {
+        Some(build_gram(&CpuBackend, validation, max_lag, &sy, &su)?)
+    };
     if g.rows == 0 {
         return Err(IdentError::NoData(
             "training segments are shorter than the largest order".into(),
