@@ -161,3 +161,160 @@ fn run_numpy(seg: &Segment, n: usize, reps: usize, scratch: &Path) -> Result<ser
     }
     serde_json::from_slice(&out.stdout).map_err(|e| e.to_string())
 }
+
+/// A random stable SISO recurrence of order `order` (poles inside 0.95).
+pub fn stable_siso(order: usize, r: &mut Rng) -> crate::ident::bank::Siso {
+    // Multiply out prod (1 - p z^-1) over real poles and conjugate pairs.
+    let mut a = vec![1.0f64];
+    let mut k = 0;
+    while k < order {
+        let rad = 0.3 + 0.65 * r.uniform();
+        let factor: Vec<f64> = if order - k >= 2 {
+            let th = std::f64::consts::PI * r.uniform();
+            k += 2;
+            vec![1.0, -2.0 * rad * th.cos(), rad * rad]
+        } else {
+            k += 1;
+            vec![1.0, -rad]
+        };
+        let mut next = vec![0.0; a.len() + factor.len() - 1];
+        for (i, x) in a.iter().enumerate() {
+            for (j, y) in factor.iter().enumerate() {
+                next[i + j] += x * y;
+            }
+        }
+        a = next;
+    }
+    crate::ident::bank::Siso {
+        a: a[1..].to_vec(),
+        b: (0..=order).map(|_| r.normal()).collect(),
+        first_lag: 0,
+    }
+}
+
+const SCIPY_LFILTER: &str = r#"
+import sys, time, json
+import numpy as np, scipy
+from scipy.signal import lfilter
+ch, n, order, reps, path = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+raw = np.fromfile(path, dtype=np.float64)
+x = raw[:ch * n].reshape(ch, n)
+coef = raw[ch * n:].reshape(ch, 2 * order + 1)
+b = coef[:, :order + 1]
+a = np.hstack([np.ones((ch, 1)), coef[:, order + 1:]])
+def run():
+    return [lfilter(b[k], a[k], x[k]) for k in range(ch)]
+t = []
+for _ in range(reps):
+    s = time.perf_counter(); run(); t.append(time.perf_counter() - s)
+print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]}))
+"#;
+
+/// Our CPU filter bank (eight interleaved lanes, rayon) against scipy
+/// `lfilter` channel by channel, same data and coefficients.
+pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scratch: &Path) -> Case {
+    use crate::ident::bank::siso_bank;
+    let mut r = Rng::new(5);
+    let filters: Vec<_> = (0..channels).map(|_| stable_siso(order, &mut r)).collect();
+    let data: Vec<Vec<f64>> = (0..channels).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+    let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
+    let pairs: Vec<(usize, usize)> = (0..channels).map(|k| (k, k)).collect();
+    let ours = median_time(reps, || {
+        std::hint::black_box(siso_bank(&filters, &inputs, &pairs));
+    });
+    let rate = (channels * n) as f64 / ours;
+    let mut case = Case {
+        name: "filter bank vs scipy lfilter".into(),
+        size: format!("{channels} channels x {n} samples, order {order}"),
+        ours: format!("fleetgeom siso_bank (8 lanes, rayon): {:.0} M channel-samples/s", rate / 1e6),
+        ours_median_s: ours,
+        peer: None,
+        peer_median_s: None,
+        speedup: None,
+        note: String::new(),
+    };
+    let path = scratch.join("fleetgeom-bench-lfilter.f64");
+    let mut bytes: Vec<u8> = data.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    for f in &filters {
+        bytes.extend(f.b.iter().chain(&f.a).flat_map(|v| v.to_le_bytes()));
+    }
+    let run = std::fs::create_dir_all(scratch)
+        .and_then(|_| std::fs::write(&path, &bytes))
+        .map_err(|e| e.to_string())
+        .and_then(|_| {
+            Command::new("python3")
+                .args(["-c", SCIPY_LFILTER])
+                .args([channels, n, order, reps.min(3)].map(|v| v.to_string()))
+                .arg(&path)
+                .output()
+                .map_err(|e| format!("python3 not available ({e})"))
+        });
+    let _ = std::fs::remove_file(&path);
+    match run {
+        Ok(out) if out.status.success() => {
+            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
+                let t = v["median_s"].as_f64();
+                case.peer = Some(format!("scipy {} signal.lfilter per channel", v["scipy"].as_str().unwrap_or("?")));
+                case.peer_median_s = t;
+                case.speedup = t.map(|t| t / ours);
+            }
+        }
+        Ok(out) => {
+            let err = String::from_utf8_lossy(&out.stderr);
+            case.note = format!("scipy peer failed: {}", err.lines().last().unwrap_or(""));
+        }
+        Err(e) => case.note = format!("scipy peer not run: {e}"),
+    }
+    case
+}
+
+/// Gram build and filter bank, CPU backend against another backend (the
+/// GPU), same data in the same run; `speedup` is CPU time / other time.
+pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], models: &[usize], reps: usize) -> Vec<Case> {
+    use crate::compute::{Backend, BankModel, CellSegment, CpuBackend};
+    let mut cases = Vec::new();
+    for &n in sizes {
+        let seg = arx_data(n, 2);
+        let z: Vec<&[f64]> = seg.y.iter().chain(&seg.u).map(|c| c.as_slice()).collect();
+        let segs = [CellSegment { cell: 0, z: z.clone() }];
+        let cpu = median_time(reps, || {
+            std::hint::black_box(CpuBackend.gram_cells(&segs, 6, 10, 1).expect("cpu gram"));
+        });
+        let gpu = median_time(reps, || {
+            std::hint::black_box(other.gram_cells(&segs, 6, 10, 1).expect("gram"));
+        });
+        cases.push(Case {
+            name: "Gram build (6 channels, lags 0..10)".into(),
+            size: format!("{n} samples"),
+            ours: format!("{}: {:.1} M samples/s, {:.2} GB/s of f32 input", other.describe(), n as f64 / gpu / 1e6, (n * 24) as f64 / gpu / 1e9),
+            ours_median_s: gpu,
+            peer: Some(format!("{}: {:.1} M samples/s", CpuBackend.describe(), n as f64 / cpu / 1e6)),
+            peer_median_s: Some(cpu),
+            speedup: Some(cpu / gpu),
+            note: String::new(),
+        });
+        let fit = crate::ident::fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0).expect("fit");
+        for &k in models {
+            let bank: Vec<BankModel> = (0..k).map(|i| BankModel { poly: fit.poly.clone(), reverse: i % 2 == 1 }).collect();
+            let runs = vec![seg.u.clone()];
+            let cpu = median_time(reps, || {
+                std::hint::black_box(CpuBackend.filter_bank(&bank, &runs).expect("cpu filter"));
+            });
+            let gpu = median_time(reps, || {
+                std::hint::black_box(other.filter_bank(&bank, &runs).expect("filter"));
+            });
+            let samples = (n * k) as f64;
+            cases.push(Case {
+                name: "filter bank, 3x3 ARX(10,10,1)".into(),
+                size: format!("{k} models x {n} samples"),
+                ours: format!("{}: {:.1} M model-samples/s", other.describe(), samples / gpu / 1e6),
+                ours_median_s: gpu,
+                peer: Some(format!("{}: {:.1} M model-samples/s", CpuBackend.describe(), samples / cpu / 1e6)),
+                peer_median_s: Some(cpu),
+                speedup: Some(cpu / gpu),
+                note: String::new(),
+            });
+        }
+    }
+    cases
+}

@@ -15,5 +15,7 @@ pub mod gpu;
 pub mod ident;
 pub mod report;
 pub mod rng;
+pub mod sim;
 pub mod track;
 pub mod uncertainty;
+pub mod vehicle;

@@ -43,6 +43,8 @@ enum Command {
     Estimate(EstimateArgs),
     /// Singular-value uncertainty of variant models against a nominal one (thesis 4.2).
     Uncertainty(UncertaintyArgs),
+    /// Speed against peers (numpy, scipy) and CPU against GPU, side by side in one run.
+    Bench(BenchArgs),
     /// Score a model on recordings with truth: RMS, resolving power, fit, lag, warning test (thesis 3.4).
     Validate(ValidateArgs),
 }
@@ -236,6 +238,32 @@ struct UncertaintyArgs {
     plot: Option<PathBuf>,
 }
 
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BenchDevice {
+    Cpu,
+    Gpu,
+    Both,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// cpu: fit vs numpy, filter bank vs scipy; gpu: Gram and filter bank, GPU vs CPU; both.
+    #[arg(long, value_enum, default_value_t = BenchDevice::Both)]
+    device: BenchDevice,
+    /// Samples for the fit and filter benchmarks (reference shape: 1,000,000).
+    #[arg(long, default_value_t = 1_000_000)]
+    samples: usize,
+    /// Largest size of the GPU-vs-CPU sweep (sizes go up by 10x from 1e5).
+    #[arg(long, default_value_t = 1_000_000)]
+    max_samples: usize,
+    /// Repetitions per measurement (the median is reported).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Results as JSON.
+    #[arg(long)]
+    json: PathBuf,
+}
+
 fn main() {
     let cli = Cli::parse();
     init_logs(cli.verbose);
@@ -267,6 +295,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Estimate(a) => cmd_estimate(a, cli.quiet),
         Command::Validate(a) => cmd_validate(a, cli.quiet),
         Command::Uncertainty(a) => cmd_uncertainty(a, cli.quiet),
+        Command::Bench(a) => cmd_bench(a),
     }
 }
 
@@ -612,5 +641,69 @@ fn cmd_uncertainty(a: UncertaintyArgs, quiet: bool) -> Result<()> {
         fleetgeom::data::table::write_bytes_atomic(p, svg.as_bytes())?;
         println!("wrote {}", p.display());
     }
+    Ok(())
+}
+
+fn cmd_bench(a: BenchArgs) -> Result<()> {
+    use fleetgeom::bench::{backend_cases, filter_vs_scipy, fit_vs_numpy};
+    let scratch = std::env::temp_dir();
+    let mut cases = Vec::new();
+    let mut adapter = None;
+    if a.device != BenchDevice::Gpu {
+        eprintln!("fit vs numpy, N = {} ...", a.samples);
+        cases.extend(fit_vs_numpy(a.samples, a.reps, &scratch));
+        eprintln!("filter bank vs scipy ...");
+        cases.push(filter_vs_scipy(64, a.samples, 10, a.reps, &scratch));
+    }
+    if a.device != BenchDevice::Cpu {
+        match compute::open(DeviceRequest::Gpu) {
+            Ok(gpu) => {
+                eprintln!("GPU vs CPU on {} ...", gpu.describe());
+                adapter = Some(gpu.describe());
+                let mut sizes = vec![];
+                let mut n = 100_000;
+                while n <= a.max_samples {
+                    sizes.push(n);
+                    n *= 10;
+                }
+                cases.extend(backend_cases(gpu.as_ref(), &sizes, &[1, 21], a.reps));
+            }
+            Err(e) => eprintln!("no GPU benchmark: {e}"),
+        }
+    }
+    #[cfg(feature = "gpu")]
+    let bandwidth = match a.device {
+        BenchDevice::Cpu => None,
+        _ => match fleetgeom::gpu::GpuContext::new(fleetgeom::gpu::DeviceChoice::Gpu) {
+            Ok(Some(ctx)) => fleetgeom::gpu::copy_bandwidth(&ctx, 256 << 20).ok(),
+            _ => None,
+        },
+    };
+    #[cfg(not(feature = "gpu"))]
+    let bandwidth: Option<f64> = None;
+    println!("{:<46} {:<34} {:>10} {:>10} {:>8}", "case", "size", "ours s", "peer s", "ratio");
+    for c in &cases {
+        let peer = c.peer_median_s.map_or("-".into(), |v| format!("{v:.4}"));
+        let ratio = c.speedup.map_or("-".into(), |v| format!("{v:.1}x"));
+        println!("{:<46} {:<34} {:>10.4} {:>10} {:>8}", c.name, c.size, c.ours_median_s, peer, ratio);
+        println!("    ours: {}", c.ours);
+        if let Some(p) = &c.peer {
+            println!("    peer: {p}");
+        }
+        if !c.note.is_empty() {
+            println!("    note: {}", c.note);
+        }
+    }
+    if let Some(bw) = bandwidth {
+        println!("copy kernel bandwidth: {:.2} GB/s on {}", bw / 1e9, adapter.as_deref().unwrap_or("?"));
+    }
+    let out = serde_json::json!({
+        "threads": rayon::current_num_threads(),
+        "adapter": adapter,
+        "copy_bandwidth_bytes_per_s": bandwidth,
+        "cases": cases,
+    });
+    fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&out)?.as_bytes())?;
+    println!("wrote {}", a.json.display());
     Ok(())
 }

@@ -64,7 +64,14 @@ pub fn siso_bank(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)]) 
         .collect()
 }
 
-/// Eight filters over eight equal-length inputs, interleaved `[t][lane]`.
+/// Samples per chunk: the interleaved chunk buffers stay in L2 cache, and no
+/// full-length scratch copy is ever allocated.
+const CHUNK: usize = 2048;
+
+/// Eight filters over eight equal-length inputs. Each chunk of time is
+/// interleaved `[t][lane]` into a buffer zero-padded beyond the record (so
+/// every step runs the same unchecked kernel), filtered, and written out; the
+/// last `na` outputs carry the state into the next chunk.
 fn lanes(filters: &[Siso], inputs: &[&[f64]], g: &[(usize, usize)]) -> Vec<Vec<f64>> {
     let f0 = &filters[g[0].0];
     let (na, nb, first) = (f0.a.len(), f0.b.len(), f0.first_lag);
@@ -79,50 +86,87 @@ fn lanes(filters: &[Siso], inputs: &[&[f64]], g: &[(usize, usize)]) -> Vec<Vec<f
             bj[l] = *v;
         }
     }
-    let mut u = vec![[0.0f64; LANES]; n];
-    for (l, p) in g.iter().enumerate() {
-        for (t, v) in inputs[p.1].iter().enumerate() {
-            u[t][l] = *v;
+    // Input reach behind and ahead of the current sample.
+    let back = (first + nb as i64 - 1).max(0) as usize;
+    let ahead = (-first).max(0) as usize;
+    let mut ub = vec![[0.0f64; LANES]; CHUNK + back + ahead];
+    let mut yb = vec![[0.0f64; LANES]; na + CHUNK];
+    let mut out: Vec<Vec<f64>> = (0..g.len()).map(|_| Vec::with_capacity(n)).collect();
+    for c0 in (0..n).step_by(CHUNK) {
+        let len = CHUNK.min(n - c0);
+        // Buffer row k holds sample c0 + k - back; rows outside the record are zero.
+        let rows = len + back + ahead;
+        let k_lo = back.saturating_sub(c0);
+        let k_hi = (n + back - c0).min(rows);
+        ub[..k_lo].fill([0.0; LANES]);
+        ub[k_hi..rows].fill([0.0; LANES]);
+        for (l, p) in g.iter().enumerate() {
+            let src = &inputs[p.1][c0 + k_lo - back..c0 + k_hi - back];
+            for (row, v) in ub[k_lo..k_hi].iter_mut().zip(src) {
+                row[l] = *v;
+            }
         }
+        kernel(&a, &b, back as i64 - first, &ub, &mut yb, len);
+        for (l, o) in out.iter_mut().enumerate() {
+            o.extend(yb[na..na + len].iter().map(|row| row[l]));
+        }
+        yb.copy_within(len..len + na, 0);
     }
-    let mut y = vec![[0.0f64; LANES]; n];
-    // Samples whose every input index lies inside the record and whose every
-    // output lag is past the start take the unchecked interior loop.
-    let lo = (na as i64).max(first + nb as i64 - 1).max(0) as usize;
-    let hi = (n as i64 + first.min(0)).max(0) as usize;
-    let step = |t: usize, y: &mut Vec<[f64; LANES]>, checked: bool| {
-        let mut acc = [0.0f64; LANES];
+    out
+}
+
+/// The recurrence over one chunk, with AVX2 when the processor has it
+/// (checked at run time, so the binary still runs on any x86-64).
+/// `ub[t + shift - j]` is the input of term j at output sample t;
+/// `yb[na + t]` receives output t, `yb[..na]` holds the previous outputs.
+fn kernel(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]], yb: &mut [[f64; LANES]], len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the feature the function is compiled for was detected above.
+        unsafe { kernel_avx2(a, b, shift, ub, yb, len) };
+        return;
+    }
+    kernel_body(a, b, shift, ub, yb, len)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn kernel_avx2(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]], yb: &mut [[f64; LANES]], len: usize) {
+    kernel_body(a, b, shift, ub, yb, len)
+}
+
+/// The input terms do not depend on earlier outputs, so they sum in their
+/// own accumulator and only the output terms form the recursion's chain.
+/// Plain multiplies and adds (no fused multiply-add): every processor path
+/// gives the same bytes.
+#[inline(always)]
+fn kernel_body(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]], yb: &mut [[f64; LANES]], len: usize) {
+    let na = a.len();
+    for t in 0..len {
+        let base = (t as i64 + shift) as usize;
+        let mut fwd = [0.0f64; LANES];
         for (j, bj) in b.iter().enumerate() {
-            let s = t as i64 - first - j as i64;
-            if checked && (s < 0 || s as usize >= n) {
-                continue;
-            }
-            let us = &u[s as usize];
+            let us = &ub[base - j];
             for l in 0..LANES {
-                acc[l] += bj[l] * us[l];
+                fwd[l] += bj[l] * us[l];
             }
         }
-        for (k, ak) in a.iter().enumerate() {
-            if checked && k >= t {
-                break;
-            }
-            let yk = y[t - k - 1];
+        let mut back = [0.0f64; LANES];
+        for (k, ak) in a.iter().enumerate().skip(1) {
+            let yk = &yb[na + t - k - 1];
             for l in 0..LANES {
-                acc[l] -= ak[l] * yk[l];
+                back[l] += ak[l] * yk[l];
             }
         }
-        y[t] = acc;
-    };
-    for t in 0..lo.min(n) {
-        step(t, &mut y, true);
+        let mut out = fwd;
+        if let Some(a1) = a.first() {
+            let y1 = yb[na + t - 1];
+            for l in 0..LANES {
+                out[l] = fwd[l] - back[l] - a1[l] * y1[l];
+            }
+        }
+        yb[na + t] = out;
     }
-    for t in lo..hi.max(lo).min(n) {
-        step(t, &mut y, false);
-    }
-    for t in hi.max(lo).min(n)..n {
-        step(t, &mut y, true);
-    }
-    (0..g.len()).map(|l| y.iter().map(|v| v[l]).collect()).collect()
 }
 
 #[cfg(test)]
@@ -166,5 +210,26 @@ mod tests {
             first_lag: 0,
         };
         assert_eq!(f.filter(&[1.0, 0.0, 0.0]), vec![1.0, 1.5, 0.75]);
+    }
+}
+#[cfg(test)]
+mod timing {
+    #[test]
+    #[ignore]
+    fn lane_timing() {
+        use super::*;
+        let mut r = crate::rng::Rng::new(1);
+        let f: Vec<Siso> = (0..8).map(|_| crate::bench::stable_siso(10, &mut r)).collect();
+        let d: Vec<Vec<f64>> = (0..8).map(|_| (0..1_000_000).map(|_| r.normal()).collect()).collect();
+        let inp: Vec<&[f64]> = d.iter().map(|x| x.as_slice()).collect();
+        let pairs: Vec<(usize, usize)> = (0..8).map(|k| (k, k)).collect();
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let y = lanes(&f, &inp, &pairs);
+            eprintln!("lanes 8x1e6: {:?} {}", t.elapsed(), y[0][5]);
+        }
+        let t = std::time::Instant::now();
+        let y = f[0].filter(inp[0]);
+        eprintln!("plain 1x1e6: {:?} {}", t.elapsed(), y[5]);
     }
 }

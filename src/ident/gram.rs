@@ -7,7 +7,7 @@ use rayon::prelude::*;
 
 /// Samples per parallel work item when summing lagged correlations: the block
 /// of all channels stays in L2 cache while every lag is taken over it.
-const BLOCK: usize = 4096;
+const BLOCK: usize = 2048;
 
 /// Gram of every (lag, channel) pair of z for lags 0..=max_lag, summed over
 /// segments, each segment contributing rows t = max_lag .. n-1.
@@ -123,7 +123,7 @@ impl LagGram {
 }
 
 /// S_d for d = 0..=max_d over rows t = first .. n-1, in parallel over time
-/// blocks; layout `[(d * c + i) * c + j]`.
+/// blocks; layout `[(d * c + i) * c + j]`. Needs `first >= max_d`.
 pub fn lagged_correlations(z: &[&[f64]], max_d: usize, first: usize, n: usize) -> Vec<f64> {
     let c = z.len();
     let size = (max_d + 1) * c * c;
@@ -133,15 +133,7 @@ pub fn lagged_correlations(z: &[&[f64]], max_d: usize, first: usize, n: usize) -
         .fold(
             || vec![0.0; size],
             |mut acc, &(t0, t1)| {
-                for d in 0..=max_d {
-                    for i in 0..c {
-                        let a = &z[i][t0..t1];
-                        for j in 0..c {
-                            let b = &z[j][t0 - d..t1 - d];
-                            acc[(d * c + i) * c + j] += dot(a, b);
-                        }
-                    }
-                }
+                block_sums(z, max_d, t0, t1, &mut acc);
                 acc
             },
         )
@@ -156,19 +148,65 @@ pub fn lagged_correlations(z: &[&[f64]], max_d: usize, first: usize, n: usize) -
         )
 }
 
-/// Dot product with four independent accumulators, so the compiler keeps
-/// several vector lanes busy.
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0f64; 4];
-    let ca = a.chunks_exact(4);
-    let cb = b.chunks_exact(4);
-    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
-    for (x, y) in ca.zip(cb) {
-        for k in 0..4 {
-            acc[k] += x[k] * y[k];
+/// Lags handled together: each input vector of z_i is loaded once for
+/// LAG_GROUP multiply-adds against shifted views of z_j.
+const LAG_GROUP: usize = 8;
+
+fn block_sums(z: &[&[f64]], max_d: usize, t0: usize, t1: usize, acc: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the feature the function is compiled for was detected above.
+        unsafe { block_sums_avx2(z, max_d, t0, t1, acc) };
+        return;
+    }
+    block_sums_body(z, max_d, t0, t1, acc)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn block_sums_avx2(z: &[&[f64]], max_d: usize, t0: usize, t1: usize, acc: &mut [f64]) {
+    block_sums_body(z, max_d, t0, t1, acc)
+}
+
+/// Plain multiplies and adds (no fused multiply-add), so every processor
+/// path gives the same bytes.
+#[inline(always)]
+fn block_sums_body(z: &[&[f64]], max_d: usize, t0: usize, t1: usize, acc: &mut [f64]) {
+    let c = z.len();
+    let len = t1 - t0;
+    let quads = len / 4;
+    for i in 0..c {
+        let zi = &z[i][t0..t1];
+        for j in 0..c {
+            // zj[k] is z_j(t0 - max_d + k): lag d of sample t0 + t is zj[max_d - d + t].
+            let zj = &z[j][t0 - max_d..t1];
+            let mut d0 = 0;
+            while d0 <= max_d {
+                let g = LAG_GROUP.min(max_d + 1 - d0);
+                let mut s = [[0.0f64; 4]; LAG_GROUP];
+                for q in 0..quads {
+                    let t = 4 * q;
+                    let a: &[f64; 4] = zi[t..t + 4].try_into().expect("four samples");
+                    for (k, sk) in s.iter_mut().enumerate().take(g) {
+                        let off = max_d - d0 - k + t;
+                        let b: &[f64; 4] = zj[off..off + 4].try_into().expect("four samples");
+                        for l in 0..4 {
+                            sk[l] += a[l] * b[l];
+                        }
+                    }
+                }
+                for (k, sk) in s.iter().enumerate().take(g) {
+                    let d = d0 + k;
+                    let mut tail = 0.0;
+                    for t in 4 * quads..len {
+                        tail += zi[t] * zj[max_d - d + t];
+                    }
+                    acc[(d * c + i) * c + j] += (sk[0] + sk[1]) + (sk[2] + sk[3]) + tail;
+                }
+                d0 += g;
+            }
         }
     }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 /// The plain definition, Phi^T Phi with one row per scored sample: the

@@ -1,0 +1,31 @@
+//! Rail vehicle: parameters and presets, multibody equations, wheel-rail
+//! contact, suspension elements, sensors, and the linearised model.
+
+mod model;
+mod modes;
+mod params;
+mod sensors;
+
+pub(crate) use model::{Inputs, Model, RailInput, State, CAR, NQ};
+pub use modes::{critical_speed, modes, Mode, CRITICAL_SPEED_SEARCH_MPS};
+pub use params::{
+    preset, BodyParams, ContactModel, Damper, Geometry, Kalker, Primary, RailSupport, Secondary,
+    VehicleParams, WheelRail, YawDamper, PRESETS,
+};
+pub use sensors::{default_sensors, Direction, SensorSpec};
+pub(crate) use sensors::{specific_force, AntiAlias};
+
+/// Errors from building or analysing a vehicle.
+#[derive(Debug, thiserror::Error)]
+pub enum VehicleError {
+    #[error("unknown vehicle preset '{name}' (valid: {valid})")]
+    UnknownPreset { name: String, valid: String },
+    #[error("vehicle file: {0}")]
+    Parse(String),
+    #[error("vehicle parameter {field}: {reason}")]
+    Invalid { field: String, reason: String },
+    #[error("no static equilibrium found (unstable or singular suspension)")]
+    NoEquilibrium,
+    #[error("eigenvalue computation failed")]
+    Eigen,
+}

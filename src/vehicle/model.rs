@@ -1,0 +1,736 @@
+//! Equations of motion: seven rigid bodies (car body, two bogie frames, four
+//! wheelsets) joined by suspension elements, on elastic rails.
+//!
+//! Coordinates are small displacements from the unloaded nominal geometry in
+//! a frame that moves with the train (x forward, y left, z up; roll, pitch,
+//! yaw right-handed about x, y, z). Gravity is applied explicitly, so the
+//! static sag of every spring is part of the solution; suspension moments use
+//! the rotated attachment arm, which gives the usual gravitational (M g h)
+//! roll and pitch stiffness of a body on springs below its centre of mass.
+
+use super::params::{ContactModel, Damper, VehicleParams};
+use super::VehicleError;
+
+/// Gravitational acceleration, m/s^2.
+pub(crate) const G: f64 = 9.81;
+/// Bodies: car body, bogie 1 (leading), bogie 2, wheelsets 1..4 (leading first).
+pub(crate) const NB: usize = 7;
+/// Generalised coordinates, six per body (wheelsets lock x and pitch).
+pub(crate) const NQ: usize = NB * 6;
+/// Wheelsets.
+pub(crate) const NW: usize = 4;
+/// First rail lateral deflection state (left, right per wheelset).
+pub(crate) const RAIL0: usize = 2 * NQ;
+/// First yaw-damper stroke state.
+pub(crate) const MAXW0: usize = RAIL0 + 2 * NW;
+/// Yaw dampers (two per bogie).
+const NMAXW: usize = 4;
+/// Full state length.
+pub(crate) const NS: usize = MAXW0 + NMAXW;
+
+pub(crate) type State = [f64; NS];
+
+/// Car body index.
+pub(crate) const CAR: usize = 0;
+/// Body index of bogie `i` (0 leading).
+pub(crate) const fn bogie(i: usize) -> usize {
+    1 + i
+}
+/// Body index of wheelset `j` (0 leading).
+pub(crate) const fn wheelset(j: usize) -> usize {
+    3 + j
+}
+
+/// Rail geometry under one wheelset: positions (m) `[lat_left, lat_right,
+/// vert_left, vert_right]` and their time rates (m/s).
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct RailInput {
+    pub pos: [f64; 4],
+    pub rate: [f64; 4],
+}
+
+/// Everything outside the vehicle at one instant.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Inputs {
+    /// Forward speed, m/s.
+    pub speed: f64,
+    /// Forward acceleration of the moving frame, m/s^2.
+    pub accel: f64,
+    pub rails: [RailInput; NW],
+}
+
+#[derive(Debug, Clone)]
+enum Law {
+    /// Spring, bilinear damper and a bump stop beyond `gap`.
+    Spring {
+        k: f64,
+        damper: Damper,
+        gap: f64,
+        k_gap: f64,
+    },
+    /// Damper in series with a spring; `slot` holds the damper stroke.
+    Maxwell { k: f64, damper: Damper, slot: usize },
+}
+
+#[derive(Debug, Clone)]
+struct Element {
+    a: usize,
+    pa: [f64; 3],
+    b: usize,
+    pb: [f64; 3],
+    axis: usize,
+    /// Acts on the relative rotation about `axis` instead of a translation.
+    rot: bool,
+    law: Law,
+}
+
+/// The assembled vehicle, ready for evaluation.
+#[derive(Debug, Clone)]
+pub(crate) struct Model {
+    pub mass: [f64; NQ],
+    pub free: [bool; NQ],
+    elements: Vec<Element>,
+    rigid: bool,
+    r0: f64,
+    b: f64,
+    conicity: f64,
+    eps: f64,
+    friction: f64,
+    saturation: bool,
+    f: [f64; 4],
+    flange_gap: f64,
+    flange_k: f64,
+    /// Creep regularisation speed, m/s.
+    pub v_reg: f64,
+    spin_inertia: f64,
+    rail_k: [f64; 2],
+    rail_c: [f64; 2],
+    /// Chainage of each wheelset behind the leading one, m.
+    pub offsets: [f64; NW],
+    n_maxwell: usize,
+}
+
+fn disp(q: &[f64], body: usize, p: &[f64; 3], axis: usize) -> f64 {
+    let o = body * 6;
+    match axis {
+        0 => q[o] + q[o + 4] * p[2] - q[o + 5] * p[1],
+        1 => q[o + 1] + q[o + 5] * p[0] - q[o + 3] * p[2],
+        _ => q[o + 2] + q[o + 3] * p[1] - q[o + 4] * p[0],
+    }
+}
+
+/// Adds a force along `axis` at arm `p` of `body`, with the arm rotated.
+fn apply(f: &mut [f64; NQ], q: &[f64], body: usize, p: &[f64; 3], axis: usize, force: f64) {
+    let o = body * 6;
+    let (rx, ry, rz) = (q[o + 3], q[o + 4], q[o + 5]);
+    let px = p[0] + ry * p[2] - rz * p[1];
+    let py = p[1] + rz * p[0] - rx * p[2];
+    let pz = p[2] + rx * p[1] - ry * p[0];
+    f[o + axis] += force;
+    match axis {
+        0 => {
+            f[o + 4] += pz * force;
+            f[o + 5] -= py * force;
+        }
+        1 => {
+            f[o + 3] -= pz * force;
+            f[o + 5] += px * force;
+        }
+        _ => {
+            f[o + 3] += py * force;
+            f[o + 4] -= px * force;
+        }
+    }
+}
+
+impl Model {
+    /// Builds the model; `extra_car_mass` (kg, e.g. passengers) scales the
+    /// car-body inertias in proportion, as for a load spread like the body.
+    pub fn new(p: &VehicleParams, extra_car_mass: f64, dt: f64) -> Result<Self, VehicleError> {
+        p.validate()?;
+        if !(extra_car_mass.is_finite() && extra_car_mass >= 0.0) {
+            return Err(VehicleError::Invalid {
+                field: "extra mass".into(),
+                reason: "must be finite and not negative".into(),
+            });
+        }
+        let g = &p.geometry;
+        let r0 = g.wheel_radius;
+        let scale = (p.car_body.mass + extra_car_mass) / p.car_body.mass;
+        let mut mass = [0.0; NQ];
+        let mut free = [true; NQ];
+        let set = |m: &mut [f64; NQ], body: usize, bp: &super::params::BodyParams, s: f64| {
+            let o = body * 6;
+            m[o] = bp.mass * s;
+            m[o + 1] = bp.mass * s;
+            m[o + 2] = bp.mass * s;
+            m[o + 3] = bp.ixx * s;
+            m[o + 4] = bp.iyy * s;
+            m[o + 5] = bp.izz * s;
+        };
+        set(&mut mass, CAR, &p.car_body, scale);
+        for i in 0..2 {
+            set(&mut mass, bogie(i), &p.bogie, 1.0);
+        }
+        let rigid = p.wheel_rail.contact == ContactModel::Rigid;
+        for j in 0..NW {
+            set(&mut mass, wheelset(j), &p.wheelset, 1.0);
+            let o = wheelset(j) * 6;
+            free[o] = false;
+            free[o + 4] = false;
+            if rigid {
+                free[o + 1..o + 6].iter_mut().for_each(|v| *v = false);
+            }
+        }
+
+        let hc = p.car_body.cg_height;
+        let hb = p.bogie.cg_height;
+        let s = &p.secondary;
+        let pr = &p.primary;
+        let none = Damper {
+            c: 0.0,
+            knee_velocity: 0.0,
+            c_after: 0.0,
+        };
+        let spring = |k: f64, damper: &Damper| Law::Spring {
+            k,
+            damper: damper.clone(),
+            gap: 0.0,
+            k_gap: 0.0,
+        };
+        let mut el = Vec::new();
+        let mut slot = 0;
+        for i in 0..2 {
+            let bg = bogie(i);
+            let xs = if i == 0 {
+                g.semi_bogie_spacing
+            } else {
+                -g.semi_bogie_spacing
+            };
+            // Primary: three springs and a vertical damper per axle box.
+            for k in 0..2 {
+                let ws = wheelset(2 * i + k);
+                let xw = if k == 0 {
+                    g.semi_wheelbase
+                } else {
+                    -g.semi_wheelbase
+                };
+                for side in [1.0, -1.0] {
+                    let pa = [xw, side * g.primary_semi_span, r0 - hb];
+                    let pb = [0.0, side * g.primary_semi_span, 0.0];
+                    for (axis, kk, d) in [
+                        (0, pr.kx, &none),
+                        (1, pr.ky, &none),
+                        (2, pr.kz, &pr.vertical_damper),
+                    ] {
+                        el.push(Element {
+                            a: bg,
+                            pa,
+                            b: ws,
+                            pb,
+                            axis,
+                            rot: false,
+                            law: spring(kk, d),
+                        });
+                    }
+                }
+            }
+            // Secondary: air springs and vertical dampers per side.
+            for side in [1.0, -1.0] {
+                let pa = [xs, side * g.secondary_semi_span, g.secondary_height - hc];
+                let pb = [0.0, side * g.secondary_semi_span, g.secondary_height - hb];
+                for (axis, kk, d) in [
+                    (0, s.kx, &none),
+                    (1, s.ky, &none),
+                    (2, s.kz, &s.vertical_damper),
+                ] {
+                    el.push(Element {
+                        a: CAR,
+                        pa,
+                        b: bg,
+                        pb,
+                        axis,
+                        rot: false,
+                        law: spring(kk, d),
+                    });
+                }
+                if let Some(yd) = &s.yaw_damper {
+                    el.push(Element {
+                        a: CAR,
+                        pa: [xs, side * g.yaw_damper_semi_span, g.yaw_damper_height - hc],
+                        b: bg,
+                        pb: [0.0, side * g.yaw_damper_semi_span, g.yaw_damper_height - hb],
+                        axis: 0,
+                        rot: false,
+                        law: Law::Maxwell {
+                            k: yd.series_stiffness,
+                            damper: yd.damper.clone(),
+                            slot: MAXW0 + slot,
+                        },
+                    });
+                    slot += 1;
+                }
+            }
+            // Lateral damper with the bump stop at the same place.
+            el.push(Element {
+                a: CAR,
+                pa: [xs, 0.0, g.lateral_damper_height - hc],
+                b: bg,
+                pb: [0.0, 0.0, g.lateral_damper_height - hb],
+                axis: 1,
+                rot: false,
+                law: Law::Spring {
+                    k: 0.0,
+                    damper: s.lateral_damper.clone(),
+                    gap: s.bump_stop_clearance,
+                    k_gap: s.bump_stop_stiffness,
+                },
+            });
+            if s.traction_rod_stiffness > 0.0 {
+                el.push(Element {
+                    a: CAR,
+                    pa: [xs, 0.0, g.traction_rod_height - hc],
+                    b: bg,
+                    pb: [0.0, 0.0, g.traction_rod_height - hb],
+                    axis: 0,
+                    rot: false,
+                    law: spring(s.traction_rod_stiffness, &none),
+                });
+            }
+            for (axis, kk) in [(0, s.anti_roll_stiffness), (2, s.yaw_stiffness)] {
+                if kk > 0.0 {
+                    el.push(Element {
+                        a: CAR,
+                        pa: [0.0; 3],
+                        b: bg,
+                        pb: [0.0; 3],
+                        axis,
+                        rot: true,
+                        law: spring(kk, &none),
+                    });
+                }
+            }
+        }
+
+        let wr = &p.wheel_rail;
+        let f = wr.kalker.coefficients();
+        let b = g.contact_semi_span;
+        let mw = p.wheelset.mass;
+        // Creep damping rates (1/s) at speed v are these over v; RK4 needs
+        // rate * dt below about 2.8, so v_reg keeps them at 2 or less.
+        let lat_rate = 2.0 * f[1] / mw + 2.0 * f[1] * r0 * r0 / p.wheelset.ixx;
+        let yaw_rate = 2.0 * f[0] * b * b / p.wheelset.izz;
+        let v_stable = dt * lat_rate.max(yaw_rate) / 2.0;
+        let a_w = g.semi_wheelbase;
+        let a_b = g.semi_bogie_spacing;
+        Ok(Model {
+            mass,
+            free,
+            elements: el,
+            rigid,
+            r0,
+            b,
+            conicity: wr.conicity,
+            eps: wr.contact_angle_parameter,
+            friction: wr.friction,
+            saturation: wr.saturation,
+            f,
+            flange_gap: wr.flangeway_clearance,
+            flange_k: wr.flange_stiffness,
+            v_reg: wr.creep_min_speed.max(v_stable),
+            spin_inertia: p.wheelset.iyy,
+            rail_k: [p.rail.lateral_stiffness, p.rail.vertical_stiffness],
+            rail_c: [p.rail.lateral_damping, p.rail.vertical_damping],
+            offsets: [0.0, 2.0 * a_w, 2.0 * a_b, 2.0 * a_b + 2.0 * a_w],
+            n_maxwell: slot,
+        })
+    }
+
+    /// Indices of the states that evolve (the rest stay zero).
+    pub fn active_states(&self) -> Vec<usize> {
+        let mut v: Vec<usize> = (0..NQ).filter(|&i| self.free[i]).collect();
+        let vel: Vec<usize> = v.iter().map(|i| i + NQ).collect();
+        v.extend(vel);
+        if !self.rigid {
+            v.extend(RAIL0..RAIL0 + 2 * NW);
+        }
+        v.extend(MAXW0..MAXW0 + self.n_maxwell);
+        v
+    }
+
+    /// Time derivative of the state.
+    pub fn deriv(&self, s: &State, inp: &Inputs, ds: &mut State) {
+        let mut qv = [0.0; 2 * NQ];
+        qv.copy_from_slice(&s[..2 * NQ]);
+        if self.rigid {
+            for (j, r) in inp.rails.iter().enumerate() {
+                let o = wheelset(j) * 6;
+                for (off, src) in [(0, &r.pos), (NQ, &r.rate)] {
+                    qv[off + o + 1] = 0.5 * (src[0] + src[1]);
+                    qv[off + o + 2] = 0.5 * (src[2] + src[3]);
+                    qv[off + o + 3] = (src[2] - src[3]) / (2.0 * self.b);
+                }
+            }
+        }
+        let (q, v) = qv.split_at(NQ);
+        let mut f = [0.0; NQ];
+        for body in 0..NB {
+            let o = body * 6;
+            f[o + 2] -= self.mass[o] * G;
+            f[o] -= self.mass[o] * inp.accel;
+        }
+        ds[MAXW0..].iter_mut().for_each(|d| *d = 0.0);
+        for e in &self.elements {
+            let (d, dd) = if e.rot {
+                let (ia, ib) = (e.a * 6 + 3 + e.axis, e.b * 6 + 3 + e.axis);
+                (q[ia] - q[ib], v[ia] - v[ib])
+            } else {
+                (
+                    disp(q, e.a, &e.pa, e.axis) - disp(q, e.b, &e.pb, e.axis),
+                    disp(v, e.a, &e.pa, e.axis) - disp(v, e.b, &e.pb, e.axis),
+                )
+            };
+            let force = match &e.law {
+                Law::Spring {
+                    k,
+                    damper,
+                    gap,
+                    k_gap,
+                } => {
+                    let over = d.abs() - gap;
+                    let bump = if *k_gap > 0.0 && over > 0.0 {
+                        k_gap * over.copysign(d)
+                    } else {
+                        0.0
+                    };
+                    k * d + damper.force(dd) + bump
+                }
+                Law::Maxwell { k, damper, slot } => {
+                    let fm = k * (d - s[*slot]);
+                    ds[*slot] = damper.velocity(fm);
+                    fm
+                }
+            };
+            if e.rot {
+                f[e.a * 6 + 3 + e.axis] -= force;
+                f[e.b * 6 + 3 + e.axis] += force;
+            } else {
+                apply(&mut f, q, e.a, &e.pa, e.axis, -force);
+                apply(&mut f, q, e.b, &e.pb, e.axis, force);
+            }
+        }
+        if self.rigid {
+            ds[RAIL0..MAXW0].iter_mut().for_each(|d| *d = 0.0);
+        } else {
+            for j in 0..NW {
+                self.contact(j, s, q, v, inp, &mut f, ds);
+            }
+        }
+        for i in 0..NQ {
+            if self.free[i] {
+                ds[i] = v[i];
+                ds[NQ + i] = f[i] / self.mass[i];
+            } else {
+                ds[i] = 0.0;
+                ds[NQ + i] = 0.0;
+            }
+        }
+    }
+
+    /// Wheel-rail forces on wheelset `j` and the rail deflection rates.
+    #[allow(clippy::too_many_arguments)]
+    fn contact(
+        &self,
+        j: usize,
+        s: &State,
+        q: &[f64],
+        v: &[f64],
+        inp: &Inputs,
+        f: &mut [f64; NQ],
+        ds: &mut State,
+    ) {
+        let o = wheelset(j) * 6;
+        let r = &inp.rails[j];
+        let (y, z, phi, psi) = (q[o + 1], q[o + 2], q[o + 3], q[o + 5]);
+        let (dy, dz, dphi, dpsi) = (v[o + 1], v[o + 2], v[o + 3], v[o + 5]);
+        let (b, r0, lam) = (self.b, self.r0, self.conicity);
+        let rl = RAIL0 + 2 * j;
+        let lat = [r.pos[0] + s[rl], r.pos[1] + s[rl + 1]];
+        let y_rel = y - 0.5 * (lat[0] + lat[1]);
+        let dy_rel = dy - 0.5 * (r.rate[0] + r.rate[1]);
+        // Rigid normal contact on the rail support springs; rolling radius
+        // r0 +/- lambda y lifts the wheels (unilateral: no tension).
+        let w = [
+            z + b * phi - lam * y_rel - r.pos[2],
+            z - b * phi + lam * y_rel - r.pos[3],
+        ];
+        let dw = [
+            dz + b * dphi - lam * dy_rel - r.rate[2],
+            dz - b * dphi + lam * dy_rel - r.rate[3],
+        ];
+        let n = [
+            (-(self.rail_k[1] * w[0] + self.rail_c[1] * dw[0])).max(0.0),
+            (-(self.rail_k[1] * w[1] + self.rail_c[1] * dw[1])).max(0.0),
+        ];
+        // Creepages with speed regularised: damping terms use v_eff, the
+        // kinematic (rolling) terms v / v_eff so they vanish at a stop.
+        let vs = inp.speed.abs();
+        let ve = (vs.powi(4) + self.v_reg.powi(4)).powf(0.25);
+        let kin = vs / ve;
+        let xi_x = [
+            -(b * dpsi) / ve - kin * lam * y_rel / r0,
+            (b * dpsi) / ve + kin * lam * y_rel / r0,
+        ];
+        let xi_y = (dy + r0 * dphi) / ve - kin * psi;
+        let xi_sp = dpsi / ve;
+        let [f11, f22, f23, f33] = self.f;
+        let grav = -(n[0] + n[1]) * self.eps * y_rel / b;
+        let flange = [
+            {
+                let d = y - lat[0] - self.flange_gap;
+                if d > 0.0 {
+                    -self.flange_k * d
+                } else {
+                    0.0
+                }
+            },
+            {
+                let d = y - lat[1] + self.flange_gap;
+                if d < 0.0 {
+                    -self.flange_k * d
+                } else {
+                    0.0
+                }
+            },
+        ];
+        let mut fy_sum = 0.0;
+        let mut mz_sum = 0.0;
+        for side in 0..2 {
+            let mut fx = -f11 * xi_x[side];
+            let mut fy = -f22 * xi_y - f23 * xi_sp;
+            let mut mz = f23 * xi_y - f33 * xi_sp;
+            let scale = if self.saturation {
+                let lim = self.friction * n[side];
+                let fr = fx.hypot(fy);
+                if lim <= 0.0 {
+                    0.0
+                } else if fr > 0.0 {
+                    let rr = fr / lim;
+                    if rr < 3.0 {
+                        1.0 - rr / 3.0 + rr * rr / 27.0
+                    } else {
+                        1.0 / rr
+                    }
+                } else {
+                    1.0
+                }
+            } else if n[side] > 0.0 {
+                1.0
+            } else {
+                0.0
+            };
+            fx *= scale;
+            fy *= scale;
+            mz *= scale;
+            let fy_tot = fy + flange[side] + 0.5 * grav;
+            ds[rl + side] = (-self.rail_k[0] * s[rl + side] - fy_tot) / self.rail_c[0];
+            fy_sum += fy_tot;
+            let arm = if side == 0 { b } else { -b };
+            mz_sum += -arm * fx + mz;
+        }
+        let spin = self.spin_inertia * inp.speed / r0;
+        f[o + 1] += fy_sum;
+        f[o + 2] += n[0] + n[1];
+        f[o + 3] += b * (n[0] - n[1]) + r0 * fy_sum + spin * dpsi;
+        f[o + 5] += mz_sum - spin * dphi;
+    }
+
+    /// Static equilibrium under gravity for the given (frozen) inputs, found
+    /// from the one on perfect track so that Newton starts with all wheels loaded.
+    pub fn equilibrium(&self, inp: &Inputs) -> Result<State, VehicleError> {
+        let flat = Inputs {
+            rails: Default::default(),
+            ..*inp
+        };
+        let s = self.newton(&flat, [0.0; NS])?;
+        self.newton(inp, s)
+    }
+
+    fn newton(&self, inp: &Inputs, start: State) -> Result<State, VehicleError> {
+        let free_q: Vec<usize> = (0..NQ).filter(|&i| self.free[i]).collect();
+        let mut unknown = free_q.clone();
+        if !self.rigid {
+            unknown.extend(RAIL0..RAIL0 + 2 * NW);
+        }
+        unknown.extend(MAXW0..MAXW0 + self.n_maxwell);
+        let n = unknown.len();
+        let residual = |s: &State| -> Vec<f64> {
+            let mut ds = [0.0; NS];
+            self.deriv(s, inp, &mut ds);
+            unknown
+                .iter()
+                .map(|&i| if i < NQ { ds[NQ + i] } else { ds[i] })
+                .collect()
+        };
+        let mut s = start;
+        for _ in 0..30 {
+            let r0 = residual(&s);
+            let mut jac = vec![0.0; n * n];
+            let h = 1e-6;
+            for (c, &i) in unknown.iter().enumerate() {
+                let keep = s[i];
+                s[i] = keep + h;
+                let rp = residual(&s);
+                s[i] = keep - h;
+                let rm = residual(&s);
+                s[i] = keep;
+                for r in 0..n {
+                    jac[r * n + c] = (rp[r] - rm[r]) / (2.0 * h);
+                }
+            }
+            let mut rhs: Vec<f64> = r0.iter().map(|v| -v).collect();
+            solve_dense(&mut jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
+            // Backtracking keeps Newton from cycling where creep saturates.
+            let norm = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
+            let n0 = norm(&r0);
+            let base = s;
+            let mut alpha = 1.0;
+            loop {
+                for (c, &i) in unknown.iter().enumerate() {
+                    s[i] = base[i] + alpha * rhs[c];
+                }
+                if alpha < 1e-3 || norm(&residual(&s)) < n0 {
+                    break;
+                }
+                alpha *= 0.5;
+            }
+            let step = alpha * rhs.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let scale = unknown.iter().fold(1.0f64, |m, &i| m.max(s[i].abs()));
+            // Linear in most unknowns: a few steps reach round-off; a Jacobian
+            // from differences cannot resolve further, so stop at 1e-9.
+            if step < 1e-9 * scale {
+                return Ok(s);
+            }
+        }
+        Err(VehicleError::NoEquilibrium)
+    }
+
+    /// Jacobian of the active states' derivative at `s`, row-major, with the
+    /// active index list.
+    pub fn jacobian(&self, s: &State, inp: &Inputs) -> (Vec<usize>, Vec<f64>) {
+        let act = self.active_states();
+        let n = act.len();
+        let mut jac = vec![0.0; n * n];
+        let mut x = *s;
+        let mut dp = [0.0; NS];
+        let mut dm = [0.0; NS];
+        let h = 1e-7;
+        for (c, &i) in act.iter().enumerate() {
+            let keep = x[i];
+            x[i] = keep + h;
+            self.deriv(&x, inp, &mut dp);
+            x[i] = keep - h;
+            self.deriv(&x, inp, &mut dm);
+            x[i] = keep;
+            for (r, &k) in act.iter().enumerate() {
+                jac[r * n + c] = (dp[k] - dm[k]) / (2.0 * h);
+            }
+        }
+        (act, jac)
+    }
+}
+
+/// Gaussian elimination with partial pivoting; `None` if singular.
+fn solve_dense(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
+    for k in 0..n {
+        let p = (k..n).max_by(|&i, &j| a[i * n + k].abs().total_cmp(&a[j * n + k].abs()))?;
+        if a[p * n + k].abs() < 1e-300 {
+            return None;
+        }
+        if p != k {
+            for c in 0..n {
+                a.swap(k * n + c, p * n + c);
+            }
+            b.swap(k, p);
+        }
+        for i in k + 1..n {
+            let m = a[i * n + k] / a[k * n + k];
+            if m != 0.0 {
+                for c in k..n {
+                    a[i * n + c] -= m * a[k * n + c];
+                }
+                b[i] -= m * b[k];
+            }
+        }
+    }
+    for k in (0..n).rev() {
+        let mut acc = b[k];
+        for c in k + 1..n {
+            acc -= a[k * n + c] * b[c];
+        }
+        b[k] = acc / a[k * n + k];
+    }
+    Some(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::vehicle::preset;
+
+    #[test]
+    fn static_sag_matches_hand_calculation() {
+        for name in crate::vehicle::PRESETS {
+            let p = preset(name).expect("preset");
+            let m = Model::new(&p, 0.0, 1e-3).expect("model");
+            let s = m.equilibrium(&Inputs::default()).expect("equilibrium");
+            let (mc, mb, mw) = (p.car_body.mass, p.bogie.mass, p.wheelset.mass);
+            // Loads pass down in series: 8 rail supports, 8 axle boxes, 4 air springs.
+            let total = mc + 2.0 * mb + 4.0 * mw;
+            let rail = total * G / (8.0 * p.rail.vertical_stiffness);
+            let primary = (mc + 2.0 * mb) * G / (8.0 * p.primary.kz);
+            let secondary = mc * G / (4.0 * p.secondary.kz);
+            let close = |got: f64, want: f64| (got - want).abs() < 1e-9 * want.abs().max(1e-3);
+            for j in 0..NW {
+                assert!(close(s[wheelset(j) * 6 + 2], -rail), "{name} wheelset {j}");
+            }
+            for i in 0..2 {
+                assert!(
+                    close(s[bogie(i) * 6 + 2], -rail - primary),
+                    "{name} bogie {i}"
+                );
+            }
+            assert!(close(s[2], -rail - primary - secondary), "{name} car body");
+            for dof in [0, 1, 3, 4, 5] {
+                assert!(
+                    s[dof].abs() < 1e-12,
+                    "{name} car body dof {dof}: {}",
+                    s[dof]
+                );
+            }
+            // With the same load on every axle, passengers sink the body by
+            // their weight over the series stiffness.
+            let mp = Model::new(&p, 8000.0, 1e-3).expect("model");
+            let sp = mp.equilibrium(&Inputs::default()).expect("equilibrium");
+            let extra = 8000.0
+                * G
+                * (1.0 / (4.0 * p.secondary.kz)
+                    + 1.0 / (8.0 * p.primary.kz)
+                    + 1.0 / (8.0 * p.rail.vertical_stiffness));
+            assert!(close(sp[2] - s[2], -extra), "{name} passengers");
+        }
+    }
+
+    #[test]
+    fn damper_inverse_round_trips() {
+        let d = Damper {
+            c: 4.9e6,
+            knee_velocity: 0.015,
+            c_after: 1e4,
+        };
+        for v in [-0.3, -0.015, -0.001, 0.0, 0.004, 0.02, 1.0] {
+            assert!((d.velocity(d.force(v)) - v).abs() < 1e-12);
+        }
+        assert!((d.force(0.115) - (4.9e6 * 0.015 + 1e4 * 0.1)).abs() < 1e-6);
+    }
+}
