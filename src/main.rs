@@ -37,6 +37,11 @@ enum Command {
     /// Track irregularity files.
     #[command(subcommand)]
     Track(TrackCommand),
+    /// Simulate recordings: one run over a track file, or a whole scenario into a Fleet dataset.
+    Simulate(SimulateArgs),
+    /// Vehicle presets: natural frequencies, damping and hunting speed.
+    #[command(subcommand)]
+    Vehicle(VehicleCommand),
     /// Fit an inverse model (accelerations -> irregularities) to recordings with truth columns.
     Fit(FitArgs),
     /// Apply a model to recordings and write one Estimate file per recording.
@@ -264,6 +269,55 @@ struct BenchArgs {
     json: PathBuf,
 }
 
+#[derive(Args)]
+struct SimulateArgs {
+    /// Scenario file (lines, vehicles, runs or a schedule); writes a Fleet dataset to --out.
+    #[arg(long, conflicts_with_all = ["track", "vehicle"])]
+    scenario: Option<PathBuf>,
+    /// Track file for a single run.
+    #[arg(long, requires = "vehicle")]
+    track: Option<PathBuf>,
+    /// Vehicle preset for a single run: e2, manchester1, crh380a.
+    #[arg(long)]
+    vehicle: Option<String>,
+    /// Constant speed, m/s.
+    #[arg(long, default_value_t = 20.0)]
+    speed: f64,
+    /// Car-body mass including load, kg (default: the preset's empty car body).
+    #[arg(long)]
+    mass_kg: Option<f64>,
+    /// Output sample rate, Hz.
+    #[arg(long, default_value_t = 200.0)]
+    rate: f64,
+    /// Accelerometer noise density, micro-g per root hertz.
+    #[arg(long, default_value_t = 0.0)]
+    noise_ug_rthz: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Start chainage of the leading wheelset, m (default: 50 m into the track).
+    #[arg(long)]
+    start: Option<f64>,
+    /// Distance to run, m (default: to 50 m before the track's end).
+    #[arg(long)]
+    length: Option<f64>,
+    /// Recording file (single run) or Fleet folder (scenario).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Subcommand)]
+enum VehicleCommand {
+    /// Natural frequencies and damping ratios of the linearised model, and the hunting speed.
+    Modes {
+        /// e2, manchester1, crh380a.
+        #[arg(long)]
+        vehicle: String,
+        /// Speed at which the model is linearised, m/s.
+        #[arg(long, default_value_t = 20.0)]
+        speed: f64,
+    },
+}
+
 fn main() {
     let cli = Cli::parse();
     init_logs(cli.verbose);
@@ -291,6 +345,8 @@ fn init_logs(verbose: u8) {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Track(TrackCommand::Synth(a)) => cmd_synth(a),
+        Command::Simulate(a) => cmd_simulate(a, cli.quiet),
+        Command::Vehicle(VehicleCommand::Modes { vehicle, speed }) => cmd_modes(&vehicle, speed),
         Command::Fit(a) => cmd_fit(a, cli.quiet),
         Command::Estimate(a) => cmd_estimate(a, cli.quiet),
         Command::Validate(a) => cmd_validate(a, cli.quiet),
@@ -464,7 +520,11 @@ fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
     let pb = fleetgeom::batch::progress(read.len(), "estimating", quiet);
     for chunk in read.chunks(64) {
         let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
-        let items: Vec<(&str, &fleetgeom::data::Recording)> = names.iter().map(|n| n.as_str()).zip(chunk.iter().map(|(_, r)| r)).collect();
+        let items: Vec<(&str, &fleetgeom::data::Recording)> = names
+            .iter()
+            .map(|n| n.as_str())
+            .zip(chunk.iter().map(|(_, r)| r))
+            .collect();
         for ((p, _), est) in chunk.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
             let dest = output_path(&a.out, &a.data, p);
             let mut src = std::collections::BTreeMap::new();
@@ -681,11 +741,17 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     };
     #[cfg(not(feature = "gpu"))]
     let bandwidth: Option<f64> = None;
-    println!("{:<46} {:<34} {:>10} {:>10} {:>8}", "case", "size", "ours s", "peer s", "ratio");
+    println!(
+        "{:<46} {:<34} {:>10} {:>10} {:>8}",
+        "case", "size", "ours s", "peer s", "ratio"
+    );
     for c in &cases {
         let peer = c.peer_median_s.map_or("-".into(), |v| format!("{v:.4}"));
         let ratio = c.speedup.map_or("-".into(), |v| format!("{v:.1}x"));
-        println!("{:<46} {:<34} {:>10.4} {:>10} {:>8}", c.name, c.size, c.ours_median_s, peer, ratio);
+        println!(
+            "{:<46} {:<34} {:>10.4} {:>10} {:>8}",
+            c.name, c.size, c.ours_median_s, peer, ratio
+        );
         println!("    ours: {}", c.ours);
         if let Some(p) = &c.peer {
             println!("    peer: {p}");
@@ -695,7 +761,11 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         }
     }
     if let Some(bw) = bandwidth {
-        println!("copy kernel bandwidth: {:.2} GB/s on {}", bw / 1e9, adapter.as_deref().unwrap_or("?"));
+        println!(
+            "copy kernel bandwidth: {:.2} GB/s on {}",
+            bw / 1e9,
+            adapter.as_deref().unwrap_or("?")
+        );
     }
     let out = serde_json::json!({
         "threads": rayon::current_num_threads(),
@@ -705,5 +775,88 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     });
     fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&out)?.as_bytes())?;
     println!("wrote {}", a.json.display());
+    Ok(())
+}
+
+fn cmd_simulate(a: SimulateArgs, quiet: bool) -> Result<()> {
+    use fleetgeom::sim::scenario::{generate, Scenario};
+    if let Some(path) = &a.scenario {
+        let s = Scenario::load(path)?;
+        let runs = s.all_runs().len();
+        let pb = fleetgeom::batch::progress(runs, "simulating", quiet);
+        let started = std::time::Instant::now();
+        let gen = generate(&s, &a.out, &|| pb.inc(1))?;
+        pb.finish_and_clear();
+        println!(
+            "scenario `{}`: {} recordings, {} tracks under {} in {:.1} s",
+            s.name,
+            gen.recordings.len(),
+            gen.tracks.len(),
+            a.out.display(),
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
+    let (Some(track), Some(vehicle)) = (&a.track, &a.vehicle) else {
+        bail!("give --scenario FILE, or --track FILE with --vehicle PRESET");
+    };
+    let t = fleetgeom::data::read_track(track)?;
+    let params = fleetgeom::vehicle::preset(vehicle)?;
+    let start = a.start.unwrap_or(t.x0 + 50.0);
+    let end = t.x(t.len().saturating_sub(1));
+    let extra = match a.mass_kg {
+        Some(m) if m < params.car_body.mass => bail!(
+            "--mass-kg {m}: below the {} preset's empty car body ({} kg)",
+            vehicle,
+            params.car_body.mass
+        ),
+        Some(m) => m - params.car_body.mass,
+        None => 0.0,
+    };
+    let cfg = fleetgeom::sim::RunConfig {
+        speed_mps: Some(a.speed),
+        start_m: start,
+        length_m: a.length.unwrap_or(end - start - 50.0),
+        sample_rate_hz: a.rate,
+        extra_mass_kg: extra,
+        noise_ug_rthz: a.noise_ug_rthz,
+        seed: a.seed,
+        run_id: a
+            .out
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        ..Default::default()
+    };
+    let started = std::time::Instant::now();
+    let rec = fleetgeom::sim::simulate(&t, &params, &cfg)?;
+    fleetgeom::data::write_recording(&a.out, &rec)?;
+    println!(
+        "wrote {} ({} samples at {} Hz, {:.0} m in {:.1} s of compute)",
+        a.out.display(),
+        rec.len(),
+        a.rate,
+        cfg.length_m,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn cmd_modes(vehicle: &str, speed: f64) -> Result<()> {
+    let p = fleetgeom::vehicle::preset(vehicle)?;
+    let modes = fleetgeom::vehicle::modes(&p, speed)?;
+    println!("{vehicle} at {speed} m/s: linearised modes");
+    println!("{:<32} {:>9} {:>9}", "mode", "freq Hz", "damping");
+    for m in &modes {
+        println!("{:<32} {:>9.3} {:>9.3}", m.name, m.freq_hz, m.damping_ratio);
+    }
+    match fleetgeom::vehicle::critical_speed(&p) {
+        Some(v) => println!("hunting critical speed {:.1} m/s ({:.0} km/h)", v, v * 3.6),
+        None => println!(
+            "no hunting below {:.0} m/s ({:.0} km/h)",
+            fleetgeom::vehicle::CRITICAL_SPEED_SEARCH_MPS,
+            fleetgeom::vehicle::CRITICAL_SPEED_SEARCH_MPS * 3.6
+        ),
+    }
     Ok(())
 }

@@ -63,8 +63,13 @@ pub fn scan_fleet(root: &Path, filter: &FleetFilter) -> Result<FleetScan, DataEr
             if hidden {
                 continue;
             }
+            // Only `line=` folders hold recordings; siblings such as `tracks/` are not scanned.
+            let top_level_other =
+                dir == root && !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("line="));
             if p.is_dir() {
-                stack.push(p);
+                if !top_level_other {
+                    stack.push(p);
+                }
             } else if p.extension().is_some_and(|e| e == "parquet") {
                 files.push(p);
             }
