@@ -50,6 +50,9 @@ enum Command {
     Uncertainty(UncertaintyArgs),
     /// Speed against peers (numpy, scipy) and CPU against GPU, side by side in one run.
     Bench(BenchArgs),
+    /// Model banks: build one across a mass and speed grid from a scenario.
+    #[command(subcommand)]
+    Bank(BankCommand),
     /// Score a model on recordings with truth: RMS, resolving power, fit, lag, warning test (thesis 3.4).
     Validate(ValidateArgs),
 }
@@ -318,6 +321,20 @@ enum VehicleCommand {
     },
 }
 
+#[derive(Subcommand)]
+enum BankCommand {
+    /// Simulate calibration runs over the scenario's [bank] grid, fit, and choose cells by singular values.
+    Build {
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Bank folder to write (bank.json, one model per cell, build_report.json).
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
+}
+
 fn main() {
     let cli = Cli::parse();
     init_logs(cli.verbose);
@@ -352,6 +369,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Validate(a) => cmd_validate(a, cli.quiet),
         Command::Uncertainty(a) => cmd_uncertainty(a, cli.quiet),
         Command::Bench(a) => cmd_bench(a),
+        Command::Bank(BankCommand::Build { scenario, out, device }) => {
+            cmd_bank_build(&scenario, &out, &device, cli.quiet)
+        }
     }
 }
 
@@ -858,5 +878,51 @@ fn cmd_modes(vehicle: &str, speed: f64) -> Result<()> {
             fleetgeom::vehicle::CRITICAL_SPEED_SEARCH_MPS * 3.6
         ),
     }
+    Ok(())
+}
+
+fn cmd_bank_build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result<()> {
+    let backend = device.open()?;
+    let pb = fleetgeom::batch::progress(0, "calibrating", quiet);
+    let started = std::time::Instant::now();
+    let rep = fleetgeom::uncertainty::build::build_bank(scenario, out, backend.as_ref(), &|run| {
+        pb.inc(1);
+        pb.set_message(run.to_string());
+    })?;
+    pb.finish_and_clear();
+    for (label, axis, unit) in [("mass", &rep.mass_axis, "kg"), ("speed", &rep.speed_axis, "m/s")] {
+        println!(
+            "{label} axis: deviation of the model at {} {unit} (thesis Tables 4.2/4.3)",
+            axis.grid[axis.nominal_index]
+        );
+        println!(
+            "  {:>10} {:>9} {:>9} {:>9}  within",
+            unit, "I_ll mm", "I_vl mm", "I_e mm"
+        );
+        for (g, v) in axis.grid.iter().zip(&axis.deviations.variants) {
+            let d = |k: &str| v.deviation_mm.get(k).copied().unwrap_or(f64::NAN);
+            println!(
+                "  {:>10.1} {:>9.3} {:>9.3} {:>9.3}  {}",
+                g,
+                d("I_ll"),
+                d("I_vl"),
+                d("I_e"),
+                if v.within_standards { "yes" } else { "no" }
+            );
+        }
+        if !axis.within_standards {
+            println!("  neighbouring grid points already differ beyond the standards: one cell per grid point (refine the grid)");
+        }
+        println!("  cells (thesis Tables 4.4/4.5):");
+        for c in &axis.cells {
+            println!("    {:.1}..{:.1} {unit}, model at {:.1}", c[0], c[2], c[1]);
+        }
+    }
+    println!(
+        "wrote {} ({} cells) in {:.1} s",
+        out.display(),
+        rep.cells,
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -52,6 +52,8 @@ pub enum SimError {
     },
     #[error("the run would last more than {MAX_DURATION_S} s")]
     TooLong,
+    #[error("the integration diverged: `{channel}` is not finite at t = {time_s} s (a suspension element beyond its range, or too large an irregularity)")]
+    Diverged { channel: String, time_s: f64 },
 }
 
 /// One simulated run (a scenario file's `[run]` table, or built in code).
@@ -391,6 +393,15 @@ pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Resu
         run_id: run.run_id.clone(),
         sensors: sensors.iter().zip(&pos).map(|(s, p)| (s.channel(), *p)).collect(),
     };
+    if let Some((name, k)) = acc
+        .iter()
+        .find_map(|(n, v)| v.iter().position(|a| !a.is_finite()).map(|k| (n.clone(), k)))
+    {
+        return Err(SimError::Diverged {
+            channel: name,
+            time_s: ts.get(k).copied().unwrap_or(f64::NAN),
+        });
+    }
     Ok(Recording {
         meta,
         t: ts,

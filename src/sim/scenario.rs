@@ -42,6 +42,9 @@ pub struct Scenario {
     pub runs: Vec<RunSpec>,
     #[serde(default)]
     pub schedule: Option<Schedule>,
+    /// The model bank to build from this scenario (`bank build` reads it).
+    #[serde(default)]
+    pub bank: Option<toml::Table>,
 }
 
 fn default_dx() -> f64 {

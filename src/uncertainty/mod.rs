@@ -5,6 +5,7 @@
 
 pub mod band;
 pub mod bank;
+pub mod build;
 pub mod freq;
 pub mod plot;
 pub mod poly;
