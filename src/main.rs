@@ -336,11 +336,36 @@ enum BankCommand {
 }
 
 fn main() {
+    quiet_vulkan_loader();
     let cli = Cli::parse();
     init_logs(cli.verbose);
     if let Err(e) = run(cli) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+/// Mesa's Vulkan drivers complain on stderr when XDG_RUNTIME_DIR is unset
+/// (as on servers and in CI); give them a private one before any thread starts.
+fn quiet_vulkan_loader() {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_some() {
+        return;
+    }
+    let user = std::env::var("USER").unwrap_or_else(|_| "user".into());
+    let dir = std::env::temp_dir().join(format!("fleetgeom-runtime-{user}"));
+    #[cfg(unix)]
+    let made = {
+        use std::os::unix::fs::DirBuilderExt;
+        std::fs::DirBuilder::new()
+            .mode(0o700)
+            .recursive(true)
+            .create(&dir)
+            .is_ok()
+    };
+    #[cfg(not(unix))]
+    let made = std::fs::create_dir_all(&dir).is_ok();
+    if made {
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
     }
 }
 

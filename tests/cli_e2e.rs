@@ -1,0 +1,247 @@
+//! The command line end to end on the thesis scenario (Table 3.1): simulate,
+//! fit ARX(10,10,1) reversed on 8,000 m, estimate, validate; plus exit codes
+//! and byte-for-byte reproducibility.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
+}
+
+fn run(args: &[&str]) -> Output {
+    let out = bin().args(args).arg("--quiet").output().expect("binary runs");
+    if !out.status.success() {
+        eprintln!("{}", String::from_utf8_lossy(&out.stderr));
+    }
+    out
+}
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+#[test]
+fn thesis_scenario_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    let scenario = repo("datasets/scenarios/thesis.toml").display().to_string();
+    assert!(run(&["simulate", "--scenario", &scenario, "--out", &d("fleet")])
+        .status
+        .success());
+    let rec = d("fleet/line=chuo/date=2011-06-01/vehicle=E2-1001/thesis.parquet");
+    assert!(Path::new(&rec).exists());
+    let fit = run(&[
+        "fit",
+        "--data",
+        &rec,
+        "--structure",
+        "arx",
+        "--na",
+        "10",
+        "--nb",
+        "10",
+        "--nk",
+        "1",
+        "--reverse",
+        "--train-from",
+        "300",
+        "--train-to",
+        "8300",
+        "--device",
+        "cpu",
+        "--out",
+        &d("model.json"),
+    ]);
+    assert!(fit.status.success());
+    let model: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("model.json")).unwrap()).unwrap();
+    assert_eq!(model["format"], "fleetgeom-model/1");
+    assert_eq!(model["structure"], "arx");
+    assert_eq!(model["reverse"], true);
+    assert_eq!(model["coefficients"]["a"].as_array().unwrap().len(), 10);
+    assert!(run(&[
+        "estimate",
+        "--model",
+        &d("model.json"),
+        "--data",
+        &rec,
+        "--device",
+        "cpu",
+        "--out",
+        &d("est")
+    ])
+    .status
+    .success());
+    let mut est = fleetgeom::data::table::Table::read(&dir.path().join("est/thesis.parquet"), None, &[]).unwrap();
+    for c in ["t", "x", "x_reported", "est_lat_left", "est_vert_left", "est_level"] {
+        assert!(est.has(c), "estimate column {c}");
+    }
+    assert!(est.null_count("est_level") > 0, "warm-up samples are null, not zero");
+    let lv = est.take("est_level").unwrap();
+    assert!(lv.iter().filter(|v| v.is_finite()).count() > lv.len() / 2);
+    let v = run(&[
+        "validate",
+        "--model",
+        &d("model.json"),
+        "--data",
+        &rec,
+        "--from",
+        "8300",
+        "--to",
+        "10300",
+        "--device",
+        "cpu",
+        "--json",
+        &d("val.json"),
+        "--html",
+        &d("val.html"),
+    ]);
+    assert!(v.status.success());
+    let text = String::from_utf8_lossy(&v.stdout);
+    assert!(
+        text.contains("Table 3.6") && text.contains("9.494"),
+        "thesis tables printed beside ours"
+    );
+    let val: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("val.json")).unwrap()).unwrap();
+    for ch in ["I_ll", "I_vl", "I_e"] {
+        for band in ["broadband", "d1", "d2"] {
+            for k in [
+                "rms_mm",
+                "resolution_mm",
+                "range_mm",
+                "resolving_power",
+                "fit_percent",
+                "correlation",
+                "lag_m",
+            ] {
+                assert!(val["channels"][ch][band].get(k).is_some(), "{ch}.{band}.{k}");
+            }
+        }
+        for k in [
+            "threshold_mm",
+            "slot_s",
+            "slots",
+            "tp",
+            "fp",
+            "fn",
+            "tn",
+            "type1_rate",
+            "type2_rate",
+            "reliability",
+            "recall",
+        ] {
+            assert!(val["channels"][ch]["warning"].get(k).is_some(), "{ch}.warning.{k}");
+        }
+        let rms = val["channels"][ch]["broadband"]["rms_mm"].as_f64().unwrap();
+        assert!(rms.is_finite() && rms > 0.0);
+    }
+    // 2,000 m at 20 m/s in 0.25 s slots: the thesis's 400 slots, less those
+    // inside the reversed model's warm-up at the end of the run (null samples).
+    let slots = val["channels"]["I_vl"]["warning"]["slots"].as_u64().unwrap();
+    assert!((380..=400).contains(&slots), "{slots} slots");
+    let html = std::fs::read_to_string(d("val.html")).unwrap();
+    assert!(html.contains("<svg") && html.contains("I_vl"));
+}
+
+#[test]
+fn scenarios_reproduce_bytes_and_tracks_synthesize() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    let sc = dir.path().join("s.toml");
+    std::fs::write(
+        &sc,
+        "name = \"tiny\"\n[[line]]\nid = \"l1\"\nlength_m = 700.0\nspectrum = \"erri-low\"\nseed = 3\n\
+         [[line.defect]]\nkind = \"dip\"\nchainage_m = 400.0\nlength_m = 8.0\ndepth_mm = 10.0\n\
+         [[vehicle]]\nid = \"v1\"\npreset = \"crh380a\"\npassengers = 20\n\
+         [[run]]\nline = \"l1\"\nvehicle = \"v1\"\ndate = \"2026-12-01\"\nspeed_mps = 30.0\nsample_rate_hz = 50.0\nnoise_ug_rthz = 100.0\nseed = 5\n",
+    )
+    .unwrap();
+    let s = sc.display().to_string();
+    assert!(run(&["simulate", "--scenario", &s, "--out", &d("a")]).status.success());
+    assert!(run(&["simulate", "--scenario", &s, "--out", &d("b")]).status.success());
+    let f = "line=l1/date=2026-12-01/vehicle=v1/run-0001.parquet";
+    let (a, b) = (
+        std::fs::read(dir.path().join("a").join(f)).unwrap(),
+        std::fs::read(dir.path().join("b").join(f)).unwrap(),
+    );
+    assert_eq!(a, b, "same scenario, same bytes");
+    let rec = fleetgeom::data::read_recording(&dir.path().join("a").join(f), fleetgeom::data::Projection::All).unwrap();
+    assert_eq!(
+        rec.meta.mass_kg,
+        fleetgeom::vehicle::preset("crh380a").unwrap().car_body.mass + 20.0 * 80.0
+    );
+    // The planted dip is in the truth under the leading wheelset.
+    let truth = rec.truth.unwrap();
+    let k = rec.x.iter().position(|x| *x >= 400.0).unwrap();
+    let around: f64 = truth.vert_left[k - 3..k + 3]
+        .iter()
+        .copied()
+        .fold(f64::INFINITY, f64::min);
+    let elsewhere = truth.vert_left[k - 100..k - 50]
+        .iter()
+        .map(|v| v.abs())
+        .fold(0.0, f64::max);
+    assert!(
+        around < -10.0 + elsewhere,
+        "dip of 10 mm at 400 m: {around} (background {elsewhere})"
+    );
+    assert!(run(&[
+        "track",
+        "synth",
+        "--spectrum",
+        "china-hsr",
+        "--length",
+        "500",
+        "--seed",
+        "9",
+        "--out",
+        &d("t.parquet")
+    ])
+    .status
+    .success());
+    let t = fleetgeom::data::read_track(&dir.path().join("t.parquet")).unwrap();
+    assert_eq!(t.len(), 2001);
+    assert_eq!(t.meta.get("spectrum").map(String::as_str), Some("china-hsr"));
+}
+
+#[test]
+fn exit_codes_name_the_fault() {
+    let usage = bin().args(["fit", "--structure", "banana"]).output().unwrap();
+    assert_eq!(usage.status.code(), Some(2), "bad usage exits 2");
+    let missing = bin()
+        .args([
+            "estimate",
+            "--model",
+            "/nonexistent/m.json",
+            "--data",
+            "x.parquet",
+            "--out",
+            "/tmp/x",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(missing.status.code(), Some(1), "bad input exits 1");
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert!(
+        err.contains("/nonexistent/m.json") && err.lines().count() == 1,
+        "one line naming the file: {err}"
+    );
+    let spec = bin()
+        .args([
+            "track",
+            "synth",
+            "--spectrum",
+            "fra9",
+            "--length",
+            "10",
+            "--out",
+            "/tmp/x.parquet",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(spec.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&spec.stderr).contains("fra1"),
+        "lists the valid spectra"
+    );
+}
