@@ -333,6 +333,28 @@ enum BankCommand {
         #[command(flatten)]
         device: DeviceArg,
     },
+    /// Refit every cell from calibration runs (recordings with truth) in one pass; compare on held-out runs.
+    Refit {
+        /// Fleet dataset with calibration runs.
+        #[arg(long)]
+        fleet: PathBuf,
+        /// The bank to refit.
+        #[arg(long)]
+        bank: PathBuf,
+        /// Folder for the new bank (written beside the old one, atomically).
+        #[arg(long)]
+        out: PathBuf,
+        /// Share of runs held out for validation (seeded by run id).
+        #[arg(long, default_value_t = 0.2)]
+        holdout: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Report what would change without writing.
+        #[arg(long)]
+        dry_run: bool,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
 }
 
 fn main() {
@@ -397,6 +419,15 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bank(BankCommand::Build { scenario, out, device }) => {
             cmd_bank_build(&scenario, &out, &device, cli.quiet)
         }
+        Command::Bank(BankCommand::Refit {
+            fleet,
+            bank,
+            out,
+            holdout,
+            seed,
+            dry_run,
+            device,
+        }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, &device),
     }
 }
 
@@ -949,5 +980,48 @@ fn cmd_bank_build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) 
         rep.cells,
         started.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+fn cmd_bank_refit(
+    fleet: &Path,
+    bank: &Path,
+    out: &Path,
+    holdout: f64,
+    seed: u64,
+    dry_run: bool,
+    device: &DeviceArg,
+) -> Result<()> {
+    let backend = device.open()?;
+    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, holdout, seed, dry_run, backend.as_ref())?;
+    println!(
+        "{} calibration runs used, {} held out, {} skipped",
+        rep.used.len(),
+        rep.held_out.len(),
+        rep.skipped.len()
+    );
+    for (p, why) in &rep.skipped {
+        println!("  skipped {p}: {why}");
+    }
+    println!(
+        "{:<24} {:>9} {:>12} {:>12}  verdict",
+        "cell", "samples", "old D1 mm", "new D1 mm"
+    );
+    let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+    for c in &rep.cells {
+        println!(
+            "{:<24} {:>9} {:>12} {:>12}  {}",
+            c.model,
+            c.samples,
+            f(c.old_d1_rms_mm),
+            f(c.new_d1_rms_mm),
+            c.verdict
+        );
+    }
+    if dry_run {
+        println!("dry run: nothing written");
+    } else {
+        println!("wrote {}", out.display());
+    }
     Ok(())
 }

@@ -9,6 +9,7 @@ pub mod build;
 pub mod freq;
 pub mod plot;
 pub mod poly;
+pub mod refit;
 pub mod report;
 pub mod svd;
 
