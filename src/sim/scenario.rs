@@ -369,7 +369,9 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
 }
 
 /// Simulates every run of a scenario into a Fleet dataset at `out`, with the
-/// tracks under `out/tracks/` and line geometry in `out/lines.json`.
+/// tracks under `out/_tracks/` and line geometry in `out/_lines.json` (the
+/// leading underscore keeps dataset readers such as pyarrow from taking them
+/// for data files).
 /// `progress` is called once per finished run.
 pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Result<Generated, ScenarioError> {
     let nights = s.nights();
@@ -386,7 +388,7 @@ pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Resul
     for line in &s.lines {
         for (k, night) in nights.iter().enumerate() {
             let t = s.track(line, k)?;
-            let p = out.join("tracks").join(format!("{}_{night}.parquet", line.id));
+            let p = out.join("_tracks").join(format!("{}_{night}.parquet", line.id));
             write_track(&p, &t)?;
             gen.tracks.push(p);
             tracks.insert((line.id.clone(), k), t);
@@ -399,7 +401,7 @@ pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Resul
         .collect();
     if !geometry.is_empty() {
         let json = serde_json::to_string_pretty(&geometry).map_err(|e| ScenarioError::Invalid(e.to_string()))?;
-        crate::data::table::write_bytes_atomic(&out.join("lines.json"), json.as_bytes())?;
+        crate::data::table::write_bytes_atomic(&out.join("_lines.json"), json.as_bytes())?;
     }
     let runs = s.all_runs();
     let results: Vec<Result<PathBuf, ScenarioError>> = runs
