@@ -13,6 +13,7 @@ pub mod data;
 #[cfg(feature = "gpu")]
 pub mod gpu;
 pub mod ident;
+pub mod nightly;
 pub mod report;
 pub mod rng;
 pub mod sim;

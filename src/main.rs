@@ -47,6 +47,8 @@ enum Command {
     Bench(BenchArgs),
     /// Score a model on recordings with truth: RMS, resolving power, fit, lag, warning test (thesis 3.4).
     Validate(ValidateArgs),
+    /// Network-wide nightly assessment: estimate every run, fuse the passes per line, grade, list defects, trend.
+    Nightly(NightlyArgs),
 }
 
 #[derive(Subcommand)]
@@ -246,6 +248,33 @@ enum BenchDevice {
 }
 
 #[derive(Args)]
+struct NightlyArgs {
+    /// Fleet dataset (line=/date=/vehicle=/run.parquet); may hold lines.json or lines.toml (line geometry).
+    #[arg(long)]
+    fleet: PathBuf,
+    /// Model bank folder with bank.json, or a single model .json (a one-cell bank).
+    #[arg(long)]
+    bank: PathBuf,
+    /// Output folder: one subfolder per night (OUT/<date>/), kept across nights for trends.
+    #[arg(long)]
+    out: PathBuf,
+    /// Only this line.
+    #[arg(long)]
+    line: Option<String>,
+    /// Only this date (YYYY-MM-DD).
+    #[arg(long)]
+    date: Option<String>,
+    /// Only this vehicle.
+    #[arg(long)]
+    vehicle: Option<String>,
+    /// Limits file (TOML) with [grading] and [defects] tables.
+    #[arg(long)]
+    limits: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+#[derive(Args)]
 struct BenchArgs {
     /// cpu: fit vs numpy, filter bank vs scipy; gpu: Gram and filter bank, GPU vs CPU; both.
     #[arg(long, value_enum, default_value_t = BenchDevice::Both)]
@@ -296,7 +325,45 @@ fn run(cli: Cli) -> Result<()> {
         Command::Validate(a) => cmd_validate(a, cli.quiet),
         Command::Uncertainty(a) => cmd_uncertainty(a, cli.quiet),
         Command::Bench(a) => cmd_bench(a),
+        Command::Nightly(a) => cmd_nightly(a, cli.quiet),
     }
+}
+
+fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
+    use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
+    let backend = a.device.open()?;
+    let cfg = NightlyConfig {
+        fleet: a.fleet,
+        bank: a.bank,
+        out: a.out,
+        filter: fleetgeom::data::FleetFilter {
+            line: a.line,
+            date: a.date,
+            vehicle: a.vehicle,
+        },
+        limits: a.limits,
+        params: NightlyParams::default(),
+        quiet,
+    };
+    let nights = run_nightly(&cfg, backend.as_ref())?;
+    if nights.is_empty() {
+        bail!("{}: no runs match the filters", cfg.fleet.display());
+    }
+    for n in &nights {
+        for f in &n.failures {
+            eprintln!("skipped {}: {}", f.path.display(), f.reason);
+        }
+        println!(
+            "{}: {} runs used, {} files not used, {} lines, {} defects -> {}",
+            n.date,
+            n.runs_used,
+            n.runs_failed,
+            n.lines,
+            n.defects,
+            n.folder.display()
+        );
+    }
+    Ok(())
 }
 
 /// Prints each failed file on stderr; fails when nothing was usable.
@@ -464,7 +531,11 @@ fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
     let pb = fleetgeom::batch::progress(read.len(), "estimating", quiet);
     for chunk in read.chunks(64) {
         let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
-        let items: Vec<(&str, &fleetgeom::data::Recording)> = names.iter().map(|n| n.as_str()).zip(chunk.iter().map(|(_, r)| r)).collect();
+        let items: Vec<(&str, &fleetgeom::data::Recording)> = names
+            .iter()
+            .map(|n| n.as_str())
+            .zip(chunk.iter().map(|(_, r)| r))
+            .collect();
         for ((p, _), est) in chunk.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
             let dest = output_path(&a.out, &a.data, p);
             let mut src = std::collections::BTreeMap::new();
@@ -681,11 +752,17 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     };
     #[cfg(not(feature = "gpu"))]
     let bandwidth: Option<f64> = None;
-    println!("{:<46} {:<34} {:>10} {:>10} {:>8}", "case", "size", "ours s", "peer s", "ratio");
+    println!(
+        "{:<46} {:<34} {:>10} {:>10} {:>8}",
+        "case", "size", "ours s", "peer s", "ratio"
+    );
     for c in &cases {
         let peer = c.peer_median_s.map_or("-".into(), |v| format!("{v:.4}"));
         let ratio = c.speedup.map_or("-".into(), |v| format!("{v:.1}x"));
-        println!("{:<46} {:<34} {:>10.4} {:>10} {:>8}", c.name, c.size, c.ours_median_s, peer, ratio);
+        println!(
+            "{:<46} {:<34} {:>10.4} {:>10} {:>8}",
+            c.name, c.size, c.ours_median_s, peer, ratio
+        );
         println!("    ours: {}", c.ours);
         if let Some(p) = &c.peer {
             println!("    peer: {p}");
@@ -695,7 +772,11 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         }
     }
     if let Some(bw) = bandwidth {
-        println!("copy kernel bandwidth: {:.2} GB/s on {}", bw / 1e9, adapter.as_deref().unwrap_or("?"));
+        println!(
+            "copy kernel bandwidth: {:.2} GB/s on {}",
+            bw / 1e9,
+            adapter.as_deref().unwrap_or("?")
+        );
     }
     let out = serde_json::json!({
         "threads": rayon::current_num_threads(),

@@ -1,0 +1,264 @@
+//! Fusing the passes of a line per grid point: a weighted mean with per-run
+//! weights 1/sigma_r^2, sigma_r being the run's RMS residual against the
+//! fused profile of the other runs (leave-one-out, so a run does not vouch
+//! for itself), and Huber down-weighting of single values more than
+//! `huber_k` sigma from the point's mean (M-estimation, Huber 1964). The
+//! uncertainty per point is the standard error of a weighted mean,
+//! `1 / sqrt(sum of weights)`, which falls as passes are added.
+
+use super::chainage::GridProfile;
+
+/// Fused profile of a line on the grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fused {
+    pub k0: i64,
+    /// Per channel; NaN where no pass covers the point.
+    pub values: Vec<Vec<f64>>,
+    /// Standard error per channel and point; NaN with fewer than two passes
+    /// on the line (one pass gives no residual to judge it by).
+    pub se: Vec<Vec<f64>>,
+    /// Passes with a value at the point (first channel).
+    pub passes: Vec<u32>,
+}
+
+/// Fusion settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FusionConfig {
+    /// Huber threshold in units of the run's sigma.
+    pub huber_k: f64,
+    /// Reweighting rounds.
+    pub rounds: usize,
+    /// Smallest sigma a run may get, mm (keeps one very good run from
+    /// taking all the weight).
+    pub sigma_floor_mm: f64,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig {
+            huber_k: 2.5,
+            rounds: 3,
+            sigma_floor_mm: 0.05,
+        }
+    }
+}
+
+/// Grid span `(k0, n)` covering every profile.
+pub fn span(profiles: &[&GridProfile]) -> (i64, usize) {
+    let lo = profiles.iter().filter(|p| !p.is_empty()).map(|p| p.k0).min();
+    let hi = profiles
+        .iter()
+        .filter(|p| !p.is_empty())
+        .map(|p| p.k0 + p.len() as i64)
+        .max();
+    match (lo, hi) {
+        (Some(lo), Some(hi)) => (lo, (hi - lo) as usize),
+        _ => (0, 0),
+    }
+}
+
+/// Weighted mean of the profiles with per-run, per-channel sigmas and Huber
+/// weights about the mean of each point; `skip` leaves one run out.
+fn weighted(
+    profiles: &[&GridProfile],
+    sigma: &[Vec<f64>],
+    k0: i64,
+    n: usize,
+    cfg: &FusionConfig,
+    skip: Option<usize>,
+) -> Fused {
+    let nc = profiles.first().map_or(0, |p| p.values.len());
+    let mut values = vec![vec![f64::NAN; n]; nc];
+    let mut se = vec![vec![f64::NAN; n]; nc];
+    let mut passes = vec![0u32; n];
+    let used: Vec<usize> = (0..profiles.len()).filter(|r| Some(*r) != skip).collect();
+    let mut ys: Vec<(f64, f64)> = Vec::with_capacity(used.len());
+    for i in 0..n {
+        let k = k0 + i as i64;
+        for c in 0..nc {
+            ys.clear();
+            for &r in &used {
+                let y = profiles[r].at(c, k);
+                if y.is_finite() {
+                    let s = sigma[r][c].max(cfg.sigma_floor_mm);
+                    ys.push((y, 1.0 / (s * s)));
+                }
+            }
+            if c == 0 {
+                passes[i] = ys.len() as u32;
+            }
+            if ys.is_empty() {
+                continue;
+            }
+            let mean = |h: &dyn Fn(f64, f64) -> f64| {
+                let (mut sw, mut sy) = (0.0, 0.0);
+                for &(y, w) in &ys {
+                    let ww = w * h(y, w);
+                    sw += ww;
+                    sy += ww * y;
+                }
+                (sy / sw, sw)
+            };
+            let (mut m, mut sw) = mean(&|_, _| 1.0);
+            if ys.len() >= 3 {
+                for _ in 0..cfg.rounds {
+                    let mm = m;
+                    // u = |y - m| / sigma = |y - m| sqrt(w)
+                    (m, sw) = mean(&|y, w| {
+                        let u = (y - mm).abs() * w.sqrt();
+                        if u <= cfg.huber_k {
+                            1.0
+                        } else {
+                            cfg.huber_k / u
+                        }
+                    });
+                }
+            }
+            values[c][i] = m;
+            se[c][i] = 1.0 / sw.sqrt();
+        }
+    }
+    Fused { k0, values, se, passes }
+}
+
+/// The weighted (and Huber-reweighted) mean of the profiles with given
+/// per-run sigmas, over the span of all of them; `skip` leaves one run out.
+pub fn mean_of(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig, skip: Option<usize>) -> Fused {
+    let (k0, n) = span(profiles);
+    weighted(profiles, sigma, k0, n, cfg, skip)
+}
+
+/// RMS residual of each run against the fused profile of the others, per
+/// channel, mm (NaN when the run shares no point with the others).
+fn loo_sigmas(profiles: &[&GridProfile], sigma: &[Vec<f64>], k0: i64, n: usize, cfg: &FusionConfig) -> Vec<Vec<f64>> {
+    (0..profiles.len())
+        .map(|r| {
+            let others = weighted(profiles, sigma, k0, n, cfg, Some(r));
+            (0..profiles[r].values.len())
+                .map(|c| {
+                    let (mut s, mut m) = (0.0, 0usize);
+                    for i in 0..n {
+                        let k = k0 + i as i64;
+                        let (a, b) = (profiles[r].at(c, k), others.values[c][i]);
+                        if a.is_finite() && b.is_finite() {
+                            s += (a - b) * (a - b);
+                            m += 1;
+                        }
+                    }
+                    if m > 0 {
+                        (s / m as f64).sqrt()
+                    } else {
+                        f64::NAN
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Robust fusion: start from equal weights, then estimate each run's sigma
+/// against the others and refuse, `cfg.rounds` times. Returns the fused
+/// profile and the per-run sigmas (mm, per channel).
+pub fn fuse(profiles: &[&GridProfile], cfg: &FusionConfig) -> (Fused, Vec<Vec<f64>>) {
+    let (k0, n) = span(profiles);
+    let nc = profiles.first().map_or(0, |p| p.values.len());
+    let mut sigma = vec![vec![1.0; nc]; profiles.len()];
+    if profiles.len() >= 2 {
+        for _ in 0..cfg.rounds {
+            let s = loo_sigmas(profiles, &sigma, k0, n, cfg);
+            // a run without overlap keeps the median sigma of the others
+            for c in 0..nc {
+                let mut known: Vec<f64> = s.iter().map(|v| v[c]).filter(|v| v.is_finite()).collect();
+                known.sort_by(f64::total_cmp);
+                let med = known.get(known.len() / 2).copied().unwrap_or(1.0);
+                for (r, v) in s.iter().enumerate() {
+                    sigma[r][c] = if v[c].is_finite() { v[c] } else { med };
+                }
+            }
+        }
+    }
+    let mut fused = weighted(profiles, &sigma, k0, n, cfg, None);
+    if profiles.len() < 2 {
+        fused
+            .se
+            .iter_mut()
+            .for_each(|c| c.iter_mut().for_each(|v| *v = f64::NAN));
+        sigma.iter_mut().for_each(|v| v.iter_mut().for_each(|s| *s = f64::NAN));
+    }
+    (fused, sigma)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+
+    fn truth(n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|i| 3.0 * (i as f64 * 0.05).sin() + (i as f64 * 0.013).cos())
+            .collect()
+    }
+
+    fn pass(t: &[f64], noise: f64, bias: f64, seed: u64) -> GridProfile {
+        let mut r = Rng::new(seed);
+        GridProfile {
+            k0: 100,
+            values: vec![t.iter().map(|v| v + bias + noise * r.normal()).collect()],
+        }
+    }
+
+    fn rms_err(f: &Fused, t: &[f64]) -> f64 {
+        (f.values[0].iter().zip(t).map(|(a, b)| (a - b).powi(2)).sum::<f64>() / t.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn outlier_pass_is_rejected() {
+        let n = 4000;
+        let t = truth(n);
+        // four good passes (0.3 mm noise) and one bad pass (3 mm noise, 4 mm bias)
+        let mut runs: Vec<GridProfile> = (0..4).map(|s| pass(&t, 0.3, 0.0, s)).collect();
+        runs.push(pass(&t, 3.0, 4.0, 99));
+        let refs: Vec<&GridProfile> = runs.iter().collect();
+        let (f, sigma) = fuse(&refs, &FusionConfig::default());
+        let err = rms_err(&f, &t);
+        // the plain mean of the five would be off by 0.8 mm (bias / 5) at least
+        assert!(err < 0.25, "fused error {err}");
+        assert!(sigma[4][0] > 4.0 * sigma[0][0], "{sigma:?}");
+        // the good passes alone: 0.3 / 2 = 0.15 mm; the fused profile is close
+        assert!((f.se[0][10] - 0.15).abs() < 0.05, "se {}", f.se[0][10]);
+        assert_eq!(f.passes[10], 5);
+    }
+
+    #[test]
+    fn spike_in_one_pass_is_downweighted() {
+        let n = 2000;
+        let t = truth(n);
+        let mut runs: Vec<GridProfile> = (0..4).map(|s| pass(&t, 0.2, 0.0, 10 + s)).collect();
+        for i in 1000..1010 {
+            runs[2].values[0][i] += 30.0;
+        }
+        let refs: Vec<&GridProfile> = runs.iter().collect();
+        let (f, _) = fuse(&refs, &FusionConfig::default());
+        // a plain mean would be 7.5 mm off there; Huber keeps it near the others
+        for (i, t) in t.iter().enumerate().take(1010).skip(1000) {
+            assert!((f.values[0][i] - t).abs() < 1.5, "at {i}: {}", f.values[0][i] - t);
+        }
+    }
+
+    #[test]
+    fn error_falls_as_passes_are_added() {
+        let n = 3000;
+        let t = truth(n);
+        let runs: Vec<GridProfile> = (0..8).map(|s| pass(&t, 0.5, 0.0, 50 + s)).collect();
+        let mut last = f64::INFINITY;
+        for m in [2usize, 4, 8] {
+            let refs: Vec<&GridProfile> = runs[..m].iter().collect();
+            let (f, _) = fuse(&refs, &FusionConfig::default());
+            let err = rms_err(&f, &t);
+            // independent noise: 0.5 / sqrt(m)
+            assert!((err - 0.5 / (m as f64).sqrt()).abs() < 0.05, "{m} passes: {err}");
+            assert!(err < last);
+            last = err;
+        }
+    }
+}

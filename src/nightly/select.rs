@@ -1,0 +1,158 @@
+//! Which model serves which sample: the bank (`bank.json` and its model
+//! files, or one model file taken as a one-cell bank) and the blend weights
+//! along a run, from its mass and its local speed (`Bank::blend`), so that a
+//! run crossing a speed border switches models without a step.
+
+use super::NightlyError;
+use crate::ident::{Model, Output};
+use crate::uncertainty::bank::{Bank, BankCell, BankKind};
+use std::path::Path;
+
+/// The three outputs the nightly job fuses (the thesis's channels).
+pub const FUSED_OUTPUTS: [Output; 3] = [Output::LatLeft, Output::VertLeft, Output::Level];
+
+/// A bank with its models loaded, in `bank.cells` order.
+#[derive(Debug, Clone)]
+pub struct LoadedBank {
+    pub bank: Bank,
+    /// `(file name, model, index of each of FUSED_OUTPUTS in the model's outputs)`.
+    pub models: Vec<(String, Model, [usize; 3])>,
+    /// Common sample rate of every model, Hz.
+    pub sample_rate_hz: f64,
+}
+
+/// Per-sample blend: cells and weights summing to 1; `None` outside the bank.
+pub type Weights = Option<Vec<(usize, f64)>>;
+
+impl LoadedBank {
+    /// Reads `DIR/bank.json` and every model it names, or, when `path` is a
+    /// `.json` file, that one model as a bank of one cell serving every mass
+    /// and speed.
+    pub fn load(path: &Path) -> Result<LoadedBank, NightlyError> {
+        let bad = |what: String| NightlyError::Bank {
+            path: path.to_path_buf(),
+            what,
+        };
+        let (bank, dir) = if path.is_file() {
+            let name = path
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .ok_or_else(|| bad("not a file name".into()))?;
+            let bank = Bank {
+                kind: BankKind::Grid,
+                cells: vec![BankCell {
+                    model: name,
+                    mass_kg: [0.0, 1.0e7],
+                    speed_mps: [0.0, 1.0e3],
+                    nominal_mass_kg: 0.0,
+                    nominal_speed_mps: 0.0,
+                }],
+            };
+            (bank, path.parent().unwrap_or(Path::new(".")).to_path_buf())
+        } else {
+            let file = path.join("bank.json");
+            let text = std::fs::read_to_string(&file).map_err(|e| NightlyError::Bank {
+                path: file.clone(),
+                what: format!("cannot read ({e}): give a folder with bank.json or one model .json"),
+            })?;
+            let bank = Bank::from_json_str(&text).map_err(|e| NightlyError::Bank {
+                path: file.clone(),
+                what: e.to_string(),
+            })?;
+            (bank, path.to_path_buf())
+        };
+        let mut models = Vec::with_capacity(bank.cells.len());
+        for c in &bank.cells {
+            let m = Model::load(&dir.join(&c.model)).map_err(|e| bad(e.to_string()))?;
+            let mut idx = [0usize; 3];
+            for (k, o) in FUSED_OUTPUTS.iter().enumerate() {
+                idx[k] = m.outputs.iter().position(|x| x == o).ok_or_else(|| {
+                    bad(format!(
+                        "model `{}` has no output {} (the nightly job fuses I_ll, I_vl, I_e)",
+                        c.model,
+                        o.symbol()
+                    ))
+                })?;
+            }
+            models.push((c.model.clone(), m, idx));
+        }
+        let sample_rate_hz = models[0].1.sample_rate_hz;
+        if let Some((name, m, _)) = models.iter().find(|(_, m, _)| m.sample_rate_hz != sample_rate_hz) {
+            return Err(bad(format!(
+                "model `{name}` runs at {} Hz, `{}` at {sample_rate_hz} Hz: a bank's models must share one rate",
+                m.sample_rate_hz, models[0].0
+            )));
+        }
+        Ok(LoadedBank {
+            bank,
+            models,
+            sample_rate_hz,
+        })
+    }
+
+    /// Lowest speed any cell of the mass row serves, m/s.
+    pub fn lowest_speed(&self, mass_kg: f64) -> Option<f64> {
+        self.bank
+            .cells
+            .iter()
+            .filter(|c| c.mass_kg[0] <= mass_kg && mass_kg <= c.mass_kg[1])
+            .map(|c| c.speed_mps[0])
+            .min_by(f64::total_cmp)
+    }
+
+    /// Whether some cell serves this mass at all.
+    pub fn serves_mass(&self, mass_kg: f64) -> bool {
+        self.lowest_speed(mass_kg).is_some()
+    }
+
+    /// Blend weights at each speed sample (`zone_mps` wide blending zones).
+    pub fn weights(&self, mass_kg: f64, speed: &[f64], zone_mps: f64) -> Vec<Weights> {
+        speed.iter().map(|v| self.bank.blend(mass_kg, *v, zone_mps)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn two_cell_bank() -> LoadedBank {
+        let cell = |name: &str, lo: f64, hi: f64| BankCell {
+            model: name.into(),
+            mass_kg: [50_000.0, 60_000.0],
+            speed_mps: [lo, hi],
+            nominal_mass_kg: 55_000.0,
+            nominal_speed_mps: 0.5 * (lo + hi),
+        };
+        LoadedBank {
+            bank: Bank {
+                kind: BankKind::Grid,
+                cells: vec![cell("a", 10.0, 20.0), cell("b", 20.0, 30.0)],
+            },
+            models: vec![],
+            sample_rate_hz: 20.0,
+        }
+    }
+
+    #[test]
+    fn weights_blend_across_a_speed_border_without_steps() {
+        let b = two_cell_bank();
+        // speed ramps through the 20 m/s border; zone 2 m/s: 19..21 mixes
+        let speed: Vec<f64> = (0..=100).map(|k| 15.0 + 0.1 * k as f64).collect();
+        let w = b.weights(55_000.0, &speed, 2.0);
+        let share_b = |k: usize| {
+            w[k].as_ref()
+                .map(|v| v.iter().filter(|(c, _)| *c == 1).map(|(_, x)| x).sum::<f64>())
+                .unwrap_or(f64::NAN)
+        };
+        assert_eq!(share_b(0), 0.0); // 15 m/s
+        assert!((share_b(50) - 0.5).abs() < 1e-9); // 20 m/s, on the border
+        assert_eq!(share_b(100), 1.0); // 25 m/s
+        for (k, v) in speed.iter().enumerate().skip(1) {
+            // 0.1 m/s steps over a 2 m/s zone: at most 0.05 per step
+            assert!((share_b(k) - share_b(k - 1)).abs() <= 0.05 + 1e-9, "step at {v}");
+        }
+        assert!(b.weights(55_000.0, &[5.0], 2.0)[0].is_none());
+        assert!(!b.serves_mass(70_000.0));
+        assert_eq!(b.lowest_speed(55_000.0), Some(10.0));
+    }
+}

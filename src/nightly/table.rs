@@ -1,0 +1,164 @@
+//! Small Parquet tables with text and f64 columns (segments, defects): the
+//! shared f64 writer in `data::table` has no text columns, and a `line`
+//! column keeps the files readable as one table by DuckDB or pyarrow.
+//! Written atomically; NaN is written as null and read back as NaN.
+
+use crate::data::table::atomic_write;
+use crate::data::DataError;
+use arrow::array::{Array, ArrayRef, Float64Array, StringArray};
+use arrow::datatypes::{DataType, Field, Schema};
+use arrow::record_batch::RecordBatch;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::Compression;
+use parquet::file::properties::WriterProperties;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+/// One column of a table.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Col {
+    Text(Vec<String>),
+    Num(Vec<f64>),
+}
+
+impl Col {
+    fn len(&self) -> usize {
+        match self {
+            Col::Text(v) => v.len(),
+            Col::Num(v) => v.len(),
+        }
+    }
+}
+
+/// Writes named columns in the given order, with file metadata.
+pub fn write_mixed(path: &Path, columns: &[(&str, Col)], meta: &BTreeMap<String, String>) -> Result<(), DataError> {
+    let rows = columns.first().map_or(0, |c| c.1.len());
+    if let Some((name, c)) = columns.iter().find(|c| c.1.len() != rows) {
+        return Err(DataError::BadValue {
+            path: path.to_path_buf(),
+            column: name.to_string(),
+            row: c.len(),
+            what: format!("has {} rows, the first column {rows}", c.len()),
+        });
+    }
+    let fields: Vec<Field> = columns
+        .iter()
+        .map(|(n, c)| match c {
+            Col::Text(_) => Field::new(*n, DataType::Utf8, false),
+            Col::Num(_) => Field::new(*n, DataType::Float64, true),
+        })
+        .collect();
+    let schema = Arc::new(Schema::new(fields));
+    let arrays: Vec<ArrayRef> = columns
+        .iter()
+        .map(|(_, c)| match c {
+            Col::Text(v) => Arc::new(StringArray::from(v.clone())) as ArrayRef,
+            Col::Num(v) => {
+                Arc::new(v.iter().map(|x| x.is_finite().then_some(*x)).collect::<Float64Array>()) as ArrayRef
+            }
+        })
+        .collect();
+    let batch = RecordBatch::try_new(schema.clone(), arrays).map_err(|e| DataError::Parquet {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })?;
+    let kv = meta
+        .iter()
+        .map(|(k, v)| parquet::file::metadata::KeyValue::new(k.clone(), v.clone()))
+        .collect();
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_key_value_metadata(Some(kv))
+        .set_created_by("fleetgeom".to_string())
+        .build();
+    let perr = |e: parquet::errors::ParquetError| DataError::Parquet {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    };
+    atomic_write(path, |file| {
+        let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(perr)?;
+        w.write(&batch).map_err(perr)?;
+        w.close().map_err(perr)?;
+        Ok(())
+    })
+}
+
+/// Reads every text and f64 column of a table (other types are skipped).
+pub fn read_mixed(path: &Path) -> Result<BTreeMap<String, Col>, DataError> {
+    let perr = |msg: String| DataError::Parquet {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let file = std::fs::File::open(path).map_err(|e| DataError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| perr(e.to_string()))?
+        .build()
+        .map_err(|e| perr(e.to_string()))?;
+    let mut out: BTreeMap<String, Col> = BTreeMap::new();
+    for batch in reader {
+        let batch = batch.map_err(|e| perr(e.to_string()))?;
+        for (f, a) in batch.schema().fields().iter().zip(batch.columns()) {
+            if let Some(s) = a.as_any().downcast_ref::<StringArray>() {
+                let e = out.entry(f.name().clone()).or_insert_with(|| Col::Text(Vec::new()));
+                if let Col::Text(v) = e {
+                    v.extend((0..s.len()).map(|i| s.value(i).to_string()));
+                }
+            } else if let Some(x) = a.as_any().downcast_ref::<Float64Array>() {
+                let e = out.entry(f.name().clone()).or_insert_with(|| Col::Num(Vec::new()));
+                if let Col::Num(v) = e {
+                    v.extend((0..x.len()).map(|i| if x.is_null(i) { f64::NAN } else { x.value(i) }));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A text column of a read table, or an error naming it.
+pub fn text<'a>(t: &'a BTreeMap<String, Col>, path: &Path, name: &str) -> Result<&'a [String], DataError> {
+    match t.get(name) {
+        Some(Col::Text(v)) => Ok(v),
+        _ => Err(DataError::MissingColumn {
+            path: path.to_path_buf(),
+            column: name.to_string(),
+        }),
+    }
+}
+
+/// An f64 column of a read table, or an error naming it.
+pub fn num<'a>(t: &'a BTreeMap<String, Col>, path: &Path, name: &str) -> Result<&'a [f64], DataError> {
+    match t.get(name) {
+        Some(Col::Num(v)) => Ok(v),
+        _ => Err(DataError::MissingColumn {
+            path: path.to_path_buf(),
+            column: name.to_string(),
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_with_nulls() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.parquet");
+        let cols = [
+            ("line", Col::Text(vec!["a".into(), "b".into()])),
+            ("v", Col::Num(vec![1.5, f64::NAN])),
+        ];
+        write_mixed(&p, &cols, &BTreeMap::new()).unwrap();
+        let t = read_mixed(&p).unwrap();
+        assert_eq!(text(&t, &p, "line").unwrap(), ["a", "b"]);
+        let v = num(&t, &p, "v").unwrap();
+        assert_eq!(v[0], 1.5);
+        assert!(v[1].is_nan());
+        assert!(num(&t, &p, "w").is_err());
+    }
+}

@@ -1,0 +1,285 @@
+//! Trends against earlier nights in the output folder (`OUT/<date>/`): the
+//! change of each segment's standard deviation since the previous night,
+//! a degradation rate (least-squares slope over every night up to this one,
+//! mm per day; twist mm/m per day), and defects matched to the previous
+//! night by parameter and overlapping chainage: new, growing, persisting;
+//! and those of the previous night not found again: vanished.
+
+use super::table::{num, read_mixed, text};
+use super::{DefectRow, SegmentRow, SD_PARAMS};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Days since 1970-01-01 of a proleptic Gregorian date (H. Hinnant,
+/// "chrono-Compatible Low-Level Date Algorithms", days_from_civil).
+pub fn days_from_civil(date: &str) -> Option<i64> {
+    let mut it = date.split('-');
+    let y: i64 = it.next()?.parse().ok()?;
+    let m: i64 = it.next()?.parse().ok()?;
+    let d: i64 = it.next()?.parse().ok()?;
+    if it.next().is_some() || !(1..=12).contains(&m) || !(1..=31).contains(&d) {
+        return None;
+    }
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = (if y >= 0 { y } else { y - 399 }) / 400;
+    let yoe = y - era * 400;
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + d - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    Some(era * 146_097 + doe - 719_468)
+}
+
+/// An earlier night as read back.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PastNight {
+    pub date: String,
+    pub day: i64,
+    /// `(line, start_m) -> sd per SD_PARAMS`.
+    pub segments: BTreeMap<(String, i64), [f64; 4]>,
+    pub defects: Vec<DefectRow>,
+}
+
+/// Segment key on a millimetre grid of its start.
+pub fn seg_key(line: &str, start_m: f64) -> (String, i64) {
+    (line.to_string(), (start_m * 1000.0).round() as i64)
+}
+
+/// Complete nights (a `summary.json` present) dated before `date`, oldest
+/// first; unreadable ones are returned as notes.
+pub fn past_nights(out: &Path, date: &str) -> (Vec<PastNight>, Vec<String>) {
+    let mut notes = Vec::new();
+    let mut dirs: Vec<(String, PathBuf)> = match std::fs::read_dir(out) {
+        Ok(rd) => rd
+            .flatten()
+            .filter_map(|e| {
+                let name = e.file_name().to_string_lossy().into_owned();
+                let p = e.path();
+                (days_from_civil(&name).is_some() && name.as_str() < date && p.join("summary.json").is_file())
+                    .then_some((name, p))
+            })
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    dirs.sort();
+    let mut nights = Vec::new();
+    for (name, p) in dirs {
+        match read_night(&name, &p) {
+            Ok(n) => nights.push(n),
+            Err(e) => notes.push(format!("earlier night {name} not used: {e}")),
+        }
+    }
+    (nights, notes)
+}
+
+fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
+    let sp = dir.join("segments.parquet");
+    let t = read_mixed(&sp).map_err(|e| e.to_string())?;
+    let lines = text(&t, &sp, "line").map_err(|e| e.to_string())?;
+    let starts = num(&t, &sp, "start_m").map_err(|e| e.to_string())?;
+    let sds: Vec<&[f64]> = SD_PARAMS
+        .iter()
+        .map(|p| num(&t, &sp, &format!("sd_{p}")))
+        .collect::<Result<_, _>>()
+        .map_err(|e| e.to_string())?;
+    let mut segments = BTreeMap::new();
+    for i in 0..lines.len() {
+        segments.insert(
+            seg_key(&lines[i], starts[i]),
+            [sds[0][i], sds[1][i], sds[2][i], sds[3][i]],
+        );
+    }
+    let dp = dir.join("defects.parquet");
+    let t = read_mixed(&dp).map_err(|e| e.to_string())?;
+    let g = |n: &str| num(&t, &dp, n).map_err(|e| e.to_string());
+    let s = |n: &str| text(&t, &dp, n).map_err(|e| e.to_string());
+    let (line, param, class, first) = (s("line")?, s("parameter")?, s("limit_class")?, s("first_seen")?);
+    let (start, end, peak_m, peak, seen, passes) = (
+        g("start_m")?,
+        g("end_m")?,
+        g("peak_m")?,
+        g("peak_mm")?,
+        g("passes_seen")?,
+        g("passes")?,
+    );
+    let defects = (0..line.len())
+        .map(|i| DefectRow {
+            line: line[i].clone(),
+            parameter: param[i].clone(),
+            start_m: start[i],
+            end_m: end[i],
+            peak_m: peak_m[i],
+            peak_mm: peak[i],
+            limit_class: class[i].clone(),
+            passes_seen: seen[i] as u32,
+            passes: passes[i] as u32,
+            first_seen: first[i].clone(),
+            status: String::new(),
+            previous_peak_mm: f64::NAN,
+        })
+        .collect();
+    Ok(PastNight {
+        date: date.to_string(),
+        day: days_from_civil(date).ok_or_else(|| format!("`{date}` is not a date"))?,
+        segments,
+        defects,
+    })
+}
+
+/// Least-squares slope of `(day, value)` points, per day; NaN with fewer
+/// than two distinct days.
+pub fn slope(points: &[(f64, f64)]) -> f64 {
+    let pts: Vec<(f64, f64)> = points.iter().copied().filter(|p| p.1.is_finite()).collect();
+    let n = pts.len() as f64;
+    if pts.len() < 2 {
+        return f64::NAN;
+    }
+    let mx = pts.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = pts.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    if sxx <= 0.0 {
+        return f64::NAN;
+    }
+    pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>() / sxx
+}
+
+/// Fills the trend columns of tonight's segments.
+pub fn segment_trends(rows: &mut [SegmentRow], past: &[PastNight], today: i64) {
+    for r in rows.iter_mut() {
+        let key = seg_key(&r.line, r.start_m);
+        let hist: Vec<(f64, [f64; 4])> = past
+            .iter()
+            .filter_map(|n| n.segments.get(&key).map(|s| (n.day as f64, *s)))
+            .collect();
+        r.nights = hist.len() as u32 + 1;
+        for p in 0..4 {
+            r.d_sd[p] = hist.last().map_or(f64::NAN, |h| r.sd[p] - h.1[p]);
+            let mut pts: Vec<(f64, f64)> = hist.iter().map(|h| (h.0, h.1[p])).collect();
+            pts.push((today as f64, r.sd[p]));
+            r.rate[p] = slope(&pts);
+        }
+    }
+}
+
+/// Whether two chainage spans overlap once widened by `tol_m`.
+fn overlaps(a: (f64, f64), b: (f64, f64), tol_m: f64) -> bool {
+    a.0 - tol_m <= b.1 && b.0 - tol_m <= a.1
+}
+
+/// Matches tonight's defects to the previous night's: sets status
+/// (`new`, `growing`, `persisting`), first_seen and previous_peak_mm, and
+/// returns the previous night's defects on covered track not found again.
+/// `covered(line, start, end)` says whether tonight assessed that span.
+pub fn match_defects(
+    rows: &mut [DefectRow],
+    previous: Option<&PastNight>,
+    date: &str,
+    tol_m: f64,
+    grow_mm: f64,
+    covered: impl Fn(&str, f64, f64) -> bool,
+) -> Vec<DefectRow> {
+    let prev: &[DefectRow] = previous.map_or(&[], |p| p.defects.as_slice());
+    let mut used = vec![false; prev.len()];
+    for r in rows.iter_mut() {
+        // the overlapping previous defect with the nearest peak
+        let best = prev
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| {
+                p.line == r.line
+                    && p.parameter == r.parameter
+                    && overlaps((p.start_m, p.end_m), (r.start_m, r.end_m), tol_m)
+            })
+            .min_by(|a, b| (a.1.peak_m - r.peak_m).abs().total_cmp(&(b.1.peak_m - r.peak_m).abs()));
+        match best {
+            Some((i, p)) => {
+                used[i] = true;
+                r.first_seen = p.first_seen.clone();
+                r.previous_peak_mm = p.peak_mm;
+                r.status = if r.peak_mm.abs() - p.peak_mm.abs() > grow_mm {
+                    "growing".into()
+                } else {
+                    "persisting".into()
+                };
+            }
+            None => {
+                r.first_seen = date.to_string();
+                r.status = "new".into();
+            }
+        }
+    }
+    prev.iter()
+        .zip(&used)
+        .filter(|(p, u)| !**u && covered(&p.line, p.start_m, p.end_m))
+        .map(|(p, _)| {
+            let mut v = p.clone();
+            v.status = "vanished".into();
+            v
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_days_and_slopes() {
+        assert_eq!(days_from_civil("1970-01-01"), Some(0));
+        assert_eq!(days_from_civil("2000-03-01"), Some(11_017));
+        assert_eq!(
+            days_from_civil("2024-03-01").unwrap() - days_from_civil("2024-02-28").unwrap(),
+            2
+        );
+        assert_eq!(days_from_civil("2024-13-01"), None);
+        assert!((slope(&[(0.0, 1.0), (2.0, 2.0), (4.0, 3.0)]) - 0.5).abs() < 1e-12);
+        assert!(slope(&[(0.0, 1.0)]).is_nan());
+    }
+
+    fn defect(line: &str, param: &str, start: f64, end: f64, peak: f64) -> DefectRow {
+        DefectRow {
+            line: line.into(),
+            parameter: param.into(),
+            start_m: start,
+            end_m: end,
+            peak_m: 0.5 * (start + end),
+            peak_mm: peak,
+            limit_class: "AL".into(),
+            passes_seen: 1,
+            passes: 1,
+            first_seen: "2026-01-01".into(),
+            status: String::new(),
+            previous_peak_mm: f64::NAN,
+        }
+    }
+
+    #[test]
+    fn defects_match_by_parameter_and_overlap() {
+        let prev = PastNight {
+            date: "2026-01-01".into(),
+            day: 0,
+            segments: BTreeMap::new(),
+            defects: vec![
+                defect("a", "longitudinal_level_left", 100.0, 104.0, -15.0),
+                defect("a", "alignment_left", 500.0, 503.0, 10.0),
+                defect("a", "alignment_left", 900.0, 903.0, 10.0),
+            ],
+        };
+        let mut now = vec![
+            defect("a", "longitudinal_level_left", 101.0, 106.0, -19.0), // grew by 4
+            defect("a", "alignment_left", 502.0, 505.0, 10.5),           // same
+            defect("a", "alignment_left", 700.0, 702.0, 9.5),            // new
+        ];
+        let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, 2.0, |_, s, _| s < 800.0);
+        assert_eq!(now[0].status, "growing");
+        assert_eq!(now[0].first_seen, "2026-01-01");
+        assert_eq!(now[0].previous_peak_mm, -15.0);
+        assert_eq!(now[1].status, "persisting");
+        assert_eq!(now[2].status, "new");
+        assert_eq!(now[2].first_seen, "2026-01-02");
+        // the defect at 900 m lies outside tonight's coverage: not vanished
+        assert!(gone.is_empty());
+        let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, 2.0, |_, _, _| true);
+        assert_eq!(gone.len(), 1);
+        assert_eq!(gone[0].start_m, 900.0);
+    }
+}
