@@ -1,0 +1,482 @@
+//! End to end: a small generated fleet (one line of 1.5 km, a planted dip
+//! and a lateral kink, runs at different speeds with known positioning
+//! offsets, two nights with the dip deeper on the second), a bank of one
+//! ARX model fitted on a separate calibration track, a corrupt file, a
+//! clipped sensor. Every expected figure below is known by construction
+//! (where the defects were planted, which offsets were added, what the
+//! truth is), not taken from the code under test.
+
+use fleetgeom::compute::CpuBackend;
+use fleetgeom::data::table::Table;
+use fleetgeom::data::{write_to_fleet, FleetFilter, Recording, Track};
+use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
+use fleetgeom::sim::{simulate, RunConfig};
+use fleetgeom::track::{apply_defects, en_band, synthesize, Band, Defect, Rail, Spectrum, SynthConfig};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+const DIP_M: f64 = 700.0;
+const KINK_M: f64 = 1100.0;
+const START_M: f64 = 50.0;
+const LINE: &str = "l1";
+const NIGHTS: [&str; 2] = ["2026-03-01", "2026-03-02"];
+
+/// Random FRA class 6 track, halved, faded in after 60 m (the simulator
+/// starts from equilibrium on level track), with the planted defects.
+fn track(seed: u64, dip_mm: Option<f64>) -> Track {
+    let mut cfg = SynthConfig::new(Spectrum::Fra6, 1700.0, seed);
+    cfg.wavelength_max_m = 100.0;
+    let mut t = synthesize(&cfg).unwrap();
+    for c in [&mut t.lat_left, &mut t.lat_right, &mut t.vert_left, &mut t.vert_right] {
+        for (i, v) in c.iter_mut().enumerate() {
+            let x = i as f64 * t.dx;
+            *v *= 0.5 * ((x - 60.0) / 40.0).clamp(0.0, 1.0);
+        }
+    }
+    if let Some(depth) = dip_mm {
+        apply_defects(
+            &mut t,
+            &[
+                Defect::Dip {
+                    chainage_m: DIP_M,
+                    length_m: 8.0,
+                    depth_mm: depth,
+                    rail: Rail::Both,
+                },
+                Defect::LateralKink {
+                    chainage_m: KINK_M,
+                    length_m: 10.0,
+                    amplitude_mm: 20.0,
+                    rail: Rail::Both,
+                },
+            ],
+        )
+        .unwrap();
+    }
+    t
+}
+
+/// A planted run: speed, reported-position offset and odometry scale error.
+#[derive(Clone, Copy)]
+struct Plan {
+    vehicle: &'static str,
+    speed: f64,
+    offset_m: f64,
+    scale: f64,
+    seed: u64,
+}
+
+const PLANS: [[Plan; 3]; 2] = [
+    [
+        Plan {
+            vehicle: "v1",
+            speed: 22.0,
+            offset_m: 6.0,
+            scale: 0.0,
+            seed: 11,
+        },
+        Plan {
+            vehicle: "v2",
+            speed: 25.0,
+            offset_m: -4.0,
+            scale: 0.002,
+            seed: 12,
+        },
+        Plan {
+            vehicle: "v3",
+            speed: 28.0,
+            offset_m: 1.0,
+            scale: 0.0,
+            seed: 13,
+        },
+    ],
+    [
+        Plan {
+            vehicle: "v1",
+            speed: 24.0,
+            offset_m: -3.0,
+            scale: 0.0,
+            seed: 21,
+        },
+        Plan {
+            vehicle: "v2",
+            speed: 27.0,
+            offset_m: 5.0,
+            scale: -0.001,
+            seed: 22,
+        },
+        Plan {
+            vehicle: "v3",
+            speed: 23.0,
+            offset_m: 0.5,
+            scale: 0.0,
+            seed: 23,
+        },
+    ],
+];
+
+impl Plan {
+    /// Reported position of true chainage x.
+    fn reported(&self, x: f64) -> f64 {
+        START_M + (x - START_M) * (1.0 + self.scale) + self.offset_m
+    }
+}
+
+fn run(track: &Track, p: &Plan, date: &str) -> Recording {
+    let veh = fleetgeom::vehicle::preset("e2").unwrap();
+    let rc = RunConfig {
+        speed_mps: Some(p.speed),
+        start_m: START_M,
+        length_m: 1500.0,
+        sample_rate_hz: 20.0,
+        noise_ug_rthz: 30.0,
+        odometry_scale_error: p.scale,
+        seed: p.seed,
+        vehicle_id: p.vehicle.into(),
+        line: LINE.into(),
+        date: date.into(),
+        run_id: format!("run-{}", p.seed),
+        ..RunConfig::default()
+    };
+    let mut r = simulate(track, &veh, &rc).unwrap();
+    if let Some(xr) = r.x_reported.as_mut() {
+        xr.iter_mut().for_each(|x| *x += p.offset_m);
+    }
+    r
+}
+
+struct Fleet {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    fleet: PathBuf,
+    bank: PathBuf,
+    limits: PathBuf,
+    tracks: Vec<Track>,
+}
+
+/// Index of the clipped stretch in night 2, vehicle v3, and its length.
+const CLIP_AT: usize = 400;
+const CLIP_LEN: usize = 10;
+
+fn build() -> Fleet {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().to_path_buf();
+    let fleet = root.join("fleet");
+    // calibration: another track, no defects, with truth
+    let cal_track = track(99, None);
+    let cal = run(
+        &cal_track,
+        &Plan {
+            vehicle: "cal",
+            speed: 25.0,
+            offset_m: 0.0,
+            scale: 0.0,
+            seed: 1,
+        },
+        "2026-01-01",
+    );
+    let cfg = FitConfig {
+        structure: Structure::arx_scalar(3, 3, 10, 10, 1),
+        inputs: thesis_inputs(),
+        outputs: thesis_outputs(),
+        reverse: true,
+        from_m: None,
+        to_m: None,
+        rate_hz: Some(20.0),
+        target_band: TargetBand::Raw,
+        ridge: 0.0,
+        detrend: false,
+        stabilise: true,
+    };
+    let model = fit(&[("cal".into(), cal)], &cfg, &CpuBackend).unwrap();
+    // a two-cell bank of the same model: exercises blending at 25 m/s
+    // without changing the estimate
+    let bank = root.join("bank");
+    std::fs::create_dir_all(&bank).unwrap();
+    model.save(&bank.join("slow.json")).unwrap();
+    model.save(&bank.join("fast.json")).unwrap();
+    std::fs::write(
+        bank.join("bank.json"),
+        r#"{"kind": "grid", "cells": [
+            {"model": "slow.json", "mass_kg": [40000, 80000], "speed_mps": [5, 25], "nominal_mass_kg": 52000, "nominal_speed_mps": 20},
+            {"model": "fast.json", "mass_kg": [40000, 80000], "speed_mps": [25, 40], "nominal_mass_kg": 52000, "nominal_speed_mps": 30}]}"#,
+    )
+    .unwrap();
+    let tracks = vec![track(7, Some(20.0)), track(7, Some(32.0))];
+    for (n, date) in NIGHTS.iter().enumerate() {
+        for p in &PLANS[n] {
+            let mut r = run(&tracks[n], p, date);
+            if n == 1 && p.vehicle == "v3" {
+                let a = r.acc.get_mut("acc_lat_left").unwrap();
+                let top = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                a[CLIP_AT..CLIP_AT + CLIP_LEN].iter_mut().for_each(|v| *v = top);
+            }
+            write_to_fleet(&fleet, &r).unwrap();
+        }
+    }
+    let bad = fleet.join(format!("line={LINE}/date={}/vehicle=v9/junk.parquet", NIGHTS[0]));
+    std::fs::create_dir_all(bad.parent().unwrap()).unwrap();
+    std::fs::write(&bad, b"this is not parquet at all").unwrap();
+    // geometry: along the equator from 10 E
+    std::fs::write(fleet.join("lines.json"), r#"{"l1": [[10.0, 0.0], [10.02, 0.0]]}"#).unwrap();
+    // defect limits low enough for the planted defects (the default
+    // IAL-derived tiers suit real track, not a 1.5 km test line)
+    let limits = root.join("limits.toml");
+    std::fs::write(
+        &limits,
+        "[defects]\ngap_tolerance_m = 1.0\n[[defects.speed_bands]]\nmax_speed_kmh = 300.0\n\
+         longitudinal_level = { al_mm = 6.0, il_mm = 9.0, ial_mm = 20.0 }\n\
+         alignment = { al_mm = 4.0, il_mm = 6.0, ial_mm = 15.0 }\n",
+    )
+    .unwrap();
+    Fleet {
+        _dir: dir,
+        root,
+        fleet,
+        bank,
+        limits,
+        tracks,
+    }
+}
+
+fn config(f: &Fleet, out: &Path, vehicle: Option<&str>, date: Option<&str>) -> NightlyConfig {
+    NightlyConfig {
+        fleet: f.fleet.clone(),
+        bank: f.bank.clone(),
+        out: out.to_path_buf(),
+        filter: FleetFilter {
+            line: None,
+            date: date.map(String::from),
+            vehicle: vehicle.map(String::from),
+        },
+        limits: Some(f.limits.clone()),
+        params: NightlyParams::default(),
+        quiet: true,
+    }
+}
+
+fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+fn csv_rows(path: &Path) -> Vec<BTreeMap<String, String>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines();
+    let head: Vec<String> = lines.next().unwrap().split(',').map(String::from).collect();
+    lines
+        .map(|l| head.iter().cloned().zip(l.split(',').map(String::from)).collect())
+        .collect()
+}
+
+/// D1 RMS error of a fused I_vl / I_ll profile against the truth over
+/// 150..1450 m of true chainage; `true_x(u)` maps the profile's chainage to
+/// the true one.
+fn d1_errors(est: &Path, truth: &Track, true_x: impl Fn(f64) -> f64) -> [f64; 2] {
+    let mut t = Table::read(est, None, &[]).unwrap();
+    let x = t.take("x").unwrap();
+    let ll = t.take("I_ll").unwrap();
+    let vl = t.take("I_vl").unwrap();
+    let dx = x[1] - x[0];
+    let keep: Vec<usize> = (0..x.len())
+        .filter(|&i| (150.0..1450.0).contains(&true_x(x[i])) && ll[i].is_finite())
+        .collect();
+    assert!(keep.len() > 4000, "too little overlap: {}", keep.len());
+    let mut out = [0.0; 2];
+    for (k, (est, ch)) in [(&ll, 0usize), (&vl, 2usize)].into_iter().enumerate() {
+        let e: Vec<f64> = keep.iter().map(|&i| est[i]).collect();
+        let tr: Vec<f64> = keep.iter().map(|&i| truth.at(true_x(x[i]))[ch]).collect();
+        let (eb, tb) = (en_band(&e, dx, Band::D1), en_band(&tr, dx, Band::D1));
+        let m = eb.len();
+        // leave the filter's ends out
+        let s: f64 = (200..m - 200).map(|i| (eb[i] - tb[i]).powi(2)).sum();
+        out[k] = (s / (m - 400) as f64).sqrt();
+    }
+    out
+}
+
+#[test]
+fn nightly_end_to_end() {
+    let f = build();
+    let out = f.root.join("out");
+    let briefs = run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap();
+    assert_eq!(briefs.len(), 2);
+    assert_eq!(briefs.iter().map(|b| b.runs_used).collect::<Vec<_>>(), [3, 3]);
+    for (n, date) in NIGHTS.iter().enumerate() {
+        let night = out.join(date);
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(night.join("summary.json")).unwrap()).unwrap();
+        // the corrupt file is listed with a reason, on the night it belongs to
+        let failed = summary["runs_failed"].as_array().unwrap();
+        if n == 0 {
+            assert_eq!(failed.len(), 1, "{failed:?}");
+            assert!(failed[0]["path"].as_str().unwrap().ends_with("junk.parquet"));
+            assert!(failed[0]["reason"].as_str().unwrap().contains("Parquet"), "{failed:?}");
+        } else {
+            assert!(failed.is_empty());
+        }
+        let used = summary["runs_used"].as_array().unwrap();
+        let plans = &PLANS[n];
+        // positioning: each correction is the run's planted error relative
+        // to the fleet mean, evaluated at the pivot
+        let pivot = used[0]["correction"]["pivot_m"].as_f64().unwrap();
+        let err_at = |p: &Plan, x: f64| p.reported(x) - x;
+        let mean_err = plans.iter().map(|p| err_at(p, pivot)).sum::<f64>() / 3.0;
+        for (u, p) in used.iter().zip(plans) {
+            assert_eq!(u["vehicle"], p.vehicle);
+            let got = u["correction"]["offset_m"].as_f64().unwrap();
+            let want = mean_err - err_at(p, pivot);
+            assert!(
+                (got - want).abs() < 0.5,
+                "{date} {}: offset {got:.2}, planted {want:.2}",
+                p.vehicle
+            );
+            let scale = u["correction"]["scale"].as_f64().unwrap();
+            let mean_scale = plans.iter().map(|q| q.scale).sum::<f64>() / 3.0;
+            assert!(
+                (scale - (mean_scale - p.scale)).abs() < 1e-3,
+                "{}: scale {scale}",
+                p.vehicle
+            );
+            println!(
+                "{date} {}: offset {got:.2} m (planted {want:.2}), scale {scale:.5}",
+                p.vehicle
+            );
+            let sat = u["masked"]["saturated"].as_u64().unwrap();
+            if n == 1 && p.vehicle == "v3" {
+                // 10 clipped samples and a 1 s guard (20 samples) each side
+                assert_eq!(sat, (CLIP_LEN + 40) as u64);
+            } else {
+                assert_eq!(sat, 0);
+            }
+        }
+        // defects at the planted chainages, as the fleet's mean positioning
+        // reports them
+        let mean_rep = |x: f64| plans.iter().map(|p| p.reported(x)).sum::<f64>() / 3.0;
+        let rows = csv_rows(&night.join("defects.csv"));
+        let find = |param: &str, at: f64| {
+            rows.iter()
+                .filter(|r| r["parameter"] == param)
+                .min_by(|a, b| {
+                    let d = |r: &BTreeMap<String, String>| (r["peak_m"].parse::<f64>().unwrap() - at).abs();
+                    d(a).total_cmp(&d(b))
+                })
+                .cloned()
+                .unwrap_or_else(|| panic!("{date}: no {param} defect: {rows:?}"))
+        };
+        let dip = find("longitudinal_level_left", mean_rep(DIP_M));
+        let kink = find("alignment_left", mean_rep(KINK_M));
+        for (d, at) in [(&dip, mean_rep(DIP_M)), (&kink, mean_rep(KINK_M))] {
+            let peak: f64 = d["peak_m"].parse().unwrap();
+            println!(
+                "{date}: {} peak {peak:.2} m ({} mm), planted at {at:.2} m",
+                d["parameter"], d["peak_mm"]
+            );
+            assert!(
+                (peak - at).abs() < 3.0,
+                "{date}: {} at {peak}, planted {at}",
+                d["parameter"]
+            );
+            assert_eq!(d["passes"], "3");
+        }
+        assert!(dip["peak_mm"].parse::<f64>().unwrap() < 0.0, "a dip goes down");
+        assert!(kink["peak_mm"].parse::<f64>().unwrap() > 0.0, "the kink goes left");
+        if n == 0 {
+            assert_eq!(dip["status"], "new");
+            assert_eq!(dip["first_seen"], NIGHTS[0]);
+        } else {
+            // the dip deepened from 20 to 32 mm: growing, first seen on night 1
+            assert_eq!(dip["status"], "growing", "{dip:?}");
+            assert_eq!(dip["first_seen"], NIGHTS[0]);
+            assert_eq!(kink["status"], "persisting", "{kink:?}");
+            assert_eq!(summary["trend"]["previous_night"], NIGHTS[0]);
+        }
+        // geometry: 0.01 degree of longitude on the equator is R pi / 18000 m
+        let gj: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(night.join("defects.geojson")).unwrap()).unwrap();
+        let feat = gj["features"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|ft| {
+                ft["properties"]["parameter"] == "longitudinal_level_left"
+                    && (ft["properties"]["peak_m"].as_f64().unwrap() - dip["peak_m"].parse::<f64>().unwrap()).abs()
+                        < 0.01
+            })
+            .unwrap();
+        let lon = feat["geometry"]["coordinates"][0].as_f64().unwrap();
+        let peak: f64 = feat["properties"]["peak_m"].as_f64().unwrap();
+        let metres_per_degree = 6_371_008.8 * std::f64::consts::PI / 180.0;
+        assert!((lon - (10.0 + peak / metres_per_degree)).abs() < 1e-9, "{lon}");
+        assert!(
+            std::fs::read_to_string(night.join("report.html"))
+                .unwrap()
+                .contains("junk.parquet")
+                == (n == 0)
+        );
+    }
+    // fused against single passes, night 1, D1 against the truth
+    let fused_true_x = |plans: &[Plan; 3]| {
+        let mo = plans.iter().map(|p| p.offset_m).sum::<f64>() / 3.0;
+        let ms = plans.iter().map(|p| p.scale).sum::<f64>() / 3.0;
+        move |u: f64| START_M + (u - START_M - mo) / (1.0 + ms)
+    };
+    let est = |o: &Path| o.join(NIGHTS[0]).join("estimates").join(format!("{LINE}.parquet"));
+    let fused = d1_errors(&est(&out), &f.tracks[0], fused_true_x(&PLANS[0]));
+    let mut single = Vec::new();
+    for p in &PLANS[0] {
+        let o = f.root.join(format!("out-{}", p.vehicle));
+        run_nightly(&config(&f, &o, Some(p.vehicle), Some(NIGHTS[0])), &CpuBackend).unwrap();
+        let p = *p;
+        single.push(d1_errors(&est(&o), &f.tracks[0], move |u| {
+            START_M + (u - START_M - p.offset_m) / (1.0 + p.scale)
+        }));
+    }
+    println!("D1 RMS error I_ll, I_vl: fused {fused:?}, single passes {single:?}");
+    for k in 0..2 {
+        let best = single.iter().map(|s| s[k]).fold(f64::INFINITY, f64::min);
+        assert!(
+            fused[k] < best,
+            "channel {k}: fused {} not below the best single pass {best}",
+            fused[k]
+        );
+    }
+    // rerunning gives the same bytes
+    let before = files(&out);
+    run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap();
+    let after = files(&out);
+    assert_eq!(before.keys().collect::<Vec<_>>(), after.keys().collect::<Vec<_>>());
+    for (k, v) in &before {
+        assert!(after[k] == *v, "{} changed on rerun", k.display());
+    }
+    // the command line writes the same bytes as the library
+    let cli_out = f.root.join("out-cli");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
+        .args(["nightly", "--quiet", "--device", "cpu", "--fleet"])
+        .arg(&f.fleet)
+        .arg("--bank")
+        .arg(&f.bank)
+        .arg("--out")
+        .arg(&cli_out)
+        .arg("--limits")
+        .arg(&f.limits)
+        .output()
+        .unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let stdout = String::from_utf8_lossy(&status.stdout);
+    assert!(stdout.contains("2026-03-01: 3 runs used, 1 files not used"), "{stdout}");
+    assert!(String::from_utf8_lossy(&status.stderr).contains("junk.parquet"));
+    assert!(files(&cli_out) == before, "CLI output differs from the library's");
+}
