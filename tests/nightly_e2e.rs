@@ -10,6 +10,7 @@ use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::table::Table;
 use fleetgeom::data::{write_to_fleet, FleetFilter, Recording, Track};
 use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+use fleetgeom::nightly::table::{num, read_mixed, text};
 use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{apply_defects, en_band, synthesize, Band, Defect, Rail, Spectrum, SynthConfig};
@@ -124,8 +125,12 @@ impl Plan {
 }
 
 fn run(track: &Track, p: &Plan, date: &str) -> Recording {
+    run_with(track, p, date, |_| {})
+}
+
+fn run_with(track: &Track, p: &Plan, date: &str, edit: impl FnOnce(&mut RunConfig)) -> Recording {
     let veh = fleetgeom::vehicle::preset("e2").unwrap();
-    let rc = RunConfig {
+    let mut rc = RunConfig {
         speed_mps: Some(p.speed),
         start_m: START_M,
         length_m: 1500.0,
@@ -139,6 +144,7 @@ fn run(track: &Track, p: &Plan, date: &str) -> Recording {
         run_id: format!("run-{}", p.seed),
         ..RunConfig::default()
     };
+    edit(&mut rc);
     let mut r = simulate(track, &veh, &rc).unwrap();
     if let Some(xr) = r.x_reported.as_mut() {
         xr.iter_mut().for_each(|x| *x += p.offset_m);
@@ -153,6 +159,8 @@ struct Fleet {
     bank: PathBuf,
     limits: PathBuf,
     tracks: Vec<Track>,
+    /// Samples of the stopping run below 5 m/s (from its speed column).
+    slow_samples: usize,
 }
 
 /// Index of the clipped stretch in night 2, vehicle v3, and its length.
@@ -215,6 +223,42 @@ fn build() -> Fleet {
             write_to_fleet(&fleet, &r).unwrap();
         }
     }
+    // night 1, line l2: one run with a stop at 600 m (speed below 5 m/s is masked)
+    let stop = Plan {
+        vehicle: "v4",
+        speed: 25.0,
+        offset_m: 0.0,
+        scale: 0.0,
+        seed: 14,
+    };
+    let r = run_with(&tracks[0], &stop, NIGHTS[0], |rc| {
+        rc.line = "l2".into();
+        rc.speed_mps = None;
+        rc.speed_points = Some(vec![
+            [START_M, 25.0],
+            [550.0, 25.0],
+            [600.0, 0.0],
+            [650.0, 25.0],
+            [1600.0, 25.0],
+        ]);
+        rc.stop_dwell_s = 5.0;
+    });
+    let slow_samples = r.speed.iter().filter(|v| **v < 5.0).count();
+    assert!(slow_samples > 100, "the stop lasts at least the dwell");
+    write_to_fleet(&fleet, &r).unwrap();
+    // night 2: a car loaded beyond the bank's mass range (52 t + 30 t > 80 t)
+    let heavy = Plan {
+        vehicle: "v8",
+        speed: 25.0,
+        offset_m: 0.0,
+        scale: 0.0,
+        seed: 28,
+    };
+    write_to_fleet(
+        &fleet,
+        &run_with(&tracks[1], &heavy, NIGHTS[1], |rc| rc.extra_mass_kg = 30_000.0),
+    )
+    .unwrap();
     let bad = fleet.join(format!("line={LINE}/date={}/vehicle=v9/junk.parquet", NIGHTS[0]));
     std::fs::create_dir_all(bad.parent().unwrap()).unwrap();
     std::fs::write(&bad, b"this is not parquet at all").unwrap();
@@ -237,6 +281,7 @@ fn build() -> Fleet {
         bank,
         limits,
         tracks,
+        slow_samples,
     }
 }
 
@@ -313,19 +358,32 @@ fn nightly_end_to_end() {
     let out = f.root.join("out");
     let briefs = run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap();
     assert_eq!(briefs.len(), 2);
-    assert_eq!(briefs.iter().map(|b| b.runs_used).collect::<Vec<_>>(), [3, 3]);
+    assert_eq!(briefs.iter().map(|b| b.runs_used).collect::<Vec<_>>(), [4, 3]);
     for (n, date) in NIGHTS.iter().enumerate() {
         let night = out.join(date);
         let summary: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(night.join("summary.json")).unwrap()).unwrap();
         // the corrupt file is listed with a reason, on the night it belongs to
         let failed = summary["runs_failed"].as_array().unwrap();
+        assert_eq!(failed.len(), 1, "{failed:?}");
         if n == 0 {
-            assert_eq!(failed.len(), 1, "{failed:?}");
             assert!(failed[0]["path"].as_str().unwrap().ends_with("junk.parquet"));
             assert!(failed[0]["reason"].as_str().unwrap().contains("Parquet"), "{failed:?}");
+            // the stopping run: every sample below 5 m/s is masked as low speed
+            let l2 = summary["runs_used"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|u| u["line"] == "l2")
+                .unwrap();
+            assert_eq!(l2["masked"]["low_speed"].as_u64().unwrap(), f.slow_samples as u64);
+            assert!(
+                summary["lines"]["l2"]["median_se_mm"]["I_vl"].is_null(),
+                "one pass has no standard error"
+            );
         } else {
-            assert!(failed.is_empty());
+            assert!(failed[0]["path"].as_str().unwrap().contains("vehicle=v8"));
+            assert!(failed[0]["reason"].as_str().unwrap().contains("mass"), "{failed:?}");
         }
         let used = summary["runs_used"].as_array().unwrap();
         let plans = &PLANS[n];
@@ -368,7 +426,7 @@ fn nightly_end_to_end() {
         let rows = csv_rows(&night.join("defects.csv"));
         let find = |param: &str, at: f64| {
             rows.iter()
-                .filter(|r| r["parameter"] == param)
+                .filter(|r| r["line"] == LINE && r["parameter"] == param)
                 .min_by(|a, b| {
                     let d = |r: &BTreeMap<String, String>| (r["peak_m"].parse::<f64>().unwrap() - at).abs();
                     d(a).total_cmp(&d(b))
@@ -426,6 +484,26 @@ fn nightly_end_to_end() {
                 .contains("junk.parquet")
                 == (n == 0)
         );
+        // trend of the segment holding the dip: none on night 1; on night 2
+        // the SD grew (the dip deepened) and, over two nights one day apart,
+        // the rate is that change per day
+        let sp = night.join("segments.parquet");
+        let t = read_mixed(&sp).unwrap();
+        let (line, start) = (text(&t, &sp, "line").unwrap(), num(&t, &sp, "start_m").unwrap());
+        let i = (0..line.len())
+            .find(|&i| line[i] == LINE && start[i] <= DIP_M && DIP_M < start[i] + 200.0)
+            .unwrap();
+        assert_eq!(start[i], 600.0, "segments keep 200 m borders");
+        let d = num(&t, &sp, "d_sd_longitudinal_level").unwrap()[i];
+        let rate = num(&t, &sp, "rate_longitudinal_level").unwrap()[i];
+        let nights = num(&t, &sp, "nights").unwrap()[i];
+        if n == 0 {
+            assert!(d.is_nan() && rate.is_nan() && nights == 1.0);
+        } else {
+            assert!(d > 0.3, "SD change {d}");
+            assert!((rate - d).abs() < 1e-12, "rate {rate} vs change {d} over one day");
+            assert_eq!(nights, 2.0);
+        }
     }
     // fused against single passes, night 1, D1 against the truth
     let fused_true_x = |plans: &[Plan; 3]| {
@@ -476,7 +554,7 @@ fn nightly_end_to_end() {
         .unwrap();
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let stdout = String::from_utf8_lossy(&status.stdout);
-    assert!(stdout.contains("2026-03-01: 3 runs used, 1 files not used"), "{stdout}");
+    assert!(stdout.contains("2026-03-01: 4 runs used, 1 files not used"), "{stdout}");
     assert!(String::from_utf8_lossy(&status.stderr).contains("junk.parquet"));
     assert!(files(&cli_out) == before, "CLI output differs from the library's");
 }
