@@ -165,10 +165,14 @@ fn overlaps(a: (f64, f64), b: (f64, f64), tol_m: f64) -> bool {
     a.0 - tol_m <= b.1 && b.0 - tol_m <= a.1
 }
 
-/// Matches tonight's defects to the previous night's: sets status
-/// (`new`, `growing`, `persisting`), first_seen and previous_peak_mm, and
-/// returns the previous night's defects on covered track not found again.
-/// `covered(line, start, end)` says whether tonight assessed that span.
+/// Matches tonight's defects to the previous night's, one to one: a pair
+/// needs the same line and parameter, peaks of the same sign (a dip is not
+/// the overshoot beside it) and spans that overlap once widened by
+/// `tol_m`; pairs are taken greedily by peak distance. Sets status (`new`,
+/// `growing` when |peak| grew by more than `grow_mm`, `persisting`),
+/// first_seen and previous_peak_mm, and returns the previous night's
+/// defects on covered track not found again (`covered(line, start, end)`
+/// says whether tonight assessed that span).
 pub fn match_defects(
     rows: &mut [DefectRow],
     previous: Option<&PastNight>,
@@ -178,21 +182,31 @@ pub fn match_defects(
     covered: impl Fn(&str, f64, f64) -> bool,
 ) -> Vec<DefectRow> {
     let prev: &[DefectRow] = previous.map_or(&[], |p| p.defects.as_slice());
+    let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        for (j, p) in prev.iter().enumerate() {
+            if p.line == r.line
+                && p.parameter == r.parameter
+                && p.peak_mm.signum() == r.peak_mm.signum()
+                && overlaps((p.start_m, p.end_m), (r.start_m, r.end_m), tol_m)
+            {
+                pairs.push(((p.peak_m - r.peak_m).abs(), i, j));
+            }
+        }
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
     let mut used = vec![false; prev.len()];
-    for r in rows.iter_mut() {
-        // the overlapping previous defect with the nearest peak
-        let best = prev
-            .iter()
-            .enumerate()
-            .filter(|(_, p)| {
-                p.line == r.line
-                    && p.parameter == r.parameter
-                    && overlaps((p.start_m, p.end_m), (r.start_m, r.end_m), tol_m)
-            })
-            .min_by(|a, b| (a.1.peak_m - r.peak_m).abs().total_cmp(&(b.1.peak_m - r.peak_m).abs()));
-        match best {
-            Some((i, p)) => {
-                used[i] = true;
+    let mut matched: Vec<Option<usize>> = vec![None; rows.len()];
+    for (_, i, j) in pairs {
+        if matched[i].is_none() && !used[j] {
+            matched[i] = Some(j);
+            used[j] = true;
+        }
+    }
+    for (r, m) in rows.iter_mut().zip(&matched) {
+        match m {
+            Some(j) => {
+                let p = &prev[*j];
                 r.first_seen = p.first_seen.clone();
                 r.previous_peak_mm = p.peak_mm;
                 r.status = if r.peak_mm.abs() - p.peak_mm.abs() > grow_mm {
@@ -268,6 +282,7 @@ mod tests {
             defect("a", "longitudinal_level_left", 101.0, 106.0, -19.0), // grew by 4
             defect("a", "alignment_left", 502.0, 505.0, 10.5),           // same
             defect("a", "alignment_left", 700.0, 702.0, 9.5),            // new
+            defect("a", "longitudinal_level_left", 96.0, 98.0, 7.0),     // overshoot beside the dip: new
         ];
         let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, 2.0, |_, s, _| s < 800.0);
         assert_eq!(now[0].status, "growing");
@@ -276,6 +291,7 @@ mod tests {
         assert_eq!(now[1].status, "persisting");
         assert_eq!(now[2].status, "new");
         assert_eq!(now[2].first_seen, "2026-01-02");
+        assert_eq!(now[3].status, "new", "opposite sign must not match");
         // the defect at 900 m lies outside tonight's coverage: not vanished
         assert!(gone.is_empty());
         let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, 2.0, |_, _, _| true);
