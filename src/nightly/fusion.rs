@@ -1,6 +1,6 @@
 //! Fusing the passes of a line per grid point: a weighted mean with per-run
 //! weights 1/sigma_r^2, sigma_r being the run's RMS residual against the
-//! fused profile of the other runs (leave-one-out, so a run does not vouch
+//! weighted mean of the other runs (leave-one-out, so a run does not vouch
 //! for itself), and Huber down-weighting of single values more than
 //! `huber_k` sigma from the point's mean (M-estimation, Huber 1964). The
 //! uncertainty per point is the standard error of a weighted mean,
@@ -58,20 +58,13 @@ pub fn span(profiles: &[&GridProfile]) -> (i64, usize) {
 }
 
 /// Weighted mean of the profiles with per-run, per-channel sigmas and Huber
-/// weights about the mean of each point; `skip` leaves one run out.
-fn weighted(
-    profiles: &[&GridProfile],
-    sigma: &[Vec<f64>],
-    k0: i64,
-    n: usize,
-    cfg: &FusionConfig,
-    skip: Option<usize>,
-) -> Fused {
+/// weights about the mean of each point.
+fn weighted(profiles: &[&GridProfile], sigma: &[Vec<f64>], k0: i64, n: usize, cfg: &FusionConfig) -> Fused {
     let nc = profiles.first().map_or(0, |p| p.values.len());
     let mut values = vec![vec![f64::NAN; n]; nc];
     let mut se = vec![vec![f64::NAN; n]; nc];
     let mut passes = vec![0u32; n];
-    let used: Vec<usize> = (0..profiles.len()).filter(|r| Some(*r) != skip).collect();
+    let used: Vec<usize> = (0..profiles.len()).collect();
     let mut ys: Vec<(f64, f64)> = Vec::with_capacity(used.len());
     for i in 0..n {
         let k = k0 + i as i64;
@@ -121,25 +114,90 @@ fn weighted(
     Fused { k0, values, se, passes }
 }
 
-/// The weighted (and Huber-reweighted) mean of the profiles with given
-/// per-run sigmas, over the span of all of them; `skip` leaves one run out.
-pub fn mean_of(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig, skip: Option<usize>) -> Fused {
-    let (k0, n) = span(profiles);
-    weighted(profiles, sigma, k0, n, cfg, skip)
+/// Running sums of a plain weighted mean over all runs, so that the mean
+/// of all runs but one costs one pass over that run's span (leave-one-out
+/// in O(runs x points), not O(runs^2 x points)).
+pub struct Sums {
+    k0: i64,
+    /// Per channel: sum of w y and of w per grid point.
+    sy: Vec<Vec<f64>>,
+    sw: Vec<Vec<f64>>,
 }
 
-/// RMS residual of each run against the fused profile of the others, per
+fn weight(sigma: f64, cfg: &FusionConfig) -> f64 {
+    let s = sigma.max(cfg.sigma_floor_mm);
+    1.0 / (s * s)
+}
+
+impl Sums {
+    pub fn new(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig) -> Sums {
+        let (k0, n) = span(profiles);
+        let nc = profiles.first().map_or(0, |p| p.values.len());
+        let mut sy = vec![vec![0.0; n]; nc];
+        let mut sw = vec![vec![0.0; n]; nc];
+        for (p, sg) in profiles.iter().zip(sigma) {
+            let off = (p.k0 - k0) as usize;
+            for c in 0..nc {
+                let w = weight(sg[c], cfg);
+                for (i, y) in p.values[c].iter().enumerate() {
+                    if y.is_finite() {
+                        sy[c][off + i] += w * y;
+                        sw[c][off + i] += w;
+                    }
+                }
+            }
+        }
+        Sums { k0, sy, sw }
+    }
+
+    /// The weighted mean of every run but `run` (with its sigmas
+    /// `sigma_run`) on grid indices `lo..hi`; NaN where no other run has a
+    /// value.
+    pub fn without(&self, run: &GridProfile, sigma_run: &[f64], cfg: &FusionConfig, lo: i64, hi: i64) -> GridProfile {
+        let n = (hi - lo).max(0) as usize;
+        let values = (0..self.sy.len())
+            .map(|c| {
+                let w = weight(sigma_run[c], cfg);
+                (0..n)
+                    .map(|i| {
+                        let k = lo + i as i64;
+                        let j = k - self.k0;
+                        if j < 0 || j as usize >= self.sy[c].len() {
+                            return f64::NAN;
+                        }
+                        let (mut sy, mut sw) = (self.sy[c][j as usize], self.sw[c][j as usize]);
+                        let y = run.at(c, k);
+                        if y.is_finite() {
+                            sy -= w * y;
+                            sw -= w;
+                        }
+                        // below a thousandth of one run's weight: rounding left-overs
+                        if sw > 1e-3 * w {
+                            sy / sw
+                        } else {
+                            f64::NAN
+                        }
+                    })
+                    .collect()
+            })
+            .collect();
+        GridProfile { k0: lo, values }
+    }
+}
+
+/// RMS residual of each run against the weighted mean of the others, per
 /// channel, mm (NaN when the run shares no point with the others).
-fn loo_sigmas(profiles: &[&GridProfile], sigma: &[Vec<f64>], k0: i64, n: usize, cfg: &FusionConfig) -> Vec<Vec<f64>> {
-    (0..profiles.len())
-        .map(|r| {
-            let others = weighted(profiles, sigma, k0, n, cfg, Some(r));
-            (0..profiles[r].values.len())
+fn loo_sigmas(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig) -> Vec<Vec<f64>> {
+    let sums = Sums::new(profiles, sigma, cfg);
+    profiles
+        .iter()
+        .zip(sigma)
+        .map(|(p, sg)| {
+            let others = sums.without(p, sg, cfg, p.k0, p.k0 + p.len() as i64);
+            (0..p.values.len())
                 .map(|c| {
                     let (mut s, mut m) = (0.0, 0usize);
-                    for i in 0..n {
-                        let k = k0 + i as i64;
-                        let (a, b) = (profiles[r].at(c, k), others.values[c][i]);
+                    for (a, b) in p.values[c].iter().zip(&others.values[c]) {
                         if a.is_finite() && b.is_finite() {
                             s += (a - b) * (a - b);
                             m += 1;
@@ -165,7 +223,7 @@ pub fn fuse(profiles: &[&GridProfile], cfg: &FusionConfig) -> (Fused, Vec<Vec<f6
     let mut sigma = vec![vec![1.0; nc]; profiles.len()];
     if profiles.len() >= 2 {
         for _ in 0..cfg.rounds {
-            let s = loo_sigmas(profiles, &sigma, k0, n, cfg);
+            let s = loo_sigmas(profiles, &sigma, cfg);
             // a run without overlap keeps the median sigma of the others
             for c in 0..nc {
                 let mut known: Vec<f64> = s.iter().map(|v| v[c]).filter(|v| v.is_finite()).collect();
@@ -177,7 +235,7 @@ pub fn fuse(profiles: &[&GridProfile], cfg: &FusionConfig) -> (Fused, Vec<Vec<f6
             }
         }
     }
-    let mut fused = weighted(profiles, &sigma, k0, n, cfg, None);
+    let mut fused = weighted(profiles, &sigma, k0, n, cfg);
     if profiles.len() < 2 {
         fused
             .se
@@ -243,6 +301,26 @@ mod tests {
         for (i, t) in t.iter().enumerate().take(1010).skip(1000) {
             assert!((f.values[0][i] - t).abs() < 1.5, "at {i}: {}", f.values[0][i] - t);
         }
+    }
+
+    #[test]
+    fn leave_one_out_mean_from_sums() {
+        // constant passes 1, 2, 4 mm with sigmas 1, 1, 2 (weights 1, 1, 1/4);
+        // the second covers only part of the span
+        let flat = |v: f64, k0: i64, n: usize| GridProfile {
+            k0,
+            values: vec![vec![v; n]],
+        };
+        let runs = [flat(1.0, 0, 100), flat(2.0, 20, 30), flat(4.0, 0, 100)];
+        let refs: Vec<&GridProfile> = runs.iter().collect();
+        let sigma = vec![vec![1.0], vec![1.0], vec![2.0]];
+        let cfg = FusionConfig::default();
+        let sums = Sums::new(&refs, &sigma, &cfg);
+        let loo = sums.without(&runs[0], &sigma[0], &cfg, -5, 100);
+        // outside the span: nothing; where only run 2 is left: 4; with runs 1 and 2: (2 + 1) / 1.25
+        assert!(loo.at(0, -1).is_nan());
+        assert!((loo.at(0, 5) - 4.0).abs() < 1e-12);
+        assert!((loo.at(0, 30) - 3.0 / 1.25).abs() < 1e-12);
     }
 
     #[test]

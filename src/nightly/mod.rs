@@ -28,7 +28,7 @@ use crate::data::{read_recording, scan_fleet, DataError, FleetEntry, FleetFilter
 use crate::ident::Estimate;
 use crate::track::bands::Band;
 use chainage::{align, d1_profile, to_grid, AlignConfig, Correction, GridProfile};
-use fusion::{fuse, mean_of, Fused, FusionConfig};
+use fusion::{fuse, Fused, FusionConfig, Sums};
 use mask::{MaskCounts, Reason};
 use rayon::prelude::*;
 use select::{LoadedBank, Weights};
@@ -875,18 +875,14 @@ fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> (Vec<Correc
     for _ in 0..p.iterations {
         let refs: Vec<&GridProfile> = profiles.iter().collect();
         let (_, sigma) = fuse(&refs, &p.fusion);
+        let sums = Sums::new(&refs, &sigma, &p.fusion);
+        let margin = (p.align.search_m / dx).ceil() as i64 + 1;
         let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
             .into_par_iter()
             .map(|i| {
-                let others = mean_of(&refs, &sigma, &p.fusion, Some(i));
-                let reference = d1_profile(
-                    &GridProfile {
-                        k0: others.k0,
-                        values: others.values,
-                    },
-                    dx,
-                );
-                align(&d1_profile(&profiles[i], dx), &reference, dx, pivot, &p.align)
+                let r = &profiles[i];
+                let others = sums.without(r, &sigma[i], &p.fusion, r.k0 - margin, r.k0 + r.len() as i64 + margin);
+                align(&d1_profile(r, dx), &d1_profile(&others, dx), dx, pivot, &p.align)
             })
             .collect();
         let before = corr.clone();
