@@ -249,6 +249,75 @@ mod tests {
         assert!(slope(&[(0.0, 1.0)]).is_nan());
     }
 
+    #[test]
+    fn only_complete_earlier_nights_are_read() {
+        use crate::nightly::table::{write_mixed, Col};
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        let night = |d: &str, sd: f64| {
+            let p = out.join(d);
+            std::fs::create_dir_all(&p).unwrap();
+            let mut cols = vec![
+                ("line", Col::Text(vec!["a".into()])),
+                ("start_m", Col::Num(vec![200.0])),
+            ];
+            let names: Vec<String> = SD_PARAMS.iter().map(|q| format!("sd_{q}")).collect();
+            for n in &names {
+                cols.push((n.as_str(), Col::Num(vec![sd])));
+            }
+            write_mixed(&p.join("segments.parquet"), &cols, &BTreeMap::new()).unwrap();
+            let t = |v: &str| Col::Text(vec![v.to_string()]);
+            let n = |v: f64| Col::Num(vec![v]);
+            let d_cols = vec![
+                ("line", t("a")),
+                ("parameter", t("alignment_left")),
+                ("limit_class", t("AL")),
+                ("first_seen", t(d)),
+                ("start_m", n(1.0)),
+                ("end_m", n(2.0)),
+                ("peak_m", n(1.5)),
+                ("peak_mm", n(5.0)),
+                ("passes_seen", n(1.0)),
+                ("passes", n(2.0)),
+            ];
+            write_mixed(&p.join("defects.parquet"), &d_cols, &BTreeMap::new()).unwrap();
+            std::fs::write(p.join("summary.json"), "{}").unwrap();
+            p
+        };
+        night("2026-01-01", 1.0);
+        night("2026-01-03", 1.4);
+        // an interrupted night: no summary.json; a temporary folder; a later night
+        let broken = night("2026-01-04", 9.0);
+        std::fs::remove_file(broken.join("summary.json")).unwrap();
+        std::fs::create_dir_all(out.join(".tmp-2026-01-02-77")).unwrap();
+        night("2026-01-09", 9.0);
+        // a complete night whose segments file is corrupt: noted, not used
+        let bad = night("2026-01-02", 9.0);
+        std::fs::write(bad.join("segments.parquet"), b"junk").unwrap();
+        let (nights, notes) = past_nights(out, "2026-01-05");
+        let dates: Vec<&str> = nights.iter().map(|n| n.date.as_str()).collect();
+        assert_eq!(dates, ["2026-01-01", "2026-01-03"]);
+        assert_eq!(notes.len(), 1);
+        assert!(notes[0].contains("2026-01-02"), "{notes:?}");
+        // trend over the two nights and tonight (day 4 after the first): 1.0, 1.4, 1.8
+        let mut rows = vec![SegmentRow {
+            line: "a".into(),
+            start_m: 200.0,
+            end_m: 400.0,
+            sd: [1.8; 4],
+            class: Default::default(),
+            overall: String::new(),
+            d_sd: [f64::NAN; 4],
+            rate: [f64::NAN; 4],
+            nights: 1,
+        }];
+        segment_trends(&mut rows, &nights, days_from_civil("2026-01-05").unwrap());
+        assert!((rows[0].d_sd[0] - 0.4).abs() < 1e-12);
+        assert!((rows[0].rate[0] - 0.2).abs() < 1e-12, "{}", rows[0].rate[0]);
+        assert_eq!(rows[0].nights, 3);
+        assert_eq!(nights[1].defects[0].first_seen, "2026-01-03");
+    }
+
     fn defect(line: &str, param: &str, start: f64, end: f64, peak: f64) -> DefectRow {
         DefectRow {
             line: line.into(),
