@@ -36,6 +36,7 @@ pub fn write_night(
     limits: &Limits,
     geometry: Option<&BTreeMap<String, Polyline>>,
 ) -> Result<PathBuf, NightlyError> {
+    recover_interrupted(out, &night.date)?;
     let tmp = out.join(format!(".tmp-{}-{}", night.date, std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
@@ -56,6 +57,34 @@ pub fn write_night(
         std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
     }
     Ok(dest)
+}
+
+/// Cleans up after a run killed while replacing this night: a night moved
+/// aside (`.old-<date>-<pid>`) with nothing in its place is put back, and
+/// temporary folders of the date are removed (nightly runs on one output
+/// folder are not meant to overlap).
+pub fn recover_interrupted(out: &Path, date: &str) -> Result<(), NightlyError> {
+    let dest = out.join(date);
+    let Ok(rd) = std::fs::read_dir(out) else {
+        return Ok(());
+    };
+    let mut names: Vec<(String, PathBuf)> = rd
+        .flatten()
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), e.path()))
+        .collect();
+    names.sort();
+    for (name, path) in names {
+        if name.starts_with(&format!(".old-{date}-")) {
+            if dest.exists() {
+                std::fs::remove_dir_all(&path).map_err(io_err(&path))?;
+            } else {
+                std::fs::rename(&path, &dest).map_err(io_err(&path))?;
+            }
+        } else if name.starts_with(&format!(".tmp-{date}-")) {
+            std::fs::remove_dir_all(&path).map_err(io_err(&path))?;
+        }
+    }
+    Ok(())
 }
 
 fn write_files(
@@ -353,4 +382,30 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
         "limits": limits,
         "notes": notes,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn interrupted_replacement_is_undone() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        // killed after moving the old night aside, before the new one was in place
+        let old = out.join(".old-2026-03-01-4242");
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("summary.json"), "{\"date\": \"2026-03-01\"}").unwrap();
+        std::fs::create_dir_all(out.join(".tmp-2026-03-01-4242/estimates")).unwrap();
+        std::fs::create_dir_all(out.join(".tmp-2026-03-02-4242")).unwrap();
+        recover_interrupted(out, "2026-03-01").unwrap();
+        assert_eq!(
+            std::fs::read_to_string(out.join("2026-03-01/summary.json")).unwrap(),
+            "{\"date\": \"2026-03-01\"}"
+        );
+        assert!(!old.exists());
+        assert!(!out.join(".tmp-2026-03-01-4242").exists());
+        // another night's folders are left alone
+        assert!(out.join(".tmp-2026-03-02-4242").exists());
+    }
 }
