@@ -539,6 +539,10 @@ fn nightly_end_to_end() {
     for (k, v) in &before {
         assert!(after[k] == *v, "{} changed on rerun", k.display());
     }
+    let tp = fleetgeom::nightly::nightly_throughput(&config(&f, &f.root.join("out-bench"), None, None), &CpuBackend)
+        .unwrap();
+    assert_eq!((tp.nights, tp.runs), (2, 7));
+    println!("throughput: {tp:?}");
     // the command line writes the same bytes as the library
     let cli_out = f.root.join("out-cli");
     let status = std::process::Command::new(env!("CARGO_BIN_EXE_fleetgeom"))

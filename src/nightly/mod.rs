@@ -305,6 +305,30 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
     Ok(briefs)
 }
 
+/// Wall-clock throughput of one nightly job (a benchmark helper: timing
+/// lives here, never in the outputs).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Throughput {
+    pub nights: usize,
+    pub runs: usize,
+    pub seconds: f64,
+    pub runs_per_s: f64,
+}
+
+/// Runs the nightly job once and measures it.
+pub fn nightly_throughput(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Throughput, NightlyError> {
+    let t0 = std::time::Instant::now();
+    let briefs = run_nightly(cfg, backend)?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let runs: usize = briefs.iter().map(|b| b.runs_used).sum();
+    Ok(Throughput {
+        nights: briefs.len(),
+        runs,
+        seconds,
+        runs_per_s: if seconds > 0.0 { runs as f64 / seconds } else { f64::NAN },
+    })
+}
+
 fn rel_path(root: &Path, p: &Path) -> String {
     p.strip_prefix(root).unwrap_or(p).display().to_string()
 }
