@@ -539,6 +539,14 @@ fn nightly_end_to_end() {
     for (k, v) in &before {
         assert!(after[k] == *v, "{} changed on rerun", k.display());
     }
+    // one model file as the bank gives the same night as the two-cell bank
+    // of that model (blending a model with itself changes nothing)
+    let one = f.root.join("out-one-model");
+    let mut c = config(&f, &one, None, Some(NIGHTS[0]));
+    c.bank = f.bank.join("slow.json");
+    run_nightly(&c, &CpuBackend).unwrap();
+    let read = |o: &Path| std::fs::read_to_string(o.join(NIGHTS[0]).join("defects.csv")).unwrap();
+    assert_eq!(read(&one), read(&out));
     let tp = fleetgeom::nightly::nightly_throughput(&config(&f, &f.root.join("out-bench"), None, None), &CpuBackend)
         .unwrap();
     assert_eq!((tp.nights, tp.runs), (2, 7));
