@@ -55,6 +55,8 @@ enum Command {
     Bank(BankCommand),
     /// Score a model on recordings with truth: RMS, resolving power, fit, lag, warning test (thesis 3.4).
     Validate(ValidateArgs),
+    /// Network-wide nightly assessment: estimate every run, fuse the passes per line, grade, list defects, trend.
+    Nightly(NightlyArgs),
 }
 
 #[derive(Subcommand)]
@@ -254,6 +256,33 @@ enum BenchDevice {
 }
 
 #[derive(Args)]
+struct NightlyArgs {
+    /// Fleet dataset (line=/date=/vehicle=/run.parquet); may hold lines.json or lines.toml (line geometry).
+    #[arg(long)]
+    fleet: PathBuf,
+    /// Model bank folder with bank.json, or a single model .json (a one-cell bank).
+    #[arg(long)]
+    bank: PathBuf,
+    /// Output folder: one subfolder per night (OUT/<date>/), kept across nights for trends.
+    #[arg(long)]
+    out: PathBuf,
+    /// Only this line.
+    #[arg(long)]
+    line: Option<String>,
+    /// Only this date (YYYY-MM-DD).
+    #[arg(long)]
+    date: Option<String>,
+    /// Only this vehicle.
+    #[arg(long)]
+    vehicle: Option<String>,
+    /// Limits file (TOML) with [grading] and [defects] tables.
+    #[arg(long)]
+    limits: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+#[derive(Args)]
 struct BenchArgs {
     /// cpu: fit vs numpy, filter bank vs scipy; gpu: Gram and filter bank, GPU vs CPU; both.
     #[arg(long, value_enum, default_value_t = BenchDevice::Both)]
@@ -428,7 +457,45 @@ fn run(cli: Cli) -> Result<()> {
             dry_run,
             device,
         }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, &device),
+        Command::Nightly(a) => cmd_nightly(a, cli.quiet),
     }
+}
+
+fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
+    use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
+    let backend = a.device.open()?;
+    let cfg = NightlyConfig {
+        fleet: a.fleet,
+        bank: a.bank,
+        out: a.out,
+        filter: fleetgeom::data::FleetFilter {
+            line: a.line,
+            date: a.date,
+            vehicle: a.vehicle,
+        },
+        limits: a.limits,
+        params: NightlyParams::default(),
+        quiet,
+    };
+    let nights = run_nightly(&cfg, backend.as_ref())?;
+    if nights.is_empty() {
+        bail!("{}: no runs match the filters", cfg.fleet.display());
+    }
+    for n in &nights {
+        for f in &n.failures {
+            eprintln!("skipped {}: {}", f.path.display(), f.reason);
+        }
+        println!(
+            "{}: {} runs used, {} files not used, {} lines, {} defects -> {}",
+            n.date,
+            n.runs_used,
+            n.runs_failed,
+            n.lines,
+            n.defects,
+            n.folder.display()
+        );
+    }
+    Ok(())
 }
 
 /// Prints each failed file on stderr; fails when nothing was usable.
