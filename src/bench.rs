@@ -226,7 +226,10 @@ pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scr
     let mut case = Case {
         name: "filter bank vs scipy lfilter".into(),
         size: format!("{channels} channels x {n} samples, order {order}"),
-        ours: format!("fleetgeom siso_bank (8 lanes, rayon): {:.0} M channel-samples/s", rate / 1e6),
+        ours: format!(
+            "fleetgeom siso_bank (8 lanes, rayon): {:.0} M channel-samples/s",
+            rate / 1e6
+        ),
         ours_median_s: ours,
         peer: None,
         peer_median_s: None,
@@ -254,7 +257,10 @@ pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scr
         Ok(out) if out.status.success() => {
             if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
                 let t = v["median_s"].as_f64();
-                case.peer = Some(format!("scipy {} signal.lfilter per channel", v["scipy"].as_str().unwrap_or("?")));
+                case.peer = Some(format!(
+                    "scipy {} signal.lfilter per channel",
+                    v["scipy"].as_str().unwrap_or("?")
+                ));
                 case.peer_median_s = t;
                 case.speedup = t.map(|t| t / ours);
             }
@@ -286,16 +292,31 @@ pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], model
         cases.push(Case {
             name: "Gram build (6 channels, lags 0..10)".into(),
             size: format!("{n} samples"),
-            ours: format!("{}: {:.1} M samples/s, {:.2} GB/s of f32 input", other.describe(), n as f64 / gpu / 1e6, (n * 24) as f64 / gpu / 1e9),
+            ours: format!(
+                "{}: {:.1} M samples/s, {:.2} GB/s of f32 input",
+                other.describe(),
+                n as f64 / gpu / 1e6,
+                (n * 24) as f64 / gpu / 1e9
+            ),
             ours_median_s: gpu,
-            peer: Some(format!("{}: {:.1} M samples/s", CpuBackend.describe(), n as f64 / cpu / 1e6)),
+            peer: Some(format!(
+                "{}: {:.1} M samples/s",
+                CpuBackend.describe(),
+                n as f64 / cpu / 1e6
+            )),
             peer_median_s: Some(cpu),
             speedup: Some(cpu / gpu),
             note: String::new(),
         });
-        let fit = crate::ident::fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0).expect("fit");
+        let fit = crate::ident::fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0)
+            .expect("fit");
         for &k in models {
-            let bank: Vec<BankModel> = (0..k).map(|i| BankModel { poly: fit.poly.clone(), reverse: i % 2 == 1 }).collect();
+            let bank: Vec<BankModel> = (0..k)
+                .map(|i| BankModel {
+                    poly: fit.poly.clone(),
+                    reverse: i % 2 == 1,
+                })
+                .collect();
             let runs = vec![seg.u.clone()];
             let cpu = median_time(reps, || {
                 std::hint::black_box(CpuBackend.filter_bank(&bank, &runs).expect("cpu filter"));
@@ -309,7 +330,11 @@ pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], model
                 size: format!("{k} models x {n} samples"),
                 ours: format!("{}: {:.1} M model-samples/s", other.describe(), samples / gpu / 1e6),
                 ours_median_s: gpu,
-                peer: Some(format!("{}: {:.1} M model-samples/s", CpuBackend.describe(), samples / cpu / 1e6)),
+                peer: Some(format!(
+                    "{}: {:.1} M model-samples/s",
+                    CpuBackend.describe(),
+                    samples / cpu / 1e6
+                )),
                 peer_median_s: Some(cpu),
                 speedup: Some(cpu / gpu),
                 note: String::new(),

@@ -49,7 +49,13 @@ pub trait Backend: Sync {
     fn describe(&self) -> String;
 
     /// One lagged Gram per cell (`cells` of them) over the segments.
-    fn gram_cells(&self, segments: &[CellSegment], channels: usize, max_lag: usize, cells: usize) -> Result<Vec<LagGram>, ComputeError>;
+    fn gram_cells(
+        &self,
+        segments: &[CellSegment],
+        channels: usize,
+        max_lag: usize,
+        cells: usize,
+    ) -> Result<Vec<LagGram>, ComputeError>;
 
     /// Every model over every run: `out[model * runs.len() + run][channel][t]`;
     /// `runs[r][channel][t]`.
@@ -64,7 +70,13 @@ impl Backend for CpuBackend {
         format!("CPU (rayon, {} threads, f64)", rayon::current_num_threads())
     }
 
-    fn gram_cells(&self, segments: &[CellSegment], channels: usize, max_lag: usize, cells: usize) -> Result<Vec<LagGram>, ComputeError> {
+    fn gram_cells(
+        &self,
+        segments: &[CellSegment],
+        channels: usize,
+        max_lag: usize,
+        cells: usize,
+    ) -> Result<Vec<LagGram>, ComputeError> {
         let fresh = || (0..cells).map(|_| LagGram::new(channels, max_lag)).collect::<Vec<_>>();
         Ok(segments
             .par_iter()
@@ -81,7 +93,9 @@ impl Backend for CpuBackend {
     }
 
     fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
-        let pairs: Vec<(usize, usize)> = (0..models.len()).flat_map(|m| (0..runs.len()).map(move |r| (m, r))).collect();
+        let pairs: Vec<(usize, usize)> = (0..models.len())
+            .flat_map(|m| (0..runs.len()).map(move |r| (m, r)))
+            .collect();
         Ok(pairs
             .par_iter()
             .map(|&(m, r)| simulate_one(&models[m], &runs[r]))
@@ -140,7 +154,13 @@ impl Backend for GpuBackend {
         self.ctx.describe()
     }
 
-    fn gram_cells(&self, segments: &[CellSegment], channels: usize, max_lag: usize, cells: usize) -> Result<Vec<LagGram>, ComputeError> {
+    fn gram_cells(
+        &self,
+        segments: &[CellSegment],
+        channels: usize,
+        max_lag: usize,
+        cells: usize,
+    ) -> Result<Vec<LagGram>, ComputeError> {
         use crate::gpu::{lagged_correlations, Segment};
         let mut data: Vec<f32> = Vec::new();
         let mut table = Vec::new();
@@ -202,13 +222,14 @@ impl Backend for GpuBackend {
             })
             .collect();
         let y = filter_bank(&self.ctx, &fm, &inputs)?;
-        Ok(y
-            .into_iter()
+        Ok(y.into_iter()
             .enumerate()
             .map(|(k, v)| {
                 let ny = models[k / runs.len().max(1)].poly.ny;
                 let n = v.len() / ny.max(1);
-                (0..ny).map(|i| (0..n).map(|t| v[t * ny + i] as f64).collect()).collect()
+                (0..ny)
+                    .map(|i| (0..n).map(|t| v[t * ny + i] as f64).collect())
+                    .collect()
             })
             .collect())
     }

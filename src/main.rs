@@ -464,7 +464,11 @@ fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
     let pb = fleetgeom::batch::progress(read.len(), "estimating", quiet);
     for chunk in read.chunks(64) {
         let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
-        let items: Vec<(&str, &fleetgeom::data::Recording)> = names.iter().map(|n| n.as_str()).zip(chunk.iter().map(|(_, r)| r)).collect();
+        let items: Vec<(&str, &fleetgeom::data::Recording)> = names
+            .iter()
+            .map(|n| n.as_str())
+            .zip(chunk.iter().map(|(_, r)| r))
+            .collect();
         for ((p, _), est) in chunk.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
             let dest = output_path(&a.out, &a.data, p);
             let mut src = std::collections::BTreeMap::new();
@@ -681,11 +685,17 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
     };
     #[cfg(not(feature = "gpu"))]
     let bandwidth: Option<f64> = None;
-    println!("{:<46} {:<34} {:>10} {:>10} {:>8}", "case", "size", "ours s", "peer s", "ratio");
+    println!(
+        "{:<46} {:<34} {:>10} {:>10} {:>8}",
+        "case", "size", "ours s", "peer s", "ratio"
+    );
     for c in &cases {
         let peer = c.peer_median_s.map_or("-".into(), |v| format!("{v:.4}"));
         let ratio = c.speedup.map_or("-".into(), |v| format!("{v:.1}x"));
-        println!("{:<46} {:<34} {:>10.4} {:>10} {:>8}", c.name, c.size, c.ours_median_s, peer, ratio);
+        println!(
+            "{:<46} {:<34} {:>10.4} {:>10} {:>8}",
+            c.name, c.size, c.ours_median_s, peer, ratio
+        );
         println!("    ours: {}", c.ours);
         if let Some(p) = &c.peer {
             println!("    peer: {p}");
@@ -695,7 +705,11 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         }
     }
     if let Some(bw) = bandwidth {
-        println!("copy kernel bandwidth: {:.2} GB/s on {}", bw / 1e9, adapter.as_deref().unwrap_or("?"));
+        println!(
+            "copy kernel bandwidth: {:.2} GB/s on {}",
+            bw / 1e9,
+            adapter.as_deref().unwrap_or("?")
+        );
     }
     let out = serde_json::json!({
         "threads": rayon::current_num_threads(),

@@ -63,13 +63,20 @@ fn fit_and_estimate_agree_on_thesis_sized_problem() {
     let flat = |p: &Poly| p.a.iter().chain(&p.b).flatten().copied().collect::<Vec<f64>>();
     let (fc, fg) = (flat(&cpu.poly), flat(&gpu.poly));
     let scale = fc.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    let worst = fc.iter().zip(&fg).map(|(a, b)| (a - b).abs() / scale).fold(0.0, f64::max);
+    let worst = fc
+        .iter()
+        .zip(&fg)
+        .map(|(a, b)| (a - b).abs() / scale)
+        .fold(0.0, f64::max);
     // An f32 Gram perturbs the normal matrix by about 1e-9 relative after
     // hierarchical summation; the solve amplifies that by the condition
     // number (6e4 here), so the coefficient bound is 1e-4 or 2e-9 x cond.
     let cond = cpu.condition.iter().fold(0.0f64, |m, c| m.max(*c));
     let bound = 1e-4f64.max(2e-9 * cond);
-    assert!(worst <= bound, "coefficient relative error {worst:e} (bound {bound:e}, condition {cond:e})");
+    assert!(
+        worst <= bound,
+        "coefficient relative error {worst:e} (bound {bound:e}, condition {cond:e})"
+    );
     let u: Vec<&[f64]> = seg.u.iter().map(|c| c.as_slice()).collect();
     let (yc, yg) = (cpu.poly.simulate(&u), gpu.poly.simulate(&u));
     for (c, gg) in yc.iter().zip(&yg) {
@@ -83,12 +90,33 @@ fn fit_and_estimate_agree_on_thesis_sized_problem() {
 fn filter_banks_agree() {
     let Some(g) = gpu() else { return };
     let seg: Segment = arx_data(3_001, 9);
-    let fit = fit_segments_with(&CpuBackend, std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 4, 4, 1), 0.0).unwrap();
-    let fir = fit_segments_with(&CpuBackend, std::slice::from_ref(&seg), &Structure::Fir { lead: 3, lag: 5 }, 0.0).unwrap();
+    let fit = fit_segments_with(
+        &CpuBackend,
+        std::slice::from_ref(&seg),
+        &Structure::arx_scalar(3, 3, 4, 4, 1),
+        0.0,
+    )
+    .unwrap();
+    let fir = fit_segments_with(
+        &CpuBackend,
+        std::slice::from_ref(&seg),
+        &Structure::Fir { lead: 3, lag: 5 },
+        0.0,
+    )
+    .unwrap();
     let models = vec![
-        BankModel { poly: fit.poly.clone(), reverse: false },
-        BankModel { poly: fit.poly, reverse: true },
-        BankModel { poly: fir.poly, reverse: false },
+        BankModel {
+            poly: fit.poly.clone(),
+            reverse: false,
+        },
+        BankModel {
+            poly: fit.poly,
+            reverse: true,
+        },
+        BankModel {
+            poly: fir.poly,
+            reverse: false,
+        },
     ];
     let runs: Vec<Vec<Vec<f64>>> = vec![seg.u.clone(), seg.u.iter().map(|c| c[..17].to_vec()).collect()];
     let cpu = CpuBackend.filter_bank(&models, &runs).unwrap();

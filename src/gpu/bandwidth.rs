@@ -74,10 +74,7 @@ mod tests {
         let Some(ctx) = test_context() else { return };
         let rate = copy_bandwidth(&ctx, 1 << 20).expect("probe");
         assert!(rate.is_finite() && rate > 0.0, "{rate}");
-        assert!(matches!(
-            copy_bandwidth(&ctx, 0),
-            Err(GpuError::InvalidInput(_))
-        ));
+        assert!(matches!(copy_bandwidth(&ctx, 0), Err(GpuError::InvalidInput(_))));
     }
 
     #[test]
@@ -85,10 +82,6 @@ mod tests {
     fn copy_throughput() {
         let Some(ctx) = test_context() else { return };
         let rate = copy_bandwidth(&ctx, 64 << 20).expect("probe");
-        eprintln!(
-            "copy on {}: {:.3} GB/s (read + write)",
-            ctx.describe(),
-            rate / 1e9
-        );
+        eprintln!("copy on {}: {:.3} GB/s (read + write)", ctx.describe(), rate / 1e9);
     }
 }

@@ -55,9 +55,7 @@ impl AdapterSummary {
             name: info.name,
             backend: info.backend,
             device_type: info.device_type,
-            driver: format!("{} {}", info.driver, info.driver_info)
-                .trim()
-                .to_string(),
+            driver: format!("{} {}", info.driver, info.driver_info).trim().to_string(),
             max_storage_binding_size: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
         }
@@ -181,11 +179,9 @@ impl GpuContext {
             ..Default::default()
         };
         let (device, queue) =
-            pollster::block_on(adapter.request_device(&desc)).map_err(|source| {
-                GpuError::RequestDevice {
-                    adapter: summary.describe(),
-                    source,
-                }
+            pollster::block_on(adapter.request_device(&desc)).map_err(|source| GpuError::RequestDevice {
+                adapter: summary.describe(),
+                source,
             })?;
         Ok(Some(GpuContext {
             device,
@@ -246,10 +242,7 @@ impl GpuContext {
 
     /// Runs `f` with device errors captured, so that a validation or
     /// out-of-memory error becomes a [`GpuError`] instead of a panic.
-    pub(crate) fn capture<T>(
-        &self,
-        f: impl FnOnce() -> Result<T, GpuError>,
-    ) -> Result<T, GpuError> {
+    pub(crate) fn capture<T>(&self, f: impl FnOnce() -> Result<T, GpuError>) -> Result<T, GpuError> {
         let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
@@ -296,8 +289,7 @@ impl GpuContext {
 
     pub(crate) fn write<T: bytemuck::Pod>(&self, buffer: &wgpu::Buffer, data: &[T]) {
         if !data.is_empty() {
-            self.queue
-                .write_buffer(buffer, 0, bytemuck::cast_slice(data));
+            self.queue.write_buffer(buffer, 0, bytemuck::cast_slice(data));
         }
     }
 
@@ -309,11 +301,7 @@ impl GpuContext {
     }
 
     /// Reads the first `floats` values of a mapped-readable buffer.
-    pub(crate) fn read_f32(
-        &self,
-        staging: &wgpu::Buffer,
-        floats: usize,
-    ) -> Result<Vec<f32>, GpuError> {
+    pub(crate) fn read_f32(&self, staging: &wgpu::Buffer, floats: usize) -> Result<Vec<f32>, GpuError> {
         if floats == 0 {
             return Ok(Vec::new());
         }
@@ -356,24 +344,21 @@ impl GpuContext {
             return k.clone();
         }
         let (layout, pipeline_layout) = self.layout(name, storage, writable);
-        let module = self
-            .device
-            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(name),
-                source: wgpu::ShaderSource::Wgsl(source.into()),
-            });
+        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some(name),
+            source: wgpu::ShaderSource::Wgsl(source.into()),
+        });
         let pipelines = entries
             .iter()
             .map(|entry| {
-                self.device
-                    .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                        label: Some(name),
-                        layout: Some(&pipeline_layout),
-                        module: &module,
-                        entry_point: Some(entry),
-                        compilation_options: Default::default(),
-                        cache: None,
-                    })
+                self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(name),
+                    layout: Some(&pipeline_layout),
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    cache: None,
+                })
             })
             .collect();
         let k = Kernel { layout, pipelines };
@@ -383,12 +368,7 @@ impl GpuContext {
 
     /// A bind group layout of storage buffers (read-only unless listed in
     /// `writable`) after one uniform at binding 0, and its pipeline layout.
-    fn layout(
-        &self,
-        label: &str,
-        storage: usize,
-        writable: &[usize],
-    ) -> (wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+    fn layout(&self, label: &str, storage: usize, writable: &[usize]) -> (wgpu::BindGroupLayout, wgpu::PipelineLayout) {
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,
@@ -413,27 +393,19 @@ impl GpuContext {
                 count: None,
             });
         }
-        let bgl = self
-            .device
-            .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(label),
-                entries: &entries,
-            });
-        let pl = self
-            .device
-            .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some(label),
-                bind_group_layouts: &[Some(&bgl)],
-                immediate_size: 0,
-            });
+        let bgl = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some(label),
+            entries: &entries,
+        });
+        let pl = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(label),
+            bind_group_layouts: &[Some(&bgl)],
+            immediate_size: 0,
+        });
         (bgl, pl)
     }
 
-    pub(crate) fn bind_group(
-        &self,
-        layout: &wgpu::BindGroupLayout,
-        buffers: &[&wgpu::Buffer],
-    ) -> wgpu::BindGroup {
+    pub(crate) fn bind_group(&self, layout: &wgpu::BindGroupLayout, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()

@@ -45,10 +45,7 @@ impl FilterModel {
             return (0, 0);
         }
         let last = self.b_first_lag as i64 + self.nb() as i64 - 1;
-        (
-            last.max(0) as usize,
-            (-(self.b_first_lag as i64)).max(0) as usize,
-        )
+        (last.max(0) as usize, (-(self.b_first_lag as i64)).max(0) as usize)
     }
 }
 
@@ -173,10 +170,7 @@ fn validate(models: &[FilterModel], runs: &[RunInput]) -> Result<usize, GpuError
             ));
         }
         if m.b.len() % (m.ny * m.nu) != 0 {
-            return bad(format!(
-                "b has {} values, not a multiple of ny * nu",
-                m.b.len()
-            ));
+            return bad(format!("b has {} values, not a multiple of ny * nu", m.b.len()));
         }
         if m.b_first_lag.unsigned_abs() > MAX_LAG {
             return bad(format!("b_first_lag {} beyond +-{MAX_LAG}", m.b_first_lag));
@@ -241,11 +235,7 @@ fn plan_groups(
     let mut groups: Vec<Group> = Vec::new();
     for reverse in [false, true] {
         let mut current: Option<Group> = None;
-        for (k, m) in models
-            .iter()
-            .enumerate()
-            .filter(|(_, m)| m.reverse == reverse)
-        {
+        for (k, m) in models.iter().enumerate().filter(|(_, m)| m.reverse == reverse) {
             let (h, mm) = free_responses(m, chunk_len);
             let size = m.a.len() + m.b.len() + h.len() + mm.len();
             if size > floats {
@@ -253,10 +243,7 @@ fn plan_groups(
                     "model {k}: {size} coefficients and free responses exceed the buffer budget"
                 )));
             }
-            if current
-                .as_ref()
-                .is_some_and(|g| g.coef.len() + size > floats)
-            {
+            if current.as_ref().is_some_and(|g| g.coef.len() + size > floats) {
                 groups.extend(current.take());
             }
             let g = current.get_or_insert_with(|| Group {
@@ -334,15 +321,9 @@ fn run_plan(
     if models.is_empty() {
         return Ok((out, stats));
     }
-    let chunk_len = cfg
-        .chunk_len
-        .max(models.iter().map(|m| m.na).max().unwrap_or(0))
-        .max(1);
+    let chunk_len = cfg.chunk_len.max(models.iter().map(|m| m.na).max().unwrap_or(0)).max(1);
     let floats = (budget / 4) as usize;
-    for (gi, g) in plan_groups(models, nu, chunk_len, cfg, budget)?
-        .iter()
-        .enumerate()
-    {
+    for (gi, g) in plan_groups(models, nu, chunk_len, cfg, budget)?.iter().enumerate() {
         let ny_sum: usize = g.descs.iter().map(|d| d.ny as usize).sum();
         let ns_sum: usize = g.descs.iter().map(|d| (d.ny * d.na) as usize).sum();
         // Window start and carried states per run (states per member).
@@ -400,9 +381,7 @@ fn run_plan(
                 if g.reverse {
                     for t in lo..hi {
                         let p = run.len - 1 - t;
-                        batch
-                            .input
-                            .extend_from_slice(&run.data[p * nu..(p + 1) * nu]);
+                        batch.input.extend_from_slice(&run.data[p * nu..(p + 1) * nu]);
                     }
                 } else {
                     batch.input.extend_from_slice(&run.data[lo * nu..hi * nu]);
@@ -437,18 +416,12 @@ fn run_plan(
                 let len = runs[r].len;
                 let mut next = Vec::with_capacity(g.members.len());
                 for (mi, &k) in g.members.iter().enumerate() {
-                    let job = jobs
-                        .next()
-                        .ok_or_else(|| GpuError::Device("job table".into()))?;
+                    let job = jobs.next().ok_or_else(|| GpuError::Device("job table".into()))?;
                     let ny = models[k].ny;
                     let win = &y[job.out_off as usize..job.out_off as usize + (w1 - w0) * ny];
                     let dst = &mut out[k * nruns + r];
                     for (tau, v) in win.chunks_exact(ny).enumerate() {
-                        let t = if g.reverse {
-                            len - 1 - (w0 + tau)
-                        } else {
-                            w0 + tau
-                        };
+                        let t = if g.reverse { len - 1 - (w0 + tau) } else { w0 + tau };
                         dst[t * ny..(t + 1) * ny].copy_from_slice(v);
                     }
                     if w1 < len {
@@ -471,11 +444,7 @@ fn run_plan(
 
 /// [`filter_bank_with`] with the default chunking; output `[model * R + run]`,
 /// time-major ny channels.
-pub fn filter_bank(
-    ctx: &GpuContext,
-    models: &[FilterModel],
-    runs: &[RunInput],
-) -> Result<Vec<Vec<f32>>, GpuError> {
+pub fn filter_bank(ctx: &GpuContext, models: &[FilterModel], runs: &[RunInput]) -> Result<Vec<Vec<f32>>, GpuError> {
     filter_bank_with(ctx, models, runs, &FilterConfig::default()).map(|(y, _)| y)
 }
 
@@ -496,16 +465,8 @@ impl Buffers {
     fn new(ctx: &GpuContext, b: &Batch) -> Buffers {
         let bytes = |floats: usize| 4 * floats as u64;
         Buffers {
-            models: ctx.storage_buffer(
-                "filter models",
-                std::mem::size_of_val(b.descs) as u64,
-                false,
-            ),
-            jobs: ctx.storage_buffer(
-                "filter jobs",
-                std::mem::size_of_val(&b.jobs[..]) as u64,
-                false,
-            ),
+            models: ctx.storage_buffer("filter models", std::mem::size_of_val(b.descs) as u64, false),
+            jobs: ctx.storage_buffer("filter jobs", std::mem::size_of_val(&b.jobs[..]) as u64, false),
             chunks: ctx.storage_buffer("filter chunks", 8 * b.chunks.len() as u64, false),
             coef: ctx.storage_buffer("filter coefficients", bytes(b.coef.len()), false),
             input: ctx.storage_buffer("filter input", bytes(b.input.len()), false),
@@ -555,13 +516,7 @@ pub fn filter_bank_with(
     let budget = ctx.buffer_budget(cfg.max_buffer_bytes);
     let mut io = FilterStats::default();
     let (y, plan) = ctx.capture(|| {
-        let kernel = ctx.kernel(
-            "filter",
-            SHADER,
-            7,
-            &[6, 7],
-            &["fir", "zero_state", "carry", "correct"],
-        );
+        let kernel = ctx.kernel("filter", SHADER, 7, &[6, 7], &["fir", "zero_state", "carry", "correct"]);
         let mut bufs: Option<(Buffers, wgpu::BindGroup)> = None;
         let mut loaded_group = None;
         let mut exec = |b: &Batch| -> Result<Vec<f32>, GpuError> {
@@ -571,8 +526,7 @@ pub fn filter_bank_with(
                 let bind = ctx.bind_group(
                     &kernel.layout,
                     &[
-                        &nb.params, &nb.models, &nb.jobs, &nb.chunks, &nb.coef, &nb.input,
-                        &nb.output, &nb.states,
+                        &nb.params, &nb.models, &nb.jobs, &nb.chunks, &nb.coef, &nb.input, &nb.output, &nb.states,
                     ],
                 );
                 bufs = Some((nb, bind));
@@ -599,10 +553,9 @@ pub fn filter_bank_with(
             ctx.write(&bb.chunks, &b.chunks);
             ctx.write(&bb.input, &b.input);
             ctx.write(&bb.states, &b.states);
-            io.bytes_uploaded += (16
-                + std::mem::size_of_val(&b.jobs[..])
-                + 8 * b.chunks.len()
-                + 4 * (b.input.len() + b.states.len())) as u64;
+            io.bytes_uploaded +=
+                (16 + std::mem::size_of_val(&b.jobs[..]) + 8 * b.chunks.len() + 4 * (b.input.len() + b.states.len()))
+                    as u64;
             let max = ctx.max_groups();
             let nch = b.chunks.len() as u64;
             let dispatch = [
@@ -810,14 +763,7 @@ mod tests {
     /// A stable MIMO ARX model: A(q) lower triangular, so det A(q) is the
     /// product of its diagonal polynomials, each built from sections with
     /// poles of radius < 0.9 (stable by construction).
-    fn stable_model(
-        rng: &mut Rng,
-        ny: usize,
-        nu: usize,
-        na: usize,
-        nb: usize,
-        lag: i32,
-    ) -> FilterModel {
+    fn stable_model(rng: &mut Rng, ny: usize, nu: usize, na: usize, nb: usize, lag: i32) -> FilterModel {
         let mut a = vec![0.0f32; na * ny * ny];
         for o in 0..ny {
             let mut poly = vec![1.0f64];
@@ -905,8 +851,7 @@ mod tests {
                     let mut v = if t == 0 && o == c { 1.0 } else { 0.0 };
                     for k in 1..=na.min(t) {
                         for p in 0..ny {
-                            v -= m.a[((k - 1) * ny + o) * ny + p] as f64
-                                * h[((t - k) * ny + p) * ny + c];
+                            v -= m.a[((k - 1) * ny + o) * ny + p] as f64 * h[((t - k) * ny + p) * ny + c];
                         }
                     }
                     h[(t * ny + o) * ny + c] = v;
@@ -1030,10 +975,7 @@ mod tests {
         let ok = RunInput { data: &u, len: 10 };
         let short = RunInput { data: &u, len: 11 };
         assert!(filter_ref(&m, &ok).is_ok());
-        assert!(matches!(
-            filter_ref(&m, &short),
-            Err(GpuError::InvalidInput(_))
-        ));
+        assert!(matches!(filter_ref(&m, &short), Err(GpuError::InvalidInput(_))));
         let mut bad_a = m.clone();
         bad_a.a.pop();
         let mut bad_nu = m.clone();
@@ -1099,13 +1041,7 @@ mod tests {
         for (k, m) in models.iter().enumerate() {
             for (r, run) in runs.iter().enumerate() {
                 let want = filter_ref(m, run).expect("valid");
-                assert_series(
-                    &format!("model {k} run {r}"),
-                    &gpu[k * runs.len() + r],
-                    &want,
-                    m,
-                    1e-6,
-                );
+                assert_series(&format!("model {k} run {r}"), &gpu[k * runs.len() + r], &want, m, 1e-6);
             }
         }
         let (empty, st) = filter_bank_with(&ctx, &models, &[], &cfg).expect("no runs");
@@ -1121,9 +1057,7 @@ mod tests {
         let Some(ctx) = test_context() else { return };
         let mut rng = Rng::new(4);
         let nu = 3;
-        let mut models: Vec<FilterModel> = (0..2)
-            .map(|_| stable_model(&mut rng, 3, nu, 10, 20, 1))
-            .collect();
+        let mut models: Vec<FilterModel> = (0..2).map(|_| stable_model(&mut rng, 3, nu, 10, 20, 1)).collect();
         models.extend((0..2).map(|_| stable_model(&mut rng, 3, nu, 0, 81, -40)));
         let data = random_runs(&mut rng, nu, &[1 << 17; 4]);
         let runs = inputs(&data, nu);

@@ -87,13 +87,7 @@ struct Chunk {
     count: usize,
 }
 
-fn validate(
-    data: &[f32],
-    channels: usize,
-    segments: &[Segment],
-    max_lag: usize,
-    cells: usize,
-) -> Result<(), GpuError> {
+fn validate(data: &[f32], channels: usize, segments: &[Segment], max_lag: usize, cells: usize) -> Result<(), GpuError> {
     if channels == 0 {
         return Err(GpuError::InvalidInput("zero channels".into()));
     }
@@ -214,16 +208,8 @@ pub fn lagged_correlations(
     max_lag: usize,
     cells: usize,
 ) -> Result<Vec<f64>, GpuError> {
-    lagged_correlations_with(
-        ctx,
-        data,
-        channels,
-        segments,
-        max_lag,
-        cells,
-        &GramConfig::default(),
-    )
-    .map(|(sums, _)| sums)
+    lagged_correlations_with(ctx, data, channels, segments, max_lag, cells, &GramConfig::default())
+        .map(|(sums, _)| sums)
 }
 
 /// The lagged sums on the GPU, streaming the data through buffers of at most
@@ -265,8 +251,7 @@ pub fn lagged_correlations_with(
         let pbuf = ctx.storage_buffer("gram partials", pbytes, true);
         let staging = ctx.staging_buffer("gram readback", pbytes);
         let ubuf = ctx.uniform_buffer("gram params", std::mem::size_of::<Params>() as u64);
-        stats.peak_device_bytes =
-            zbuf.size() + bbuf.size() + pbuf.size() + staging.size() + ubuf.size();
+        stats.peak_device_bytes = zbuf.size() + bbuf.size() + pbuf.size() + staging.size() + ubuf.size();
         let kernel = ctx.kernel("gram", SHADER, 3, &[3], &["main"]);
         let bind = ctx.bind_group(&kernel.layout, &[&ubuf, &zbuf, &bbuf, &pbuf]);
 
@@ -442,24 +427,14 @@ mod tests {
     /// Sum of |terms| of each coefficient: the reference on |z|.
     fn abs_sums(case: &Case) -> Vec<f64> {
         let abs: Vec<f32> = case.data.iter().map(|v| v.abs()).collect();
-        lagged_correlations_ref(
-            &abs,
-            case.channels,
-            &case.segments,
-            case.max_lag,
-            case.cells,
-        )
-        .expect("valid case")
+        lagged_correlations_ref(&abs, case.channels, &case.segments, case.max_lag, case.cells).expect("valid case")
     }
 
     fn assert_close(what: &str, got: &[f64], want: &[f64], scale: &[f64], rel: f64) {
         assert_eq!(got.len(), want.len(), "{what}: length");
         for (k, ((g, w), s)) in got.iter().zip(want).zip(scale).enumerate() {
             let tol = rel * s + 1e-30;
-            assert!(
-                (g - w).abs() <= tol,
-                "{what}: coefficient {k}: {g} vs {w} (tol {tol})"
-            );
+            assert!((g - w).abs() <= tol, "{what}: coefficient {k}: {g} vs {w} (tol {tol})");
         }
     }
 
@@ -480,9 +455,7 @@ mod tests {
         let s = lagged_correlations_ref(&data, 2, &seg, 3, 1).expect("valid");
         for d in 0..=3usize {
             let sign = if d % 2 == 0 { 1.0 } else { -1.0 };
-            let alt: f64 = (3..n)
-                .map(|t| if (t - d) % 2 == 0 { 1.0 } else { -1.0 })
-                .sum();
+            let alt: f64 = (3..n).map(|t| if (t - d) % 2 == 0 { 1.0 } else { -1.0 }).sum();
             assert_eq!(s[d * 4], 8.0);
             assert_eq!(s[d * 4 + 1], alt);
             assert_eq!(s[d * 4 + 3], sign * 8.0);
@@ -501,11 +474,8 @@ mod tests {
                 tile_len: 1 + (rng.uniform() * 40.0) as usize,
                 max_buffer_bytes: None,
             };
-            let twin =
-                lagged_correlations_twin(&case.data, c, &case.segments, lag, case.cells, &cfg)
-                    .expect("valid");
-            let reference = lagged_correlations_ref(&case.data, c, &case.segments, lag, case.cells)
-                .expect("valid");
+            let twin = lagged_correlations_twin(&case.data, c, &case.segments, lag, case.cells, &cfg).expect("valid");
+            let reference = lagged_correlations_ref(&case.data, c, &case.segments, lag, case.cells).expect("valid");
             assert_close("twin", &twin, &reference, &abs_sums(&case), 1e-5);
         }
     }
@@ -519,17 +489,9 @@ mod tests {
             start,
             cell,
         };
-        for bad in [
-            seg(0, 10, 2, 0),
-            seg(15, 10, 4, 0),
-            seg(0, 10, 4, 2),
-            seg(0, 5, 6, 0),
-        ] {
+        for bad in [seg(0, 10, 2, 0), seg(15, 10, 4, 0), seg(0, 10, 4, 2), seg(0, 5, 6, 0)] {
             let r = lagged_correlations_ref(&data, 2, &[bad], 4, 2);
-            assert!(
-                matches!(r, Err(GpuError::InvalidInput(_))),
-                "{bad:?}: {r:?}"
-            );
+            assert!(matches!(r, Err(GpuError::InvalidInput(_))), "{bad:?}: {r:?}");
         }
         assert!(matches!(
             lagged_correlations_ref(&data, 3, &[], 0, 1),
@@ -579,25 +541,14 @@ mod tests {
                 tile_len: 1 + (rng.uniform() * 50.0) as usize,
                 max_buffer_bytes: Some(4 * cap as u64),
             };
-            let (gpu, stats) = lagged_correlations_with(
-                &ctx,
-                &case.data,
-                c,
-                &case.segments,
-                lag,
-                case.cells,
-                &cfg,
-            )
-            .expect("gpu run");
+            let (gpu, stats) =
+                lagged_correlations_with(&ctx, &case.data, c, &case.segments, lag, case.cells, &cfg).expect("gpu run");
             assert!(
                 stats.chunks >= stats.blocks.div_ceil(2) && stats.chunks > 1,
                 "round {round}: {stats:?}"
             );
-            let twin =
-                lagged_correlations_twin(&case.data, c, &case.segments, lag, case.cells, &cfg)
-                    .expect("valid");
-            let reference = lagged_correlations_ref(&case.data, c, &case.segments, lag, case.cells)
-                .expect("valid");
+            let twin = lagged_correlations_twin(&case.data, c, &case.segments, lag, case.cells, &cfg).expect("valid");
+            let reference = lagged_correlations_ref(&case.data, c, &case.segments, lag, case.cells).expect("valid");
             let scale = abs_sums(&case);
             assert_close("gpu vs twin", &gpu, &twin, &scale, 1e-5);
             assert_close("gpu vs reference", &gpu, &reference, &scale, 1e-5);
@@ -610,10 +561,8 @@ mod tests {
         let mut rng = Rng::new(3);
         // 16 channels, lag 40: 1536 slots, six workgroups per block.
         let case = random_case(&mut rng, 16, 40, 150);
-        let gpu = lagged_correlations(&ctx, &case.data, 16, &case.segments, 40, case.cells)
-            .expect("gpu run");
-        let reference =
-            lagged_correlations_ref(&case.data, 16, &case.segments, 40, case.cells).expect("valid");
+        let gpu = lagged_correlations(&ctx, &case.data, 16, &case.segments, 40, case.cells).expect("gpu run");
+        let reference = lagged_correlations_ref(&case.data, 16, &case.segments, 40, case.cells).expect("valid");
         assert_close("gpu 16x40", &gpu, &reference, &abs_sums(&case), 1e-5);
     }
 
@@ -627,8 +576,7 @@ mod tests {
                 max_buffer_bytes: cap,
                 ..GramConfig::default()
             };
-            lagged_correlations_with(&ctx, &case.data, 6, &case.segments, 10, case.cells, &cfg)
-                .expect("gpu run")
+            lagged_correlations_with(&ctx, &case.data, 6, &case.segments, 10, case.cells, &cfg).expect("gpu run")
         };
         let (whole, one) = run(None);
         let cap = 64 * 1024;
@@ -640,9 +588,7 @@ mod tests {
         assert!(many.bytes_uploaded >= 4 * case.data.len() as u64 / 2);
         assert_close("streamed", &streamed, &whole, &abs_sums(&case), 1e-6);
         // Empty input: nothing to do, zeros back.
-        let (empty, st) =
-            lagged_correlations_with(&ctx, &[], 6, &[], 10, 2, &GramConfig::default())
-                .expect("empty");
+        let (empty, st) = lagged_correlations_with(&ctx, &[], 6, &[], 10, 2, &GramConfig::default()).expect("empty");
         assert_eq!(empty, vec![0.0; 2 * 11 * 36]);
         assert_eq!(st.chunks, 0);
     }
@@ -668,8 +614,7 @@ mod tests {
         let cfg = GramConfig::default();
         lagged_correlations_with(&ctx, &data, c, &segs, lag, 2, &cfg).expect("warm-up");
         let start = std::time::Instant::now();
-        let (_, stats) =
-            lagged_correlations_with(&ctx, &data, c, &segs, lag, 2, &cfg).expect("gpu run");
+        let (_, stats) = lagged_correlations_with(&ctx, &data, c, &segs, lag, 2, &cfg).expect("gpu run");
         let secs = start.elapsed().as_secs_f64();
         let cpu = std::time::Instant::now();
         lagged_correlations_twin(&data, c, &segs, lag, 2, &cfg).expect("twin");

@@ -119,7 +119,14 @@ fn lanes(filters: &[Siso], inputs: &[&[f64]], g: &[(usize, usize)]) -> Vec<Vec<f
 /// (checked at run time, so the binary still runs on any x86-64).
 /// `ub[t + shift - j]` is the input of term j at output sample t;
 /// `yb[na + t]` receives output t, `yb[..na]` holds the previous outputs.
-fn kernel(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]], yb: &mut [[f64; LANES]], len: usize) {
+fn kernel(
+    a: &[[f64; LANES]],
+    b: &[[f64; LANES]],
+    shift: i64,
+    ub: &[[f64; LANES]],
+    yb: &mut [[f64; LANES]],
+    len: usize,
+) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the feature the function is compiled for was detected above.
@@ -131,7 +138,14 @@ fn kernel(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn kernel_avx2(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]], yb: &mut [[f64; LANES]], len: usize) {
+fn kernel_avx2(
+    a: &[[f64; LANES]],
+    b: &[[f64; LANES]],
+    shift: i64,
+    ub: &[[f64; LANES]],
+    yb: &mut [[f64; LANES]],
+    len: usize,
+) {
     kernel_body(a, b, shift, ub, yb, len)
 }
 
@@ -140,7 +154,14 @@ fn kernel_avx2(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; L
 /// Plain multiplies and adds (no fused multiply-add): every processor path
 /// gives the same bytes.
 #[inline(always)]
-fn kernel_body(a: &[[f64; LANES]], b: &[[f64; LANES]], shift: i64, ub: &[[f64; LANES]], yb: &mut [[f64; LANES]], len: usize) {
+fn kernel_body(
+    a: &[[f64; LANES]],
+    b: &[[f64; LANES]],
+    shift: i64,
+    ub: &[[f64; LANES]],
+    yb: &mut [[f64; LANES]],
+    len: usize,
+) {
     let na = a.len();
     for t in 0..len {
         let base = (t as i64 + shift) as usize;

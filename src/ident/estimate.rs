@@ -3,13 +3,13 @@
 
 use super::channels::Output;
 use super::fit::{prepare, Prepared, MIN_SPEED_MPS};
-use super::structure::Structure;
-use crate::compute::{Backend, BankModel, CpuBackend};
-use rayon::prelude::*;
 use super::model::Model;
+use super::structure::Structure;
 use super::IdentError;
+use crate::compute::{Backend, BankModel, CpuBackend};
 use crate::data::table::{write_table, Column};
 use crate::data::{DataError, Recording};
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -37,12 +37,30 @@ impl Model {
 
     /// Estimates many recordings at once: their inputs go to the backend as
     /// one filter bank (on the GPU, one dispatch for the whole batch).
-    pub fn estimate_batch(&self, items: &[(&str, &Recording)], backend: &dyn Backend) -> Vec<Result<Estimate, IdentError>> {
+    pub fn estimate_batch(
+        &self,
+        items: &[(&str, &Recording)],
+        backend: &dyn Backend,
+    ) -> Vec<Result<Estimate, IdentError>> {
         let prepared: Vec<Result<Prepared, IdentError>> = items
             .par_iter()
-            .map(|(name, rec)| prepare(rec, &self.inputs, &self.outputs, self.sample_rate_hz, self.target_band, false, name))
+            .map(|(name, rec)| {
+                prepare(
+                    rec,
+                    &self.inputs,
+                    &self.outputs,
+                    self.sample_rate_hz,
+                    self.target_band,
+                    false,
+                    name,
+                )
+            })
             .collect();
-        let runs: Vec<Vec<Vec<f64>>> = prepared.iter().filter_map(|p| p.as_ref().ok()).map(|p| p.u.clone()).collect();
+        let runs: Vec<Vec<Vec<f64>>> = prepared
+            .iter()
+            .filter_map(|p| p.as_ref().ok())
+            .map(|p| p.u.clone())
+            .collect();
         let bank = [BankModel {
             poly: self.poly(),
             reverse: self.reverse,

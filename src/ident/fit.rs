@@ -4,11 +4,11 @@
 use super::channels::{ChannelError, InputExpr, Output};
 use super::filter::Poly;
 use super::gram::LagGram;
-use crate::compute::{Backend, CellSegment, CpuBackend};
 use super::model::{Model, Scales, TargetBand, Training, MODEL_FORMAT};
 use super::solve::{solve_normal, Method, POOR_CONDITION};
 use super::structure::Structure;
 use super::IdentError;
+use crate::compute::{Backend, CellSegment, CpuBackend};
 use crate::data::resample::{interp, resample};
 use crate::data::Recording;
 use rayon::prelude::*;

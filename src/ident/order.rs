@@ -4,10 +4,10 @@
 
 use super::fit::{build_gram, channel_scales, Segment};
 use super::gram::LagGram;
-use crate::compute::CpuBackend;
 use super::solve::{nested_rss, prefix_solution};
 use super::structure::Structure;
 use super::IdentError;
+use crate::compute::CpuBackend;
 use serde::Serialize;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum, Default)]

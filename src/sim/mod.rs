@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 use crate::data::{Recording, RecordingMeta, Track, Truth};
 use crate::rng::Rng;
 use crate::vehicle::{
-    default_sensors, specific_force, AntiAlias, Inputs, Model, RailInput, SensorSpec, State,
-    VehicleError, VehicleParams, CAR, NQ,
+    default_sensors, specific_force, AntiAlias, Inputs, Model, RailInput, SensorSpec, State, VehicleError,
+    VehicleParams, CAR, NQ,
 };
 use motion::Motion;
 
@@ -255,11 +255,7 @@ fn step_for(rate_hz: f64) -> (f64, usize) {
 }
 
 /// Runs `vehicle` over `track` as `run` says and returns the recording.
-pub fn simulate(
-    track: &Track,
-    vehicle: &VehicleParams,
-    run: &RunConfig,
-) -> Result<Recording, SimError> {
+pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Result<Recording, SimError> {
     let fs = run.sample_rate_hz;
     if !(fs.is_finite() && fs > 0.0) {
         return Err(cfg("sample_rate_hz", "must be positive"));
@@ -272,10 +268,7 @@ pub fn simulate(
     }
     let extra = run.added_mass_kg();
     if !(extra.is_finite() && extra >= 0.0) {
-        return Err(cfg(
-            "extra_mass_kg",
-            "total added mass must not be negative",
-        ));
+        return Err(cfg("extra_mass_kg", "total added mass must not be negative"));
     }
     for (f, v) in [
         ("noise_ug_rthz", run.noise_ug_rthz),
@@ -287,10 +280,7 @@ pub fn simulate(
     }
     let x_end = run.start_m + run.length_m;
     if track.len() < 2 || track.dx.is_nan() || track.dx <= 0.0 {
-        return Err(cfg(
-            "track",
-            "needs at least two samples and a positive step",
-        ));
+        return Err(cfg("track", "needs at least two samples and a positive step"));
     }
     let (t0, t1) = (track.x(0), track.x(track.len() - 1));
     if run.start_m < t0 || x_end > t1 {
@@ -304,34 +294,22 @@ pub fn simulate(
     let (dt, decim) = step_for(fs);
     let cutoff = run.anti_alias_hz.unwrap_or(0.4 * fs);
     if !(cutoff > 0.0 && cutoff < 0.5 / dt) {
-        return Err(cfg(
-            "anti_alias_hz",
-            "must lie between 0 and half the integrator rate",
-        ));
+        return Err(cfg("anti_alias_hz", "must lie between 0 and half the integrator rate"));
     }
     let model = Model::new(vehicle, extra, dt)?;
     let mut motion = Motion::new(run.speed_profile()?, run.stop_dwell_s, run.start_m)?;
-    let sensors = run
-        .sensors
-        .clone()
-        .unwrap_or_else(|| default_sensors(vehicle));
+    let sensors = run.sensors.clone().unwrap_or_else(|| default_sensors(vehicle));
     if sensors.is_empty() {
         return Err(cfg("sensors", "needs at least one sensor"));
     }
     let mut names = BTreeMap::new();
     for (i, sp) in sensors.iter().enumerate() {
         if names.insert(sp.channel(), i).is_some() {
-            return Err(cfg(
-                "sensors",
-                &format!("channel {} appears twice", sp.channel()),
-            ));
+            return Err(cfg("sensors", &format!("channel {} appears twice", sp.channel())));
         }
     }
     let pos: Vec<[f64; 3]> = sensors.iter().map(|s| s.position(vehicle)).collect();
-    let mut filters: Vec<AntiAlias> = sensors
-        .iter()
-        .map(|_| AntiAlias::new(cutoff, 1.0 / dt))
-        .collect();
+    let mut filters: Vec<AntiAlias> = sensors.iter().map(|_| AntiAlias::new(cutoff, 1.0 / dt)).collect();
     let mut out: Vec<Vec<f64>> = vec![Vec::new(); sensors.len()];
     let (mut ts, mut xs, mut vs) = (Vec::new(), Vec::new(), Vec::new());
     let mut n = 0usize;
@@ -410,11 +388,7 @@ pub fn simulate(
         direction: run.direction.clone(),
         date: run.date.clone(),
         run_id: run.run_id.clone(),
-        sensors: sensors
-            .iter()
-            .zip(&pos)
-            .map(|(s, p)| (s.channel(), *p))
-            .collect(),
+        sensors: sensors.iter().zip(&pos).map(|(s, p)| (s.channel(), *p)).collect(),
     };
     Ok(Recording {
         meta,
@@ -450,28 +424,18 @@ mod tests {
 
     /// A few incommensurate sines, mm, amplitude ~`amp`, wavelengths 4-60 m.
     fn rough(amp: f64, phase: f64, x: f64) -> f64 {
-        [
-            (4.3, 0.3),
-            (7.9, 0.6),
-            (13.1, 1.0),
-            (29.0, 1.0),
-            (61.0, 0.8),
-        ]
-        .iter()
-        .map(|&(l, a)| amp * a * (TAU * x / l + phase * l).sin())
-        .sum()
+        [(4.3, 0.3), (7.9, 0.6), (13.1, 1.0), (29.0, 1.0), (61.0, 0.8)]
+            .iter()
+            .map(|&(l, a)| amp * a * (TAU * x / l + phase * l).sin())
+            .sum()
     }
 
     /// State at every output sample of a run.
     fn states(track: &Track, p: &VehicleParams, run: &RunConfig) -> Vec<State> {
         let (dt, decim) = step_for(run.sample_rate_hz);
         let model = Model::new(p, run.added_mass_kg(), dt).expect("model");
-        let mut motion = Motion::new(
-            run.speed_profile().expect("speed"),
-            run.stop_dwell_s,
-            run.start_m,
-        )
-        .expect("motion");
+        let mut motion =
+            Motion::new(run.speed_profile().expect("speed"), run.stop_dwell_s, run.start_m).expect("motion");
         let x_end = run.start_m + run.length_m;
         let mut out = Vec::new();
         let mut until_out = 0;
@@ -504,8 +468,7 @@ mod tests {
         }
         // Cramer's rule on the 3x3 normal equations.
         let det = |m: &[[f64; 3]; 3]| {
-            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
                 + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
         };
         let d = det(&ata);
@@ -551,11 +514,7 @@ mod tests {
     fn symmetric_and_antisymmetric_inputs_decouple() {
         let p = preset("e2").expect("e2");
         let run = short_run(25.0, 250.0);
-        let sym = track(
-            300.0,
-            0.1,
-            |c, x| if c >= 2 { rough(1.0, 0.0, x) } else { 0.0 },
-        );
+        let sym = track(300.0, 0.1, |c, x| if c >= 2 { rough(1.0, 0.0, x) } else { 0.0 });
         let anti = track(300.0, 0.1, |c, x| match c {
             2 => rough(1.0, 0.0, x),
             3 => -rough(1.0, 0.0, x),
@@ -575,10 +534,7 @@ mod tests {
             assert!(bounce > 1e-5 && roll > 1e-6, "body {body}: {bounce} {roll}");
             for dof in [1, 3, 5] {
                 let v = spread(&s_sym, o + dof);
-                assert!(
-                    v < 1e-12,
-                    "symmetric input moved body {body} dof {dof}: {v}"
-                );
+                assert!(v < 1e-12, "symmetric input moved body {body} dof {dof}: {v}");
             }
             for dof in [2, 4] {
                 let v = spread(&s_anti, o + dof);
@@ -634,13 +590,17 @@ mod tests {
 
             let v = f * lam;
             let dur = 14.0;
-            let t = track(v * dur + 60.0, 0.02, |c, x| {
-                if c >= 2 {
-                    (TAU * x / lam).sin()
-                } else {
-                    0.0
-                }
-            });
+            let t = track(
+                v * dur + 60.0,
+                0.02,
+                |c, x| {
+                    if c >= 2 {
+                        (TAU * x / lam).sin()
+                    } else {
+                        0.0
+                    }
+                },
+            );
             let mut run = short_run(v, v * dur);
             run.sensors = Some(vec![SensorSpec {
                 place: "centre".into(),
@@ -654,10 +614,7 @@ mod tests {
             let rec = simulate(&t, &p, &run).expect("sim");
             let a = &rec.acc["acc_vert_centre"];
             let got = amplitude(a, 200.0, f, 200 * 7) / (w * w * 1e-3);
-            assert!(
-                ((got - want) / want).abs() < 0.02,
-                "{f} Hz: {got} vs {want}"
-            );
+            assert!(((got - want) / want).abs() < 0.02, "{f} Hz: {got} vs {want}");
         }
     }
 
@@ -667,31 +624,19 @@ mod tests {
         let aw = p.geometry.semi_wheelbase;
         let v = 20.0;
         let resp = |lam: f64| {
-            let t = track(330.0, 0.02, |c, x| {
-                if c >= 2 {
-                    (TAU * x / lam).sin()
-                } else {
-                    0.0
-                }
-            });
+            let t = track(330.0, 0.02, |c, x| if c >= 2 { (TAU * x / lam).sin() } else { 0.0 });
             let s = states(&t, &p, &short_run(v, 280.0));
             // Leading bogie's coordinates.
             let o = 6;
             let z: Vec<f64> = s.iter().map(|st| st[o + 2]).collect();
             let pitch: Vec<f64> = s.iter().map(|st| st[o + 4] * aw).collect();
             let f = v / lam;
-            (
-                amplitude(&z, 200.0, f, 600),
-                amplitude(&pitch, 200.0, f, 600),
-            )
+            (amplitude(&z, 200.0, f, 600), amplitude(&pitch, 200.0, f, 600))
         };
         let (z_two, pitch_two) = resp(4.0 * aw);
         let (z_one, pitch_one) = resp(2.0 * aw);
         assert!(z_two < 0.03 * z_one, "bounce {z_two} vs {z_one}");
-        assert!(
-            pitch_one < 0.03 * pitch_two,
-            "pitch {pitch_one} vs {pitch_two}"
-        );
+        assert!(pitch_one < 0.03 * pitch_two, "pitch {pitch_one} vs {pitch_two}");
     }
 
     #[test]
@@ -734,12 +679,7 @@ mod tests {
         let t = track(400.0, 0.25, |c, x| rough(1.0, c as f64, x));
         let run = RunConfig {
             speed_mps: None,
-            speed_points: Some(vec![
-                [0.0, 15.0],
-                [100.0, 15.0],
-                [160.0, 0.0],
-                [220.0, 12.0],
-            ]),
+            speed_points: Some(vec![[0.0, 15.0], [100.0, 15.0], [160.0, 0.0], [220.0, 12.0]]),
             stop_dwell_s: 3.0,
             start_m: 30.0,
             length_m: 300.0,
@@ -792,17 +732,11 @@ mod tests {
             speed_points: Some(vec![[0.0, 10.0]]),
             ..short_run(20.0, 10.0)
         };
-        assert!(matches!(
-            simulate(&t, &p, &both),
-            Err(SimError::Config { .. })
-        ));
-        let pts =
-            RunConfig::from_toml("speed_points = [[0.0, 10.0], [50.0, 0.0]]\n").expect("toml");
+        assert!(matches!(simulate(&t, &p, &both), Err(SimError::Config { .. })));
+        let pts = RunConfig::from_toml("speed_points = [[0.0, 10.0], [50.0, 0.0]]\n").expect("toml");
         assert!(pts.speed_profile().is_ok());
         assert!(RunConfig::default().speed_profile().is_err());
-        let cfg =
-            RunConfig::from_toml("speed_mps = 12.0\nlength_m = 50.0\nsample_rate_hz = 20.0\n")
-                .expect("toml");
+        let cfg = RunConfig::from_toml("speed_mps = 12.0\nlength_m = 50.0\nsample_rate_hz = 20.0\n").expect("toml");
         assert_eq!(cfg.sample_rate_hz, 20.0);
         assert!(RunConfig::from_toml("speed = 1").is_err());
     }
@@ -816,10 +750,7 @@ mod tests {
             println!("== {name}");
             for m in crate::vehicle::modes(&p, 20.0).expect("modes") {
                 if m.freq_hz < 30.0 {
-                    println!(
-                        "  {:<34} {:7.3} Hz  zeta {:6.3}",
-                        m.name, m.freq_hz, m.damping_ratio
-                    );
+                    println!("  {:<34} {:7.3} Hz  zeta {:6.3}", m.name, m.freq_hz, m.damping_ratio);
                 }
             }
             println!(

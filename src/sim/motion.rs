@@ -56,16 +56,13 @@ impl Motion {
         };
         m.v = m.profile_speed(x0);
         if m.v <= 0.0 && m.segment(x0).is_none() {
-            return Err(bad(
-                "zero speed at the start chainage outside an accelerating segment",
-            ));
+            return Err(bad("zero speed at the start chainage outside an accelerating segment"));
         }
         Ok(m)
     }
 
     fn segment(&self, x: f64) -> Option<usize> {
-        (0..self.pts.len().saturating_sub(1))
-            .find(|&i| x >= self.pts[i][0] && x < self.pts[i + 1][0])
+        (0..self.pts.len().saturating_sub(1)).find(|&i| x >= self.pts[i][0] && x < self.pts[i + 1][0])
     }
 
     fn profile_speed(&self, x: f64) -> f64 {
@@ -109,11 +106,7 @@ impl Motion {
             let k = (b[1] - a[1]) / (b[0] - a[0]);
             let v0 = self.v.max(1e-9);
             let v1 = v0 * (k * dt).exp();
-            self.x += if (k * dt).abs() < 1e-12 {
-                v0 * dt
-            } else {
-                (v1 - v0) / k
-            };
+            self.x += if (k * dt).abs() < 1e-12 { v0 * dt } else { (v1 - v0) / k };
             self.v = v1;
         } else {
             let acc = (b[1] * b[1] - a[1] * a[1]) / (2.0 * (b[0] - a[0]));
@@ -136,24 +129,15 @@ mod tests {
 
     #[test]
     fn linear_segment_follows_profile_and_stop_is_reached_in_finite_time() {
-        let mut m = Motion::new(
-            vec![[0.0, 10.0], [100.0, 20.0], [200.0, 0.0], [300.0, 10.0]],
-            2.0,
-            0.0,
-        )
-        .expect("valid");
+        let mut m =
+            Motion::new(vec![[0.0, 10.0], [100.0, 20.0], [200.0, 0.0], [300.0, 10.0]], 2.0, 0.0).expect("valid");
         let dt = 1e-3;
         let mut t = 0.0;
         while m.x < 50.0 {
             m.advance(dt);
             t += dt;
         }
-        assert!(
-            (m.v - (10.0 + 0.1 * m.x)).abs() < 1e-6,
-            "{} at {}",
-            m.v,
-            m.x
-        );
+        assert!((m.v - (10.0 + 0.1 * m.x)).abs() < 1e-6, "{} at {}", m.v, m.x);
         // Time from 0 to x on v = v0 + k x is ln(v/v0)/k.
         let want = ((10.0 + 0.1 * m.x) / 10.0).ln() / 0.1;
         assert!((t - want).abs() < 2e-3);

@@ -9,8 +9,8 @@ mod sensors;
 pub(crate) use model::{Inputs, Model, RailInput, State, CAR, NQ};
 pub use modes::{critical_speed, modes, Mode, CRITICAL_SPEED_SEARCH_MPS};
 pub use params::{
-    preset, BodyParams, ContactModel, Damper, Geometry, Kalker, Primary, RailSupport, Secondary,
-    VehicleParams, WheelRail, YawDamper, PRESETS,
+    preset, BodyParams, ContactModel, Damper, Geometry, Kalker, Primary, RailSupport, Secondary, VehicleParams,
+    WheelRail, YawDamper, PRESETS,
 };
 pub use sensors::{default_sensors, Direction, SensorSpec};
 pub(crate) use sensors::{specific_force, AntiAlias};

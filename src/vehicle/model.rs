@@ -210,19 +210,11 @@ impl Model {
             // Primary: three springs and a vertical damper per axle box.
             for k in 0..2 {
                 let ws = wheelset(2 * i + k);
-                let xw = if k == 0 {
-                    g.semi_wheelbase
-                } else {
-                    -g.semi_wheelbase
-                };
+                let xw = if k == 0 { g.semi_wheelbase } else { -g.semi_wheelbase };
                 for side in [1.0, -1.0] {
                     let pa = [xw, side * g.primary_semi_span, r0 - hb];
                     let pb = [0.0, side * g.primary_semi_span, 0.0];
-                    for (axis, kk, d) in [
-                        (0, pr.kx, &none),
-                        (1, pr.ky, &none),
-                        (2, pr.kz, &pr.vertical_damper),
-                    ] {
+                    for (axis, kk, d) in [(0, pr.kx, &none), (1, pr.ky, &none), (2, pr.kz, &pr.vertical_damper)] {
                         el.push(Element {
                             a: bg,
                             pa,
@@ -239,11 +231,7 @@ impl Model {
             for side in [1.0, -1.0] {
                 let pa = [xs, side * g.secondary_semi_span, g.secondary_height - hc];
                 let pb = [0.0, side * g.secondary_semi_span, g.secondary_height - hb];
-                for (axis, kk, d) in [
-                    (0, s.kx, &none),
-                    (1, s.ky, &none),
-                    (2, s.kz, &s.vertical_damper),
-                ] {
+                for (axis, kk, d) in [(0, s.kx, &none), (1, s.ky, &none), (2, s.kz, &s.vertical_damper)] {
                     el.push(Element {
                         a: CAR,
                         pa,
@@ -391,12 +379,7 @@ impl Model {
                 )
             };
             let force = match &e.law {
-                Law::Spring {
-                    k,
-                    damper,
-                    gap,
-                    k_gap,
-                } => {
+                Law::Spring { k, damper, gap, k_gap } => {
                     let over = d.abs() - gap;
                     let bump = if *k_gap > 0.0 && over > 0.0 {
                         k_gap * over.copysign(d)
@@ -439,16 +422,7 @@ impl Model {
 
     /// Wheel-rail forces on wheelset `j` and the rail deflection rates.
     #[allow(clippy::too_many_arguments)]
-    fn contact(
-        &self,
-        j: usize,
-        s: &State,
-        q: &[f64],
-        v: &[f64],
-        inp: &Inputs,
-        f: &mut [f64; NQ],
-        ds: &mut State,
-    ) {
+    fn contact(&self, j: usize, s: &State, q: &[f64], v: &[f64], inp: &Inputs, f: &mut [f64; NQ], ds: &mut State) {
         let o = wheelset(j) * 6;
         let r = &inp.rails[j];
         let (y, z, phi, psi) = (q[o + 1], q[o + 2], q[o + 3], q[o + 5]);
@@ -695,18 +669,11 @@ mod tests {
                 assert!(close(s[wheelset(j) * 6 + 2], -rail), "{name} wheelset {j}");
             }
             for i in 0..2 {
-                assert!(
-                    close(s[bogie(i) * 6 + 2], -rail - primary),
-                    "{name} bogie {i}"
-                );
+                assert!(close(s[bogie(i) * 6 + 2], -rail - primary), "{name} bogie {i}");
             }
             assert!(close(s[2], -rail - primary - secondary), "{name} car body");
             for dof in [0, 1, 3, 4, 5] {
-                assert!(
-                    s[dof].abs() < 1e-12,
-                    "{name} car body dof {dof}: {}",
-                    s[dof]
-                );
+                assert!(s[dof].abs() < 1e-12, "{name} car body dof {dof}: {}", s[dof]);
             }
             // With the same load on every axle, passengers sink the body by
             // their weight over the series stiffness.
@@ -714,9 +681,7 @@ mod tests {
             let sp = mp.equilibrium(&Inputs::default()).expect("equilibrium");
             let extra = 8000.0
                 * G
-                * (1.0 / (4.0 * p.secondary.kz)
-                    + 1.0 / (8.0 * p.primary.kz)
-                    + 1.0 / (8.0 * p.rail.vertical_stiffness));
+                * (1.0 / (4.0 * p.secondary.kz) + 1.0 / (8.0 * p.primary.kz) + 1.0 / (8.0 * p.rail.vertical_stiffness));
             assert!(close(sp[2] - s[2], -extra), "{name} passengers");
         }
     }

@@ -137,9 +137,7 @@ fn body_name(b: usize) -> String {
 /// Names a mode by the body and motion holding most kinetic energy; coupled
 /// lateral-roll motion of the car body is split by where its roll centre lies.
 fn name_mode(q: &[(f64, f64)], mass: &[f64; NQ]) -> String {
-    let e: Vec<f64> = (0..NQ)
-        .map(|i| mass[i] * (q[i].0 * q[i].0 + q[i].1 * q[i].1))
-        .collect();
+    let e: Vec<f64> = (0..NQ).map(|i| mass[i] * (q[i].0 * q[i].0 + q[i].1 * q[i].1)).collect();
     let body = (0..NB)
         .max_by(|&a, &b| {
             let sa: f64 = e[a * 6..a * 6 + 6].iter().sum();
@@ -153,9 +151,7 @@ fn name_mode(q: &[(f64, f64)], mass: &[f64; NQ]) -> String {
         groups[1] = e[o + 1];
         groups[3] = e[o + 3];
     }
-    let m = (0..6)
-        .max_by(|&a, &b| groups[a].total_cmp(&groups[b]))
-        .unwrap_or(2);
+    let m = (0..6).max_by(|&a, &b| groups[a].total_cmp(&groups[b])).unwrap_or(2);
     if body == CAR && m == 1 {
         // Height above the centre of mass of the point without lateral motion.
         let (yr, yi) = q[o + 1];
@@ -278,10 +274,7 @@ mod tests {
                     assert!((3.0..=30.0).contains(&f), "{p} bogie {n}: {f} Hz");
                 }
             }
-            assert!(
-                m.iter().all(|x| x.damping_ratio > 0.0),
-                "{p} unstable at 20 m/s"
-            );
+            assert!(m.iter().all(|x| x.damping_ratio > 0.0), "{p} unstable at 20 m/s");
         }
     }
 

@@ -235,18 +235,12 @@ pub struct VehicleParams {
     pub rail: RailSupport,
 }
 
-const E2_TOML: &str = include_str!(concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/datasets/vehicles/e2.toml"
-));
+const E2_TOML: &str = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/datasets/vehicles/e2.toml"));
 const MANCHESTER1_TOML: &str = include_str!(concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/datasets/vehicles/manchester1.toml"
 ));
-const CRH380A_TOML: &str = include_str!(concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/datasets/vehicles/crh380a.toml"
-));
+const CRH380A_TOML: &str = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/datasets/vehicles/crh380a.toml"));
 
 /// A built-in vehicle by name (see [`PRESETS`]).
 pub fn preset(name: &str) -> Result<VehicleParams, VehicleError> {
@@ -267,8 +261,7 @@ pub fn preset(name: &str) -> Result<VehicleParams, VehicleError> {
 impl VehicleParams {
     /// Parses and validates a vehicle file.
     pub fn from_toml(text: &str) -> Result<Self, VehicleError> {
-        let p: VehicleParams =
-            toml::from_str(text).map_err(|e| VehicleError::Parse(e.to_string()))?;
+        let p: VehicleParams = toml::from_str(text).map_err(|e| VehicleError::Parse(e.to_string()))?;
         p.validate()?;
         Ok(p)
     }
@@ -287,12 +280,7 @@ impl VehicleParams {
             ("wheelset", &self.wheelset),
         ];
         for (n, b) in bodies {
-            for (f, v) in [
-                ("mass", b.mass),
-                ("ixx", b.ixx),
-                ("iyy", b.iyy),
-                ("izz", b.izz),
-            ] {
+            for (f, v) in [("mass", b.mass), ("ixx", b.ixx), ("iyy", b.iyy), ("izz", b.izz)] {
                 if !(v.is_finite() && v > 0.0) {
                     return bad(&format!("{n}.{f}"), "must be positive");
                 }
@@ -308,20 +296,14 @@ impl VehicleParams {
             ("rail.lateral_damping", self.rail.lateral_damping),
             ("rail.vertical_stiffness", self.rail.vertical_stiffness),
             ("wheel_rail.friction", self.wheel_rail.friction),
-            (
-                "wheel_rail.creep_min_speed",
-                self.wheel_rail.creep_min_speed,
-            ),
+            ("wheel_rail.creep_min_speed", self.wheel_rail.creep_min_speed),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(f, "must be positive");
             }
         }
         if g.semi_bogie_spacing <= g.semi_wheelbase {
-            return bad(
-                "geometry.semi_bogie_spacing",
-                "must exceed geometry.semi_wheelbase",
-            );
+            return bad("geometry.semi_bogie_spacing", "must exceed geometry.semi_wheelbase");
         }
         let dampers = [
             ("primary.vertical_damper", &self.primary.vertical_damper),
@@ -335,16 +317,10 @@ impl VehicleParams {
         }
         if let Some(y) = &self.secondary.yaw_damper {
             if !(y.damper.c > 0.0 && y.series_stiffness > 0.0) {
-                return bad(
-                    "secondary.yaw_damper",
-                    "c and series_stiffness must be positive",
-                );
+                return bad("secondary.yaw_damper", "c and series_stiffness must be positive");
             }
             if y.damper.knee_velocity > 0.0 && y.damper.c_after <= 0.0 {
-                return bad(
-                    "secondary.yaw_damper.c_after",
-                    "must be positive when a knee is set",
-                );
+                return bad("secondary.yaw_damper.c_after", "must be positive when a knee is set");
             }
         }
         Ok(())

@@ -83,13 +83,7 @@ pub fn default_sensors(params: &VehicleParams) -> Vec<SensorSpec> {
 /// Specific force along the body-fixed sensing axis at `p`, m/s^2, with the
 /// static 1 g taken out of vertical channels. `q` and `acc` are the car-body
 /// coordinates and accelerations; `train_accel` the forward acceleration.
-pub(crate) fn specific_force(
-    dir: Direction,
-    p: &[f64; 3],
-    q: &[f64],
-    acc: &[f64],
-    train_accel: f64,
-) -> f64 {
+pub(crate) fn specific_force(dir: Direction, p: &[f64; 3], q: &[f64], acc: &[f64], train_accel: f64) -> f64 {
     let (phi, theta, psi) = (q[3], q[4], q[5]);
     let ax = acc[0] + acc[4] * p[2] - acc[5] * p[1];
     let ay = acc[1] + acc[5] * p[0] - acc[3] * p[2];
@@ -98,9 +92,7 @@ pub(crate) fn specific_force(
         // Body y axis in the track frame is (-psi, 1, phi).
         Direction::Lat => ay + phi.sin() * (G + az) - psi * (train_accel + ax),
         // Body z axis is (theta, -phi, 1); gravity's share is g cos(phi) cos(theta).
-        Direction::Vert => {
-            az + theta * (train_accel + ax) - phi * ay + G * (phi.cos() * theta.cos() - 1.0)
-        }
+        Direction::Vert => az + theta * (train_accel + ax) - phi * ay + G * (phi.cos() * theta.cos() - 1.0),
     }
 }
 
