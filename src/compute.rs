@@ -57,6 +57,34 @@ pub trait Backend: Sync {
         cells: usize,
     ) -> Result<Vec<LagGram>, ComputeError>;
 
+    /// The lagged Gram of segments (`segments[k][channel][t]`) standardised
+    /// channel by channel, `z / scales`. This default standardises copies of
+    /// the data, which the GPU path converts anyway.
+    fn gram_standardised(
+        &self,
+        segments: &[Vec<&[f64]>],
+        scales: &[f64],
+        max_lag: usize,
+    ) -> Result<LagGram, ComputeError> {
+        let scaled: Vec<Vec<Vec<f64>>> = segments
+            .par_iter()
+            .map(|z| {
+                z.iter()
+                    .zip(scales)
+                    .map(|(ch, s)| ch.iter().map(|v| v / s).collect())
+                    .collect()
+            })
+            .collect();
+        let cells: Vec<CellSegment> = scaled
+            .iter()
+            .map(|z| CellSegment {
+                cell: 0,
+                z: z.iter().map(|v| v.as_slice()).collect(),
+            })
+            .collect();
+        Ok(self.gram_cells(&cells, scales.len(), max_lag, 1)?.remove(0))
+    }
+
     /// Every model over every run: `out[model * runs.len() + run][channel][t]`;
     /// `runs[r][channel][t]`.
     fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError>;
@@ -65,11 +93,17 @@ pub trait Backend: Sync {
 /// rayon over segments and (model, run) pairs; f64 throughout.
 pub struct CpuBackend;
 
+/// Segments one CPU task sums before its partial Gram is merged: enough to
+/// amortise a partial for many short segments, few enough to spread them.
+const SEGMENTS_PER_TASK: usize = 8;
+
 impl Backend for CpuBackend {
     fn describe(&self) -> String {
         format!("CPU (rayon, {} threads, f64)", rayon::current_num_threads())
     }
 
+    /// Segments are summed in fixed runs of [`SEGMENTS_PER_TASK`] and the
+    /// runs merged in order, so the bytes do not depend on the thread count.
     fn gram_cells(
         &self,
         segments: &[CellSegment],
@@ -78,18 +112,38 @@ impl Backend for CpuBackend {
         cells: usize,
     ) -> Result<Vec<LagGram>, ComputeError> {
         let fresh = || (0..cells).map(|_| LagGram::new(channels, max_lag)).collect::<Vec<_>>();
-        Ok(segments
-            .par_iter()
-            .fold(fresh, |mut acc, s| {
-                acc[s.cell].add_segment(&s.z);
+        let runs: Vec<Vec<LagGram>> = segments
+            .par_chunks(SEGMENTS_PER_TASK)
+            .map(|run| {
+                let mut acc = fresh();
+                for s in run {
+                    acc[s.cell].add_segment(&s.z);
+                }
                 acc
             })
-            .reduce(fresh, |mut a, b| {
-                for (x, y) in a.iter_mut().zip(&b) {
-                    x.merge(y);
-                }
-                a
-            }))
+            .collect();
+        let mut total = fresh();
+        for run in &runs {
+            for (x, y) in total.iter_mut().zip(run) {
+                x.merge(y);
+            }
+        }
+        Ok(total)
+    }
+
+    /// Sums the raw data and divides each Gram entry by its two channels'
+    /// scales afterwards (D G D), instead of a standardised copy of every
+    /// channel: one pass over the data fewer and no large allocation.
+    fn gram_standardised(
+        &self,
+        segments: &[Vec<&[f64]>],
+        scales: &[f64],
+        max_lag: usize,
+    ) -> Result<LagGram, ComputeError> {
+        let cells: Vec<CellSegment> = segments.iter().map(|z| CellSegment { cell: 0, z: z.clone() }).collect();
+        let mut g = self.gram_cells(&cells, scales.len(), max_lag, 1)?.remove(0);
+        g.standardise(scales);
+        Ok(g)
     }
 
     fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
@@ -232,5 +286,58 @@ impl Backend for GpuBackend {
                     .collect()
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The CPU Gram without its `gram_standardised` override: the trait's
+    /// default, which standardises copies of the data.
+    struct Copying;
+
+    impl Backend for Copying {
+        fn describe(&self) -> String {
+            "copying".into()
+        }
+        fn gram_cells(
+            &self,
+            segments: &[CellSegment],
+            channels: usize,
+            max_lag: usize,
+            cells: usize,
+        ) -> Result<Vec<LagGram>, ComputeError> {
+            CpuBackend.gram_cells(segments, channels, max_lag, cells)
+        }
+        fn filter_bank(
+            &self,
+            models: &[BankModel],
+            runs: &[Vec<Vec<f64>>],
+        ) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+            CpuBackend.filter_bank(models, runs)
+        }
+    }
+
+    #[test]
+    fn folded_scaling_equals_standardised_copies() {
+        let mut r = crate::rng::Rng::new(3);
+        let data: Vec<Vec<Vec<f64>>> = [500usize, 9, 4100, 2]
+            .iter()
+            .map(|&n| {
+                (0..3)
+                    .map(|k| (0..n).map(|_| (k + 1) as f64 * r.normal() + 0.2).collect())
+                    .collect()
+            })
+            .collect();
+        let segs: Vec<Vec<&[f64]>> = data.iter().map(|s| s.iter().map(|c| c.as_slice()).collect()).collect();
+        let scales = [0.7, 2.5, 40.0];
+        let want = Copying.gram_standardised(&segs, &scales, 5).unwrap();
+        let got = CpuBackend.gram_standardised(&segs, &scales, 5).unwrap();
+        assert_eq!((got.rows, got.segments), (want.rows, want.segments));
+        let scale = want.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (a, b) in got.g.iter().zip(&want.g) {
+            assert!((a - b).abs() <= 1e-12 * scale, "{a} vs {b}");
+        }
     }
 }

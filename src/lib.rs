@@ -16,6 +16,7 @@ pub mod ident;
 pub mod report;
 pub mod rng;
 pub mod sim;
+pub mod simd;
 pub mod track;
 pub mod uncertainty;
 pub mod vehicle;

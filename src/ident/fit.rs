@@ -8,7 +8,7 @@ use super::model::{Model, Scales, TargetBand, Training, MODEL_FORMAT};
 use super::solve::{solve_normal, Method, POOR_CONDITION};
 use super::structure::Structure;
 use super::IdentError;
-use crate::compute::{Backend, CellSegment, CpuBackend};
+use crate::compute::{Backend, CpuBackend};
 use crate::data::resample::{interp, resample};
 use crate::data::Recording;
 use rayon::prelude::*;
@@ -51,28 +51,46 @@ pub struct CoreFit {
     pub segments: usize,
 }
 
+/// Samples summed by one task of [`channel_scales`]; a fixed size, so the
+/// summation order (and the bytes) do not depend on the thread count.
+const SCALE_BLOCK: usize = 1 << 16;
+
 /// Standard deviation of each channel over all segments (about the mean,
 /// which is not removed from the data: MATLAB `arx` fits the data as given).
 pub fn channel_scales(segments: &[Segment]) -> (Vec<f64>, Vec<f64>) {
-    let sd = |pick: &dyn Fn(&Segment) -> &Vec<Vec<f64>>, c: usize| -> Vec<f64> {
-        (0..c)
-            .map(|k| {
-                let (mut n, mut s, mut s2) = (0usize, 0.0, 0.0);
-                for seg in segments {
-                    for v in &pick(seg)[k] {
-                        n += 1;
-                        s += v;
-                        s2 += v * v;
-                    }
-                }
-                let m = s / n.max(1) as f64;
-                (s2 / n.max(1) as f64 - m * m).max(0.0).sqrt()
-            })
-            .collect()
-    };
     let ny = segments.first().map_or(0, |s| s.y.len());
     let nu = segments.first().map_or(0, |s| s.u.len());
-    (sd(&|s| &s.y, ny), sd(&|s| &s.u, nu))
+    let sd = |k: usize| -> f64 {
+        let blocks: Vec<&[f64]> = segments
+            .iter()
+            .flat_map(|seg| if k < ny { &seg.y[k] } else { &seg.u[k - ny] }.chunks(SCALE_BLOCK))
+            .collect();
+        let sums: Vec<(f64, f64)> = blocks.par_iter().map(|b| sum_and_squares(b)).collect();
+        let n: usize = blocks.iter().map(|b| b.len()).sum();
+        let (s, s2) = sums.iter().fold((0.0, 0.0), |(s, s2), (a, b)| (s + a, s2 + b));
+        let m = s / n.max(1) as f64;
+        (s2 / n.max(1) as f64 - m * m).max(0.0).sqrt()
+    };
+    ((0..ny).map(sd).collect(), (ny..ny + nu).map(sd).collect())
+}
+
+/// Sum and sum of squares in eight independent lanes (which the compiler
+/// vectorises), combined pairwise.
+fn sum_and_squares(v: &[f64]) -> (f64, f64) {
+    let (mut s, mut s2) = ([0.0f64; 8], [0.0f64; 8]);
+    let mut chunks = v.chunks_exact(8);
+    for c in &mut chunks {
+        for l in 0..8 {
+            s[l] += c[l];
+            s2[l] += c[l] * c[l];
+        }
+    }
+    let pairwise = |a: [f64; 8]| ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+    let rest = chunks.remainder();
+    (
+        pairwise(s) + rest.iter().sum::<f64>(),
+        pairwise(s2) + rest.iter().map(|x| x * x).sum::<f64>(),
+    )
 }
 
 /// The lagged Gram of standardised [y; u] over all segments, on `backend`.
@@ -83,27 +101,12 @@ pub fn build_gram(
     sy: &[f64],
     su: &[f64],
 ) -> Result<LagGram, IdentError> {
-    let c = sy.len() + su.len();
-    let scaled: Vec<Vec<Vec<f64>>> = segments
-        .par_iter()
-        .map(|seg| {
-            seg.y
-                .iter()
-                .zip(sy)
-                .chain(seg.u.iter().zip(su))
-                .map(|(ch, s)| ch.iter().map(|v| v / s).collect())
-                .collect()
-        })
-        .collect();
-    let cell_segments: Vec<CellSegment> = scaled
+    let z: Vec<Vec<&[f64]>> = segments
         .iter()
-        .map(|z| CellSegment {
-            cell: 0,
-            z: z.iter().map(|v| v.as_slice()).collect(),
-        })
+        .map(|seg| seg.y.iter().chain(&seg.u).map(|c| c.as_slice()).collect())
         .collect();
-    let mut grams = backend.gram_cells(&cell_segments, c, max_lag, 1)?;
-    Ok(grams.remove(0))
+    let scales: Vec<f64> = sy.iter().chain(su).copied().collect();
+    Ok(backend.gram_standardised(&z, &scales, max_lag)?)
 }
 
 /// Least squares of `structure` on segments, standardising every channel by

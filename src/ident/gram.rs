@@ -3,6 +3,7 @@
 //! (l1-1, l2-1) plus two edge corrections, so only the first block row — the
 //! lagged correlations S_d = sum_t z(t) z(t-d)^T — is computed from the data.
 
+use crate::simd::{F64x4, Isa, Kernel};
 use rayon::prelude::*;
 
 /// Samples per parallel work item when summing lagged correlations: the block
@@ -54,6 +55,19 @@ impl LagGram {
         }
         self.rows += other.rows;
         self.segments += other.segments;
+    }
+
+    /// Divides every entry by the scales of its two channels: the Gram of
+    /// the data with channel k divided by `scales[k]`.
+    pub fn standardise(&mut self, scales: &[f64]) {
+        assert_eq!(scales.len(), self.channels);
+        let dim = self.dim();
+        let s = |a: usize| scales[a % self.channels];
+        for (a, row) in self.g.chunks_exact_mut(dim).enumerate() {
+            for (b, v) in row.iter_mut().enumerate() {
+                *v /= s(a) * s(b);
+            }
+        }
     }
 
     /// Adds one segment given channel-major (`z[channel][t]`, equal lengths).
@@ -125,88 +139,131 @@ impl LagGram {
 /// S_d for d = 0..=max_d over rows t = first .. n-1, in parallel over time
 /// blocks; layout `[(d * c + i) * c + j]`. Needs `first >= max_d`.
 pub fn lagged_correlations(z: &[&[f64]], max_d: usize, first: usize, n: usize) -> Vec<f64> {
+    lagged_correlations_on(Isa::best(), z, max_d, first, n)
+}
+
+/// [`lagged_correlations`] on a chosen instruction set. Each block writes its
+/// own partial sums and the partials are added in block order, so the result
+/// depends neither on the number of threads nor on scheduling.
+fn lagged_correlations_on(isa: Isa, z: &[&[f64]], max_d: usize, first: usize, n: usize) -> Vec<f64> {
     let c = z.len();
     let size = (max_d + 1) * c * c;
-    let blocks: Vec<(usize, usize)> = (first..n).step_by(BLOCK).map(|t0| (t0, (t0 + BLOCK).min(n))).collect();
-    blocks
-        .par_iter()
-        .fold(
-            || vec![0.0; size],
-            |mut acc, &(t0, t1)| {
-                block_sums(z, max_d, t0, t1, &mut acc);
-                acc
-            },
-        )
-        .reduce(
-            || vec![0.0; size],
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(&b) {
-                    *x += y;
-                }
-                a
-            },
-        )
-}
-
-/// Lags handled together: each input vector of z_i is loaded once for
-/// LAG_GROUP multiply-adds against shifted views of z_j.
-const LAG_GROUP: usize = 8;
-
-fn block_sums(z: &[&[f64]], max_d: usize, t0: usize, t1: usize, acc: &mut [f64]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the feature the function is compiled for was detected above.
-        unsafe { block_sums_avx2(z, max_d, t0, t1, acc) };
-        return;
+    if first >= n || size == 0 {
+        return vec![0.0; size];
     }
-    block_sums_body(z, max_d, t0, t1, acc)
+    let blocks = (n - first).div_ceil(BLOCK);
+    let mut partial = vec![0.0; blocks * size];
+    partial.par_chunks_mut(size).enumerate().for_each(|(b, out)| {
+        let t0 = first + b * BLOCK;
+        isa.run(BlockSums {
+            z,
+            max_d,
+            t0,
+            t1: (t0 + BLOCK).min(n),
+            out,
+        });
+    });
+    let mut chunks = partial.chunks_exact(size);
+    let mut total = chunks.next().expect("at least one block").to_vec();
+    for p in chunks {
+        for (x, y) in total.iter_mut().zip(p) {
+            *x += y;
+        }
+    }
+    total
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-fn block_sums_avx2(z: &[&[f64]], max_d: usize, t0: usize, t1: usize, acc: &mut [f64]) {
-    block_sums_body(z, max_d, t0, t1, acc)
+/// Most lags summed together: each loaded vector of z_i meets up to this many
+/// shifted views of z_j while the partial sums stay in vector registers (12
+/// accumulators, the multiplier and a temporary fit AVX2's 16).
+const MAX_GROUP: usize = 12;
+
+/// Every S_d entry of one time block `t0..t1`, written into `out`.
+struct BlockSums<'a> {
+    z: &'a [&'a [f64]],
+    max_d: usize,
+    t0: usize,
+    t1: usize,
+    out: &'a mut [f64],
 }
 
-/// Plain multiplies and adds (no fused multiply-add), so every processor
-/// path gives the same bytes.
-#[inline(always)]
-fn block_sums_body(z: &[&[f64]], max_d: usize, t0: usize, t1: usize, acc: &mut [f64]) {
-    let c = z.len();
-    let len = t1 - t0;
-    let quads = len / 4;
-    for i in 0..c {
-        let zi = &z[i][t0..t1];
-        for j in 0..c {
-            // zj[k] is z_j(t0 - max_d + k): lag d of sample t0 + t is zj[max_d - d + t].
-            let zj = &z[j][t0 - max_d..t1];
-            let mut d0 = 0;
-            while d0 <= max_d {
-                let g = LAG_GROUP.min(max_d + 1 - d0);
-                let mut s = [[0.0f64; 4]; LAG_GROUP];
-                for q in 0..quads {
-                    let t = 4 * q;
-                    let a: &[f64; 4] = zi[t..t + 4].try_into().expect("four samples");
-                    for (k, sk) in s.iter_mut().enumerate().take(g) {
-                        let off = max_d - d0 - k + t;
-                        let b: &[f64; 4] = zj[off..off + 4].try_into().expect("four samples");
-                        for l in 0..4 {
-                            sk[l] += a[l] * b[l];
-                        }
+impl Kernel for BlockSums<'_> {
+    type Output = ();
+
+    /// S_0 is symmetric and its two triangles are the same products in the
+    /// same order, so the lower one is copied instead of summed.
+    #[inline(always)]
+    fn run<V: F64x4>(self) {
+        let BlockSums { z, max_d, t0, t1, out } = self;
+        let c = z.len();
+        for i in 0..c {
+            let zi = &z[i][t0..t1];
+            for j in 0..c {
+                // zj[k] is z_j(t0 - max_d + k): lag d of sample t0 + t is zj[max_d - d + t].
+                let zj = &z[j][t0 - max_d..t1];
+                let d_first = usize::from(j < i);
+                let lags = max_d + 1 - d_first;
+                let groups = lags.div_ceil(MAX_GROUP);
+                let mut d0 = d_first;
+                for k in 0..groups {
+                    // Even group sizes: 11 lags are one group, 13 are 6 + 7.
+                    let g = (lags * (k + 1)) / groups - (lags * k) / groups;
+                    let mut s = [0.0; MAX_GROUP];
+                    lag_group::<V>(g, zi, &zj[max_d - (d0 + g - 1)..], &mut s);
+                    for (m, v) in s[..g].iter().enumerate() {
+                        out[((d0 + m) * c + i) * c + j] = *v;
                     }
+                    d0 += g;
                 }
-                for (k, sk) in s.iter().enumerate().take(g) {
-                    let d = d0 + k;
-                    let mut tail = 0.0;
-                    for t in 4 * quads..len {
-                        tail += zi[t] * zj[max_d - d + t];
-                    }
-                    acc[(d * c + i) * c + j] += (sk[0] + sk[1]) + (sk[2] + sk[3]) + tail;
+                if j < i {
+                    out[i * c + j] = out[j * c + i];
                 }
-                d0 += g;
             }
         }
     }
+}
+
+/// `s[m] = sum_t zi[t] * w[g - 1 - m + t]` for m < g, with the group size
+/// made a compile-time constant so that the accumulators live in registers.
+#[inline(always)]
+fn lag_group<V: F64x4>(g: usize, zi: &[f64], w: &[f64], s: &mut [f64; MAX_GROUP]) {
+    macro_rules! sizes {
+        ($($n:literal)*) => {
+            match g {
+                $($n => s[..$n].copy_from_slice(&lag_sums::<V, $n>(zi, w)),)*
+                _ => unreachable!("group sizes are 1..=MAX_GROUP"),
+            }
+        };
+    }
+    sizes!(1 2 3 4 5 6 7 8 9 10 11 12);
+}
+
+/// Four-lane partial sums per lag, combined pairwise at the end, then the
+/// tail.
+#[inline(always)]
+fn lag_sums<V: F64x4, const G: usize>(zi: &[f64], w: &[f64]) -> [f64; G] {
+    let len = zi.len();
+    let quads = len / 4;
+    let w = &w[..len + G - 1];
+    let mut s = [V::zero(); G];
+    for q in 0..quads {
+        let t = 4 * q;
+        let a = V::load(&zi[t..t + 4]);
+        let win = &w[t..t + G + 3];
+        for (m, sm) in s.iter_mut().enumerate() {
+            *sm = sm.add(a.mul(V::load(&win[G - 1 - m..])));
+        }
+    }
+    let mut out = [0.0; G];
+    for (m, (o, sm)) in out.iter_mut().zip(&s).enumerate() {
+        let mut tail = 0.0;
+        for t in 4 * quads..len {
+            tail += zi[t] * w[G - 1 - m + t];
+        }
+        let v = sm.to_array();
+        *o = (v[0] + v[1]) + (v[2] + v[3]) + tail;
+    }
+    out
 }
 
 /// The plain definition, Phi^T Phi with one row per scored sample: the
@@ -260,6 +317,57 @@ mod tests {
             for (k, (a, b)) in s.g.iter().zip(&r.g).enumerate() {
                 assert!((a - b).abs() <= 1e-12 * scale, "c={c} n={n} entry {k}: {a} vs {b}");
             }
+        }
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    #[test]
+    fn every_isa_and_thread_count_gives_the_same_bytes() {
+        // 14 lags split into two register groups (13 for the copied S_0
+        // triangle), lengths with ragged quads and a ragged last block.
+        for (c, n, lag) in [(3, 2 * BLOCK + 7, 13), (6, BLOCK + 1, 10), (2, 30, 0)] {
+            let z = random_signal(c, n, 7);
+            let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+            let want = lagged_correlations_on(Isa::Plain, &zr, lag, lag, n);
+            for isa in Isa::available() {
+                for threads in [1, 3] {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .build()
+                        .expect("pool");
+                    let got = pool.install(|| lagged_correlations_on(isa, &zr, lag, lag, n));
+                    assert_eq!(bits(&got), bits(&want), "{isa:?}, {threads} threads, c={c} lag={lag}");
+                }
+            }
+            let mut g = LagGram::new(c, lag);
+            g.add_segment(&zr);
+            let r = naive_gram(&zr, lag);
+            let scale = r.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(g.g.iter().zip(&r.g).all(|(a, b)| (a - b).abs() <= 1e-12 * scale));
+        }
+    }
+
+    #[test]
+    fn standardised_gram_is_the_gram_of_scaled_data() {
+        let z = random_signal(4, 3000, 8);
+        let scales = [0.5, 3.0, 1e-3, 7.25];
+        let scaled: Vec<Vec<f64>> = z
+            .iter()
+            .zip(&scales)
+            .map(|(c, s)| c.iter().map(|v| v / s).collect())
+            .collect();
+        let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+        let sr: Vec<&[f64]> = scaled.iter().map(|v| v.as_slice()).collect();
+        let mut g = LagGram::new(4, 6);
+        g.add_segment(&zr);
+        g.standardise(&scales);
+        let r = naive_gram(&sr, 6);
+        let scale = r.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (k, (a, b)) in g.g.iter().zip(&r.g).enumerate() {
+            assert!((a - b).abs() <= 1e-12 * scale, "entry {k}: {a} vs {b}");
         }
     }
 
