@@ -3,7 +3,8 @@
 //! our own speed over sizes.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fleetgeom::bench::arx_data;
+use fleetgeom::bench::{arx_data, stable_siso};
+use fleetgeom::ident::bank::siso_bank;
 use fleetgeom::ident::gram::LagGram;
 use fleetgeom::ident::{fit_segments, Structure};
 
@@ -29,5 +30,24 @@ fn gram_and_fit(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, gram_and_fit);
+/// The CPU filter bank (the scipy `lfilter` workload) at small sizes: 16
+/// order-10 filters (two full lane groups) over each input length.
+fn filter_bank(c: &mut Criterion) {
+    let mut g = c.benchmark_group("siso_bank_16x_order10");
+    g.sample_size(20);
+    let mut r = fleetgeom::rng::Rng::new(5);
+    let filters: Vec<_> = (0..16).map(|_| stable_siso(10, &mut r)).collect();
+    for n in [10_000usize, 100_000] {
+        let data: Vec<Vec<f64>> = (0..16).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+        let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
+        let pairs: Vec<(usize, usize)> = (0..16).map(|k| (k, k)).collect();
+        g.throughput(Throughput::Elements((16 * n) as u64));
+        g.bench_with_input(BenchmarkId::new("lanes", n), &inputs, |b, inputs| {
+            b.iter(|| siso_bank(&filters, inputs, &pairs))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, gram_and_fit, filter_bank);
 criterion_main!(benches);
