@@ -17,6 +17,7 @@ pub mod nightly;
 pub mod report;
 pub mod rng;
 pub mod sim;
+pub mod simd;
 pub mod track;
 pub mod uncertainty;
 pub mod vehicle;
