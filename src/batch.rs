@@ -29,6 +29,18 @@ pub fn progress(len: usize, what: &str, quiet: bool) -> ProgressBar {
     pb
 }
 
+/// A spinner with a message for work of unknown length (hidden like `progress`).
+pub fn spinner(what: &str, quiet: bool) -> ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new_spinner();
+    pb.set_style(ProgressStyle::with_template("{spinner} {prefix} {elapsed_precise} {msg}").expect("valid template"));
+    pb.set_prefix(what.to_string());
+    pb.enable_steady_tick(std::time::Duration::from_millis(120));
+    pb
+}
+
 /// Runs `job` over `paths` in parallel; returns the successes in input
 /// order and the failures with their reasons.
 pub fn run_each<T, E, F>(paths: &[PathBuf], what: &str, quiet: bool, job: F) -> (Vec<(PathBuf, T)>, Vec<Failure>)

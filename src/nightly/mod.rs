@@ -10,6 +10,7 @@
 //! [`geo`] for line geometry and [`table`] for text-and-number tables.
 
 pub mod chainage;
+pub mod demo;
 pub mod fusion;
 pub mod geo;
 pub mod mask;

@@ -1,0 +1,278 @@
+//! `fleetgeom demo`: the main job on the built-in sample, end to end. It
+//! simulates the demo fleet (or reuses it), builds the bank (or reuses it),
+//! runs every night, and checks the result against what the scenario
+//! planted: each planted defect found at its chainage, false defects
+//! counted, and the fused profile's error against the truth next to a
+//! single pass's.
+
+use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
+use crate::compute::Backend;
+use crate::data::resample::interp;
+use crate::data::table::Table;
+use crate::data::{read_track, FleetFilter};
+use crate::sim::scenario::{generate, Scenario};
+use crate::track::{en_band, Band, Defect as Planted};
+use crate::uncertainty::build::build_bank;
+use std::path::{Path, PathBuf};
+
+/// The demo scenario, shipped in the repository.
+pub fn demo_scenario() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios/demo.toml")
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DemoError {
+    #[error(transparent)]
+    Scenario(#[from] crate::sim::scenario::ScenarioError),
+    #[error(transparent)]
+    Build(#[from] crate::uncertainty::build::BuildError),
+    #[error(transparent)]
+    Nightly(#[from] NightlyError),
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
+}
+
+/// One planted defect and what the last night reported near it.
+#[derive(Debug, Clone)]
+pub struct PlantedCheck {
+    pub line: String,
+    pub kind: String,
+    pub chainage_m: f64,
+    /// Reported peak chainage and value of the nearest matching defect.
+    pub found: Option<(f64, f64, String)>,
+}
+
+/// D1 RMS error against the truth, per channel, mm.
+#[derive(Debug, Clone)]
+pub struct ErrorCheck {
+    pub line: String,
+    pub single_pass: [f64; 3],
+    pub fused: [f64; 3],
+    pub passes: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct DemoReport {
+    pub nights: Vec<NightBrief>,
+    pub planted: Vec<PlantedCheck>,
+    /// Reported defects farther than 15 m from every planted one.
+    pub false_defects: usize,
+    pub errors: Vec<ErrorCheck>,
+    pub report: PathBuf,
+}
+
+/// Runs the demo into `out` (fleet, bank and nights beneath it).
+pub fn run_demo(
+    out: &Path,
+    backend: &dyn Backend,
+    quiet: bool,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<DemoReport, DemoError> {
+    let sc_path = demo_scenario();
+    let scenario = Scenario::load(&sc_path)?;
+    let fleet = out.join("fleet");
+    let marker = fleet.join("_complete");
+    if !marker.exists() {
+        progress("simulating the demo fleet");
+        let _ = std::fs::remove_dir_all(&fleet);
+        generate(&scenario, &fleet, &|| progress("simulated a run"))?;
+        crate::data::table::write_bytes_atomic(&marker, b"demo fleet complete\n")?;
+    }
+    let bank = out.join("bank");
+    if !bank.join("bank.json").exists() {
+        progress("building the model bank");
+        build_bank(&sc_path, &bank, backend, &|run| progress(run))?;
+    }
+    progress("running the nights");
+    let nights_dir = out.join("nights");
+    let cfg = |fleet_filter: FleetFilter, dir: PathBuf| NightlyConfig {
+        fleet: fleet.clone(),
+        bank: bank.clone(),
+        out: dir,
+        filter: fleet_filter,
+        limits: None,
+        params: NightlyParams::default(),
+        quiet,
+    };
+    let nights = run_nightly(&cfg(FleetFilter::default(), nights_dir.clone()), backend)?;
+    let last = scenario.nights().last().cloned().unwrap_or_default();
+    // One car alone on the last night: the single-pass baseline.
+    let single_dir = out.join("single-pass");
+    let first_vehicle = scenario.vehicles[0].id.clone();
+    run_nightly(
+        &cfg(
+            FleetFilter {
+                line: None,
+                date: Some(last.clone()),
+                vehicle: Some(first_vehicle),
+            },
+            single_dir.clone(),
+        ),
+        backend,
+    )?;
+    let night = nights_dir.join(&last);
+    let reported = read_defects(&night.join("defects.csv"));
+    let mut planted = Vec::new();
+    for line in &scenario.lines {
+        for d in &line.defects {
+            let (kind, x, len) = match d {
+                Planted::Dip {
+                    chainage_m, length_m, ..
+                } => ("dip", *chainage_m, *length_m),
+                Planted::LateralKink {
+                    chainage_m, length_m, ..
+                } => ("lateral kink", *chainage_m, *length_m),
+                Planted::Twist {
+                    chainage_m, length_m, ..
+                } => ("twist", *chainage_m, *length_m),
+            };
+            let near = reported
+                .iter()
+                .filter(|r| r.0 == line.id && (r.1 - x).abs() <= len / 2.0 + 5.0)
+                .max_by(|a, b| a.2.abs().total_cmp(&b.2.abs()))
+                .map(|r| (r.1, r.2, r.3.clone()));
+            planted.push(PlantedCheck {
+                line: line.id.clone(),
+                kind: kind.into(),
+                chainage_m: x,
+                found: near,
+            });
+        }
+    }
+    let false_defects = reported
+        .iter()
+        .filter(|r| {
+            !scenario
+                .lines
+                .iter()
+                .filter(|l| l.id == r.0)
+                .flat_map(|l| l.defects.iter())
+                .any(|d| (d.chainage_m() - r.1).abs() <= 15.0 + d.length_m() / 2.0)
+        })
+        .count();
+    let mut errors = Vec::new();
+    for line in &scenario.lines {
+        let truth = read_track(&fleet.join("_tracks").join(format!("{}_{last}.parquet", line.id)))?;
+        let (fused, passes) = d1_errors(&night.join("estimates").join(format!("{}.parquet", line.id)), &truth);
+        let (single, _) = d1_errors(
+            &single_dir
+                .join(&last)
+                .join("estimates")
+                .join(format!("{}.parquet", line.id)),
+            &truth,
+        );
+        if let (Some(f), Some(s)) = (fused, single) {
+            errors.push(ErrorCheck {
+                line: line.id.clone(),
+                single_pass: s,
+                fused: f,
+                passes,
+            });
+        }
+    }
+    Ok(DemoReport {
+        nights,
+        planted,
+        false_defects,
+        errors,
+        report: night.join("report.html"),
+    })
+}
+
+/// (line, peak_m, peak_mm, limit class) rows of a defects.csv.
+fn read_defects(path: &Path) -> Vec<(String, f64, f64, String)> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let (Some(l), Some(x), Some(p), Some(c)) = (col("line"), col("peak_m"), col("peak_mm"), col("limit_class")) else {
+        return Vec::new();
+    };
+    lines
+        .filter_map(|row| {
+            let f: Vec<&str> = row.split(',').collect();
+            Some((
+                f.get(l)?.to_string(),
+                f.get(x)?.parse().ok()?,
+                f.get(p)?.parse().ok()?,
+                f.get(c)?.to_string(),
+            ))
+        })
+        .collect()
+}
+
+/// D1 RMS error of a fused profile against the truth track (I_ll, I_vl,
+/// I_e), and the most passes at any point.
+fn d1_errors(path: &Path, truth: &crate::data::Track) -> (Option<[f64; 3]>, usize) {
+    let Ok(mut t) = Table::read(path, None, &[]) else {
+        return (None, 0);
+    };
+    let (Ok(x), Ok(ll), Ok(vl), Ok(e)) = (t.take("x"), t.take("I_ll"), t.take("I_vl"), t.take("I_e")) else {
+        return (None, 0);
+    };
+    let passes = t
+        .take("passes")
+        .map(|p| p.iter().fold(0.0f64, |m, v| m.max(*v)) as usize)
+        .unwrap_or(0);
+    let tx: Vec<f64> = (0..truth.len()).map(|i| truth.x(i)).collect();
+    let level: Vec<f64> = truth
+        .vert_left
+        .iter()
+        .zip(&truth.vert_right)
+        .map(|(a, b)| a - b)
+        .collect();
+    let mut out = [0.0; 3];
+    for (k, (est, tr)) in [(&ll, &truth.lat_left), (&vl, &truth.vert_left), (&e, &level)]
+        .into_iter()
+        .enumerate()
+    {
+        // Compare where the fused profile exists, away from its ends.
+        let on: Vec<(f64, f64)> = x
+            .iter()
+            .zip(est.iter())
+            .filter(|(_, v)| v.is_finite())
+            .map(|(xi, v)| (interp(&tx, tr, *xi), *v))
+            .collect();
+        if on.len() < 400 {
+            return (None, passes);
+        }
+        let a: Vec<f64> = on.iter().map(|p| p.0).collect();
+        let b: Vec<f64> = on.iter().map(|p| p.1).collect();
+        let (a1, b1) = (en_band(&a, 0.25, Band::D1), en_band(&b, 0.25, Band::D1));
+        out[k] = windowed_rms(&a1, &b1);
+    }
+    (Some(out), passes)
+}
+
+/// RMS difference after aligning each 500 m window by its best shift within
+/// +/-10 m: the estimate's shape is judged here, its georeferencing (the
+/// fleet's mean odometry) separately, by the positioning corrections.
+fn windowed_rms(truth: &[f64], est: &[f64]) -> f64 {
+    const WIN: usize = 2000;
+    const MAX_SHIFT: i64 = 40;
+    let n = truth.len().min(est.len()) as i64;
+    let (mut sum, mut count) = (0.0, 0usize);
+    let mut w0 = 200i64;
+    while w0 + (WIN as i64) + 200 <= n {
+        let best = (-MAX_SHIFT..=MAX_SHIFT)
+            .map(|s| {
+                let e: f64 = (w0..w0 + WIN as i64)
+                    .map(|i| (truth[(i + s) as usize] - est[i as usize]).powi(2))
+                    .sum();
+                (e, s)
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|p| p.0)
+            .unwrap_or(0.0);
+        sum += best;
+        count += WIN;
+        w0 += WIN as i64;
+    }
+    if count == 0 {
+        f64::NAN
+    } else {
+        (sum / count as f64).sqrt()
+    }
+}
