@@ -343,3 +343,81 @@ pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], model
     }
     cases
 }
+
+/// Nightly-job and refit throughput on a given fleet and bank, for each
+/// backend: km of recordings per second for the whole night, and samples
+/// per second for the refit's one-pass per-cell Grams.
+pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn crate::compute::Backend]) -> Vec<Case> {
+    use crate::data::{read_recording, scan_fleet, FleetFilter, Projection};
+    use crate::nightly::{nightly_throughput, NightlyConfig, NightlyParams};
+    use crate::uncertainty::refit::{cell_grams, load_bank};
+    let mut cases = Vec::new();
+    let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
+        return cases;
+    };
+    let recs: Vec<(String, crate::data::Recording)> = scan
+        .entries
+        .iter()
+        .filter_map(|e| {
+            read_recording(&e.path, Projection::All)
+                .ok()
+                .map(|r| (e.run_id.clone(), r))
+        })
+        .collect();
+    let km: f64 = recs.iter().map(|(_, r)| (r.x[r.x.len() - 1] - r.x[0]) / 1000.0).sum();
+    let samples: usize = recs.iter().map(|(_, r)| r.len()).sum();
+    let lb = load_bank(bank).ok();
+    for b in backends {
+        let scratch = std::env::temp_dir().join(format!("fleetgeom-bench-nightly-{}", std::process::id()));
+        let cfg = NightlyConfig {
+            fleet: fleet.to_path_buf(),
+            bank: bank.to_path_buf(),
+            out: scratch.clone(),
+            filter: FleetFilter::default(),
+            limits: None,
+            params: NightlyParams::default(),
+            quiet: true,
+        };
+        if let Ok(t) = nightly_throughput(&cfg, *b) {
+            cases.push(Case {
+                name: "nightly job (scan to report)".into(),
+                size: format!("{} runs, {:.1} km, {} nights", t.runs, km, t.nights),
+                ours: format!(
+                    "{}: {:.2} km/s, {:.1} runs/s",
+                    b.describe(),
+                    km / t.seconds,
+                    t.runs_per_s
+                ),
+                ours_median_s: t.seconds,
+                peer: None,
+                peer_median_s: None,
+                speedup: None,
+                note: String::new(),
+            });
+        }
+        let _ = std::fs::remove_dir_all(&scratch);
+        if let Some(lb) = &lb {
+            let with_truth: Vec<(String, crate::data::Recording)> =
+                recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
+            let s = median_time(3, || {
+                std::hint::black_box(cell_grams(lb, &with_truth, *b).ok());
+            });
+            let m0 = &lb.models[0];
+            cases.push(Case {
+                name: "bank refit: per-cell Grams, one pass".into(),
+                size: format!("{} cells, {}, {samples} samples", lb.models.len(), m0.describe()),
+                ours: format!(
+                    "{}: {:.2} M samples/s (channel transforms and resampling included)",
+                    b.describe(),
+                    samples as f64 / s / 1e6
+                ),
+                ours_median_s: s,
+                peer: None,
+                peer_median_s: None,
+                speedup: None,
+                note: String::new(),
+            });
+        }
+    }
+    cases
+}

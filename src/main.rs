@@ -304,6 +304,12 @@ struct BenchArgs {
     /// Repetitions per measurement (the median is reported).
     #[arg(long, default_value_t = 5)]
     reps: usize,
+    /// A Fleet dataset for the nightly-job and refit throughput cases (with --bank).
+    #[arg(long, requires = "bank")]
+    fleet: Option<PathBuf>,
+    /// The bank for the nightly-job and refit throughput cases.
+    #[arg(long, requires = "fleet")]
+    bank: Option<PathBuf>,
     /// Results as JSON.
     #[arg(long)]
     json: PathBuf,
@@ -882,6 +888,23 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
             }
             Err(e) => eprintln!("no GPU benchmark: {e}"),
         }
+    }
+    if let (Some(fleet), Some(bank)) = (&a.fleet, &a.bank) {
+        eprintln!("nightly and refit throughput on {} ...", fleet.display());
+        let cpu = compute::CpuBackend;
+        let gpu = if a.device == BenchDevice::Cpu {
+            None
+        } else {
+            compute::open(DeviceRequest::Gpu).ok()
+        };
+        let mut backends: Vec<&dyn Backend> = Vec::new();
+        if a.device != BenchDevice::Gpu {
+            backends.push(&cpu);
+        }
+        if let Some(g) = &gpu {
+            backends.push(g.as_ref());
+        }
+        cases.extend(fleetgeom::bench::fleet_cases(fleet, bank, &backends));
     }
     #[cfg(feature = "gpu")]
     let bandwidth = match a.device {
