@@ -340,7 +340,7 @@ struct SimulateArgs {
     noise_ug_rthz: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Start chainage of the leading wheelset, m (default: 50 m into the track).
+    /// Start chainage of the leading wheelset, m (default: 30 m into the track, whose first 100 m are faded in).
     #[arg(long)]
     start: Option<f64>,
     /// Distance to run, m (default: to 50 m before the track's end).
@@ -975,9 +975,12 @@ fn cmd_simulate(a: SimulateArgs, quiet: bool) -> Result<()> {
     let (Some(track), Some(vehicle)) = (&a.track, &a.vehicle) else {
         bail!("give --scenario FILE, or --track FILE with --vehicle PRESET");
     };
-    let t = fleetgeom::data::read_track(track)?;
+    let mut t = fleetgeom::data::read_track(track)?;
     let params = fleetgeom::vehicle::preset(vehicle)?;
-    let start = a.start.unwrap_or(t.x0 + 50.0);
+    // A run that starts on rough track has no static state to start from;
+    // fading the first 100 m in lets it start at rest, as scenarios do.
+    fleetgeom::sim::scenario::fade_in(&mut t, 100.0);
+    let start = a.start.unwrap_or(t.x0 + 30.0);
     let end = t.x(t.len().saturating_sub(1));
     let extra = match a.mass_kg {
         Some(m) if m < params.car_body.mass => bail!(

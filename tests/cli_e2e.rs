@@ -226,6 +226,23 @@ fn exit_codes_name_the_fault() {
         err.contains("/nonexistent/m.json") && err.lines().count() == 1,
         "one line naming the file: {err}"
     );
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("m.json");
+    std::fs::write(&bad, r#"{"format": "fleetgeom-model/9"}"#).unwrap();
+    let est = |m: &Path| {
+        bin()
+            .args(["estimate", "--model"])
+            .arg(m)
+            .args(["--data", "x.parquet", "--out"])
+            .arg(dir.path())
+            .output()
+            .unwrap()
+    };
+    let out = est(&bad);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("fleetgeom-model/9` is not supported"));
+    std::fs::write(&bad, "{ not json").unwrap();
+    assert!(String::from_utf8_lossy(&est(&bad).stderr).contains("not valid JSON"));
     let spec = bin()
         .args([
             "track",

@@ -263,7 +263,7 @@ fn build() -> Fleet {
     std::fs::create_dir_all(bad.parent().unwrap()).unwrap();
     std::fs::write(&bad, b"this is not parquet at all").unwrap();
     // geometry: along the equator from 10 E
-    std::fs::write(fleet.join("lines.json"), r#"{"l1": [[10.0, 0.0], [10.02, 0.0]]}"#).unwrap();
+    std::fs::write(fleet.join("_lines.json"), r#"{"l1": [[10.0, 0.0], [10.02, 0.0]]}"#).unwrap();
     // defect limits low enough for the planted defects (the default
     // IAL-derived tiers suit real track, not a 1.5 km test line)
     let limits = root.join("limits.toml");

@@ -312,7 +312,9 @@ impl Scenario {
     }
 }
 
-fn fade_in(t: &mut Track, length_m: f64) {
+/// Fades a track's irregularities in over its first `length_m` (raised
+/// cosine), so that a run starting inside that stretch begins at rest.
+pub fn fade_in(t: &mut Track, length_m: f64) {
     if length_m <= 0.0 {
         return;
     }
