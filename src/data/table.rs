@@ -331,3 +331,26 @@ pub fn check_non_decreasing(path: &Path, column: &str, values: &[f64]) -> Result
         }),
     }
 }
+
+/// Writes a whole folder atomically: `fill` populates a sibling
+/// `<out>.partial` folder, which then takes the place of `out` (the old one
+/// is moved aside first and removed last), so readers never see half of it.
+pub fn write_folder_atomic<E: From<DataError>>(out: &Path, fill: impl FnOnce(&Path) -> Result<(), E>) -> Result<(), E> {
+    let tmp = out.with_extension("partial");
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| DataError::io(&tmp, e))?;
+    if let Err(e) = fill(&tmp) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    let old = out.with_extension(format!("old-{}", std::process::id()));
+    let had_old = out.exists();
+    if had_old {
+        std::fs::rename(out, &old).map_err(|e| DataError::io(out, e))?;
+    }
+    std::fs::rename(&tmp, out).map_err(|e| DataError::io(out, e))?;
+    if had_old {
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    Ok(())
+}

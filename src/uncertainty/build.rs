@@ -8,7 +8,7 @@ use super::bank::{select_cells, AxisCell, Bank};
 use super::report::{analyse, UncertaintyReport};
 use super::thesis_standards_mm;
 use crate::compute::Backend;
-use crate::data::table::write_bytes_atomic;
+use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::ident::fit::FitConfig;
 use crate::ident::{fit, thesis_inputs, thesis_outputs, Model, Structure, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
@@ -288,32 +288,24 @@ pub fn build_bank(
         name(mass_cells[a].nominal_index, speed_cells[b].nominal_index)
     });
     bank.validate()?;
-    // Written to a sibling folder, then renamed: a night never sees half a bank.
-    let tmp = out.with_extension("partial");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| crate::data::DataError::Io {
-        path: tmp.clone(),
-        source: e,
-    })?;
-    for m in &mass_cells {
-        for s in &speed_cells {
-            let k = (m.nominal_index, s.nominal_index);
-            models[&k].save(&tmp.join(name(k.0, k.1)))?;
-        }
-    }
     let report = BuildReport {
         mass_axis: mass_rep,
         speed_axis: speed_rep,
         cells: bank.cells.len(),
     };
-    let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
-    write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
-    let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
-    write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
-    let _ = std::fs::remove_dir_all(out);
-    std::fs::rename(&tmp, out).map_err(|e| crate::data::DataError::Io {
-        path: out.to_path_buf(),
-        source: e,
+    // Written to a sibling folder, then renamed: a night never sees half a bank.
+    write_folder_atomic(out, |tmp| -> Result<(), BuildError> {
+        for m in &mass_cells {
+            for s in &speed_cells {
+                let k = (m.nominal_index, s.nominal_index);
+                models[&k].save(&tmp.join(name(k.0, k.1)))?;
+            }
+        }
+        let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
+        write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
+        let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
+        write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
+        Ok(())
     })?;
     Ok(report)
 }

@@ -7,7 +7,7 @@
 use super::bank::Bank;
 use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::{Backend, CellSegment};
-use crate::data::table::write_bytes_atomic;
+use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording};
 use crate::ident::fit::{prepare, solve_designs, MIN_SPEED_MPS};
 use crate::ident::gram::LagGram;
@@ -295,38 +295,30 @@ pub fn refit(
         cells,
     };
     if !dry_run {
-        let tmp = out.with_extension("partial");
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|e| crate::data::DataError::Io {
-            path: tmp.clone(),
-            source: e,
-        })?;
-        for ((cell, m), outcome) in lb.bank.cells.iter().zip(&new_models).zip(&report.cells) {
-            if outcome.verdict.contains("kept") {
-                // Kept models are copied, so the file stays the same bytes.
-                let (from, to) = (bank_dir.join(&cell.model), tmp.join(&cell.model));
-                std::fs::copy(&from, &to).map_err(|e| crate::data::DataError::Io {
-                    path: from.clone(),
-                    source: e,
-                })?;
-            } else {
-                m.save(&tmp.join(&cell.model))?;
+        write_folder_atomic(out, |tmp| -> Result<(), RefitError> {
+            for ((cell, m), outcome) in lb.bank.cells.iter().zip(&new_models).zip(&report.cells) {
+                if outcome.verdict.contains("kept") {
+                    // Kept models are copied, so the file stays the same bytes.
+                    let (from, to) = (bank_dir.join(&cell.model), tmp.join(&cell.model));
+                    std::fs::copy(&from, &to).map_err(|e| crate::data::DataError::Io {
+                        path: from.clone(),
+                        source: e,
+                    })?;
+                } else {
+                    m.save(&tmp.join(&cell.model))?;
+                }
             }
-        }
-        let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
-        json["provenance"] = serde_json::json!({
-            "refit_from": bank_dir.display().to_string(),
-            "fleet": fleet.display().to_string(),
-            "holdout": holdout,
-            "seed": seed,
-            "report": report,
-        });
-        let text = serde_json::to_string_pretty(&json).map_err(|e| RefitError::Invalid(e.to_string()))?;
-        write_bytes_atomic(&tmp.join("bank.json"), text.as_bytes())?;
-        let _ = std::fs::remove_dir_all(out);
-        std::fs::rename(&tmp, out).map_err(|e| crate::data::DataError::Io {
-            path: out.to_path_buf(),
-            source: e,
+            let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
+            json["provenance"] = serde_json::json!({
+                "refit_from": bank_dir.display().to_string(),
+                "fleet": fleet.display().to_string(),
+                "holdout": holdout,
+                "seed": seed,
+                "report": report,
+            });
+            let text = serde_json::to_string_pretty(&json).map_err(|e| RefitError::Invalid(e.to_string()))?;
+            write_bytes_atomic(&tmp.join("bank.json"), text.as_bytes())?;
+            Ok(())
         })?;
     }
     Ok(report)
