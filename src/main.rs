@@ -174,6 +174,12 @@ struct FitArgs {
     /// Contract the poles of an unstable fit inside the unit circle.
     #[arg(long)]
     stabilise: bool,
+    /// LPV: input coefficients as polynomials of this order in the local speed (0: not LPV).
+    #[arg(long, default_value_t = 0)]
+    lpv_speed_order: usize,
+    /// LPV: polynomial order in the run's mass.
+    #[arg(long, default_value_t = 0)]
+    lpv_mass_order: usize,
     /// Input channel expressions (default: the thesis's three).
     #[arg(long = "input", value_name = "EXPR")]
     inputs: Vec<String>,
@@ -572,6 +578,7 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         ridge: a.ridge,
         detrend: a.detrend,
         stabilise: a.stabilise,
+        lpv_orders: (a.lpv_speed_order + a.lpv_mass_order > 0).then_some((a.lpv_speed_order, a.lpv_mass_order)),
     };
     if let Some(r) = &a.orders {
         if a.structure != StructureKind::Arx {
@@ -1074,6 +1081,16 @@ fn cmd_bank_build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) 
         println!("  cells (thesis Tables 4.4/4.5):");
         for c in &axis.cells {
             println!("    {:.1}..{:.1} {unit}, model at {:.1}", c[0], c[2], c[1]);
+        }
+    }
+    if let Some(rows) = &rep.lpv {
+        println!("LPV model against the bank on fresh runs (D1 RMS, mean of I_ll, I_vl, I_e):");
+        println!("  {:>9} {:>7} {:>9} {:>9}", "kg", "m/s", "bank mm", "LPV mm");
+        for r in rows {
+            println!(
+                "  {:>9.0} {:>7.1} {:>9.3} {:>9.3}",
+                r.mass_kg, r.speed_mps, r.bank_d1_rms_mm, r.lpv_d1_rms_mm
+            );
         }
     }
     println!(

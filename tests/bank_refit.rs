@@ -67,6 +67,7 @@ fn fit_one(r: &Recording) -> fleetgeom::ident::Model {
         ridge: 0.0,
         detrend: false,
         stabilise: false,
+        lpv_orders: None,
     };
     fit(&[("cal".into(), r.clone())], &cfg, &CpuBackend).unwrap()
 }

@@ -196,6 +196,7 @@ fn build() -> Fleet {
         ridge: 0.0,
         detrend: false,
         stabilise: true,
+        lpv_orders: None,
     };
     let model = fit(&[("cal".into(), cal)], &cfg, &CpuBackend).unwrap();
     // a two-cell bank of the same model: exercises blending at 25 m/s

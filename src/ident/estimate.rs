@@ -54,6 +54,12 @@ impl Model {
                     false,
                     name,
                 )
+                .map(|mut p| {
+                    if let Some(l) = &self.lpv {
+                        p.u = l.expand(&p.u, &p.speed, rec.meta.mass_kg);
+                    }
+                    p
+                })
             })
             .collect();
         let runs: Vec<Vec<Vec<f64>>> = prepared

@@ -261,6 +261,8 @@ pub struct FitConfig {
     pub detrend: bool,
     /// Contract the poles of an unstable fitted model inside the unit circle.
     pub stabilise: bool,
+    /// LPV polynomial orders in (speed, mass); None fits an ordinary model.
+    pub lpv_orders: Option<(usize, usize)>,
 }
 
 /// A recording's model-rate signals.
@@ -418,6 +420,16 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
         .par_iter()
         .map(|(name, rec)| prepare(rec, &cfg.inputs, &cfg.outputs, rate, cfg.target_band, true, name))
         .collect::<Result<Vec<_>, _>>()?;
+    let lpv = cfg
+        .lpv_orders
+        .map(|(ps, pm)| lpv_basis(&prepared, recordings, ps, pm))
+        .transpose()?;
+    let mut prepared = prepared;
+    if let Some(l) = &lpv {
+        for (p, (_, r)) in prepared.iter_mut().zip(recordings) {
+            p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+        }
+    }
     let mut segments: Vec<Segment> = prepared
         .iter()
         .flat_map(|p| segments_of(p, cfg.from_m, cfg.to_m, cfg.detrend))
@@ -473,6 +485,7 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
         nominal_mass_kg: Some(masses.iter().sum::<f64>() / masses.len() as f64),
         nominal_speed_mps: mean_speed,
         vehicle_type: Some(first.1.meta.vehicle_type.clone()).filter(|s| !s.is_empty()),
+        lpv: None,
         training: Training {
             data: recordings.iter().map(|(n, _)| n.clone()).collect(),
             segments: core.segments,
@@ -486,6 +499,49 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
             detrend: cfg.detrend,
         },
     };
+    model.lpv = lpv;
     model.set_poly(&poly);
     Ok(model)
+}
+
+/// LPV normalisation from the training data: speed and mass centred on their
+/// means and scaled by their half ranges.
+fn lpv_basis(
+    prepared: &[Prepared],
+    recordings: &[(String, Recording)],
+    speed_order: usize,
+    mass_order: usize,
+) -> Result<super::lpv::Lpv, IdentError> {
+    let speeds: Vec<f64> = prepared
+        .iter()
+        .flat_map(|p| p.speed.iter().copied())
+        .filter(|v| *v >= MIN_SPEED_MPS)
+        .collect();
+    let masses: Vec<f64> = recordings.iter().map(|(_, r)| r.meta.mass_kg).collect();
+    let span = |v: &[f64]| {
+        let (lo, hi) = v
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(*x), b.max(*x)));
+        ((lo + hi) / 2.0, (hi - lo) / 2.0)
+    };
+    let (sr, ss) = span(&speeds);
+    let (mr, ms) = span(&masses);
+    if speed_order > 0 && (ss.is_nan() || ss <= 0.05) {
+        return Err(IdentError::Invalid(
+            "an LPV speed order needs training data at several speeds".into(),
+        ));
+    }
+    if mass_order > 0 && (ms.is_nan() || ms <= 1.0) {
+        return Err(IdentError::Invalid(
+            "an LPV mass order needs training runs at several masses".into(),
+        ));
+    }
+    Ok(super::lpv::Lpv {
+        speed_order,
+        mass_order,
+        speed_ref_mps: sr,
+        speed_span_mps: if ss > 0.05 { ss } else { 1.0 },
+        mass_ref_kg: mr,
+        mass_span_kg: if ms > 1.0 { ms } else { 1.0 },
+    })
 }

@@ -9,6 +9,7 @@ pub mod estimate;
 pub mod filter;
 pub mod fit;
 pub mod gram;
+pub mod lpv;
 pub mod model;
 pub mod order;
 pub mod solve;

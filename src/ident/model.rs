@@ -83,6 +83,10 @@ pub struct Model {
     pub nominal_speed_mps: Option<f64>,
     pub vehicle_type: Option<String>,
     pub training: Training,
+    /// Present for a linear-parameter-varying model: its inputs are the base
+    /// inputs times polynomial terms in speed and mass (see `ident::lpv`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lpv: Option<super::lpv::Lpv>,
 }
 
 impl Model {
@@ -90,11 +94,35 @@ impl Model {
         let flat = |m: &Vec<Vec<f64>>| m.iter().flatten().copied().collect::<Vec<f64>>();
         Poly {
             ny: self.outputs.len(),
-            nu: self.inputs.len(),
+            nu: self.model_inputs(),
             a: self.coefficients.a.iter().map(flat).collect(),
             b: self.coefficients.b.iter().map(flat).collect(),
             b_first_lag: self.coefficients.b_first_lag,
         }
+    }
+
+    /// Input channels the recursion sees: the base inputs, times the LPV
+    /// basis terms for an LPV model.
+    pub fn model_inputs(&self) -> usize {
+        self.inputs.len() * self.lpv.as_ref().map_or(1, |l| l.terms().len())
+    }
+
+    /// The ordinary model an LPV model equals at one speed and mass (a copy
+    /// for a model that is not LPV).
+    pub fn at_condition(&self, speed_mps: f64, mass_kg: f64) -> Model {
+        let Some(l) = &self.lpv else {
+            return self.clone();
+        };
+        let mut m = self.clone();
+        let (ny, nu) = (self.outputs.len(), self.inputs.len());
+        let p = self.poly();
+        let b = l.collapse(&p.b, ny, nu, speed_mps, mass_kg);
+        m.lpv = None;
+        m.scales.inputs = self.scales.inputs.iter().step_by(l.terms().len()).copied().collect();
+        m.set_poly(&Poly { nu, b, ..p });
+        m.nominal_speed_mps = Some(speed_mps);
+        m.nominal_mass_kg = Some(mass_kg);
+        m
     }
 
     pub fn set_poly(&mut self, p: &Poly) {
@@ -139,7 +167,7 @@ impl Model {
     }
 
     fn check(&self) -> Result<(), String> {
-        let (ny, nu) = (self.outputs.len(), self.inputs.len());
+        let (ny, nu) = (self.outputs.len(), self.model_inputs());
         if ny == 0 || nu == 0 {
             return Err("a model needs at least one input and one output".into());
         }
@@ -187,6 +215,10 @@ impl Model {
 impl Model {
     /// The polynomial form the frequency-domain analysis reads.
     pub fn poly_model(&self) -> crate::uncertainty::PolyModel {
+        if let Some(l) = &self.lpv {
+            // The analysis reads an LPV model at its reference condition.
+            return self.at_condition(l.speed_ref_mps, l.mass_ref_kg).poly_model();
+        }
         let p = self.poly();
         crate::uncertainty::PolyModel {
             ny: p.ny,

@@ -7,6 +7,7 @@
 use super::bank::{select_cells, AxisCell, Bank};
 use super::report::{analyse, UncertaintyReport};
 use super::thesis_standards_mm;
+use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::ident::fit::FitConfig;
@@ -58,6 +59,10 @@ pub struct BankSpec {
     pub noise_ug_rthz: f64,
     #[serde(default)]
     pub seed: u64,
+    /// Also fit one LPV model with these (speed, mass) polynomial orders and
+    /// compare it with the bank.
+    #[serde(default)]
+    pub lpv: Option<[usize; 2]>,
 }
 
 fn default_rate() -> f64 {
@@ -103,6 +108,17 @@ pub struct BuildReport {
     pub mass_axis: AxisReport,
     pub speed_axis: AxisReport,
     pub cells: usize,
+    /// The LPV model against the bank at every axis condition, when asked for.
+    pub lpv: Option<Vec<LpvRow>>,
+}
+
+/// Validation D1 RMS (mean over outputs) of the bank and of the LPV model.
+#[derive(Debug, Clone, Serialize)]
+pub struct LpvRow {
+    pub mass_kg: f64,
+    pub speed_mps: f64,
+    pub bank_d1_rms_mm: f64,
+    pub lpv_d1_rms_mm: f64,
 }
 
 /// One axis: the deviation table (thesis Tables 4.2/4.3) of the central
@@ -180,43 +196,55 @@ pub fn build_bank(
         }
     };
     let (mi, si) = (spec.masses_kg.len() / 2, spec.speeds_mps.len() / 2);
+    // A calibration run at one condition on a given track.
+    let simulate_at =
+        |track: &crate::data::Track, mass: f64, speed: f64| -> Result<crate::data::Recording, BuildError> {
+            let run = RunSpec {
+                line: line.id.clone(),
+                vehicle: vehicle.id.clone(),
+                date: "2000-01-01".into(),
+                run_id: Some(format!("cal-{mass:.0}kg-{speed:.1}mps")),
+                direction: "up".into(),
+                speed_mps: Some(speed),
+                speed_points: None,
+                start_m: Some(30.0),
+                length_m: Some(spec.length_m.min(line.length_m - 80.0)),
+                sample_rate_hz: 200.0,
+                passengers: Some(0),
+                extra_mass_kg: mass - empty,
+                noise_ug_rthz: spec.noise_ug_rthz,
+                odometry_scale_error: 0.0,
+                odometry_jitter_m: 0.0,
+                seed: spec.seed,
+            };
+            let cfg = run_config(&scenario, &run, vehicle);
+            let rec =
+                simulate(track, &params, &cfg).map_err(|e| BuildError::Invalid(format!("{}: {e}", cfg.run_id)))?;
+            progress(&cfg.run_id);
+            Ok(rec)
+        };
+    let fit_recs =
+        |recs: &[(String, crate::data::Recording)], lpv_orders: Option<(usize, usize)>| -> Result<Model, BuildError> {
+            let fc = FitConfig {
+                structure: structure.clone(),
+                inputs: thesis_inputs(),
+                outputs: thesis_outputs(),
+                reverse: spec.reverse,
+                from_m: Some(150.0),
+                to_m: None,
+                rate_hz: Some(spec.sample_rate_hz),
+                target_band: spec.target_band,
+                ridge: 0.0,
+                detrend: false,
+                stabilise: true,
+                lpv_orders,
+            };
+            Ok(fit(recs, &fc, backend)?)
+        };
     // Every grid point that an axis study or a cell needs, fitted once.
     let fit_at = |mass: f64, speed: f64| -> Result<Model, BuildError> {
-        let run = RunSpec {
-            line: line.id.clone(),
-            vehicle: vehicle.id.clone(),
-            date: "2000-01-01".into(),
-            run_id: Some(format!("cal-{mass:.0}kg-{speed:.1}mps")),
-            direction: "up".into(),
-            speed_mps: Some(speed),
-            speed_points: None,
-            start_m: Some(30.0),
-            length_m: Some(spec.length_m.min(line.length_m - 80.0)),
-            sample_rate_hz: 200.0,
-            passengers: Some(0),
-            extra_mass_kg: mass - empty,
-            noise_ug_rthz: spec.noise_ug_rthz,
-            odometry_scale_error: 0.0,
-            odometry_jitter_m: 0.0,
-            seed: spec.seed,
-        };
-        let cfg = run_config(&scenario, &run, vehicle);
-        let rec = simulate(&track, &params, &cfg).map_err(|e| BuildError::Invalid(format!("{}: {e}", cfg.run_id)))?;
-        progress(&cfg.run_id);
-        let fc = FitConfig {
-            structure: structure.clone(),
-            inputs: thesis_inputs(),
-            outputs: thesis_outputs(),
-            reverse: spec.reverse,
-            from_m: Some(150.0),
-            to_m: None,
-            rate_hz: Some(spec.sample_rate_hz),
-            target_band: spec.target_band,
-            ridge: 0.0,
-            detrend: false,
-            stabilise: true,
-        };
-        Ok(fit(&[(cfg.run_id.clone(), rec)], &fc, backend)?)
+        let rec = simulate_at(&track, mass, speed)?;
+        fit_recs(&[(rec.meta.run_id.clone(), rec)], None)
     };
     let mut points: Vec<(usize, usize)> = (0..spec.masses_kg.len()).map(|i| (i, si)).collect();
     points.extend((0..spec.speeds_mps.len()).map(|j| (mi, j)));
@@ -288,10 +316,65 @@ pub fn build_bank(
         name(mass_cells[a].nominal_index, speed_cells[b].nominal_index)
     });
     bank.validate()?;
+    // Beyond the thesis: one LPV model over every axis condition, scored
+    // against the bank on fresh runs over another stretch of track.
+    let lpv = match spec.lpv {
+        None => None,
+        Some([ps, pm]) => {
+            let recs: Vec<(String, crate::data::Recording)> = points
+                .par_iter()
+                .map(|&(i, j)| {
+                    simulate_at(&track, spec.masses_kg[i], spec.speeds_mps[j]).map(|r| (r.meta.run_id.clone(), r))
+                })
+                .collect::<Result<_, _>>()?;
+            let lpv_model = fit_recs(&recs, Some((ps, pm)))?;
+            let mut other = line.clone();
+            other.seed = line.seed.wrapping_add(1000);
+            let vtrack = scenario.track(&other, 0)?;
+            let rows: Vec<LpvRow> = points
+                .par_iter()
+                .map(|&(i, j)| -> Result<LpvRow, BuildError> {
+                    let (m, v) = (spec.masses_kg[i], spec.speeds_mps[j]);
+                    let rec = simulate_at(&vtrack, m, v)?;
+                    // The cell model the bank selects at this condition.
+                    let pick = |cells: &[AxisCell], x: f64| {
+                        cells
+                            .iter()
+                            .rev()
+                            .find(|c| c.lo <= x)
+                            .map_or(cells[0].nominal_index, |c| c.nominal_index)
+                    };
+                    let cm = &models[&(pick(&mass_cells, m), pick(&speed_cells, v))];
+                    let score = |model: &Model| -> Result<f64, BuildError> {
+                        let (rep, _) = validate(
+                            model,
+                            "",
+                            &[("v".into(), rec.clone())],
+                            &ValidateConfig {
+                                from_m: Some(150.0),
+                                ..Default::default()
+                            },
+                            backend,
+                        )
+                        .map_err(|e| BuildError::Invalid(e.to_string()))?;
+                        Ok(rep.channels.values().map(|c| c.d1.rms_mm).sum::<f64>() / rep.channels.len() as f64)
+                    };
+                    Ok(LpvRow {
+                        mass_kg: m,
+                        speed_mps: v,
+                        bank_d1_rms_mm: score(cm)?,
+                        lpv_d1_rms_mm: score(&lpv_model)?,
+                    })
+                })
+                .collect::<Result<_, _>>()?;
+            Some((lpv_model, rows))
+        }
+    };
     let report = BuildReport {
         mass_axis: mass_rep,
         speed_axis: speed_rep,
         cells: bank.cells.len(),
+        lpv: lpv.as_ref().map(|(_, rows)| rows.clone()),
     };
     // Written to a sibling folder, then renamed: a night never sees half a bank.
     write_folder_atomic(out, |tmp| -> Result<(), BuildError> {
@@ -303,6 +386,10 @@ pub fn build_bank(
         }
         let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
         write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
+        if let Some((m, _)) = &lpv {
+            // Usable on its own as a one-model bank: `nightly --bank DIR/lpv.json`.
+            m.save(&tmp.join("lpv.json"))?;
+        }
         let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
         write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
         Ok(())

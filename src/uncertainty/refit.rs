@@ -89,12 +89,17 @@ pub fn cell_grams(
     backend: &dyn Backend,
 ) -> Result<Vec<LagGram>, RefitError> {
     let m0 = &lb.models[0];
-    let (ny, nu) = (m0.outputs.len(), m0.inputs.len());
+    let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let max_lag = m0.structure.max_lag(ny, nu);
     let prepared = recs
         .par_iter()
         .map(|(n, r)| {
-            prepare(r, &m0.inputs, &m0.outputs, m0.sample_rate_hz, m0.target_band, true, n).map(|p| (p, r.meta.mass_kg))
+            prepare(r, &m0.inputs, &m0.outputs, m0.sample_rate_hz, m0.target_band, true, n).map(|mut p| {
+                if let Some(l) = &m0.lpv {
+                    p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+                }
+                (p, r.meta.mass_kg)
+            })
         })
         .collect::<Result<Vec<_>, _>>()?;
     // Stretches of constant cell, standardised by that cell's scales.
@@ -213,7 +218,7 @@ pub fn refit(
     }
     let grams = cell_grams(&lb, &train, backend)?;
     let m0 = &lb.models[0];
-    let (ny, nu) = (m0.outputs.len(), m0.inputs.len());
+    let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let params: usize = m0
         .structure
         .designs(ny, nu)

@@ -1,0 +1,94 @@
+//! Linear-parameter-varying inverse models: every input coefficient is a
+//! low-order polynomial in the local speed and the run's mass,
+//! B(v, m) = sum_pq B_pq vn^p mn^q (vn, mn normalised), fitted in one least-
+//! squares problem over all conditions. It is an ordinary model on expanded
+//! inputs u_j * vn(t)^p * mn^q, so fitting, estimating, the GPU path and the
+//! nightly job need nothing new; the output recursion A stays constant.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Lpv {
+    pub speed_order: usize,
+    pub mass_order: usize,
+    pub speed_ref_mps: f64,
+    pub speed_span_mps: f64,
+    pub mass_ref_kg: f64,
+    pub mass_span_kg: f64,
+}
+
+impl Lpv {
+    /// Basis terms per input, in (speed power, mass power) order.
+    pub fn terms(&self) -> Vec<(usize, usize)> {
+        (0..=self.mass_order)
+            .flat_map(|q| (0..=self.speed_order).map(move |p| (p, q)))
+            .collect()
+    }
+
+    /// Basis values at one condition.
+    pub fn basis(&self, speed: f64, mass: f64) -> Vec<f64> {
+        let vn = (speed - self.speed_ref_mps) / self.speed_span_mps;
+        let mn = (mass - self.mass_ref_kg) / self.mass_span_kg;
+        self.terms()
+            .iter()
+            .map(|(p, q)| vn.powi(*p as i32) * mn.powi(*q as i32))
+            .collect()
+    }
+
+    /// Expands base inputs `u[j][t]` into `u[j * K + k][t] = u[j][t] * basis_k(v(t), m)`.
+    pub fn expand(&self, u: &[Vec<f64>], speed: &[f64], mass: f64) -> Vec<Vec<f64>> {
+        let basis: Vec<Vec<f64>> = speed.iter().map(|v| self.basis(*v, mass)).collect();
+        let k = self.terms().len();
+        u.iter()
+            .flat_map(|ch| {
+                (0..k)
+                    .map(|b| ch.iter().zip(&basis).map(|(x, bs)| x * bs[b]).collect::<Vec<f64>>())
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
+    /// Collapses expanded input coefficients (`b[m]` row-major ny x (nu K))
+    /// to ordinary ones at one condition (row-major ny x nu).
+    pub fn collapse(&self, b: &[Vec<f64>], ny: usize, nu: usize, speed: f64, mass: f64) -> Vec<Vec<f64>> {
+        let basis = self.basis(speed, mass);
+        let k = basis.len();
+        b.iter()
+            .map(|bm| {
+                (0..ny)
+                    .flat_map(|i| (0..nu).map(move |j| (i, j)))
+                    .map(|(i, j)| (0..k).map(|t| bm[i * nu * k + j * k + t] * basis[t]).sum())
+                    .collect()
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn expansion_and_collapse_agree() {
+        let l = Lpv {
+            speed_order: 2,
+            mass_order: 1,
+            speed_ref_mps: 25.0,
+            speed_span_mps: 5.0,
+            mass_ref_kg: 56_000.0,
+            mass_span_kg: 4_000.0,
+        };
+        assert_eq!(l.terms().len(), 6);
+        let b = l.basis(30.0, 60_000.0);
+        assert_eq!(b, vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+        let b = l.basis(20.0, 56_000.0);
+        assert_eq!(b, vec![1.0, -1.0, 1.0, 0.0, -0.0, 0.0]);
+        // One output, one input: y = sum_k theta_k u * basis_k equals the collapsed coefficient times u.
+        let theta = vec![vec![0.5, 1.0, -2.0, 0.25, 3.0, 1.5]];
+        let u = vec![vec![2.0]];
+        let e = l.expand(&u, &[27.0], 58_000.0);
+        let direct: f64 = theta[0].iter().zip(&e).map(|(t, c)| t * c[0]).sum();
+        let c = l.collapse(&theta, 1, 1, 27.0, 58_000.0);
+        assert!((c[0][0] * 2.0 - direct).abs() < 1e-12);
+    }
+}
