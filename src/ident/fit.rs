@@ -218,7 +218,8 @@ pub fn solve_designs(
             }
         }
         loss.push(sol.rss / gram.rows as f64 * sy[i] * sy[i]);
-        condition.push(sol.condition);
+        // JSON has no infinity: a singular matrix records f64::MAX.
+        condition.push(sol.condition.min(f64::MAX));
         method.push(sol.method);
     }
     Ok(CoreFit {

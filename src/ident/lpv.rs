@@ -1,6 +1,6 @@
 //! Linear-parameter-varying inverse models: every input coefficient is a
 //! low-order polynomial in the local speed and the run's mass,
-//! B(v, m) = sum_pq B_pq vn^p mn^q (vn, mn normalised), fitted in one least-
+//! B(v, m) = B_0 + sum_p B_p vn^p + sum_q B_q mn^q (vn, mn normalised), fitted in one least-
 //! squares problem over all conditions. It is an ordinary model on expanded
 //! inputs u_j * vn(t)^p * mn^q, so fitting, estimating, the GPU path and the
 //! nightly job need nothing new; the output recursion A stays constant.
@@ -18,11 +18,13 @@ pub struct Lpv {
 }
 
 impl Lpv {
-    /// Basis terms per input, in (speed power, mass power) order.
+    /// Basis terms per input as (speed power, mass power): 1, vn..vn^P,
+    /// mn..mn^Q. No cross terms: calibration grids vary speed and mass
+    /// along separate axes, where vn mn would be collinear with vn or mn.
     pub fn terms(&self) -> Vec<(usize, usize)> {
-        (0..=self.mass_order)
-            .flat_map(|q| (0..=self.speed_order).map(move |p| (p, q)))
-            .collect()
+        let speed = (0..=self.speed_order).map(|p| (p, 0));
+        let mass = (1..=self.mass_order).map(|q| (0, q));
+        speed.chain(mass).collect()
     }
 
     /// Basis values at one condition.
@@ -78,13 +80,13 @@ mod tests {
             mass_ref_kg: 56_000.0,
             mass_span_kg: 4_000.0,
         };
-        assert_eq!(l.terms().len(), 6);
+        assert_eq!(l.terms(), vec![(0, 0), (1, 0), (2, 0), (0, 1)]);
         let b = l.basis(30.0, 60_000.0);
-        assert_eq!(b, vec![1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+        assert_eq!(b, vec![1.0, 1.0, 1.0, 1.0]);
         let b = l.basis(20.0, 56_000.0);
-        assert_eq!(b, vec![1.0, -1.0, 1.0, 0.0, -0.0, 0.0]);
+        assert_eq!(b, vec![1.0, -1.0, 1.0, 0.0]);
         // One output, one input: y = sum_k theta_k u * basis_k equals the collapsed coefficient times u.
-        let theta = vec![vec![0.5, 1.0, -2.0, 0.25, 3.0, 1.5]];
+        let theta = vec![vec![0.5, 1.0, -2.0, 0.25]];
         let u = vec![vec![2.0]];
         let e = l.expand(&u, &[27.0], 58_000.0);
         let direct: f64 = theta[0].iter().zip(&e).map(|(t, c)| t * c[0]).sum();
