@@ -195,7 +195,7 @@ struct FitArgs {
 
 #[derive(Args)]
 struct EstimateArgs {
-    /// Model file.
+    /// Model file, or a bank folder (bank.json): each recording gets the cell of its mass and mean speed.
     #[arg(long)]
     model: PathBuf,
     /// Recording files, or folders searched for .parquet files.
@@ -676,26 +676,55 @@ fn output_path(out: &Path, roots: &[PathBuf], file: &Path) -> PathBuf {
 
 fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
     let backend = a.device.open()?;
-    let model = Model::load(&a.model)?;
-    let name = a.model.display().to_string();
+    // A model file, or a bank folder whose cell is chosen per recording by
+    // its mass and mean speed.
+    let (models, bank): (Vec<(String, Model)>, Option<fleetgeom::uncertainty::Bank>) = if a.model.is_dir() {
+        let lb = fleetgeom::uncertainty::refit::load_bank(&a.model)?;
+        let names = lb
+            .bank
+            .cells
+            .iter()
+            .map(|c| a.model.join(&c.model).display().to_string());
+        (names.zip(lb.models).collect(), Some(lb.bank))
+    } else {
+        (vec![(a.model.display().to_string(), Model::load(&a.model)?)], None)
+    };
+    let choose = |r: &fleetgeom::data::Recording| -> Result<usize> {
+        let Some(b) = &bank else { return Ok(0) };
+        let moving: Vec<f64> = r.speed.iter().copied().filter(|v| *v >= 1.0).collect();
+        let v = moving.iter().sum::<f64>() / moving.len().max(1) as f64;
+        b.select(r.meta.mass_kg, v)
+            .with_context(|| format!("mass {} kg at {v:.1} m/s is outside the bank's cells", r.meta.mass_kg))
+    };
     let paths = expand_paths(&a.data);
     let (read, mut failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::NoTruth));
     let mut written = 0;
-    // Batches bound memory; each batch is one filter-bank call on the backend.
+    // Batches bound memory; each batch is one filter-bank call per model on the backend.
     let pb = fleetgeom::batch::progress(read.len(), "estimating", quiet);
     for chunk in read.chunks(64) {
         let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
-        let items: Vec<(&str, &fleetgeom::data::Recording)> = names
-            .iter()
-            .map(|n| n.as_str())
-            .zip(chunk.iter().map(|(_, r)| r))
-            .collect();
-        for ((p, _), est) in chunk.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
+        let picks: Vec<Result<usize>> = chunk.iter().map(|(_, r)| choose(r)).collect();
+        let mut results: Vec<Option<Result<ident::Estimate>>> = (0..chunk.len()).map(|_| None).collect();
+        for (k, (_, model)) in models.iter().enumerate() {
+            let idx: Vec<usize> = (0..chunk.len())
+                .filter(|i| matches!(picks[*i], Ok(m) if m == k))
+                .collect();
+            if idx.is_empty() {
+                continue;
+            }
+            let items: Vec<(&str, &fleetgeom::data::Recording)> =
+                idx.iter().map(|i| (names[*i].as_str(), &chunk[*i].1)).collect();
+            for (i, est) in idx.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
+                results[*i] = Some(est.map_err(anyhow::Error::from));
+            }
+        }
+        for (((p, _), pick), est) in chunk.iter().zip(picks).zip(results) {
             let dest = output_path(&a.out, &a.data, p);
             let mut src = std::collections::BTreeMap::new();
             src.insert("source".to_string(), p.display().to_string());
-            let done = est.map_err(anyhow::Error::from).and_then(|e| {
-                ident::write_estimate(&dest, &e, &name, &src)?;
+            let done = pick.and_then(|k| {
+                let e = est.unwrap_or_else(|| Err(anyhow::anyhow!("not estimated")))?;
+                ident::write_estimate(&dest, &e, &models[k].0, &src)?;
                 Ok((e.t.len(), e.masked))
             });
             match done {
@@ -705,7 +734,7 @@ fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
                 }
                 Err(e) => failed.push(fleetgeom::batch::Failure {
                     path: p.clone(),
-                    reason: e.to_string(),
+                    reason: format!("{e:#}"),
                 }),
             }
             pb.inc(1);
