@@ -44,8 +44,6 @@ pub fn write_table(path: &Path, columns: &[Column], meta: &BTreeMap<String, Stri
         .iter()
         .map(|c| Field::new(c.name, DataType::Float64, c.valid.is_some()))
         .collect();
-    let meta_map: HashMap<String, String> = meta.clone().into_iter().collect();
-    let schema = Arc::new(Schema::new_with_metadata(fields, meta_map));
     let arrays: Vec<ArrayRef> = columns
         .iter()
         .map(|c| {
@@ -56,6 +54,20 @@ pub fn write_table(path: &Path, columns: &[Column], meta: &BTreeMap<String, Stri
             Arc::new(a) as ArrayRef
         })
         .collect();
+    write_arrays(path, fields, arrays, meta)
+}
+
+/// Writes Arrow columns with file metadata (in the Arrow schema and as
+/// Parquet key-value pairs, so every reader sees it), atomically: the one
+/// Parquet writer of the project, also used for tables with text columns.
+pub fn write_arrays(
+    path: &Path,
+    fields: Vec<Field>,
+    arrays: Vec<ArrayRef>,
+    meta: &BTreeMap<String, String>,
+) -> Result<(), DataError> {
+    let meta_map: HashMap<String, String> = meta.clone().into_iter().collect();
+    let schema = Arc::new(Schema::new_with_metadata(fields, meta_map));
     let batch = RecordBatch::try_new(schema.clone(), arrays).map_err(|e| DataError::parquet(path, e))?;
     let kv = meta
         .iter()

@@ -1,17 +1,13 @@
 //! Small Parquet tables with text and f64 columns (segments, defects): the
-//! shared f64 writer in `data::table` has no text columns, and a `line`
+//! f64 column type of `data::table::write_table` has no text, and a `line`
 //! column keeps the files readable as one table by DuckDB or pyarrow.
 //! Written atomically; NaN is written as null and read back as NaN.
 
-use crate::data::table::atomic_write;
+use crate::data::table::write_arrays;
 use crate::data::DataError;
 use arrow::array::{Array, ArrayRef, Float64Array, StringArray};
-use arrow::datatypes::{DataType, Field, Schema};
-use arrow::record_batch::RecordBatch;
+use arrow::datatypes::{DataType, Field};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
-use parquet::basic::Compression;
-use parquet::file::properties::WriterProperties;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
@@ -50,7 +46,6 @@ pub fn write_mixed(path: &Path, columns: &[(&str, Col)], meta: &BTreeMap<String,
             Col::Num(_) => Field::new(*n, DataType::Float64, true),
         })
         .collect();
-    let schema = Arc::new(Schema::new(fields));
     let arrays: Vec<ArrayRef> = columns
         .iter()
         .map(|(_, c)| match c {
@@ -60,29 +55,7 @@ pub fn write_mixed(path: &Path, columns: &[(&str, Col)], meta: &BTreeMap<String,
             }
         })
         .collect();
-    let batch = RecordBatch::try_new(schema.clone(), arrays).map_err(|e| DataError::Parquet {
-        path: path.to_path_buf(),
-        msg: e.to_string(),
-    })?;
-    let kv = meta
-        .iter()
-        .map(|(k, v)| parquet::file::metadata::KeyValue::new(k.clone(), v.clone()))
-        .collect();
-    let props = WriterProperties::builder()
-        .set_compression(Compression::SNAPPY)
-        .set_key_value_metadata(Some(kv))
-        .set_created_by("fleetgeom".to_string())
-        .build();
-    let perr = |e: parquet::errors::ParquetError| DataError::Parquet {
-        path: path.to_path_buf(),
-        msg: e.to_string(),
-    };
-    atomic_write(path, |file| {
-        let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(perr)?;
-        w.write(&batch).map_err(perr)?;
-        w.close().map_err(perr)?;
-        Ok(())
-    })
+    write_arrays(path, fields, arrays, meta)
 }
 
 /// Reads every text and f64 column of a table (other types are skipped).
