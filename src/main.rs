@@ -271,7 +271,7 @@ enum BenchDevice {
 
 #[derive(Args)]
 struct NightlyArgs {
-    /// Fleet dataset (line=/date=/vehicle=/run.parquet); may hold lines.json or lines.toml (line geometry).
+    /// Fleet dataset (line=/date=/vehicle=/run.parquet); may hold _lines.json or _lines.toml (line geometry).
     #[arg(long)]
     fleet: PathBuf,
     /// Model bank folder with bank.json, or a single model .json (a one-cell bank).
@@ -393,7 +393,7 @@ enum BankCommand {
         /// Folder for the new bank (written beside the old one, atomically).
         #[arg(long)]
         out: PathBuf,
-        /// Share of runs held out for validation (seeded by run id).
+        /// Share of runs held out for validation (seeded, by line/date/vehicle/run).
         #[arg(long, default_value_t = 0.2)]
         holdout: f64,
         #[arg(long, default_value_t = 1)]
