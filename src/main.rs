@@ -65,6 +65,23 @@ enum Command {
     Validate(ValidateArgs),
     /// Network-wide nightly assessment: estimate every run, fuse the passes per line, grade, list defects, trend.
     Nightly(NightlyArgs),
+    /// Accuracy evaluation: simulate the eval scenarios, fit every method, score on held-out track, write docs/accuracy.md.
+    Accuracy(AccuracyArgs),
+}
+
+#[derive(Args)]
+struct AccuracyArgs {
+    /// Evaluation scenario file, or a folder of them (each with an [eval] table).
+    #[arg(long, default_value = "datasets/scenarios/eval")]
+    eval: PathBuf,
+    /// Markdown report to write.
+    #[arg(long, default_value = "docs/accuracy.md")]
+    doc: PathBuf,
+    /// Optional JSON with every report (the validate report per method).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 #[derive(Subcommand)]
@@ -160,8 +177,13 @@ struct FitArgs {
     #[arg(long)]
     train_to: Option<f64>,
     /// Model sample rate, Hz (default: the data's own).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "step_m")]
     rate: Option<f64>,
+    /// Fit on a chainage grid with this step, m, instead of in time: the
+    /// wheel-rail geometry then keeps its lags when the speed varies
+    /// (e.g. 0.5; no coarser than the slowest speed / the data's rate).
+    #[arg(long)]
+    step_m: Option<f64>,
     /// Fit the raw irregularity, or its EN 13848 D1 (3-25 m) or D1+D2 (3-70 m) band.
     #[arg(long, value_enum, default_value_t = TargetBand::Raw)]
     target_band: TargetBand,
@@ -183,6 +205,9 @@ struct FitArgs {
     /// Input channel expressions (default: the thesis's three).
     #[arg(long = "input", value_name = "EXPR")]
     inputs: Vec<String>,
+    /// Take the inputs of a named sensor layout: thesis, both-bogies.
+    #[arg(long, conflicts_with = "inputs")]
+    layout: Option<String>,
     /// Output irregularities (default: I_ll I_vl I_e).
     #[arg(long = "output", value_name = "NAME")]
     outputs: Vec<String>,
@@ -344,6 +369,9 @@ struct SimulateArgs {
     /// Accelerometer noise density, micro-g per root hertz.
     #[arg(long, default_value_t = 0.0)]
     noise_ug_rthz: f64,
+    /// Named sensor layout: thesis (default), both-bogies.
+    #[arg(long, requires = "vehicle")]
+    layout: Option<String>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Start chainage of the leading wheelset, m (default: 30 m into the track, whose first 100 m are faded in).
@@ -479,7 +507,34 @@ fn run(cli: Cli) -> Result<()> {
             device,
         }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, &device),
         Command::Nightly(a) => cmd_nightly(a, cli.quiet),
+        Command::Accuracy(a) => cmd_accuracy(a, cli.quiet),
     }
+}
+
+fn cmd_accuracy(a: AccuracyArgs, quiet: bool) -> Result<()> {
+    let backend = a.device.open()?;
+    let started = std::time::Instant::now();
+    let pb = fleetgeom::batch::spinner("accuracy", quiet);
+    let results = fleetgeom::accuracy::run_all(&a.eval, backend.as_ref(), &|step| pb.set_message(step.to_string()))?;
+    pb.finish_and_clear();
+    let command = format!(
+        "fleetgeom accuracy --eval {} --doc {}",
+        a.eval.display(),
+        a.doc.display()
+    );
+    let md = fleetgeom::accuracy::doc::markdown(&results, &command);
+    if let Some(dir) = a.doc.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    fleetgeom::data::table::write_bytes_atomic(&a.doc, md.as_bytes())?;
+    if let Some(j) = &a.json {
+        fleetgeom::data::table::write_bytes_atomic(j, serde_json::to_string_pretty(&results)?.as_bytes())?;
+    }
+    for r in &results {
+        println!("{}: {} methods, {} layouts", r.name, r.methods.len(), r.layouts.len());
+    }
+    println!("wrote {} in {:.1} s", a.doc.display(), started.elapsed().as_secs_f64());
+    Ok(())
 }
 
 fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
@@ -549,7 +604,18 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
-    let inputs = if a.inputs.is_empty() {
+    let inputs = if let Some(l) = &a.layout {
+        fleetgeom::vehicle::layout_inputs(l)
+            .with_context(|| {
+                format!(
+                    "unknown layout `{l}` (known: {})",
+                    fleetgeom::vehicle::LAYOUTS.join(", ")
+                )
+            })?
+            .iter()
+            .map(|s| InputExpr::parse(s))
+            .collect::<Result<_, _>>()?
+    } else if a.inputs.is_empty() {
         ident::thesis_inputs()
     } else {
         a.inputs.iter().map(|s| InputExpr::parse(s)).collect::<Result<_, _>>()?
@@ -574,6 +640,7 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         from_m: a.train_from,
         to_m: a.train_to,
         rate_hz: a.rate,
+        step_m: a.step_m,
         target_band: a.target_band,
         ridge: a.ridge,
         detrend: a.detrend,
@@ -643,7 +710,15 @@ fn order_table(
     let mut train = Vec::new();
     let mut valid = Vec::new();
     for (name, r) in recs {
-        let p = prepare(r, &cfg.inputs, &cfg.outputs, rate, cfg.target_band, true, name)?;
+        let p = prepare(
+            r,
+            &cfg.inputs,
+            &cfg.outputs,
+            cfg.grid(rate),
+            cfg.target_band,
+            true,
+            name,
+        )?;
         train.extend(segments_of(&p, cfg.from_m, cfg.to_m, cfg.detrend));
         if cfg.from_m.is_some() || cfg.to_m.is_some() {
             valid.extend(segments_of(&p, None, cfg.from_m, cfg.detrend));
@@ -1034,6 +1109,7 @@ fn cmd_simulate(a: SimulateArgs, quiet: bool) -> Result<()> {
         sample_rate_hz: a.rate,
         extra_mass_kg: extra,
         noise_ug_rthz: a.noise_ug_rthz,
+        layout: a.layout.clone(),
         seed: a.seed,
         run_id: a
             .out

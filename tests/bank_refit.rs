@@ -63,6 +63,7 @@ fn fit_one(r: &Recording) -> fleetgeom::ident::Model {
         from_m: Some(150.0),
         to_m: None,
         rate_hz: None,
+        step_m: None,
         target_band: TargetBand::Raw,
         ridge: 0.0,
         detrend: false,

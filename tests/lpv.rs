@@ -25,6 +25,7 @@ fn cfg(lpv_orders: Option<(usize, usize)>) -> FitConfig {
         from_m: Some(150.0),
         to_m: None,
         rate_hz: Some(20.0),
+        step_m: None,
         target_band: TargetBand::Raw,
         ridge: 0.0,
         detrend: false,

@@ -192,6 +192,7 @@ fn build() -> Fleet {
         from_m: None,
         to_m: None,
         rate_hz: Some(20.0),
+        step_m: None,
         target_band: TargetBand::Raw,
         ridge: 0.0,
         detrend: false,

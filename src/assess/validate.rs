@@ -8,7 +8,7 @@ use crate::compute::Backend;
 use crate::data::resample::interp;
 use crate::data::Recording;
 use crate::ident::fit::band_in_distance;
-use crate::ident::{IdentError, Model};
+use crate::ident::{Estimate, IdentError, Model};
 use crate::report::html::{thesis_acceptable_mm, ChannelSeries};
 use std::collections::BTreeMap;
 
@@ -61,7 +61,20 @@ pub fn validate(
     backend: &dyn Backend,
 ) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
     let items: Vec<(&str, &Recording)> = recordings.iter().map(|(n, r)| (n.as_str(), r)).collect();
-    let mut estimates = model.estimate_batch(&items, backend).into_iter();
+    let estimates = model.estimate_batch(&items, backend);
+    score(model, model_name, recordings, estimates, cfg)
+}
+
+/// Scores given estimates, one per recording, of a model's outputs (a bank
+/// gives each recording its own cell's estimate).
+pub fn score(
+    model: &Model,
+    model_name: &str,
+    recordings: &[(String, Recording)],
+    estimates: Vec<Result<Estimate, IdentError>>,
+    cfg: &ValidateConfig,
+) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
+    let mut estimates = estimates.into_iter();
     let ny = model.outputs.len();
     let mut actual: Vec<Vec<f64>> = vec![Vec::new(); ny];
     let mut estimate: Vec<Vec<f64>> = vec![Vec::new(); ny];

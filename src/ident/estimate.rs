@@ -49,7 +49,7 @@ impl Model {
                     rec,
                     &self.inputs,
                     &self.outputs,
-                    self.sample_rate_hz,
+                    self.grid(),
                     self.target_band,
                     false,
                     name,

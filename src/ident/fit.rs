@@ -256,6 +256,8 @@ pub struct FitConfig {
     pub to_m: Option<f64>,
     /// Model sample rate; None keeps the data's own.
     pub rate_hz: Option<f64>,
+    /// Fit on a chainage grid with this step, m, instead of in time.
+    pub step_m: Option<f64>,
     pub target_band: TargetBand,
     pub ridge: f64,
     /// Remove each channel's mean per recording before fitting (recorded).
@@ -266,7 +268,25 @@ pub struct FitConfig {
     pub lpv_orders: Option<(usize, usize)>,
 }
 
-/// A recording's model-rate signals.
+/// The uniform grid a model's signals are sampled on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Grid {
+    /// Time samples at this rate, Hz (the thesis's choice).
+    Time(f64),
+    /// Chainage samples this far apart, m. The wheel-rail geometry (bogie
+    /// and wheelset spacing) then sits at the same lags whatever the speed,
+    /// so one model serves runs whose speed varies.
+    Distance(f64),
+}
+
+impl FitConfig {
+    /// The grid of the fit, given the time rate it would otherwise use.
+    pub fn grid(&self, rate_hz: f64) -> Grid {
+        self.step_m.map_or(Grid::Time(rate_hz), Grid::Distance)
+    }
+}
+
+/// A recording's signals on a model's grid.
 #[derive(Debug, Clone)]
 pub struct Prepared {
     pub t: Vec<f64>,
@@ -275,17 +295,16 @@ pub struct Prepared {
     pub speed: Vec<f64>,
     pub u: Vec<Vec<f64>>,
     pub y: Option<Vec<Vec<f64>>>,
-    pub rate_hz: f64,
 }
 
-/// Evaluates the model's channels on a recording and resamples them to
-/// `rate_hz`. Outputs come from the truth when `with_truth`, band-passed in
-/// the distance domain when a target band is set.
+/// Evaluates the model's channels on a recording and puts them on `grid`.
+/// Outputs come from the truth when `with_truth`, band-passed in the
+/// distance domain when a target band is set.
 pub fn prepare(
     rec: &Recording,
     inputs: &[InputExpr],
     outputs: &[Output],
-    rate_hz: f64,
+    grid: Grid,
     band: TargetBand,
     with_truth: bool,
     name: &str,
@@ -294,11 +313,9 @@ pub fn prepare(
         file: name.to_string(),
         source,
     };
-    let from = rec.meta.sample_rate_hz;
-    let rs = |v: &[f64]| resample(v, from, rate_hz);
     let u = inputs
         .iter()
-        .map(|e| e.eval(rec).map(|v| rs(&v)))
+        .map(|e| e.eval(rec))
         .collect::<Result<Vec<_>, _>>()
         .map_err(ch_err)?;
     let y = if with_truth {
@@ -308,23 +325,33 @@ pub fn prepare(
                 .iter()
                 .map(|o| {
                     let raw = o.truth(truth);
-                    let banded = match band.wavelengths() {
+                    match band.wavelengths() {
                         None => raw,
                         Some((lo, hi)) => band_in_distance(&rec.x, &raw, lo, hi),
-                    };
-                    rs(&banded)
+                    }
                 })
-                .collect(),
+                .collect::<Vec<_>>(),
         )
     } else {
         None
     };
+    match grid {
+        Grid::Time(rate_hz) => Ok(on_time_grid(rec, u, y, rate_hz)),
+        Grid::Distance(step_m) => on_distance_grid(rec, u, y, step_m, name),
+    }
+}
+
+fn on_time_grid(rec: &Recording, u: Vec<Vec<f64>>, y: Option<Vec<Vec<f64>>>, rate_hz: f64) -> Prepared {
+    let from = rec.meta.sample_rate_hz;
+    let rs = |v: &[f64]| resample(v, from, rate_hz);
+    let u: Vec<Vec<f64>> = u.iter().map(|c| rs(c)).collect();
+    let y = y.map(|y| y.iter().map(|c| rs(c)).collect());
+    let n_out = u.first().map_or(0, |c| c.len());
     // Positions and speed are interpolated, not low-passed: they are smooth.
     let resample_lin = |v: &[f64]| -> Vec<f64> {
         if (from - rate_hz).abs() <= 1e-12 * from {
             return v.to_vec();
         }
-        let n_out = u.first().map_or(0, |c| c.len());
         (0..n_out)
             .map(|k| {
                 let pos = (k as f64 * from / rate_hz).min((v.len() - 1) as f64);
@@ -339,15 +366,47 @@ pub fn prepare(
             .collect()
     };
     let t0 = rec.t.first().copied().unwrap_or(0.0);
-    let n_out = u.first().map_or(0, |c| c.len());
-    Ok(Prepared {
+    Prepared {
         t: (0..n_out).map(|k| t0 + k as f64 / rate_hz).collect(),
         x: resample_lin(&rec.x),
         x_reported: rec.x_reported.as_deref().map(resample_lin),
         speed: resample_lin(&rec.speed),
         u,
         y,
-        rate_hz,
+    }
+}
+
+/// Linear interpolation onto chainages `x[0] + k step_m`. Where the train
+/// stands, the grid takes the values at the end of the stop, and the speed
+/// there (interpolated) masks it; samples arrive at speed / rate apart, so a
+/// step no finer than that loses nothing the recording holds.
+fn on_distance_grid(
+    rec: &Recording,
+    u: Vec<Vec<f64>>,
+    y: Option<Vec<Vec<f64>>>,
+    step_m: f64,
+    name: &str,
+) -> Result<Prepared, IdentError> {
+    if !(step_m.is_finite() && step_m > 0.0) {
+        return Err(IdentError::Invalid(format!("grid step {step_m} m must be positive")));
+    }
+    let x = &rec.x;
+    if x.windows(2).any(|w| w[1] < w[0]) {
+        return Err(IdentError::Invalid(format!(
+            "{name}: chainage `x` decreases somewhere, so the run cannot go on a distance grid"
+        )));
+    }
+    let (x0, x1) = (x.first().copied().unwrap_or(0.0), x.last().copied().unwrap_or(0.0));
+    let n = ((x1 - x0) / step_m).floor() as usize + 1;
+    let grid: Vec<f64> = (0..n).map(|k| x0 + k as f64 * step_m).collect();
+    let at = |v: &[f64]| -> Vec<f64> { grid.iter().map(|g| interp(x, v, *g)).collect() };
+    Ok(Prepared {
+        t: at(&rec.t),
+        x_reported: rec.x_reported.as_deref().map(at),
+        speed: at(&rec.speed),
+        u: u.iter().map(|c| at(c)).collect(),
+        y: y.map(|y| y.iter().map(|c| at(c)).collect()),
+        x: grid,
     })
 }
 
@@ -419,7 +478,17 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
     }
     let prepared = recordings
         .par_iter()
-        .map(|(name, rec)| prepare(rec, &cfg.inputs, &cfg.outputs, rate, cfg.target_band, true, name))
+        .map(|(name, rec)| {
+            prepare(
+                rec,
+                &cfg.inputs,
+                &cfg.outputs,
+                cfg.grid(rate),
+                cfg.target_band,
+                true,
+                name,
+            )
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let lpv = cfg
         .lpv_orders
@@ -473,7 +542,13 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
         reverse: cfg.reverse,
         inputs: cfg.inputs.clone(),
         outputs: cfg.outputs.clone(),
-        sample_rate_hz: rate,
+        // On a distance grid: the equivalent rate at the mean training speed,
+        // so that frequency-domain tools read the model at that speed.
+        sample_rate_hz: match (cfg.step_m, mean_speed) {
+            (Some(step), Some(v)) => v / step,
+            _ => rate,
+        },
+        step_m: cfg.step_m,
         target_band: cfg.target_band,
         scales: core.scales.clone(),
         coefficients: super::model::Coefficients {
@@ -545,4 +620,168 @@ fn lpv_basis(
         mass_ref_kg: mr,
         mass_span_kg: if ms > 1.0 { ms } else { 1.0 },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{RecordingMeta, Truth};
+    use std::collections::BTreeMap;
+
+    /// Wavelengths, m, and phases of a smooth "track" u(x): more waves than
+    /// half the FIR's taps, so that its lags are not collinear.
+    const WAVES: [(f64, f64); 8] = [
+        (9.0, 0.3),
+        (13.0, 2.5),
+        (17.0, 1.7),
+        (29.0, 1.1),
+        (43.0, 2.0),
+        (57.0, 0.4),
+        (73.0, 2.9),
+        (97.0, 0.7),
+    ];
+    /// A FIR in distance: weights at shifts k x STEP, k = -2..=2.
+    const STEP: f64 = 3.0;
+    const H: [f64; 5] = [0.2, -0.5, 1.0, 0.7, -0.3];
+
+    fn u_at(x: f64) -> f64 {
+        WAVES
+            .iter()
+            .map(|(l, p)| (std::f64::consts::TAU * x / l + p).sin())
+            .sum()
+    }
+
+    /// y(x) = sum_k H[k] u(x - (k - 2) STEP): a relation fixed in distance.
+    fn y_at(x: f64) -> f64 {
+        H.iter()
+            .enumerate()
+            .map(|(k, h)| h * u_at(x - (k as f64 - 2.0) * STEP))
+            .sum()
+    }
+
+    /// A 50 Hz recording whose speed ramps from `v0` to `v1` m/s.
+    fn recording(v0: f64, v1: f64, seconds: f64) -> Recording {
+        let fs = 50.0;
+        let n = (seconds * fs) as usize;
+        let t: Vec<f64> = (0..n).map(|k| k as f64 / fs).collect();
+        let speed: Vec<f64> = t.iter().map(|t| v0 + (v1 - v0) * t / seconds).collect();
+        let x: Vec<f64> = t
+            .iter()
+            .map(|t| 100.0 + v0 * t + 0.5 * (v1 - v0) * t * t / seconds)
+            .collect();
+        let zero = vec![0.0; n];
+        Recording {
+            meta: RecordingMeta {
+                sample_rate_hz: fs,
+                mass_kg: 50_000.0,
+                ..RecordingMeta::default()
+            },
+            acc: BTreeMap::from([("acc_vert_left".to_string(), x.iter().map(|x| u_at(*x)).collect())]),
+            truth: Some(Truth {
+                lat_left: zero.clone(),
+                lat_right: zero.clone(),
+                vert_left: x.iter().map(|x| y_at(*x)).collect(),
+                vert_right: zero,
+            }),
+            t,
+            x,
+            x_reported: None,
+            speed,
+        }
+    }
+
+    fn config(step_m: Option<f64>) -> FitConfig {
+        FitConfig {
+            structure: Structure::Fir { lead: 4, lag: 4 },
+            inputs: vec![InputExpr::parse("acc_vert_left").expect("expr")],
+            outputs: vec![Output::VertLeft],
+            reverse: false,
+            from_m: None,
+            to_m: None,
+            rate_hz: Some(20.0),
+            step_m,
+            target_band: TargetBand::Raw,
+            ridge: 0.0,
+            detrend: false,
+            stabilise: false,
+            lpv_orders: None,
+        }
+    }
+
+    #[test]
+    fn distance_grid_at_constant_speed_equals_time_grid() {
+        // 10 m/s at 50 Hz: samples every 0.2 m, so a 0.2 m grid hits them.
+        let rec = recording(10.0, 10.0, 30.0);
+        let inputs = config(None).inputs;
+        let time = prepare(
+            &rec,
+            &inputs,
+            &[Output::VertLeft],
+            Grid::Time(50.0),
+            TargetBand::Raw,
+            true,
+            "r",
+        )
+        .expect("time");
+        let dist = prepare(
+            &rec,
+            &inputs,
+            &[Output::VertLeft],
+            Grid::Distance(0.2),
+            TargetBand::Raw,
+            true,
+            "r",
+        )
+        .expect("distance");
+        assert_eq!(time.u[0].len(), dist.u[0].len());
+        for (a, b) in time.u[0].iter().zip(&dist.u[0]).chain(time.x.iter().zip(&dist.x)) {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn distance_fir_is_recovered_when_speed_varies_and_a_time_fir_is_not() {
+        let train = [("a".to_string(), recording(8.0, 20.0, 200.0))];
+        let test = recording(18.0, 9.0, 200.0);
+        let rms_error = |m: &Model| {
+            let e = m.estimate(&test, "t").expect("estimate");
+            let (mut se, mut ss, mut n) = (0.0, 0.0, 0);
+            for (x, v) in e.x.iter().zip(&e.values[0]).filter(|(_, v)| v.is_finite()) {
+                se += (v - y_at(*x)).powi(2);
+                ss += y_at(*x).powi(2);
+                n += 1;
+            }
+            assert!(n > 500, "{n} estimated samples");
+            (se / ss).sqrt()
+        };
+        let dist = fit(&train, &config(Some(STEP)), &CpuBackend).expect("distance fit");
+        assert_eq!(dist.step_m, Some(STEP));
+        // The weights at lags -2..=2 are H (interpolation error only); the rest vanish.
+        let b: Vec<f64> = dist.coefficients.b.iter().map(|m| m[0][0]).collect();
+        for (k, bk) in b.iter().enumerate() {
+            let want = if (2..=6).contains(&k) { H[k - 2] } else { 0.0 };
+            assert!((bk - want).abs() < 2e-3, "lag {k}: {bk} vs {want}");
+        }
+        let time = fit(&train, &config(None), &CpuBackend).expect("time fit");
+        let (ed, et) = (rms_error(&dist), rms_error(&time));
+        assert!(ed < 2e-3, "distance-grid relative error {ed}");
+        assert!(et > 10.0 * ed, "time-grid error {et} should be far above {ed}");
+    }
+
+    #[test]
+    fn reversing_chainage_cannot_go_on_a_distance_grid() {
+        let mut rec = recording(10.0, 10.0, 10.0);
+        rec.x.reverse();
+        let err = prepare(
+            &rec,
+            &config(None).inputs,
+            &[],
+            Grid::Distance(0.5),
+            TargetBand::Raw,
+            false,
+            "back.parquet",
+        )
+        .expect_err("decreasing x");
+        assert!(err.to_string().contains("back.parquet"), "{err}");
+    }
 }

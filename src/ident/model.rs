@@ -71,7 +71,11 @@ pub struct Model {
     pub reverse: bool,
     pub inputs: Vec<InputExpr>,
     pub outputs: Vec<Output>,
+    /// For a distance-grid model, the equivalent rate at its nominal speed.
     pub sample_rate_hz: f64,
+    /// Present for a model on a chainage grid: the grid step, m.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_m: Option<f64>,
     pub target_band: TargetBand,
     pub scales: Scales,
     pub coefficients: Coefficients,
@@ -99,6 +103,12 @@ impl Model {
             b: self.coefficients.b.iter().map(flat).collect(),
             b_first_lag: self.coefficients.b_first_lag,
         }
+    }
+
+    /// The grid the model's signals are sampled on.
+    pub fn grid(&self) -> super::fit::Grid {
+        self.step_m
+            .map_or(super::fit::Grid::Time(self.sample_rate_hz), super::fit::Grid::Distance)
     }
 
     /// Input channels the recursion sees: the base inputs, times the LPV
@@ -174,6 +184,9 @@ impl Model {
         self.structure.check(ny, nu).map_err(|e| e.to_string())?;
         if self.sample_rate_hz.is_nan() || self.sample_rate_hz <= 0.0 {
             return Err("sample_rate_hz must be positive".into());
+        }
+        if self.step_m.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
+            return Err("step_m must be positive".into());
         }
         if self.scales.inputs.len() != nu || self.scales.outputs.len() != ny {
             return Err("scales do not match the channel lists".into());

@@ -1,7 +1,7 @@
 //! Normal equations, solved with faer: Cholesky when the Gram is positive
-//! definite, an eigenvalue pseudo-inverse when it is not. Matrices here are
-//! small (tens to hundreds of regressors), so faer runs sequentially inside
-//! whatever rayon task called it.
+//! definite, an eigenvalue pseudo-inverse when it is not. Matrices here hold
+//! tens to a few thousand regressors, one solve per output, so faer runs
+//! sequentially inside whatever rayon task called it.
 
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
@@ -46,13 +46,23 @@ pub fn solve_normal(a: &[f64], b: &[f64], yy: f64, ridge: f64, ridge_matrix: Opt
         a[i * p + j] + r
     });
     let rhs = Mat::<f64>::from_fn(p, 1, |i, _| b[i]);
-    let eig = m.self_adjoint_eigenvalues(Side::Lower).unwrap_or_default();
-    let (lo, hi) = eig
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(*v), hi.max(v.abs())));
-    let condition = if lo > 0.0 { hi / lo } else { f64::INFINITY };
-    let (theta, method) = match m.llt(Side::Lower) {
-        Ok(llt) if condition.is_finite() && condition < 1e15 => {
+    let llt = m.llt(Side::Lower).ok();
+    let condition = match &llt {
+        Some(llt) if p > EXACT_CONDITION_MAX => estimated_condition(&m, llt),
+        _ => {
+            let eig = m.self_adjoint_eigenvalues(Side::Lower).unwrap_or_default();
+            let (lo, hi) = eig
+                .iter()
+                .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(*v), hi.max(v.abs())));
+            if lo > 0.0 {
+                hi / lo
+            } else {
+                f64::INFINITY
+            }
+        }
+    };
+    let (theta, method) = match llt {
+        Some(llt) if condition.is_finite() && condition < 1e15 => {
             let x = llt.solve(&rhs);
             ((0..p).map(|i| x[(i, 0)]).collect::<Vec<_>>(), Method::Cholesky)
         }
@@ -71,6 +81,44 @@ pub fn solve_normal(a: &[f64], b: &[f64], yy: f64, ridge: f64, ridge_matrix: Opt
         theta,
         condition,
         method,
+    }
+}
+
+/// Above this many regressors the condition number is estimated by power
+/// iterations instead of a full eigenvalue decomposition, which would cost
+/// far more than the solve itself (O(p^2) per iteration against O(p^3)).
+const EXACT_CONDITION_MAX: usize = 400;
+
+/// Iterations of each power iteration; the estimate approaches the true
+/// extreme eigenvalues from inside, typically within a few percent.
+const POWER_ITERATIONS: usize = 40;
+
+/// lambda_max / lambda_min of a positive definite `m`: power iteration on
+/// `m`, inverse iteration through its Cholesky factor. Deterministic start.
+fn estimated_condition(m: &Mat<f64>, llt: &faer::linalg::solvers::Llt<f64>) -> f64 {
+    let p = m.nrows();
+    let start = || Mat::<f64>::from_fn(p, 1, |i, _| 1.0 + 0.5 * ((i * 7919) % 13) as f64 / 13.0);
+    let norm = |v: &Mat<f64>| (0..p).map(|i| v[(i, 0)] * v[(i, 0)]).sum::<f64>().sqrt();
+    let rayleigh = |step: &dyn Fn(&Mat<f64>) -> Mat<f64>| {
+        let mut v = start();
+        let mut lam = 0.0;
+        for _ in 0..POWER_ITERATIONS {
+            let n = norm(&v);
+            if !(n > 0.0 && n.is_finite()) {
+                return f64::NAN;
+            }
+            let u = Mat::<f64>::from_fn(p, 1, |i, _| v[(i, 0)] / n);
+            v = step(&u);
+            lam = (0..p).map(|i| u[(i, 0)] * v[(i, 0)]).sum::<f64>();
+        }
+        lam
+    };
+    let hi = rayleigh(&|u| m * u);
+    let inv = rayleigh(&|u| llt.solve(u));
+    if inv > 0.0 && hi.is_finite() {
+        hi * inv
+    } else {
+        f64::INFINITY
     }
 }
 
@@ -135,6 +183,24 @@ pub fn prefix_solution(a: &[f64], b: &[f64], yy: f64, k: usize) -> Solution {
 mod tests {
     use super::*;
     use crate::rng::Rng;
+
+    #[test]
+    fn estimated_condition_matches_the_eigenvalues() {
+        let mut r = Rng::new(11);
+        let (n, p) = (300, 60);
+        let x: Vec<f64> = (0..n * p).map(|_| r.normal()).collect();
+        // Columns of very different scales: condition in the thousands.
+        let m = Mat::<f64>::from_fn(p, p, |i, j| {
+            let s = (1.0 + i as f64) * (1.0 + j as f64);
+            (0..n).map(|k| x[k * p + i] * x[k * p + j]).sum::<f64>() * s
+        });
+        let eig = m.self_adjoint_eigenvalues(Side::Lower).expect("eigenvalues");
+        let exact = eig.iter().fold(0.0f64, |a, v| a.max(*v)) / eig.iter().fold(f64::INFINITY, |a, v| a.min(*v));
+        let llt = m.llt(Side::Lower).expect("positive definite");
+        let est = estimated_condition(&m, &llt);
+        assert!(exact > 1e3, "{exact}");
+        assert!((est / exact - 1.0).abs() < 0.05, "estimate {est} vs exact {exact}");
+    }
 
     /// A least-squares problem with a known answer: b = A theta exactly.
     fn problem(p: usize, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {

@@ -233,6 +233,7 @@ pub fn build_bank(
                 from_m: Some(150.0),
                 to_m: None,
                 rate_hz: Some(spec.sample_rate_hz),
+                step_m: None,
                 target_band: spec.target_band,
                 ridge: 0.0,
                 detrend: false,

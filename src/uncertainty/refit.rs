@@ -94,7 +94,7 @@ pub fn cell_grams(
     let prepared = recs
         .par_iter()
         .map(|(n, r)| {
-            prepare(r, &m0.inputs, &m0.outputs, m0.sample_rate_hz, m0.target_band, true, n).map(|mut p| {
+            prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, n).map(|mut p| {
                 if let Some(l) = &m0.lpv {
                     p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
                 }
