@@ -78,8 +78,10 @@ pub struct RunConfig {
     pub passengers: u32,
     /// Further load on the car body, kg.
     pub extra_mass_kg: f64,
-    /// Accelerometers; default: the thesis layout (`default_sensors`).
+    /// Accelerometers; default: the named `layout`, else the thesis's.
     pub sensors: Option<Vec<SensorSpec>>,
+    /// A named sensor layout (`vehicle::LAYOUTS`) used when `sensors` is unset.
+    pub layout: Option<String>,
     /// White noise density, micro-g per root hertz.
     pub noise_ug_rthz: f64,
     /// Constant offset on every channel, m/s^2.
@@ -109,6 +111,7 @@ impl Default for RunConfig {
             passengers: 0,
             extra_mass_kg: 0.0,
             sensors: None,
+            layout: None,
             noise_ug_rthz: 0.0,
             bias_mps2: 0.0,
             odometry_scale_error: 0.0,
@@ -301,7 +304,23 @@ pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Resu
     }
     let model = Model::new(vehicle, extra, dt)?;
     let mut motion = Motion::new(run.speed_profile()?, run.stop_dwell_s, run.start_m)?;
-    let sensors = run.sensors.clone().unwrap_or_else(|| default_sensors(vehicle));
+    let sensors = match (&run.sensors, &run.layout) {
+        (Some(s), _) => s.clone(),
+        (None, Some(name)) => {
+            crate::vehicle::layout(name, vehicle)
+                .ok_or_else(|| {
+                    cfg(
+                        "layout",
+                        &format!(
+                            "unknown layout `{name}` (known: {})",
+                            crate::vehicle::LAYOUTS.join(", ")
+                        ),
+                    )
+                })?
+                .sensors
+        }
+        (None, None) => default_sensors(vehicle),
+    };
     if sensors.is_empty() {
         return Err(cfg("sensors", "needs at least one sensor"));
     }

@@ -45,6 +45,9 @@ pub struct Scenario {
     /// The model bank to build from this scenario (`bank build` reads it).
     #[serde(default)]
     pub bank: Option<toml::Table>,
+    /// The accuracy evaluation of this scenario (`accuracy` reads it).
+    #[serde(default)]
+    pub eval: Option<toml::Table>,
 }
 
 fn default_dx() -> f64 {
@@ -111,6 +114,9 @@ pub struct VehicleSpec {
     pub passengers: u32,
     #[serde(default)]
     pub sensors: Option<Vec<SensorSpec>>,
+    /// A named sensor layout (`thesis`, `both-bogies`) instead of `sensors`.
+    #[serde(default)]
+    pub layout: Option<String>,
 }
 
 /// One run; unset fields take the line's and vehicle's defaults.
@@ -204,6 +210,22 @@ impl Scenario {
             }
             if !self.vehicles.iter().any(|v| v.id == r.vehicle) {
                 return bad(format!("run with unknown vehicle `{}`", r.vehicle));
+            }
+        }
+        for v in &self.vehicles {
+            if v.sensors.is_some() && v.layout.is_some() {
+                return bad(format!("vehicle `{}`: give `sensors` or `layout`, not both", v.id));
+            }
+            if let Some(l) = v
+                .layout
+                .as_deref()
+                .filter(|l| crate::vehicle::layout_inputs(l).is_none())
+            {
+                return bad(format!(
+                    "vehicle `{}`: unknown layout `{l}` (known: {})",
+                    v.id,
+                    crate::vehicle::LAYOUTS.join(", ")
+                ));
             }
         }
         for l in &self.lines {
@@ -357,6 +379,7 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
         passengers: r.passengers.unwrap_or(vehicle.passengers),
         extra_mass_kg: r.extra_mass_kg,
         sensors: vehicle.sensors.clone(),
+        layout: vehicle.layout.clone(),
         noise_ug_rthz: r.noise_ug_rthz,
         odometry_scale_error: r.odometry_scale_error,
         odometry_jitter_m: r.odometry_jitter_m,
@@ -377,24 +400,13 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
 /// `progress` is called once per finished run.
 pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Result<Generated, ScenarioError> {
     let nights = s.nights();
-    let mut vehicles: BTreeMap<String, VehicleParams> = BTreeMap::new();
-    for v in &s.vehicles {
-        let p = preset(&v.preset).map_err(|source| ScenarioError::Vehicle {
-            vehicle: v.id.clone(),
-            source,
-        })?;
-        vehicles.insert(v.id.clone(), p);
-    }
-    let mut tracks: BTreeMap<(String, usize), Track> = BTreeMap::new();
+    let vehicles = vehicle_params(s)?;
+    let tracks = tracks_of(s, &nights)?;
     let mut gen = Generated::default();
-    for line in &s.lines {
-        for (k, night) in nights.iter().enumerate() {
-            let t = s.track(line, k)?;
-            let p = out.join("_tracks").join(format!("{}_{night}.parquet", line.id));
-            write_track(&p, &t)?;
-            gen.tracks.push(p);
-            tracks.insert((line.id.clone(), k), t);
-        }
+    for ((line, k), t) in &tracks {
+        let p = out.join("_tracks").join(format!("{line}_{}.parquet", nights[*k]));
+        write_track(&p, t)?;
+        gen.tracks.push(p);
     }
     let geometry: BTreeMap<&str, &Vec<[f64; 2]>> = s
         .lines
@@ -409,14 +421,7 @@ pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Resul
     let results: Vec<Result<PathBuf, ScenarioError>> = runs
         .par_iter()
         .map(|r| {
-            let v = s.vehicles.iter().find(|v| v.id == r.vehicle).expect("checked vehicle");
-            let night = nights.iter().position(|n| *n == r.date).expect("night of run");
-            let track = &tracks[&(r.line.clone(), night)];
-            let cfg = run_config(s, r, v);
-            let rec: Recording = simulate(track, &vehicles[&v.id], &cfg).map_err(|source| ScenarioError::Sim {
-                run: cfg.run_id.clone(),
-                source,
-            })?;
+            let rec = simulate_one(s, r, &nights, &tracks, &vehicles)?;
             let p = write_to_fleet(out, &rec)?;
             progress();
             Ok(p)
@@ -426,4 +431,65 @@ pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Resul
         gen.recordings.push(r?);
     }
     Ok(gen)
+}
+
+/// Simulates, in memory, the scenario's runs for which `keep` holds, in run
+/// order, each named by its run id.
+pub fn simulate_runs(
+    s: &Scenario,
+    keep: &(dyn Fn(&RunSpec) -> bool + Sync),
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<(String, Recording)>, ScenarioError> {
+    let nights = s.nights();
+    let vehicles = vehicle_params(s)?;
+    let tracks = tracks_of(s, &nights)?;
+    let runs: Vec<RunSpec> = s.all_runs().into_iter().filter(|r| keep(r)).collect();
+    runs.par_iter()
+        .map(|r| {
+            let rec = simulate_one(s, r, &nights, &tracks, &vehicles)?;
+            progress();
+            Ok((r.run_id.clone().unwrap_or_default(), rec))
+        })
+        .collect()
+}
+
+fn vehicle_params(s: &Scenario) -> Result<BTreeMap<String, VehicleParams>, ScenarioError> {
+    s.vehicles
+        .iter()
+        .map(|v| {
+            let p = preset(&v.preset).map_err(|source| ScenarioError::Vehicle {
+                vehicle: v.id.clone(),
+                source,
+            })?;
+            Ok((v.id.clone(), p))
+        })
+        .collect()
+}
+
+/// Every line's track on every night, keyed by (line id, night index).
+fn tracks_of(s: &Scenario, nights: &[String]) -> Result<BTreeMap<(String, usize), Track>, ScenarioError> {
+    let mut tracks = BTreeMap::new();
+    for line in &s.lines {
+        for k in 0..nights.len() {
+            tracks.insert((line.id.clone(), k), s.track(line, k)?);
+        }
+    }
+    Ok(tracks)
+}
+
+fn simulate_one(
+    s: &Scenario,
+    r: &RunSpec,
+    nights: &[String],
+    tracks: &BTreeMap<(String, usize), Track>,
+    vehicles: &BTreeMap<String, VehicleParams>,
+) -> Result<Recording, ScenarioError> {
+    let v = s.vehicles.iter().find(|v| v.id == r.vehicle).expect("checked vehicle");
+    let night = nights.iter().position(|n| *n == r.date).expect("night of run");
+    let track = &tracks[&(r.line.clone(), night)];
+    let cfg = run_config(s, r, v);
+    simulate(track, &vehicles[&v.id], &cfg).map_err(|source| ScenarioError::Sim {
+        run: cfg.run_id.clone(),
+        source,
+    })
 }

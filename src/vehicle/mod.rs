@@ -12,7 +12,7 @@ pub use params::{
     preset, BodyParams, ContactModel, Damper, Geometry, Kalker, Primary, RailSupport, Secondary, VehicleParams,
     WheelRail, YawDamper, PRESETS,
 };
-pub use sensors::{default_sensors, Direction, SensorSpec};
+pub use sensors::{default_sensors, layout, layout_inputs, Direction, Layout, SensorSpec, LAYOUTS};
 pub(crate) use sensors::{specific_force, AntiAlias};
 
 /// Errors from building or analysing a vehicle.

@@ -57,14 +57,24 @@ impl SensorSpec {
     }
 }
 
-/// Lateral offset of the default sensors from the centre line, m.
-const DEFAULT_SENSOR_Y: f64 = 1.0;
+/// Lateral offset of the thesis layout's sensors from the centre line, m.
+const THESIS_SENSOR_Y: f64 = 1.0;
+/// Lateral offset of the both-bogies layout's vertical pairs, m: a wider
+/// pair reads roll with less noise (docs/accuracy.md, sensor layouts).
+const WIDE_SENSOR_Y: f64 = 1.4;
 
-/// The thesis's final layout (its Figure 3.4 c): left lateral, left vertical
-/// and right vertical on the floor over the leading bogie.
-pub fn default_sensors(params: &VehicleParams) -> Vec<SensorSpec> {
-    let x = params.geometry.semi_bogie_spacing;
-    let s = |place: &str, direction, y| SensorSpec {
+/// Named layouts, for `--layout` and a scenario vehicle's `layout`.
+pub const LAYOUTS: [&str; 2] = ["thesis", "both-bogies"];
+
+/// A named sensor layout and the model inputs it is meant for.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layout {
+    pub sensors: Vec<SensorSpec>,
+    pub inputs: Vec<&'static str>,
+}
+
+fn sensor(place: &str, direction: Direction, x: f64, y: f64) -> SensorSpec {
+    SensorSpec {
         place: place.to_string(),
         direction,
         x,
@@ -72,12 +82,56 @@ pub fn default_sensors(params: &VehicleParams) -> Vec<SensorSpec> {
         z: None,
         noise_ug_rthz: None,
         bias_mps2: None,
+    }
+}
+
+/// The model inputs of a named layout, None for an unknown name.
+pub fn layout_inputs(name: &str) -> Option<Vec<&'static str>> {
+    match name {
+        "thesis" => Some(vec!["acc_lat_left", "acc_vert_left", "acc_vert_right - acc_vert_left"]),
+        "both-bogies" => Some(vec![
+            "acc_lat_left",
+            "acc_vert_left",
+            "acc_vert_right - acc_vert_left",
+            "acc_lat_rear_left",
+            "acc_vert_rear_left",
+            "acc_vert_rear_right - acc_vert_rear_left",
+        ]),
+        _ => None,
+    }
+}
+
+/// A named layout on a vehicle: `thesis` (its Figure 3.4 c: left lateral,
+/// vertical pair at +/-1.0 m, on the floor over the leading bogie) or
+/// `both-bogies` (left lateral and a vertical pair at +/-1.4 m over each
+/// bogie: the best layout of the accuracy study, docs/accuracy.md).
+pub fn layout(name: &str, params: &VehicleParams) -> Option<Layout> {
+    let x = params.geometry.semi_bogie_spacing;
+    let sensors = match name {
+        "thesis" => vec![
+            sensor("left", Direction::Lat, x, THESIS_SENSOR_Y),
+            sensor("left", Direction::Vert, x, THESIS_SENSOR_Y),
+            sensor("right", Direction::Vert, x, -THESIS_SENSOR_Y),
+        ],
+        "both-bogies" => vec![
+            sensor("left", Direction::Lat, x, WIDE_SENSOR_Y),
+            sensor("left", Direction::Vert, x, WIDE_SENSOR_Y),
+            sensor("right", Direction::Vert, x, -WIDE_SENSOR_Y),
+            sensor("rear_left", Direction::Lat, -x, WIDE_SENSOR_Y),
+            sensor("rear_left", Direction::Vert, -x, WIDE_SENSOR_Y),
+            sensor("rear_right", Direction::Vert, -x, -WIDE_SENSOR_Y),
+        ],
+        _ => return None,
     };
-    vec![
-        s("left", Direction::Lat, DEFAULT_SENSOR_Y),
-        s("left", Direction::Vert, DEFAULT_SENSOR_Y),
-        s("right", Direction::Vert, -DEFAULT_SENSOR_Y),
-    ]
+    Some(Layout {
+        sensors,
+        inputs: layout_inputs(name)?,
+    })
+}
+
+/// The thesis's final layout (its Figure 3.4 c).
+pub fn default_sensors(params: &VehicleParams) -> Vec<SensorSpec> {
+    layout("thesis", params).expect("built-in layout").sensors
 }
 
 /// Specific force along the body-fixed sensing axis at `p`, m/s^2, with the
@@ -148,6 +202,31 @@ impl AntiAlias {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_layout_input_reads_only_its_own_sensors() {
+        let params = crate::vehicle::preset("e2").expect("preset");
+        for name in LAYOUTS {
+            let l = layout(name, &params).expect("known layout");
+            let channels: Vec<String> = l.sensors.iter().map(|s| s.channel()).collect();
+            for expr in &l.inputs {
+                let e = crate::ident::InputExpr::parse(expr).expect("valid expression");
+                for c in e.columns() {
+                    assert!(channels.iter().any(|ch| ch == c), "{name}: input `{expr}` reads `{c}`");
+                }
+            }
+        }
+        assert!(layout("nope", &params).is_none() && layout_inputs("nope").is_none());
+        // The thesis layout is the default, and both-bogies mirrors it on the rear bogie.
+        assert_eq!(
+            layout("thesis", &params).expect("thesis").sensors,
+            default_sensors(&params)
+        );
+        let bb = layout("both-bogies", &params).expect("both-bogies").sensors;
+        let x = params.geometry.semi_bogie_spacing;
+        assert_eq!(bb.iter().filter(|s| s.x == x).count(), 3);
+        assert_eq!(bb.iter().filter(|s| s.x == -x).count(), 3);
+    }
 
     #[test]
     fn butterworth_gain_matches_closed_form() {
