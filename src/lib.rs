@@ -5,6 +5,7 @@
 //! recordings (`data`); `ident` fits inverse models from them; `assess`,
 //! `uncertainty` and `report` judge the models and the track.
 
+pub mod accuracy;
 pub mod assess;
 pub mod batch;
 pub mod bench;
