@@ -156,7 +156,7 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     // The layout fitted with the layout method equals that method on its inputs.
     assert_eq!(thesis.0.report.channels, fir.report.channels);
 
-    let md = markdown(&[r.clone()], "fleetgeom accuracy --eval tiny.toml");
+    let md = markdown(std::slice::from_ref(&r), "fleetgeom accuracy --eval tiny.toml");
     assert!(md.contains("fleetgeom accuracy --eval tiny.toml"));
     for m in &r.methods {
         let d = &m.report.channels["I_vl"].d1;

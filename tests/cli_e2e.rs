@@ -262,3 +262,95 @@ fn exit_codes_name_the_fault() {
         "lists the valid spectra"
     );
 }
+
+#[test]
+fn both_bogies_layout_fits_on_a_distance_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    let synth = [
+        "track",
+        "synth",
+        "--spectrum",
+        "fra6",
+        "--length",
+        "1500",
+        "--seed",
+        "4",
+    ];
+    assert!(run(&[&synth[..], &["--out", &d("t.parquet")]].concat())
+        .status
+        .success());
+    let sim = [
+        "simulate",
+        "--track",
+        &d("t.parquet"),
+        "--vehicle",
+        "e2",
+        "--layout",
+        "both-bogies",
+        "--speed",
+        "22",
+        "--rate",
+        "50",
+        "--out",
+        &d("r.parquet"),
+    ];
+    assert!(run(&sim).status.success());
+    let rec = fleetgeom::data::read_recording(&dir.path().join("r.parquet"), fleetgeom::data::Projection::All).unwrap();
+    for c in fleetgeom::vehicle::layout_inputs("both-bogies").unwrap() {
+        let e = fleetgeom::ident::InputExpr::parse(c).unwrap();
+        assert!(e.eval(&rec).is_ok(), "the layout's input `{c}` is in the recording");
+    }
+    let fit = run(&[
+        "fit",
+        "--data",
+        &d("r.parquet"),
+        "--structure",
+        "fir",
+        "--lead",
+        "30",
+        "--lag",
+        "30",
+        "--step-m",
+        "0.5",
+        "--layout",
+        "both-bogies",
+        "--target-band",
+        "d1",
+        "--out",
+        &d("m.json"),
+    ]);
+    assert!(fit.status.success());
+    let model: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("m.json")).unwrap()).unwrap();
+    assert_eq!(model["step_m"], 0.5);
+    assert_eq!(model["inputs"].as_array().unwrap().len(), 6);
+    let est = run(&[
+        "estimate",
+        "--model",
+        &d("m.json"),
+        "--data",
+        &d("r.parquet"),
+        "--out",
+        &d("est"),
+    ]);
+    assert!(est.status.success());
+    let mut e = fleetgeom::data::table::Table::read(&dir.path().join("est/r.parquet"), None, &[]).unwrap();
+    let x = e.take("x").unwrap();
+    // The estimate lies on the 0.5 m chainage grid of the model.
+    assert!(x.windows(2).all(|w| ((w[1] - w[0]) - 0.5).abs() < 1e-9));
+    let bad = bin()
+        .args([
+            "fit",
+            "--data",
+            &d("r.parquet"),
+            "--layout",
+            "roof",
+            "--out",
+            &d("x.json"),
+            "--quiet",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("both-bogies"));
+}

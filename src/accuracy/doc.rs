@@ -175,6 +175,14 @@ fn method_table(s: &mut String, r: &EvalResult, channels: &[String]) {
     for (name, reason) in &r.skipped {
         let _ = writeln!(s, "- **{name}**: not applicable here ({reason})");
     }
+    for (inputs, b) in &r.bounds {
+        let _ = writeln!(
+            s,
+            "- **Bound** on [{inputs}]: {} coefficients per output fitted on the {} grid samples it is scored on; \
+             the more coefficients per sample, the more it flatters by fitting noise and this track's particulars.",
+            b.coefficients, b.samples
+        );
+    }
     let _ = writeln!(s);
     let _ = writeln!(s, "Broadband (all wavelengths the target band passes) RMS, mm:\n");
     let _ = writeln!(
@@ -287,6 +295,7 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
         f(TARGET_BOUND_RATIO, 2)
     );
     let mark = |ok: bool| if ok { "met" } else { "missed" };
+    let mut notes: Vec<String> = Vec::new();
     for c in channels {
         let Some(m) = best(r, c) else { continue };
         let ch = &m.report.channels[c];
@@ -316,6 +325,22 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
                 mark(q <= TARGET_BOUND_RATIO)
             )),
         );
+        notes.push(format!(
+            "{c}: {} of slots have a true peak within ±{} mm (the best method's RMS error) of the {} mm threshold; {} are abnormal.",
+            pct(m.near_threshold_share[c]),
+            f(ch.broadband.rms_mm, 2),
+            f(w.threshold_mm, 1),
+            pct(m.abnormal_share[c])
+        ));
+    }
+    let _ = writeln!(
+        s,
+        "\nWhy recall stays short: a slot whose true peak lies within about one RMS error of the \
+         threshold is a coin toss for any estimator that accurate, and missing more than one abnormal \
+         slot in twenty fails the recall target.\n"
+    );
+    for n in notes {
+        let _ = writeln!(s, "- {n}");
     }
     let _ = writeln!(s);
 }

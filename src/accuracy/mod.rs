@@ -11,7 +11,7 @@ mod spec;
 pub use spec::{EvalSpec, LayoutSpec, MethodSpec};
 
 use crate::assess::report::ValidationReport;
-use crate::assess::validate::{score, validate, ValidateConfig};
+use crate::assess::validate::{score, validate, ValidateConfig, GRID_M};
 use crate::compute::Backend;
 use crate::data::Recording;
 use crate::ident::{fit, InputExpr, Model};
@@ -54,6 +54,12 @@ pub struct Scored {
     pub report: ValidationReport,
     /// Share of warning slots whose truth exceeds the threshold, per output.
     pub abnormal_share: BTreeMap<String, f64>,
+    /// Share of warning slots whose true peak lies within one RMS error of
+    /// the threshold: slots an estimate this accurate cannot classify surely.
+    pub near_threshold_share: BTreeMap<String, f64>,
+    /// Fitted coefficients per output, and the samples they were fitted on.
+    pub coefficients: usize,
+    pub samples: usize,
 }
 
 /// The results of one evaluation file.
@@ -211,10 +217,11 @@ fn run_method(
     backend: &dyn Backend,
 ) -> Result<Scored, String> {
     let cfg = m.fit_config(spec)?;
-    let (report, _) = match &m.bank_masses_kg {
+    let ((report, series), size) = match &m.bank_masses_kg {
         None => {
             let model = fit(train, &cfg, backend).map_err(|e| e.to_string())?;
-            validate(&model, &m.name, valid, vcfg, backend).map_err(|e| e.to_string())?
+            let scored = validate(&model, &m.name, valid, vcfg, backend).map_err(|e| e.to_string())?;
+            (scored, fit_size(&model))
         }
         Some(edges) => {
             let cell_of = |r: &Recording| {
@@ -253,7 +260,8 @@ fn run_method(
                         .expect("one estimate")
                 })
                 .collect();
-            score(first, &m.name, valid, estimates, vcfg).map_err(|e| e.to_string())?
+            let scored = score(first, &m.name, valid, estimates, vcfg).map_err(|e| e.to_string())?;
+            (scored, fit_size(first))
         }
     };
     let abnormal_share = report
@@ -266,13 +274,64 @@ fn run_method(
             )
         })
         .collect();
+    // The warning test's slots, as `validate` lays them on its grid.
+    let speeds: Vec<f64> = valid
+        .iter()
+        .flat_map(|(_, r)| r.speed.iter().copied())
+        .filter(|v| *v > 0.0)
+        .collect();
+    let slot = (vcfg.slot_s * speeds.iter().sum::<f64>() / speeds.len().max(1) as f64 / GRID_M).round() as usize;
+    let near_threshold_share = report
+        .channels
+        .iter()
+        .map(|(k, c)| {
+            let s = &series[k];
+            let share = near_threshold(
+                &s.actual,
+                &s.estimate,
+                slot.max(1),
+                c.warning.threshold_mm,
+                c.broadband.rms_mm,
+            );
+            (k.clone(), share)
+        })
+        .collect();
     Ok(Scored {
         name: m.name.clone(),
         description: m.description.clone(),
         inputs: cfg.inputs.iter().map(|e| e.text().to_string()).collect(),
         report,
         abnormal_share,
+        near_threshold_share,
+        coefficients: size.0,
+        samples: size.1,
     })
+}
+
+/// Coefficients per output and training samples (per cell, for a bank).
+fn fit_size(m: &Model) -> (usize, usize) {
+    let c = &m.coefficients;
+    let per_output = c.a.len() * m.outputs.len() + c.b.len() * m.model_inputs();
+    (per_output, m.training.samples)
+}
+
+/// Share of full slots (pairs with both values finite, as in the warning
+/// test) whose true peak |actual| lies within `band` of `threshold`.
+fn near_threshold(actual: &[f64], estimate: &[f64], slot: usize, threshold: f64, band: f64) -> f64 {
+    let (mut near, mut slots) = (0usize, 0usize);
+    for (a, e) in actual.chunks_exact(slot).zip(estimate.chunks_exact(slot)) {
+        let peak = a
+            .iter()
+            .zip(e)
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .map(|(x, _)| x.abs())
+            .fold(f64::NAN, f64::max);
+        if peak.is_finite() {
+            slots += 1;
+            near += usize::from((peak - threshold).abs() <= band);
+        }
+    }
+    near as f64 / slots.max(1) as f64
 }
 
 fn summary(s: &Scenario, lines: &[String], runs: &[(String, Recording)]) -> DataSummary {
