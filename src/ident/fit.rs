@@ -376,10 +376,12 @@ fn on_time_grid(rec: &Recording, u: Vec<Vec<f64>>, y: Option<Vec<Vec<f64>>>, rat
     }
 }
 
-/// Linear interpolation onto chainages `x[0] + k step_m`. Where the train
-/// stands, the grid takes the values at the end of the stop, and the speed
-/// there (interpolated) masks it; samples arrive at speed / rate apart, so a
-/// step no finer than that loses nothing the recording holds.
+/// Linear interpolation onto distances `k step_m` run since the start, as
+/// the train's own speed integrates them (no positioning needed, so jitter
+/// in a reported position cannot bend the grid); `x` is carried along. Where
+/// the train stands, the grid takes the values at the end of the stop, and
+/// the speed there (interpolated) masks it. Samples arrive speed / rate apart,
+/// so a step no finer than that loses nothing the recording holds.
 fn on_distance_grid(
     rec: &Recording,
     u: Vec<Vec<f64>>,
@@ -390,23 +392,27 @@ fn on_distance_grid(
     if !(step_m.is_finite() && step_m > 0.0) {
         return Err(IdentError::Invalid(format!("grid step {step_m} m must be positive")));
     }
-    let x = &rec.x;
-    if x.windows(2).any(|w| w[1] < w[0]) {
+    if rec.speed.iter().any(|v| !(*v >= 0.0)) {
         return Err(IdentError::Invalid(format!(
-            "{name}: chainage `x` decreases somewhere, so the run cannot go on a distance grid"
+            "{name}: speed is negative or missing somewhere, so the run cannot go on a distance grid"
         )));
     }
-    let (x0, x1) = (x.first().copied().unwrap_or(0.0), x.last().copied().unwrap_or(0.0));
-    let n = ((x1 - x0) / step_m).floor() as usize + 1;
-    let grid: Vec<f64> = (0..n).map(|k| x0 + k as f64 * step_m).collect();
-    let at = |v: &[f64]| -> Vec<f64> { grid.iter().map(|g| interp(x, v, *g)).collect() };
+    let mut run = vec![0.0; rec.len()];
+    for k in 1..rec.len() {
+        run[k] = run[k - 1] + 0.5 * (rec.speed[k] + rec.speed[k - 1]) * (rec.t[k] - rec.t[k - 1]);
+    }
+    let end = run.last().copied().unwrap_or(0.0);
+    let n = (end / step_m + 1e-9).floor() as usize + 1;
+    // The last point may overshoot the end by rounding: it is the end.
+    let grid: Vec<f64> = (0..n).map(|k| (k as f64 * step_m).min(end)).collect();
+    let at = |v: &[f64]| -> Vec<f64> { grid.iter().map(|g| interp(&run, v, *g)).collect() };
     Ok(Prepared {
         t: at(&rec.t),
+        x: at(&rec.x),
         x_reported: rec.x_reported.as_deref().map(at),
         speed: at(&rec.speed),
         u: u.iter().map(|c| at(c)).collect(),
         y: y.map(|y| y.iter().map(|c| at(c)).collect()),
-        x: grid,
     })
 }
 
@@ -769,9 +775,9 @@ mod tests {
     }
 
     #[test]
-    fn reversing_chainage_cannot_go_on_a_distance_grid() {
+    fn negative_speed_cannot_go_on_a_distance_grid() {
         let mut rec = recording(10.0, 10.0, 10.0);
-        rec.x.reverse();
+        rec.speed[7] = -1.0;
         let err = prepare(
             &rec,
             &config(None).inputs,
@@ -781,7 +787,7 @@ mod tests {
             false,
             "back.parquet",
         )
-        .expect_err("decreasing x");
+        .expect_err("negative speed");
         assert!(err.to_string().contains("back.parquet"), "{err}");
     }
 }
