@@ -1,8 +1,9 @@
-//! Four-wide f64 vectors for the hot CPU kernels. A kernel is written once,
-//! generic over [`F64x4`], and runs on AVX2 registers when the processor has
-//! them (detected at run time, so the binary still runs on any x86-64) or on
-//! plain arrays otherwise. Only lane-wise IEEE multiply, add and subtract are
-//! offered (never fused multiply-add), so every path gives identical bytes.
+//! Four- and eight-wide f64 vectors for the hot CPU kernels. A kernel is
+//! written once, generic over [`F64x4`] or [`F64x8`], and runs on AVX2 or
+//! AVX-512 registers when the processor has them (detected at run time, so
+//! the binary still runs on any x86-64) or on plain arrays otherwise. Only
+//! lane-wise IEEE multiply, add and subtract are offered (never fused
+//! multiply-add), so every path gives identical bytes.
 
 /// Four f64 lanes with lane-wise arithmetic.
 pub trait F64x4: Copy {
@@ -20,10 +21,77 @@ pub trait F64x4: Copy {
     fn transpose(v: [Self; 4]) -> [Self; 4];
 }
 
-/// A kernel generic over the vector type, run by [`Isa::run`].
+/// Eight f64 lanes: one AVX-512 register, or two [`F64x4`] elsewhere.
+pub trait F64x8: Copy {
+    fn zero() -> Self;
+    fn splat(v: f64) -> Self;
+    /// The first eight values of `s`.
+    fn load(s: &[f64]) -> Self;
+    /// Into the first eight values of `s`.
+    fn store(self, s: &mut [f64]);
+    fn add(self, o: Self) -> Self;
+    fn sub(self, o: Self) -> Self;
+    fn mul(self, o: Self) -> Self;
+    /// Rows become columns: `out[i].lane(j) = v[j].lane(i)`.
+    fn transpose(v: [Self; 8]) -> [Self; 8];
+}
+
+/// Two four-wide halves: lanes 0..4 and 4..8.
+impl<V: F64x4> F64x8 for [V; 2] {
+    #[inline(always)]
+    fn zero() -> Self {
+        [V::zero(); 2]
+    }
+    #[inline(always)]
+    fn splat(v: f64) -> Self {
+        [V::splat(v); 2]
+    }
+    #[inline(always)]
+    fn load(s: &[f64]) -> Self {
+        [V::load(&s[..4]), V::load(&s[4..8])]
+    }
+    #[inline(always)]
+    fn store(self, s: &mut [f64]) {
+        self[0].store(&mut s[..4]);
+        self[1].store(&mut s[4..8]);
+    }
+    #[inline(always)]
+    fn add(self, o: Self) -> Self {
+        [self[0].add(o[0]), self[1].add(o[1])]
+    }
+    #[inline(always)]
+    fn sub(self, o: Self) -> Self {
+        [self[0].sub(o[0]), self[1].sub(o[1])]
+    }
+    #[inline(always)]
+    fn mul(self, o: Self) -> Self {
+        [self[0].mul(o[0]), self[1].mul(o[1])]
+    }
+    /// Four 4 x 4 block transposes; the off-diagonal blocks swap places.
+    #[inline(always)]
+    fn transpose(v: [Self; 8]) -> [Self; 8] {
+        let block = |r: usize, h: usize| V::transpose(std::array::from_fn(|i| v[r + i][h]));
+        let (lo_top, lo_bot, hi_top, hi_bot) = (block(0, 0), block(4, 0), block(0, 1), block(4, 1));
+        std::array::from_fn(|i| {
+            if i < 4 {
+                [lo_top[i], lo_bot[i]]
+            } else {
+                [hi_top[i - 4], hi_bot[i - 4]]
+            }
+        })
+    }
+}
+
+/// A kernel generic over the four-wide vector type, run by [`Isa::run`].
 pub trait Kernel {
     type Output;
     fn run<V: F64x4>(self) -> Self::Output;
+}
+
+/// A kernel generic over the eight-wide vector type, run by [`Isa::run8`].
+pub trait Kernel8 {
+    type Output;
+    fn run<V: F64x8>(self) -> Self::Output;
 }
 
 /// Instruction sets a kernel can run on.
@@ -31,42 +99,59 @@ pub trait Kernel {
 pub enum Isa {
     Plain,
     Avx2,
+    /// AVX-512F: eight-wide kernels use its registers, four-wide ones the AVX2 code.
+    Avx512,
 }
 
 impl Isa {
     /// The fastest one this processor has.
     pub fn best() -> Isa {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            return Isa::Avx2;
-        }
-        Isa::Plain
+        Isa::available().pop().unwrap_or(Isa::Plain)
     }
 
-    /// Every one this processor has (tests compare them byte for byte).
+    /// Every one this processor has, slowest first (tests compare them byte for byte).
     pub fn available() -> Vec<Isa> {
         let mut v = vec![Isa::Plain];
-        if Isa::best() == Isa::Avx2 {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
             v.push(Isa::Avx2);
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                v.push(Isa::Avx512);
+            }
         }
         v
     }
 
+    /// Panics unless this processor has the instruction set.
+    fn check(self) {
+        assert!(Isa::available().contains(&self), "this processor has no {self:?}");
+    }
+
     /// Runs `k` on this instruction set; panics if the processor lacks it.
     pub fn run<K: Kernel>(self, k: K) -> K::Output {
+        self.check();
         match self {
             Isa::Plain => k.run::<Plain>(),
+            // SAFETY: `check` detected the features the function is compiled for.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => {
-                assert!(
-                    std::arch::is_x86_feature_detected!("avx2"),
-                    "this processor has no AVX2"
-                );
-                // SAFETY: the feature the function is compiled for was detected above.
-                unsafe { avx::run(k) }
-            }
+            Isa::Avx2 | Isa::Avx512 => unsafe { avx::run(k) },
             #[cfg(not(target_arch = "x86_64"))]
-            Isa::Avx2 => panic!("AVX2 exists only on x86-64"),
+            _ => unreachable!("only Plain is available off x86-64"),
+        }
+    }
+
+    /// Runs `k` on this instruction set; panics if the processor lacks it.
+    pub fn run8<K: Kernel8>(self, k: K) -> K::Output {
+        self.check();
+        match self {
+            Isa::Plain => k.run::<[Plain; 2]>(),
+            // SAFETY (both): `check` detected the features the functions are compiled for.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { avx::run8(k) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { avx512::run8(k) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => unreachable!("only Plain is available off x86-64"),
         }
     }
 }
@@ -116,7 +201,7 @@ impl F64x4 for Plain {
 
 #[cfg(target_arch = "x86_64")]
 mod avx {
-    use super::{F64x4, Kernel};
+    use super::{F64x4, Kernel, Kernel8};
     use std::arch::x86_64::*;
 
     /// One AVX register. Values of this type exist only inside kernels that
@@ -131,6 +216,13 @@ mod avx {
     #[target_feature(enable = "avx2")]
     pub(super) unsafe fn run<K: Kernel>(k: K) -> K::Output {
         k.run::<Avx>()
+    }
+
+    /// # Safety
+    /// The processor must have AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn run8<K: Kernel8>(k: K) -> K::Output {
+        k.run::<[Avx; 2]>()
     }
 
     // SAFETY (every block below): AVX is present, see `Avx`; loads and
@@ -190,6 +282,91 @@ mod avx {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{F64x8, Kernel8};
+    use std::arch::x86_64::*;
+
+    /// One AVX-512 register; like `avx::Avx`, private and only created inside
+    /// kernels that [`run8`] started after AVX-512F was detected.
+    #[derive(Clone, Copy)]
+    pub(super) struct Zmm(__m512d);
+
+    /// # Safety
+    /// The processor must have AVX-512F.
+    #[target_feature(enable = "avx2,avx512f")]
+    pub(super) unsafe fn run8<K: Kernel8>(k: K) -> K::Output {
+        k.run::<Zmm>()
+    }
+
+    // SAFETY (every block below): AVX-512F is present, see `Zmm`; loads and
+    // stores go through slices checked to hold eight values.
+    impl F64x8 for Zmm {
+        #[inline(always)]
+        fn zero() -> Self {
+            Zmm(unsafe { _mm512_setzero_pd() })
+        }
+        #[inline(always)]
+        fn splat(v: f64) -> Self {
+            Zmm(unsafe { _mm512_set1_pd(v) })
+        }
+        #[inline(always)]
+        fn load(s: &[f64]) -> Self {
+            let s = &s[..8];
+            Zmm(unsafe { _mm512_loadu_pd(s.as_ptr()) })
+        }
+        #[inline(always)]
+        fn store(self, s: &mut [f64]) {
+            let s = &mut s[..8];
+            unsafe { _mm512_storeu_pd(s.as_mut_ptr(), self.0) }
+        }
+        #[inline(always)]
+        fn add(self, o: Self) -> Self {
+            Zmm(unsafe { _mm512_add_pd(self.0, o.0) })
+        }
+        #[inline(always)]
+        fn sub(self, o: Self) -> Self {
+            Zmm(unsafe { _mm512_sub_pd(self.0, o.0) })
+        }
+        #[inline(always)]
+        fn mul(self, o: Self) -> Self {
+            Zmm(unsafe { _mm512_mul_pd(self.0, o.0) })
+        }
+        /// Pairs within 128-bit blocks, then 128-bit blocks twice: 24 shuffles.
+        #[inline(always)]
+        fn transpose(v: [Self; 8]) -> [Self; 8] {
+            unsafe {
+                let t: [__m512d; 8] = std::array::from_fn(|i| {
+                    let (a, b) = (v[i & !1].0, v[i | 1].0);
+                    if i % 2 == 0 {
+                        _mm512_unpacklo_pd(a, b)
+                    } else {
+                        _mm512_unpackhi_pd(a, b)
+                    }
+                });
+                // u[4g + k] holds column k (and k + 4) of rows 4g .. 4g + 4.
+                let u: [__m512d; 8] = std::array::from_fn(|i| {
+                    let (g, k) = (i / 4, i % 4);
+                    let (a, b) = (t[4 * g + k % 2], t[4 * g + 2 + k % 2]);
+                    if k < 2 {
+                        _mm512_shuffle_f64x2::<0x88>(a, b)
+                    } else {
+                        _mm512_shuffle_f64x2::<0xdd>(a, b)
+                    }
+                });
+                std::array::from_fn(|i| {
+                    let (a, b) = (u[i % 4], u[4 + i % 4]);
+                    Zmm(if i < 4 {
+                        _mm512_shuffle_f64x2::<0x88>(a, b)
+                    } else {
+                        _mm512_shuffle_f64x2::<0xdd>(a, b)
+                    })
+                })
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -223,6 +400,42 @@ mod tests {
         for isa in Isa::available() {
             let got = isa.run(Ops);
             let bits = |v: &Vec<[f64; 4]>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&got), bits(&want), "{isa:?}");
+        }
+    }
+
+    struct Ops8;
+
+    impl Kernel8 for Ops8 {
+        type Output = Vec<[f64; 8]>;
+        fn run<V: F64x8>(self) -> Self::Output {
+            let row = |k: f64| std::array::from_fn::<f64, 8, _>(|l| k * 10.0 + l as f64 + 0.25);
+            let a = V::load(&row(1.0));
+            let b = V::splat(0.3);
+            let arr = |v: V| {
+                let mut s = [0.0; 9];
+                v.store(&mut s[1..]);
+                <[f64; 8]>::try_from(&s[1..]).expect("eight")
+            };
+            let mut out = vec![arr(a.add(b)), arr(a.sub(b)), arr(a.mul(b)), arr(V::zero())];
+            let rows: [V; 8] = std::array::from_fn(|k| V::load(&row(k as f64)));
+            out.extend(V::transpose(rows).map(arr));
+            out
+        }
+    }
+
+    #[test]
+    fn every_isa_gives_the_plain_bytes_eight_wide() {
+        let want = Isa::Plain.run8(Ops8);
+        assert_eq!(want[0][7], 17.25 + 0.3);
+        assert_eq!(want[2][1], 11.25 * 0.3);
+        // Transposed: row i holds lane i of every input row, lane j of row j = 10 j + i + 0.25.
+        for (i, r) in want[4..].iter().enumerate() {
+            assert_eq!(*r, std::array::from_fn(|j| j as f64 * 10.0 + i as f64 + 0.25));
+        }
+        for isa in Isa::available() {
+            let got = isa.run8(Ops8);
+            let bits = |v: &Vec<[f64; 8]>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
             assert_eq!(bits(&got), bits(&want), "{isa:?}");
         }
     }

@@ -91,7 +91,7 @@ fn validate(data: &[f32], channels: usize, segments: &[Segment], max_lag: usize,
     if channels == 0 {
         return Err(GpuError::InvalidInput("zero channels".into()));
     }
-    if data.len() % channels != 0 {
+    if !data.len().is_multiple_of(channels) {
         return Err(GpuError::InvalidInput(format!(
             "data length {} is not a multiple of {channels} channels",
             data.len()

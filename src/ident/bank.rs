@@ -1,12 +1,13 @@
 //! Filter banks on the CPU: many single-input single-output recurrences over
 //! many signals (the scipy `lfilter` workload), run eight at a time in
-//! interleaved lanes so that the compiler keeps vector registers full and the
-//! output recursion's latency is hidden behind independent lanes.
+//! interleaved lanes (one AVX-512 register, or two AVX2 ones) so that the
+//! vector units stay busy and the output recursion's latency is hidden
+//! behind independent lanes.
 
-use crate::simd::{F64x4, Isa, Kernel};
+use crate::simd::{F64x8, Isa, Kernel8};
 use rayon::prelude::*;
 
-/// Lanes filtered together; a multiple of the 2- and 4-wide vector units.
+/// Lanes filtered together: one eight-wide vector.
 const LANES: usize = 8;
 
 /// A SISO recurrence in MATLAB/scipy form:
@@ -22,8 +23,15 @@ pub struct Siso {
 impl Siso {
     /// Plain sample-by-sample recurrence (the reference for the lane kernel).
     pub fn filter(&self, u: &[f64]) -> Vec<f64> {
+        let mut y = vec![0.0; u.len()];
+        self.filter_into(u, &mut y);
+        y
+    }
+
+    /// [`Siso::filter`] into `y`, which must be as long as `u`; every value is overwritten.
+    fn filter_into(&self, u: &[f64], y: &mut [f64]) {
         let n = u.len();
-        let mut y = vec![0.0; n];
+        assert_eq!(y.len(), n, "output length");
         for t in 0..n {
             let mut acc = 0.0;
             for (j, bj) in self.b.iter().enumerate() {
@@ -39,22 +47,35 @@ impl Siso {
             }
             y[t] = acc;
         }
-        y
     }
 }
 
 /// Applies `filters[p.0]` to `inputs[p.1]` for every pair; all filters share
 /// one shape (orders and first lag). Returns outputs in pair order.
 pub fn siso_bank(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)]) -> Vec<Vec<f64>> {
-    siso_bank_on(Isa::best(), filters, inputs, pairs)
+    let mut out: Vec<Vec<f64>> = pairs.iter().map(|p| output_buffer(inputs[p.1].len())).collect();
+    siso_bank_into(filters, inputs, pairs, &mut out);
+    out
 }
 
-/// [`siso_bank`] on a chosen instruction set.
-fn siso_bank_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)]) -> Vec<Vec<f64>> {
-    let groups: Vec<&[(usize, usize)]> = pairs.chunks(LANES).collect();
-    groups
-        .par_iter()
-        .flat_map_iter(|g| {
+/// [`siso_bank`] into caller-owned `outputs` (one per pair), each resized to
+/// its input's length and overwritten. Buffers kept from an earlier call of
+/// the same sizes, as chunked callers do, need no allocation and no page
+/// faults, which for fresh outputs cost about as much as the filtering.
+pub fn siso_bank_into(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
+    siso_bank_on(Isa::best(), filters, inputs, pairs, outputs)
+}
+
+/// [`siso_bank_into`] on a chosen instruction set.
+fn siso_bank_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
+    assert_eq!(outputs.len(), pairs.len(), "one output per pair");
+    for (o, p) in outputs.iter_mut().zip(pairs) {
+        o.resize(inputs[p.1].len(), 0.0);
+    }
+    pairs
+        .par_chunks(LANES)
+        .zip(outputs.par_chunks_mut(LANES))
+        .for_each(|(g, out)| {
             let same_len = g.iter().all(|p| inputs[p.1].len() == inputs[g[0].1].len());
             let shape_ok = g.iter().all(|p| {
                 let f = &filters[p.0];
@@ -62,140 +83,189 @@ fn siso_bank_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, 
                 f.a.len() == f0.a.len() && f.b.len() == f0.b.len() && f.first_lag == f0.first_lag
             });
             if g.len() == LANES && same_len && shape_ok {
-                isa.run(Lanes {
+                let mut out = out.iter_mut();
+                isa.run8(Lanes {
                     filters: std::array::from_fn(|l| &filters[g[l].0]),
                     inputs: std::array::from_fn(|l| inputs[g[l].1]),
+                    outputs: std::array::from_fn(|_| out.next().expect("eight outputs").as_mut_slice()),
                 })
             } else {
-                g.iter().map(|p| filters[p.0].filter(inputs[p.1])).collect()
+                for (p, o) in g.iter().zip(out) {
+                    filters[p.0].filter_into(inputs[p.1], o);
+                }
             }
-        })
-        .collect()
+        });
 }
 
-/// Samples per chunk: a chunk's interleaved rows and staged outputs stay in
-/// L2 cache, and no full-length scratch copy is ever allocated.
-const CHUNK: usize = 1024;
+/// Runs `$body` with `$v` (a slice) bound to a copy of it as an array of its
+/// exact length when that is at most 12: once the functions it calls are
+/// inlined, their loops over it unroll and its rows stay in registers.
+macro_rules! unrolled {
+    ($v:expr, |$s:ident| $body:expr) => {
+        unrolled!(@ $v, $s, $body, 0 1 2 3 4 5 6 7 8 9 10 11 12)
+    };
+    (@ $v:expr, $s:ident, $body:expr, $($n:literal)*) => {
+        match $v.len() {
+            $($n => {
+                let fixed: [_; $n] = $v[..].try_into().expect("length checked");
+                let $s = &fixed[..];
+                $body
+            })*
+            _ => {
+                let $s = &$v[..];
+                $body
+            }
+        }
+    };
+}
 
-/// Eight filters over eight equal-length inputs, chunk by chunk of time. The
-/// input terms are summed per channel along time, straight from the inputs,
-/// and transposed into interleaved rows `[t][lane]`; the output recursion
-/// runs over those rows, eight channels side by side, so the latency of one
-/// channel's chain hides behind the others; the rows are transposed back and
-/// each output is written once. The last `na` rows carry the state into the
-/// next chunk.
+/// Samples per chunk, a multiple of eight: a chunk's interleaved input and
+/// output rows (64 bytes per sample) stay in L1 cache together.
+const CHUNK: usize = 256;
+
+/// Eight filters over eight equal-length inputs, chunk by chunk of time, one
+/// vector lane per filter. Each chunk's inputs (with the `nb - 1` samples
+/// before it) are transposed into interleaved rows `[t][lane]`; input terms
+/// and the output recursion then run along those rows, eight channels side by
+/// side, so the latency of one channel's chain hides behind the others; the
+/// output rows are transposed back straight into the outputs. The last `na`
+/// output rows carry the state into the next chunk.
 struct Lanes<'a> {
     filters: [&'a Siso; LANES],
     inputs: [&'a [f64]; LANES],
+    /// As long as the inputs.
+    outputs: [&'a mut [f64]; LANES],
 }
 
-impl Kernel for Lanes<'_> {
-    type Output = Vec<Vec<f64>>;
+impl Kernel8 for Lanes<'_> {
+    type Output = ();
 
     #[inline(always)]
-    fn run<V: F64x4>(self) -> Vec<Vec<f64>> {
-        let Lanes { filters, inputs } = self;
+    fn run<V: F64x8>(self) {
+        let Lanes {
+            filters,
+            inputs,
+            mut outputs,
+        } = self;
         let (na, nb, first) = (filters[0].a.len(), filters[0].b.len(), filters[0].first_lag);
         let n = inputs[0].len();
-        // a[k] is coefficient k of every lane, as two vectors of four lanes.
-        let a: Vec<[V; 2]> = (0..na)
-            .map(|k| {
-                let row: [f64; LANES] = std::array::from_fn(|l| filters[l].a[k]);
-                [V::load(&row[..4]), V::load(&row[4..])]
-            })
-            .collect();
-        // b[j] is input coefficient j of every lane.
-        let b: Vec<[f64; LANES]> = (0..nb).map(|j| std::array::from_fn(|l| filters[l].b[j])).collect();
-        let mut rows = vec![[0.0f64; LANES]; na + CHUNK];
-        let mut stage = vec![0.0f64; LANES * CHUNK];
-        let mut edge = vec![0.0f64; LANES * (nb + 3)];
-        let mut out: Vec<Vec<f64>> = (0..LANES).map(|_| output_buffer(n)).collect();
+        // a[k] is coefficient k of every lane, b[j] likewise.
+        let coef = |c: fn(&Siso) -> &[f64], k: usize| V::load(&filters.map(|f| c(f)[k]));
+        let a: Vec<V> = (0..na).map(|k| coef(|f| &f.a, k)).collect();
+        let b: Vec<V> = (0..nb).map(|j| coef(|f| &f.b, j)).collect();
+        let hist = nb.saturating_sub(1);
+        // x[i] is input sample c0 - first - hist + i; y[na + t] is output c0 + t.
+        let mut x = vec![V::zero(); (CHUNK + hist).next_multiple_of(LANES)];
+        let mut y = vec![V::zero(); na + CHUNK];
         for c0 in (0..n).step_by(CHUNK) {
             let len = CHUNK.min(n - c0);
-            // A ragged last quad is computed whole; its extra rows are never written out.
-            let quads = len.div_ceil(4);
-            for q in 0..quads {
-                let v = input_terms::<V>(&b, &inputs, (c0 + 4 * q) as i64 - first, &mut edge);
-                for h in 0..2 {
-                    let cols = [v[4 * h], v[4 * h + 1], v[4 * h + 2], v[4 * h + 3]];
-                    for (r, x) in V::transpose(cols).into_iter().enumerate() {
-                        x.store(&mut rows[na + 4 * q + r][4 * h..]);
+            let s0 = c0 as i64 - first - hist as i64;
+            // Whole octets: the input terms of a ragged tail are computed and never used.
+            let octets = len.next_multiple_of(LANES);
+            for (i, xs) in x[..octets + hist].chunks_mut(LANES).enumerate() {
+                let rows = input_rows::<V>(&inputs, s0 + (i * LANES) as i64);
+                for (d, r) in xs.iter_mut().zip(rows) {
+                    *d = r;
+                }
+            }
+            let y_now = &mut y[na..];
+            unrolled!(b, |b| input_terms(b, &x, y_now, len));
+            unrolled!(a, |a| recursion(a, &mut y, len));
+            // A ragged last octet is transposed whole; only its `len` samples are written.
+            for t in (0..len).step_by(LANES) {
+                let cols = V::transpose(std::array::from_fn(|r| y[na + t + r]));
+                for (o, c) in outputs.iter_mut().zip(cols) {
+                    let dst = &mut o[c0 + t..c0 + len.min(t + LANES)];
+                    if dst.len() == LANES {
+                        c.store(dst);
+                    } else {
+                        let mut w = [0.0; LANES];
+                        c.store(&mut w);
+                        dst.copy_from_slice(&w[..dst.len()]);
                     }
                 }
             }
-            for t in na..na + 4 * quads {
-                let (hist, cur) = rows.split_at_mut(t);
-                let hist = &hist[t - na..];
-                // Oldest output first, so that the newest enters the chain last.
-                let mut back = [V::zero(); 2];
-                for (ak, y) in a.iter().skip(1).rev().zip(hist) {
-                    for h in 0..2 {
-                        back[h] = back[h].add(ak[h].mul(V::load(&y[4 * h..])));
-                    }
-                }
-                let row = &mut cur[0];
-                for h in 0..2 {
-                    let mut y = V::load(&row[4 * h..]).sub(back[h]);
-                    if let (Some(a1), Some(y1)) = (a.first(), hist.last()) {
-                        y = y.sub(a1[h].mul(V::load(&y1[4 * h..])));
-                    }
-                    y.store(&mut row[4 * h..]);
-                }
-            }
-            for q in 0..quads {
-                for h in 0..2 {
-                    let v: [V; 4] = std::array::from_fn(|r| V::load(&rows[na + 4 * q + r][4 * h..]));
-                    for (m, y) in V::transpose(v).into_iter().enumerate() {
-                        y.store(&mut stage[(4 * h + m) * CHUNK + 4 * q..]);
-                    }
-                }
-            }
-            for (l, o) in out.iter_mut().enumerate() {
-                o.extend_from_slice(&stage[l * CHUNK..l * CHUNK + len]);
-            }
-            rows.copy_within(len..len + na, 0);
+            y.copy_within(len..len + na, 0);
         }
-        out
     }
 }
 
-/// `sum_j b[j] u(s - j)` of every lane for the four samples s = s0 .. s0 + 3,
-/// u zero outside the record (copied into `edge` near the ends). The lanes'
-/// sums are independent chains, interleaved to keep the adders busy.
+/// `y[t] = sum_j b[j] x[t + nb - 1 - j]` for t < len (rounded up to four),
+/// four samples at a time: four independent sums, each row of `b` loaded
+/// once for all four.
 #[inline(always)]
-fn input_terms<V: F64x4>(b: &[[f64; LANES]], u: &[&[f64]; LANES], s0: i64, edge: &mut [f64]) -> [V; LANES] {
-    let nb = b.len();
-    let width = nb + 3;
-    let lo = s0 + 1 - nb as i64;
-    let n = u[0].len() as i64;
-    let w: [&[f64]; LANES] = if lo >= 0 && s0 + 4 <= n {
-        std::array::from_fn(|l| &u[l][lo as usize..lo as usize + width])
-    } else {
-        for (e, ul) in edge.chunks_exact_mut(width).zip(u) {
-            for (k, v) in e.iter_mut().enumerate() {
-                let s = lo + k as i64;
-                *v = if s >= 0 && s < n { ul[s as usize] } else { 0.0 };
+fn input_terms<V: F64x8>(b: &[V], x: &[V], y: &mut [V], len: usize) {
+    let hist = b.len().saturating_sub(1);
+    for t in (0..len).step_by(4) {
+        let mut acc = [V::zero(); 4];
+        for (j, bj) in b.iter().enumerate() {
+            let xs = &x[t + hist - j..t + hist - j + 4];
+            for (ac, xj) in acc.iter_mut().zip(xs) {
+                *ac = ac.add(bj.mul(*xj));
             }
         }
-        let edge: &[f64] = edge;
-        std::array::from_fn(|l| &edge[l * width..(l + 1) * width])
-    };
-    let mut acc = [V::zero(); LANES];
-    for (j, bj) in b.iter().enumerate() {
-        let p = nb - 1 - j;
-        for l in 0..LANES {
-            acc[l] = acc[l].add(V::splat(bj[l]).mul(V::load(&w[l][p..p + 4])));
-        }
+        y[t..t + 4].copy_from_slice(&acc);
     }
-    acc
 }
 
-/// An empty vector with room for `n` values. Large ones ask Linux for
-/// transparent huge pages, as numpy does for its arrays: a fresh output then
-/// faults once per 2 MiB instead of once per 4 KiB, which otherwise costs
-/// more than the filtering.
+/// `y[na + t] -= sum_k a[k] y[na + t - 1 - k]` for t < len, in time order
+/// (`na = a.len()`).
+/// The older outputs go into two interleaved sums, oldest first, so that
+/// the chain of adds is half as long and the newest output enters last.
+#[inline(always)]
+fn recursion<V: F64x8>(a: &[V], y: &mut [V], len: usize) {
+    let Some((&a1, older)) = a.split_first() else {
+        return;
+    };
+    let na = a.len();
+    // The newest output stays in a register: its chain is one multiply and one subtract per sample.
+    let mut y1 = y[na - 1];
+    for t in 0..len {
+        // h[i] is output t - na + i, which older[m - 1 - i] multiplies.
+        let m = older.len();
+        let h = &y[t..t + m];
+        let (mut even, mut odd) = (V::zero(), V::zero());
+        for i in (0..m / 2).map(|p| 2 * p) {
+            even = even.add(older[m - 1 - i].mul(h[i]));
+            odd = odd.add(older[m - 2 - i].mul(h[i + 1]));
+        }
+        if m % 2 == 1 {
+            even = even.add(older[0].mul(h[m - 1]));
+        }
+        y1 = y[na + t].sub(even.add(odd)).sub(a1.mul(y1));
+        y[na + t] = y1;
+    }
+}
+
+/// Input samples `s0 .. s0 + 8` of every lane as interleaved rows (`out[r]`
+/// holds sample s0 + r), zero outside the records.
+#[inline(always)]
+fn input_rows<V: F64x8>(u: &[&[f64]; LANES], s0: i64) -> [V; LANES] {
+    let n = u[0].len() as i64;
+    let cols = if s0 >= 0 && s0 + LANES as i64 <= n {
+        std::array::from_fn(|l| V::load(&u[l][s0 as usize..]))
+    } else {
+        std::array::from_fn(|l| {
+            let w: [f64; LANES] = std::array::from_fn(|r| {
+                let s = s0 + r as i64;
+                if s >= 0 && s < n {
+                    u[l][s as usize]
+                } else {
+                    0.0
+                }
+            });
+            V::load(&w)
+        })
+    };
+    V::transpose(cols)
+}
+
+/// A zeroed vector of `n` values. Large ones ask Linux for transparent huge
+/// pages, as numpy does for its arrays: a fresh output then faults once per
+/// 2 MiB instead of once per 4 KiB, which otherwise costs more than the
+/// filtering.
 fn output_buffer(n: usize) -> Vec<f64> {
-    let v = Vec::with_capacity(n);
+    let v = vec![0.0; n];
     #[cfg(target_os = "linux")]
     {
         const HUGE: usize = 2 << 20;
@@ -220,14 +290,17 @@ mod tests {
     #[test]
     fn lanes_equal_plain_recurrence_including_look_ahead_and_ragged_groups() {
         let mut r = Rng::new(5);
-        // (first lag, na, nb, samples): chunk boundaries, ragged quads, no
-        // recursion, a one-term recursion, records shorter than the filter.
+        // (first lag, na, nb, samples): chunk boundaries, ragged octets, no
+        // recursion, a one-term recursion, records shorter than the filter,
+        // whole chunks, a lag longer than a chunk.
         for (first, na, nb, n) in [
             (1i64, 4, 6, 777),
             (0, 10, 11, 2 * CHUNK + 5),
             (-3, 1, 3, CHUNK + 2),
             (2, 0, 4, 3001),
             (-1, 3, 8, 5),
+            (0, 2, 1, 3 * CHUNK),
+            (CHUNK as i64 + 9, 3, 2, 2 * CHUNK + 1),
         ] {
             let filters: Vec<Siso> = (0..5)
                 .map(|_| Siso {
@@ -239,18 +312,20 @@ mod tests {
             let data: Vec<Vec<f64>> = (0..4).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
             let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
             let pairs: Vec<(usize, usize)> = (0..5).flat_map(|m| (0..4).map(move |i| (m, i))).collect();
-            let out = siso_bank_on(Isa::Plain, &filters, &inputs, &pairs);
+            let bank = |isa| {
+                let mut out = vec![Vec::new(); pairs.len()];
+                siso_bank_on(isa, &filters, &inputs, &pairs, &mut out);
+                out
+            };
+            let out = bank(Isa::Plain);
             assert_eq!(out.len(), 20);
             let bits = |v: &Vec<Vec<f64>>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
             for isa in Isa::available() {
-                assert_eq!(
-                    bits(&siso_bank_on(isa, &filters, &inputs, &pairs)),
-                    bits(&out),
-                    "{isa:?}"
-                );
+                assert_eq!(bits(&bank(isa)), bits(&out), "{isa:?}");
             }
             for (o, p) in out.iter().zip(&pairs) {
                 let want = filters[p.0].filter(inputs[p.1]);
+                assert_eq!(o.len(), want.len());
                 for (x, w) in o.iter().zip(&want) {
                     assert!(
                         (x - w).abs() <= 1e-12 * (1.0 + w.abs()),
@@ -259,6 +334,37 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn reused_dirty_outputs_give_the_fresh_bytes() {
+        let mut r = Rng::new(8);
+        let filters: Vec<Siso> = (0..9).map(|_| crate::bench::stable_siso(4, &mut r)).collect();
+        // Two lengths, so that some reused buffers grow and others shrink.
+        let data: Vec<Vec<f64>> = [CHUNK + 3, 2 * CHUNK + 7]
+            .iter()
+            .flat_map(|&n| (0..9).map(move |_| n))
+            .map(|n| (0..n).map(|_| r.normal()).collect())
+            .collect();
+        let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
+        let pairs: Vec<(usize, usize)> = (0..18).map(|k| (k % 9, k)).collect();
+        let want = siso_bank(&filters, &inputs, &pairs);
+        let mut out: Vec<Vec<f64>> = (0..18).map(|k| vec![f64::NAN; 40 * k]).collect();
+        for _ in 0..2 {
+            siso_bank_into(&filters, &inputs, &pairs, &mut out);
+            assert_eq!(out.len(), want.len());
+            for (o, w) in out.iter().zip(&want) {
+                assert_eq!(o.len(), w.len());
+                assert!(o.iter().zip(w).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+        }
+        assert!(want.iter().flatten().all(|v| v.is_finite()));
+        // Shorter inputs into the same buffers: no stale tail survives.
+        let short: Vec<&[f64]> = inputs.iter().map(|u| &u[..50]).collect();
+        siso_bank_into(&filters, &short, &pairs, &mut out);
+        let bits = |v: &Vec<Vec<f64>>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(out.iter().all(|o| o.len() == 50));
+        assert_eq!(bits(&out), bits(&siso_bank(&filters, &short, &pairs)));
     }
 
     #[test]
