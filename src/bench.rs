@@ -211,67 +211,89 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 "#;
 
 /// Our CPU filter bank (eight interleaved lanes, rayon) against scipy
-/// `lfilter` channel by channel, same data and coefficients.
-pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scratch: &Path) -> Case {
-    use crate::ident::bank::siso_bank;
+/// `lfilter` channel by channel, same data and coefficients: one row with
+/// fresh outputs per call, as `lfilter` allocates them, and one with outputs
+/// written into the buffers of the previous call, as chunked callers do
+/// (`lfilter` has no output argument, so its time is the same in both).
+pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scratch: &Path) -> Vec<Case> {
+    use crate::ident::bank::{siso_bank, siso_bank_into};
     let mut r = Rng::new(5);
     let filters: Vec<_> = (0..channels).map(|_| stable_siso(order, &mut r)).collect();
     let data: Vec<Vec<f64>> = (0..channels).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
     let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
     let pairs: Vec<(usize, usize)> = (0..channels).map(|k| (k, k)).collect();
-    let ours = median_time(reps, || {
+    let fresh = median_time(reps, || {
         std::hint::black_box(siso_bank(&filters, &inputs, &pairs));
     });
-    let rate = (channels * n) as f64 / ours;
-    let mut case = Case {
-        name: "filter bank vs scipy lfilter".into(),
-        size: format!("{channels} channels x {n} samples, order {order}"),
-        ours: format!(
-            "fleetgeom siso_bank (8 lanes, rayon): {:.0} M channel-samples/s",
-            rate / 1e6
-        ),
-        ours_median_s: ours,
-        peer: None,
-        peer_median_s: None,
-        speedup: None,
-        note: String::new(),
+    let mut out = siso_bank(&filters, &inputs, &pairs);
+    let reused = median_time(reps, || {
+        siso_bank_into(&filters, &inputs, &pairs, &mut out);
+        std::hint::black_box(&out);
+    });
+    drop(out);
+    let (peer, note) = match run_scipy(&data, &filters, order, reps.min(3), scratch) {
+        Ok(v) => (Some(v), String::new()),
+        Err(e) => (None, e),
     };
+    let case = |what: &str, function: &str, ours: f64| {
+        let peer_s = peer.as_ref().and_then(|v| v["median_s"].as_f64());
+        Case {
+            name: format!("filter bank vs scipy lfilter ({what})"),
+            size: format!("{channels} channels x {n} samples, order {order}"),
+            ours: format!(
+                "fleetgeom {function} (8 lanes, rayon): {:.0} M channel-samples/s",
+                (channels * n) as f64 / ours / 1e6
+            ),
+            ours_median_s: ours,
+            peer: peer.as_ref().map(|v| {
+                format!(
+                    "scipy {} signal.lfilter per channel (allocates its outputs)",
+                    v["scipy"].as_str().unwrap_or("?")
+                )
+            }),
+            peer_median_s: peer_s,
+            speedup: peer_s.map(|t| t / ours),
+            note: note.clone(),
+        }
+    };
+    vec![
+        case("fresh outputs", "siso_bank", fresh),
+        case("reused outputs", "siso_bank_into", reused),
+    ]
+}
+
+/// scipy's median time over the same data and coefficients, as JSON.
+fn run_scipy(
+    data: &[Vec<f64>],
+    filters: &[crate::ident::bank::Siso],
+    order: usize,
+    reps: usize,
+    scratch: &Path,
+) -> Result<serde_json::Value, String> {
     let path = scratch.join("fleetgeom-bench-lfilter.f64");
     let mut bytes: Vec<u8> = data.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
-    for f in &filters {
+    for f in filters {
         bytes.extend(f.b.iter().chain(&f.a).flat_map(|v| v.to_le_bytes()));
     }
+    let (channels, n) = (data.len(), data.first().map_or(0, |d| d.len()));
     let run = std::fs::create_dir_all(scratch)
         .and_then(|_| std::fs::write(&path, &bytes))
         .map_err(|e| e.to_string())
         .and_then(|_| {
             Command::new("python3")
                 .args(["-c", SCIPY_LFILTER])
-                .args([channels, n, order, reps.min(3)].map(|v| v.to_string()))
+                .args([channels, n, order, reps].map(|v| v.to_string()))
                 .arg(&path)
                 .output()
-                .map_err(|e| format!("python3 not available ({e})"))
+                .map_err(|e| format!("scipy peer not run: python3 not available ({e})"))
         });
     let _ = std::fs::remove_file(&path);
-    match run {
-        Ok(out) if out.status.success() => {
-            if let Ok(v) = serde_json::from_slice::<serde_json::Value>(&out.stdout) {
-                let t = v["median_s"].as_f64();
-                case.peer = Some(format!(
-                    "scipy {} signal.lfilter per channel",
-                    v["scipy"].as_str().unwrap_or("?")
-                ));
-                case.peer_median_s = t;
-                case.speedup = t.map(|t| t / ours);
-            }
-        }
-        Ok(out) => {
-            let err = String::from_utf8_lossy(&out.stderr);
-            case.note = format!("scipy peer failed: {}", err.lines().last().unwrap_or(""));
-        }
-        Err(e) => case.note = format!("scipy peer not run: {e}"),
+    let out = run?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(format!("scipy peer failed: {}", err.lines().last().unwrap_or("")));
     }
-    case
+    serde_json::from_slice(&out.stdout).map_err(|e| format!("scipy peer output: {e}"))
 }
 
 /// Gram build and filter bank, CPU backend against another backend (the

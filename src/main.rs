@@ -907,7 +907,7 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         eprintln!("fit vs numpy, N = {} ...", a.samples);
         cases.extend(fit_vs_numpy(a.samples, a.reps, &scratch));
         eprintln!("filter bank vs scipy ...");
-        cases.push(filter_vs_scipy(64, a.samples, 10, a.reps, &scratch));
+        cases.extend(filter_vs_scipy(64, a.samples, 10, a.reps, &scratch));
     }
     if a.device != BenchDevice::Cpu {
         match compute::open(DeviceRequest::Gpu) {
