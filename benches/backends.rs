@@ -1,8 +1,9 @@
 //! Criterion benchmarks of the compute backends side by side: the lagged Gram
 //! (`gram_cells`) and the filter bank (`filter_bank`) on the CPU (rayon) and
 //! on the GPU backend, same data in the same run, per size. Sizes go up by
-//! 10x from 1e5 samples to FLEETGEOM_BENCH_MAX_SAMPLES (default 1e6; 1e8 on
-//! a big machine); banks of 1, 7 and 21 models. The GPU half is skipped with
+//! 10x from 1e5 samples to FLEETGEOM_BENCH_MAX_SAMPLES (default 1e5, so that
+//! a software adapter finishes in minutes; 1e8 on a big machine); banks of 1,
+//! 7 and 21 models. The GPU half is skipped with
 //! a notice when there is no adapter, and a software adapter (llvmpipe,
 //! lavapipe) is labelled as running on the CPU.
 
@@ -22,7 +23,7 @@ fn sizes() -> Vec<usize> {
     let max = std::env::var("FLEETGEOM_BENCH_MAX_SAMPLES")
         .ok()
         .and_then(|v| v.parse::<f64>().ok())
-        .map_or(1_000_000, |v| v as usize);
+        .map_or(100_000, |v| v as usize);
     std::iter::successors(Some(100_000usize), |n| Some(n * 10))
         .take_while(|&n| n <= max)
         .collect()

@@ -48,7 +48,11 @@ pub fn welch_psd(signal: &[f64], dx_m: f64, segment_len: usize) -> (Vec<f64>, Ve
         .iter()
         .enumerate()
         .map(|(k, a)| {
-            let one_sided = if k == 0 || (l.is_multiple_of(2) && k == l / 2) { 1.0 } else { 2.0 };
+            let one_sided = if k == 0 || (l.is_multiple_of(2) && k == l / 2) {
+                1.0
+            } else {
+                2.0
+            };
             one_sided * base * a
         })
         .collect();
