@@ -44,7 +44,9 @@ fn f(v: f64, digits: usize) -> String {
 
 fn pct(v: f64) -> String {
     if v.is_finite() {
-        format!("{:.1} %", 100.0 * v)
+        // Rounded first, so that a tiny negative reads 0.0 %, not -0.0 %.
+        let p = (1000.0 * v).round() / 10.0;
+        format!("{:.1} %", if p == 0.0 { 0.0 } else { p })
     } else {
         "–".into()
     }
