@@ -132,3 +132,61 @@ fn filter_banks_agree() {
         }
     }
 }
+
+/// The check on the thesis scenario itself: ARX(10,10,1) reversed
+/// fitted on 8,000 m with the GPU Gram and with the CPU Gram; coefficients to
+/// 1e-4 relative and the validation estimates to 1e-3 of their RMS.
+#[test]
+fn thesis_scenario_fit_agrees() {
+    use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, TargetBand};
+    use fleetgeom::sim::scenario::{simulate_runs, Scenario};
+    let Some(g) = gpu() else { return };
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios/thesis.toml");
+    let scenario = Scenario::load(&path).unwrap();
+    let recs = simulate_runs(&scenario, &|_| true, &|| {}).unwrap();
+    let cfg = FitConfig {
+        structure: Structure::arx_scalar(3, 3, 10, 10, 1),
+        inputs: thesis_inputs(),
+        outputs: thesis_outputs(),
+        reverse: true,
+        from_m: Some(300.0),
+        to_m: Some(8300.0),
+        rate_hz: Some(20.0),
+        step_m: None,
+        target_band: TargetBand::Raw,
+        ridge: 0.0,
+        detrend: false,
+        stabilise: false,
+        lpv_orders: None,
+    };
+    let cpu = fit(&recs, &cfg, &CpuBackend).unwrap();
+    let gpu = fit(&recs, &cfg, g.as_ref()).unwrap();
+    let (fc, fg) = (cpu.poly(), gpu.poly());
+    let flat = |p: &Poly| p.a.iter().chain(&p.b).flatten().copied().collect::<Vec<f64>>();
+    let (fc, fg) = (flat(&fc), flat(&fg));
+    let scale = fc.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let worst = fc
+        .iter()
+        .zip(&fg)
+        .map(|(a, b)| (a - b).abs() / scale)
+        .fold(0.0, f64::max);
+    eprintln!("thesis ARX(10,10,1) reversed: GPU-CPU coefficient relative error {worst:e}");
+    assert!(worst <= 1e-4, "coefficient relative error {worst:e}");
+    let items: Vec<(&str, &fleetgeom::data::Recording)> = recs.iter().map(|(n, r)| (n.as_str(), r)).collect();
+    let ec = cpu.estimate_batch(&items, &CpuBackend).pop().unwrap().unwrap();
+    let eg = gpu.estimate_batch(&items, &CpuBackend).pop().unwrap().unwrap();
+    for (c, gg) in ec.values.iter().zip(&eg.values) {
+        let pairs: Vec<(f64, f64)> = c
+            .iter()
+            .zip(gg)
+            .zip(&ec.x)
+            .filter(|((a, b), x)| a.is_finite() && b.is_finite() && (8300.0..10300.0).contains(*x))
+            .map(|((a, b), _)| (*a, *b))
+            .collect();
+        assert!(pairs.len() > 1000);
+        let rms = (pairs.iter().map(|(a, _)| a * a).sum::<f64>() / pairs.len() as f64).sqrt();
+        let diff = (pairs.iter().map(|(a, b)| (a - b).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
+        eprintln!("validation estimate RMS difference {:e} of the signal RMS", diff / rms);
+        assert!(diff <= 1e-3 * rms, "estimate RMS difference {diff} vs signal RMS {rms}");
+    }
+}
