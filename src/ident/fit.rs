@@ -392,7 +392,7 @@ fn on_distance_grid(
     if !(step_m.is_finite() && step_m > 0.0) {
         return Err(IdentError::Invalid(format!("grid step {step_m} m must be positive")));
     }
-    if rec.speed.iter().any(|v| !(*v >= 0.0)) {
+    if rec.speed.iter().any(|v| v.is_nan() || *v < 0.0) {
         return Err(IdentError::Invalid(format!(
             "{name}: speed is negative or missing somewhere, so the run cannot go on a distance grid"
         )));
