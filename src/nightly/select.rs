@@ -17,8 +17,8 @@ pub struct LoadedBank {
     pub bank: Bank,
     /// `(file name, model, index of each of FUSED_OUTPUTS in the model's outputs)`.
     pub models: Vec<(String, Model, [usize; 3])>,
-    /// Common sample rate of every model, Hz.
-    pub sample_rate_hz: f64,
+    /// The grid every model shares (one rate, or one chainage step).
+    pub grid: crate::ident::fit::Grid,
 }
 
 /// Per-sample blend: cells and weights summing to 1; `None` outside the bank.
@@ -76,18 +76,17 @@ impl LoadedBank {
             }
             models.push((c.model.clone(), m, idx));
         }
-        let sample_rate_hz = models[0].1.sample_rate_hz;
-        if let Some((name, m, _)) = models.iter().find(|(_, m, _)| m.sample_rate_hz != sample_rate_hz) {
+        // Distance-grid models differ in their equivalent rates (speed / step)
+        // but share the step, so their estimates land on one grid to blend.
+        let grid = models[0].1.grid();
+        if let Some((name, m, _)) = models.iter().find(|(_, m, _)| m.grid() != grid) {
             return Err(bad(format!(
-                "model `{name}` runs at {} Hz, `{}` at {sample_rate_hz} Hz: a bank's models must share one rate",
-                m.sample_rate_hz, models[0].0
+                "model `{name}` runs on {:?}, `{}` on {grid:?}: a bank's models must share one grid",
+                m.grid(),
+                models[0].0
             )));
         }
-        Ok(LoadedBank {
-            bank,
-            models,
-            sample_rate_hz,
-        })
+        Ok(LoadedBank { bank, models, grid })
     }
 
     /// Lowest speed any cell of the mass row serves, m/s.
@@ -129,7 +128,7 @@ mod tests {
                 cells: vec![cell("a", 10.0, 20.0), cell("b", 20.0, 30.0)],
             },
             models: vec![],
-            sample_rate_hz: 20.0,
+            grid: crate::ident::fit::Grid::Time(20.0),
         }
     }
 

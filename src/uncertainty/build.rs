@@ -33,6 +33,9 @@ pub struct BankSpec {
     pub length_m: f64,
     #[serde(default = "default_rate")]
     pub sample_rate_hz: f64,
+    /// Fit on a chainage grid with this step, m, instead of in time (`fit --step-m`).
+    #[serde(default)]
+    pub step_m: Option<f64>,
     /// `arx` (na, nb, nk, reverse) or `fir` (lead, lag).
     pub structure: String,
     #[serde(default = "ten")]
@@ -233,7 +236,7 @@ pub fn build_bank(
                 from_m: Some(150.0),
                 to_m: None,
                 rate_hz: Some(spec.sample_rate_hz),
-                step_m: None,
+                step_m: spec.step_m,
                 target_band: spec.target_band,
                 ridge: 0.0,
                 detrend: false,

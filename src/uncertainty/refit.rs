@@ -50,7 +50,7 @@ pub fn load_bank(dir: &Path) -> Result<LoadedBank, RefitError> {
     if models.iter().any(|m| {
         m.inputs != first.inputs
             || m.outputs != first.outputs
-            || m.sample_rate_hz != first.sample_rate_hz
+            || m.grid() != first.grid()
             || m.structure != first.structure
             || m.reverse != first.reverse
     }) {
