@@ -153,7 +153,7 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
         );
         assert!(b6 <= 1.02 * b3, "{c}: six-sensor bound {b6} above three-sensor {b3}");
     }
-    // The layout fitted with the layout method equals that method on its inputs.
+    // The layout with the layout method's own inputs is that method's result.
     assert_eq!(thesis.0.report.channels, fir.report.channels);
 
     let md = markdown(std::slice::from_ref(&r), "fleetgeom accuracy --eval tiny.toml");

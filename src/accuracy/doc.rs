@@ -2,18 +2,13 @@
 //! the run that wrote it.
 
 use super::{EvalResult, Scored};
-use crate::assess::report::ChannelReport;
+use crate::assess::report::{thesis_validation, ChannelReport};
 use std::fmt::Write;
 
-/// Targets of the accuracy issue on held-out data in band D1: resolving
-/// power twice the thesis's (Table 3.4: 9.5, 11.2, 7.0, rounded up).
+/// Target of the accuracy issue on held-out data in band D1: resolving
+/// power twice the thesis's, rounded (19, 22 and 14).
 pub fn target_resolving_power(channel: &str) -> Option<f64> {
-    match channel {
-        "I_ll" => Some(19.0),
-        "I_vl" => Some(22.0),
-        "I_e" => Some(14.0),
-        _ => None,
-    }
+    thesis_validation(channel).map(|(_, rp)| (2.0 * rp).round())
 }
 
 /// Warning-test targets: reliability, recall, largest Type 2 rate.
@@ -22,17 +17,6 @@ pub const TARGET_RECALL: f64 = 0.95;
 pub const TARGET_TYPE2: f64 = 0.02;
 /// The best method's D1 RMS may exceed the linear bound's by this factor.
 pub const TARGET_BOUND_RATIO: f64 = 1.2;
-
-/// The thesis's validation figures (Tables 3.3, 3.4, 3.8): RMS mm,
-/// resolving power, warning reliability.
-fn thesis(channel: &str) -> Option<(f64, f64, f64)> {
-    match channel {
-        "I_ll" => Some((1.07, 9.5, 0.818)),
-        "I_vl" => Some((1.34, 11.2, 0.857)),
-        "I_e" => Some((0.76, 7.0, 0.432)),
-        _ => None,
-    }
-}
 
 fn f(v: f64, digits: usize) -> String {
     if v.is_finite() {
@@ -83,7 +67,7 @@ const METHOD_NOTES: &str = "\
   themselves. No estimator from those inputs with that structure can have a lower error on that \
   data, so the gap to it is what better fitting could still gain; the rest is what the sensors \
   cannot see.
-- **Thesis** figures are the thesis's own (Tables 3.3, 3.4, 3.8): its Chuo line data, noise-free, \
+- **Thesis** figures are the thesis's own (Tables 3.3, 3.4): its Chuo line data, noise-free, \
   constant speed and mass, broadband, validated on the same line it was trained on.
 ";
 
@@ -137,8 +121,8 @@ fn method_table(s: &mut String, r: &EvalResult, channels: &[String]) {
     let _ = writeln!(s, "|---|---|{}---|", "---|---|---|".repeat(channels.len()));
     let _ = write!(s, "| Thesis (own data, broadband) | 3 |");
     for c in channels {
-        match thesis(c) {
-            Some((rms, rp, _)) => {
+        match thesis_validation(c) {
+            Some((rms, rp)) => {
                 let _ = write!(s, " {rms:.2} | {rp:.1} | – |");
             }
             None => {
@@ -219,7 +203,7 @@ fn warning_table(s: &mut String, r: &EvalResult, channels: &[String]) {
             format!(
                 "{c} {} mm ({} of slots abnormal)",
                 f(first.report.channels[c].warning.threshold_mm, 1),
-                pct(first.abnormal_share[c])
+                pct(first.report.channels[c].warning.abnormal_share())
             )
         })
         .collect();
@@ -332,7 +316,7 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
             pct(m.near_threshold_share[c]),
             f(ch.broadband.rms_mm, 2),
             f(w.threshold_mm, 1),
-            pct(m.abnormal_share[c])
+            pct(w.abnormal_share())
         ));
     }
     let _ = writeln!(
@@ -345,4 +329,25 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
         let _ = writeln!(s, "- {n}");
     }
     let _ = writeln!(s);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resolving_power_targets_are_the_issues() {
+        // The issue states them outright: at least 19 lateral, 22 vertical, 14 level.
+        assert_eq!(target_resolving_power("I_ll"), Some(19.0));
+        assert_eq!(target_resolving_power("I_vl"), Some(22.0));
+        assert_eq!(target_resolving_power("I_e"), Some(14.0));
+        assert_eq!(target_resolving_power("I_a"), None);
+    }
+
+    #[test]
+    fn percentages_round_and_never_read_minus_zero() {
+        assert_eq!(pct(0.9049), "90.5 %");
+        assert_eq!(pct(-0.00001), "0.0 %");
+        assert_eq!(pct(f64::NAN), "–");
+    }
 }

@@ -11,9 +11,10 @@ mod spec;
 pub use spec::{EvalSpec, LayoutSpec, MethodSpec};
 
 use crate::assess::report::ValidationReport;
-use crate::assess::validate::{score, validate, ValidateConfig, GRID_M};
+use crate::assess::validate::{score, validate, warning_slot, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::Recording;
+use crate::ident::fit::MIN_SPEED_MPS;
 use crate::ident::{fit, InputExpr, Model};
 use crate::sim::scenario::{simulate_runs, Scenario};
 use serde::Serialize;
@@ -52,8 +53,6 @@ pub struct Scored {
     pub description: String,
     pub inputs: Vec<String>,
     pub report: ValidationReport,
-    /// Share of warning slots whose truth exceeds the threshold, per output.
-    pub abnormal_share: BTreeMap<String, f64>,
     /// Share of warning slots whose true peak lies within one RMS error of
     /// the threshold: slots an estimate this accurate cannot classify surely.
     pub near_threshold_share: BTreeMap<String, f64>,
@@ -175,10 +174,18 @@ pub fn run_file(
         for l in &spec.layouts {
             progress(&format!("{}: layout {}", scenario.name, l.name));
             let exprs = l.input_exprs().map_err(|w| spec_err(path, w))?;
-            let mut m = base.with_inputs(&exprs);
-            m.name = l.name.clone();
-            m.description = l.description.clone();
-            let s = run_method(&m, &spec, &train, &valid, &vcfg, backend).map_err(|w| method_err(&m, w))?;
+            let texts: Vec<String> = exprs.iter().map(|e| e.text().to_string()).collect();
+            // A layout with the layout method's own inputs is that method's result.
+            let done = methods.iter().find(|s| &s.name == name && s.inputs == texts).cloned();
+            let mut s = match done {
+                Some(s) => s,
+                None => {
+                    let m = base.with_inputs(&exprs);
+                    run_method(&m, &spec, &train, &valid, &vcfg, backend).map_err(|w| method_err(&m, w))?
+                }
+            };
+            s.name = l.name.clone();
+            s.description = l.description.clone();
             layouts.push((s, bound_for(&exprs)?));
         }
     }
@@ -264,23 +271,7 @@ fn run_method(
             (scored, fit_size(first))
         }
     };
-    let abnormal_share = report
-        .channels
-        .iter()
-        .map(|(k, c)| {
-            (
-                k.clone(),
-                (c.warning.tp + c.warning.fn_) as f64 / c.warning.slots.max(1) as f64,
-            )
-        })
-        .collect();
-    // The warning test's slots, as `validate` lays them on its grid.
-    let speeds: Vec<f64> = valid
-        .iter()
-        .flat_map(|(_, r)| r.speed.iter().copied())
-        .filter(|v| *v > 0.0)
-        .collect();
-    let slot = (vcfg.slot_s * speeds.iter().sum::<f64>() / speeds.len().max(1) as f64 / GRID_M).round() as usize;
+    let slot = warning_slot(valid, vcfg).map_err(|e| e.to_string())?;
     let near_threshold_share = report
         .channels
         .iter()
@@ -289,7 +280,7 @@ fn run_method(
             let share = near_threshold(
                 &s.actual,
                 &s.estimate,
-                slot.max(1),
+                slot.samples,
                 c.warning.threshold_mm,
                 c.broadband.rms_mm,
             );
@@ -301,7 +292,6 @@ fn run_method(
         description: m.description.clone(),
         inputs: cfg.inputs.iter().map(|e| e.text().to_string()).collect(),
         report,
-        abnormal_share,
         near_threshold_share,
         coefficients: size.0,
         samples: size.1,
@@ -337,7 +327,13 @@ fn near_threshold(actual: &[f64], estimate: &[f64], slot: usize, threshold: f64,
 fn summary(s: &Scenario, lines: &[String], runs: &[(String, Recording)]) -> DataSummary {
     let span =
         |v: &mut dyn Iterator<Item = f64>| v.fold([f64::INFINITY, f64::NEG_INFINITY], |[a, b], x| [a.min(x), b.max(x)]);
-    let moving = |r: &Recording| r.speed.iter().copied().filter(|v| *v > 1.0).collect::<Vec<_>>();
+    let moving = |r: &Recording| {
+        r.speed
+            .iter()
+            .copied()
+            .filter(|v| *v >= MIN_SPEED_MPS)
+            .collect::<Vec<_>>()
+    };
     let noise: Vec<f64> = s
         .all_runs()
         .iter()

@@ -141,6 +141,15 @@ const THESIS: [ThesisChannel; 3] = [
     },
 ];
 
+/// The thesis's validation RMS (mm) and resolving power of one channel
+/// (Tables 3.3, 3.4), for reports that set ours beside them.
+pub fn thesis_validation(channel: &str) -> Option<(f64, f64)> {
+    THESIS
+        .iter()
+        .find(|t| t.name == channel)
+        .map(|t| (t.rms_validation, t.resolving_power))
+}
+
 fn pct(a: usize, b: usize) -> String {
     if b == 0 {
         "-".to_string()

@@ -65,6 +65,25 @@ pub fn validate(
     score(model, model_name, recordings, estimates, cfg)
 }
 
+/// The part of a recording's chainage inside the validation window, if any.
+fn window(rec: &Recording, cfg: &ValidateConfig) -> Option<(f64, f64)> {
+    let lo = cfg.from_m.unwrap_or(f64::NEG_INFINITY).max(rec.x[0]);
+    let hi = cfg.to_m.unwrap_or(f64::INFINITY).min(rec.x[rec.x.len() - 1]);
+    (hi > lo).then_some((lo, hi))
+}
+
+/// The warning test's slot on the comparison grid: `cfg.slot_s` seconds at
+/// the mean speed of the recordings that reach into the window.
+pub fn warning_slot(recordings: &[(String, Recording)], cfg: &ValidateConfig) -> Result<Slot, ValidateError> {
+    let speeds: Vec<f64> = recordings
+        .iter()
+        .filter(|(_, r)| window(r, cfg).is_some())
+        .flat_map(|(_, r)| r.speed.iter().copied().filter(|v| *v > 0.0))
+        .collect();
+    let mean_speed = speeds.iter().sum::<f64>() / speeds.len().max(1) as f64;
+    Ok(Slot::from_length(cfg.slot_s * mean_speed, GRID_M, mean_speed)?)
+}
+
 /// Scores given estimates, one per recording, of a model's outputs (a bank
 /// gives each recording its own cell's estimate).
 pub fn score(
@@ -79,15 +98,12 @@ pub fn score(
     let mut actual: Vec<Vec<f64>> = vec![Vec::new(); ny];
     let mut estimate: Vec<Vec<f64>> = vec![Vec::new(); ny];
     let mut grid_x: Vec<f64> = Vec::new();
-    let mut speeds = Vec::new();
     for (name, rec) in recordings {
         let truth = rec.truth.as_ref().ok_or_else(|| ValidateError::NoTruth(name.clone()))?;
         let est = estimates.next().expect("one estimate per recording")?;
-        let lo = cfg.from_m.unwrap_or(f64::NEG_INFINITY).max(rec.x[0]);
-        let hi = cfg.to_m.unwrap_or(f64::INFINITY).min(rec.x[rec.x.len() - 1]);
-        if hi <= lo {
+        let Some((lo, hi)) = window(rec, cfg) else {
             continue;
-        }
+        };
         let n = ((hi - lo) / GRID_M).floor() as usize + 1;
         let xs: Vec<f64> = (0..n).map(|k| lo + k as f64 * GRID_M).collect();
         for (i, o) in model.outputs.iter().enumerate() {
@@ -109,7 +125,6 @@ pub fn score(
             grid_x.extend((1..=400).map(|k| last + k as f64 * GRID_M));
         }
         grid_x.extend(&xs);
-        speeds.extend(rec.speed.iter().copied().filter(|v| *v > 0.0));
     }
     if grid_x.is_empty() {
         return Err(ValidateError::EmptyWindow {
@@ -117,8 +132,7 @@ pub fn score(
             to: cfg.to_m.unwrap_or(f64::NAN),
         });
     }
-    let mean_speed = speeds.iter().sum::<f64>() / speeds.len().max(1) as f64;
-    let slot = Slot::from_length(cfg.slot_s * mean_speed, GRID_M, mean_speed)?;
+    let slot = warning_slot(recordings, cfg)?;
     let mut channels = BTreeMap::new();
     let mut series = BTreeMap::new();
     for (i, o) in model.outputs.iter().enumerate() {

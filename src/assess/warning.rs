@@ -118,6 +118,11 @@ pub struct WarningTable {
 }
 
 impl WarningTable {
+    /// Share of the slots whose truth exceeds the threshold.
+    pub fn abnormal_share(&self) -> f64 {
+        (self.tp + self.fn_) as f64 / self.slots.max(1) as f64
+    }
+
     /// The table and its rates from the four counts.
     pub fn from_counts(threshold_mm: f64, slot_s: f64, tp: usize, fp: usize, fn_: usize, tn: usize) -> WarningTable {
         let ratio = |a: usize, b: usize| {
