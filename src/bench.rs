@@ -142,6 +142,7 @@ fn run_numpy(seg: &Segment, n: usize, reps: usize, scratch: &Path) -> Result<ser
         .collect();
     std::fs::write(&path, bytes).map_err(|e| e.to_string())?;
     let out = Command::new("python3")
+        .envs(crate::alloc::env())
         .args([
             "-c",
             NUMPY_FIT,
@@ -247,7 +248,7 @@ pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scr
             ours_median_s: ours,
             peer: peer.as_ref().map(|v| {
                 format!(
-                    "scipy {} signal.lfilter per channel (allocates its outputs)",
+                    "scipy {} signal.lfilter per channel (allocates its outputs; same allocator policy)",
                     v["scipy"].as_str().unwrap_or("?")
                 )
             }),
@@ -281,6 +282,7 @@ fn run_scipy(
         .map_err(|e| e.to_string())
         .and_then(|_| {
             Command::new("python3")
+                .envs(crate::alloc::env())
                 .args(["-c", SCIPY_LFILTER])
                 .args([channels, n, order, reps].map(|v| v.to_string()))
                 .arg(&path)

@@ -6,6 +6,7 @@
 //! `uncertainty` and `report` judge the models and the track.
 
 pub mod accuracy;
+pub mod alloc;
 pub mod assess;
 pub mod batch;
 pub mod bench;

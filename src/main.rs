@@ -435,6 +435,7 @@ enum BankCommand {
 }
 
 fn main() {
+    fleetgeom::alloc::keep_freed_memory();
     quiet_vulkan_loader();
     let cli = Cli::parse();
     init_logs(cli.verbose);

@@ -24,6 +24,7 @@ pub trait F64x4: Copy {
 /// Eight f64 lanes: one AVX-512 register, or two [`F64x4`] elsewhere.
 pub trait F64x8: Copy {
     fn zero() -> Self;
+    fn splat(v: f64) -> Self;
     /// The first eight values of `s`.
     fn load(s: &[f64]) -> Self;
     /// Into the first eight values of `s`.
@@ -40,6 +41,10 @@ impl<V: F64x4> F64x8 for [V; 2] {
     #[inline(always)]
     fn zero() -> Self {
         [V::zero(); 2]
+    }
+    #[inline(always)]
+    fn splat(v: f64) -> Self {
+        [V::splat(v); 2]
     }
     #[inline(always)]
     fn load(s: &[f64]) -> Self {
@@ -302,6 +307,10 @@ mod avx512 {
             Zmm(unsafe { _mm512_setzero_pd() })
         }
         #[inline(always)]
+        fn splat(v: f64) -> Self {
+            Zmm(unsafe { _mm512_set1_pd(v) })
+        }
+        #[inline(always)]
         fn load(s: &[f64]) -> Self {
             let s = &s[..8];
             Zmm(unsafe { _mm512_loadu_pd(s.as_ptr()) })
@@ -402,7 +411,7 @@ mod tests {
         fn run<V: F64x8>(self) -> Self::Output {
             let row = |k: f64| std::array::from_fn::<f64, 8, _>(|l| k * 10.0 + l as f64 + 0.25);
             let a = V::load(&row(1.0));
-            let b = V::load(&[0.3; 8]);
+            let b = V::splat(0.3);
             let arr = |v: V| {
                 let mut s = [0.0; 9];
                 v.store(&mut s[1..]);

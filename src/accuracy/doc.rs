@@ -280,37 +280,27 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
         pct(TARGET_TYPE2),
         f(TARGET_BOUND_RATIO, 2)
     );
-    let mark = |ok: bool| if ok { "met" } else { "missed" };
     let mut notes: Vec<String> = Vec::new();
+    let mut bound_rows: Vec<String> = Vec::new();
     for c in channels {
         let Some(m) = best(r, c) else { continue };
         let ch = &m.report.channels[c];
-        let w = &ch.warning;
-        let rp = match target_resolving_power(c) {
-            Some(t) => format!(
-                "{} ({t:.0}, {})",
-                f(ch.d1.resolving_power, 1),
-                mark(ch.d1.resolving_power >= t)
-            ),
-            None => f(ch.d1.resolving_power, 1),
-        };
         let ratio = bound_of(r, m).map(|b| ch.d1.rms_mm / b.report.channels[c].d1.rms_mm);
         let _ = writeln!(
             s,
-            "| {c} | {} | {rp} | {} ({}) | {} ({}) | {} ({}) | {} |",
+            "| {c} | {} | {} | {} |",
             m.name,
-            pct(w.reliability),
-            mark(w.reliability >= TARGET_RELIABILITY),
-            pct(w.recall),
-            mark(w.recall >= TARGET_RECALL),
-            pct(w.type2_rate),
-            mark(w.type2_rate < TARGET_TYPE2),
+            target_cells(c, ch),
             ratio.map_or("–".into(), |q| format!(
                 "{} ({})",
                 f(q, 2),
                 mark(q <= TARGET_BOUND_RATIO)
             )),
         );
+        if let Some(b) = bound_of(r, m) {
+            bound_rows.push(format!("| {c} | {} |", target_cells(c, &b.report.channels[c])));
+        }
+        let w = &ch.warning;
         notes.push(format!(
             "{c}: {} of slots have a true peak within ±{} mm (the best method's RMS error) of the {} mm threshold; {} are abnormal.",
             pct(m.near_threshold_share[c]),
@@ -328,7 +318,57 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
     for n in notes {
         let _ = writeln!(s, "- {n}");
     }
+    if !bound_rows.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nThe same targets for the linear bound on the best method's inputs. It is fitted on the \
+             very runs it is scored on, so no linear estimator from these sensors does better on this \
+             data: where the bound misses a target, what these sensors see of the track rules it out, \
+             not the fitting.\n"
+        );
+        let _ = writeln!(
+            s,
+            "| Channel | D1 RP (target) | Reliability (≥ {}) | Recall (≥ {}) | Type 2 (< {}) |\n|---|---|---|---|---|",
+            pct(TARGET_RELIABILITY),
+            pct(TARGET_RECALL),
+            pct(TARGET_TYPE2),
+        );
+        for row in bound_rows {
+            let _ = writeln!(s, "{row}");
+        }
+    }
     let _ = writeln!(s);
+}
+
+fn mark(ok: bool) -> &'static str {
+    if ok {
+        "met"
+    } else {
+        "missed"
+    }
+}
+
+/// Resolving power and the three warning rates of one channel, each marked
+/// against its target: four table cells.
+fn target_cells(c: &str, ch: &crate::assess::report::ChannelReport) -> String {
+    let w = &ch.warning;
+    let rp = match target_resolving_power(c) {
+        Some(t) => format!(
+            "{} ({t:.0}, {})",
+            f(ch.d1.resolving_power, 1),
+            mark(ch.d1.resolving_power >= t)
+        ),
+        None => f(ch.d1.resolving_power, 1),
+    };
+    format!(
+        "{rp} | {} ({}) | {} ({}) | {} ({})",
+        pct(w.reliability),
+        mark(w.reliability >= TARGET_RELIABILITY),
+        pct(w.recall),
+        mark(w.recall >= TARGET_RECALL),
+        pct(w.type2_rate),
+        mark(w.type2_rate < TARGET_TYPE2),
+    )
 }
 
 #[cfg(test)]

@@ -58,24 +58,28 @@ pub fn siso_bank(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)]) 
     out
 }
 
-/// [`siso_bank`] into caller-owned `outputs` (one per pair), each resized to
-/// its input's length and overwritten. Buffers kept from an earlier call of
-/// the same sizes, as chunked callers do, need no allocation and no page
-/// faults, which for fresh outputs cost about as much as the filtering.
+/// [`siso_bank`] into caller-owned `outputs` (one per pair), each replaced
+/// by its input's filtered values. Buffers kept from an earlier call of the
+/// same sizes, as chunked callers do, need no allocation and no page faults,
+/// which for fresh outputs cost about as much as the filtering.
 pub fn siso_bank_into(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
     siso_bank_on(Isa::best(), filters, inputs, pairs, outputs)
 }
 
-/// [`siso_bank_into`] on a chosen instruction set.
+/// [`siso_bank_into`] on a chosen instruction set. Outputs are filled by
+/// appending, chunk after chunk, in the thread that filters them: no pass
+/// zeroes them first, and the first touches of fresh memory are spread over
+/// the threads.
 fn siso_bank_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
     assert_eq!(outputs.len(), pairs.len(), "one output per pair");
-    for (o, p) in outputs.iter_mut().zip(pairs) {
-        o.resize(inputs[p.1].len(), 0.0);
-    }
     pairs
         .par_chunks(LANES)
         .zip(outputs.par_chunks_mut(LANES))
         .for_each(|(g, out)| {
+            for (o, p) in out.iter_mut().zip(g) {
+                o.clear();
+                o.reserve_exact(inputs[p.1].len());
+            }
             let same_len = g.iter().all(|p| inputs[p.1].len() == inputs[g[0].1].len());
             let shape_ok = g.iter().all(|p| {
                 let f = &filters[p.0];
@@ -87,10 +91,11 @@ fn siso_bank_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, 
                 isa.run8(Lanes {
                     filters: std::array::from_fn(|l| &filters[g[l].0]),
                     inputs: std::array::from_fn(|l| inputs[g[l].1]),
-                    outputs: std::array::from_fn(|_| out.next().expect("eight outputs").as_mut_slice()),
+                    outputs: std::array::from_fn(|_| out.next().expect("eight outputs")),
                 })
             } else {
                 for (p, o) in g.iter().zip(out) {
+                    o.resize(inputs[p.1].len(), 0.0);
                     filters[p.0].filter_into(inputs[p.1], o);
                 }
             }
@@ -128,13 +133,13 @@ const CHUNK: usize = 256;
 /// before it) are transposed into interleaved rows `[t][lane]`; input terms
 /// and the output recursion then run along those rows, eight channels side by
 /// side, so the latency of one channel's chain hides behind the others; the
-/// output rows are transposed back straight into the outputs. The last `na`
-/// output rows carry the state into the next chunk.
+/// output rows are transposed back and appended to the outputs. The last
+/// `na` output rows carry the state into the next chunk.
 struct Lanes<'a> {
     filters: [&'a Siso; LANES],
     inputs: [&'a [f64]; LANES],
-    /// As long as the inputs.
-    outputs: [&'a mut [f64]; LANES],
+    /// Empty, with room for the inputs' length.
+    outputs: [&'a mut Vec<f64>; LANES],
 }
 
 impl Kernel8 for Lanes<'_> {
@@ -171,18 +176,14 @@ impl Kernel8 for Lanes<'_> {
             let y_now = &mut y[na..];
             unrolled!(b, |b| input_terms(b, &x, y_now, len));
             unrolled!(a, |a| recursion(a, &mut y, len));
-            // A ragged last octet is transposed whole; only its `len` samples are written.
+            // A ragged last octet is transposed whole; only its `len` samples are kept.
             for t in (0..len).step_by(LANES) {
                 let cols = V::transpose(std::array::from_fn(|r| y[na + t + r]));
+                let keep = LANES.min(len - t);
                 for (o, c) in outputs.iter_mut().zip(cols) {
-                    let dst = &mut o[c0 + t..c0 + len.min(t + LANES)];
-                    if dst.len() == LANES {
-                        c.store(dst);
-                    } else {
-                        let mut w = [0.0; LANES];
-                        c.store(&mut w);
-                        dst.copy_from_slice(&w[..dst.len()]);
-                    }
+                    let mut w = [0.0; LANES];
+                    c.store(&mut w);
+                    o.extend_from_slice(&w[..keep]);
                 }
             }
             y.copy_within(len..len + na, 0);
@@ -260,12 +261,12 @@ fn input_rows<V: F64x8>(u: &[&[f64]; LANES], s0: i64) -> [V; LANES] {
     V::transpose(cols)
 }
 
-/// A zeroed vector of `n` values. Large ones ask Linux for transparent huge
-/// pages, as numpy does for its arrays: a fresh output then faults once per
-/// 2 MiB instead of once per 4 KiB, which otherwise costs more than the
-/// filtering.
+/// An empty vector with room for `n` values, not yet touched. Large ones ask
+/// Linux for transparent huge pages, as numpy does for its arrays: a fresh
+/// output then faults once per 2 MiB instead of once per 4 KiB, which
+/// otherwise costs more than the filtering.
 fn output_buffer(n: usize) -> Vec<f64> {
-    let v = vec![0.0; n];
+    let v: Vec<f64> = Vec::with_capacity(n);
     #[cfg(target_os = "linux")]
     {
         const HUGE: usize = 2 << 20;

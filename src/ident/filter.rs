@@ -2,6 +2,7 @@
 //! does: the irregularity is never measured) and one-step prediction (what
 //! the least-squares fit minimises).
 
+use super::input_terms::input_terms;
 use rayon::prelude::*;
 
 /// MIMO polynomial coefficients in physical units:
@@ -29,39 +30,38 @@ impl Poly {
         self.run(u, Some(y))
     }
 
+    /// The input terms (vectorised along time, in parallel), then the output
+    /// terms in time order: over the model's own outputs for a free run,
+    /// over the `measured` ones for a prediction.
     fn run(&self, u: &[&[f64]], measured: Option<&[&[f64]]>) -> Vec<Vec<f64>> {
-        let (ny, nu) = (self.ny, self.nu);
-        let n = u.first().map_or(0, |c| c.len());
-        // Time-major working copies keep each step's reads contiguous.
-        let ut: Vec<f64> = (0..n).flat_map(|t| (0..nu).map(move |j| u[j][t])).collect();
-        let mt: Option<Vec<f64>> = measured.map(|y| (0..n).flat_map(|t| (0..ny).map(move |i| y[i][t])).collect());
-        let mut yt = vec![0.0; n * ny];
+        let mut y = input_terms(self, u);
+        if self.a.is_empty() {
+            return y;
+        }
+        let (ny, n) = (self.ny, y.first().map_or(0, |c| c.len()));
+        let mut yt = time_major(&y, n);
+        let mt = measured.map(|m| time_major(m, n));
         for t in 0..n {
             for i in 0..ny {
-                let mut acc = 0.0;
-                for (j, bj) in self.b.iter().enumerate() {
-                    let s = t as i64 - self.b_first_lag - j as i64;
-                    if s < 0 || s >= n as i64 {
-                        continue;
-                    }
-                    let row = &ut[s as usize * nu..s as usize * nu + nu];
-                    let coef = &bj[i * nu..i * nu + nu];
-                    acc += coef.iter().zip(row).map(|(c, v)| c * v).sum::<f64>();
-                }
-                for (k, ak) in self.a.iter().enumerate() {
-                    let lag = k + 1;
-                    if lag > t {
-                        break;
-                    }
+                let mut acc = yt[t * ny + i];
+                for (k, ak) in self.a.iter().enumerate().take(t) {
                     let src = mt.as_deref().unwrap_or(&yt);
-                    let row = &src[(t - lag) * ny..(t - lag) * ny + ny];
-                    let coef = &ak[i * ny..i * ny + ny];
-                    acc -= coef.iter().zip(row).map(|(c, v)| c * v).sum::<f64>();
+                    let row = &src[(t - k - 1) * ny..(t - k) * ny];
+                    acc -= ak[i * ny..(i + 1) * ny]
+                        .iter()
+                        .zip(row)
+                        .map(|(c, v)| c * v)
+                        .sum::<f64>();
                 }
                 yt[t * ny + i] = acc;
             }
         }
-        (0..ny).map(|i| (0..n).map(|t| yt[t * ny + i]).collect()).collect()
+        for (i, c) in y.iter_mut().enumerate() {
+            for (t, v) in c.iter_mut().enumerate() {
+                *v = yt[t * ny + i];
+            }
+        }
+        y
     }
 
     /// Spectral radius of the output recurrence (largest |pole| of det A(z));
@@ -128,6 +128,12 @@ impl Poly {
     }
 }
 
+/// Channels `c[channel][t]` as one time-major vector, so that each step's
+/// reads are contiguous.
+fn time_major<C: AsRef<[f64]>>(c: &[C], n: usize) -> Vec<f64> {
+    (0..n).flat_map(|t| c.iter().map(move |v| v.as_ref()[t])).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -150,6 +156,62 @@ mod tests {
         assert_eq!(yp[0], vec![0.0, 2.0, 5.0, 0.0]);
         assert!((p.spectral_radius() - 0.5).abs() < 1e-12);
         assert_eq!(p.warm_up(), 1 + 7);
+    }
+
+    /// The definition, sample by sample: every term in one sum.
+    fn reference(p: &Poly, u: &[&[f64]], measured: Option<&[&[f64]]>) -> Vec<Vec<f64>> {
+        let n = u[0].len();
+        let mut y = vec![vec![0.0; n]; p.ny];
+        for t in 0..n {
+            for i in 0..p.ny {
+                let mut acc = 0.0;
+                for (j, bj) in p.b.iter().enumerate() {
+                    let s = t as i64 - p.b_first_lag - j as i64;
+                    if (0..n as i64).contains(&s) {
+                        acc += (0..p.nu).map(|l| bj[i * p.nu + l] * u[l][s as usize]).sum::<f64>();
+                    }
+                }
+                for (k, ak) in p.a.iter().enumerate().take(t) {
+                    let past = |l: usize| measured.map_or(y[l][t - k - 1], |m| m[l][t - k - 1]);
+                    acc -= (0..p.ny).map(|l| ak[i * p.ny + l] * past(l)).sum::<f64>();
+                }
+                y[i][t] = acc;
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn coupled_mimo_arx_equals_the_definition() {
+        let mut r = crate::rng::Rng::new(8);
+        for (ny, nu, na, nb, first, n) in [(3, 3, 10, 10, 1, 700), (2, 5, 3, 41, -20, 333), (1, 2, 2, 1, 0, 5)] {
+            let mut p = Poly {
+                ny,
+                nu,
+                a: (0..na)
+                    .map(|_| (0..ny * ny).map(|_| 0.3 * r.normal()).collect())
+                    .collect(),
+                b: (0..nb).map(|_| (0..ny * nu).map(|_| r.normal()).collect()).collect(),
+                b_first_lag: first,
+            };
+            // A stable recursion, so that the free run stays of order one.
+            let rho = p.spectral_radius();
+            if rho > 0.9 {
+                p.contract_poles(0.9 / rho);
+            }
+            let data: Vec<Vec<f64>> = (0..nu + ny).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+            let u: Vec<&[f64]> = data[..nu].iter().map(|c| c.as_slice()).collect();
+            let m: Vec<&[f64]> = data[nu..].iter().map(|c| c.as_slice()).collect();
+            for (got, want) in [
+                (p.simulate(&u), reference(&p, &u, None)),
+                (p.predict(&u, &m), reference(&p, &u, Some(&m))),
+            ] {
+                for (g, w) in got.iter().flatten().zip(want.iter().flatten()) {
+                    assert!((g - w).abs() <= 1e-9 * (1.0 + w.abs()), "{g} vs {w}");
+                }
+                assert_eq!(got.iter().map(|c| c.len()).collect::<Vec<_>>(), vec![n; ny]);
+            }
+        }
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod estimate;
 pub mod filter;
 pub mod fit;
 pub mod gram;
+mod input_terms;
 pub mod lpv;
 pub mod model;
 pub mod order;

@@ -158,20 +158,39 @@ impl Default for AlignConfig {
 /// Normalised cross-correlation of `run` against `reference` over grid
 /// indices `lo..hi` of the run, at each lag in `-max_lag..=max_lag` samples
 /// (positive lag: the run's feature at k matches the reference at k + lag).
+/// Only points where both profiles have a value count: missing values are
+/// copied as zeros beside a mask of ones and zeros, so that every lag is
+/// three plain dot products (in eight interleaved sums, which vectorise).
 fn correlation(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, max_lag: i64) -> Vec<f64> {
-    (-max_lag..=max_lag)
-        .map(|lag| {
+    let width = (hi - lo).max(0) as usize;
+    let lags = (2 * max_lag + 1) as usize;
+    // Per channel: the run's values and squares over lo..hi, and the
+    // reference's over lo - max_lag .. hi + max_lag, each with its mask.
+    let copy = |p: &GridProfile, c: usize, from: i64, len: usize| {
+        let (mut v, mut v2, mut m) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
+        for i in 0..len {
+            let x = p.at(c, from + i as i64);
+            if x.is_finite() {
+                (v[i], v2[i], m[i]) = (x, x * x, 1.0);
+            }
+        }
+        (v, v2, m)
+    };
+    let channels: Vec<_> = (0..run.values.len())
+        .map(|c| {
+            (
+                copy(run, c, lo, width),
+                copy(reference, c, lo - max_lag, width + lags - 1),
+            )
+        })
+        .collect();
+    (0..lags)
+        .map(|l| {
             let (mut num, mut ea, mut eb) = (0.0, 0.0, 0.0);
-            for c in 0..run.values.len() {
-                for k in lo..hi {
-                    let a = run.at(c, k);
-                    let b = reference.at(c, k + lag);
-                    if a.is_finite() && b.is_finite() {
-                        num += a * b;
-                        ea += a * a;
-                        eb += b * b;
-                    }
-                }
+            for ((a, a2, ma), (b, b2, mb)) in &channels {
+                num += dot(a, &b[l..l + width]);
+                ea += dot(a2, &mb[l..l + width]);
+                eb += dot(ma, &b2[l..l + width]);
             }
             if ea > 0.0 && eb > 0.0 {
                 num / (ea * eb).sqrt()
@@ -180,6 +199,19 @@ fn correlation(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, max
             }
         })
         .collect()
+}
+
+/// `sum x[i] y[i]` in eight interleaved partial sums, added in a fixed order.
+fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let (xc, yc) = (x.chunks_exact(8), y.chunks_exact(8));
+    let tail: f64 = xc.remainder().iter().zip(yc.remainder()).map(|(a, b)| a * b).sum();
+    for (a, b) in xc.zip(yc) {
+        for l in 0..8 {
+            acc[l] += a[l] * b[l];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 /// Best lag (in samples, sub-sample by a parabola through the peak and its
