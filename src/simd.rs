@@ -2,8 +2,9 @@
 //! written once, generic over [`F64x4`] or [`F64x8`], and runs on AVX2 or
 //! AVX-512 registers when the processor has them (detected at run time, so
 //! the binary still runs on any x86-64) or on plain arrays otherwise. Only
-//! lane-wise IEEE multiply, add and subtract are offered (never fused
-//! multiply-add), so every path gives identical bytes.
+//! lane-wise IEEE operations are offered, each rounded once as IEEE 754
+//! defines it (fused multiply-add included: `f64::mul_add` on plain arrays,
+//! the FMA instructions on vectors), so every path gives identical bytes.
 
 /// Four f64 lanes with lane-wise arithmetic.
 pub trait F64x4: Copy {
@@ -16,6 +17,10 @@ pub trait F64x4: Copy {
     fn add(self, o: Self) -> Self;
     fn sub(self, o: Self) -> Self;
     fn mul(self, o: Self) -> Self;
+    /// `self * b + c`, rounded once.
+    fn mul_add(self, b: Self, c: Self) -> Self;
+    /// `c - self * b`, rounded once.
+    fn neg_mul_add(self, b: Self, c: Self) -> Self;
     fn to_array(self) -> [f64; 4];
     /// Rows become columns: `out[i].lane(j) = v[j].lane(i)`.
     fn transpose(v: [Self; 4]) -> [Self; 4];
@@ -32,6 +37,10 @@ pub trait F64x8: Copy {
     fn add(self, o: Self) -> Self;
     fn sub(self, o: Self) -> Self;
     fn mul(self, o: Self) -> Self;
+    /// `self * b + c`, rounded once.
+    fn mul_add(self, b: Self, c: Self) -> Self;
+    /// `c - self * b`, rounded once.
+    fn neg_mul_add(self, b: Self, c: Self) -> Self;
     /// Rows become columns: `out[i].lane(j) = v[j].lane(i)`.
     fn transpose(v: [Self; 8]) -> [Self; 8];
 }
@@ -67,6 +76,14 @@ impl<V: F64x4> F64x8 for [V; 2] {
     fn mul(self, o: Self) -> Self {
         [self[0].mul(o[0]), self[1].mul(o[1])]
     }
+    #[inline(always)]
+    fn mul_add(self, b: Self, c: Self) -> Self {
+        [self[0].mul_add(b[0], c[0]), self[1].mul_add(b[1], c[1])]
+    }
+    #[inline(always)]
+    fn neg_mul_add(self, b: Self, c: Self) -> Self {
+        [self[0].neg_mul_add(b[0], c[0]), self[1].neg_mul_add(b[1], c[1])]
+    }
     /// Four 4 x 4 block transposes; the off-diagonal blocks swap places.
     #[inline(always)]
     fn transpose(v: [Self; 8]) -> [Self; 8] {
@@ -98,6 +115,7 @@ pub trait Kernel8 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Isa {
     Plain,
+    /// AVX2 with FMA.
     Avx2,
     /// AVX-512F: eight-wide kernels use its registers, four-wide ones the AVX2 code.
     Avx512,
@@ -113,7 +131,7 @@ impl Isa {
     pub fn available() -> Vec<Isa> {
         let mut v = vec![Isa::Plain];
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
             v.push(Isa::Avx2);
             if std::arch::is_x86_feature_detected!("avx512f") {
                 v.push(Isa::Avx512);
@@ -190,6 +208,14 @@ impl F64x4 for Plain {
         Plain(std::array::from_fn(|l| self.0[l] * o.0[l]))
     }
     #[inline(always)]
+    fn mul_add(self, b: Self, c: Self) -> Self {
+        Plain(std::array::from_fn(|l| self.0[l].mul_add(b.0[l], c.0[l])))
+    }
+    #[inline(always)]
+    fn neg_mul_add(self, b: Self, c: Self) -> Self {
+        Plain(std::array::from_fn(|l| (-self.0[l]).mul_add(b.0[l], c.0[l])))
+    }
+    #[inline(always)]
     fn to_array(self) -> [f64; 4] {
         self.0
     }
@@ -205,27 +231,27 @@ mod avx {
     use std::arch::x86_64::*;
 
     /// One AVX register. Values of this type exist only inside kernels that
-    /// [`run`] started after AVX2 was detected, which is what makes the
+    /// [`run`] started after AVX2 and FMA were detected, which is what makes the
     /// intrinsics below sound; the type is private so nothing else can
     /// instantiate a kernel with it.
     #[derive(Clone, Copy)]
     pub(super) struct Avx(__m256d);
 
     /// # Safety
-    /// The processor must have AVX2.
-    #[target_feature(enable = "avx2")]
+    /// The processor must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn run<K: Kernel>(k: K) -> K::Output {
         k.run::<Avx>()
     }
 
     /// # Safety
-    /// The processor must have AVX2.
-    #[target_feature(enable = "avx2")]
+    /// The processor must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn run8<K: Kernel8>(k: K) -> K::Output {
         k.run::<[Avx; 2]>()
     }
 
-    // SAFETY (every block below): AVX is present, see `Avx`; loads and
+    // SAFETY (every block below): AVX2 and FMA are present, see `Avx`; loads and
     // stores go through slices checked to hold four values.
     impl F64x4 for Avx {
         #[inline(always)]
@@ -257,6 +283,14 @@ mod avx {
         #[inline(always)]
         fn mul(self, o: Self) -> Self {
             Avx(unsafe { _mm256_mul_pd(self.0, o.0) })
+        }
+        #[inline(always)]
+        fn mul_add(self, b: Self, c: Self) -> Self {
+            Avx(unsafe { _mm256_fmadd_pd(self.0, b.0, c.0) })
+        }
+        #[inline(always)]
+        fn neg_mul_add(self, b: Self, c: Self) -> Self {
+            Avx(unsafe { _mm256_fnmadd_pd(self.0, b.0, c.0) })
         }
         #[inline(always)]
         fn to_array(self) -> [f64; 4] {
@@ -294,7 +328,7 @@ mod avx512 {
 
     /// # Safety
     /// The processor must have AVX-512F.
-    #[target_feature(enable = "avx2,avx512f")]
+    #[target_feature(enable = "avx2,fma,avx512f")]
     pub(super) unsafe fn run8<K: Kernel8>(k: K) -> K::Output {
         k.run::<Zmm>()
     }
@@ -331,6 +365,14 @@ mod avx512 {
         #[inline(always)]
         fn mul(self, o: Self) -> Self {
             Zmm(unsafe { _mm512_mul_pd(self.0, o.0) })
+        }
+        #[inline(always)]
+        fn mul_add(self, b: Self, c: Self) -> Self {
+            Zmm(unsafe { _mm512_fmadd_pd(self.0, b.0, c.0) })
+        }
+        #[inline(always)]
+        fn neg_mul_add(self, b: Self, c: Self) -> Self {
+            Zmm(unsafe { _mm512_fnmadd_pd(self.0, b.0, c.0) })
         }
         /// Pairs within 128-bit blocks, then 128-bit blocks twice: 24 shuffles.
         #[inline(always)]
@@ -386,6 +428,8 @@ mod tests {
                 V::load(&s[1..]).to_array(),
                 V::zero().to_array(),
             ];
+            out.push(a.mul_add(b, a).to_array());
+            out.push(a.neg_mul_add(b, a).to_array());
             let rows = [a, b, a.mul(a), a.sub(b)];
             out.extend(V::transpose(rows).iter().map(|v| v.to_array()));
             out
@@ -396,7 +440,10 @@ mod tests {
     fn every_isa_gives_the_plain_bytes() {
         let want = Isa::Plain.run(Ops);
         assert_eq!(want[0], [1.5 + 0.3, -2.0 + 0.3, 3.25 + 0.3, 0.1 + 0.3]);
-        assert_eq!(want[4], [1.5, 0.3, 2.25, 1.5 - 0.3]);
+        let x = [1.5, -2.0, 3.25, 0.1];
+        assert_eq!(want[4], x.map(|v: f64| v.mul_add(0.3, v)));
+        assert_eq!(want[5], x.map(|v: f64| (-v).mul_add(0.3, v)));
+        assert_eq!(want[6], [1.5, 0.3, 2.25, 1.5 - 0.3]);
         for isa in Isa::available() {
             let got = isa.run(Ops);
             let bits = |v: &Vec<[f64; 4]>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -418,6 +465,8 @@ mod tests {
                 <[f64; 8]>::try_from(&s[1..]).expect("eight")
             };
             let mut out = vec![arr(a.add(b)), arr(a.sub(b)), arr(a.mul(b)), arr(V::zero())];
+            out.push(arr(a.mul_add(b, a)));
+            out.push(arr(a.neg_mul_add(b, a)));
             let rows: [V; 8] = std::array::from_fn(|k| V::load(&row(k as f64)));
             out.extend(V::transpose(rows).map(arr));
             out
@@ -429,8 +478,11 @@ mod tests {
         let want = Isa::Plain.run8(Ops8);
         assert_eq!(want[0][7], 17.25 + 0.3);
         assert_eq!(want[2][1], 11.25 * 0.3);
+        let x: [f64; 8] = std::array::from_fn(|l| 10.0 + l as f64 + 0.25);
+        assert_eq!(want[4], x.map(|v| v.mul_add(0.3, v)));
+        assert_eq!(want[5], x.map(|v| (-v).mul_add(0.3, v)));
         // Transposed: row i holds lane i of every input row, lane j of row j = 10 j + i + 0.25.
-        for (i, r) in want[4..].iter().enumerate() {
+        for (i, r) in want[6..].iter().enumerate() {
             assert_eq!(*r, std::array::from_fn(|j| j as f64 * 10.0 + i as f64 + 0.25));
         }
         for isa in Isa::available() {

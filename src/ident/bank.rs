@@ -202,7 +202,7 @@ fn input_terms<V: F64x8>(b: &[V], x: &[V], y: &mut [V], len: usize) {
         for (j, bj) in b.iter().enumerate() {
             let xs = &x[t + hist - j..t + hist - j + 4];
             for (ac, xj) in acc.iter_mut().zip(xs) {
-                *ac = ac.add(bj.mul(*xj));
+                *ac = bj.mul_add(*xj, *ac);
             }
         }
         y[t..t + 4].copy_from_slice(&acc);
@@ -219,7 +219,7 @@ fn recursion<V: F64x8>(a: &[V], y: &mut [V], len: usize) {
         return;
     };
     let na = a.len();
-    // The newest output stays in a register: its chain is one multiply and one subtract per sample.
+    // The newest output stays in a register: its chain is one fused multiply-subtract per sample.
     let mut y1 = y[na - 1];
     for t in 0..len {
         // h[i] is output t - na + i, which older[m - 1 - i] multiplies.
@@ -227,13 +227,13 @@ fn recursion<V: F64x8>(a: &[V], y: &mut [V], len: usize) {
         let h = &y[t..t + m];
         let (mut even, mut odd) = (V::zero(), V::zero());
         for i in (0..m / 2).map(|p| 2 * p) {
-            even = even.add(older[m - 1 - i].mul(h[i]));
-            odd = odd.add(older[m - 2 - i].mul(h[i + 1]));
+            even = older[m - 1 - i].mul_add(h[i], even);
+            odd = older[m - 2 - i].mul_add(h[i + 1], odd);
         }
         if m % 2 == 1 {
-            even = even.add(older[0].mul(h[m - 1]));
+            even = older[0].mul_add(h[m - 1], even);
         }
-        y1 = y[na + t].sub(even.add(odd)).sub(a1.mul(y1));
+        y1 = a1.neg_mul_add(y1, y[na + t].sub(even.add(odd)));
         y[na + t] = y1;
     }
 }

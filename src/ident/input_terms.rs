@@ -96,7 +96,7 @@ impl Kernel8 for Blocks<'_> {
                     let c = V::splat(c);
                     let x: &[f64; BLOCK] = p[t0 - k..t0 - k + BLOCK].try_into().expect("one block");
                     for (q, a) in acc.iter_mut().enumerate() {
-                        *a = a.add(c.mul(V::load(&x[8 * q..])));
+                        *a = c.mul_add(V::load(&x[8 * q..]), *a);
                     }
                 }
             }
