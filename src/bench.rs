@@ -132,35 +132,42 @@ pub fn fit_vs_numpy(n: usize, reps: usize, scratch: &Path) -> Vec<Case> {
 }
 
 fn run_numpy(seg: &Segment, n: usize, reps: usize, scratch: &Path) -> Result<serde_json::Value, String> {
-    std::fs::create_dir_all(scratch).map_err(|e| e.to_string())?;
-    let path = scratch.join("fleetgeom-bench-arx.f64");
     let bytes: Vec<u8> = seg
         .y
         .iter()
         .chain(&seg.u)
         .flat_map(|c| c.iter().flat_map(|v| v.to_le_bytes()))
         .collect();
-    std::fs::write(&path, bytes).map_err(|e| e.to_string())?;
+    run_python(NUMPY_FIT, &[n, reps], &bytes, "fleetgeom-bench-arx.f64", scratch)
+}
+
+/// Runs a peer script under python3, with this binary's allocator policy,
+/// on `bytes` written to a scratch file whose path follows `args`; returns
+/// the JSON it prints.
+fn run_python(
+    script: &str,
+    args: &[usize],
+    bytes: &[u8],
+    file: &str,
+    scratch: &Path,
+) -> Result<serde_json::Value, String> {
+    let path = scratch.join(file);
+    std::fs::create_dir_all(scratch)
+        .and_then(|_| std::fs::write(&path, bytes))
+        .map_err(|e| e.to_string())?;
     let out = Command::new("python3")
         .envs(crate::alloc::env())
-        .args([
-            "-c",
-            NUMPY_FIT,
-            &n.to_string(),
-            &reps.to_string(),
-            &path.display().to_string(),
-        ])
-        .output()
-        .map_err(|e| format!("python3 not available ({e})"))?;
+        .args(["-c", script])
+        .args(args.iter().map(|v| v.to_string()))
+        .arg(&path)
+        .output();
     let _ = std::fs::remove_file(&path);
+    let out = out.map_err(|e| format!("python3 not available ({e})"))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
-        return Err(format!(
-            "python3 with numpy failed: {}",
-            err.lines().last().unwrap_or("")
-        ));
+        return Err(format!("python3 peer failed: {}", err.lines().last().unwrap_or("")));
     }
-    serde_json::from_slice(&out.stdout).map_err(|e| e.to_string())
+    serde_json::from_slice(&out.stdout).map_err(|e| format!("python3 peer output: {e}"))
 }
 
 /// A random stable SISO recurrence of order `order` (poles inside 0.95).
@@ -271,37 +278,111 @@ fn run_scipy(
     reps: usize,
     scratch: &Path,
 ) -> Result<serde_json::Value, String> {
-    let path = scratch.join("fleetgeom-bench-lfilter.f64");
     let mut bytes: Vec<u8> = data.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
     for f in filters {
         bytes.extend(f.b.iter().chain(&f.a).flat_map(|v| v.to_le_bytes()));
     }
     let (channels, n) = (data.len(), data.first().map_or(0, |d| d.len()));
-    let run = std::fs::create_dir_all(scratch)
-        .and_then(|_| std::fs::write(&path, &bytes))
-        .map_err(|e| e.to_string())
-        .and_then(|_| {
-            Command::new("python3")
-                .envs(crate::alloc::env())
-                .args(["-c", SCIPY_LFILTER])
-                .args([channels, n, order, reps].map(|v| v.to_string()))
-                .arg(&path)
-                .output()
-                .map_err(|e| format!("scipy peer not run: python3 not available ({e})"))
-        });
-    let _ = std::fs::remove_file(&path);
-    let out = run?;
-    if !out.status.success() {
-        let err = String::from_utf8_lossy(&out.stderr);
-        return Err(format!("scipy peer failed: {}", err.lines().last().unwrap_or("")));
+    run_python(
+        SCIPY_LFILTER,
+        &[channels, n, order, reps],
+        &bytes,
+        "fleetgeom-bench-lfilter.f64",
+        scratch,
+    )
+}
+
+const SCIPY_FIR: &str = r#"
+import sys, time, json
+import numpy as np, scipy
+from scipy.signal import oaconvolve
+ny, nu, taps, lead, n, reps = (int(v) for v in sys.argv[1:7])
+path = sys.argv[7]
+raw = np.fromfile(path, dtype=np.float64)
+u = raw[:nu * n].reshape(nu, n)
+b = raw[nu * n:].reshape(ny, nu, taps)
+def run():
+    return [sum(oaconvolve(u[j], b[i, j])[lead:lead + n] for j in range(nu)) for i in range(ny)]
+t = []
+for _ in range(reps):
+    s = time.perf_counter(); run(); t.append(time.perf_counter() - s)
+print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]}))
+"#;
+
+/// A model run as the nightly job does it: a two-sided FIR on the chainage
+/// grid (3 outputs, 6 inputs, 241 taps, 120 ahead), through
+/// `CpuBackend::filter_bank`, against scipy's overlap-add FFT convolution
+/// (`oaconvolve`, the fast way to apply a long FIR there) summed over inputs.
+pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
+    use crate::compute::{Backend, BankModel, CpuBackend};
+    let (ny, nu, taps, lead) = (3usize, 6usize, 241usize, 120usize);
+    let mut r = Rng::new(9);
+    let poly = Poly {
+        ny,
+        nu,
+        a: vec![],
+        b: (0..taps).map(|_| (0..ny * nu).map(|_| r.normal()).collect()).collect(),
+        b_first_lag: -(lead as i64),
+    };
+    let u: Vec<Vec<f64>> = (0..nu).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+    let bank = [BankModel { poly, reverse: false }];
+    let runs = [u];
+    let ours = median_time(reps, || {
+        std::hint::black_box(CpuBackend.filter_bank(&bank, &runs).expect("cpu filter"));
+    });
+    let mut bytes: Vec<u8> = runs[0].iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    for i in 0..ny {
+        for j in 0..nu {
+            bytes.extend(bank[0].poly.b.iter().flat_map(|bk| bk[i * nu + j].to_le_bytes()));
+        }
     }
-    serde_json::from_slice(&out.stdout).map_err(|e| format!("scipy peer output: {e}"))
+    let peer = run_python(
+        SCIPY_FIR,
+        &[ny, nu, taps, lead, n, reps.min(3)],
+        &bytes,
+        "fleetgeom-bench-fir.f64",
+        scratch,
+    );
+    let peer_s = peer.as_ref().ok().and_then(|v| v["median_s"].as_f64());
+    Case {
+        name: "model run vs scipy oaconvolve".into(),
+        size: format!("{n} samples, two-sided FIR, {ny} outputs x {nu} inputs x {taps} taps"),
+        ours: format!(
+            "fleetgeom CpuBackend::filter_bank (time-blocked input terms): {:.1} M samples/s",
+            n as f64 / ours / 1e6
+        ),
+        ours_median_s: ours,
+        peer: peer.as_ref().ok().map(|v| {
+            format!(
+                "scipy {} signal.oaconvolve per input and output, summed",
+                v["scipy"].as_str().unwrap_or("?")
+            )
+        }),
+        peer_median_s: peer_s,
+        speedup: peer_s.map(|t| t / ours),
+        note: peer.err().unwrap_or_default(),
+    }
 }
 
 /// Gram build and filter bank, CPU backend against another backend (the
 /// GPU), same data in the same run; `speedup` is CPU time / other time.
-pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], models: &[usize], reps: usize) -> Vec<Case> {
+/// `copy_bytes_per_s`, the device's copy-kernel bandwidth measured in the
+/// same run, turns each row's bytes per second into a share of it.
+pub fn backend_cases(
+    other: &dyn crate::compute::Backend,
+    sizes: &[usize],
+    models: &[usize],
+    reps: usize,
+    copy_bytes_per_s: Option<f64>,
+) -> Vec<Case> {
     use crate::compute::{Backend, BankModel, CellSegment, CpuBackend};
+    let rate = |bytes: f64, s: f64| {
+        let r = bytes / s;
+        match copy_bytes_per_s {
+            Some(c) => format!("{:.2} GB/s, {:.0} % of the copy kernel's", r / 1e9, 100.0 * r / c),
+            None => format!("{:.2} GB/s", r / 1e9),
+        }
+    };
     let mut cases = Vec::new();
     for &n in sizes {
         let seg = arx_data(n, 2);
@@ -317,10 +398,10 @@ pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], model
             name: "Gram build (6 channels, lags 0..10)".into(),
             size: format!("{n} samples"),
             ours: format!(
-                "{}: {:.1} M samples/s, {:.2} GB/s of f32 input",
+                "{}: {:.1} M samples/s, f32 input read at {}",
                 other.describe(),
                 n as f64 / gpu / 1e6,
-                (n * 24) as f64 / gpu / 1e9
+                rate((n * 24) as f64, gpu)
             ),
             ours_median_s: gpu,
             peer: Some(format!(
@@ -352,7 +433,13 @@ pub fn backend_cases(other: &dyn crate::compute::Backend, sizes: &[usize], model
             cases.push(Case {
                 name: "filter bank, 3x3 ARX(10,10,1)".into(),
                 size: format!("{k} models x {n} samples"),
-                ours: format!("{}: {:.1} M model-samples/s", other.describe(), samples / gpu / 1e6),
+                // f32 inputs (3 channels) read once, every model's 3 outputs written.
+                ours: format!(
+                    "{}: {:.1} M model-samples/s, data moved at {}",
+                    other.describe(),
+                    samples / gpu / 1e6,
+                    rate((n * 12 + n * k * 12) as f64, gpu)
+                ),
                 ours_median_s: gpu,
                 peer: Some(format!(
                     "{}: {:.1} M model-samples/s",

@@ -975,7 +975,7 @@ fn cmd_uncertainty(a: UncertaintyArgs, quiet: bool) -> Result<()> {
 }
 
 fn cmd_bench(a: BenchArgs) -> Result<()> {
-    use fleetgeom::bench::{backend_cases, filter_vs_scipy, fit_vs_numpy};
+    use fleetgeom::bench::{backend_cases, filter_vs_scipy, fit_vs_numpy, model_vs_scipy};
     let scratch = std::env::temp_dir();
     let mut cases = Vec::new();
     let mut adapter = None;
@@ -984,7 +984,19 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         cases.extend(fit_vs_numpy(a.samples, a.reps, &scratch));
         eprintln!("filter bank vs scipy ...");
         cases.extend(filter_vs_scipy(64, a.samples, 10, a.reps, &scratch));
+        eprintln!("model run vs scipy ...");
+        cases.push(model_vs_scipy(a.samples, a.reps, &scratch));
     }
+    #[cfg(feature = "gpu")]
+    let bandwidth = match a.device {
+        BenchDevice::Cpu => None,
+        _ => match fleetgeom::gpu::GpuContext::new(fleetgeom::gpu::DeviceChoice::Gpu) {
+            Ok(Some(ctx)) => fleetgeom::gpu::copy_bandwidth(&ctx, 256 << 20).ok(),
+            _ => None,
+        },
+    };
+    #[cfg(not(feature = "gpu"))]
+    let bandwidth: Option<f64> = None;
     if a.device != BenchDevice::Cpu {
         match compute::open(DeviceRequest::Gpu) {
             Ok(gpu) => {
@@ -996,7 +1008,7 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
                     sizes.push(n);
                     n *= 10;
                 }
-                cases.extend(backend_cases(gpu.as_ref(), &sizes, &[1, 21], a.reps));
+                cases.extend(backend_cases(gpu.as_ref(), &sizes, &[1, 21], a.reps, bandwidth));
             }
             Err(e) => eprintln!("no GPU benchmark: {e}"),
         }
@@ -1018,16 +1030,6 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
         }
         cases.extend(fleetgeom::bench::fleet_cases(fleet, bank, &backends));
     }
-    #[cfg(feature = "gpu")]
-    let bandwidth = match a.device {
-        BenchDevice::Cpu => None,
-        _ => match fleetgeom::gpu::GpuContext::new(fleetgeom::gpu::DeviceChoice::Gpu) {
-            Ok(Some(ctx)) => fleetgeom::gpu::copy_bandwidth(&ctx, 256 << 20).ok(),
-            _ => None,
-        },
-    };
-    #[cfg(not(feature = "gpu"))]
-    let bandwidth: Option<f64> = None;
     println!(
         "{:<46} {:<34} {:>10} {:>10} {:>8}",
         "case", "size", "ours s", "peer s", "ratio"
