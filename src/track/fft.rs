@@ -54,6 +54,39 @@ impl std::ops::Mul for Complex {
     }
 }
 
+/// `(cos, sin)` of `2 pi k / n` for k < n / 2 (n a power of two), each
+/// computed directly, not by repeated multiplication, to keep round-off at
+/// machine precision for long transforms; only the first octant calls
+/// `cos` and `sin`, the rest follow by the circle's exact symmetries.
+fn unit_circle(n: usize) -> Vec<(f64, f64)> {
+    let (quarter, eighth) = (n / 4, n / 8);
+    let octant: Vec<(f64, f64)> = (0..=eighth)
+        .map(|k| {
+            let t = 2.0 * PI * k as f64 / n as f64;
+            (t.cos(), t.sin())
+        })
+        .collect();
+    // 0 <= k <= n / 4: reflect about the diagonal beyond the first octant.
+    let first_quadrant = |k: usize| {
+        if k <= eighth {
+            octant[k]
+        } else {
+            let (c, s) = octant[quarter - k];
+            (s, c)
+        }
+    };
+    (0..n / 2)
+        .map(|k| {
+            if k <= quarter {
+                first_quadrant(k)
+            } else {
+                let (c, s) = first_quadrant(n / 2 - k);
+                (-c, s)
+            }
+        })
+        .collect()
+}
+
 /// Unnormalised in-place transform of a power-of-two length:
 /// `X_k = sum_n x_n e^{-+ 2 pi i k n / N}` (minus sign forward, plus inverse).
 ///
@@ -72,11 +105,10 @@ pub(crate) fn fft_pow2(data: &mut [Complex], inverse: bool) {
             data.swap(i, j);
         }
     }
-    // Twiddles computed directly (not by repeated multiplication) to keep
-    // round-off at machine precision for long transforms.
     let sign = if inverse { 1.0 } else { -1.0 };
-    let twiddles: Vec<Complex> = (0..n / 2)
-        .map(|k| Complex::cis(sign * 2.0 * PI * k as f64 / n as f64))
+    let twiddles: Vec<Complex> = unit_circle(n)
+        .into_iter()
+        .map(|(c, s)| Complex::new(c, sign * s))
         .collect();
     let mut len = 2;
     while len <= n {
@@ -134,6 +166,21 @@ pub(crate) fn dft(input: &[Complex]) -> Vec<Complex> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unit_circle_equals_direct_cos_and_sin() {
+        for n in [2usize, 4, 8, 16, 64, 1 << 12] {
+            let got = unit_circle(n);
+            assert_eq!(got.len(), n / 2);
+            for (k, (c, s)) in got.iter().enumerate() {
+                let t = 2.0 * PI * k as f64 / n as f64;
+                assert!(
+                    (c - t.cos()).abs() < 1e-15 && (s - t.sin()).abs() < 1e-15,
+                    "n {n} k {k}"
+                );
+            }
+        }
+    }
 
     fn naive_dft(x: &[Complex], inverse: bool) -> Vec<Complex> {
         let n = x.len();
