@@ -706,20 +706,10 @@ fn order_table(
     nk: usize,
     criterion: Criterion,
 ) -> Result<ident::order::OrderTable> {
-    use fleetgeom::ident::fit::{prepare, segments_of};
-    let rate = cfg.rate_hz.unwrap_or(recs[0].1.meta.sample_rate_hz);
+    use fleetgeom::ident::fit::{prepare_training, segments_of};
     let mut train = Vec::new();
     let mut valid = Vec::new();
-    for (name, r) in recs {
-        let p = prepare(
-            r,
-            &cfg.inputs,
-            &cfg.outputs,
-            cfg.grid(rate),
-            cfg.target_band,
-            true,
-            name,
-        )?;
+    for p in prepare_training(recs, cfg)?.1 {
         train.extend(segments_of(&p, cfg.from_m, cfg.to_m, cfg.detrend));
         if cfg.from_m.is_some() || cfg.to_m.is_some() {
             valid.extend(segments_of(&p, None, cfg.from_m, cfg.detrend));

@@ -59,6 +59,50 @@ fn thesis_scenario_end_to_end() {
     assert_eq!(model["structure"], "arx");
     assert_eq!(model["reverse"], true);
     assert_eq!(model["coefficients"]["a"].as_array().unwrap().len(), 10);
+    // Order selection scores orders 2..4 on the data outside the training
+    // window, then fits the chosen one.
+    let orders = run(&[
+        "fit",
+        "--data",
+        &rec,
+        "--structure",
+        "arx",
+        "--orders",
+        "2..4",
+        "--criterion",
+        "validation",
+        "--nk",
+        "1",
+        "--reverse",
+        "--train-from",
+        "300",
+        "--train-to",
+        "6000",
+        "--device",
+        "cpu",
+        "--out",
+        &d("ordered.json"),
+    ]);
+    assert!(orders.status.success(), "{}", String::from_utf8_lossy(&orders.stderr));
+    let text = String::from_utf8_lossy(&orders.stdout);
+    let rows: Vec<&str> = text
+        .lines()
+        .filter(|l| l.split_whitespace().next().is_some_and(|w| w.parse::<usize>().is_ok()))
+        .collect();
+    assert_eq!(rows.len(), 3, "{text}");
+    assert!(
+        rows.iter().all(|r| !r.contains(" - ")),
+        "validation losses missing: {text}"
+    );
+    let chosen = text
+        .lines()
+        .find_map(|l| l.strip_prefix("chosen order "))
+        .expect("chosen order line");
+    let order: usize = chosen.split_whitespace().next().unwrap().parse().unwrap();
+    assert!((2..=4).contains(&order) && chosen.contains("Validation"), "{chosen}");
+    let ordered: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("ordered.json")).unwrap()).unwrap();
+    assert_eq!(ordered["coefficients"]["a"].as_array().unwrap().len(), order);
     assert!(run(&[
         "estimate",
         "--model",

@@ -473,8 +473,13 @@ pub fn segments_of(p: &Prepared, from_m: Option<f64>, to_m: Option<f64>, detrend
     out
 }
 
-/// Fits a model to named recordings.
-pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Backend) -> Result<Model, IdentError> {
+/// The training recordings on the fit's grid, with their truth, in
+/// parallel; and the time rate the grid uses (`rate_hz`, or the first
+/// recording's own).
+pub fn prepare_training(
+    recordings: &[(String, Recording)],
+    cfg: &FitConfig,
+) -> Result<(f64, Vec<Prepared>), IdentError> {
     let first = recordings
         .first()
         .ok_or_else(|| IdentError::NoData("no recordings given".into()))?;
@@ -496,6 +501,12 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
             )
         })
         .collect::<Result<Vec<_>, _>>()?;
+    Ok((rate, prepared))
+}
+
+/// Fits a model to named recordings.
+pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Backend) -> Result<Model, IdentError> {
+    let (rate, prepared) = prepare_training(recordings, cfg)?;
     let lpv = cfg
         .lpv_orders
         .map(|(ps, pm)| lpv_basis(&prepared, recordings, ps, pm))
@@ -566,7 +577,7 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
         stabilised,
         nominal_mass_kg: Some(masses.iter().sum::<f64>() / masses.len() as f64),
         nominal_speed_mps: mean_speed,
-        vehicle_type: Some(first.1.meta.vehicle_type.clone()).filter(|s| !s.is_empty()),
+        vehicle_type: Some(recordings[0].1.meta.vehicle_type.clone()).filter(|s| !s.is_empty()),
         lpv: None,
         training: Training {
             data: recordings.iter().map(|(n, _)| n.clone()).collect(),
