@@ -6,11 +6,13 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use fleetgeom::batch::{expand_paths, run_each};
 use fleetgeom::compute::{self, Backend, DeviceRequest};
+use fleetgeom::data::outputs::{check_distinct, FolderKind, Inputs};
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::fit::FitConfig;
 use fleetgeom::ident::order::{select_arx_order, Criterion};
 use fleetgeom::ident::{self, InputExpr, Model, Output, Structure, TargetBand};
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 
 #[derive(Parser)]
 #[command(
@@ -126,10 +128,15 @@ struct DeviceArg {
 }
 
 impl DeviceArg {
-    /// Opens the chosen backend and says which it is (stderr, with -v).
+    /// Opens the chosen backend and says which it is: on stderr when the
+    /// user asked for the GPU (so they see which adapter ran), else with -v.
     fn open(&self) -> Result<Box<dyn Backend>> {
         let b = compute::open(self.device)?;
-        tracing::info!("compute: {}", b.describe());
+        if self.device == DeviceRequest::Gpu {
+            eprintln!("compute: {}", b.describe());
+        } else {
+            tracing::info!("compute: {}", b.describe());
+        }
         Ok(b)
     }
 }
@@ -434,15 +441,106 @@ enum BankCommand {
     },
 }
 
-fn main() {
+fn main() -> ExitCode {
     fleetgeom::alloc::keep_freed_memory();
     quiet_vulkan_loader();
-    let cli = Cli::parse();
+    let cli = parse_cli();
     init_logs(cli.verbose);
-    if let Err(e) = run(cli) {
-        eprintln!("error: {e:#}");
-        std::process::exit(1);
+    std::panic::set_hook(Box::new(|info| {
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        eprintln!(
+            "internal error: {}{at} (a bug in fleetgeom; please report it)",
+            one_line(&msg)
+        );
+    }));
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {
+        Ok(Ok(code)) => code,
+        Ok(Err(e)) => {
+            let usage = e.downcast_ref::<Usage>().is_some();
+            eprintln!("{}: {}", if usage { "usage" } else { "error" }, error_line(&e));
+            ExitCode::from(if usage { 2 } else { 1 })
+        }
+        Err(_) => ExitCode::from(1),
     }
+}
+
+/// Parses the command line with negative numbers accepted as values in
+/// every subcommand, so `--rate -20` reaches the range check (and its clear
+/// message) instead of reading as an unknown flag `-2`.
+fn parse_cli() -> Cli {
+    use clap::{CommandFactory, FromArgMatches};
+    fn negatives(c: clap::Command) -> clap::Command {
+        c.allow_negative_numbers(true).mut_subcommands(negatives)
+    }
+    let matches = negatives(Cli::command()).get_matches();
+    Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit())
+}
+
+/// A usage error found after parsing (a flag's value out of range, flags
+/// that do not fit together): exit code 2, like clap's own.
+#[derive(Debug)]
+struct Usage(String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+/// Returns a usage error (exit 2) from the enclosing function.
+macro_rules! usage {
+    ($($arg:tt)*) => {
+        return Err(anyhow::Error::new(Usage(format!($($arg)*))))
+    };
+}
+
+/// An error and its causes as one line: a cause already spelled out by the
+/// message before it is left out (no "X: X"), and multi-line messages
+/// (TOML's, with a source excerpt) keep their first and last lines.
+fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = one_line(&cause.to_string());
+        if text.is_empty() || line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
+}
+
+/// A message on one line: a multi-line message (a parser's, with an excerpt
+/// of the source and a caret) keeps its first and last non-empty lines.
+fn one_line(msg: &str) -> String {
+    let lines: Vec<&str> = msg.lines().map(str::trim).filter(|l| !l.is_empty()).collect();
+    match lines.as_slice() {
+        [] => String::new(),
+        [one] => one.to_string(),
+        [first, .., last] => format!("{first}: {last}"),
+    }
+}
+
+/// Checks a numeric flag against its documented range (inclusive), before
+/// any work: a NaN or an out-of-range value is a usage error naming the flag.
+fn check_range(flag: &str, value: f64, lo: f64, hi: f64, unit: &str) -> Result<()> {
+    if !(value >= lo && value <= hi) {
+        usage!("{flag} {value}: must be between {lo} and {hi}{unit}");
+    }
+    Ok(())
 }
 
 /// Mesa's Vulkan drivers complain on stderr when XDG_RUNTIME_DIR is unset
@@ -480,12 +578,13 @@ fn init_logs(verbose: u8) {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_target(false)
         .init();
 }
 
-fn run(cli: Cli) -> Result<()> {
-    match cli.command {
+fn run(cli: Cli) -> Result<ExitCode> {
+    let done = match cli.command {
         Command::Demo { out, device } => cmd_demo(&out, &device, cli.quiet),
         Command::Track(TrackCommand::Synth(a)) => cmd_synth(a),
         Command::Simulate(a) => cmd_simulate(a, cli.quiet),
@@ -509,10 +608,16 @@ fn run(cli: Cli) -> Result<()> {
         }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, &device),
         Command::Nightly(a) => cmd_nightly(a, cli.quiet),
         Command::Accuracy(a) => cmd_accuracy(a, cli.quiet),
-    }
+    };
+    done.map(|()| ExitCode::SUCCESS)
 }
 
 fn cmd_accuracy(a: AccuracyArgs, quiet: bool) -> Result<()> {
+    let inputs = Inputs::new([a.eval.as_path()]);
+    inputs.check_file(&a.doc)?;
+    if let Some(j) = &a.json {
+        inputs.check_file(j)?;
+    }
     let backend = a.device.open()?;
     let started = std::time::Instant::now();
     let pb = fleetgeom::batch::spinner("accuracy", quiet);
@@ -540,6 +645,12 @@ fn cmd_accuracy(a: AccuracyArgs, quiet: bool) -> Result<()> {
 
 fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
     use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
+    let mut inputs = Inputs::new([a.fleet.as_path(), a.bank.as_path()]);
+    if let Some(l) = &a.limits {
+        inputs.add(l);
+    }
+    inputs.check_folder_merge(&a.out)?;
+    inputs.check_holds_none(&a.out)?;
     let backend = a.device.open()?;
     let cfg = NightlyConfig {
         fleet: a.fleet,
@@ -560,7 +671,7 @@ fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
     }
     for n in &nights {
         for f in &n.failures {
-            eprintln!("skipped {}: {}", f.path.display(), f.reason);
+            eprintln!("{}", skipped_line(f));
         }
         println!(
             "{}: {} runs used, {} files not used, {} lines, {} defects -> {}",
@@ -575,10 +686,19 @@ fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
     Ok(())
 }
 
+/// `skipped FILE: reason`, with the file named once even when the reason
+/// already starts with it.
+fn skipped_line(f: &fleetgeom::batch::Failure) -> String {
+    let path = f.path.display().to_string();
+    let reason = one_line(&f.reason);
+    let reason = reason.strip_prefix(&format!("{path}: ")).unwrap_or(&reason);
+    format!("skipped {path}: {reason}")
+}
+
 /// Prints each failed file on stderr; fails when nothing was usable.
 fn report_failures(failures: &[fleetgeom::batch::Failure], ok: usize) -> Result<()> {
     for f in failures {
-        eprintln!("skipped {}: {}", f.path.display(), f.reason);
+        eprintln!("{}", skipped_line(f));
     }
     if ok == 0 {
         bail!("no usable input: every file failed");
@@ -586,21 +706,37 @@ fn report_failures(failures: &[fleetgeom::batch::Failure], ok: usize) -> Result<
     Ok(())
 }
 
-fn parse_range(s: &str) -> Result<(usize, usize)> {
-    let (a, b) = s
-        .split_once("..")
-        .with_context(|| format!("--orders `{s}`: expected A..B, e.g. 2..20"))?;
-    let p = |v: &str| {
-        v.trim()
-            .parse::<usize>()
-            .with_context(|| format!("--orders `{s}`: `{v}` is not a whole number"))
+/// Parses `A..B` (flag `flag`) into two values; a malformed range is a
+/// usage error.
+fn parse_pair<T: std::str::FromStr>(flag: &str, s: &str, what: &str, example: &str) -> Result<(T, T)> {
+    let Some((a, b)) = s.split_once("..") else {
+        usage!("{flag} `{s}`: expected A..B, e.g. {example}");
+    };
+    let p = |v: &str| -> Result<T> {
+        match v.trim().parse::<T>() {
+            Ok(x) => Ok(x),
+            Err(_) => usage!("{flag} `{s}`: `{}` is not {what}", v.trim()),
+        }
     };
     Ok((p(a)?, p(b)?))
 }
 
+fn parse_range(s: &str) -> Result<(usize, usize)> {
+    let (lo, hi) = parse_pair::<usize>("--orders", s, "a whole number", "2..20")?;
+    if lo == 0 || hi < lo {
+        usage!("--orders `{s}`: need 1 <= A <= B");
+    }
+    Ok((lo, hi))
+}
+
 fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
-    let backend = a.device.open()?;
+    let orders = a.orders.as_deref().map(parse_range).transpose()?;
+    if orders.is_some() && a.structure != StructureKind::Arx {
+        usage!("--orders selects ARX orders; use it with --structure arx");
+    }
     let paths = expand_paths(&a.data);
+    Inputs::new(a.data.iter().chain(&paths).map(PathBuf::as_path)).check_file(&a.out)?;
+    let backend = a.device.open()?;
     let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
@@ -648,11 +784,7 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         stabilise: a.stabilise,
         lpv_orders: (a.lpv_speed_order + a.lpv_mass_order > 0).then_some((a.lpv_speed_order, a.lpv_mass_order)),
     };
-    if let Some(r) = &a.orders {
-        if a.structure != StructureKind::Arx {
-            bail!("--orders selects ARX orders; use it with --structure arx");
-        }
-        let (lo, hi) = parse_range(r)?;
+    if let Some((lo, hi)) = orders {
         let table = order_table(&recs, &cfg, lo, hi, a.nk, a.criterion)?;
         println!("order  params  train loss   valid loss          AIC          MDL");
         for row in &table.rows {
@@ -741,6 +873,19 @@ fn output_path(out: &Path, roots: &[PathBuf], file: &Path) -> PathBuf {
 }
 
 fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
+    // Every destination is known before any work: none may be an input, and
+    // no two recordings may share one.
+    let paths = expand_paths(&a.data);
+    let inputs = Inputs::new(a.data.iter().chain(&paths).chain([&a.model]).map(PathBuf::as_path));
+    inputs.check_folder_merge(&a.out)?;
+    let dests: Vec<(PathBuf, PathBuf)> = paths
+        .iter()
+        .map(|p| (p.clone(), output_path(&a.out, &a.data, p)))
+        .collect();
+    check_distinct(&dests)?;
+    for (_, d) in &dests {
+        inputs.check_file(d)?;
+    }
     let backend = a.device.open()?;
     // A model file, or a bank folder whose cell is chosen per recording by
     // its mass and mean speed.
@@ -762,7 +907,6 @@ fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
         b.select(r.meta.mass_kg, v)
             .with_context(|| format!("mass {} kg at {v:.1} m/s is outside the bank's cells", r.meta.mass_kg))
     };
-    let paths = expand_paths(&a.data);
     let (read, mut failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::NoTruth));
     let mut written = 0;
     // Batches bound memory; each batch is one filter-bank call per model on the backend.
@@ -821,6 +965,31 @@ struct DefectFile {
 
 fn cmd_synth(a: SynthArgs) -> Result<()> {
     use fleetgeom::track::{apply_defects, synthesize, SynthConfig};
+    Inputs::new(a.defects.as_deref()).check_file(&a.out)?;
+    check_range("--length", a.length, 1.0, 1e7, " m")?;
+    check_range("--dx", a.dx, 0.01, 10.0, " m")?;
+    check_range(
+        "--min-wavelength",
+        a.min_wavelength,
+        2.0 * a.dx,
+        1e4,
+        " m (at least twice --dx)",
+    )?;
+    check_range(
+        "--max-wavelength",
+        a.max_wavelength,
+        a.min_wavelength,
+        1e4,
+        " m (at least --min-wavelength)",
+    )?;
+    if a.length / a.dx > 1e8 {
+        usage!(
+            "--length {} at --dx {}: {:.0} samples is more than 1e8; lower --length or raise --dx",
+            a.length,
+            a.dx,
+            a.length / a.dx
+        );
+    }
     let cfg = SynthConfig {
         spectrum: a.spectrum,
         length_m: a.length,
@@ -862,21 +1031,48 @@ fn cmd_synth(a: SynthArgs) -> Result<()> {
 fn cmd_validate(a: ValidateArgs, quiet: bool) -> Result<()> {
     use fleetgeom::assess::report::thesis_comparison;
     use fleetgeom::assess::validate::{validate, ValidateConfig};
-    let model = Model::load(&a.model)?;
     let paths = expand_paths(&a.data);
+    let inputs = Inputs::new(a.data.iter().chain(&paths).chain([&a.model]).map(PathBuf::as_path));
+    inputs.check_file(&a.json)?;
+    if let Some(h) = &a.html {
+        inputs.check_file(h)?;
+        check_distinct(&[
+            (PathBuf::from("--json"), a.json.clone()),
+            (PathBuf::from("--html"), h.clone()),
+        ])?;
+    }
+    for (flag, v) in [("--from", a.from), ("--to", a.to)] {
+        if let Some(v) = v {
+            check_range(flag, v, -1e9, 1e9, " m")?;
+        }
+    }
+    if let (Some(f), Some(t)) = (a.from, a.to) {
+        if t <= f {
+            usage!("--from {f} --to {t}: the window is empty (need --from < --to)");
+        }
+    }
+    check_range("--slot-s", a.slot_s, 0.01, 60.0, " s")?;
+    let model = Model::load(&a.model)?;
     let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
     let mut thresholds = std::collections::BTreeMap::new();
     for t in &a.thresholds {
-        let (k, v) = t
-            .split_once('=')
-            .with_context(|| format!("--threshold `{t}`: expected OUTPUT=MM, e.g. I_e=1.5"))?;
-        let mm: f64 = v
-            .parse()
-            .with_context(|| format!("--threshold `{t}`: `{v}` is not a number"))?;
-        thresholds.insert(Output::parse(k)?.symbol().to_string(), mm);
+        let Some((k, v)) = t.split_once('=') else {
+            usage!("--threshold `{t}`: expected OUTPUT=MM, e.g. I_e=1.5");
+        };
+        let Ok(mm) = v.trim().parse::<f64>() else {
+            usage!("--threshold `{t}`: `{v}` is not a number");
+        };
+        if !(mm > 0.0 && mm.is_finite()) {
+            usage!("--threshold `{t}`: the threshold must be a positive number of mm");
+        }
+        let output = match Output::parse(k) {
+            Ok(o) => o,
+            Err(e) => usage!("--threshold `{t}`: {e}"),
+        };
+        thresholds.insert(output.symbol().to_string(), mm);
     }
     let cfg = ValidateConfig {
         from_m: a.from,
@@ -899,17 +1095,9 @@ fn cmd_validate(a: ValidateArgs, quiet: bool) -> Result<()> {
 }
 
 fn parse_band(s: &str) -> Result<(f64, f64)> {
-    let (a, b) = s
-        .split_once("..")
-        .with_context(|| format!("--band `{s}`: expected LO..HI in Hz"))?;
-    let p = |v: &str| {
-        v.trim()
-            .parse::<f64>()
-            .with_context(|| format!("--band `{s}`: `{v}` is not a number"))
-    };
-    let (lo, hi) = (p(a)?, p(b)?);
-    if !(lo > 0.0 && hi > lo) {
-        bail!("--band `{s}`: need 0 < LO < HI");
+    let (lo, hi) = parse_pair::<f64>("--band", s, "a number", "0.9..1.85 (Hz)")?;
+    if !(lo > 0.0 && hi > lo && hi.is_finite()) {
+        usage!("--band `{s}`: need 0 < LO < HI, in Hz");
     }
     Ok((lo, hi))
 }
@@ -918,6 +1106,25 @@ fn cmd_uncertainty(a: UncertaintyArgs, quiet: bool) -> Result<()> {
     use fleetgeom::uncertainty::{
         analyse, dominant_band, format_table, log_grid, sigma_curves, sigma_plot_svg, thesis_standards_mm,
     };
+    let mut inputs = Inputs::new(
+        a.variant
+            .iter()
+            .chain(&a.data)
+            .chain([&a.nominal])
+            .map(PathBuf::as_path),
+    );
+    for p in expand_paths(&a.data) {
+        inputs.add(&p);
+    }
+    inputs.check_file(&a.json)?;
+    if let Some(p) = &a.plot {
+        inputs.check_file(p)?;
+        check_distinct(&[
+            (PathBuf::from("--json"), a.json.clone()),
+            (PathBuf::from("--plot"), p.clone()),
+        ])?;
+    }
+    check_range("--grid", a.grid as f64, 2.0, 100_000.0, " frequencies")?;
     let nominal = Model::load(&a.nominal)?;
     let variants = a
         .variant
@@ -966,6 +1173,10 @@ fn cmd_uncertainty(a: UncertaintyArgs, quiet: bool) -> Result<()> {
 
 fn cmd_bench(a: BenchArgs) -> Result<()> {
     use fleetgeom::bench::{backend_cases, filter_vs_scipy, fit_vs_numpy, model_vs_scipy};
+    Inputs::new(a.fleet.iter().chain(&a.bank).map(PathBuf::as_path)).check_file(&a.json)?;
+    check_range("--samples", a.samples as f64, 1000.0, 1e8, "")?;
+    check_range("--max-samples", a.max_samples as f64, 1000.0, 1e8, "")?;
+    check_range("--reps", a.reps as f64, 1.0, 1000.0, "")?;
     let scratch = std::env::temp_dir();
     let mut cases = Vec::new();
     let mut adapter = None;
@@ -1060,6 +1271,9 @@ fn cmd_bench(a: BenchArgs) -> Result<()> {
 fn cmd_simulate(a: SimulateArgs, quiet: bool) -> Result<()> {
     use fleetgeom::sim::scenario::{generate, Scenario};
     if let Some(path) = &a.scenario {
+        let inputs = Inputs::new([path.as_path()]);
+        inputs.check_folder_merge(&a.out)?;
+        inputs.check_holds_none(&a.out)?;
         let s = Scenario::load(path)?;
         let runs = s.all_runs().len();
         let pb = fleetgeom::batch::progress(runs, "simulating", quiet);
@@ -1077,8 +1291,17 @@ fn cmd_simulate(a: SimulateArgs, quiet: bool) -> Result<()> {
         return Ok(());
     }
     let (Some(track), Some(vehicle)) = (&a.track, &a.vehicle) else {
-        bail!("give --scenario FILE, or --track FILE with --vehicle PRESET");
+        usage!("simulate: give --scenario FILE, or --track FILE with --vehicle PRESET");
     };
+    Inputs::new([track.as_path()]).check_file(&a.out)?;
+    check_range("--speed", a.speed, 0.5, 150.0, " m/s")?;
+    check_range("--rate", a.rate, 1.0, 5000.0, " Hz")?;
+    check_range("--noise-ug-rthz", a.noise_ug_rthz, 0.0, 1e5, " micro-g per root hertz")?;
+    for (flag, v) in [("--start", a.start), ("--length", a.length), ("--mass-kg", a.mass_kg)] {
+        if let Some(v) = v {
+            check_range(flag, v, 0.0, 1e7, "")?;
+        }
+    }
     let mut t = fleetgeom::data::read_track(track)?;
     let params = fleetgeom::vehicle::preset(vehicle)?;
     // A run that starts on rough track has no static state to start from;
@@ -1126,6 +1349,7 @@ fn cmd_simulate(a: SimulateArgs, quiet: bool) -> Result<()> {
 }
 
 fn cmd_modes(vehicle: &str, speed: f64) -> Result<()> {
+    check_range("--speed", speed, 0.0, 150.0, " m/s")?;
     let p = fleetgeom::vehicle::preset(vehicle)?;
     let modes = fleetgeom::vehicle::modes(&p, speed)?;
     println!("{vehicle} at {speed} m/s: linearised modes");
@@ -1145,6 +1369,7 @@ fn cmd_modes(vehicle: &str, speed: f64) -> Result<()> {
 }
 
 fn cmd_bank_build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result<()> {
+    Inputs::new([scenario]).check_folder_replace(out, FolderKind::Bank)?;
     let backend = device.open()?;
     let pb = fleetgeom::batch::progress(0, "calibrating", quiet);
     let started = std::time::Instant::now();
@@ -1209,6 +1434,10 @@ fn cmd_bank_refit(
     dry_run: bool,
     device: &DeviceArg,
 ) -> Result<()> {
+    check_range("--holdout", holdout, 0.0, 0.9, " (a share of the runs)")?;
+    if !dry_run {
+        Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
+    }
     let backend = device.open()?;
     let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, holdout, seed, dry_run, backend.as_ref())?;
     println!(

@@ -30,6 +30,8 @@ pub enum DataError {
     },
     #[error("{path}: metadata `{key}`: {what}")]
     BadMeta { path: PathBuf, key: String, what: String },
+    #[error(transparent)]
+    Output(#[from] super::outputs::OutputError),
 }
 
 impl DataError {

@@ -3,6 +3,7 @@
 
 mod error;
 mod fleet;
+pub mod outputs;
 mod recording;
 mod recording_file;
 pub mod resample;

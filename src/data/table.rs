@@ -89,10 +89,20 @@ pub fn write_arrays(
 
 /// Runs `write` on a temporary file in the target's folder, then renames it
 /// over `path`: readers see the old file or the whole new one, never half.
+/// An existing target that is not a regular file (a folder, a device such as
+/// /dev/full, a pipe) is refused: a rename would replace it.
 pub fn atomic_write<F>(path: &Path, write: F) -> Result<(), DataError>
 where
     F: FnOnce(File) -> Result<(), DataError>,
 {
+    if let Ok(meta) = std::fs::metadata(path) {
+        if !meta.is_file() {
+            return Err(DataError::io(
+                path,
+                std::io::Error::other("exists and is not a regular file; it is never replaced"),
+            ));
+        }
+    }
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -344,18 +354,33 @@ pub fn check_non_decreasing(path: &Path, column: &str, values: &[f64]) -> Result
     }
 }
 
-/// Writes a whole folder atomically: `fill` populates a sibling
-/// `<out>.partial` folder, which then takes the place of `out` (the old one
+/// Writes a whole folder atomically: `fill` populates a hidden sibling
+/// folder of this process, which then takes the place of `out` (the old one
 /// is moved aside first and removed last), so readers never see half of it.
-pub fn write_folder_atomic<E: From<DataError>>(out: &Path, fill: impl FnOnce(&Path) -> Result<(), E>) -> Result<(), E> {
-    let tmp = out.with_extension("partial");
+/// An existing `out` is replaced only when it is an empty folder or one of
+/// ours of `kind` (outputs::check_ours): an unrelated folder is never emptied.
+pub fn write_folder_atomic<E: From<DataError>>(
+    out: &Path,
+    kind: super::outputs::FolderKind,
+    fill: impl FnOnce(&Path) -> Result<(), E>,
+) -> Result<(), E> {
+    super::outputs::check_ours(out, kind).map_err(DataError::from)?;
+    let sibling = |what: &str| {
+        let name = out
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        out.with_file_name(format!(".{name}.{what}-{}", std::process::id()))
+    };
+    let tmp = sibling("partial");
+    // Only this process's own leftover (same pid) is ever removed.
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| DataError::io(&tmp, e))?;
     if let Err(e) = fill(&tmp) {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    let old = out.with_extension(format!("old-{}", std::process::id()));
+    let old = sibling("old");
     let had_old = out.exists();
     if had_old {
         std::fs::rename(out, &old).map_err(|e| DataError::io(out, e))?;

@@ -381,22 +381,26 @@ pub fn build_bank(
         lpv: lpv.as_ref().map(|(_, rows)| rows.clone()),
     };
     // Written to a sibling folder, then renamed: a night never sees half a bank.
-    write_folder_atomic(out, |tmp| -> Result<(), BuildError> {
-        for m in &mass_cells {
-            for s in &speed_cells {
-                let k = (m.nominal_index, s.nominal_index);
-                models[&k].save(&tmp.join(name(k.0, k.1)))?;
+    write_folder_atomic(
+        out,
+        crate::data::outputs::FolderKind::Bank,
+        |tmp| -> Result<(), BuildError> {
+            for m in &mass_cells {
+                for s in &speed_cells {
+                    let k = (m.nominal_index, s.nominal_index);
+                    models[&k].save(&tmp.join(name(k.0, k.1)))?;
+                }
             }
-        }
-        let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
-        write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
-        if let Some((m, _)) = &lpv {
-            // Usable on its own as a one-model bank: `nightly --bank DIR/lpv.json`.
-            m.save(&tmp.join("lpv.json"))?;
-        }
-        let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
-        write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
-        Ok(())
-    })?;
+            let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
+            write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
+            if let Some((m, _)) = &lpv {
+                // Usable on its own as a one-model bank: `nightly --bank DIR/lpv.json`.
+                m.save(&tmp.join("lpv.json"))?;
+            }
+            let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
+            write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
+            Ok(())
+        },
+    )?;
     Ok(report)
 }

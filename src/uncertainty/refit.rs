@@ -300,31 +300,35 @@ pub fn refit(
         cells,
     };
     if !dry_run {
-        write_folder_atomic(out, |tmp| -> Result<(), RefitError> {
-            for ((cell, m), outcome) in lb.bank.cells.iter().zip(&new_models).zip(&report.cells) {
-                if outcome.verdict.contains("kept") {
-                    // Kept models are copied, so the file stays the same bytes.
-                    let (from, to) = (bank_dir.join(&cell.model), tmp.join(&cell.model));
-                    std::fs::copy(&from, &to).map_err(|e| crate::data::DataError::Io {
-                        path: from.clone(),
-                        source: e,
-                    })?;
-                } else {
-                    m.save(&tmp.join(&cell.model))?;
+        write_folder_atomic(
+            out,
+            crate::data::outputs::FolderKind::Bank,
+            |tmp| -> Result<(), RefitError> {
+                for ((cell, m), outcome) in lb.bank.cells.iter().zip(&new_models).zip(&report.cells) {
+                    if outcome.verdict.contains("kept") {
+                        // Kept models are copied, so the file stays the same bytes.
+                        let (from, to) = (bank_dir.join(&cell.model), tmp.join(&cell.model));
+                        std::fs::copy(&from, &to).map_err(|e| crate::data::DataError::Io {
+                            path: from.clone(),
+                            source: e,
+                        })?;
+                    } else {
+                        m.save(&tmp.join(&cell.model))?;
+                    }
                 }
-            }
-            let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
-            json["provenance"] = serde_json::json!({
-                "refit_from": bank_dir.display().to_string(),
-                "fleet": fleet.display().to_string(),
-                "holdout": holdout,
-                "seed": seed,
-                "report": report,
-            });
-            let text = serde_json::to_string_pretty(&json).map_err(|e| RefitError::Invalid(e.to_string()))?;
-            write_bytes_atomic(&tmp.join("bank.json"), text.as_bytes())?;
-            Ok(())
-        })?;
+                let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
+                json["provenance"] = serde_json::json!({
+                    "refit_from": bank_dir.display().to_string(),
+                    "fleet": fleet.display().to_string(),
+                    "holdout": holdout,
+                    "seed": seed,
+                    "report": report,
+                });
+                let text = serde_json::to_string_pretty(&json).map_err(|e| RefitError::Invalid(e.to_string()))?;
+                write_bytes_atomic(&tmp.join("bank.json"), text.as_bytes())?;
+                Ok(())
+            },
+        )?;
     }
     Ok(report)
 }
