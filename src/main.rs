@@ -446,7 +446,13 @@ fn main() -> ExitCode {
     quiet_vulkan_loader();
     let cli = parse_cli();
     init_logs(cli.verbose);
+    // One line for the first panic only: rayon re-raises a worker's panic on
+    // the calling thread, which would print it twice.
+    static PANICKED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
     std::panic::set_hook(Box::new(|info| {
+        if PANICKED.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            return;
+        }
         let at = info
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))

@@ -347,10 +347,10 @@ fn cases() -> Vec<Case> {
                 "--json",
                 "v.json",
                 "--html",
-                "rec2.parquet",
+                "rec.parquet",
             ],
             1,
-            &["rec2.parquet"],
+            &["rec.parquet", "input"],
         ),
         case(
             "validate --html equal to --json",
