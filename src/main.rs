@@ -940,6 +940,10 @@ fn cmd_estimate(a: EstimateArgs, quiet: bool) -> Result<()> {
             src.insert("source".to_string(), p.display().to_string());
             let done = pick.and_then(|k| {
                 let e = est.unwrap_or_else(|| Err(anyhow::anyhow!("not estimated")))?;
+                // An all-null file would read as an estimate; it is a failure.
+                if e.masked >= e.t.len() {
+                    bail!("every one of its {} samples was masked (warm-up, stops or implausible values): nothing estimated", e.t.len());
+                }
                 ident::write_estimate(&dest, &e, &models[k].0, &src)?;
                 Ok((e.t.len(), e.masked))
             });
