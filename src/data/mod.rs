@@ -3,6 +3,7 @@
 
 mod error;
 mod fleet;
+pub mod plausible;
 mod recording;
 mod recording_file;
 pub mod resample;
@@ -11,6 +12,6 @@ mod track_file;
 
 pub use error::DataError;
 pub use fleet::{fleet_path, scan_fleet, write_to_fleet, FleetEntry, FleetFilter, FleetScan};
-pub use recording::{Recording, RecordingMeta, Track, Truth};
+pub use recording::{Recording, RecordingMeta, SensorPosition, Track, Truth};
 pub use recording_file::{read_recording, write_recording, Projection, REQUIRED_ACC, TRUTH_COLUMNS};
 pub use track_file::{read_track, write_track, TRACK_COLUMNS};

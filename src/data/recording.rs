@@ -74,9 +74,50 @@ pub struct RecordingMeta {
     /// `YYYY-MM-DD`.
     pub date: String,
     pub run_id: String,
-    /// Sensor name -> position on the floor `[x, y, z]` in m relative to the
-    /// car-body centre (x forward, y left, z up).
-    pub sensors: BTreeMap<String, [f64; 3]>,
+    /// Sensor name -> position relative to the car-body centre.
+    pub sensors: BTreeMap<String, SensorPosition>,
+}
+
+/// Where a sensor sits, in m relative to the car-body centre (x forward,
+/// y left, z up). Files give `[x, y]` for a sensor on the floor, whose
+/// height the file does not state, or `[x, y, z]`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "Vec<f64>", into = "Vec<f64>")]
+pub struct SensorPosition {
+    pub x: f64,
+    pub y: f64,
+    /// None: on the floor, at the height the file left out.
+    pub z: Option<f64>,
+}
+
+impl From<[f64; 3]> for SensorPosition {
+    fn from([x, y, z]: [f64; 3]) -> Self {
+        SensorPosition { x, y, z: Some(z) }
+    }
+}
+
+impl TryFrom<Vec<f64>> for SensorPosition {
+    type Error = String;
+
+    fn try_from(v: Vec<f64>) -> Result<Self, String> {
+        match v[..] {
+            [x, y] => Ok(SensorPosition { x, y, z: None }),
+            [x, y, z] => Ok(SensorPosition { x, y, z: Some(z) }),
+            _ => Err(format!(
+                "a position is [x, y] or [x, y, z] in m, not {} numbers",
+                v.len()
+            )),
+        }
+    }
+}
+
+impl From<SensorPosition> for Vec<f64> {
+    fn from(p: SensorPosition) -> Vec<f64> {
+        match p.z {
+            None => vec![p.x, p.y],
+            Some(z) => vec![p.x, p.y, z],
+        }
+    }
 }
 
 /// One run of one vehicle.

@@ -1,7 +1,8 @@
 //! Recording files (DESIGN.md, "Files"): one run of one vehicle.
 
-use super::table::{check_finite, check_non_decreasing, check_uniform, write_table, Column, Table};
-use super::{DataError, Recording, RecordingMeta, Truth};
+use super::plausible::{self, check_column, check_meta};
+use super::table::{check_non_decreasing, check_uniform, write_table, Column, Table};
+use super::{DataError, Recording, RecordingMeta, SensorPosition, Truth};
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -85,6 +86,7 @@ pub fn read_recording(path: &Path, projection: Projection) -> Result<Recording, 
     }
     let meta = read_meta(&t)?;
     let time = t.take("t")?;
+    check_column(path, "t", &time, plausible::TIME)?;
     let dt = check_uniform(path, "t", &time, 1e-6)?;
     if time.len() > 1 && ((1.0 / dt) - meta.sample_rate_hz).abs() > 1e-6 * meta.sample_rate_hz {
         return Err(DataError::meta(
@@ -98,16 +100,17 @@ pub fn read_recording(path: &Path, projection: Projection) -> Result<Recording, 
         ));
     }
     let x = t.take("x")?;
+    check_column(path, "x", &x, plausible::CHAINAGE)?;
     check_non_decreasing(path, "x", &x)?;
     let x_reported = if t.has("x_reported") {
         let v = t.take("x_reported")?;
-        check_finite(path, "x_reported", &v)?;
+        check_column(path, "x_reported", &v, plausible::CHAINAGE)?;
         Some(v)
     } else {
         None
     };
     let speed = t.take("speed")?;
-    check_finite(path, "speed", &speed)?;
+    check_column(path, "speed", &speed, plausible::SPEED)?;
     let mut acc = BTreeMap::new();
     let acc_names: Vec<String> = t
         .names()
@@ -116,13 +119,13 @@ pub fn read_recording(path: &Path, projection: Projection) -> Result<Recording, 
         .collect();
     for name in acc_names {
         let v = t.take(&name)?;
-        check_finite(path, &name, &v)?;
+        check_column(path, &name, &v, plausible::ACCELERATION)?;
         acc.insert(name, v);
     }
     let truth = if TRUTH_COLUMNS.iter().all(|c| t.has(c)) {
         let mut get = |c: &str| -> Result<Vec<f64>, DataError> {
             let v = t.take(c)?;
-            check_finite(path, c, &v)?;
+            check_column(path, c, &v, plausible::IRREGULARITY)?;
             Ok(v)
         };
         Some(Truth {
@@ -156,25 +159,37 @@ fn parquet_columns(path: &Path) -> Result<Vec<String>, DataError> {
 fn read_meta(t: &Table) -> Result<RecordingMeta, DataError> {
     let path = &t.path;
     let rate = t.meta_f64("sample_rate_hz")?;
-    if rate <= 0.0 {
-        return Err(DataError::meta(path, "sample_rate_hz", "must be positive"));
-    }
+    check_meta(path, "sample_rate_hz", rate, plausible::SAMPLE_RATE)?;
+    let mass_kg = t.meta_f64("mass_kg")?;
+    check_meta(path, "mass_kg", mass_kg, plausible::MASS)?;
     let s = |k: &str| t.meta.get(k).cloned().unwrap_or_default();
-    let sensors: BTreeMap<String, [f64; 3]> = match t.meta.get("sensors") {
-        None => BTreeMap::new(),
-        Some(j) => {
-            serde_json::from_str(j).map_err(|e| DataError::meta(path, "sensors", format!("not valid JSON: {e}")))?
-        }
-    };
     Ok(RecordingMeta {
         sample_rate_hz: rate,
         vehicle_id: s("vehicle_id"),
         vehicle_type: s("vehicle_type"),
-        mass_kg: t.meta_f64("mass_kg")?,
+        mass_kg,
         line: s("line"),
         direction: s("direction"),
         date: s("date"),
         run_id: s("run_id"),
-        sensors,
+        sensors: read_sensors(t),
     })
+}
+
+/// The optional `sensors` metadata. No command needs the positions to run,
+/// so a malformed value is logged and left out rather than costing the file.
+fn read_sensors(t: &Table) -> BTreeMap<String, SensorPosition> {
+    let Some(j) = t.meta.get("sensors") else {
+        return BTreeMap::new();
+    };
+    match serde_json::from_str(j) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::warn!(
+                "{}: metadata `sensors` ignored: not a JSON object of name -> [x, y] or [x, y, z] in m ({e})",
+                t.path.display()
+            );
+            BTreeMap::new()
+        }
+    }
 }

@@ -174,7 +174,6 @@ impl Table {
             }
         }
         let groups = meta.metadata().num_row_groups();
-        let rows = meta.metadata().file_metadata().num_rows() as usize;
         let parts: Vec<Result<Vec<RecordBatch>, DataError>> = (0..groups)
             .into_par_iter()
             .map(|g| {
@@ -192,20 +191,32 @@ impl Table {
                     .map_err(|e| DataError::parquet(path, e))
             })
             .collect();
+        let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
+        // The row count comes from the data decoded, not from the footer's
+        // claim, which a damaged file can get wrong.
+        let decoded: usize = parts.iter().flatten().map(|b| b.num_rows()).sum();
+        let rows = if names.is_empty() {
+            usize::try_from(meta.metadata().file_metadata().num_rows()).unwrap_or(0)
+        } else {
+            decoded
+        };
         let mut columns: BTreeMap<String, Vec<f64>> =
-            names.iter().map(|n| (n.clone(), Vec::with_capacity(rows))).collect();
+            names.iter().map(|n| (n.clone(), Vec::with_capacity(decoded))).collect();
         let mut nulls: BTreeMap<String, usize> = BTreeMap::new();
-        for part in parts {
-            for batch in part? {
-                for n in &names {
-                    let arr = batch.column_by_name(n).ok_or_else(|| DataError::MissingColumn {
-                        path: path.to_path_buf(),
-                        column: n.clone(),
-                    })?;
-                    let out = columns.get_mut(n).expect("column listed");
-                    *nulls.entry(n.clone()).or_default() += arr.null_count();
-                    append_f64(arr.as_ref(), out);
-                }
+        for batch in parts.iter().flatten() {
+            for n in &names {
+                let arr = batch.column_by_name(n).ok_or_else(|| DataError::MissingColumn {
+                    path: path.to_path_buf(),
+                    column: n.clone(),
+                })?;
+                let out = columns.get_mut(n).expect("column listed");
+                *nulls.entry(n.clone()).or_default() += arr.null_count();
+                append_f64(arr.as_ref(), out).map_err(|found| DataError::BadType {
+                    path: path.to_path_buf(),
+                    column: n.clone(),
+                    found,
+                    expected: "f64 or f32",
+                })?;
             }
         }
         Ok(Table {
@@ -276,7 +287,9 @@ impl Table {
     }
 }
 
-fn append_f64(arr: &dyn Array, out: &mut Vec<f64>) {
+/// Appends a float column as f64; any other type (a schema that says f64
+/// over data that is not) is an error naming the type found.
+fn append_f64(arr: &dyn Array, out: &mut Vec<f64>) -> Result<(), String> {
     if let Some(a) = arr.as_any().downcast_ref::<Float64Array>() {
         if a.null_count() == 0 {
             out.extend_from_slice(a.values());
@@ -285,7 +298,10 @@ fn append_f64(arr: &dyn Array, out: &mut Vec<f64>) {
         }
     } else if let Some(a) = arr.as_any().downcast_ref::<Float32Array>() {
         out.extend((0..a.len()).map(|i| if a.is_null(i) { f64::NAN } else { a.value(i) as f64 }));
+    } else {
+        return Err(arr.data_type().to_string());
     }
+    Ok(())
 }
 
 /// Fails on the first NaN or infinity in a column that must be complete.

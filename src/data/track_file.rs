@@ -1,7 +1,8 @@
 //! Track files (DESIGN.md, "Files"): `x` on a uniform grid and the four rail
 //! positions in mm.
 
-use super::table::{check_finite, check_uniform, write_table, Column, Table};
+use super::plausible::{self, check_column};
+use super::table::{check_uniform, write_table, Column, Table};
 use super::{DataError, Track};
 use std::path::Path;
 
@@ -33,11 +34,12 @@ pub fn read_track(path: &Path) -> Result<Track, DataError> {
         });
     }
     let x = t.take("x")?;
+    check_column(path, "x", &x, plausible::CHAINAGE)?;
     let dx = check_uniform(path, "x", &x, 1e-6)?;
     let mut ch = Vec::with_capacity(4);
     for name in TRACK_COLUMNS {
         let v = t.take(name)?;
-        check_finite(path, name, &v)?;
+        check_column(path, name, &v, plausible::IRREGULARITY)?;
         ch.push(v);
     }
     let mut meta = t.meta.clone();

@@ -410,7 +410,11 @@ pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Resu
         direction: run.direction.clone(),
         date: run.date.clone(),
         run_id: run.run_id.clone(),
-        sensors: sensors.iter().zip(&pos).map(|(s, p)| (s.channel(), *p)).collect(),
+        sensors: sensors
+            .iter()
+            .zip(&pos)
+            .map(|(s, p)| (s.channel(), (*p).into()))
+            .collect(),
     };
     if let Some((name, k)) = acc
         .iter()
