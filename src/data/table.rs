@@ -131,6 +131,27 @@ impl Table {
     /// Reads the named columns (all when `wanted` is None); columns listed in
     /// `optional` may be absent. Row groups decode in parallel.
     pub fn read(path: &Path, wanted: Option<&[&str]>, optional: &[&str]) -> Result<Table, DataError> {
+        // The Parquet decoder panics on some damaged files instead of
+        // returning an error (seen: a cut dictionary page); such a file is
+        // refused like any other unreadable one. Everything the closure
+        // touches is its own, so nothing is left half-changed by the unwind.
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            Table::read_unguarded(path, wanted, optional)
+        }))
+        .unwrap_or_else(|panic| {
+            let why = panic
+                .downcast_ref::<String>()
+                .map(|s| s.as_str())
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("no message");
+            Err(DataError::parquet(
+                path,
+                format!("the decoder failed on damaged data: {why}"),
+            ))
+        })
+    }
+
+    fn read_unguarded(path: &Path, wanted: Option<&[&str]>, optional: &[&str]) -> Result<Table, DataError> {
         let file = File::open(path).map_err(|e| DataError::io(path, e))?;
         let meta =
             ArrowReaderMetadata::load(&file, ArrowReaderOptions::new()).map_err(|e| DataError::parquet(path, e))?;

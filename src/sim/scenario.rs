@@ -186,6 +186,9 @@ fn one() -> usize {
     1
 }
 
+/// Most runs a schedule may expand to (each is a simulation of its own).
+const MAX_SCHEDULED_RUNS: usize = 100_000;
+
 impl Scenario {
     pub fn from_toml(text: &str) -> Result<Scenario, ScenarioError> {
         let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse(e.to_string()))?;
@@ -203,6 +206,22 @@ impl Scenario {
         let bad = |m: String| Err(ScenarioError::Invalid(m));
         if self.lines.is_empty() || self.vehicles.is_empty() {
             return bad("needs at least one [[line]] and one [[vehicle]]".into());
+        }
+        if let Some(s) = &self.schedule {
+            // all_runs() builds every scheduled run: bound the count first.
+            let runs = [s.nights.len(), self.lines.len(), self.vehicles.len(), s.runs_per_night]
+                .into_iter()
+                .try_fold(1usize, |a, b| a.checked_mul(b));
+            if runs.is_none_or(|n| n > MAX_SCHEDULED_RUNS) {
+                return bad(format!(
+                    "[schedule] gives {} nights x {} lines x {} vehicles x {} runs per night, \
+                     more than {MAX_SCHEDULED_RUNS} runs",
+                    s.nights.len(),
+                    self.lines.len(),
+                    self.vehicles.len(),
+                    s.runs_per_night
+                ));
+            }
         }
         for r in self.all_runs() {
             if !self.lines.iter().any(|l| l.id == r.line) {

@@ -40,7 +40,7 @@ pub fn load_bank(dir: &Path) -> Result<LoadedBank, RefitError> {
         path: p.clone(),
         source: e,
     })?;
-    let bank = Bank::from_json_str(&text)?;
+    let bank = Bank::from_json_str(&text).map_err(|e| RefitError::Invalid(format!("{}: {e}", p.display())))?;
     let models = bank
         .cells
         .iter()
