@@ -1,10 +1,15 @@
 //! `bank build` on a small grid: deviations from the nominal model grow with
 //! the mass difference (thesis Table 4.2's trend, on our simulator), and the
-//! written bank covers its declared range without gaps or overlaps.
+//! written bank covers its declared range without gaps or overlaps. A bad
+//! `[bank]` table or output is refused before any simulation, naming the
+//! scenario file and the field, and nothing of the user's is touched.
 
 use fleetgeom::compute::CpuBackend;
-use fleetgeom::uncertainty::build::build_bank;
+use fleetgeom::uncertainty::build::{build_bank, BuildError};
 use fleetgeom::uncertainty::Bank;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 const SCENARIO: &str = r#"
 name = "small-bank"
@@ -80,4 +85,172 @@ fn deviation_grows_with_mass_difference_and_bank_covers_range() {
         !out.with_extension("partial").exists(),
         "no half-written bank left behind"
     );
+}
+
+/// The scenario with `key = value` lines of its [bank] table replaced (or
+/// added when absent).
+fn with_bank(changes: &[(&str, &str)]) -> String {
+    let (head, bank) = SCENARIO.split_once("[bank]").unwrap();
+    let mut lines: Vec<String> = bank.lines().map(String::from).collect();
+    for (key, value) in changes {
+        let new = format!("{key} = {value}");
+        match lines
+            .iter_mut()
+            .find(|l| l.split('=').next().map(str::trim) == Some(key))
+        {
+            Some(l) => *l = new,
+            None => lines.push(new),
+        }
+    }
+    format!("{head}[bank]{}\n", lines.join("\n"))
+}
+
+/// Runs `build_bank` and returns its error and how many runs it simulated.
+fn refused(scenario: &Path, out: &Path) -> (BuildError, usize) {
+    let simulated = AtomicUsize::new(0);
+    let e = build_bank(scenario, out, &CpuBackend, &|_| {
+        simulated.fetch_add(1, Ordering::Relaxed);
+    })
+    .expect_err("refused");
+    (e, simulated.load(Ordering::Relaxed))
+}
+
+/// Every file below `dir` with its bytes.
+fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p.clone());
+                out.insert(p, b"<dir>".to_vec());
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// `[bank]` keys changed, the field the error must name, and text it must hold.
+type Case<'a> = (&'a [(&'a str, &'a str)], &'a str, &'a str);
+
+#[test]
+fn bad_bank_tables_are_refused_before_any_simulation_naming_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[Case] = &[
+        (&[("masses_kg", "[]")], "masses_kg", "is empty"),
+        (&[("masses_kg", "[52000.0, nan]")], "masses_kg", "NaN kg"),
+        (&[("masses_kg", "[40000.0, 52000.0]")], "masses_kg", "40000 kg"),
+        (&[("masses_kg", "[52000.0, 54000.0, 52000.0]")], "masses_kg", "twice"),
+        (&[("speeds_mps", "[]")], "speeds_mps", "is empty"),
+        (&[("speeds_mps", "[25.0, -30.0]")], "speeds_mps", "-30 m/s"),
+        (&[("speeds_mps", "[25.0, inf]")], "speeds_mps", "inf m/s"),
+        (&[("lead", "100000")], "lead", "100000 is above"),
+        (&[("lag", "100000")], "lag", "100000 is above"),
+        (&[("structure", "\"arx\""), ("na", "100000")], "na", "100000 is above"),
+        (&[("structure", "\"arx\""), ("nb", "0")], "nb", "at least one"),
+        (&[("structure", "\"ssm\"")], "structure", "`ssm`"),
+        (&[("lead", "400"), ("lag", "400")], "lead/lag", "parameters per output"),
+        (
+            &[("lead", "500"), ("lag", "500"), ("lpv", "[1, 4]")],
+            "lpv",
+            "Gram matrix",
+        ),
+        (
+            &[("lpv", "[2, 1]")],
+            "lpv",
+            "speed order 2 needs at least 3 grid points",
+        ),
+        (
+            &[("lead", "100"), ("lag", "100"), ("lpv", "[1, 4]")],
+            "lpv",
+            "6 runs give",
+        ),
+        (&[("length_m", "nan")], "length_m", "NaN m"),
+        (&[("length_m", "100.0")], "length_m", "100 m"),
+        (&[("sample_rate_hz", "0.0")], "sample_rate_hz", "0 Hz"),
+        (&[("sample_rate_hz", "1000.0")], "sample_rate_hz", "1000 Hz"),
+        (&[("step_m", "0.0")], "step_m", "0 m"),
+        (&[("band_hz", "[0.9, 50.0]")], "band_hz", "Nyquist"),
+        (&[("band_hz", "[2.0, 1.0]")], "band_hz", "[2, 1] Hz"),
+        (
+            &[("standards_mm", "{ I_ll = 4.0, I_vl = 7.0 }")],
+            "standards_mm",
+            "`I_e`",
+        ),
+        (
+            &[("standards_mm", "{ I_ll = 4.0, I_vl = 7.0, I_e = -5.0 }")],
+            "standards_mm",
+            "-5 mm",
+        ),
+        (
+            &[("standards_mm", "{ I_ll = 4.0, I_vl = 7.0, I_e = 5.0, I_x = 1.0 }")],
+            "standards_mm",
+            "`I_x`",
+        ),
+        (&[("noise_ug_rthz", "-1.0")], "noise_ug_rthz", "-1"),
+        (&[("line", "\"nowhere\"")], "line", "`nowhere`"),
+        (&[("vehicle", "\"nobody\"")], "vehicle", "`nobody`"),
+    ];
+    // Runs that do not fit the line, or last for hours.
+    let short_line = with_bank(&[]).replace("length_m = 2600.0", "length_m = 200.0");
+    let long_line = with_bank(&[("speeds_mps", "[1.0, 30.0]"), ("length_m", "50000.0")])
+        .replace("length_m = 2600.0", "length_m = 100000.0");
+    let mut texts: Vec<(String, &str, &str)> = cases
+        .iter()
+        .map(|(changes, field, why)| (with_bank(changes), *field, *why))
+        .collect();
+    texts.push((short_line, "line", "200 m long"));
+    texts.push((long_line, "length_m", "lasts 50000 s"));
+    for (k, (text, field, why)) in texts.iter().enumerate() {
+        let changes = text.split_once("[bank]").unwrap().1;
+        let sc = dir.path().join(format!("case{k}.toml"));
+        std::fs::write(&sc, text).unwrap();
+        let out = dir.path().join(format!("bank{k}"));
+        let (e, simulated) = refused(&sc, &out);
+        let msg = e.to_string();
+        assert!(
+            matches!(&e, BuildError::Field { field: f, .. } if f == field),
+            "{changes:?}: want field {field}, got {msg}"
+        );
+        assert!(
+            msg.starts_with(&format!("{}: [bank] {field}: ", sc.display())) && msg.contains(why),
+            "{changes:?}: {msg}"
+        );
+        assert!(!msg.contains('\n'), "one line: {msg}");
+        assert_eq!(simulated, 0, "{changes:?}: refused before any simulation");
+        assert!(!out.exists(), "{changes:?}: nothing written");
+    }
+}
+
+#[test]
+fn outputs_that_are_not_a_bank_are_refused_and_left_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let sc = d.join("s.toml");
+    std::fs::write(&sc, SCENARIO).unwrap();
+    // An unrelated folder: kept byte for byte.
+    let thesis = d.join("thesis");
+    std::fs::create_dir_all(thesis.join("figures")).unwrap();
+    std::fs::write(thesis.join("thesis.tex"), b"\\chapter{Banks}").unwrap();
+    std::fs::write(thesis.join("figures/sigma.svg"), b"<svg/>").unwrap();
+    let before = snapshot(d);
+    let (e, simulated) = refused(&sc, &thesis);
+    assert!(e.to_string().contains("bank.json"), "{e}");
+    assert_eq!(simulated, 0);
+    assert_eq!(snapshot(d), before, "nothing of the user's changed, nothing added");
+    // A file: refused, unchanged, no FILE.old-* beside it.
+    let file = d.join("notes.txt");
+    std::fs::write(&file, b"keep me").unwrap();
+    let before = snapshot(d);
+    let (e, simulated) = refused(&sc, &file);
+    assert!(e.to_string().contains("not a folder"), "{e}");
+    assert_eq!(simulated, 0);
+    assert_eq!(snapshot(d), before, "the file is left as it was, nothing renamed aside");
+    // The scenario's own folder holds an input.
+    let (e, _) = refused(&sc, d);
+    assert!(e.to_string().contains("holds the input"), "{e}");
+    assert_eq!(snapshot(d), before);
 }

@@ -268,6 +268,11 @@ impl Bank {
                 c.nominal_mass_kg,
                 c.nominal_speed_mps,
             ];
+            // The name is joined to the bank folder to read and write the
+            // model: it must stay a file inside that folder.
+            if let Err(why) = crate::data::outputs::check_component(&c.model) {
+                return bad(&format!("model file name {why}"));
+            }
             if vals.iter().any(|x| !x.is_finite()) {
                 return bad("non-finite value");
             }
@@ -568,6 +573,15 @@ mod tests {
         let mut outside = bank;
         outside.cells[0].nominal_mass_kg = 1.0;
         assert!(matches!(outside.validate(), Err(BankError::InvalidCell { .. })));
+        for bad in ["../model.json", "sub/model.json", "", ".hidden.json"] {
+            let mut escape = thesis_bank();
+            escape.cells[0].model = bad.into();
+            let e = Bank::from_json_str(&serde_json::to_string(&escape).unwrap()).unwrap_err();
+            assert!(
+                matches!(&e, BankError::InvalidCell { why, .. } if why.starts_with("model file name")),
+                "{bad:?}: {e}"
+            );
+        }
         assert!(matches!(Bank::from_json_str("{"), Err(BankError::Json(_))));
     }
 }

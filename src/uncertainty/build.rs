@@ -9,8 +9,9 @@ use super::report::{analyse, UncertaintyReport};
 use super::thesis_standards_mm;
 use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::Backend;
+use crate::data::outputs::{FolderKind, Inputs};
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
-use crate::ident::fit::FitConfig;
+use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
 use crate::ident::{fit, thesis_inputs, thesis_outputs, Model, Structure, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
@@ -88,6 +89,14 @@ fn thesis_band() -> [f64; 2] {
 pub enum BuildError {
     #[error("bank build: {0}")]
     Invalid(String),
+    #[error("{}: [bank] {field}: {why}", file.display())]
+    Field {
+        file: std::path::PathBuf,
+        field: &'static str,
+        why: String,
+    },
+    #[error(transparent)]
+    Output(#[from] crate::data::outputs::OutputError),
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),
     #[error(transparent)]
@@ -138,6 +147,249 @@ pub struct AxisReport {
     pub within_standards: bool,
 }
 
+/// Bounds on the `[bank]` table, all checked before any simulation so that
+/// a wrong value costs one line of error, not an hour or an abort.
+mod limits {
+    /// Points per axis: each is a simulation and a fit.
+    pub const GRID_POINTS: usize = 64;
+    /// Calibration speeds, m/s (540 km/h is beyond any passenger train).
+    pub const SPEED_MPS: f64 = 150.0;
+    /// A payload more than the empty car body is outside the suspension
+    /// model's range.
+    pub const MASS_OVER_EMPTY: f64 = 2.0;
+    /// ARX orders na, nb.
+    pub const ORDER: usize = 200;
+    /// Lags: ARX delay nk and FIR look-ahead/look-back lead, lag.
+    pub const LAG: usize = 500;
+    /// LPV polynomial orders in speed and in mass.
+    pub const LPV_ORDER: usize = 4;
+    /// One fit's Gram matrix, bytes: fits run in parallel, several at once.
+    pub const GRAM_BYTES: f64 = 1024.0 * 1024.0 * 1024.0;
+    /// One calibration run's duration, s.
+    pub const RUN_S: f64 = 3.0 * 3600.0;
+    /// Rate the calibration runs are simulated at, Hz (the fit rate may not exceed it).
+    pub const SIM_RATE_HZ: f64 = 200.0;
+    /// Fit grid step on a distance grid, m.
+    pub const STEP_M: [f64; 2] = [0.05, 10.0];
+    /// Sensor noise, ug/sqrt(Hz) (10 mg/sqrt(Hz) is beyond any accelerometer).
+    pub const NOISE_UG_RTHZ: f64 = 1e4;
+}
+
+/// Runs start this far into the line and stop this far before its end, m.
+const RUN_START_M: f64 = 30.0;
+const RUN_END_MARGIN_M: f64 = 50.0;
+/// The fit uses each run from this chainage on, m (the start settles).
+const FIT_FROM_M: f64 = 150.0;
+
+/// Checks that a grid is non-empty, bounded, finite, inside `lo..=hi`, and
+/// sorts it (refusing repeated values: cells need distinct conditions).
+fn check_grid(v: &mut [f64], lo: f64, hi: f64, unit: &str, range: &str) -> Result<(), String> {
+    if v.is_empty() {
+        return Err("is empty: give at least one value".into());
+    }
+    if v.len() > limits::GRID_POINTS {
+        return Err(format!("has {} values: at most {}", v.len(), limits::GRID_POINTS));
+    }
+    if let Some(x) = v.iter().find(|x| !(x.is_finite() && **x >= lo && **x <= hi)) {
+        return Err(format!("{x} {unit} is outside {lo}..={hi} {unit} ({range})"));
+    }
+    v.sort_by(f64::total_cmp);
+    if let Some(w) = v.windows(2).find(|w| w[0] == w[1]) {
+        return Err(format!("{} {unit} appears twice", w[0]));
+    }
+    Ok(())
+}
+
+/// What the checks need to know beyond the table itself.
+struct SpecContext {
+    empty_car_body_kg: f64,
+    line_length_m: f64,
+}
+
+/// Every field of the `[bank]` table against its bounds, and the sizes they
+/// imply (run duration, Gram matrix, samples per parameter); sorts the grids.
+/// Returns the field at fault and why.
+// Once `FitConfig::check` (branch `guards`) lands, the model spec fields are
+// best checked by building the FitConfig here and calling it, keeping only
+// the bank-specific bounds below.
+fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static str, String)> {
+    let empty = ctx.empty_car_body_kg;
+    check_grid(
+        &mut spec.masses_kg,
+        empty,
+        limits::MASS_OVER_EMPTY * empty,
+        "kg",
+        "the empty car body to twice it",
+    )
+    .map_err(|w| ("masses_kg", w))?;
+    check_grid(
+        &mut spec.speeds_mps,
+        MIN_SPEED_MPS,
+        limits::SPEED_MPS,
+        "m/s",
+        "the fit's lowest speed to 540 km/h",
+    )
+    .map_err(|w| ("speeds_mps", w))?;
+    let (v_lo, v_hi) = (spec.speeds_mps[0], spec.speeds_mps[spec.speeds_mps.len() - 1]);
+    if !(spec.length_m.is_finite() && spec.length_m > FIT_FROM_M) {
+        return Err((
+            "length_m",
+            format!(
+                "{} m: need more than {FIT_FROM_M} m (the fit starts there)",
+                spec.length_m
+            ),
+        ));
+    }
+    let room = ctx.line_length_m - RUN_START_M - RUN_END_MARGIN_M;
+    let run_m = spec.length_m.min(room);
+    if run_m <= FIT_FROM_M {
+        return Err((
+            "line",
+            format!(
+                "line `{}` is {} m long: runs start at {RUN_START_M} m, end {RUN_END_MARGIN_M} m before its end, and are fitted from {FIT_FROM_M} m",
+                spec.line, ctx.line_length_m
+            ),
+        ));
+    }
+    if run_m / v_lo > limits::RUN_S {
+        return Err((
+            "length_m",
+            format!(
+                "a run of {run_m} m at {v_lo} m/s lasts {:.0} s: at most {} s",
+                run_m / v_lo,
+                limits::RUN_S
+            ),
+        ));
+    }
+    let rate = spec.sample_rate_hz;
+    if !(rate.is_finite() && rate > 0.0 && rate <= limits::SIM_RATE_HZ) {
+        return Err((
+            "sample_rate_hz",
+            format!(
+                "{rate} Hz: need 0 < rate <= {} Hz (the simulation rate)",
+                limits::SIM_RATE_HZ
+            ),
+        ));
+    }
+    if let Some(step) = spec.step_m {
+        let [lo, hi] = limits::STEP_M;
+        if !(step.is_finite() && (lo..=hi).contains(&step)) {
+            return Err(("step_m", format!("{step} m is outside {lo}..={hi} m")));
+        }
+    }
+    for (field, v, max) in [
+        ("na", spec.na, limits::ORDER),
+        ("nb", spec.nb, limits::ORDER),
+        ("nk", spec.nk, limits::LAG),
+        ("lead", spec.lead, limits::LAG),
+        ("lag", spec.lag, limits::LAG),
+    ] {
+        if v > max {
+            return Err((field, format!("{v} is above {max}")));
+        }
+    }
+    let (field, max_lag, terms_per_input, own_terms) = match spec.structure.as_str() {
+        "arx" if spec.nb == 0 => return Err(("nb", "0: an ARX model needs at least one input term".into())),
+        "arx" => ("na/nb/nk", spec.na.max(spec.nk + spec.nb - 1), spec.nb, 3 * spec.na),
+        "fir" => ("lead/lag", spec.lead + spec.lag, spec.lead + spec.lag + 1, 0),
+        other => return Err(("structure", format!("`{other}`: use arx or fir"))),
+    };
+    let lpv_factor = match spec.lpv {
+        None => 1,
+        Some([ps, pm]) => {
+            for (what, p, points) in [("speed", ps, spec.speeds_mps.len()), ("mass", pm, spec.masses_kg.len())] {
+                if p > limits::LPV_ORDER {
+                    return Err(("lpv", format!("{what} order {p} is above {}", limits::LPV_ORDER)));
+                }
+                if p >= points {
+                    return Err((
+                        "lpv",
+                        format!(
+                            "{what} order {p} needs at least {} grid points, the grid has {points}",
+                            p + 1
+                        ),
+                    ));
+                }
+            }
+            (ps + 1) * (pm + 1)
+        }
+    };
+    // Three outputs and three inputs (the thesis's channels), each input
+    // expanded by the LPV basis.
+    let channels = 3 + 3 * lpv_factor;
+    let dim = ((max_lag + 1) * channels) as f64;
+    if dim * dim * 8.0 > limits::GRAM_BYTES {
+        return Err((
+            if spec.lpv.is_some() { "lpv" } else { field },
+            format!(
+                "a largest lag of {max_lag} over {channels} channels needs a {dim}x{dim} Gram matrix ({:.1} GiB): at most 1 GiB; lower the orders",
+                dim * dim * 8.0 / limits::GRAM_BYTES
+            ),
+        ));
+    }
+    // One grid point's run on the fit grid, at the fastest speed (fewest
+    // samples), against the parameters each output's fit solves for.
+    let grid_step_m = spec.step_m.unwrap_or(v_hi / rate);
+    let rows = ((run_m - FIT_FROM_M) / grid_step_m).floor() - max_lag as f64;
+    let params = 3 * terms_per_input + own_terms;
+    if rows < 2.0 * params as f64 {
+        return Err((
+            field,
+            format!(
+                "{params} parameters per output, but a run of {run_m} m at {v_hi} m/s gives {} samples to fit: need at least twice as many; lengthen the runs or lower the orders",
+                rows.max(0.0)
+            ),
+        ));
+    }
+    // The LPV model pools the runs of every axis point, with each input
+    // term expanded by the basis.
+    let points = spec.masses_kg.len() + spec.speeds_mps.len() - 1;
+    let lpv_params = 3 * terms_per_input * lpv_factor + own_terms;
+    if spec.lpv.is_some() && rows * (points as f64) < 2.0 * lpv_params as f64 {
+        return Err((
+            "lpv",
+            format!(
+                "{lpv_params} parameters per output, but {points} runs give {} samples to fit: need at least twice as many; lengthen the runs or lower the orders",
+                rows.max(0.0) * points as f64
+            ),
+        ));
+    }
+    let nyquist = match spec.step_m {
+        Some(step) => v_lo / (2.0 * step),
+        None => rate / 2.0,
+    };
+    let [b_lo, b_hi] = spec.band_hz;
+    if !(b_lo.is_finite() && b_hi.is_finite() && b_lo > 0.0 && b_lo <= b_hi && b_hi <= nyquist) {
+        return Err((
+            "band_hz",
+            format!("[{b_lo}, {b_hi}] Hz: need 0 < lo <= hi <= {nyquist} Hz (the models' Nyquist frequency)"),
+        ));
+    }
+    if let Some(st) = &spec.standards_mm {
+        let want: Vec<&str> = thesis_outputs().iter().map(|o| o.symbol()).collect();
+        if let Some(k) = st.keys().find(|k| !want.contains(&k.as_str())) {
+            return Err((
+                "standards_mm",
+                format!("unknown output `{k}` (the outputs are {})", want.join(", ")),
+            ));
+        }
+        if let Some(k) = want.iter().find(|k| !st.contains_key(**k)) {
+            return Err(("standards_mm", format!("no standard for `{k}`")));
+        }
+        if let Some((k, v)) = st.iter().find(|(_, v)| !(v.is_finite() && **v > 0.0)) {
+            return Err(("standards_mm", format!("`{k}` = {v} mm: must be a positive number")));
+        }
+    }
+    let noise = spec.noise_ug_rthz;
+    if !(noise.is_finite() && (0.0..=limits::NOISE_UG_RTHZ).contains(&noise)) {
+        return Err((
+            "noise_ug_rthz",
+            format!("{noise} is outside 0..={} ug/sqrt(Hz)", limits::NOISE_UG_RTHZ),
+        ));
+    }
+    Ok(())
+}
+
 /// One cell per grid point, bordered at the midpoints.
 fn point_cells(grid: &[f64]) -> Vec<AxisCell> {
     (0..grid.len())
@@ -157,45 +409,57 @@ fn point_cells(grid: &[f64]) -> Vec<AxisCell> {
 }
 
 /// Builds the bank described by the scenario's `[bank]` table into `out`.
+/// `out` must not be or hold the scenario and must be new, empty or a bank;
+/// it and the whole table are checked before any simulation.
 pub fn build_bank(
     scenario_path: &Path,
     out: &Path,
     backend: &dyn Backend,
     progress: &(dyn Fn(&str) + Sync),
 ) -> Result<BuildReport, BuildError> {
+    Inputs::new([scenario_path]).check_folder_replace(out, FolderKind::Bank)?;
     let scenario = Scenario::load(scenario_path)?;
-    let text = std::fs::read_to_string(scenario_path).map_err(|e| BuildError::Invalid(e.to_string()))?;
-    let spec = toml::from_str::<BankFile>(&text)
+    let text = std::fs::read_to_string(scenario_path).map_err(|e| crate::data::DataError::Io {
+        path: scenario_path.to_path_buf(),
+        source: e,
+    })?;
+    let mut spec = toml::from_str::<BankFile>(&text)
         .map_err(|e| BuildError::Invalid(format!("{}: [bank] table: {e}", scenario_path.display())))?
         .bank;
+    let field = |field: &'static str, why: String| BuildError::Field {
+        file: scenario_path.to_path_buf(),
+        field,
+        why,
+    };
     let line = scenario
         .lines
         .iter()
         .find(|l| l.id == spec.line)
-        .ok_or_else(|| BuildError::Invalid(format!("[bank] line `{}` is not in the scenario", spec.line)))?;
-    let vehicle = scenario
-        .vehicles
-        .iter()
-        .find(|v| v.id == spec.vehicle)
-        .ok_or_else(|| BuildError::Invalid(format!("[bank] vehicle `{}` is not in the scenario", spec.vehicle)))?;
-    let params = preset(&vehicle.preset).map_err(|e| BuildError::Invalid(e.to_string()))?;
+        .ok_or_else(|| field("line", format!("`{}` is not a [[line]] of the scenario", spec.line)))?;
+    let vehicle = scenario.vehicles.iter().find(|v| v.id == spec.vehicle).ok_or_else(|| {
+        field(
+            "vehicle",
+            format!("`{}` is not a [[vehicle]] of the scenario", spec.vehicle),
+        )
+    })?;
+    let params = preset(&vehicle.preset).map_err(|e| field("vehicle", e.to_string()))?;
     let empty = params.car_body.mass;
-    if spec.masses_kg.iter().any(|m| *m < empty) {
-        return Err(BuildError::Invalid(format!(
-            "[bank] masses_kg must be at least the empty car body, {empty} kg"
-        )));
-    }
+    check_spec(
+        &mut spec,
+        &SpecContext {
+            empty_car_body_kg: empty,
+            line_length_m: line.length_m,
+        },
+    )
+    .map_err(|(f, why)| field(f, why))?;
+    let spec = spec;
     let track = scenario.track(line, 0)?;
-    let structure = match spec.structure.as_str() {
-        "arx" => Structure::arx_scalar(3, 3, spec.na, spec.nb, spec.nk),
-        "fir" => Structure::Fir {
+    let structure = if spec.structure == "arx" {
+        Structure::arx_scalar(3, 3, spec.na, spec.nb, spec.nk)
+    } else {
+        Structure::Fir {
             lead: spec.lead,
             lag: spec.lag,
-        },
-        other => {
-            return Err(BuildError::Invalid(format!(
-                "[bank] structure `{other}`: use arx or fir"
-            )))
         }
     };
     let (mi, si) = (spec.masses_kg.len() / 2, spec.speeds_mps.len() / 2);
@@ -210,8 +474,8 @@ pub fn build_bank(
                 direction: "up".into(),
                 speed_mps: Some(speed),
                 speed_points: None,
-                start_m: Some(30.0),
-                length_m: Some(spec.length_m.min(line.length_m - 80.0)),
+                start_m: Some(RUN_START_M),
+                length_m: Some(spec.length_m.min(line.length_m - RUN_START_M - RUN_END_MARGIN_M)),
                 sample_rate_hz: 200.0,
                 passengers: Some(0),
                 extra_mass_kg: mass - empty,
@@ -233,7 +497,7 @@ pub fn build_bank(
                 inputs: thesis_inputs(),
                 outputs: thesis_outputs(),
                 reverse: spec.reverse,
-                from_m: Some(150.0),
+                from_m: Some(FIT_FROM_M),
                 to_m: None,
                 rate_hz: Some(spec.sample_rate_hz),
                 step_m: spec.step_m,
@@ -355,7 +619,7 @@ pub fn build_bank(
                             "",
                             &[("v".into(), rec.clone())],
                             &ValidateConfig {
-                                from_m: Some(150.0),
+                                from_m: Some(FIT_FROM_M),
                                 ..Default::default()
                             },
                             backend,
@@ -381,26 +645,69 @@ pub fn build_bank(
         lpv: lpv.as_ref().map(|(_, rows)| rows.clone()),
     };
     // Written to a sibling folder, then renamed: a night never sees half a bank.
-    write_folder_atomic(
-        out,
-        crate::data::outputs::FolderKind::Bank,
-        |tmp| -> Result<(), BuildError> {
-            for m in &mass_cells {
-                for s in &speed_cells {
-                    let k = (m.nominal_index, s.nominal_index);
-                    models[&k].save(&tmp.join(name(k.0, k.1)))?;
-                }
+    write_folder_atomic(out, FolderKind::Bank, |tmp| -> Result<(), BuildError> {
+        for m in &mass_cells {
+            for s in &speed_cells {
+                let k = (m.nominal_index, s.nominal_index);
+                models[&k].save(&tmp.join(name(k.0, k.1)))?;
             }
-            let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
-            write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
-            if let Some((m, _)) = &lpv {
-                // Usable on its own as a one-model bank: `nightly --bank DIR/lpv.json`.
-                m.save(&tmp.join("lpv.json"))?;
-            }
-            let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
-            write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
-            Ok(())
-        },
-    )?;
+        }
+        let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
+        write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;
+        if let Some((m, _)) = &lpv {
+            // Usable on its own as a one-model bank: `nightly --bank DIR/lpv.json`.
+            m.save(&tmp.join("lpv.json"))?;
+        }
+        let rep_json = serde_json::to_string_pretty(&report).map_err(|e| BuildError::Invalid(e.to_string()))?;
+        write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
+        Ok(())
+    })?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The `[bank]` table of a shipped scenario with what its checks need.
+    fn shipped(name: &str) -> (BankSpec, SpecContext) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("datasets/scenarios")
+            .join(name);
+        let scenario = Scenario::load(&path).unwrap();
+        let spec = toml::from_str::<BankFile>(&std::fs::read_to_string(&path).unwrap())
+            .unwrap()
+            .bank;
+        let line = scenario.lines.iter().find(|l| l.id == spec.line).unwrap();
+        let vehicle = scenario.vehicles.iter().find(|v| v.id == spec.vehicle).unwrap();
+        let ctx = SpecContext {
+            empty_car_body_kg: preset(&vehicle.preset).unwrap().car_body.mass,
+            line_length_m: line.length_m,
+        };
+        (spec, ctx)
+    }
+
+    #[test]
+    fn shipped_bank_scenarios_pass_the_checks() {
+        for name in ["bank.toml", "demo.toml"] {
+            let (mut spec, ctx) = shipped(name);
+            let grids = (spec.masses_kg.clone(), spec.speeds_mps.clone());
+            check_spec(&mut spec, &ctx).unwrap_or_else(|e| panic!("{name}: {e:?}"));
+            assert_eq!(
+                (spec.masses_kg, spec.speeds_mps),
+                grids,
+                "{name}: sorted grids stay as given"
+            );
+        }
+    }
+
+    #[test]
+    fn unsorted_grids_are_sorted() {
+        let (mut spec, ctx) = shipped("demo.toml");
+        spec.masses_kg = vec![58_000.0, 52_000.0, 61_000.0, 55_000.0];
+        spec.speeds_mps = vec![36.0, 20.0, 31.0, 25.0];
+        check_spec(&mut spec, &ctx).unwrap();
+        assert_eq!(spec.masses_kg, [52_000.0, 55_000.0, 58_000.0, 61_000.0]);
+        assert_eq!(spec.speeds_mps, [20.0, 25.0, 31.0, 36.0]);
+    }
 }

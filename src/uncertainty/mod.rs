@@ -20,7 +20,7 @@ pub use plot::{sigma_curves, sigma_plot_svg, SigmaCurves};
 pub use poly::PolyModel;
 pub use report::{
     additive_delta, analyse, format_table, log_grid, thesis_standards_mm, worst_case, UncertaintyReport, VariantReport,
-    WorstCase,
+    WorstCase, MAX_GRID_POINTS,
 };
 pub use svd::{sigma, singular_values, svd, ComplexSvd};
 
@@ -49,7 +49,7 @@ pub enum UncertaintyError {
     SvdNoConvergence,
     #[error("band [{lo_hz}, {hi_hz}] Hz is invalid: need 0 < lo <= hi <= Nyquist ({nyquist_hz} Hz)")]
     InvalidBand { lo_hz: f64, hi_hz: f64, nyquist_hz: f64 },
-    #[error("grid_points = {0}: need at least 1 (exactly 1 only for a single-frequency band)")]
+    #[error("grid_points = {0}: need 2 to {max} frequencies (exactly 1 only for a single-frequency band)", max = report::MAX_GRID_POINTS)]
     InvalidGrid(usize),
     #[error("no maintenance standard given for output '{0}'")]
     MissingStandard(String),

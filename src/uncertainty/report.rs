@@ -140,9 +140,13 @@ fn check_band(band_hz: (f64, f64), models: &[&PolyModel]) -> Result<(), Uncertai
     Ok(())
 }
 
+/// The most frequencies a band is searched on: beyond it the search only
+/// costs time (and a grid of 1e8 points hangs the command).
+pub const MAX_GRID_POINTS: usize = 100_000;
+
 fn band_grid(band_hz: (f64, f64), grid_points: usize) -> Result<Vec<f64>, UncertaintyError> {
     let single = band_hz.0 == band_hz.1;
-    if grid_points == 0 || (grid_points == 1 && !single) {
+    if grid_points == 0 || grid_points > MAX_GRID_POINTS || (grid_points == 1 && !single) {
         return Err(UncertaintyError::InvalidGrid(grid_points));
     }
     Ok(log_grid(band_hz.0, band_hz.1, if single { 1 } else { grid_points }))
@@ -496,6 +500,19 @@ mod tests {
         assert!(matches!(mism, Err(UncertaintyError::ModelMismatch { .. })));
         let grid = analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &std, 1);
         assert!(matches!(grid, Err(UncertaintyError::InvalidGrid(1))));
+        for points in [0, MAX_GRID_POINTS + 1, 100_000_000] {
+            let huge = analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &std, points);
+            assert!(
+                matches!(huge, Err(UncertaintyError::InvalidGrid(p)) if p == points),
+                "{points}"
+            );
+            let wc = worst_case(&n, &variant(), (1.0, 2.0), points);
+            assert!(
+                matches!(wc, Err(UncertaintyError::InvalidGrid(p)) if p == points),
+                "{points}"
+            );
+        }
+        assert!(analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &std, MAX_GRID_POINTS).is_ok());
     }
 
     #[test]
