@@ -2,24 +2,32 @@
 //! (runs with truth columns), in one pass over the data: each stretch of each
 //! run goes to the cell of its vehicle type, the run's mass and the local
 //! speed, and feeds that cell's Gram; then every cell is solved. Held-out
-//! runs compare old and new models; cells without enough data keep theirs.
+//! runs compare old and new models. A cell's model is replaced only on
+//! evidence (the refit is no worse on its held-out runs) or when the caller
+//! accepts unvalidated refits; every other cell keeps its old file byte for
+//! byte.
 
 use super::bank::Bank;
 use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::{Backend, CellSegment};
+use crate::data::outputs::FolderKind;
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording};
 use crate::ident::fit::{prepare, solve_designs, MIN_SPEED_MPS};
 use crate::ident::gram::LagGram;
 use crate::ident::Model;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Serialize, Serializer};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RefitError {
     #[error("bank refit: {0}")]
     Invalid(String),
+    #[error("bank refit: holdout share {0}: must lie in 0..=0.9 (a share of the runs)")]
+    Holdout(f64),
+    #[error(transparent)]
+    Output(#[from] crate::data::outputs::OutputError),
     #[error(transparent)]
     Data(#[from] crate::data::DataError),
     #[error(transparent)]
@@ -62,15 +70,134 @@ pub fn load_bank(dir: &Path) -> Result<LoadedBank, RefitError> {
     Ok(LoadedBank { bank, models })
 }
 
-/// What happened to one cell.
+/// The largest share of runs that may be held out: the rest must train.
+pub const MAX_HOLDOUT: f64 = 0.9;
+
+/// A refitted model must beat the old one by this factor on the held-out
+/// runs to count as improved, and loses to it beyond the inverse: between
+/// the two the models are comparable.
+const SCORE_MARGIN: f64 = 0.02;
+
+/// How a refit runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefitOptions {
+    /// Share of runs held out for validation, 0..=[`MAX_HOLDOUT`] (seeded
+    /// split by line/date/vehicle/run).
+    pub holdout: f64,
+    pub seed: u64,
+    /// Report only: write nothing.
+    pub dry_run: bool,
+    /// Replace the model of a cell that has training data but no held-out
+    /// run (so the refit cannot be scored); by default such a cell keeps
+    /// its old model.
+    pub accept_unvalidated: bool,
+}
+
+/// What a cell's refit showed, and so whether its model changes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Verdict {
+    /// Fewer training samples than `needed` (ten per parameter): kept.
+    NotEnoughData { needed: usize },
+    /// Lower D1 RMS on the held-out runs by more than the margin: replaced.
+    Improved,
+    /// Within the margin of the old model on the held-out runs: replaced,
+    /// since the refit is fitted on the newer data.
+    Comparable,
+    /// Higher D1 RMS on the held-out runs beyond the margin: kept.
+    Worse,
+    /// Training data but no held-out run in the cell: kept.
+    NoHeldOut,
+    /// As `NoHeldOut`, replaced because unvalidated refits were accepted.
+    AcceptedUnvalidated,
+    /// Held-out runs that could not be scored (the reason): kept.
+    NotScored(String),
+}
+
+impl Verdict {
+    /// Whether the new bank carries the refitted model for this cell.
+    pub fn replaces(&self) -> bool {
+        matches!(
+            self,
+            Verdict::Improved | Verdict::Comparable | Verdict::AcceptedUnvalidated
+        )
+    }
+
+    /// Short machine-readable name (the `verdict` field of the JSON report).
+    pub fn token(&self) -> &'static str {
+        match self {
+            Verdict::NotEnoughData { .. } => "not_enough_data",
+            Verdict::Improved => "improved",
+            Verdict::Comparable => "comparable",
+            Verdict::Worse => "worse",
+            Verdict::NoHeldOut => "no_held_out_run",
+            Verdict::AcceptedUnvalidated => "accepted_unvalidated",
+            Verdict::NotScored(_) => "not_scored",
+        }
+    }
+}
+
+impl std::fmt::Display for Verdict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let pct = 100.0 * SCORE_MARGIN;
+        match self {
+            Verdict::NotEnoughData { needed } => write!(f, "not enough data: need {needed} samples (10 per parameter)"),
+            Verdict::Improved => write!(f, "improved by more than {pct} % on the held-out runs"),
+            Verdict::Comparable => write!(f, "within {pct} % of the old model on the held-out runs"),
+            Verdict::Worse => write!(f, "worse by more than {pct} % on the held-out runs"),
+            Verdict::NoHeldOut => write!(
+                f,
+                "no held-out run in this cell: refit not validated (--accept-unvalidated replaces it)"
+            ),
+            Verdict::AcceptedUnvalidated => write!(f, "no held-out run in this cell: replaced unvalidated, as asked"),
+            Verdict::NotScored(why) => write!(f, "held-out runs could not be scored: {why}"),
+        }
+    }
+}
+
+impl Serialize for Verdict {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.token())
+    }
+}
+
+/// What happened to one cell, and on what evidence.
 #[derive(Debug, Clone, Serialize)]
 pub struct CellOutcome {
     pub model: String,
+    /// Training samples that fell in the cell.
     pub samples: usize,
-    pub verdict: String,
+    /// Held-out runs that fell in the cell (scored with both models).
+    pub held_out_runs: usize,
+    pub verdict: Verdict,
+    /// Whether the new bank carries a new model for the cell (else the old
+    /// file, byte for byte).
+    pub changed: bool,
+    /// The verdict in words.
+    pub evidence: String,
     /// Mean over outputs of the D1 RMS error on held-out runs, mm.
     pub old_d1_rms_mm: Option<f64>,
     pub new_d1_rms_mm: Option<f64>,
+}
+
+impl CellOutcome {
+    fn new(
+        model: String,
+        samples: usize,
+        held_out_runs: usize,
+        verdict: Verdict,
+        scores: Option<(f64, f64)>,
+    ) -> CellOutcome {
+        CellOutcome {
+            model,
+            samples,
+            held_out_runs,
+            changed: verdict.replaces(),
+            evidence: verdict.to_string(),
+            verdict,
+            old_d1_rms_mm: scores.map(|s| s.0),
+            new_d1_rms_mm: scores.map(|s| s.1),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -79,6 +206,36 @@ pub struct RefitReport {
     pub held_out: Vec<String>,
     pub skipped: Vec<(String, String)>,
     pub cells: Vec<CellOutcome>,
+}
+
+impl RefitReport {
+    /// The per-cell table `bank refit` prints: what changed, and why.
+    pub fn table(&self) -> String {
+        let mut t = format!(
+            "{:<24} {:>9} {:>8} {:>10} {:>10}  {:<7}  evidence\n",
+            "cell", "samples", "held-out", "old D1 mm", "new D1 mm", "model"
+        );
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
+        for c in &self.cells {
+            t.push_str(&format!(
+                "{:<24} {:>9} {:>8} {:>10} {:>10}  {:<7}  {}\n",
+                c.model,
+                c.samples,
+                c.held_out_runs,
+                f(c.old_d1_rms_mm),
+                f(c.new_d1_rms_mm),
+                if c.changed { "changed" } else { "kept" },
+                c.evidence
+            ));
+        }
+        let changed = self.cells.iter().filter(|c| c.changed).count();
+        t.push_str(&format!(
+            "{changed} of {} cells changed, {} kept\n",
+            self.cells.len(),
+            self.cells.len() - changed
+        ));
+        t
+    }
 }
 
 /// Per-cell Grams of the calibration recordings (standardised by each cell's
@@ -167,8 +324,9 @@ fn held_out(run_id: &str, seed: u64, share: f64) -> bool {
     (crate::rng::Rng::new(h).uniform()) < share
 }
 
-/// Refits `bank_dir` from the calibration runs in `fleet`, writing the new
-/// bank to `out` (unless `dry_run`).
+/// [`refit_with`] without accepting unvalidated refits: the call `main.rs`
+/// makes until it passes `--accept-unvalidated` through [`RefitOptions`]
+/// (then this wrapper goes).
 pub fn refit(
     fleet: &Path,
     bank_dir: &Path,
@@ -178,7 +336,41 @@ pub fn refit(
     dry_run: bool,
     backend: &dyn Backend,
 ) -> Result<RefitReport, RefitError> {
+    let opts = RefitOptions {
+        holdout,
+        seed,
+        dry_run,
+        accept_unvalidated: false,
+    };
+    refit_with(fleet, bank_dir, out, &opts, backend)
+}
+
+/// Refits `bank_dir` from the calibration runs in `fleet`, writing the new
+/// bank to `out` (unless `opts.dry_run`). `out` must not be or hold an input
+/// and must be new, empty or a bank; this is checked before any work.
+pub fn refit_with(
+    fleet: &Path,
+    bank_dir: &Path,
+    out: &Path,
+    opts: &RefitOptions,
+    backend: &dyn Backend,
+) -> Result<RefitReport, RefitError> {
+    let holdout = opts.holdout;
+    if !(0.0..=MAX_HOLDOUT).contains(&holdout) {
+        return Err(RefitError::Holdout(holdout));
+    }
+    if !opts.dry_run {
+        crate::data::outputs::Inputs::new([fleet, bank_dir]).check_folder_replace(out, FolderKind::Bank)?;
+    }
     let lb = load_bank(bank_dir)?;
+    let mut seen = std::collections::BTreeSet::new();
+    if let Some(c) = lb.bank.cells.iter().find(|c| !seen.insert(c.model.as_str())) {
+        return Err(RefitError::Invalid(format!(
+            "{}: several cells share the model file {}; a refit needs one file per cell",
+            bank_dir.display(),
+            c.model
+        )));
+    }
     let vtype = lb.models[0].vehicle_type.clone();
     let scan = scan_fleet(fleet, &FleetFilter::default())?;
     let mut skipped: Vec<(String, String)> = scan
@@ -206,7 +398,7 @@ pub fn refit(
                 name,
                 format!("vehicle type `{}` is not the bank's", r.meta.vehicle_type),
             )),
-            Ok(r) if holdout > 0.0 && held_out(&run_key(&r), seed, holdout) => hold.push((name, r)),
+            Ok(r) if holdout > 0.0 && held_out(&run_key(&r), opts.seed, holdout) => hold.push((name, r)),
             Ok(r) => train.push((name, r)),
         }
     }
@@ -226,20 +418,21 @@ pub fn refit(
         .map(|d| d.terms.len())
         .max()
         .unwrap_or(1);
+    // Too little excitation: fewer than ten rows per parameter.
+    let needed = 10 * params;
     let mut new_models = Vec::new();
     let mut cells = Vec::new();
     for (c, (g, old)) in grams.iter().zip(&lb.models).enumerate() {
         let name = lb.bank.cells[c].model.clone();
-        // Too little excitation: fewer than ten rows per parameter.
-        if g.rows < 10 * params {
-            new_models.push(old.clone());
-            cells.push(CellOutcome {
-                model: name,
-                samples: g.rows,
-                verdict: "not enough data (kept)".into(),
-                old_d1_rms_mm: None,
-                new_d1_rms_mm: None,
-            });
+        if g.rows < needed {
+            new_models.push(None);
+            cells.push(CellOutcome::new(
+                name,
+                g.rows,
+                0,
+                Verdict::NotEnoughData { needed },
+                None,
+            ));
             continue;
         }
         let core = solve_designs(
@@ -269,29 +462,34 @@ pub fn refit(
             })
             .cloned()
             .collect();
-        let score = |model: &Model| -> Option<f64> {
-            let (rep, _) = validate(model, "", &mine, &ValidateConfig::default(), backend).ok()?;
-            Some(rep.channels.values().map(|c| c.d1.rms_mm).sum::<f64>() / rep.channels.len() as f64)
+        let score = |model: &Model| -> Result<f64, String> {
+            let (rep, _) =
+                validate(model, "", &mine, &ValidateConfig::default(), backend).map_err(|e| e.to_string())?;
+            let d1 = rep.channels.values().map(|c| c.d1.rms_mm).sum::<f64>() / rep.channels.len() as f64;
+            if d1.is_finite() {
+                Ok(d1)
+            } else {
+                Err("the D1 RMS error is not finite".into())
+            }
         };
-        let (o, n) = if mine.is_empty() {
-            (None, None)
+        let (verdict, scores) = if mine.is_empty() {
+            let v = if opts.accept_unvalidated {
+                Verdict::AcceptedUnvalidated
+            } else {
+                Verdict::NoHeldOut
+            };
+            (v, None)
         } else {
-            (score(old), score(&m))
+            match (score(old), score(&m)) {
+                (Ok(o), Ok(n)) if n < (1.0 - SCORE_MARGIN) * o => (Verdict::Improved, Some((o, n))),
+                (Ok(o), Ok(n)) if n > (1.0 + SCORE_MARGIN) * o => (Verdict::Worse, Some((o, n))),
+                (Ok(o), Ok(n)) => (Verdict::Comparable, Some((o, n))),
+                (Err(why), _) => (Verdict::NotScored(format!("old model: {why}")), None),
+                (_, Err(why)) => (Verdict::NotScored(format!("refitted model: {why}")), None),
+            }
         };
-        let verdict = match (o, n) {
-            (Some(o), Some(n)) if n < 0.98 * o => "improved",
-            (Some(o), Some(n)) if n > 1.02 * o => "worse (kept the old model)",
-            (Some(_), Some(_)) => "unchanged",
-            _ => "refitted (no held-out run in this cell)",
-        };
-        cells.push(CellOutcome {
-            model: name,
-            samples: g.rows,
-            verdict: verdict.into(),
-            old_d1_rms_mm: o,
-            new_d1_rms_mm: n,
-        });
-        new_models.push(if verdict.starts_with("worse") { old.clone() } else { m });
+        new_models.push(verdict.replaces().then_some(m));
+        cells.push(CellOutcome::new(name, g.rows, mine.len(), verdict, scores));
     }
     let report = RefitReport {
         used: train.iter().map(|(n, _)| n.clone()).collect(),
@@ -299,36 +497,34 @@ pub fn refit(
         skipped,
         cells,
     };
-    if !dry_run {
-        write_folder_atomic(
-            out,
-            crate::data::outputs::FolderKind::Bank,
-            |tmp| -> Result<(), RefitError> {
-                for ((cell, m), outcome) in lb.bank.cells.iter().zip(&new_models).zip(&report.cells) {
-                    if outcome.verdict.contains("kept") {
+    if !opts.dry_run {
+        write_folder_atomic(out, FolderKind::Bank, |tmp| -> Result<(), RefitError> {
+            for (cell, new) in lb.bank.cells.iter().zip(&new_models) {
+                match new {
+                    Some(m) => m.save(&tmp.join(&cell.model))?,
+                    None => {
                         // Kept models are copied, so the file stays the same bytes.
                         let (from, to) = (bank_dir.join(&cell.model), tmp.join(&cell.model));
                         std::fs::copy(&from, &to).map_err(|e| crate::data::DataError::Io {
                             path: from.clone(),
                             source: e,
                         })?;
-                    } else {
-                        m.save(&tmp.join(&cell.model))?;
                     }
                 }
-                let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
-                json["provenance"] = serde_json::json!({
-                    "refit_from": bank_dir.display().to_string(),
-                    "fleet": fleet.display().to_string(),
-                    "holdout": holdout,
-                    "seed": seed,
-                    "report": report,
-                });
-                let text = serde_json::to_string_pretty(&json).map_err(|e| RefitError::Invalid(e.to_string()))?;
-                write_bytes_atomic(&tmp.join("bank.json"), text.as_bytes())?;
-                Ok(())
-            },
-        )?;
+            }
+            let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
+            json["provenance"] = serde_json::json!({
+                "refit_from": bank_dir.display().to_string(),
+                "fleet": fleet.display().to_string(),
+                "holdout": holdout,
+                "seed": opts.seed,
+                "accept_unvalidated": opts.accept_unvalidated,
+                "report": report,
+            });
+            let text = serde_json::to_string_pretty(&json).map_err(|e| RefitError::Invalid(e.to_string()))?;
+            write_bytes_atomic(&tmp.join("bank.json"), text.as_bytes())?;
+            Ok(())
+        })?;
     }
     Ok(report)
 }
