@@ -436,6 +436,10 @@ enum BankCommand {
         /// Report what would change without writing.
         #[arg(long)]
         dry_run: bool,
+        /// Replace the model of a cell that has training data but no held-out
+        /// run (its refit cannot be scored); by default such a cell keeps its old model.
+        #[arg(long)]
+        accept_unvalidated: bool,
         #[command(flatten)]
         device: DeviceArg,
     },
@@ -610,8 +614,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             holdout,
             seed,
             dry_run,
+            accept_unvalidated,
             device,
-        }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, &device),
+        }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, accept_unvalidated, &device),
         Command::Nightly(a) => cmd_nightly(a, cli.quiet),
         Command::Accuracy(a) => cmd_accuracy(a, cli.quiet),
     };
@@ -1442,6 +1447,7 @@ fn cmd_bank_refit(
     holdout: f64,
     seed: u64,
     dry_run: bool,
+    accept_unvalidated: bool,
     device: &DeviceArg,
 ) -> Result<()> {
     check_range("--holdout", holdout, 0.0, 0.9, " (a share of the runs)")?;
@@ -1449,31 +1455,14 @@ fn cmd_bank_refit(
         Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
     }
     let backend = device.open()?;
-    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, holdout, seed, dry_run, backend.as_ref())?;
-    println!(
-        "{} calibration runs used, {} held out, {} skipped",
-        rep.used.len(),
-        rep.held_out.len(),
-        rep.skipped.len()
-    );
-    for (p, why) in &rep.skipped {
-        println!("  skipped {p}: {why}");
-    }
-    println!(
-        "{:<24} {:>9} {:>12} {:>12}  verdict",
-        "cell", "samples", "old D1 mm", "new D1 mm"
-    );
-    let f = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.3}"));
-    for c in &rep.cells {
-        println!(
-            "{:<24} {:>9} {:>12} {:>12}  {}",
-            c.model,
-            c.samples,
-            f(c.old_d1_rms_mm),
-            f(c.new_d1_rms_mm),
-            c.verdict
-        );
-    }
+    let opts = fleetgeom::uncertainty::refit::RefitOptions {
+        holdout,
+        seed,
+        dry_run,
+        accept_unvalidated,
+    };
+    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, &opts, backend.as_ref())?;
+    print!("{}", rep.table());
     if dry_run {
         println!("dry run: nothing written");
     } else {

@@ -12,7 +12,7 @@ use fleetgeom::ident::fit::FitConfig;
 use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, Structure, TargetBand};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
-use fleetgeom::uncertainty::refit::{cell_grams, load_bank, refit_with, RefitError, RefitOptions, Verdict};
+use fleetgeom::uncertainty::refit::{cell_grams, load_bank, refit, RefitError, RefitOptions, Verdict};
 use fleetgeom::uncertainty::{Bank, BankCell, BankKind};
 use fleetgeom::vehicle::{preset, VehicleParams};
 use std::collections::BTreeMap;
@@ -170,7 +170,7 @@ fn read_fleet(root: &Path) -> Vec<(String, Recording)> {
 #[test]
 fn refit_restores_accuracy_after_a_suspension_change_and_grams_merge_by_sum() {
     let s = Setup::new();
-    let rep = refit_with(
+    let rep = refit(
         &s.path("fleet_all"),
         &s.path("bank"),
         &s.path("bank_new"),
@@ -239,7 +239,7 @@ fn refit_restores_accuracy_after_a_suspension_change_and_grams_merge_by_sum() {
     assert_eq!(cells[1]["changed"], false);
     assert_eq!(json["provenance"]["accept_unvalidated"], false);
     // Dry run writes nothing.
-    refit_with(
+    refit(
         &s.path("fleet_all"),
         &s.path("bank"),
         &s.path("bank_dry"),
@@ -327,7 +327,7 @@ fn estimates_name_the_bank_and_cell_model(s: &Setup) {
 fn a_cell_without_held_out_runs_keeps_its_model_unless_unvalidated_refits_are_accepted() {
     let s = Setup::new();
     // No run held out: the slow cell has data but nothing to validate its refit on.
-    let kept = refit_with(
+    let kept = refit(
         &s.path("fleet_all"),
         &s.path("bank"),
         &s.path("kept"),
@@ -355,7 +355,7 @@ fn a_cell_without_held_out_runs_keeps_its_model_unless_unvalidated_refits_are_ac
         serde_json::from_str(&std::fs::read_to_string(s.path("kept/bank.json")).unwrap()).unwrap();
     assert_eq!(json["provenance"]["report"]["cells"][0]["verdict"], "no_held_out_run");
     // Asked for: the unvalidated refit replaces the model, and says so.
-    let accepted = refit_with(
+    let accepted = refit(
         &s.path("fleet_all"),
         &s.path("bank"),
         &s.path("accepted"),
@@ -397,7 +397,7 @@ fn bad_shares_and_outputs_that_are_not_a_bank_are_refused_before_any_work() {
     std::fs::write(d.join("bank/bank.json"), b"not read").unwrap();
     std::fs::create_dir_all(d.join("fleet")).unwrap();
     let go = |out: &Path, holdout: f64| {
-        refit_with(
+        refit(
             &d.join("fleet"),
             &d.join("bank"),
             out,

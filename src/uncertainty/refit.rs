@@ -324,31 +324,10 @@ fn held_out(run_id: &str, seed: u64, share: f64) -> bool {
     (crate::rng::Rng::new(h).uniform()) < share
 }
 
-/// [`refit_with`] without accepting unvalidated refits: the call `main.rs`
-/// makes until it passes `--accept-unvalidated` through [`RefitOptions`]
-/// (then this wrapper goes).
-pub fn refit(
-    fleet: &Path,
-    bank_dir: &Path,
-    out: &Path,
-    holdout: f64,
-    seed: u64,
-    dry_run: bool,
-    backend: &dyn Backend,
-) -> Result<RefitReport, RefitError> {
-    let opts = RefitOptions {
-        holdout,
-        seed,
-        dry_run,
-        accept_unvalidated: false,
-    };
-    refit_with(fleet, bank_dir, out, &opts, backend)
-}
-
 /// Refits `bank_dir` from the calibration runs in `fleet`, writing the new
 /// bank to `out` (unless `opts.dry_run`). `out` must not be or hold an input
 /// and must be new, empty or a bank; this is checked before any work.
-pub fn refit_with(
+pub fn refit(
     fleet: &Path,
     bank_dir: &Path,
     out: &Path,
