@@ -5,7 +5,7 @@
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::Track;
 use fleetgeom::ident::fit::FitConfig;
-use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, Structure, TargetBand};
+use fleetgeom::ident::{fit, Structure};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
 use fleetgeom::vehicle::preset;
@@ -19,18 +19,10 @@ fn track() -> Track {
 fn cfg(lpv_orders: Option<(usize, usize)>) -> FitConfig {
     FitConfig {
         structure: Structure::Fir { lead: 10, lag: 10 },
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
-        reverse: false,
         from_m: Some(150.0),
-        to_m: None,
         rate_hz: Some(20.0),
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
-        stabilise: false,
         lpv_orders,
+        ..FitConfig::default()
     }
 }
 

@@ -66,10 +66,18 @@ impl Poly {
 
     /// Spectral radius of the output recurrence (largest |pole| of det A(z));
     /// >= 1 means the free run diverges.
+    ///
+    /// A recurrence beyond [`MAX_COMPANION`](super::limits::MAX_COMPANION)
+    /// (outputs x na), which no checked configuration or model file has, is
+    /// not analysed: it counts as unstable (infinity) instead of allocating
+    /// its companion matrix (720 GB at 3 outputs and na = 100000).
     pub fn spectral_radius(&self) -> f64 {
         let (ny, na) = (self.ny, self.a.len());
         if na == 0 {
             return 0.0;
+        }
+        if !super::limits::companion_fits(ny, na) {
+            return f64::INFINITY;
         }
         let dim = ny * na;
         let comp = faer::Mat::<f64>::from_fn(dim, dim, |r, c| {
@@ -236,5 +244,24 @@ mod tests {
         assert!(q.spectral_radius() > 1.0);
         q.contract_poles(0.5);
         assert!((q.spectral_radius() - 0.6).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_order_beyond_the_stability_check_counts_as_unstable_without_allocating() {
+        // na = 100000 at 3 outputs: the companion matrix would take 720 GB.
+        let p = Poly {
+            ny: 3,
+            nu: 1,
+            a: vec![vec![0.0; 9]; 100_000],
+            b: vec![vec![1.0; 3]],
+            b_first_lag: 0,
+        };
+        assert_eq!(p.spectral_radius(), f64::INFINITY);
+        // At the limit it is analysed: zero coefficients put every pole at 0.
+        let at_limit = Poly {
+            a: vec![vec![0.0; 9]; crate::ident::limits::MAX_COMPANION / 3],
+            ..p
+        };
+        assert_eq!(at_limit.spectral_radius(), 0.0);
     }
 }

@@ -1,9 +1,12 @@
 //! From recordings to a model: channel transforms, resampling, chainage
 //! windows, segments, one Gram over all of them, one solve per output.
 
-use super::channels::{ChannelError, InputExpr, Output};
+use super::channels::{thesis_inputs, thesis_outputs, ChannelError, InputExpr, Output};
 use super::filter::Poly;
 use super::gram::LagGram;
+use super::limits::{
+    self, memory_limit_bytes, order_flags, MemoryEstimate, ADVISED_ROWS_PER_PARAMETER, MIN_ROWS_PER_PARAMETER,
+};
 use super::model::{Model, Scales, TargetBand, Training, MODEL_FORMAT};
 use super::solve::{solve_normal, Method, POOR_CONDITION};
 use super::structure::Structure;
@@ -116,18 +119,46 @@ pub fn fit_segments(segments: &[Segment], structure: &Structure, ridge: f64) -> 
     fit_segments_with(&CpuBackend, segments, structure, ridge)
 }
 
-/// [`fit_segments`] with the Gram built on a chosen backend.
+/// [`fit_segments`] with the Gram built on a chosen backend, within the
+/// default memory limit.
 pub fn fit_segments_with(
     backend: &dyn Backend,
     segments: &[Segment],
     structure: &Structure,
     ridge: f64,
 ) -> Result<CoreFit, IdentError> {
+    fit_segments_within(backend, segments, structure, ridge, memory_limit_bytes(None))
+}
+
+/// [`fit_segments_with`] within `memory_limit` bytes. Before anything is
+/// allocated: the orders and ridge are checked against their ranges, the
+/// structure against the channels, the data against the model's history
+/// and the rows it needs per parameter, and the peak memory against the
+/// limit.
+pub fn fit_segments_within(
+    backend: &dyn Backend,
+    segments: &[Segment],
+    structure: &Structure,
+    ridge: f64,
+    memory_limit: u64,
+) -> Result<CoreFit, IdentError> {
     let first = segments
         .first()
         .ok_or_else(|| IdentError::NoData("no segments".into()))?;
     let (ny, nu) = (first.y.len(), first.u.len());
+    limits::check_orders_for(structure, ny)?;
+    limits::check_ridge(ridge)?;
     structure.check(ny, nu)?;
+    if segments.iter().any(|s| s.y.len() != ny || s.u.len() != nu) {
+        return Err(IdentError::Invalid(
+            "segments differ in their numbers of channels".into(),
+        ));
+    }
+    let lower = order_flags(structure);
+    check_rows(segments, structure, lower)?;
+    let mut need = segment_memory(segments, structure, &format!("lower {lower}"));
+    need.add("segments", data_bytes(segments), "give less data");
+    need.check("the fit", memory_limit)?;
     let (sy, su) = channel_scales(segments);
     for (k, s) in sy.iter().chain(&su).enumerate() {
         if s.is_nan() || *s <= 0.0 {
@@ -141,11 +172,6 @@ pub fn fit_segments_with(
     }
     let max_lag = structure.max_lag(ny, nu);
     let gram = build_gram(backend, segments, max_lag, &sy, &su)?;
-    if gram.rows == 0 {
-        return Err(IdentError::NoData(format!(
-            "every segment is shorter than the model's history ({max_lag} samples)"
-        )));
-    }
     solve_designs(&gram, structure, ny, nu, ridge, &sy, &su)
 }
 
@@ -160,29 +186,13 @@ pub fn solve_designs(
     su: &[f64],
 ) -> Result<CoreFit, IdentError> {
     let designs = structure.designs(ny, nu);
-    let b_first = match structure {
-        Structure::Arx { nk, .. } => nk.iter().flatten().copied().min().unwrap_or(0) as i64,
-        Structure::Fir { lead, .. } => -(*lead as i64),
-    };
-    let na = match structure {
-        Structure::Arx { na, .. } => na.iter().flatten().copied().max().unwrap_or(0),
-        Structure::Fir { .. } => 0,
-    };
-    let b_last = designs
-        .iter()
-        .flat_map(|d| {
-            d.terms
-                .iter()
-                .filter(|t| t.channel >= ny)
-                .map(|t| input_lag(structure, t.lag))
-        })
-        .max()
-        .unwrap_or(b_first);
+    let layout = structure.layout(ny, nu);
+    let b_first = layout.b_first_lag;
     let mut poly = Poly {
         ny,
         nu,
-        a: vec![vec![0.0; ny * ny]; na],
-        b: vec![vec![0.0; ny * nu]; (b_last - b_first + 1).max(0) as usize],
+        a: vec![vec![0.0; ny * ny]; layout.a_len],
+        b: vec![vec![0.0; ny * nu]; layout.b_len],
         b_first_lag: b_first,
     };
     let scale = |ch: usize| if ch < ny { sy[ch] } else { su[ch - ny] };
@@ -279,10 +289,104 @@ pub enum Grid {
     Distance(f64),
 }
 
+impl Default for FitConfig {
+    /// The defaults of `fleetgeom fit`: ARX na = nb = 10, nk = 1 (the
+    /// thesis's orders) from the thesis's inputs to I_ll, I_vl, I_e, not
+    /// reversed, the whole data at its own sample rate on a time grid, raw
+    /// target, no ridge, no detrending, no stabilisation, not LPV. (The
+    /// command's FIR defaults, lead = lag = 20, apply with `--structure fir`.)
+    fn default() -> Self {
+        let (inputs, outputs) = (thesis_inputs(), thesis_outputs());
+        FitConfig {
+            structure: Structure::arx_scalar(outputs.len(), inputs.len(), 10, 10, 1),
+            inputs,
+            outputs,
+            reverse: false,
+            from_m: None,
+            to_m: None,
+            rate_hz: None,
+            step_m: None,
+            target_band: TargetBand::Raw,
+            ridge: 0.0,
+            detrend: false,
+            stabilise: false,
+            lpv_orders: None,
+        }
+    }
+}
+
 impl FitConfig {
     /// The grid of the fit, given the time rate it would otherwise use.
     pub fn grid(&self, rate_hz: f64) -> Grid {
         self.step_m.map_or(Grid::Time(rate_hz), Grid::Distance)
+    }
+
+    /// Input channels the structure sees: the base inputs, times the LPV
+    /// basis terms.
+    pub fn model_inputs(&self) -> usize {
+        self.inputs.len() * self.lpv_orders.map_or(1, |(s, m)| 1 + s + m)
+    }
+
+    /// Checks every field against its documented range (`ident::limits`)
+    /// without touching data, and returns the configuration: the
+    /// `ParamGuard` of linfa. Errors name the command-line flag and are
+    /// usage errors ([`IdentError::is_usage`]). [`fit`] checks too; call
+    /// this first to refuse bad usage before reading any data.
+    pub fn check(self) -> Result<FitConfig, IdentError> {
+        self.check_ref()?;
+        Ok(self)
+    }
+
+    /// [`FitConfig::check`] on a borrowed configuration.
+    pub fn check_ref(&self) -> Result<&FitConfig, IdentError> {
+        use limits::{check_range, param};
+        if self.inputs.is_empty() || self.inputs.len() > limits::MAX_INPUTS {
+            return Err(param(
+                "--input",
+                format!("({} given)", self.inputs.len()),
+                format!("a model needs 1 to {} inputs", limits::MAX_INPUTS),
+            ));
+        }
+        for (k, e) in self.inputs.iter().enumerate() {
+            if self.inputs[..k].iter().any(|o| o.text() == e.text()) {
+                return Err(param("--input", e.text(), "is given twice"));
+            }
+        }
+        if self.outputs.is_empty() {
+            return Err(param("--output", "(none given)", "a model needs at least one output"));
+        }
+        for (k, o) in self.outputs.iter().enumerate() {
+            if self.outputs[..k].contains(o) {
+                return Err(param("--output", o.symbol(), "is given twice"));
+            }
+        }
+        if let Some((speed, mass)) = self.lpv_orders {
+            for (flag, v) in [("--lpv-speed-order", speed), ("--lpv-mass-order", mass)] {
+                if v > limits::MAX_LPV_ORDER {
+                    return Err(param(flag, v, format!("must be at most {}", limits::MAX_LPV_ORDER)));
+                }
+            }
+        }
+        limits::check_orders_for(&self.structure, self.outputs.len())?;
+        self.structure.check(self.outputs.len(), self.model_inputs())?;
+        for (flag, v) in [("--train-from", self.from_m), ("--train-to", self.to_m)] {
+            if let Some(v) = v.filter(|v| !v.is_finite()) {
+                return Err(param(flag, v, "must be a finite chainage in m"));
+            }
+        }
+        if let (Some(from), Some(to)) = (self.from_m, self.to_m) {
+            if from >= to {
+                return Err(param("--train-to", to, format!("must be above --train-from {from}")));
+            }
+        }
+        if let Some(r) = self.rate_hz {
+            check_range("--rate", r, limits::MIN_RATE_HZ, limits::MAX_RATE_HZ, " Hz")?;
+        }
+        if let Some(s) = self.step_m {
+            check_range("--step-m", s, limits::MIN_STEP_M, limits::MAX_STEP_M, " m")?;
+        }
+        limits::check_ridge(self.ridge)?;
+        Ok(self)
     }
 }
 
@@ -475,11 +579,25 @@ pub fn segments_of(p: &Prepared, from_m: Option<f64>, to_m: Option<f64>, detrend
 
 /// The training recordings on the fit's grid, with their truth, in
 /// parallel; and the time rate the grid uses (`rate_hz`, or the first
-/// recording's own).
+/// recording's own). Within the default memory limit.
 pub fn prepare_training(
     recordings: &[(String, Recording)],
     cfg: &FitConfig,
 ) -> Result<(f64, Vec<Prepared>), IdentError> {
+    prepare_training_within(recordings, cfg, memory_limit_bytes(None))
+}
+
+/// [`prepare_training`] within `memory_limit` bytes: the configuration is
+/// checked, and the memory the fit would need (the signals on the new grid,
+/// whose length is rate x duration or distance / step, and at least one
+/// Gram and solve of the structure) is estimated from the recordings'
+/// lengths before anything is resampled.
+pub fn prepare_training_within(
+    recordings: &[(String, Recording)],
+    cfg: &FitConfig,
+    memory_limit: u64,
+) -> Result<(f64, Vec<Prepared>), IdentError> {
+    cfg.check_ref()?;
     let first = recordings
         .first()
         .ok_or_else(|| IdentError::NoData("no recordings given".into()))?;
@@ -487,6 +605,7 @@ pub fn prepare_training(
     if rate.is_nan() || rate <= 0.0 {
         return Err(IdentError::Invalid(format!("sample rate {rate} Hz must be positive")));
     }
+    preparation_memory(recordings, cfg, rate).check("the fit", memory_limit)?;
     let prepared = recordings
         .par_iter()
         .map(|(name, rec)| {
@@ -504,9 +623,192 @@ pub fn prepare_training(
     Ok((rate, prepared))
 }
 
-/// Fits a model to named recordings.
+/// Samples a recording has on `grid`, as [`prepare`] makes them (0 where
+/// the recording's rate or speed is unusable: preparing it fails anyway).
+fn grid_len(rec: &Recording, grid: Grid) -> f64 {
+    let n = rec.len();
+    if n == 0 {
+        return 0.0;
+    }
+    let len = match grid {
+        Grid::Time(rate) => {
+            let from = rec.meta.sample_rate_hz;
+            if (from - rate).abs() <= 1e-12 * from {
+                n as f64
+            } else {
+                ((n - 1) as f64 / from * rate + 1e-9).floor() + 1.0
+            }
+        }
+        Grid::Distance(step) => {
+            let run: f64 = (1..n)
+                .map(|k| 0.5 * (rec.speed[k] + rec.speed[k - 1]) * (rec.t[k] - rec.t[k - 1]))
+                .sum();
+            (run / step + 1e-9).floor() + 1.0
+        }
+    };
+    if len.is_nan() {
+        0.0
+    } else {
+        len
+    }
+}
+
+/// What lowers the signals' memory on this configuration's grid.
+fn signal_hint(cfg: &FitConfig) -> &'static str {
+    match (cfg.step_m, cfg.rate_hz) {
+        (Some(_), _) => "raise --step-m, or give less data",
+        (None, Some(_)) => "lower --rate, or give less data",
+        (None, None) => "give less data, or resample it with a lower --rate",
+    }
+}
+
+/// The fit's peak memory estimated before preparing: every recording's
+/// channels at its own rate and on the fit's grid (several copies: the
+/// evaluated channels, the resampled ones, the LPV expansion, the
+/// segments), the band-pass grids, and one Gram build and solve.
+fn preparation_memory(recordings: &[(String, Recording)], cfg: &FitConfig, rate: f64) -> MemoryEstimate {
+    let (ny, nu, nuk) = (cfg.outputs.len(), cfg.inputs.len(), cfg.model_inputs());
+    let k = nuk / nu.max(1);
+    let grid = cfg.grid(rate);
+    let (mut signals, mut longest) = (0.0, 0.0f64);
+    for (_, rec) in recordings {
+        let (n_in, n_out) = (rec.len() as f64, grid_len(rec, grid));
+        // Inputs and truth at the recording's rate, plus the distance run.
+        signals += 8.0 * (ny + nu + 1) as f64 * n_in;
+        // Resampled inputs and outputs, t, x, x_reported and speed, the
+        // expanded inputs, and the segments cut from them.
+        signals += 8.0 * (2 * ny + nu + 2 * nuk + 4) as f64 * n_out;
+        if cfg.lpv_orders.is_some() {
+            // One small vector of basis values per sample.
+            signals += n_out * (8 * k + 48) as f64;
+        }
+        if cfg.target_band.wavelengths().is_some() {
+            // A 0.25 m grid over the chainage span, with the filter's work.
+            let span = rec.x.last().copied().unwrap_or(0.0) - rec.x.first().copied().unwrap_or(0.0);
+            signals += 8.0 * 12.0 * (span.abs() / 0.25 + 1.0);
+        }
+        longest = longest.max(n_out);
+    }
+    let mut need = MemoryEstimate::default();
+    need.add("signals", signals, signal_hint(cfg));
+    let lower = format!("lower {}", order_flags(&cfg.structure));
+    let solve = solve_memory(ny, nuk, &cfg.structure, 1, longest as usize, &lower);
+    need.parts.extend(solve.parts);
+    need
+}
+
+/// The peak memory of building the Gram of `segments` segments (the longest
+/// `longest` samples) for `structure` and solving it: the Grams of
+/// [`gram_set_bytes`]; the per-block
+/// lagged correlations of the segments being summed; the normal matrix of
+/// one output with its factors; the companion matrix of the stability check.
+pub(crate) fn solve_memory(
+    ny: usize,
+    nu: usize,
+    structure: &Structure,
+    segments: usize,
+    longest: usize,
+    lower: &str,
+) -> MemoryEstimate {
+    let c = (ny + nu) as f64;
+    let lags = structure.max_lag(ny, nu) as f64 + 1.0;
+    let concurrent = rayon::current_num_threads().min(segments.max(1)) as f64;
+    let blocks = longest.div_ceil(super::gram::BLOCK).max(1) as f64;
+    let params = structure.parameter_counts(ny, nu).into_iter().max().unwrap_or(0) as f64;
+    let companion = (ny * structure.layout(ny, nu).a_len) as f64;
+    let mut need = MemoryEstimate::default();
+    need.add("Gram matrices", gram_set_bytes(ny, nu, structure, segments), lower);
+    need.add("lagged correlations", concurrent * blocks * lags * c * c * 8.0, lower);
+    need.add("normal equations", 6.0 * params * params * 8.0, lower);
+    need.add("stability check", 4.0 * companion * companion * 8.0, "lower --na");
+    need
+}
+
+/// Bytes of the Grams held while `segments` segments are summed: one per
+/// group of eight (the CPU backend's task size), all held until they are
+/// added to the total.
+pub(crate) fn gram_set_bytes(ny: usize, nu: usize, structure: &Structure, segments: usize) -> f64 {
+    let dim = (structure.max_lag(ny, nu) as f64 + 1.0) * (ny + nu) as f64;
+    (segments.div_ceil(8) + 1) as f64 * dim * dim * 8.0
+}
+
+/// Bytes of the segments' samples.
+pub(crate) fn data_bytes(segments: &[Segment]) -> f64 {
+    segments
+        .iter()
+        .map(|s| (s.y.len() + s.u.len()) as f64 * s.len() as f64 * 8.0)
+        .sum()
+}
+
+/// [`solve_memory`] for these segments.
+fn segment_memory(segments: &[Segment], structure: &Structure, lower: &str) -> MemoryEstimate {
+    let (ny, nu) = segments.first().map_or((0, 0), |s| (s.y.len(), s.u.len()));
+    let longest = segments.iter().map(Segment::len).max().unwrap_or(0);
+    solve_memory(ny, nu, structure, segments.len(), longest, lower)
+}
+
+/// Flags that shorten a structure's history.
+fn history_flags(structure: &Structure) -> &'static str {
+    match structure {
+        Structure::Arx { .. } => "--na/--nb/--nk",
+        Structure::Fir { .. } => "--lead/--lag",
+    }
+}
+
+/// Refuses training data that cannot determine the structure: no segment
+/// longer than the model's history (segments no longer than it are
+/// skipped, as they have no usable row), or fewer than
+/// [`MIN_ROWS_PER_PARAMETER`] usable rows per parameter of an output
+/// (warning below [`ADVISED_ROWS_PER_PARAMETER`]).
+/// `lower` names what reduces the parameters.
+pub(crate) fn check_rows(segments: &[Segment], structure: &Structure, lower: &str) -> Result<(), IdentError> {
+    let (ny, nu) = segments.first().map_or((0, 0), |s| (s.y.len(), s.u.len()));
+    let history = structure.max_lag(ny, nu);
+    let longest = segments.iter().map(Segment::len).max().unwrap_or(0);
+    if longest <= history {
+        return Err(IdentError::HistoryTooLong {
+            history,
+            longest,
+            lower: history_flags(structure).into(),
+        });
+    }
+    let rows: usize = segments.iter().map(|s| s.len().saturating_sub(history)).sum();
+    let params = structure.parameter_counts(ny, nu).into_iter().max().unwrap_or(0);
+    let need = params.saturating_mul(MIN_ROWS_PER_PARAMETER);
+    if rows < need {
+        return Err(IdentError::TooFewRows {
+            rows,
+            params,
+            need,
+            lower: lower.into(),
+        });
+    }
+    if rows < params.saturating_mul(ADVISED_ROWS_PER_PARAMETER) {
+        tracing::warn!(
+            "{rows} usable rows for {params} parameters per output: below {ADVISED_ROWS_PER_PARAMETER} \
+             per parameter the fit is noisy and its loss optimistic; give more data or lower {lower}"
+        );
+    }
+    Ok(())
+}
+
+/// Fits a model to named recordings within the default memory limit.
 pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Backend) -> Result<Model, IdentError> {
-    let (rate, prepared) = prepare_training(recordings, cfg)?;
+    fit_within(recordings, cfg, backend, memory_limit_bytes(None))
+}
+
+/// Fits a model to named recordings, refusing before any large allocation
+/// a configuration outside its ranges, data too short for the structure,
+/// and a job whose estimated memory exceeds `memory_limit` bytes; and,
+/// after the solve, a model that a model file could not hold (unstable
+/// without `stabilise`, non-finite or absurd coefficients).
+pub fn fit_within(
+    recordings: &[(String, Recording)],
+    cfg: &FitConfig,
+    backend: &dyn Backend,
+    memory_limit: u64,
+) -> Result<Model, IdentError> {
+    let (rate, prepared) = prepare_training_within(recordings, cfg, memory_limit)?;
     let lpv = cfg
         .lpv_orders
         .map(|(ps, pm)| lpv_basis(&prepared, recordings, ps, pm))
@@ -517,10 +819,20 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
             p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
         }
     }
+    let mean_speed = {
+        let s: Vec<f64> = prepared
+            .iter()
+            .flat_map(|p| p.speed.iter().copied())
+            .filter(|v| *v >= MIN_SPEED_MPS)
+            .collect();
+        (!s.is_empty()).then(|| s.iter().sum::<f64>() / s.len() as f64)
+    };
     let mut segments: Vec<Segment> = prepared
         .iter()
         .flat_map(|p| segments_of(p, cfg.from_m, cfg.to_m, cfg.detrend))
         .collect();
+    // The segments hold what the fit needs: the full signals go before the Gram is built.
+    drop(prepared);
     if cfg.reverse {
         segments = segments.into_iter().map(Segment::reversed).collect();
     }
@@ -530,28 +842,20 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
             cfg.from_m, cfg.to_m
         )));
     }
-    let core = fit_segments_with(backend, &segments, &cfg.structure, cfg.ridge)?;
+    let core = fit_segments_within(backend, &segments, &cfg.structure, cfg.ridge, memory_limit)?;
+    drop(segments);
     let mut poly = core.poly.clone();
     let rho = poly.spectral_radius();
     let mut stabilised = None;
     if rho >= 1.0 {
-        if cfg.stabilise {
-            let f = 0.995 / rho;
-            poly.contract_poles(f);
-            stabilised = Some(f);
-            tracing::warn!("fitted model is unstable (spectral radius {rho:.4}); poles contracted by {f:.4}");
-        } else {
-            tracing::warn!("fitted model is unstable (spectral radius {rho:.4}): its free run diverges; refit with --stabilise, lower orders or --ridge");
+        if !cfg.stabilise {
+            return Err(IdentError::Unstable(rho));
         }
+        let f = 0.995 / rho;
+        poly.contract_poles(f);
+        stabilised = Some(f);
+        tracing::warn!("fitted model is unstable (spectral radius {rho:.4}); poles contracted by {f:.4}");
     }
-    let mean_speed = {
-        let s: Vec<f64> = prepared
-            .iter()
-            .flat_map(|p| p.speed.iter().copied())
-            .filter(|v| *v >= MIN_SPEED_MPS)
-            .collect();
-        (!s.is_empty()).then(|| s.iter().sum::<f64>() / s.len() as f64)
-    };
     let masses: Vec<f64> = recordings.iter().map(|(_, r)| r.meta.mass_kg).collect();
     let mut model = Model {
         format: MODEL_FORMAT.to_string(),
@@ -594,6 +898,12 @@ pub fn fit(recordings: &[(String, Recording)], cfg: &FitConfig, backend: &dyn Ba
     };
     model.lpv = lpv;
     model.set_poly(&poly);
+    // What a model file must satisfy, a fit must too (stability is settled above).
+    model.check_fields().map_err(|what| {
+        IdentError::Invalid(format!(
+            "the fitted model is not usable ({what}); lower the orders or add --ridge"
+        ))
+    })?;
     Ok(model)
 }
 
@@ -712,16 +1022,9 @@ mod tests {
             structure: Structure::Fir { lead: 4, lag: 4 },
             inputs: vec![InputExpr::parse("acc_vert_left").expect("expr")],
             outputs: vec![Output::VertLeft],
-            reverse: false,
-            from_m: None,
-            to_m: None,
             rate_hz: Some(20.0),
             step_m,
-            target_band: TargetBand::Raw,
-            ridge: 0.0,
-            detrend: false,
-            stabilise: false,
-            lpv_orders: None,
+            ..FitConfig::default()
         }
     }
 

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 /// Samples per parallel work item when summing lagged correlations: the block
 /// of all channels stays in L2 cache while every lag is taken over it.
-const BLOCK: usize = 2048;
+pub(crate) const BLOCK: usize = 2048;
 
 /// Gram of every (lag, channel) pair of z for lags 0..=max_lag, summed over
 /// segments, each segment contributing rows t = max_lag .. n-1.

@@ -2,8 +2,9 @@
 //! the loss saturated): the losses of every nested ARX order from one
 //! factorisation, scored by validation loss, AIC, MDL and the saturation rule.
 
-use super::fit::{build_gram, channel_scales, Segment};
+use super::fit::{build_gram, channel_scales, check_rows, data_bytes, gram_set_bytes, solve_memory, Segment};
 use super::gram::LagGram;
+use super::limits::{self, memory_limit_bytes, param, MAX_LAG, MAX_NA};
 use super::solve::{nested_rss, prefix_solution};
 use super::structure::Structure;
 use super::IdentError;
@@ -44,8 +45,34 @@ pub struct OrderTable {
     pub criterion: Criterion,
 }
 
+/// Checks an order range `--orders lo..hi` with delay `--nk nk` for `ny`
+/// outputs against the documented ranges (1 <= lo <= hi <= [`MAX_NA`],
+/// outputs x hi within the stability check, nk <= [`MAX_LAG`]): a usage
+/// error, before any data is read.
+pub fn check_order_range(lo: usize, hi: usize, nk: usize, ny: usize) -> Result<(), IdentError> {
+    let range = format!("{lo}..{hi}");
+    if lo == 0 || hi < lo {
+        return Err(param("--orders", range, "must satisfy 1 <= A <= B"));
+    }
+    if hi > MAX_NA {
+        return Err(param("--orders", range, format!("B must be at most {MAX_NA}")));
+    }
+    if !limits::companion_fits(ny, hi) {
+        return Err(param(
+            "--orders",
+            range,
+            format!("B with {ny} outputs must be at most {}", limits::MAX_COMPANION / ny),
+        ));
+    }
+    if nk > MAX_LAG {
+        return Err(param("--nk", nk, format!("must be at most {MAX_LAG}")));
+    }
+    Ok(())
+}
+
 /// Scores ARX orders na = nb = k (k = lo..=hi, fixed nk) for every output at
-/// once. `validation` may be empty (then the validation criterion is refused).
+/// once, within the default memory limit. `validation` may be empty (then
+/// the validation criterion is refused).
 pub fn select_arx_order(
     training: &[Segment],
     validation: &[Segment],
@@ -54,11 +81,24 @@ pub fn select_arx_order(
     nk: usize,
     criterion: Criterion,
 ) -> Result<OrderTable, IdentError> {
-    if lo == 0 || hi < lo {
-        return Err(IdentError::Invalid(format!(
-            "order range {lo}..{hi} must satisfy 1 <= A <= B"
-        )));
-    }
+    select_arx_order_within(training, validation, lo, hi, nk, criterion, memory_limit_bytes(None))
+}
+
+/// [`select_arx_order`] within `memory_limit` bytes. Before any Gram is
+/// built: the range is checked ([`check_order_range`]), the training data
+/// against the top order's history and rows per parameter, and the memory
+/// of both Grams and the top order's factorisation against the limit.
+pub fn select_arx_order_within(
+    training: &[Segment],
+    validation: &[Segment],
+    lo: usize,
+    hi: usize,
+    nk: usize,
+    criterion: Criterion,
+    memory_limit: u64,
+) -> Result<OrderTable, IdentError> {
+    let ny = training.first().map_or(0, |s| s.y.len());
+    check_order_range(lo, hi, nk, ny)?;
     if criterion == Criterion::Validation && validation.is_empty() {
         return Err(IdentError::Invalid(
             "the validation criterion needs data outside the training window".into(),
@@ -69,6 +109,34 @@ pub fn select_arx_order(
         .ok_or_else(|| IdentError::NoData("no training segments".into()))?;
     let (ny, nu) = (first.y.len(), first.u.len());
     let top = Structure::arx_scalar(ny, nu, hi, hi, nk);
+    top.check(ny, nu)?;
+    if training
+        .iter()
+        .chain(validation)
+        .any(|s| s.y.len() != ny || s.u.len() != nu)
+    {
+        return Err(IdentError::Invalid(
+            "segments differ in their numbers of channels".into(),
+        ));
+    }
+    let lower = "the top of --orders";
+    check_rows(training, &top, lower)?;
+    let longest = training.iter().chain(validation).map(Segment::len).max().unwrap_or(0);
+    let mut need = solve_memory(ny, nu, &top, training.len(), longest, lower);
+    // The validation Gram is built while the training one is held.
+    if !validation.is_empty() {
+        need.add(
+            "validation Gram matrices",
+            gram_set_bytes(ny, nu, &top, validation.len()),
+            lower,
+        );
+    }
+    need.add(
+        "segments",
+        data_bytes(training) + data_bytes(validation),
+        "give less data",
+    );
+    need.check("order selection", memory_limit)?;
     let max_lag = top.max_lag(ny, nu);
     let (sy, su) = channel_scales(training);
     let g = build_gram(&CpuBackend, training, max_lag, &sy, &su)?;
@@ -77,11 +145,6 @@ pub fn select_arx_order(
     } else {
         Some(build_gram(&CpuBackend, validation, max_lag, &sy, &su)?)
     };
-    if g.rows == 0 {
-        return Err(IdentError::NoData(
-            "training segments are shorter than the largest order".into(),
-        ));
-    }
     let designs = top.designs(ny, nu);
     let mut rows: Vec<OrderRow> = (lo..=hi)
         .map(|k| OrderRow {

@@ -34,6 +34,15 @@ pub enum Structure {
     Fir { lead: usize, lag: usize },
 }
 
+/// Sizes of a fitted model's coefficient arrays: A_1..A_{a_len}, and B at
+/// input lags `b_first_lag .. b_first_lag + b_len`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Layout {
+    pub a_len: usize,
+    pub b_first_lag: i64,
+    pub b_len: usize,
+}
+
 /// One regressor or target: channel index into z and lag in samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub struct Term {
@@ -82,23 +91,96 @@ impl Structure {
             shape("nb", nb, ny, nu)?;
             shape("nk", nk, ny, nu)?;
         }
-        for (i, d) in self.designs(ny, nu).iter().enumerate() {
-            if d.terms.is_empty() {
-                return Err(StructureError::Empty(i));
-            }
+        if let Some(i) = self.parameter_counts(ny, nu).iter().position(|p| *p == 0) {
+            return Err(StructureError::Empty(i));
         }
         Ok(())
     }
 
+    /// The coefficient arrays a fit of this structure writes (the model
+    /// file's `coefficients`), sized from the orders alone.
+    pub fn layout(&self, ny: usize, nu: usize) -> Layout {
+        match self {
+            Structure::Arx { na, nb, nk } => {
+                let b_first = nk.iter().flatten().copied().min().unwrap_or(0) as i64;
+                let pairs = || nb.iter().zip(nk).take(ny).flat_map(|(b, k)| b.iter().zip(k).take(nu));
+                // Without any input term B is one zero matrix at the first delay.
+                let b_last = pairs()
+                    .filter(|(b, _)| **b > 0)
+                    .map(|(b, k)| (k + b - 1) as i64)
+                    .max()
+                    .unwrap_or(b_first);
+                Layout {
+                    a_len: na.iter().flatten().copied().max().unwrap_or(0),
+                    b_first_lag: b_first,
+                    b_len: (b_last - b_first + 1).max(0) as usize,
+                }
+            }
+            Structure::Fir { lead, lag } => Layout {
+                a_len: 0,
+                b_first_lag: -(*lead as i64),
+                b_len: lead + lag + 1,
+            },
+        }
+    }
+
+    /// Whether coefficient (output `i`, input `j`) of B at input lag `lag`
+    /// belongs to the structure; entries outside it are zero in a fit.
+    pub fn has_input_term(&self, i: usize, j: usize, lag: i64) -> bool {
+        match self {
+            Structure::Arx { nb, nk, .. } => {
+                let first = nk[i][j] as i64;
+                (first..first + nb[i][j] as i64).contains(&lag)
+            }
+            Structure::Fir { lead, lag: behind } => (-(*lead as i64)..=*behind as i64).contains(&lag),
+        }
+    }
+
+    /// Whether coefficient (output `i`, output `j`) of A_k belongs to the
+    /// structure.
+    pub fn has_output_term(&self, i: usize, j: usize, k: usize) -> bool {
+        match self {
+            Structure::Arx { na, .. } => (1..=na[i][j]).contains(&k),
+            Structure::Fir { .. } => false,
+        }
+    }
+
+    /// Regressors of each output's design, counted without building the
+    /// designs (so that it can size a job before anything is allocated).
+    /// An ARX structure must have the shape [`Structure::check`] asks for.
+    pub fn parameter_counts(&self, ny: usize, nu: usize) -> Vec<usize> {
+        (0..ny)
+            .map(|i| match self {
+                Structure::Arx { na, nb, .. } => {
+                    na[i].iter().fold(0usize, |s, v| s.saturating_add(*v))
+                        + nb[i].iter().fold(0usize, |s, v| s.saturating_add(*v))
+                }
+                Structure::Fir { lead, lag } => nu.saturating_mul(lead.saturating_add(*lag).saturating_add(1)),
+            })
+            .collect()
+    }
+
     /// The largest lag any term or target uses: the history each segment
-    /// spends before its first scored sample.
+    /// spends before its first scored sample. Computed from the orders
+    /// (equal to the largest lag of [`Structure::designs`]) without
+    /// allocating.
     pub fn max_lag(&self, ny: usize, nu: usize) -> usize {
-        self.designs(ny, nu)
-            .iter()
-            .flat_map(|d| d.terms.iter().chain(std::iter::once(&d.target)))
-            .map(|t| t.lag)
-            .max()
-            .unwrap_or(0)
+        match self {
+            Structure::Arx { na, nb, nk } => {
+                let ar = na.iter().take(ny).flatten().copied().max().unwrap_or(0);
+                let input = nb
+                    .iter()
+                    .zip(nk)
+                    .take(ny)
+                    .flat_map(|(b, k)| b.iter().zip(k).take(nu))
+                    .filter(|(b, _)| **b > 0)
+                    .map(|(b, k)| k.saturating_add(*b - 1))
+                    .max()
+                    .unwrap_or(0);
+                ar.max(input)
+            }
+            Structure::Fir { lead, lag } => lead.saturating_add(*lag),
+        }
     }
 
     /// Per output, the target and its regressors. For ARX the time frame is
@@ -188,5 +270,37 @@ mod tests {
             nk: vec![vec![1]],
         };
         assert!(matches!(bad.check(1, 1), Err(StructureError::Shape { name: "nb", .. })));
+    }
+
+    /// The counted parameters and history equal those of the designs.
+    #[test]
+    fn counts_and_history_without_designs_equal_the_designs() {
+        let mixed = Structure::Arx {
+            na: vec![vec![2, 0], vec![1, 3]],
+            nb: vec![vec![0, 4, 1], vec![2, 0, 0]],
+            nk: vec![vec![9, 1, 3], vec![0, 7, 2]],
+        };
+        let cases = [
+            (mixed, 2, 3),
+            (Structure::arx_scalar(3, 3, 10, 10, 1), 3, 3),
+            (Structure::arx_scalar(1, 2, 0, 3, 5), 1, 2),
+            (Structure::arx_scalar(2, 1, 4, 0, 0), 2, 1),
+            (Structure::Fir { lead: 3, lag: 0 }, 2, 4),
+            (Structure::Fir { lead: 0, lag: 0 }, 1, 1),
+        ];
+        for (s, ny, nu) in cases {
+            let designs = s.designs(ny, nu);
+            let counts: Vec<usize> = designs.iter().map(|d| d.terms.len()).collect();
+            assert_eq!(s.parameter_counts(ny, nu), counts, "{s:?}");
+            let lag = designs
+                .iter()
+                .flat_map(|d| d.terms.iter().chain(std::iter::once(&d.target)))
+                .map(|t| t.lag)
+                .max()
+                .unwrap_or(0);
+            assert_eq!(s.max_lag(ny, nu), lag, "{s:?}");
+        }
+        let none = Structure::arx_scalar(2, 1, 0, 0, 1);
+        assert_eq!(none.check(2, 1), Err(StructureError::Empty(0)));
     }
 }
