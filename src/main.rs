@@ -9,7 +9,7 @@ use fleetgeom::compute::{self, Backend, DeviceRequest};
 use fleetgeom::data::outputs::{check_distinct, FolderKind, Inputs};
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::fit::FitConfig;
-use fleetgeom::ident::order::{select_arx_order, Criterion};
+use fleetgeom::ident::order::Criterion;
 use fleetgeom::ident::{self, InputExpr, Model, Output, Structure, TargetBand};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -29,6 +29,10 @@ struct Cli {
     /// Hide progress bars (they are also hidden when stderr is not a terminal).
     #[arg(long, global = true)]
     quiet: bool,
+    /// Memory limit for a job, bytes (default: half the physical memory); a
+    /// job whose estimated need exceeds it is refused before it starts.
+    #[arg(long, global = true, value_name = "BYTES")]
+    max_memory: Option<u64>,
     /// More log output (-v info, -vv debug); FLEETGEOM_LOG overrides.
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
     verbose: u8,
@@ -475,7 +479,11 @@ fn main() -> ExitCode {
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(cli))) {
         Ok(Ok(code)) => code,
         Ok(Err(e)) => {
-            let usage = e.downcast_ref::<Usage>().is_some();
+            let usage = e.chain().any(|c| {
+                c.downcast_ref::<Usage>().is_some()
+                    || c.downcast_ref::<ident::IdentError>()
+                        .is_some_and(ident::IdentError::is_usage)
+            });
             eprintln!("{}: {}", if usage { "usage" } else { "error" }, error_line(&e));
             ExitCode::from(if usage { 2 } else { 1 })
         }
@@ -599,7 +607,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Track(TrackCommand::Synth(a)) => cmd_synth(a),
         Command::Simulate(a) => cmd_simulate(a, cli.quiet),
         Command::Vehicle(VehicleCommand::Modes { vehicle, speed }) => cmd_modes(&vehicle, speed),
-        Command::Fit(a) => cmd_fit(a, cli.quiet),
+        Command::Fit(a) => cmd_fit(a, ident::memory_limit_bytes(cli.max_memory), cli.quiet),
         Command::Estimate(a) => cmd_estimate(a, cli.quiet),
         Command::Validate(a) => cmd_validate(a, cli.quiet),
         Command::Uncertainty(a) => cmd_uncertainty(a, cli.quiet),
@@ -740,18 +748,13 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
     Ok((lo, hi))
 }
 
-fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
+fn cmd_fit(a: FitArgs, memory_limit: u64, quiet: bool) -> Result<()> {
     let orders = a.orders.as_deref().map(parse_range).transpose()?;
     if orders.is_some() && a.structure != StructureKind::Arx {
         usage!("--orders selects ARX orders; use it with --structure arx");
     }
     let paths = expand_paths(&a.data);
     Inputs::new(a.data.iter().chain(&paths).map(PathBuf::as_path)).check_file(&a.out)?;
-    let backend = a.device.open()?;
-    let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
-    report_failures(&failed, ok.len())?;
-    let recs: Vec<(String, fleetgeom::data::Recording)> =
-        ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
     let inputs = if let Some(l) = &a.layout {
         fleetgeom::vehicle::layout_inputs(l)
             .with_context(|| {
@@ -774,7 +777,7 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         a.outputs.iter().map(|s| Output::parse(s)).collect::<Result<_, _>>()?
     };
     let (ny, nu) = (outputs.len(), inputs.len());
-    let mut cfg = FitConfig {
+    let cfg = FitConfig {
         structure: match a.structure {
             StructureKind::Arx => Structure::arx_scalar(ny, nu, a.na, a.nb, a.nk),
             StructureKind::Fir => Structure::Fir {
@@ -795,8 +798,18 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         stabilise: a.stabilise,
         lpv_orders: (a.lpv_speed_order + a.lpv_mass_order > 0).then_some((a.lpv_speed_order, a.lpv_mass_order)),
     };
+    // Every parameter is checked before any file is read.
+    let mut cfg = cfg.check()?;
     if let Some((lo, hi)) = orders {
-        let table = order_table(&recs, &cfg, lo, hi, a.nk, a.criterion)?;
+        ident::order::check_order_range(lo, hi, a.nk, ny)?;
+    }
+    let backend = a.device.open()?;
+    let (ok, failed) = run_each(&paths, "reading", quiet, |p| read_recording(p, Projection::All));
+    report_failures(&failed, ok.len())?;
+    let recs: Vec<(String, fleetgeom::data::Recording)> =
+        ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
+    if let Some((lo, hi)) = orders {
+        let table = order_table(&recs, &cfg, lo, hi, a.nk, a.criterion, memory_limit)?;
         println!("order  params  train loss   valid loss          AIC          MDL");
         for row in &table.rows {
             let mark = if row.order == table.chosen { " <" } else { "" };
@@ -809,7 +822,7 @@ fn cmd_fit(a: FitArgs, quiet: bool) -> Result<()> {
         println!("chosen order {} by {:?}", table.chosen, table.criterion);
         cfg.structure = Structure::arx_scalar(ny, nu, table.chosen, table.chosen, a.nk);
     }
-    let model = ident::fit(&recs, &cfg, backend.as_ref())?;
+    let model = ident::fit_within(&recs, &cfg, backend.as_ref(), memory_limit)?;
     model.save(&a.out)?;
     println!("wrote {} ({})", a.out.display(), model.describe());
     println!(
@@ -848,11 +861,12 @@ fn order_table(
     hi: usize,
     nk: usize,
     criterion: Criterion,
+    memory_limit: u64,
 ) -> Result<ident::order::OrderTable> {
-    use fleetgeom::ident::fit::{prepare_training, segments_of};
+    use fleetgeom::ident::fit::{prepare_training_within, segments_of};
     let mut train = Vec::new();
     let mut valid = Vec::new();
-    for p in prepare_training(recs, cfg)?.1 {
+    for p in prepare_training_within(recs, cfg, memory_limit)?.1 {
         train.extend(segments_of(&p, cfg.from_m, cfg.to_m, cfg.detrend));
         if cfg.from_m.is_some() || cfg.to_m.is_some() {
             valid.extend(segments_of(&p, None, cfg.from_m, cfg.detrend));
@@ -869,7 +883,15 @@ fn order_table(
     } else {
         criterion
     };
-    Ok(select_arx_order(&train, &valid, lo, hi, nk, criterion)?)
+    Ok(ident::order::select_arx_order_within(
+        &train,
+        &valid,
+        lo,
+        hi,
+        nk,
+        criterion,
+        memory_limit,
+    )?)
 }
 
 fn output_path(out: &Path, roots: &[PathBuf], file: &Path) -> PathBuf {
