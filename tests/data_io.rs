@@ -518,7 +518,7 @@ fn track_values_outside_plausible_ranges_are_refused() {
         .to_string();
     assert!(
         e.contains(
-            "spike.parquet: column `vert_left` row 42: -1e300 mm is outside the plausible range -500..500 mm \
+            "spike.parquet: column `vert_left` row 42: -1e300 mm is outside the plausible range -1000..1000 mm \
              (1 of 200 samples outside)"
         ),
         "{e}"

@@ -43,13 +43,14 @@ pub const SPEED: Plausible = Plausible {
     unit: "m/s",
 };
 
-/// Rail irregularities (truth `irr_*`, Track files), mm: +-500. The
-/// immediate-action limits of EN 13848-5 are a few tens of mm, and even the
-/// long-wavelength content of a synthetic track stays within about 100 mm;
-/// half a metre is no longer a track geometry.
+/// Rail irregularities (truth `irr_*`, Track files), mm: +-1000. The
+/// immediate-action limits of EN 13848-5 are a few tens of mm; the roughest
+/// synthetic class (`fra1`) peaks near 220 mm over 200 km (rms 50 mm), and
+/// the limit leaves room for longer wavelengths than the synthesis uses. A
+/// metre is no longer a track geometry, and a column in um lands outside.
 pub const IRREGULARITY: Plausible = Plausible {
-    lo: -500.0,
-    hi: 500.0,
+    lo: -1000.0,
+    hi: 1000.0,
     unit: "mm",
 };
 
