@@ -202,3 +202,242 @@ fn bad_evaluation_files_are_named_and_explained() {
     let err = run_file(&plain, &CpuBackend, &|_| {}).expect_err("no eval table");
     assert!(err.to_string().contains("[eval]"), "{err}");
 }
+
+/// Two constant-speed runs at 20 Hz over one line: 20 m/s (samples 1 m
+/// apart) and 12.5 m/s (0.625 m apart).
+const RUNS: &str = r#"
+name = "grid"
+
+[[line]]
+id = "l"
+length_m = 1400.0
+spectrum = "fra6"
+seed = 5
+wavelength_max_m = 60.0
+
+[[vehicle]]
+id = "car"
+preset = "e2"
+
+[[run]]
+line = "l"
+vehicle = "car"
+date = "2026-01-01"
+run_id = "fast"
+speed_mps = 20.0
+length_m = 1300.0
+sample_rate_hz = 20.0
+
+[[run]]
+line = "l"
+vehicle = "car"
+date = "2026-01-01"
+run_id = "slow"
+speed_mps = 12.5
+length_m = 1300.0
+sample_rate_hz = 20.0
+"#;
+
+fn runs() -> Vec<(String, fleetgeom::data::Recording)> {
+    let s = fleetgeom::sim::scenario::Scenario::from_toml(RUNS).expect("scenario");
+    fleetgeom::sim::scenario::simulate_runs(&s, &|_| true, &|| {}).expect("simulation")
+}
+
+fn fir(step_m: Option<f64>) -> fleetgeom::ident::FitConfig {
+    use fleetgeom::ident::{thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+    FitConfig {
+        structure: Structure::Fir { lead: 10, lag: 10 },
+        inputs: thesis_inputs(),
+        outputs: thesis_outputs(),
+        reverse: false,
+        from_m: Some(150.0),
+        to_m: None,
+        rate_hz: None,
+        step_m,
+        target_band: TargetBand::Raw,
+        ridge: 0.0,
+        detrend: false,
+        stabilise: false,
+        lpv_orders: None,
+    }
+}
+
+/// Plain RMS of `e - a` over the pairs where both are finite.
+fn naive_rms(a: &[f64], e: &[f64]) -> f64 {
+    let d: Vec<f64> = a
+        .iter()
+        .zip(e)
+        .filter(|(a, e)| a.is_finite() && e.is_finite())
+        .map(|(a, e)| e - a)
+        .collect();
+    (d.iter().map(|v| v * v).sum::<f64>() / d.len() as f64).sqrt()
+}
+
+/// Linear interpolation at `x` of `ys` given at the increasing `xs`, NaN
+/// outside, written here independently of the library's.
+fn lerp(xs: &[f64], ys: &[f64], x: f64) -> f64 {
+    if x < xs[0] || x > xs[xs.len() - 1] {
+        return f64::NAN;
+    }
+    let j = (1..xs.len()).find(|&j| xs[j] >= x).unwrap_or(xs.len() - 1);
+    if xs[j] == x {
+        return ys[j];
+    }
+    let f = (x - xs[j - 1]) / (xs[j] - xs[j - 1]);
+    ys[j - 1] * (1.0 - f) + ys[j] * f
+}
+
+#[test]
+fn validate_scores_at_the_recordings_own_samples() {
+    use fleetgeom::assess::validate::{score, validate, ValidateConfig};
+    use fleetgeom::track::bands::{en_band, Band};
+    let all = runs();
+    let fast = vec![all[0].clone()];
+    let rec = &fast[0].1;
+    let model = fleetgeom::ident::fit(&fast, &fir(None), &CpuBackend).expect("fit");
+    let cfg = ValidateConfig {
+        from_m: Some(200.0),
+        ..ValidateConfig::default()
+    };
+    let inside: Vec<usize> = (0..rec.x.len()).filter(|&k| rec.x[k] >= 200.0).collect();
+    let truth = rec.truth.as_ref().expect("simulated truth");
+
+    // An error that alternates sign sample to sample (plus a 7 m wave, in
+    // D1) on every sample: interpolating to a finer grid would average the
+    // alternation away between samples and flatter the RMS.
+    let mut est = model.estimate(rec, "fast").expect("estimate");
+    let err: Vec<f64> = rec
+        .x
+        .iter()
+        .enumerate()
+        .map(|(k, x)| if k % 2 == 0 { 0.5 } else { -0.5 } + 0.3 * (std::f64::consts::TAU * x / 7.0).sin())
+        .collect();
+    let targets: Vec<Vec<f64>> = model.outputs.iter().map(|o| o.truth(truth)).collect();
+    est.values = targets
+        .iter()
+        .map(|t| t.iter().zip(&err).map(|(t, e)| t + e).collect())
+        .collect();
+    let (rep, series) = score(&model, "m", &fast, vec![Ok(est)], &cfg).expect("score");
+    for (o, t) in model.outputs.iter().zip(&targets) {
+        let c = &rep.channels[o.symbol()];
+        let a: Vec<f64> = inside.iter().map(|&k| t[k]).collect();
+        let e: Vec<f64> = inside.iter().map(|&k| t[k] + err[k]).collect();
+        let want = naive_rms(&a, &e);
+        assert!(
+            (c.broadband.rms_mm - want).abs() < 1e-12,
+            "{}: report {} vs {want} at the samples",
+            o.symbol(),
+            c.broadband.rms_mm
+        );
+        // D1 of both on the recording's own samples, 1 m apart
+        let (a1, e1) = (en_band(&a, 1.0, Band::D1), en_band(&e, 1.0, Band::D1));
+        let want1 = naive_rms(&a1, &e1);
+        assert!(
+            (c.d1.rms_mm - want1).abs() < 1e-6 * want1,
+            "{}: d1 {} vs {want1}",
+            o.symbol(),
+            c.d1.rms_mm
+        );
+        // 0.25 s slots of 5 samples, counted here directly
+        let thr = c.warning.threshold_mm;
+        let (mut tp, mut fp, mut fn_, mut tn) = (0, 0, 0, 0);
+        for (sa, se) in a.chunks_exact(5).zip(e.chunks_exact(5)) {
+            let abnormal = sa.iter().any(|v| v.abs() > thr);
+            let warns = se.iter().any(|v| v.abs() > thr);
+            match (abnormal, warns) {
+                (true, true) => tp += 1,
+                (false, true) => fp += 1,
+                (true, false) => fn_ += 1,
+                (false, false) => tn += 1,
+            }
+        }
+        let w = &c.warning;
+        assert_eq!((w.tp, w.fp, w.fn_, w.tn), (tp, fp, fn_, tn), "{}", o.symbol());
+        assert_eq!(w.slot_s, 0.25);
+        assert_eq!(series[o.symbol()].slots.len(), a.len() / 5);
+    }
+
+    // The model's real estimate, on the recording's samples
+    let (rep, _) = validate(&model, "m", &fast, &cfg, &CpuBackend).expect("validate");
+    let est = model.estimate(rec, "fast").expect("estimate");
+    for (i, o) in model.outputs.iter().enumerate() {
+        let a: Vec<f64> = inside.iter().map(|&k| targets[i][k]).collect();
+        let e: Vec<f64> = inside.iter().map(|&k| est.values[i][k]).collect();
+        let want = naive_rms(&a, &e);
+        let got = rep.channels[o.symbol()].broadband.rms_mm;
+        assert!((got - want).abs() < 1e-12, "{}: {got} vs {want}", o.symbol());
+    }
+
+    // A chainage-grid model's estimate is interpolated to the samples; the
+    // truth is not touched.
+    let chain = fleetgeom::ident::fit(&fast, &fir(Some(0.5)), &CpuBackend).expect("fit on a 0.5 m grid");
+    let (rep, _) = validate(&chain, "m", &fast, &cfg, &CpuBackend).expect("validate");
+    let est = chain.estimate(rec, "fast").expect("estimate");
+    assert_ne!(est.x.len(), rec.x.len(), "the estimate is on its own grid");
+    for (i, o) in chain.outputs.iter().enumerate() {
+        let a: Vec<f64> = inside.iter().map(|&k| targets[i][k]).collect();
+        let e: Vec<f64> = inside.iter().map(|&k| lerp(&est.x, &est.values[i], rec.x[k])).collect();
+        let want = naive_rms(&a, &e);
+        let got = rep.channels[o.symbol()].broadband.rms_mm;
+        assert!((got - want).abs() < 1e-12, "{}: {got} vs {want}", o.symbol());
+    }
+}
+
+#[test]
+fn runs_at_different_speeds_are_band_filtered_at_their_own_spacing() {
+    use fleetgeom::assess::validate::{score, ValidateConfig};
+    use fleetgeom::track::bands::{en_band, Band};
+    let all = runs();
+    let model = fleetgeom::ident::fit(&all[..1], &fir(None), &CpuBackend).expect("fit");
+    let cfg = ValidateConfig {
+        from_m: Some(200.0),
+        ..ValidateConfig::default()
+    };
+    // estimate = truth + a 5 m wave (D1) + a 40 m wave (D2), unmasked
+    let wave = |x: f64| 0.4 * (std::f64::consts::TAU * x / 5.0).sin() + 0.6 * (std::f64::consts::TAU * x / 40.0).sin();
+    let mut estimates = Vec::new();
+    let mut pooled = [
+        (Vec::new(), Vec::new()),
+        (Vec::new(), Vec::new()),
+        (Vec::new(), Vec::new()),
+    ];
+    for ((name, rec), speed) in all.iter().zip([20.0, 12.5]) {
+        let truth = rec.truth.as_ref().expect("truth");
+        let t = model.outputs[0].truth(truth);
+        let mut est = model.estimate(rec, name).expect("estimate");
+        est.values = model
+            .outputs
+            .iter()
+            .map(|o| o.truth(truth).iter().zip(&rec.x).map(|(v, x)| v + wave(*x)).collect())
+            .collect();
+        estimates.push(Ok(est));
+        let inside: Vec<usize> = (0..rec.x.len()).filter(|&k| rec.x[k] >= 200.0).collect();
+        let a: Vec<f64> = inside.iter().map(|&k| t[k]).collect();
+        let e: Vec<f64> = inside.iter().map(|&k| t[k] + wave(rec.x[k])).collect();
+        let dx = speed / 20.0;
+        for ((pa, pe), p) in [
+            (a.clone(), e.clone()),
+            (en_band(&a, dx, Band::D1), en_band(&e, dx, Band::D1)),
+            (en_band(&a, dx, Band::D2), en_band(&e, dx, Band::D2)),
+        ]
+        .into_iter()
+        .zip(pooled.iter_mut())
+        {
+            p.0.extend(pa);
+            p.1.extend(pe);
+        }
+    }
+    let (rep, _) = score(&model, "m", &all, estimates, &cfg).expect("score");
+    let c = &rep.channels[model.outputs[0].symbol()];
+    for (got, (a, e), what) in [
+        (c.broadband.rms_mm, &pooled[0], "broadband"),
+        (c.d1.rms_mm, &pooled[1], "d1"),
+        (c.d2.rms_mm, &pooled[2], "d2"),
+    ] {
+        let want = naive_rms(a, e);
+        assert!((got - want).abs() < 1e-6 * want, "{what}: {got} vs {want}");
+    }
+    // D1 holds the 5 m wave (RMS 0.4/sqrt 2), D2 the 40 m one (0.6/sqrt 2)
+    assert!((c.d1.rms_mm - 0.4 / 2f64.sqrt()).abs() < 0.02, "{}", c.d1.rms_mm);
+    assert!((c.d2.rms_mm - 0.6 / 2f64.sqrt()).abs() < 0.03, "{}", c.d2.rms_mm);
+}

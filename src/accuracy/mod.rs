@@ -11,7 +11,7 @@ mod spec;
 pub use spec::{EvalSpec, LayoutSpec, MethodSpec};
 
 use crate::assess::report::ValidationReport;
-use crate::assess::validate::{score, validate, warning_slot, ValidateConfig};
+use crate::assess::validate::{score, validate, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::Recording;
 use crate::ident::fit::MIN_SPEED_MPS;
@@ -19,6 +19,7 @@ use crate::ident::{fit, InputExpr, Model};
 use crate::sim::scenario::{simulate_runs, Scenario};
 use serde::Serialize;
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
@@ -271,7 +272,6 @@ fn run_method(
             (scored, fit_size(first))
         }
     };
-    let slot = warning_slot(valid, vcfg).map_err(|e| e.to_string())?;
     let near_threshold_share = report
         .channels
         .iter()
@@ -280,7 +280,7 @@ fn run_method(
             let share = near_threshold(
                 &s.actual,
                 &s.estimate,
-                slot.samples,
+                &s.slots,
                 c.warning.threshold_mm,
                 c.broadband.rms_mm,
             );
@@ -305,23 +305,24 @@ fn fit_size(m: &Model) -> (usize, usize) {
     (per_output, m.training.samples)
 }
 
-/// Share of full slots (pairs with both values finite, as in the warning
-/// test) whose true peak |actual| lies within `band` of `threshold`.
-fn near_threshold(actual: &[f64], estimate: &[f64], slot: usize, threshold: f64, band: f64) -> f64 {
-    let (mut near, mut slots) = (0usize, 0usize);
-    for (a, e) in actual.chunks_exact(slot).zip(estimate.chunks_exact(slot)) {
-        let peak = a
+/// Share of the warning test's slots (those holding pairs with both values
+/// finite, as in the test) whose true peak |actual| lies within `band` of
+/// `threshold`.
+fn near_threshold(actual: &[f64], estimate: &[f64], slots: &[Range<usize>], threshold: f64, band: f64) -> f64 {
+    let (mut near, mut counted) = (0usize, 0usize);
+    for r in slots {
+        let peak = actual[r.clone()]
             .iter()
-            .zip(e)
+            .zip(&estimate[r.clone()])
             .filter(|(x, y)| x.is_finite() && y.is_finite())
             .map(|(x, _)| x.abs())
             .fold(f64::NAN, f64::max);
         if peak.is_finite() {
-            slots += 1;
+            counted += 1;
             near += usize::from((peak - threshold).abs() <= band);
         }
     }
-    near as f64 / slots.max(1) as f64
+    near as f64 / counted.max(1) as f64
 }
 
 fn summary(s: &Scenario, lines: &[String], runs: &[(String, Recording)]) -> DataSummary {

@@ -7,7 +7,7 @@ use std::fmt::Write;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::metrics::{en_band_masked, metrics, Metrics, MetricsError};
+use super::metrics::{en_band_masked, metrics, Metrics, MetricsError, DEFAULT_MAX_LAG_M};
 use super::warning::{warning_test, Slot, WarningError, WarningTable};
 use crate::track::bands::Band;
 
@@ -39,10 +39,44 @@ pub struct ChannelReport {
     pub warning: WarningTable,
 }
 
-/// Report of one channel: metrics on the signals as given and after the D1
-/// and D2 band filters (both signals masked wherever either is, gaps bridged
-/// alike, masked samples kept masked), and the warning test on the signals
-/// as given.
+/// One run of one channel as scored: truth and estimate at the run's own
+/// sample positions (uniform in time), the mean distance between them, and
+/// the run's warning slot.
+#[derive(Debug, Clone, Copy)]
+pub struct RunPair<'a> {
+    pub actual: &'a [f64],
+    /// NaN where masked.
+    pub estimate: &'a [f64],
+    /// Mean sample spacing, m: the run's length over its sample steps.
+    pub step_m: f64,
+    pub slot: Slot,
+}
+
+/// NaN samples laid between runs when they are scored as one sequence: more
+/// than the lag search reaches at the finest spacing, so that no shifted
+/// pair mixes two runs.
+pub fn run_gap(runs: &[RunPair]) -> usize {
+    let finest = runs.iter().map(|r| r.step_m).fold(f64::INFINITY, f64::min);
+    if finest.is_finite() && finest > 0.0 {
+        (DEFAULT_MAX_LAG_M / finest).ceil() as usize + 1
+    } else {
+        0
+    }
+}
+
+/// The parts laid end to end with `gap` NaN samples between them.
+pub fn join_runs<'a>(parts: impl IntoIterator<Item = &'a [f64]>, gap: usize) -> Vec<f64> {
+    let mut out = Vec::new();
+    for (k, p) in parts.into_iter().enumerate() {
+        if k > 0 {
+            out.extend(std::iter::repeat_n(f64::NAN, gap));
+        }
+        out.extend_from_slice(p);
+    }
+    out
+}
+
+/// [`channel_report_runs`] of a single run.
 pub fn channel_report(
     actual: &[f64],
     estimate: &[f64],
@@ -50,10 +84,39 @@ pub fn channel_report(
     slot: Slot,
     threshold_mm: f64,
 ) -> Result<ChannelReport, ReportError> {
-    let m = |band: &'static str, a: &[f64], e: &[f64]| {
-        metrics(a, e, dx_m).map_err(|source| ReportError::Metrics { band, source })
+    let run = RunPair {
+        actual,
+        estimate,
+        step_m: dx_m,
+        slot,
     };
-    let broadband = m("broadband", actual, estimate)?;
+    channel_report_runs(&[run], threshold_mm)
+}
+
+/// Report of one channel over runs scored at their own samples: metrics on
+/// the signals as given and after the D1 and D2 band filters, and the
+/// warning test on the signals as given.
+///
+/// The band filters are defined in distance, while a run's samples are
+/// uniform in time, `speed / rate` apart. Each run is filtered on its own
+/// sample sequence taken as uniform at the run's mean spacing, with both
+/// signals masked wherever either is (gaps bridged alike, masked samples
+/// kept masked). That is the exact band filter when the run's speed is
+/// constant, whatever the speeds of the other runs. Where the speed varies
+/// along a run it is a filter in time whose band edges follow the local
+/// speed: a 3 m edge sits at `3 v / v_mean` m, +/-15 % for a speed wandering
+/// +/-15 %. Truth and estimate still pass through the same filter, so the
+/// band-filtered error is the error's own; only the band's edges move.
+/// Interpolating onto a uniform grid instead would smooth the truth, which
+/// the comparison must not do.
+///
+/// Every figure pools the runs' sample pairs. The lag is searched in whole
+/// sample shifts over the runs laid end to end and converted to metres at
+/// the mean spacing of all the runs: exact for runs at one speed, and for
+/// runs at different speeds a shift in samples, hence an average over the
+/// runs' spacings. Warning slots are counted per run, each of its own
+/// length in samples, and summed.
+pub fn channel_report_runs(runs: &[RunPair], threshold_mm: f64) -> Result<ChannelReport, ReportError> {
     // both signals masked where either is, so the gap bridging is the same
     // for both and the band-filtered error stays the error's own
     let both = |s: &[f64], t: &[f64]| -> Vec<f64> {
@@ -62,18 +125,66 @@ pub fn channel_report(
             .map(|(x, y)| if y.is_finite() { *x } else { f64::NAN })
             .collect()
     };
-    let (am, em) = (both(actual, estimate), both(estimate, actual));
-    let band = |b| (en_band_masked(&am, dx_m, b), en_band_masked(&em, dx_m, b));
-    let (a1, e1) = band(Band::D1);
-    let d1 = m("d1", &a1, &e1)?;
-    let (a2, e2) = band(Band::D2);
-    let d2 = m("d2", &a2, &e2)?;
-    let warning = warning_test(actual, estimate, slot, threshold_mm)?;
+    // per band (D1, D2): each run's filtered truth and estimate
+    let mut band_a: [Vec<Vec<f64>>; 2] = Default::default();
+    let mut band_e: [Vec<Vec<f64>>; 2] = Default::default();
+    let mut counts = [0usize; 4];
+    let (mut span, mut steps) = (0.0, 0usize);
+    for r in runs {
+        if r.actual.len() != r.estimate.len() {
+            let source = MetricsError::LengthMismatch {
+                actual: r.actual.len(),
+                estimate: r.estimate.len(),
+            };
+            return Err(ReportError::Metrics {
+                band: "broadband",
+                source,
+            });
+        }
+        if !(r.step_m > 0.0 && r.step_m.is_finite()) {
+            let source = MetricsError::BadStep(r.step_m);
+            return Err(ReportError::Metrics {
+                band: "broadband",
+                source,
+            });
+        }
+        let (am, em) = (both(r.actual, r.estimate), both(r.estimate, r.actual));
+        for (k, b) in [Band::D1, Band::D2].into_iter().enumerate() {
+            band_a[k].push(en_band_masked(&am, r.step_m, b));
+            band_e[k].push(en_band_masked(&em, r.step_m, b));
+        }
+        let w = warning_test(r.actual, r.estimate, r.slot, threshold_mm)?;
+        for (c, v) in counts.iter_mut().zip([w.tp, w.fp, w.fn_, w.tn]) {
+            *c += v;
+        }
+        let n = r.actual.len().saturating_sub(1);
+        span += r.step_m * n as f64;
+        steps += n;
+    }
+    let gap = run_gap(runs);
+    let dx_m = if steps > 0 {
+        span / steps as f64
+    } else {
+        runs.first().map_or(f64::NAN, |r| r.step_m)
+    };
+    let m = |band: &'static str, a: Vec<f64>, e: Vec<f64>| {
+        metrics(&a, &e, dx_m).map_err(|source| ReportError::Metrics { band, source })
+    };
+    let joined = |parts: &[Vec<f64>]| join_runs(parts.iter().map(|p| p.as_slice()), gap);
+    let broadband = m(
+        "broadband",
+        join_runs(runs.iter().map(|r| r.actual), gap),
+        join_runs(runs.iter().map(|r| r.estimate), gap),
+    )?;
+    let d1 = m("d1", joined(&band_a[0]), joined(&band_e[0]))?;
+    let d2 = m("d2", joined(&band_a[1]), joined(&band_e[1]))?;
+    let [tp, fp, fn_, tn] = counts;
+    let slot_s = runs.first().map_or(f64::NAN, |r| r.slot.seconds);
     Ok(ChannelReport {
         broadband,
         d1,
         d2,
-        warning,
+        warning: WarningTable::from_counts(threshold_mm, slot_s, tp, fp, fn_, tn),
     })
 }
 
@@ -289,7 +400,8 @@ mod tests {
     fn channel_report_band_figures_separate_the_bands() {
         let dx = 0.25;
         let (a, e) = signals(8000, dx);
-        let slot = Slot::from_length(5.0, dx, 20.0).unwrap();
+        // 0.25 s at 20 m/s on a 0.25 m step
+        let slot = Slot::from_time(0.25, 80.0).unwrap();
         let r = channel_report(&a, &e, dx, slot, 5.0).unwrap();
         // broadband error is the 0.4 mm D1 sine: RMS 0.4/sqrt(2)
         let want = 0.4 / 2f64.sqrt();
@@ -306,7 +418,8 @@ mod tests {
     fn report_json_has_contract_shape_and_text_shows_thesis() {
         let dx = 0.25;
         let (a, e) = signals(4000, dx);
-        let slot = Slot::from_length(5.0, dx, 20.0).unwrap();
+        // 0.25 s at 20 m/s on a 0.25 m step
+        let slot = Slot::from_time(0.25, 80.0).unwrap();
         let mut channels = BTreeMap::new();
         for name in ["I_vl", "I_ll"] {
             channels.insert(name.to_string(), channel_report(&a, &e, dx, slot, 5.0).unwrap());
@@ -362,7 +475,7 @@ mod tests {
     #[test]
     fn errors_name_the_failing_part() {
         let slot = Slot {
-            samples: 2,
+            samples: 2.0,
             seconds: 0.1,
         };
         let err = channel_report(&[1.0, 2.0], &[1.0], 0.25, slot, 1.0).unwrap_err();

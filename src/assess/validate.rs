@@ -1,19 +1,16 @@
-//! The `validate` job: estimate on held-out recordings with a model, put
-//! estimate and truth on a common chainage grid, and score every output
-//! channel (thesis 3.4) broadband, in D1 and D2, with the warning test.
+//! The `validate` job: estimate on held-out recordings with a model and
+//! score every output channel (thesis 3.4) broadband, in D1 and D2, with the
+//! warning test, where the truth is known: at the recordings' own samples.
 
-use super::report::{channel_report, ReportError, ValidationReport};
+use super::report::{channel_report_runs, join_runs, run_gap, ReportError, RunPair, ValidationReport};
 use super::warning::{ChannelKind, Slot, WarningError};
 use crate::compute::Backend;
 use crate::data::resample::interp;
 use crate::data::Recording;
-use crate::ident::fit::band_in_distance;
+use crate::ident::fit::{band_in_distance, MIN_SPEED_MPS};
 use crate::ident::{Estimate, IdentError, Model};
 use crate::report::html::{thesis_acceptable_mm, ChannelSeries};
 use std::collections::BTreeMap;
-
-/// Grid step on which estimates and truth are compared, m.
-pub const GRID_M: f64 = 0.25;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ValidateError {
@@ -25,7 +22,9 @@ pub enum ValidateError {
     Warning(#[from] WarningError),
     #[error("{0}: the recording has no truth columns (irr_*), so it cannot validate a model")]
     NoTruth(String),
-    #[error("no samples inside the chainage window {from}..{to} m")]
+    #[error(
+        "no samples inside the chainage window {from}..{to} m with the train moving (at least {MIN_SPEED_MPS} m/s)"
+    )]
     EmptyWindow { from: f64, to: f64 },
 }
 
@@ -51,8 +50,7 @@ impl Default for ValidateConfig {
     }
 }
 
-/// Scores `model` on the recordings. Several recordings are laid end to end
-/// on the grid with a masked gap between them.
+/// Scores `model` on the recordings (see [`score`]).
 pub fn validate(
     model: &Model,
     model_name: &str,
@@ -72,20 +70,75 @@ fn window(rec: &Recording, cfg: &ValidateConfig) -> Option<(f64, f64)> {
     (hi > lo).then_some((lo, hi))
 }
 
-/// The warning test's slot on the comparison grid: `cfg.slot_s` seconds at
-/// the mean speed of the recordings that reach into the window.
-pub fn warning_slot(recordings: &[(String, Recording)], cfg: &ValidateConfig) -> Result<Slot, ValidateError> {
-    let speeds: Vec<f64> = recordings
-        .iter()
-        .filter(|(_, r)| window(r, cfg).is_some())
-        .flat_map(|(_, r)| r.speed.iter().copied().filter(|v| *v > 0.0))
-        .collect();
-    let mean_speed = speeds.iter().sum::<f64>() / speeds.len().max(1) as f64;
-    Ok(Slot::from_length(cfg.slot_s * mean_speed, GRID_M, mean_speed)?)
+/// The warning test's slot on a recording's own samples: `cfg.slot_s`
+/// seconds of the recording (the samples are uniform in time), as the
+/// thesis's 0.25 s slots.
+pub fn warning_slot(rec: &Recording, cfg: &ValidateConfig) -> Result<Slot, ValidateError> {
+    Ok(Slot::from_time(cfg.slot_s, rec.meta.sample_rate_hz)?)
+}
+
+/// One scored stretch of a recording: consecutive samples inside the window
+/// with the train moving.
+struct Stretch {
+    x: Vec<f64>,
+    /// Per output: truth and estimate at the stretch's samples.
+    actual: Vec<Vec<f64>>,
+    estimate: Vec<Vec<f64>>,
+    step_m: f64,
+    slot: Slot,
+}
+
+/// Index ranges of the samples of `rec` inside `lo..=hi` with the train
+/// moving, split where it stands (standing samples repeat one chainage and
+/// would weight it; no model estimates them). Stretches of fewer than two
+/// samples have no spacing and are left out.
+fn moving_stretches(rec: &Recording, lo: f64, hi: f64) -> Vec<std::ops::Range<usize>> {
+    let keep = |k: usize| rec.x[k] >= lo && rec.x[k] <= hi && rec.speed[k] >= MIN_SPEED_MPS;
+    let mut out = Vec::new();
+    let mut k = 0;
+    while k < rec.x.len() {
+        if !keep(k) {
+            k += 1;
+            continue;
+        }
+        let start = k;
+        while k < rec.x.len() && keep(k) {
+            k += 1;
+        }
+        if k - start >= 2 {
+            out.push(start..k);
+        }
+    }
+    out
+}
+
+/// The estimate of output `i` at the recording's samples `range`: its own
+/// values when it was computed at those samples (a time-grid model at the
+/// recording's rate), otherwise interpolated linearly in chainage from its
+/// grid (a chainage-grid model, or another rate). Only the estimate is ever
+/// interpolated; a masked neighbour masks the result.
+fn estimate_at(est: &Estimate, i: usize, rec: &Recording, range: std::ops::Range<usize>) -> Vec<f64> {
+    if est.x == rec.x {
+        est.values[i][range].to_vec()
+    } else {
+        rec.x[range]
+            .iter()
+            .map(|x| interp(&est.x, &est.values[i], *x))
+            .collect()
+    }
 }
 
 /// Scores given estimates, one per recording, of a model's outputs (a bank
 /// gives each recording its own cell's estimate).
+///
+/// Scores are computed where the truth is known: at the recordings' own
+/// sample positions inside the window, with the train moving. The truth is
+/// taken as recorded (band-passed first when the model's target is a band,
+/// exactly as the fit defines its target); an estimate on another grid is
+/// interpolated to those positions. No interpolation smooths the error, so
+/// the RMS is the plain RMS of estimate minus truth over those samples.
+/// How band filters, lags and slots treat runs whose samples are uniform in
+/// time rather than in distance: [`channel_report_runs`].
 pub fn score(
     model: &Model,
     model_name: &str,
@@ -94,45 +147,74 @@ pub fn score(
     cfg: &ValidateConfig,
 ) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
     let mut estimates = estimates.into_iter();
-    let ny = model.outputs.len();
-    let mut actual: Vec<Vec<f64>> = vec![Vec::new(); ny];
-    let mut estimate: Vec<Vec<f64>> = vec![Vec::new(); ny];
-    let mut grid_x: Vec<f64> = Vec::new();
+    let mut stretches: Vec<Stretch> = Vec::new();
     for (name, rec) in recordings {
         let truth = rec.truth.as_ref().ok_or_else(|| ValidateError::NoTruth(name.clone()))?;
         let est = estimates.next().expect("one estimate per recording")?;
         let Some((lo, hi)) = window(rec, cfg) else {
             continue;
         };
-        let n = ((hi - lo) / GRID_M).floor() as usize + 1;
-        let xs: Vec<f64> = (0..n).map(|k| lo + k as f64 * GRID_M).collect();
-        for (i, o) in model.outputs.iter().enumerate() {
-            let raw = o.truth(truth);
-            let t = match model.target_band.wavelengths() {
-                None => raw,
-                Some((a, b)) => band_in_distance(&rec.x, &raw, a, b),
-            };
-            if !grid_x.is_empty() {
-                // A masked gap keeps runs apart in lags and band filters.
-                actual[i].extend(std::iter::repeat_n(f64::NAN, 400));
-                estimate[i].extend(std::iter::repeat_n(f64::NAN, 400));
-            }
-            actual[i].extend(xs.iter().map(|x| interp(&rec.x, &t, *x)));
-            estimate[i].extend(xs.iter().map(|x| interp(&est.x, &est.values[i], *x)));
+        let ranges = moving_stretches(rec, lo, hi);
+        if ranges.is_empty() {
+            continue;
         }
-        if !grid_x.is_empty() {
-            let last = *grid_x.last().unwrap_or(&0.0);
-            grid_x.extend((1..=400).map(|k| last + k as f64 * GRID_M));
+        let slot = warning_slot(rec, cfg)?;
+        let targets: Vec<Vec<f64>> = model
+            .outputs
+            .iter()
+            .map(|o| {
+                let raw = o.truth(truth);
+                match model.target_band.wavelengths() {
+                    None => raw,
+                    Some((a, b)) => band_in_distance(&rec.x, &raw, a, b),
+                }
+            })
+            .collect();
+        for r in ranges {
+            let x = rec.x[r.clone()].to_vec();
+            let step_m = (x[x.len() - 1] - x[0]) / (x.len() - 1) as f64;
+            stretches.push(Stretch {
+                actual: targets.iter().map(|t| t[r.clone()].to_vec()).collect(),
+                estimate: (0..model.outputs.len())
+                    .map(|i| estimate_at(&est, i, rec, r.clone()))
+                    .collect(),
+                x,
+                step_m,
+                slot,
+            });
         }
-        grid_x.extend(&xs);
     }
-    if grid_x.is_empty() {
+    if stretches.is_empty() {
         return Err(ValidateError::EmptyWindow {
             from: cfg.from_m.unwrap_or(f64::NAN),
             to: cfg.to_m.unwrap_or(f64::NAN),
         });
     }
-    let slot = warning_slot(recordings, cfg)?;
+    let pairs = |i: usize| -> Vec<RunPair> {
+        stretches
+            .iter()
+            .map(|s| RunPair {
+                actual: &s.actual[i],
+                estimate: &s.estimate[i],
+                step_m: s.step_m,
+                slot: s.slot,
+            })
+            .collect()
+    };
+    // The series lay the stretches end to end with the scoring's own gap;
+    // the gap's chainage goes on at the stretch's step, for the plots.
+    let gap = run_gap(&pairs(0));
+    let mut x_m: Vec<f64> = Vec::new();
+    let mut slots = Vec::new();
+    for s in &stretches {
+        if !x_m.is_empty() {
+            let last = x_m[x_m.len() - 1];
+            x_m.extend((1..=gap).map(|k| last + k as f64 * s.step_m));
+        }
+        let base = x_m.len();
+        slots.extend(s.slot.ranges(s.x.len()).map(|r| base + r.start..base + r.end));
+        x_m.extend(&s.x);
+    }
     let mut channels = BTreeMap::new();
     let mut series = BTreeMap::new();
     for (i, o) in model.outputs.iter().enumerate() {
@@ -143,25 +225,29 @@ pub fn score(
             .copied()
             .or_else(|| ChannelKind::of(sym).map(|k| k.default_threshold_mm()))
             .unwrap_or(3.0);
-        channels.insert(
-            sym.to_string(),
-            channel_report(&actual[i], &estimate[i], GRID_M, slot, threshold)?,
-        );
+        let runs = pairs(i);
+        channels.insert(sym.to_string(), channel_report_runs(&runs, threshold)?);
         series.insert(
             sym.to_string(),
             ChannelSeries {
-                x_m: grid_x.clone(),
-                actual: actual[i].clone(),
-                estimate: estimate[i].clone(),
+                x_m: x_m.clone(),
+                actual: join_runs(runs.iter().map(|r| r.actual), gap),
+                estimate: join_runs(runs.iter().map(|r| r.estimate), gap),
+                slots: slots.clone(),
                 acceptable_mm: thesis_acceptable_mm(sym),
             },
         );
     }
+    let first = stretches.iter().map(|s| s.x[0]).fold(f64::INFINITY, f64::min);
+    let last = stretches
+        .iter()
+        .map(|s| s.x[s.x.len() - 1])
+        .fold(f64::NEG_INFINITY, f64::max);
     let report = ValidationReport {
         model: model_name.to_string(),
         data: recordings.iter().map(|(n, _)| n.clone()).collect(),
-        from_m: cfg.from_m.unwrap_or(grid_x[0]),
-        to_m: cfg.to_m.unwrap_or(grid_x[grid_x.len() - 1]),
+        from_m: cfg.from_m.unwrap_or(first),
+        to_m: cfg.to_m.unwrap_or(last),
         channels,
     };
     Ok((report, series))

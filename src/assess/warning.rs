@@ -7,6 +7,8 @@
 //! reliability = correct warnings / all warnings, recall = tp / abnormal.
 //! A rate whose denominator is zero is NaN (`null` in JSON).
 
+use std::ops::Range;
+
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -17,18 +19,25 @@ pub enum WarningError {
     #[error("actual has {actual} samples but estimate has {estimate}")]
     LengthMismatch { actual: usize, estimate: usize },
     #[error("a slot must hold at least one sample (got {seconds} s, {samples} samples)")]
-    EmptySlot { seconds: f64, samples: usize },
+    EmptySlot { seconds: f64, samples: f64 },
     #[error("invalid slot definition: {0}")]
     BadSlot(String),
     #[error("threshold must be finite and non-negative, got {0}")]
     BadThreshold(f64),
 }
 
-/// A slot: its sample count (what the test uses) and its duration (what the
-/// report states).
+/// A slot: its length in samples (what the test uses) and its duration
+/// (what the report states).
+///
+/// The length need not be whole: 0.25 s at 50 Hz is 12.5 samples. Slot `j`
+/// of a run holds the samples `i` with `j L <= i < (j + 1) L`, i.e. those
+/// whose time falls in the slot's own `seconds`-long interval, so slots of
+/// 13 and 12 samples alternate and every slot spans exactly `seconds` of
+/// the recording. Rounding the length instead would make 0.26 s slots and
+/// report them as 0.25 s.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Slot {
-    pub samples: usize,
+    pub samples: f64,
     pub seconds: f64,
 }
 
@@ -38,25 +47,22 @@ impl Slot {
         if !(seconds > 0.0 && sample_rate_hz > 0.0 && (seconds * sample_rate_hz).is_finite()) {
             return Err(WarningError::BadSlot(format!("{seconds} s at {sample_rate_hz} Hz")));
         }
-        Slot::checked((seconds * sample_rate_hz).round() as usize, seconds)
-    }
-
-    /// A slot of `length_m` on a grid of step `dx_m`; its duration is the
-    /// time a train at `speed_mps` takes to cover it.
-    pub fn from_length(length_m: f64, dx_m: f64, speed_mps: f64) -> Result<Slot, WarningError> {
-        if !(length_m > 0.0 && dx_m > 0.0 && speed_mps > 0.0 && (length_m / dx_m).is_finite()) {
-            return Err(WarningError::BadSlot(format!(
-                "{length_m} m on a {dx_m} m grid at {speed_mps} m/s"
-            )));
-        }
-        Slot::checked((length_m / dx_m).round() as usize, length_m / speed_mps)
-    }
-
-    fn checked(samples: usize, seconds: f64) -> Result<Slot, WarningError> {
-        if samples == 0 {
+        let samples = seconds * sample_rate_hz;
+        if samples < 1.0 {
             return Err(WarningError::EmptySlot { seconds, samples });
         }
         Ok(Slot { samples, seconds })
+    }
+
+    /// Index ranges of the full slots of a run of `n` samples, in order; a
+    /// trailing part slot is left out. Each holds at least one sample when
+    /// `samples >= 1`, as the constructor ensures.
+    pub fn ranges(self, n: usize) -> impl Iterator<Item = Range<usize>> {
+        // A boundary that is whole up to rounding (5 x 0.25 s at 20 Hz) is
+        // that whole number, not the next one up.
+        let edge = move |j: usize| (j as f64 * self.samples - 1e-9).ceil().max(0.0) as usize;
+        let usable = self.samples >= 1.0 && self.samples.is_finite();
+        (0..).map_while(move |j| (usable && edge(j + 1) <= n).then(|| edge(j)..edge(j + 1)))
     }
 }
 
@@ -180,17 +186,15 @@ pub fn warning_test_split(
             return Err(WarningError::BadThreshold(t));
         }
     }
-    if slot.samples == 0 {
+    if !(slot.samples >= 1.0 && slot.samples.is_finite()) {
         return Err(WarningError::EmptySlot {
             seconds: slot.seconds,
-            samples: 0,
+            samples: slot.samples,
         });
     }
     let (mut tp, mut fp, mut fn_, mut tn) = (0, 0, 0, 0);
-    for (a, e) in actual
-        .chunks_exact(slot.samples)
-        .zip(estimate.chunks_exact(slot.samples))
-    {
+    for r in slot.ranges(actual.len()) {
+        let (a, e) = (&actual[r.clone()], &estimate[r]);
         let mut valid = false;
         let (mut abnormal, mut warns) = (false, false);
         for (x, y) in a.iter().zip(e) {
@@ -330,7 +334,7 @@ mod tests {
         let a = vec![4.0, 0.0, 0.0, 0.0, 0.0, 0.0, 4.0];
         let e = vec![f64::NAN, 0.0, f64::NAN, f64::NAN, 4.0, 0.0, 4.0];
         let slot = Slot {
-            samples: 2,
+            samples: 2.0,
             seconds: 0.02,
         };
         // slots: [4,0]/[NaN,0] -> valid pair (0,0) only: tn; [0,0]/[NaN,NaN]
@@ -350,7 +354,7 @@ mod tests {
             e.extend([0.0, pe, 0.0]);
         }
         let slot = Slot {
-            samples: 3,
+            samples: 3.0,
             seconds: 0.03,
         };
         let w = warning_test_split(&a, &e, slot, 5.0, 3.0).unwrap();
@@ -380,11 +384,46 @@ mod tests {
     }
 
     #[test]
+    fn fractional_slots_follow_the_clock() {
+        // 0.25 s at 50 Hz: slot j holds the samples whose time 0.02 i lies
+        // in [0.25 j, 0.25 (j + 1)), counted here directly
+        let slot = Slot::from_time(0.25, 50.0).unwrap();
+        let n = 103;
+        let got: Vec<std::ops::Range<usize>> = slot.ranges(n).collect();
+        let mut want = Vec::new();
+        let mut j = 0;
+        loop {
+            let inside: Vec<usize> = (0..n)
+                .filter(|&i| (4 * i) as f64 / 50.0 >= j as f64 && ((4 * i) as f64 / 50.0) < (j + 1) as f64)
+                .collect();
+            // only full slots: the slot's end must lie inside the run
+            if (j + 1) as f64 * 12.5 > n as f64 {
+                break;
+            }
+            want.push(inside[0]..inside[inside.len() - 1] + 1);
+            j += 1;
+        }
+        assert_eq!(got, want);
+        assert_eq!(
+            got.iter().map(|r| r.len()).collect::<Vec<_>>(),
+            [13, 12, 13, 12, 13, 12, 13, 12]
+        );
+        // whole lengths are exact: 0.25 s at 20 Hz is chunks of 5
+        let five: Vec<_> = Slot::from_time(0.25, 20.0).unwrap().ranges(17).collect();
+        assert_eq!(five, [0..5, 5..10, 10..15]);
+        // a warning test counts one slot per range
+        let a = vec![0.0; n];
+        let w = warning_test(&a, &a, slot, 1.0).unwrap();
+        assert_eq!(w.slots, 8);
+    }
+
+    #[test]
     fn slot_constructors_and_defaults() {
-        assert_eq!(Slot::from_time(0.25, 200.0).unwrap().samples, 50);
-        let s = Slot::from_length(5.0, 0.25, 20.0).unwrap();
-        assert_eq!((s.samples, s.seconds), (20, 0.25));
+        assert_eq!(Slot::from_time(0.25, 200.0).unwrap().samples, 50.0);
+        let s = Slot::from_time(0.25, 20.0).unwrap();
+        assert_eq!((s.samples, s.seconds), (5.0, 0.25));
         assert!(Slot::from_time(0.001, 100.0).is_err());
+        assert!(Slot::from_time(0.5, 1.5).is_err(), "0.75 samples");
         assert!(Slot::from_time(-1.0, 100.0).is_err());
         assert!(warning_test(&[0.0], &[0.0], s, f64::NAN).is_err());
         assert_eq!(ChannelKind::of("I_e").map(|k| k.default_threshold_mm()), Some(1.0));

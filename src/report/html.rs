@@ -21,6 +21,8 @@ pub struct ChannelSeries {
     pub actual: Vec<f64>,
     /// NaN where masked.
     pub estimate: Vec<f64>,
+    /// Index ranges of the warning test's slots in these series.
+    pub slots: Vec<std::ops::Range<usize>>,
     /// Half-width of the acceptable error band, mm; see [`thesis_acceptable_mm`].
     pub acceptable_mm: Option<f64>,
 }
@@ -225,7 +227,8 @@ mod tests {
             .enumerate()
             .map(|(i, x)| if i < 40 { f64::NAN } else { 0.95 * wave(x - 4.0) })
             .collect();
-        let slot = Slot::from_length(5.0, dx, 20.0).unwrap();
+        // 0.25 s at 20 m/s on a 0.25 m step
+        let slot = Slot::from_time(0.25, 80.0).unwrap();
         let mut channels = BTreeMap::new();
         let mut series = BTreeMap::new();
         for name in ["I_e", "I_ll"] {
@@ -237,6 +240,7 @@ mod tests {
                 x_m: x.clone(),
                 actual: a.clone(),
                 estimate: e.clone(),
+                slots: slot.ranges(n).collect(),
                 acceptable_mm: thesis_acceptable_mm("I_ll"),
             },
         );
