@@ -58,7 +58,9 @@ const METHOD_NOTES: &str = "\
 
 - **Metrics** are those of `fleetgeom validate` (thesis 3.4): RMS error, resolving power \
   (range of the truth / (2 RMS)) and correlation, on the EN 13848 D1 band (3–25 m) of truth and \
-  estimate; the warning test on 0.25 s slots with the thresholds listed.
+  estimate, at the validation recordings' own samples (an estimate on another grid is \
+  interpolated to them, the truth never is); the warning test on 0.25 s slots with the thresholds \
+  listed.
 - **Methods** differ in structure (ARX with output feedback, run on time-reversed data as in the \
   thesis; two-sided FIR), grid (time samples at 20 Hz, or chainage samples, on which the bogie and \
   wheelset spacing sit at fixed lags whatever the speed), ridge regularisation, scheduling on speed \

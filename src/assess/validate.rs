@@ -252,3 +252,36 @@ pub fn score(
     };
     Ok((report, series))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stretches_leave_out_standing_samples_and_the_outside() {
+        // 1 m steps, standing at 8 m for samples 8-11, window 2..=15 m
+        let mut x: Vec<f64> = Vec::new();
+        let mut speed: Vec<f64> = Vec::new();
+        let mut at = 0.0;
+        for k in 0..22 {
+            let stands = (8..12).contains(&k);
+            x.push(at);
+            speed.push(if stands { 0.0 } else { 20.0 });
+            if !stands {
+                at += 1.0;
+            }
+        }
+        let rec = Recording {
+            x,
+            speed,
+            ..Recording::default()
+        };
+        let got = moving_stretches(&rec, 2.0, 15.0);
+        // samples 2-7 (x 2-7 m); 8-11 stand at 8 m; 12-19 move on from 8 m
+        // to 15 m
+        let want: Vec<std::ops::Range<usize>> = vec![2..8, 12..20];
+        assert_eq!(got, want, "x = {:?}", rec.x);
+        // a lone moving sample has no spacing and is left out
+        assert_eq!(moving_stretches(&rec, 5.0, 5.5), Vec::<std::ops::Range<usize>>::new());
+    }
+}
