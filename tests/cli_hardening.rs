@@ -594,10 +594,10 @@ fn cases() -> Vec<Case> {
                 "m.json",
             ],
             1,
-            &["rec.parquet"],
+            &["--lead"],
         ),
         case(
-            "fit --na 1000: more parameters than rows",
+            "fit --na 1000: orders x outputs over the limit",
             &[
                 "fit",
                 "--data",
@@ -609,8 +609,8 @@ fn cases() -> Vec<Case> {
                 "--out",
                 "m.json",
             ],
-            1,
-            &["rows"],
+            2,
+            &["--na", "1000"],
         ),
         case(
             "simulate --rate 1e9",
@@ -1118,7 +1118,9 @@ fn run_case(c: &Case) -> Result<(), String> {
     }
     let line = error_line(&stderr).map_err(why)?;
     for s in c.says {
-        if !line.contains(s) {
+        // The fault may be named on the error line or on the `skipped FILE:`
+        // line of the file that caused it.
+        if !line.contains(s) && !stderr.lines().any(|l| l.starts_with("skipped ") && l.contains(s)) {
             return Err(why(format!("the error line does not name `{s}`")));
         }
     }
