@@ -624,7 +624,15 @@ fn run(cli: Cli) -> Result<ExitCode> {
             dry_run,
             accept_unvalidated,
             device,
-        }) => cmd_bank_refit(&fleet, &bank, &out, holdout, seed, dry_run, accept_unvalidated, &device),
+        }) => {
+            let opts = fleetgeom::uncertainty::refit::RefitOptions {
+                holdout,
+                seed,
+                dry_run,
+                accept_unvalidated,
+            };
+            cmd_bank_refit(&fleet, &bank, &out, &opts, &device)
+        }
         Command::Nightly(a) => cmd_nightly(a, cli.quiet),
         Command::Accuracy(a) => cmd_accuracy(a, cli.quiet),
     };
@@ -1466,24 +1474,16 @@ fn cmd_bank_refit(
     fleet: &Path,
     bank: &Path,
     out: &Path,
-    holdout: f64,
-    seed: u64,
-    dry_run: bool,
-    accept_unvalidated: bool,
+    opts: &fleetgeom::uncertainty::refit::RefitOptions,
     device: &DeviceArg,
 ) -> Result<()> {
+    let (holdout, dry_run) = (opts.holdout, opts.dry_run);
     check_range("--holdout", holdout, 0.0, 0.9, " (a share of the runs)")?;
     if !dry_run {
         Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
     }
     let backend = device.open()?;
-    let opts = fleetgeom::uncertainty::refit::RefitOptions {
-        holdout,
-        seed,
-        dry_run,
-        accept_unvalidated,
-    };
-    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, &opts, backend.as_ref())?;
+    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, opts, backend.as_ref())?;
     print!("{}", rep.table());
     if dry_run {
         println!("dry run: nothing written");
