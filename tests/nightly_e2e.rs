@@ -389,6 +389,46 @@ fn nightly_end_to_end() {
         }
         let used = summary["runs_used"].as_array().unwrap();
         let plans = &PLANS[n];
+        // graded and masked: every run's distance is accounted for (1500 m
+        // as its odometry reports it), the night's totals add its runs up
+        assert_eq!(summary["status"], "graded");
+        assert!(summary["nothing_graded"].is_null());
+        let g = &summary["graded"];
+        assert_eq!(g["runs"].as_u64().unwrap() as usize, briefs[n].runs_used);
+        assert_eq!(g["samples"].as_u64().unwrap() as usize, briefs[n].coverage.samples);
+        for (u, p) in used.iter().filter(|u| u["line"] == LINE).zip(plans) {
+            let run_m = u["estimated_m"].as_f64().unwrap() + u["masked_m"].as_f64().unwrap();
+            let want = 1500.0 * (1.0 + p.scale);
+            assert!(
+                (run_m / want - 1.0).abs() < 0.01,
+                "{}: {run_m} m run, planted {want}",
+                p.vehicle
+            );
+        }
+        let sum = |k: &str| used.iter().map(|u| u[k].as_f64().unwrap()).sum::<f64>();
+        assert!((g["estimated_pass_m"].as_f64().unwrap() - sum("estimated_m")).abs() < 1e-6);
+        assert!((g["masked_pass_m"].as_f64().unwrap() - sum("masked_m")).abs() < 1e-6);
+        let masked: u64 = used.iter().map(|u| u["masked"]["masked"].as_u64().unwrap()).sum();
+        assert_eq!(g["masked_samples"].as_u64().unwrap(), masked);
+        // grading: 200 m segments over the covered stretch of each line
+        let l1 = &summary["lines"][LINE]["graded"];
+        let graded_m = l1["graded_m"].as_f64().unwrap();
+        let segments = l1["segments_graded"].as_f64().unwrap();
+        assert!(
+            graded_m <= 200.0 * segments && graded_m > 200.0 * (segments - 1.0),
+            "{l1}"
+        );
+        assert!(
+            graded_m >= 1000.0 && graded_m <= l1["covered_m"].as_f64().unwrap() + 200.0,
+            "{l1}"
+        );
+        assert_eq!(briefs[n].lines_graded, briefs[n].lines);
+        if n == 0 {
+            // the stopping run's slow samples are masked, and so is their distance
+            let l2 = &summary["lines"]["l2"]["graded"];
+            assert!(l2["masked_samples"].as_u64().unwrap() >= f.slow_samples as u64);
+            assert!(l2["masked_pass_m"].as_f64().unwrap() > 0.0);
+        }
         // positioning: each correction is the run's planted error relative
         // to the fleet mean, evaluated at the pivot
         let pivot = used[0]["correction"]["pivot_m"].as_f64().unwrap();
@@ -571,4 +611,194 @@ fn nightly_end_to_end() {
     assert!(stdout.contains("2026-03-01: 4 runs used, 1 files not used"), "{stdout}");
     assert!(String::from_utf8_lossy(&status.stderr).contains("junk.parquet"));
     assert!(files(&cli_out) == before, "CLI output differs from the library's");
+}
+
+/// What must not happen: two runs writing into one output folder, a folder
+/// of someone else's replaced, and a night that graded nothing reading as
+/// an all-clear.
+#[test]
+fn nightly_refuses_what_it_cannot_do_safely() {
+    use fleetgeom::data::outputs::{lock_folder, OutputError};
+    use fleetgeom::nightly::NightlyError;
+    let f = build();
+    // another run holds the output folder: refused at once, its temporary
+    // folder left alone, by the library and by the command line
+    let out = f.root.join("out-locked");
+    let held = lock_folder(&out).unwrap();
+    let running = out.join(format!(".tmp-{}-999999", NIGHTS[0]));
+    std::fs::create_dir_all(running.join("estimates")).unwrap();
+    let e = run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap_err();
+    assert!(matches!(e, NightlyError::Output(OutputError::Locked { .. })), "{e}");
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
+        .args(["nightly", "--quiet", "--device", "cpu", "--fleet"])
+        .arg(&f.fleet)
+        .arg("--bank")
+        .arg(&f.bank)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&cli.stderr);
+    assert_eq!(cli.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("another fleetgeom run") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(
+        running.join("estimates").is_dir(),
+        "a running night's folder was removed"
+    );
+    drop(held);
+    // once the lock is free the stale folder is cleaned up and the job runs
+    run_nightly(&config(&f, &out, None, Some(NIGHTS[0])), &CpuBackend).unwrap();
+    assert!(!running.exists());
+    assert!(out.join(NIGHTS[0]).join("summary.json").is_file());
+
+    // a folder named like a night that is not one of ours
+    let theirs = f.root.join("out-theirs");
+    std::fs::create_dir_all(theirs.join(NIGHTS[1])).unwrap();
+    std::fs::write(theirs.join(NIGHTS[1]).join("thesis.pdf"), "precious").unwrap();
+    let e = run_nightly(&config(&f, &theirs, None, None), &CpuBackend).unwrap_err();
+    assert!(matches!(e, NightlyError::Output(OutputError::NotOurs { .. })), "{e}");
+    assert_eq!(
+        std::fs::read_to_string(theirs.join(NIGHTS[1]).join("thesis.pdf")).unwrap(),
+        "precious"
+    );
+    assert!(!theirs.join(NIGHTS[0]).exists(), "refused before any night was written");
+
+    // every sample masked (a speed floor above every run's speed): the night
+    // is written, says it graded nothing, and the call fails naming why
+    let masked = f.root.join("out-masked");
+    let mut c = config(&f, &masked, None, Some(NIGHTS[1]));
+    c.params.min_speed_mps = 100.0;
+    let e = run_nightly(&c, &CpuBackend).unwrap_err();
+    let NightlyError::NothingGraded { nights } = &e else {
+        panic!("not NothingGraded: {e}");
+    };
+    assert_eq!(nights.len(), 1);
+    assert_eq!(nights[0].runs_used, 3);
+    assert_eq!(nights[0].coverage.masked_samples, nights[0].coverage.samples);
+    let line = e.to_string();
+    assert!(
+        line.starts_with(&format!("{}: nothing graded: all 3 runs were masked", NIGHTS[1]))
+            && line.contains("below the speed floor")
+            && line.lines().count() == 1,
+        "{line}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(masked.join(NIGHTS[1]).join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["status"], "nothing_graded");
+    assert_eq!(summary["graded"]["graded_m"], 0.0);
+    assert_eq!(summary["graded"]["masked_share"], 1.0);
+    assert!(summary["defect_counts"].is_null(), "zero defects would read as none");
+    // the masked distance is the runs' length: 1500 m each, as reported
+    let masked_m = summary["graded"]["masked_pass_m"].as_f64().unwrap();
+    let planted: f64 = PLANS[1].iter().map(|p| 1500.0 * (1.0 + p.scale)).sum();
+    assert!((masked_m / planted - 1.0).abs() < 0.01, "{masked_m} vs {planted}");
+
+    // no usable file at all (only the corrupt one): nothing graded too
+    let none = f.root.join("out-none");
+    let e = run_nightly(&config(&f, &none, Some("v9"), Some(NIGHTS[0])), &CpuBackend).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("nothing graded: none of the 1 files could be used"),
+        "{e}"
+    );
+    // and the command line exits 1 with one line
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
+        .args(["nightly", "--quiet", "--device", "cpu", "--vehicle", "v9", "--fleet"])
+        .arg(&f.fleet)
+        .arg("--bank")
+        .arg(&f.bank)
+        .arg("--out")
+        .arg(f.root.join("out-none-cli"))
+        .output()
+        .unwrap();
+    assert_eq!(cli.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&cli.stderr).contains("nothing graded"));
+}
+
+/// Ids from a scenario become path parts; folders that are not ours are
+/// never written into. Both checked before any work.
+#[test]
+fn simulate_and_demo_refuse_unsafe_paths() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let bin = |args: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
+            .arg("--quiet")
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let sc = root.join("evil.toml");
+    std::fs::write(
+        &sc,
+        "name = \"evil\"\n[[line]]\nid = \"l1\"\nlength_m = 700.0\nspectrum = \"erri-low\"\nseed = 3\n\
+         [[vehicle]]\nid = \"v1\"\npreset = \"e2\"\n\
+         [[run]]\nline = \"l1\"\nvehicle = \"v1\"\ndate = \"2026-12-01\"\nrun_id = \"../../../../pwn\"\nspeed_mps = 30.0\n",
+    )
+    .unwrap();
+    let out = root.join("a/b/c/fleet");
+    let r = bin(&[
+        "simulate".as_ref(),
+        "--scenario".as_ref(),
+        sc.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("evil.toml") && err.contains("run_id `../../../../pwn`") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!root.join("a").exists(), "nothing written");
+    // a scenario that is fine, into someone's folder: refused, left as it was
+    std::fs::write(
+        &sc,
+        std::fs::read_to_string(&sc).unwrap().replace("../../../../pwn", "r1"),
+    )
+    .unwrap();
+    let theirs = root.join("theirs");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("thesis.pdf"), "precious").unwrap();
+    let r = bin(&[
+        "simulate".as_ref(),
+        "--scenario".as_ref(),
+        sc.as_os_str(),
+        "--out".as_ref(),
+        theirs.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(err.contains("_scenario.json"), "{err}");
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+    // the demo into the same folder, and into one holding a `fleet` of someone else's
+    let r = bin(&[
+        "demo".as_ref(),
+        "--device".as_ref(),
+        "cpu".as_ref(),
+        "--out".as_ref(),
+        theirs.as_os_str(),
+    ]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(err.contains("demo.json"), "{err}");
+    let fleet_of_theirs = root.join("demo-theirs");
+    std::fs::create_dir_all(fleet_of_theirs.join("fleet")).unwrap();
+    std::fs::write(fleet_of_theirs.join("fleet/data.csv"), "precious").unwrap();
+    let r = bin(&[
+        "demo".as_ref(),
+        "--device".as_ref(),
+        "cpu".as_ref(),
+        "--out".as_ref(),
+        fleet_of_theirs.as_os_str(),
+    ]);
+    assert_eq!(r.status.code(), Some(1));
+    assert_eq!(
+        std::fs::read_to_string(fleet_of_theirs.join("fleet/data.csv")).unwrap(),
+        "precious"
+    );
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
 }

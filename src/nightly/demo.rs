@@ -7,10 +7,11 @@
 
 use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use crate::compute::Backend;
+use crate::data::outputs::{check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::resample::interp;
 use crate::data::table::Table;
 use crate::data::{read_track, FleetFilter};
-use crate::sim::scenario::{generate, Scenario};
+use crate::sim::scenario::{check_fleet_folder, generate, Scenario};
 use crate::track::{en_band, Band, Defect as Planted};
 use crate::uncertainty::build::build_bank;
 use std::path::{Path, PathBuf};
@@ -22,6 +23,10 @@ pub fn demo_scenario() -> PathBuf {
 
 #[derive(Debug, thiserror::Error)]
 pub enum DemoError {
+    #[error(transparent)]
+    Output(#[from] OutputError),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),
     #[error(transparent)]
@@ -61,7 +66,41 @@ pub struct DemoReport {
     pub report: PathBuf,
 }
 
-/// Runs the demo into `out` (fleet, bank and nights beneath it).
+/// Format of the demo folder's `demo.json` marker.
+pub const DEMO_FORMAT: &str = "fleetgeom-demo/1";
+
+/// The folders the demo writes into its own.
+const DEMO_PARTS: [&str; 4] = ["fleet", "bank", "nights", "single-pass"];
+
+/// Checks that `out` may hold the demo: missing, empty, marked with
+/// `demo.json`, or a demo folder made before that marker existed: nothing
+/// but the demo's four folders and hidden files, its `fleet` one of ours
+/// (`sim::scenario::check_fleet_folder`). Such a folder is accepted so that
+/// an upgraded `fleetgeom demo` reuses it; any other folder is refused.
+pub fn check_demo_folder(out: &Path) -> Result<(), OutputError> {
+    match check_ours(out, FolderKind::Demo) {
+        Err(e @ OutputError::NotOurs { .. }) => {
+            let only_parts = std::fs::read_dir(out).is_ok_and(|rd| {
+                rd.flatten().all(|e| {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    let dir = e.file_type().is_ok_and(|t| t.is_dir());
+                    (dir && DEMO_PARTS.contains(&name.as_str())) || (!dir && name.starts_with('.'))
+                })
+            });
+            let fleet = out.join("fleet");
+            if only_parts && fleet.is_dir() && check_fleet_folder(&fleet).is_ok() {
+                Ok(())
+            } else {
+                Err(e)
+            }
+        }
+        r => r,
+    }
+}
+
+/// Runs the demo into `out` (fleet, bank and nights beneath it). `out` must
+/// be new, empty or the demo's ([`check_demo_folder`]); it is locked for
+/// the run and marked with `demo.json`.
 pub fn run_demo(
     out: &Path,
     backend: &dyn Backend,
@@ -70,11 +109,24 @@ pub fn run_demo(
 ) -> Result<DemoReport, DemoError> {
     let sc_path = demo_scenario();
     let scenario = Scenario::load(&sc_path)?;
+    check_demo_folder(out)?;
+    let _lock = lock_folder(out)?;
+    let mut text = serde_json::to_string_pretty(&serde_json::json!({"format": DEMO_FORMAT, "scenario": scenario.name}))
+        .unwrap_or_default();
+    text.push('\n');
+    crate::data::table::write_bytes_atomic(&out.join(FolderKind::Demo.marker()), text.as_bytes())?;
     let fleet = out.join("fleet");
     let marker = fleet.join("_complete");
     if !marker.exists() {
         progress("simulating the demo fleet");
-        let _ = std::fs::remove_dir_all(&fleet);
+        // an interrupted simulation's leftovers go, but only from a fleet of ours
+        check_fleet_folder(&fleet)?;
+        if fleet.exists() {
+            std::fs::remove_dir_all(&fleet).map_err(|source| DemoError::Io {
+                path: fleet.clone(),
+                source,
+            })?;
+        }
         generate(&scenario, &fleet, &|| progress("simulated a run"))?;
         crate::data::table::write_bytes_atomic(&marker, b"demo fleet complete\n")?;
     }

@@ -25,6 +25,7 @@ use crate::assess::grading::{grade, GradingConfig, QualityClass};
 use crate::assess::metrics::en_band_masked;
 use crate::batch::{run_each, Failure};
 use crate::compute::Backend;
+use crate::data::outputs::{check_component, check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::{read_recording, scan_fleet, DataError, FleetEntry, FleetFilter, Projection, Recording, Track};
 use crate::ident::Estimate;
 use crate::track::bands::Band;
@@ -58,6 +59,26 @@ pub enum NightlyError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("line {line}: {what}")]
     Assess { line: String, what: String },
+    #[error(transparent)]
+    Output(#[from] OutputError),
+    /// At least one night graded nothing. Every night was still written
+    /// (its summary says why); `nights` are all the night's briefs, in date
+    /// order, those that graded nothing with `nothing_graded` set.
+    #[error("{}", nothing_graded_line(.nights))]
+    NothingGraded { nights: Vec<NightBrief> },
+}
+
+/// `<date>: nothing graded: <why>` for each night that graded nothing, on one line.
+fn nothing_graded_line(nights: &[NightBrief]) -> String {
+    let parts: Vec<String> = nights
+        .iter()
+        .filter_map(|n| {
+            n.nothing_graded
+                .as_ref()
+                .map(|why| format!("{}: nothing graded: {why}", n.date))
+        })
+        .collect();
+    parts.join("; ")
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> NightlyError + '_ {
@@ -170,8 +191,16 @@ pub struct RunResult {
     pub mass_kg: f64,
     pub median_speed_mps: f64,
     pub counts: MaskCounts,
+    /// Distance run over the estimated samples, m (each sample counts the
+    /// reported distance to the next).
+    pub estimated_m: f64,
+    /// Distance run over the masked samples, m.
+    pub masked_m: f64,
     /// Model file -> mean weight over the estimated samples.
     pub model_share: BTreeMap<String, f64>,
+    /// Model file -> samples masked because that model's estimate was not
+    /// finite there (warm-up, or a model that diverges).
+    pub not_finite: BTreeMap<String, usize>,
     /// Reported chainage (`x_reported`, else `x`) of each sample, m.
     pub pos: Vec<f64>,
     /// I_ll, I_vl, I_e, mm; NaN where masked.
@@ -233,6 +262,54 @@ pub struct LineResult {
     pub segments: Vec<SegmentRow>,
     pub defects: Vec<DefectRow>,
     pub notes: Vec<String>,
+    /// What of the line's runs was estimated and graded.
+    pub coverage: Coverage,
+}
+
+/// How much of the work was done, for a line or a night: samples of the
+/// runs' estimates and metres, estimated and masked, and the track length
+/// covered and graded. A night that graded no metre is not an all-clear.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Coverage {
+    /// Runs used.
+    pub runs: usize,
+    /// Estimate samples of those runs.
+    pub samples: usize,
+    /// Of those, masked (see `mask::MaskCounts` for the reasons).
+    pub masked_samples: usize,
+    /// Distance run over estimated samples, summed over the runs, m.
+    pub estimated_pass_m: f64,
+    /// Distance run over masked samples, summed over the runs, m.
+    pub masked_pass_m: f64,
+    /// Track length with at least one estimated pass (searched for defects), m.
+    pub covered_m: f64,
+    /// Track length in graded segments, m.
+    pub graded_m: f64,
+    pub segments_graded: usize,
+}
+
+impl Coverage {
+    /// The runs' share: samples and metres.
+    fn of_runs<'a>(runs: impl IntoIterator<Item = &'a RunResult>) -> Coverage {
+        let mut c = Coverage::default();
+        for r in runs {
+            c.runs += 1;
+            c.samples += r.counts.samples;
+            c.masked_samples += r.counts.masked;
+            c.estimated_pass_m += r.estimated_m;
+            c.masked_pass_m += r.masked_m;
+        }
+        c
+    }
+
+    /// Masked share of the samples, 0..1 (0 without samples).
+    pub fn masked_share(&self) -> f64 {
+        if self.samples == 0 {
+            0.0
+        } else {
+            self.masked_samples as f64 / self.samples as f64
+        }
+    }
 }
 
 /// One night, assessed.
@@ -245,6 +322,10 @@ pub struct Night {
     pub vanished: Vec<DefectRow>,
     pub previous_night: Option<String>,
     pub notes: Vec<String>,
+    /// The night's totals: every run used, the lines' metres.
+    pub coverage: Coverage,
+    /// Why nothing was graded, when no segment was.
+    pub nothing_graded: Option<String>,
 }
 
 /// What the command prints per night.
@@ -257,10 +338,29 @@ pub struct NightBrief {
     pub lines: usize,
     pub defects: usize,
     pub failures: Vec<Failure>,
+    /// Lines with at least one graded segment.
+    pub lines_graded: usize,
+    pub coverage: Coverage,
+    /// Why nothing was graded, when no segment was (then `run_nightly`
+    /// returns [`NightlyError::NothingGraded`]).
+    pub nothing_graded: Option<String>,
 }
 
 /// Runs the nightly job: one night per date found by the scan, in date
 /// order, each written to `out/<date>/` when complete.
+///
+/// `out` is locked for the whole run (a second run into it fails at once),
+/// leftovers of interrupted runs are cleaned up under that lock, and an
+/// existing `out/<date>` is replaced only when it is a night of ours
+/// (`summary.json`), all checked before any run is estimated. Ids that name
+/// output files (the partition's line and date) must be safe path
+/// components and real dates; runs whose ids are not are listed as not used.
+///
+/// A night that graded nothing (no segment: every sample masked, no run
+/// usable, no line assessable) is still written, with the reason in its
+/// summary, and then the whole call returns [`NightlyError::NothingGraded`]
+/// carrying every night's brief: such a night must never read as an
+/// all-clear.
 pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<NightBrief>, NightlyError> {
     let bank = LoadedBank::load(&cfg.bank)?;
     let limits = Limits::load(cfg.limits.as_deref())?;
@@ -273,7 +373,7 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
             None
         }
     };
-    let layout_failures: Vec<Failure> = scan
+    let mut layout_failures: Vec<Failure> = scan
         .rejected
         .iter()
         .map(|(p, why)| Failure {
@@ -282,17 +382,39 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
         })
         .collect();
     let mut by_date: BTreeMap<String, Vec<FleetEntry>> = BTreeMap::new();
+    let mut id_failures: BTreeMap<String, Vec<Failure>> = BTreeMap::new();
     for e in scan.entries {
-        by_date.entry(e.date.clone()).or_default().push(e);
+        let fail = |reason: String| Failure {
+            path: rel_path(&cfg.fleet, &e.path).into(),
+            reason,
+        };
+        // the date names the night's folder, the line its estimate file
+        if !crate::sim::scenario::is_calendar_date(&e.date) {
+            layout_failures.push(fail(format!("date `{}` is not a calendar date", e.date)));
+        } else if let Err(why) = check_component(&e.line) {
+            let f = fail(format!("line {why}: it cannot name an output file"));
+            id_failures.entry(e.date.clone()).or_default().push(f);
+        } else {
+            by_date.entry(e.date.clone()).or_default().push(e);
+        }
     }
-    std::fs::create_dir_all(&cfg.out).map_err(io_err(&cfg.out))?;
+    for date in id_failures.keys() {
+        by_date.entry(date.clone()).or_default();
+    }
+    let lock = lock_folder(&cfg.out)?;
+    outputs::recover_interrupted(&cfg.out, &lock)?;
+    for date in by_date.keys() {
+        check_ours(&cfg.out.join(date), FolderKind::Night)?;
+    }
     let mut briefs = Vec::new();
     for (date, entries) in by_date {
         let mut night = assess_night(cfg, &bank, &limits, &date, &entries, backend);
         night.failed.extend(layout_failures.iter().cloned());
+        night.failed.extend(id_failures.remove(&date).unwrap_or_default());
         night.failed.sort_by(|a, b| a.path.cmp(&b.path));
         night.notes.extend(notes.iter().cloned());
-        let folder = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref())?;
+        night.nothing_graded = nothing_graded(&night, &limits);
+        let folder = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref(), &lock)?;
         briefs.push(NightBrief {
             date: date.clone(),
             folder,
@@ -301,9 +423,82 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
             lines: night.lines.len(),
             defects: night.lines.iter().map(|l| l.defects.len()).sum(),
             failures: night.failed.clone(),
+            lines_graded: night.lines.iter().filter(|l| l.coverage.segments_graded > 0).count(),
+            coverage: night.coverage,
+            nothing_graded: night.nothing_graded.clone(),
         });
     }
+    if briefs.iter().any(|b| b.nothing_graded.is_some()) {
+        return Err(NightlyError::NothingGraded { nights: briefs });
+    }
     Ok(briefs)
+}
+
+/// Why a night graded nothing, or None when some segment was graded. The
+/// reason says what happened to the work: no usable run, every sample
+/// masked (with the reasons and the models that gave no finite estimate),
+/// or estimated stretches too short to grade.
+pub fn nothing_graded(night: &Night, limits: &Limits) -> Option<String> {
+    if night.coverage.graded_m > 0.0 {
+        return None;
+    }
+    let c = &night.coverage;
+    if night.runs.is_empty() {
+        let first = night
+            .failed
+            .first()
+            .map(|f| format!(" (first: {}: {})", f.path.display(), f.reason))
+            .unwrap_or_default();
+        return Some(format!("none of the {} files could be used{first}", night.failed.len()));
+    }
+    if c.masked_samples == c.samples {
+        let mut total = MaskCounts::default();
+        let mut models: BTreeMap<&str, usize> = BTreeMap::new();
+        for r in &night.runs {
+            let k = &r.counts;
+            total.saturated += k.saturated;
+            total.gap += k.gap;
+            total.low_speed += k.low_speed;
+            total.outside_bank += k.outside_bank;
+            total.warm_up += k.warm_up;
+            for (m, n) in &r.not_finite {
+                *models.entry(m.as_str()).or_default() += n;
+            }
+        }
+        let mut why: Vec<String> = [
+            (total.warm_up, "without a finite estimate"),
+            (total.low_speed, "below the speed floor"),
+            (total.outside_bank, "outside the bank's speeds"),
+            (total.gap, "around positioning gaps"),
+            (total.saturated, "around clipped sensors"),
+        ]
+        .iter()
+        .filter(|(n, _)| *n > 0)
+        .map(|(n, what)| format!("{n} of {} samples {what}", c.samples))
+        .collect();
+        why.extend(
+            models
+                .iter()
+                .map(|(m, n)| format!("model {m}: no finite estimate on {n} samples")),
+        );
+        return Some(format!(
+            "all {} runs were masked ({})",
+            night.runs.len(),
+            why.join(", ")
+        ));
+    }
+    if night.lines.is_empty() {
+        let first = night.notes.first().map(|n| format!(" ({n})")).unwrap_or_default();
+        return Some(format!("no line could be assessed{first}"));
+    }
+    Some(format!(
+        "{:.0} m of track estimated, in stretches too short or too sparse to grade a {} m segment \
+         ({:.0} % of its samples needed); {:.0} % of the samples masked",
+        c.covered_m,
+        limits.grading.segment_m,
+        100.0 * limits.grading.min_fill,
+        100.0 * c.masked_share()
+    ))
 }
 
 /// Wall-clock throughput of one nightly job (a benchmark helper: timing
@@ -399,6 +594,12 @@ pub fn assess_night(
             }
         }
     }
+    let mut coverage = Coverage::of_runs(&runs);
+    for l in &lines {
+        coverage.covered_m += l.coverage.covered_m;
+        coverage.graded_m += l.coverage.graded_m;
+        coverage.segments_graded += l.coverage.segments_graded;
+    }
     Night {
         date: date.to_string(),
         runs,
@@ -407,6 +608,8 @@ pub fn assess_night(
         vanished,
         previous_night: previous.map(|n| n.date.clone()),
         notes,
+        coverage,
+        nothing_graded: None,
     }
 }
 
@@ -609,6 +812,7 @@ fn combine(
     };
     let mut values = vec![vec![f64::NAN; n]; 3];
     let mut share: BTreeMap<usize, f64> = BTreeMap::new();
+    let mut not_finite: BTreeMap<usize, usize> = BTreeMap::new();
     let mut used = 0usize;
     for k in 0..n {
         let i = (((first.t[k] - t0) * fs).round().max(0.0) as usize).min(pr.rec.len() - 1);
@@ -634,6 +838,7 @@ fn combine(
         let w = w.unwrap_or_default();
         let mut acc = [0.0f64; 3];
         let mut ok = true;
+        let mut finite = true;
         for (cell, wt) in &w {
             if *wt <= 0.0 {
                 continue;
@@ -642,8 +847,13 @@ fn combine(
                 ok = false;
                 break;
             };
+            let v = [0, 1, 2].map(|c| e.values[idx[c]][k]);
+            if v.iter().any(|x| !x.is_finite()) {
+                *not_finite.entry(*cell).or_default() += 1;
+                finite = false;
+            }
             for c in 0..3 {
-                acc[c] += wt * e.values[idx[c]][k];
+                acc[c] += wt * v[c];
             }
         }
         if !ok {
@@ -651,7 +861,7 @@ fn combine(
             counts.masked += 1;
             continue;
         }
-        if acc.iter().any(|a| !a.is_finite()) {
+        if !finite || acc.iter().any(|a| !a.is_finite()) {
             counts.warm_up += 1;
             counts.masked += 1;
             continue;
@@ -667,7 +877,21 @@ fn combine(
     let mut speeds: Vec<f64> = first.speed.iter().copied().filter(|v| *v >= floor).collect();
     let median_speed_mps = median(&mut speeds);
     let pos = first.x_reported.clone().unwrap_or_else(|| first.x.clone());
+    // each sample counts the reported distance to the next one
+    let (mut estimated_m, mut masked_m) = (0.0, 0.0);
+    for k in 0..n.saturating_sub(1).min(pos.len().saturating_sub(1)) {
+        let d = (pos[k + 1] - pos[k]).abs();
+        if !d.is_finite() {
+            continue;
+        }
+        if values[0][k].is_finite() {
+            estimated_m += d;
+        } else {
+            masked_m += d;
+        }
+    }
     let e = &pr.entry;
+    let name = |c: usize| bank.models[c].0.clone();
     Ok(RunResult {
         id: format!("{}/{}/{}/{}", e.line, e.date, e.vehicle, e.run_id),
         path,
@@ -676,10 +900,13 @@ fn combine(
         mass_kg: mass,
         median_speed_mps,
         counts,
+        estimated_m,
+        masked_m,
         model_share: share
             .into_iter()
-            .map(|(c, s)| (bank.models[c].0.clone(), s / used.max(1) as f64))
+            .map(|(c, s)| (name(c), s / used.max(1) as f64))
             .collect(),
+        not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
         pos,
         values,
     })
@@ -780,6 +1007,10 @@ pub fn assess_line(
             Vec::new()
         }
     };
+    let mut coverage = Coverage::of_runs(runs.iter().copied());
+    coverage.covered_m = fused.passes.iter().filter(|p| **p > 0).count() as f64 * dx;
+    coverage.graded_m = grades.iter().map(|g| g.end_m - g.start_m).sum();
+    coverage.segments_graded = grades.len();
     Ok(LineResult {
         line: line.into(),
         runs: Vec::new(),
@@ -791,6 +1022,7 @@ pub fn assess_line(
         segments,
         defects,
         notes,
+        coverage,
     })
 }
 

@@ -15,12 +15,17 @@
 //!
 //! The night is written to a hidden temporary folder and renamed into place
 //! when complete; no timestamps, sorted iteration: the same night gives the
-//! same bytes.
+//! same bytes. All of it happens under the output folder's lock
+//! (`data::outputs::lock_folder`), so no other run's temporary folders can
+//! be present, and an existing `OUT/<date>` is replaced only when it is a
+//! night of ours (it holds `summary.json`).
 
 use super::geo::Polyline;
 use super::table::{write_mixed, Col};
 use super::{io_err, DefectRow, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
+use crate::data::outputs::{check_ours, FolderKind, FolderLock};
 use crate::data::table::{write_bytes_atomic, write_table, Column};
+use crate::sim::scenario::is_calendar_date;
 use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -30,15 +35,19 @@ use std::path::{Path, PathBuf};
 pub const SUMMARY_FORMAT: &str = "fleetgeom-nightly/1";
 
 /// Writes the night and moves it into `out/<date>`; returns that folder.
+/// `_held` is the lock on `out` (taken by the caller for its whole run).
 pub fn write_night(
     out: &Path,
     night: &Night,
     limits: &Limits,
     geometry: Option<&BTreeMap<String, Polyline>>,
+    _held: &FolderLock,
 ) -> Result<PathBuf, NightlyError> {
-    recover_interrupted(out, &night.date)?;
+    let dest = out.join(&night.date);
+    check_ours(&dest, FolderKind::Night)?;
     let tmp = out.join(format!(".tmp-{}-{}", night.date, std::process::id()));
     if tmp.exists() {
+        // under the lock: a leftover of an earlier process with our id
         std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
     }
     std::fs::create_dir_all(tmp.join("estimates")).map_err(io_err(&tmp))?;
@@ -47,7 +56,6 @@ pub fn write_night(
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    let dest = out.join(&night.date);
     let old = out.join(format!(".old-{}-{}", night.date, std::process::id()));
     if dest.exists() {
         std::fs::rename(&dest, &old).map_err(io_err(&dest))?;
@@ -59,32 +67,55 @@ pub fn write_night(
     Ok(dest)
 }
 
-/// Cleans up after a run killed while replacing this night: a night moved
-/// aside (`.old-<date>-<pid>`) with nothing in its place is put back, and
-/// temporary folders of the date are removed (nightly runs on one output
-/// folder are not meant to overlap).
-pub fn recover_interrupted(out: &Path, date: &str) -> Result<(), NightlyError> {
-    let dest = out.join(date);
+/// Cleans up after runs killed while writing into `out`. Under the lock
+/// (`_held`) no other run is writing, so every leftover of ours is stale:
+/// a temporary night (`.tmp-<date>-<pid>`) is removed, and a night moved
+/// aside (`.old-<date>-<pid>`) is put back when nothing took its place,
+/// removed otherwise. Ours means a folder with exactly such a name (a real
+/// date, a process id); a moved-aside night must also still be a night
+/// (`summary.json`, or empty). Anything else is left alone.
+pub fn recover_interrupted(out: &Path, _held: &FolderLock) -> Result<(), NightlyError> {
     let Ok(rd) = std::fs::read_dir(out) else {
         return Ok(());
     };
     let mut names: Vec<(String, PathBuf)> = rd
         .flatten()
+        .filter(|e| e.file_type().is_ok_and(|t| t.is_dir()))
         .map(|e| (e.file_name().to_string_lossy().into_owned(), e.path()))
         .collect();
     names.sort();
     for (name, path) in names {
-        if name.starts_with(&format!(".old-{date}-")) {
-            if dest.exists() {
-                std::fs::remove_dir_all(&path).map_err(io_err(&path))?;
-            } else {
-                std::fs::rename(&path, &dest).map_err(io_err(&path))?;
-            }
-        } else if name.starts_with(&format!(".tmp-{date}-")) {
+        let Some((kind, date)) = leftover(&name) else {
+            continue;
+        };
+        if kind == "tmp" {
             std::fs::remove_dir_all(&path).map_err(io_err(&path))?;
+            continue;
+        }
+        if check_ours(&path, FolderKind::Night).is_err() {
+            continue;
+        }
+        let dest = out.join(date);
+        if dest.exists() {
+            std::fs::remove_dir_all(&path).map_err(io_err(&path))?;
+        } else {
+            std::fs::rename(&path, &dest).map_err(io_err(&path))?;
         }
     }
     Ok(())
+}
+
+/// `("tmp" | "old", date)` for a name `.<kind>-<YYYY-MM-DD>-<pid>` that this
+/// module writes.
+fn leftover(name: &str) -> Option<(&str, &str)> {
+    let rest = name.strip_prefix('.')?;
+    let (kind, rest) = rest.split_once('-')?;
+    if kind != "tmp" && kind != "old" {
+        return None;
+    }
+    let (date, pid) = (rest.get(..10)?, rest.get(10..)?.strip_prefix('-')?);
+    let ok = is_calendar_date(date) && !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit());
+    ok.then_some((kind, date))
 }
 
 fn write_files(
@@ -305,6 +336,7 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
                 "run": r.id, "path": r.path, "line": r.line, "vehicle": r.vehicle,
                 "mass_kg": r.mass_kg, "median_speed_mps": r.median_speed_mps,
                 "masked_share": r.counts.share(), "masked": r.counts,
+                "estimated_m": r.estimated_m, "masked_m": r.masked_m,
                 "models": r.model_share,
                 "correction": l.corrections[j],
                 "sigma_mm": triple(&l.sigmas[j]),
@@ -351,7 +383,9 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
                 "median_se_mm": triple(&l.fused.se.iter().map(|c| median_finite(c)).collect::<Vec<_>>()),
                 "segments_graded": l.segments.len(),
                 "segments_by_overall_class": grades,
-                "defects_by_class": by_class,
+                // no estimated metre: no search, and zero would read as none there
+                "defects_by_class": if l.coverage.covered_m > 0.0 { json!(by_class) } else { Value::Null },
+                "graded": l.coverage,
                 "notes": l.notes,
             }),
         );
@@ -362,16 +396,33 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
         .iter()
         .map(|d| json!({"line": d.line, "parameter": d.parameter, "start_m": d.start_m, "end_m": d.end_m, "peak_mm": d.peak_mm, "first_seen": d.first_seen}))
         .collect();
-    let mut notes = vec![GAUGE_NOTE.to_string()];
+    let mut notes = Vec::new();
+    if let Some(why) = &night.nothing_graded {
+        notes.push(format!("NOTHING GRADED: {why}"));
+    }
+    notes.push(GAUGE_NOTE.to_string());
     notes.extend(night.notes.iter().cloned());
     notes.extend(geo_notes.iter().cloned());
+    let c = &night.coverage;
+    let graded = json!({
+        "runs": c.runs, "samples": c.samples, "masked_samples": c.masked_samples,
+        "masked_share": c.masked_share(),
+        "estimated_pass_m": c.estimated_pass_m, "masked_pass_m": c.masked_pass_m,
+        "covered_m": c.covered_m, "graded_m": c.graded_m, "segments_graded": c.segments_graded,
+        "lines": night.lines.len(),
+        "lines_graded": night.lines.iter().filter(|l| l.coverage.segments_graded > 0).count(),
+    });
     json!({
         "format": SUMMARY_FORMAT,
         "date": night.date,
+        "status": if night.nothing_graded.is_some() { "nothing_graded" } else { "graded" },
+        "nothing_graded": night.nothing_graded,
+        "graded": graded,
         "runs_used": runs_used,
         "runs_failed": runs_failed,
         "lines": lines,
-        "defect_counts": total,
+        // no estimated metre: no defect search was possible
+        "defect_counts": if c.covered_m > 0.0 { json!(total) } else { Value::Null },
         "trend": {
             "previous_night": night.previous_night,
             "defects": status,
@@ -387,25 +438,98 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::data::outputs::{lock_folder, OutputError};
+
+    fn night_folder(p: &Path, summary: &str) {
+        std::fs::create_dir_all(p.join("estimates")).unwrap();
+        std::fs::write(p.join("summary.json"), summary).unwrap();
+    }
 
     #[test]
-    fn interrupted_replacement_is_undone() {
+    fn leftovers_of_ours_are_cleaned_up_under_the_lock_and_nothing_else() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path();
+        let lock = lock_folder(out).unwrap();
         // killed after moving the old night aside, before the new one was in place
-        let old = out.join(".old-2026-03-01-4242");
-        std::fs::create_dir_all(&old).unwrap();
-        std::fs::write(old.join("summary.json"), "{\"date\": \"2026-03-01\"}").unwrap();
+        night_folder(&out.join(".old-2026-03-01-4242"), "{\"date\": \"2026-03-01\"}");
         std::fs::create_dir_all(out.join(".tmp-2026-03-01-4242/estimates")).unwrap();
-        std::fs::create_dir_all(out.join(".tmp-2026-03-02-4242")).unwrap();
-        recover_interrupted(out, "2026-03-01").unwrap();
+        // another night's temporary folder, another process id: stale as well
+        std::fs::create_dir_all(out.join(".tmp-2026-03-02-17")).unwrap();
+        // killed after the new night was in place: the old one goes
+        night_folder(&out.join("2026-03-03"), "{\"new\": true}");
+        night_folder(&out.join(".old-2026-03-03-5"), "{\"new\": false}");
+        // not ours: a moved-aside name holding something else, names that
+        // are not ours exactly
+        let foreign = out.join(".old-2026-03-04-9");
+        std::fs::create_dir_all(&foreign).unwrap();
+        std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
+        for other in [".tmp-backup", ".tmp-2026-03-05-x", ".tmp-2026-02-30-1"] {
+            std::fs::create_dir_all(out.join(other)).unwrap();
+        }
+        recover_interrupted(out, &lock).unwrap();
         assert_eq!(
             std::fs::read_to_string(out.join("2026-03-01/summary.json")).unwrap(),
             "{\"date\": \"2026-03-01\"}"
         );
-        assert!(!old.exists());
-        assert!(!out.join(".tmp-2026-03-01-4242").exists());
-        // another night's folders are left alone
-        assert!(out.join(".tmp-2026-03-02-4242").exists());
+        assert_eq!(
+            std::fs::read_to_string(out.join("2026-03-03/summary.json")).unwrap(),
+            "{\"new\": true}"
+        );
+        for gone in [
+            ".old-2026-03-01-4242",
+            ".tmp-2026-03-01-4242",
+            ".tmp-2026-03-02-17",
+            ".old-2026-03-03-5",
+        ] {
+            assert!(!out.join(gone).exists(), "{gone} left");
+        }
+        assert_eq!(std::fs::read_to_string(foreign.join("notes.txt")).unwrap(), "mine");
+        assert!(!out.join("2026-03-04").exists());
+        for other in [".tmp-backup", ".tmp-2026-03-05-x", ".tmp-2026-02-30-1"] {
+            assert!(out.join(other).exists(), "{other} removed");
+        }
+    }
+
+    fn empty_night(date: &str, why: &str) -> Night {
+        Night {
+            date: date.into(),
+            runs: vec![],
+            failed: vec![],
+            lines: vec![],
+            vanished: vec![],
+            previous_night: None,
+            notes: vec![],
+            coverage: Default::default(),
+            nothing_graded: Some(why.into()),
+        }
+    }
+
+    #[test]
+    fn a_folder_named_like_a_date_is_replaced_only_when_it_is_a_night() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        let lock = lock_folder(out).unwrap();
+        let theirs = out.join("2026-03-01");
+        std::fs::create_dir_all(&theirs).unwrap();
+        std::fs::write(theirs.join("thesis.pdf"), "precious").unwrap();
+        let limits = Limits::default();
+        let e = write_night(out, &empty_night("2026-03-01", "test"), &limits, None, &lock).unwrap_err();
+        assert!(matches!(e, NightlyError::Output(OutputError::NotOurs { .. })), "{e}");
+        assert!(e.to_string().contains("summary.json"), "{e}");
+        assert_eq!(std::fs::read_to_string(theirs.join("thesis.pdf")).unwrap(), "precious");
+        assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+        // a night of ours is replaced
+        let why = "none of the 0 files could be used";
+        let dest = write_night(out, &empty_night("2026-03-02", why), &limits, None, &lock).unwrap();
+        write_night(out, &empty_night("2026-03-02", why), &limits, None, &lock).unwrap();
+        let s: Value = serde_json::from_str(&std::fs::read_to_string(dest.join("summary.json")).unwrap()).unwrap();
+        // a night that graded nothing says so and never reads as an all-clear
+        assert_eq!(s["status"], "nothing_graded");
+        assert_eq!(s["nothing_graded"], why);
+        assert!(s["defect_counts"].is_null(), "{s}");
+        assert_eq!(s["graded"]["graded_m"], 0.0);
+        assert!(s["notes"][0].as_str().unwrap().starts_with("NOTHING GRADED"));
+        let html = std::fs::read_to_string(dest.join("report.html")).unwrap();
+        assert!(html.contains("Nothing graded"));
     }
 }

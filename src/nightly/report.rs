@@ -3,7 +3,7 @@
 //! along the line, and the trend per segment; the runs with their masked
 //! shares and positioning corrections; the files that could not be used.
 
-use super::{Limits, Night, GAUGE_NOTE, SD_PARAMS};
+use super::{Coverage, Limits, Night, GAUGE_NOTE, SD_PARAMS};
 use crate::report::svg::{escape, LinePlot, Marker, Series};
 use std::fmt::Write;
 
@@ -43,6 +43,20 @@ fn steps(label: &str, segs: &[(f64, f64, f64)]) -> Series {
     }
 }
 
+/// Graded and masked length in words.
+fn coverage_text(c: &Coverage) -> String {
+    format!(
+        "Graded {:.0} m of track ({} segments), estimated {:.0} m; {:.1} % of the samples masked \
+         ({:.0} of {:.0} pass-metres).",
+        c.graded_m,
+        c.segments_graded,
+        c.covered_m,
+        100.0 * c.masked_share(),
+        c.masked_pass_m,
+        c.masked_pass_m + c.estimated_pass_m
+    )
+}
+
 pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]) -> String {
     let mut h = String::new();
     let _ = write!(
@@ -68,13 +82,22 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
             )),
         escape(GAUGE_NOTE)
     );
+    if let Some(why) = &night.nothing_graded {
+        let _ = write!(
+            h,
+            "<p style=\"color:#b00;font-weight:bold\">Nothing graded: {}. This night is no all-clear.</p>",
+            escape(why)
+        );
+    }
+    let _ = write!(h, "<p>{}</p>", coverage_text(&night.coverage));
     for l in &night.lines {
         let _ = write!(h, "<h2>Line {}</h2>", escape(&l.line));
         let _ = write!(
             h,
-            "<p>{} passes; defect limits of the {:.0} km/h speed band (median run speed).</p>",
+            "<p>{} passes; defect limits of the {:.0} km/h speed band (median run speed). {}</p>",
             l.runs.len(),
-            l.speed_kmh
+            l.speed_kmh,
+            coverage_text(&l.coverage)
         );
         let f = &l.fused;
         let x: Vec<f64> = (0..f.passes.len()).map(|i| (f.k0 + i as i64) as f64 * dx).collect();

@@ -72,6 +72,13 @@ pub fn past_nights(out: &Path, date: &str) -> (Vec<PastNight>, Vec<String>) {
 }
 
 fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
+    // a night that graded nothing has no segments or defects to compare
+    // with: taken as the previous night, every defect would read as new
+    let summary = std::fs::read_to_string(dir.join("summary.json")).map_err(|e| e.to_string())?;
+    let status = serde_json::from_str::<serde_json::Value>(&summary).map_err(|e| format!("summary.json: {e}"))?;
+    if status["status"] == "nothing_graded" {
+        return Err("it graded nothing".into());
+    }
     let sp = dir.join("segments.parquet");
     let t = read_mixed(&sp).map_err(|e| e.to_string())?;
     let lines = text(&t, &sp, "line").map_err(|e| e.to_string())?;
@@ -294,11 +301,18 @@ mod tests {
         // a complete night whose segments file is corrupt: noted, not used
         let bad = night("2026-01-02", 9.0);
         std::fs::write(bad.join("segments.parquet"), b"junk").unwrap();
+        // a night that graded nothing: noted, not used
+        let empty = night("2025-12-30", 9.0);
+        std::fs::write(empty.join("summary.json"), r#"{"status": "nothing_graded"}"#).unwrap();
         let (nights, notes) = past_nights(out, "2026-01-05");
         let dates: Vec<&str> = nights.iter().map(|n| n.date.as_str()).collect();
         assert_eq!(dates, ["2026-01-01", "2026-01-03"]);
-        assert_eq!(notes.len(), 1);
-        assert!(notes[0].contains("2026-01-02"), "{notes:?}");
+        assert_eq!(notes.len(), 2);
+        assert!(
+            notes[0].contains("2025-12-30") && notes[0].contains("graded nothing"),
+            "{notes:?}"
+        );
+        assert!(notes[1].contains("2026-01-02"), "{notes:?}");
         // trend over the two nights and tonight (day 4 after the first): 1.0, 1.4, 1.8
         let mut rows = vec![SegmentRow {
             line: "a".into(),

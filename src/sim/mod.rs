@@ -34,6 +34,39 @@ const MAX_DT: f64 = 1e-3;
 /// Longest simulated duration accepted, s.
 const MAX_DURATION_S: f64 = 1e6;
 
+/// Accepted ranges of a run (inclusive), checked by [`RunConfig::check`]
+/// before anything is allocated. They bound what the model is meant for
+/// (rail vehicles in service) and what a run may cost.
+pub mod limits {
+    /// Speed of a moving train, m/s (`speed_mps`; `speed_points` also take 0, a stop).
+    pub const SPEED_MPS: [f64; 2] = [0.5, 150.0];
+    /// Output sample rate, Hz.
+    pub const RATE_HZ: [f64; 2] = [1.0, 5000.0];
+    /// Distance run, m (above 0).
+    pub const LENGTH_M: f64 = 1e7;
+    /// |start chainage|, m.
+    pub const START_M: f64 = 1e7;
+    /// Load added to the car body (passengers x 80 kg + extra mass), kg.
+    pub const ADDED_MASS_KG: [f64; 2] = [0.0, 100_000.0];
+    /// Sensor white noise density, micro-g per root hertz.
+    pub const NOISE_UG_RTHZ: [f64; 2] = [0.0, 1e5];
+    /// |sensor bias|, m/s^2.
+    pub const BIAS_MPS2: f64 = 100.0;
+    /// |relative odometry scale error|.
+    pub const ODOMETRY_SCALE: f64 = 0.1;
+    /// Odometry jitter (standard deviation), m.
+    pub const ODOMETRY_JITTER_M: [f64; 2] = [0.0, 100.0];
+    /// Dwell at each stop, s.
+    pub const DWELL_S: [f64; 2] = [0.0, 3600.0];
+    /// Output samples of one run: fewer give no usable recording (an
+    /// identification or an estimate needs several hundred), more would
+    /// hold gigabytes in memory.
+    pub const SAMPLES: [f64; 2] = [200.0, 5e7];
+    /// Integrator steps of one run (a step is at most 1 ms): about an hour
+    /// of compute on one core at most (about 10 us a step).
+    pub const STEPS: f64 = 2e8;
+}
+
 /// Errors from running a simulation.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
@@ -137,17 +170,146 @@ impl RunConfig {
     }
 
     fn speed_profile(&self) -> Result<Vec<[f64; 2]>, SimError> {
+        let [lo, hi] = limits::SPEED_MPS;
         match (&self.speed_mps, &self.speed_points) {
             (Some(v), None) => {
-                if !(v.is_finite() && *v > 0.0) {
-                    return Err(cfg("speed_mps", "must be positive"));
+                if !(lo..=hi).contains(v) {
+                    return Err(cfg("speed_mps", &format!("{v} m/s is outside {lo}..{hi} m/s")));
                 }
                 Ok(vec![[self.start_m, *v]])
             }
-            (None, Some(p)) => Ok(p.clone()),
+            (None, Some(p)) => {
+                if let Some(q) = p.iter().find(|q| !(q[1] == 0.0 || (lo..=hi).contains(&q[1]))) {
+                    return Err(cfg(
+                        "speed_points",
+                        &format!(
+                            "{} m/s at {} m: a speed is 0 (a stop) or within {lo}..{hi} m/s",
+                            q[1], q[0]
+                        ),
+                    ));
+                }
+                Ok(p.clone())
+            }
             (Some(_), Some(_)) => Err(cfg("speed_mps", "give speed_mps or speed_points, not both")),
             (None, None) => Err(cfg("speed_mps", "give speed_mps or speed_points")),
         }
+    }
+}
+
+/// A checked run: its integrator step and the output decimation.
+struct Plan {
+    dt: f64,
+    decim: usize,
+}
+
+impl RunConfig {
+    /// Checks every field against [`limits`] and the run's size (samples and
+    /// integrator steps, from its duration in closed form) without
+    /// allocating; the track is checked by [`simulate`].
+    pub fn check(&self) -> Result<(), SimError> {
+        self.plan().map(|_| ())
+    }
+
+    fn plan(&self) -> Result<Plan, SimError> {
+        let within = |field: &str, v: f64, [lo, hi]: [f64; 2], unit: &str| {
+            if (lo..=hi).contains(&v) {
+                Ok(())
+            } else {
+                Err(cfg(field, &format!("{v}{unit} is outside {lo}..{hi}{unit}")))
+            }
+        };
+        let fs = self.sample_rate_hz;
+        within("sample_rate_hz", fs, limits::RATE_HZ, " Hz")?;
+        if !(self.length_m > 0.0 && self.length_m <= limits::LENGTH_M) {
+            return Err(cfg(
+                "length_m",
+                &format!(
+                    "{} m: must be above 0 and at most {} m",
+                    self.length_m,
+                    limits::LENGTH_M
+                ),
+            ));
+        }
+        within("start_m", self.start_m, [-limits::START_M, limits::START_M], " m")?;
+        within(
+            "added mass (passengers x 80 kg + extra_mass_kg)",
+            self.added_mass_kg(),
+            limits::ADDED_MASS_KG,
+            " kg",
+        )?;
+        within("noise_ug_rthz", self.noise_ug_rthz, limits::NOISE_UG_RTHZ, "")?;
+        within(
+            "bias_mps2",
+            self.bias_mps2,
+            [-limits::BIAS_MPS2, limits::BIAS_MPS2],
+            " m/s^2",
+        )?;
+        for s in self.sensors.iter().flatten() {
+            if let Some(d) = s.noise_ug_rthz {
+                within(
+                    &format!("sensor {} noise_ug_rthz", s.channel()),
+                    d,
+                    limits::NOISE_UG_RTHZ,
+                    "",
+                )?;
+            }
+            if let Some(b) = s.bias_mps2 {
+                within(
+                    &format!("sensor {} bias_mps2", s.channel()),
+                    b,
+                    [-limits::BIAS_MPS2, limits::BIAS_MPS2],
+                    " m/s^2",
+                )?;
+            }
+        }
+        within(
+            "odometry_scale_error",
+            self.odometry_scale_error,
+            [-limits::ODOMETRY_SCALE, limits::ODOMETRY_SCALE],
+            "",
+        )?;
+        within(
+            "odometry_jitter_m",
+            self.odometry_jitter_m,
+            limits::ODOMETRY_JITTER_M,
+            " m",
+        )?;
+        within("stop_dwell_s", self.stop_dwell_s, limits::DWELL_S, " s")?;
+        let (dt, decim) = step_for(fs);
+        let motion = Motion::new(self.speed_profile()?, self.stop_dwell_s, self.start_m)?;
+        let duration = motion.travel_time(self.start_m + self.length_m);
+        let samples = (duration * fs).floor() + 1.0;
+        let [fewest, most] = limits::SAMPLES;
+        if samples < fewest {
+            return Err(cfg(
+                "length_m",
+                &format!(
+                    "the run lasts {duration:.2} s, {samples} samples at {fs} Hz; at least {fewest} are needed: \
+                     lengthen the run, lower the speed or raise sample_rate_hz"
+                ),
+            ));
+        }
+        if samples > most {
+            return Err(cfg(
+                "length_m",
+                &format!(
+                    "the run lasts {duration:.0} s, {samples:.3e} samples at {fs} Hz; at most {most:.0e} per run: \
+                     shorten the run, raise the speed or lower sample_rate_hz"
+                ),
+            ));
+        }
+        let steps = duration / dt;
+        if steps > limits::STEPS {
+            return Err(cfg(
+                "length_m",
+                &format!(
+                    "the run lasts {duration:.0} s, {steps:.3e} integrator steps of {dt} s; at most {:.0e}: \
+                     shorten the run or raise the speed",
+                    limits::STEPS
+                ),
+            ));
+        }
+        Ok(Plan { dt, decim })
     }
 }
 
@@ -262,28 +424,9 @@ fn step_for(rate_hz: f64) -> (f64, usize) {
 
 /// Runs `vehicle` over `track` as `run` says and returns the recording.
 pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Result<Recording, SimError> {
+    let Plan { dt, decim } = run.plan()?;
     let fs = run.sample_rate_hz;
-    if !(fs.is_finite() && fs > 0.0) {
-        return Err(cfg("sample_rate_hz", "must be positive"));
-    }
-    if !(run.length_m.is_finite() && run.length_m > 0.0) {
-        return Err(cfg("length_m", "must be positive"));
-    }
-    if !run.start_m.is_finite() {
-        return Err(cfg("start_m", "must be finite"));
-    }
     let extra = run.added_mass_kg();
-    if !(extra.is_finite() && extra >= 0.0) {
-        return Err(cfg("extra_mass_kg", "total added mass must not be negative"));
-    }
-    for (f, v) in [
-        ("noise_ug_rthz", run.noise_ug_rthz),
-        ("odometry_jitter_m", run.odometry_jitter_m),
-    ] {
-        if !(v.is_finite() && v >= 0.0) {
-            return Err(cfg(f, "must be finite and not negative"));
-        }
-    }
     let x_end = run.start_m + run.length_m;
     if track.len() < 2 || track.dx.is_nan() || track.dx <= 0.0 {
         return Err(cfg("track", "needs at least two samples and a positive step"));
@@ -297,7 +440,6 @@ pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Resu
             need_to_m: x_end,
         });
     }
-    let (dt, decim) = step_for(fs);
     let cutoff = run.anti_alias_hz.unwrap_or(0.4 * fs);
     if !(cutoff > 0.0 && cutoff < 0.5 / dt) {
         return Err(cfg("anti_alias_hz", "must lie between 0 and half the integrator rate"));
@@ -770,6 +912,80 @@ mod tests {
         let cfg = RunConfig::from_toml("speed_mps = 12.0\nlength_m = 50.0\nsample_rate_hz = 20.0\n").expect("toml");
         assert_eq!(cfg.sample_rate_hz, 20.0);
         assert!(RunConfig::from_toml("speed = 1").is_err());
+    }
+
+    #[test]
+    fn out_of_range_runs_are_refused_before_any_work() {
+        let p = preset("e2").expect("e2");
+        let t = track(400.0, 0.25, |_, _| 0.0);
+        // each of these is refused from the configuration alone (unchecked,
+        // the slow and long ones would run for hours, the fast one write 1 row)
+        let refused = |run: RunConfig, field: &str, words: &str| match simulate(&t, &p, &run) {
+            Err(SimError::Config { field: f, reason }) => {
+                assert_eq!(f, field, "{reason}");
+                assert!(reason.contains(words), "{words:?} not in {reason}");
+            }
+            other => panic!("{field}: {other:?}"),
+        };
+        refused(short_run(1e-9, 300.0), "speed_mps", "outside 0.5..150");
+        refused(short_run(1e6, 300.0), "speed_mps", "outside 0.5..150");
+        refused(
+            RunConfig {
+                sample_rate_hz: 1e9,
+                ..short_run(30.0, 300.0)
+            },
+            "sample_rate_hz",
+            "outside 1..5000",
+        );
+        // 50 m at 150 m/s and 20 Hz: 7 samples
+        refused(
+            RunConfig {
+                sample_rate_hz: 20.0,
+                ..short_run(150.0, 50.0)
+            },
+            "length_m",
+            "at least 200",
+        );
+        // 10,000 km at 0.5 m/s: 2e7 s, 4e9 samples at 200 Hz
+        refused(short_run(0.5, 1e7), "length_m", "at most 5e7 per run");
+        // 1,000 km at 1 m/s and 1 Hz: 1e6 samples, but 1e9 steps of 1 ms
+        refused(
+            RunConfig {
+                sample_rate_hz: 1.0,
+                ..short_run(1.0, 1e6)
+            },
+            "length_m",
+            "integrator steps",
+        );
+        refused(
+            RunConfig {
+                speed_mps: None,
+                speed_points: Some(vec![[0.0, 20.0], [100.0, 1e-6]]),
+                ..short_run(1.0, 300.0)
+            },
+            "speed_points",
+            "0 (a stop)",
+        );
+        refused(
+            RunConfig {
+                passengers: 100_000,
+                ..short_run(30.0, 300.0)
+            },
+            "added mass (passengers x 80 kg + extra_mass_kg)",
+            "outside 0..100000",
+        );
+        refused(
+            RunConfig {
+                noise_ug_rthz: f64::NAN,
+                ..short_run(30.0, 300.0)
+            },
+            "noise_ug_rthz",
+            "NaN",
+        );
+        // a run within the ranges gives the samples its duration implies:
+        // 300 m at 30 m/s is 10 s, 2001 samples at 200 Hz
+        let rec = simulate(&t, &p, &short_run(30.0, 300.0)).expect("sim");
+        assert!((2000..=2002).contains(&rec.len()), "{}", rec.len());
     }
 
     /// Prints the figures for the report: `cargo test --release -- --ignored --nocapture`.

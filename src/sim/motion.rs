@@ -77,10 +77,52 @@ impl Motion {
         match self.segment(x) {
             Some(i) => {
                 let (a, b) = (self.pts[i], self.pts[i + 1]);
-                a[1] + (b[1] - a[1]) * (x - a[0]) / (b[0] - a[0])
+                let f = (x - a[0]) / (b[0] - a[0]);
+                if a[1] > 0.0 && b[1] > 0.0 {
+                    a[1] + (b[1] - a[1]) * f
+                } else {
+                    // constant acceleration, as `advance` runs it: v^2 linear
+                    // in chainage (a start inside a braking segment would
+                    // otherwise be too slow and stop short of the stop)
+                    (a[1] * a[1] + (b[1] * b[1] - a[1] * a[1]) * f).sqrt()
+                }
             }
             None => last[1],
         }
+    }
+
+    /// Time from the start to the leading wheelset reaching `x_end`, s, the
+    /// dwell at each stop on the way included; when the train stops for good
+    /// before `x_end`, the time to that stop and its dwell. Computed in
+    /// closed form per segment (the integrator follows the same laws), so a
+    /// run's size is known before anything is allocated.
+    pub fn travel_time(&self, x_end: f64) -> f64 {
+        let pts = &self.pts;
+        let (first, last) = (pts[0], pts[pts.len() - 1]);
+        let mut t = 0.0;
+        let mut x = self.x;
+        if x < first[0] {
+            // before the profile: its first speed, positive (checked in `new`)
+            let hi = first[0].min(x_end);
+            t += (hi - x).max(0.0) / first[1];
+            x = hi;
+        }
+        for w in pts.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            let (lo, hi) = (x.max(a[0]), b[0].min(x_end));
+            if hi <= lo {
+                continue;
+            }
+            t += segment_time(a, b, lo, hi);
+            x = hi;
+            if b[1] == 0.0 && b[0] < x_end {
+                t += self.dwell_s;
+            }
+        }
+        if x < x_end && last[1] > 0.0 {
+            t += (x_end - x.max(last[0])) / last[1];
+        }
+        t
     }
 
     /// Advances by `dt` seconds.
@@ -123,6 +165,25 @@ impl Motion {
     }
 }
 
+/// Time to run from `lo` to `hi` inside the segment `a`-`b`: speed linear in
+/// chainage when both ends move (t = ln(v(hi) / v(lo)) / k), constant
+/// acceleration when one end is a stop (t = (v(hi) - v(lo)) / acc).
+fn segment_time(a: [f64; 2], b: [f64; 2], lo: f64, hi: f64) -> f64 {
+    if a[1] > 0.0 && b[1] > 0.0 {
+        let k = (b[1] - a[1]) / (b[0] - a[0]);
+        let v = |x: f64| a[1] + k * (x - a[0]);
+        if (k * (hi - lo)).abs() < 1e-9 * v(lo) {
+            (hi - lo) / v(lo)
+        } else {
+            (v(hi) / v(lo)).ln() / k
+        }
+    } else {
+        let acc = (b[1] * b[1] - a[1] * a[1]) / (2.0 * (b[0] - a[0]));
+        let v = |x: f64| (a[1] * a[1] + 2.0 * acc * (x - a[0])).max(0.0).sqrt();
+        (v(hi) - v(lo)) / acc
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -157,5 +218,31 @@ mod tests {
         // Deceleration 20^2 / (2 * 100) = 2 m/s^2 from 20 m/s: 10 s after x = 100.
         assert!(ts > 10.0 && t - ts > 2.0);
         assert!(m.x > 250.0, "moves on after the dwell");
+    }
+
+    #[test]
+    fn travel_time_matches_stepping() {
+        // linear rise, a stop with its dwell, a restart, constant speed beyond the profile
+        let pts = vec![[0.0, 10.0], [100.0, 20.0], [200.0, 0.0], [300.0, 10.0]];
+        for (x0, x_end) in [(0.0, 350.0), (30.0, 150.0), (150.0, 250.0), (-40.0, 60.0)] {
+            let mut m = Motion::new(pts.clone(), 2.0, x0).expect("valid");
+            let want = m.travel_time(x_end);
+            // the simulator's step; stepping overshoots a segment's border by
+            // up to one step, so a stop comes a little early: within 1 %
+            let dt = 1e-3;
+            let mut t = 0.0;
+            while m.x < x_end {
+                m.advance(dt);
+                t += dt;
+            }
+            assert!(
+                (t / want - 1.0).abs() < 0.01,
+                "{x0}..{x_end}: stepped {t}, closed form {want}"
+            );
+        }
+        // stopping for good before x_end: the time to the stop and its dwell
+        let m = Motion::new(vec![[0.0, 10.0], [100.0, 0.0]], 3.0, 0.0).expect("valid");
+        // constant deceleration from 10 m/s over 100 m: 2 * 100 / 10 = 20 s
+        assert!((m.travel_time(500.0) - 23.0).abs() < 1e-9);
     }
 }

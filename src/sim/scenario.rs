@@ -3,13 +3,14 @@
 //! into a Fleet dataset. The same file always gives the same bytes.
 
 use super::{simulate, RunConfig, SimError};
+use crate::data::outputs::{check_component, check_ours, FolderKind, OutputError};
 use crate::data::{write_to_fleet, write_track, DataError, Recording, Track};
 use crate::rng::Rng;
 use crate::track::{apply_defects, synthesize, Defect, Spectrum, SynthConfig, TrackError};
 use crate::vehicle::{preset, SensorSpec, VehicleError, VehicleParams};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, thiserror::Error)]
@@ -18,6 +19,11 @@ pub enum ScenarioError {
     Parse(String),
     #[error("scenario: {0}")]
     Invalid(String),
+    /// A scenario file that cannot be read, parsed or accepted.
+    #[error("{path}: {what}")]
+    File { path: PathBuf, what: String },
+    #[error(transparent)]
+    Output(#[from] OutputError),
     #[error("scenario line `{line}`: {source}")]
     Track { line: String, source: TrackError },
     #[error("scenario vehicle `{vehicle}`: {source}")]
@@ -186,42 +192,123 @@ fn one() -> usize {
     1
 }
 
+/// Most runs a scenario may hold (listed and scheduled together).
+pub const MAX_RUNS: usize = 100_000;
+
+/// Whether `s` is a real calendar date written `YYYY-MM-DD` (Gregorian,
+/// years 0001-9999): dates name folders and are compared as text, so
+/// `2026-2-1` or `2026-02-30` would sort or partition wrongly.
+pub fn is_calendar_date(s: &str) -> bool {
+    let b = s.as_bytes();
+    let digits = |r: std::ops::Range<usize>| b[r].iter().all(u8::is_ascii_digit);
+    if !(b.len() == 10 && b[4] == b'-' && b[7] == b'-' && digits(0..4) && digits(5..7) && digits(8..10)) {
+        return false;
+    }
+    let num = |r: std::ops::Range<usize>| s[r].parse::<u32>().unwrap_or(0);
+    let (y, m, d) = (num(0..4), num(5..7), num(8..10));
+    let leap = (y % 4 == 0 && y % 100 != 0) || y % 400 == 0;
+    let days = match m {
+        1 | 3 | 5 | 7 | 8 | 10 | 12 => 31,
+        4 | 6 | 9 | 11 => 30,
+        2 if leap => 29,
+        2 => 28,
+        _ => 0,
+    };
+    y >= 1 && (1..=days).contains(&d)
+}
+
+/// A date field: a calendar date, in the message's words.
+fn check_date(d: &str) -> Result<(), String> {
+    if is_calendar_date(d) {
+        Ok(())
+    } else {
+        Err(format!("`{d}` is not a calendar date written YYYY-MM-DD"))
+    }
+}
+
+/// The parser's message on one line, with where it stopped.
+fn toml_error(text: &str, e: &toml::de::Error) -> String {
+    let msg = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let before = &text[..span.start.min(text.len())];
+            let line = before.matches('\n').count() + 1;
+            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            format!("line {line}, column {column}: {msg}")
+        }
+        None => msg,
+    }
+}
+
 impl Scenario {
     pub fn from_toml(text: &str) -> Result<Scenario, ScenarioError> {
-        let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse(e.to_string()))?;
-        s.check()?;
+        let s: Scenario = toml::from_str(text).map_err(|e| ScenarioError::Parse(toml_error(text, &e)))?;
+        s.check().map_err(ScenarioError::Invalid)?;
         Ok(s)
     }
 
+    /// Reads and checks a scenario file; every error is one line naming the
+    /// file and the field at fault.
     pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|e| ScenarioError::Parse(format!("{}: {e}", path.display())))?;
-        Scenario::from_toml(&text).map_err(|e| ScenarioError::Parse(format!("{}: {e}", path.display())))
+        let file = |what: String| ScenarioError::File {
+            path: path.to_path_buf(),
+            what,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| file(e.to_string()))?;
+        let s: Scenario = toml::from_str(&text).map_err(|e| file(toml_error(&text, &e)))?;
+        s.check().map_err(file)?;
+        Ok(s)
     }
 
-    fn check(&self) -> Result<(), ScenarioError> {
-        let bad = |m: String| Err(ScenarioError::Invalid(m));
+    /// Everything that can be known wrong before simulating: ids that become
+    /// path parts (single safe components, unique), dates, the schedule, and
+    /// every run's configuration and size (`RunConfig::check`), within its
+    /// line. The message names the field.
+    fn check(&self) -> Result<(), String> {
         if self.lines.is_empty() || self.vehicles.is_empty() {
-            return bad("needs at least one [[line]] and one [[vehicle]]".into());
+            return Err("needs at least one [[line]] and one [[vehicle]]".into());
         }
-        for r in self.all_runs() {
+        let mut seen = BTreeSet::new();
+        for (k, l) in self.lines.iter().enumerate() {
+            check_component(&l.id).map_err(|e| format!("line {}: id {e}", k + 1))?;
+            if !seen.insert(l.id.as_str()) {
+                return Err(format!("line {}: id `{}` is used twice", k + 1, l.id));
+            }
+        }
+        let mut seen = BTreeSet::new();
+        for (k, v) in self.vehicles.iter().enumerate() {
+            check_component(&v.id).map_err(|e| format!("vehicle {}: id {e}", k + 1))?;
+            if !seen.insert(v.id.as_str()) {
+                return Err(format!("vehicle {}: id `{}` is used twice", k + 1, v.id));
+            }
+            preset(&v.preset).map_err(|e| format!("vehicle `{}`: {e}", v.id))?;
+        }
+        for (k, r) in self.runs.iter().enumerate() {
+            let at = format!("run {}", k + 1);
             if !self.lines.iter().any(|l| l.id == r.line) {
-                return bad(format!("run on unknown line `{}`", r.line));
+                return Err(format!("{at}: unknown line `{}`", r.line));
             }
             if !self.vehicles.iter().any(|v| v.id == r.vehicle) {
-                return bad(format!("run with unknown vehicle `{}`", r.vehicle));
+                return Err(format!("{at}: unknown vehicle `{}`", r.vehicle));
             }
+            check_date(&r.date).map_err(|e| format!("{at}: date {e}"))?;
+            if let Some(id) = &r.run_id {
+                check_component(id).map_err(|e| format!("{at}: run_id {e}"))?;
+            }
+        }
+        if let Some(s) = &self.schedule {
+            self.check_schedule(s).map_err(|e| format!("schedule: {e}"))?;
         }
         for v in &self.vehicles {
             if v.sensors.is_some() && v.layout.is_some() {
-                return bad(format!("vehicle `{}`: give `sensors` or `layout`, not both", v.id));
+                return Err(format!("vehicle `{}`: give `sensors` or `layout`, not both", v.id));
             }
             if let Some(l) = v
                 .layout
                 .as_deref()
                 .filter(|l| crate::vehicle::layout_inputs(l).is_none())
             {
-                return bad(format!(
+                return Err(format!(
                     "vehicle `{}`: unknown layout `{l}` (known: {})",
                     v.id,
                     crate::vehicle::LAYOUTS.join(", ")
@@ -231,17 +318,130 @@ impl Scenario {
         for l in &self.lines {
             for g in &l.growth {
                 if g.defect >= l.defects.len() {
-                    return bad(format!(
+                    return Err(format!(
                         "line `{}`: growth names defect {} of {}",
                         l.id,
                         g.defect,
                         l.defects.len()
                     ));
                 }
+                if !g.mm_per_night.is_finite() {
+                    return Err(format!("line `{}`: growth mm_per_night must be finite", l.id));
+                }
+            }
+            if !(l.length_m > 0.0 && l.length_m <= super::limits::LENGTH_M) {
+                return Err(format!(
+                    "line `{}`: length_m {} must be above 0 and at most {} m",
+                    l.id,
+                    l.length_m,
+                    super::limits::LENGTH_M
+                ));
+            }
+            if !(l.dx_m > 0.0 && l.dx_m <= l.length_m) {
+                return Err(format!(
+                    "line `{}`: dx_m {} must be above 0 and at most length_m",
+                    l.id, l.dx_m
+                ));
+            }
+            if !(l.run_in_m.is_finite() && l.run_in_m >= 0.0) {
+                return Err(format!("line `{}`: run_in_m must be finite and not negative", l.id));
             }
         }
-        if self.all_runs().is_empty() {
-            return bad("no runs: give [[run]] entries or a [schedule]".into());
+        let runs = self.all_runs();
+        if runs.is_empty() {
+            return Err("no runs: give [[run]] entries or a [schedule]".into());
+        }
+        // Every line's track is held for every night while the runs simulate.
+        let nights = self.nights().len() as f64;
+        let track_samples: f64 = self.lines.iter().map(|l| (l.length_m / l.dx_m + 1.0) * nights).sum();
+        if track_samples > crate::track::MAX_SYNTH_SAMPLES as f64 {
+            return Err(format!(
+                "the lines' tracks over {nights} nights hold {track_samples:.3e} samples, at most {:.3e}: \
+                 shorten the lines, raise dx_m or simulate fewer nights",
+                crate::track::MAX_SYNTH_SAMPLES as f64
+            ));
+        }
+        let mut paths = BTreeSet::new();
+        for (k, r) in runs.iter().enumerate() {
+            let id = r.run_id.as_deref().unwrap_or_default();
+            let at = format!("run {} (`{id}`)", k + 1);
+            check_component(id).map_err(|e| format!("{at}: run_id {e}"))?;
+            if !paths.insert((&r.line, &r.date, &r.vehicle, id)) {
+                return Err(format!(
+                    "{at}: a second run `{id}` of vehicle `{}` on line `{}` on {}: run ids must differ there",
+                    r.vehicle, r.line, r.date
+                ));
+            }
+            let line = self
+                .line(&r.line)
+                .ok_or_else(|| format!("{at}: unknown line `{}`", r.line))?;
+            let vehicle = self
+                .vehicles
+                .iter()
+                .find(|v| v.id == r.vehicle)
+                .ok_or_else(|| format!("{at}: unknown vehicle `{}`", r.vehicle))?;
+            let cfg = run_config(self, r, vehicle);
+            cfg.check().map_err(|e| match e {
+                SimError::Config { field, reason } => format!("{at}: {field}: {reason}"),
+                e => format!("{at}: {e}"),
+            })?;
+            // the synthesized track's last sample
+            let end = (line.length_m / line.dx_m + 1e-9).floor() * line.dx_m;
+            if cfg.start_m < 0.0 || cfg.start_m + cfg.length_m > end {
+                return Err(format!(
+                    "{at}: runs from {} to {} m, but line `{}` covers 0 to {end} m",
+                    cfg.start_m,
+                    cfg.start_m + cfg.length_m,
+                    line.id
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn line(&self, id: &str) -> Option<&LineSpec> {
+        self.lines.iter().find(|l| l.id == id)
+    }
+
+    /// The schedule's own fields; its runs are checked with the listed ones.
+    fn check_schedule(&self, s: &Schedule) -> Result<(), String> {
+        if s.nights.is_empty() {
+            return Err("nights is empty".into());
+        }
+        for n in &s.nights {
+            check_date(n).map_err(|e| format!("night {e}"))?;
+        }
+        let runs =
+            s.nights.len() as f64 * self.lines.len() as f64 * self.vehicles.len() as f64 * s.runs_per_night as f64;
+        if s.runs_per_night == 0 || runs + self.runs.len() as f64 > MAX_RUNS as f64 {
+            return Err(format!(
+                "runs_per_night {} gives {runs} runs; between 1 run per night and {MAX_RUNS} runs in all",
+                s.runs_per_night
+            ));
+        }
+        if !(0.0..=0.5).contains(&s.speed_variation) {
+            return Err(format!("speed_variation {} is outside 0..0.5", s.speed_variation));
+        }
+        let [lo, hi] = s.speed_mps;
+        let [slow, fast] = super::limits::SPEED_MPS;
+        if !(lo <= hi && lo * (1.0 - s.speed_variation) >= slow && hi * (1.0 + s.speed_variation) <= fast) {
+            return Err(format!(
+                "speed_mps [{lo}, {hi}] with speed_variation {}: speeds must stay within {slow}..{fast} m/s, lowest first",
+                s.speed_variation
+            ));
+        }
+        let most = (super::limits::ADDED_MASS_KG[1] / super::PASSENGER_KG) as u32;
+        if s.passengers[1] > most {
+            return Err(format!(
+                "passengers [{}, {}]: at most {most}",
+                s.passengers[0], s.passengers[1]
+            ));
+        }
+        if s.passengers[0] > s.passengers[1] {
+            return Err(format!(
+                "passengers [{}, {}]: the fewest come first",
+                s.passengers[0], s.passengers[1]
+            ));
         }
         Ok(())
     }
@@ -393,12 +593,76 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
     }
 }
 
+/// Format of the `_scenario.json` marker of a simulated fleet.
+pub const FLEET_FORMAT: &str = "fleetgeom-fleet/1";
+
+/// Checks that `out` may receive a simulated fleet: missing, empty, or a
+/// fleet of ours. Ours is a folder holding the `_scenario.json` marker, or
+/// one made by a version before the marker existed: at least one `line=`
+/// folder and nothing but `line=*` and `_tracks` folders, `_lines.json`,
+/// `_complete` (the demo's) and hidden files. Those names are all such a
+/// version wrote, and a folder of someone else's data is unlikely to hold
+/// only them; accepting it lets an old fleet be regenerated in place, and
+/// the marker is then written into it. Anything else is refused.
+pub fn check_fleet_folder(out: &Path) -> Result<(), OutputError> {
+    match check_ours(out, FolderKind::Fleet) {
+        Err(OutputError::NotOurs { .. }) if is_unmarked_fleet(out) => Ok(()),
+        r => r,
+    }
+}
+
+/// A fleet written before the `_scenario.json` marker (see [`check_fleet_folder`]).
+fn is_unmarked_fleet(dir: &Path) -> bool {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return false;
+    };
+    let mut partitions = 0;
+    for e in rd {
+        let Ok(e) = e else { return false };
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Ok(t) = e.file_type() else { return false };
+        let ok = if t.is_dir() {
+            if name.starts_with("line=") {
+                partitions += 1;
+            }
+            name.starts_with("line=") || name == "_tracks"
+        } else {
+            t.is_file() && (name == "_lines.json" || name == "_complete" || name.starts_with('.'))
+        };
+        if !ok {
+            return false;
+        }
+    }
+    partitions > 0
+}
+
+/// The marker's text: the scenario as read (its whole definition, so the
+/// fleet says what made it), deterministic like everything else.
+fn fleet_marker(s: &Scenario) -> Result<String, ScenarioError> {
+    let marker = serde_json::json!({
+        "format": FLEET_FORMAT,
+        "scenario": s.name,
+        "nights": s.nights(),
+        "runs": s.all_runs().len(),
+        "definition": s,
+    });
+    let mut text = serde_json::to_string_pretty(&marker).map_err(|e| ScenarioError::Invalid(e.to_string()))?;
+    text.push('\n');
+    Ok(text)
+}
+
 /// Simulates every run of a scenario into a Fleet dataset at `out`, with the
-/// tracks under `out/_tracks/` and line geometry in `out/_lines.json` (the
-/// leading underscore keeps dataset readers such as pyarrow from taking them
-/// for data files).
+/// tracks under `out/_tracks/`, line geometry in `out/_lines.json` and the
+/// marker `out/_scenario.json` (the leading underscore keeps dataset readers
+/// such as pyarrow from taking them for data files). `out` must be new,
+/// empty or a fleet of ours ([`check_fleet_folder`]); the marker is written
+/// first, so an interrupted run leaves a folder still known as ours.
 /// `progress` is called once per finished run.
 pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Result<Generated, ScenarioError> {
+    // a Scenario may also be built or edited in code: its ids become paths
+    s.check().map_err(ScenarioError::Invalid)?;
+    check_fleet_folder(out)?;
+    crate::data::table::write_bytes_atomic(&out.join(FolderKind::Fleet.marker()), fleet_marker(s)?.as_bytes())?;
     let nights = s.nights();
     let vehicles = vehicle_params(s)?;
     let tracks = tracks_of(s, &nights)?;
@@ -440,6 +704,7 @@ pub fn simulate_runs(
     keep: &(dyn Fn(&RunSpec) -> bool + Sync),
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<(String, Recording)>, ScenarioError> {
+    s.check().map_err(ScenarioError::Invalid)?;
     let nights = s.nights();
     let vehicles = vehicle_params(s)?;
     let tracks = tracks_of(s, &nights)?;
@@ -492,4 +757,201 @@ fn simulate_one(
         run: cfg.run_id.clone(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One line, one vehicle, one run given by `run` (TOML keys of [[run]]).
+    fn tiny(run: &str) -> String {
+        format!(
+            "name = \"tiny\"\n[[line]]\nid = \"l1\"\nlength_m = 700.0\nspectrum = \"erri-low\"\nseed = 3\n\
+             [[vehicle]]\nid = \"v1\"\npreset = \"e2\"\n\
+             [[run]]\nline = \"l1\"\nvehicle = \"v1\"\nspeed_mps = 30.0\nsample_rate_hz = 50.0\n{run}\n"
+        )
+    }
+
+    /// The one-line error of loading `text` from a file named demo.toml.
+    fn load_error(text: &str) -> String {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("demo.toml");
+        std::fs::write(&p, text).unwrap();
+        let e = Scenario::load(&p).unwrap_err().to_string();
+        assert!(e.starts_with(&p.display().to_string()), "names the file: {e}");
+        assert_eq!(e.lines().count(), 1, "one line: {e}");
+        e
+    }
+
+    #[test]
+    fn every_shipped_scenario_passes_the_checks() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios");
+        let mut files = vec![];
+        for dir in [root.clone(), root.join("eval")] {
+            for e in std::fs::read_dir(dir).unwrap().flatten() {
+                if e.path().extension().is_some_and(|x| x == "toml") {
+                    files.push(e.path());
+                }
+            }
+        }
+        assert!(files.len() >= 4, "{files:?}");
+        for f in files {
+            if let Err(e) = Scenario::load(&f) {
+                panic!("{e}");
+            }
+        }
+    }
+
+    #[test]
+    fn calendar_dates_only() {
+        for good in ["2026-01-01", "2024-02-29", "2000-02-29", "9999-12-31", "0001-01-01"] {
+            assert!(is_calendar_date(good), "{good} refused");
+        }
+        for bad in [
+            "2026/01/01",
+            "2023-02-29",
+            "1900-02-29",
+            "2026-04-31",
+            "2026-13-01",
+            "2026-00-10",
+            "2026-01-00",
+            "0000-01-01",
+            "2026-1-01",
+            "2026-01-01 ",
+            "+026-01-01",
+            "",
+        ] {
+            assert!(!is_calendar_date(bad), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn ids_that_become_paths_are_refused_at_load_naming_file_and_field() {
+        let cases = [
+            (
+                tiny("date = \"2026-12-01\"\nrun_id = \"../../../../pwn\""),
+                "run 1: run_id `../../../../pwn`",
+            ),
+            (
+                tiny("date = \"2026/01/01\""),
+                "run 1: date `2026/01/01` is not a calendar date",
+            ),
+            (tiny("date = \"2026-02-30\""), "run 1: date `2026-02-30`"),
+            (tiny("date = \"2026-12-01\"\nrun_id = \".hidden\""), "run_id `.hidden`"),
+            (
+                tiny("date = \"2026-12-01\"")
+                    .replace("id = \"l1\"", "id = \"..\"")
+                    .replace("line = \"l1\"", "line = \"..\""),
+                "line 1: id `..`",
+            ),
+            (
+                tiny("date = \"2026-12-01\"")
+                    .replace("id = \"v1\"", "id = \"a/b\"")
+                    .replace("vehicle = \"v1\"", "vehicle = \"a/b\""),
+                "vehicle 1: id `a/b`",
+            ),
+        ];
+        for (text, want) in cases {
+            let e = load_error(&text);
+            assert!(e.contains(want), "{want:?} not in {e}");
+        }
+        // two runs that would be written to one file
+        let twice = tiny("date = \"2026-12-01\"\nrun_id = \"r\"")
+            + "[[run]]\nline = \"l1\"\nvehicle = \"v1\"\ndate = \"2026-12-01\"\nrun_id = \"r\"\nspeed_mps = 20.0\n";
+        assert!(load_error(&twice).contains("run 2 (`r`): a second run"));
+        // a schedule's nights are dates too
+        let sched = tiny("date = \"2026-12-01\"")
+            + "[schedule]\nnights = [\"2026-12-02\", \"yesterday\"]\nspeed_mps = [20.0, 25.0]\nseed = 1\n";
+        assert!(load_error(&sched).contains("schedule: night `yesterday`"));
+        // a syntax error is one line with its place
+        let e = load_error("name = \"x\"\n[[line]\n");
+        assert!(e.contains("line 2"), "{e}");
+    }
+
+    #[test]
+    fn run_values_out_of_range_are_refused_at_load() {
+        let cases = [
+            ("speed_mps = 1e-9", "speed_mps: 0.000000001 m/s is outside 0.5..150"),
+            (
+                "sample_rate_hz = 1e9",
+                "sample_rate_hz: 1000000000 Hz is outside 1..5000",
+            ),
+            ("speed_mps = 1e6", "speed_mps: 1000000 m/s is outside"),
+            // 620 m at 150 m/s and 20 Hz: 83 samples
+            ("speed_mps = 150.0\nsample_rate_hz = 20.0", "at least 200 are needed"),
+            ("length_m = 1000.0", "line `l1` covers 0 to 700 m"),
+            ("noise_ug_rthz = -1.0", "noise_ug_rthz"),
+            ("extra_mass_kg = 1e9", "added mass"),
+            ("odometry_scale_error = 2.0", "odometry_scale_error"),
+        ];
+        for (set, want) in cases {
+            // the case's keys replace the defaults of `tiny`
+            let mut text = tiny(&format!("date = \"2026-12-01\"\n{set}"));
+            for key in ["speed_mps", "sample_rate_hz"] {
+                if set.contains(key) {
+                    let default = text.find(&format!("\n{key} = ")).unwrap();
+                    let end = text[default + 1..].find('\n').unwrap() + default + 1;
+                    text.replace_range(default..end, "");
+                }
+            }
+            let e = load_error(&text);
+            assert!(
+                e.contains("run 1 (`run-0001`)") && e.contains(want),
+                "{want:?} not in {e}"
+            );
+        }
+        // a schedule: passengers beyond the mass range, speeds swapped
+        let sched = |s: &str| tiny("date = \"2026-12-01\"") + "[schedule]\nnights = [\"2026-12-02\"]\nseed = 1\n" + s;
+        assert!(load_error(&sched("speed_mps = [20.0, 25.0]\npassengers = [0, 5000]\n")).contains("passengers"));
+        assert!(load_error(&sched("speed_mps = [25.0, 20.0]\n")).contains("lowest first"));
+        assert!(load_error(&sched("speed_mps = [20.0, 25.0]\nruns_per_night = 1000000\n")).contains("runs_per_night"));
+    }
+
+    #[test]
+    fn a_fleet_is_written_only_into_a_new_empty_or_own_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let s = Scenario::from_toml(&tiny("date = \"2026-12-01\"")).unwrap();
+        // someone's folder: refused before anything is written
+        let theirs = d.path().join("theirs");
+        std::fs::create_dir_all(&theirs).unwrap();
+        std::fs::write(theirs.join("thesis.pdf"), "precious").unwrap();
+        let e = generate(&s, &theirs, &|| {}).unwrap_err();
+        assert!(matches!(e, ScenarioError::Output(OutputError::NotOurs { .. })), "{e}");
+        assert!(e.to_string().contains("_scenario.json"), "{e}");
+        assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+        // a fleet of an older version (no marker) is accepted; a stray file is not
+        let old = d.path().join("old");
+        std::fs::create_dir_all(old.join("line=l1/date=2026-12-01/vehicle=v1")).unwrap();
+        std::fs::create_dir_all(old.join("_tracks")).unwrap();
+        std::fs::write(old.join("_lines.json"), "{}").unwrap();
+        assert!(check_fleet_folder(&old).is_ok());
+        std::fs::write(old.join("notes.txt"), "mine").unwrap();
+        assert!(check_fleet_folder(&old).is_err());
+        // only hidden files and underscored names, no partition: not a fleet
+        let bare = d.path().join("bare");
+        std::fs::create_dir_all(bare.join("_tracks")).unwrap();
+        assert!(check_fleet_folder(&bare).is_err());
+        // a new folder gets the marker and the recording; writing again is accepted
+        let fleet = d.path().join("fleet");
+        let gen = generate(&s, &fleet, &|| {}).unwrap();
+        assert_eq!(gen.recordings.len(), 1);
+        let marker: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(fleet.join("_scenario.json")).unwrap()).unwrap();
+        assert_eq!(marker["format"], FLEET_FORMAT);
+        assert_eq!(marker["scenario"], "tiny");
+        assert_eq!(marker["definition"]["run"][0]["line"], "l1");
+        std::fs::write(fleet.join("notes.txt"), "a file of the user's, in our fleet").unwrap();
+        assert!(generate(&s, &fleet, &|| {}).is_ok());
+    }
+
+    #[test]
+    fn a_scenario_edited_in_code_is_checked_again_before_writing() {
+        let d = tempfile::tempdir().unwrap();
+        let mut s = Scenario::from_toml(&tiny("date = \"2026-12-01\"")).unwrap();
+        s.runs[0].run_id = Some("../../pwn".into());
+        let e = generate(&s, &d.path().join("fleet"), &|| {}).unwrap_err().to_string();
+        assert!(e.contains("run_id `../../pwn`"), "{e}");
+        assert!(!d.path().join("fleet").exists());
+        assert!(simulate_runs(&s, &|_| true, &|| {}).is_err());
+    }
 }
