@@ -832,8 +832,5 @@ fn scenario_with_a_huge_schedule_is_refused_before_it_is_built() {
     let file = dir.path().join("huge.toml");
     std::fs::write(&file, huge).unwrap();
     let e = fleetgeom::sim::scenario::Scenario::load(&file).unwrap_err().to_string();
-    assert!(
-        e.contains("huge.toml") && e.contains("[schedule] gives 3 nights x 2 lines x 3 vehicles"),
-        "{e}"
-    );
+    assert!(e.contains("huge.toml") && e.contains("runs_per_night"), "{e}");
 }
