@@ -460,6 +460,12 @@ fn cases() -> Vec<Case> {
             },
         ),
         case(
+            "simulate --scenario into an unrelated folder",
+            &["simulate", "--scenario", "scen.toml", "--out", "precious"],
+            1,
+            &["precious"],
+        ),
+        case(
             "simulate --scenario into a folder holding it",
             &["simulate", "--scenario", "scen.toml", "--out", "."],
             1,
@@ -470,6 +476,32 @@ fn cases() -> Vec<Case> {
             &["nightly", "--fleet", "fleet", "--bank", "bank", "--out", "fleet"],
             1,
             &["fleet", "input"],
+        ),
+        prep(
+            case(
+                "scenario run id with a path",
+                &["simulate", "--scenario", "evil.toml", "--out", "evil"],
+                1,
+                &["evil.toml", "../../../../pwn"],
+            ),
+            |d| {
+                write(d, "evil.toml", &format!("{LINES}\n[[run]]\nline = \"west\"\nvehicle = \"E2-7\"\ndate = \"2026-12-02\"\nspeed_mps = 20.0\nrun_id = \"../../../../pwn\"\n"))
+            },
+        ),
+        prep(
+            case(
+                "scenario date with slashes",
+                &["simulate", "--scenario", "evil.toml", "--out", "evil"],
+                1,
+                &["evil.toml", "2026/01/01"],
+            ),
+            |d| {
+                write(
+                    d,
+                    "evil.toml",
+                    &format!("{LINES}{}", SCHEDULE.replace("2026-12-01", "2026/01/01")),
+                )
+            },
         ),
         // Sizes checked before allocation, hangs refused.
         case(
