@@ -588,7 +588,9 @@ pub fn filter_bank_with(
     Ok((y, stats))
 }
 
-/// CPU twin of `filter.wgsl`: the same plan and the same three passes in f32.
+/// CPU twin of `filter.wgsl`: the same plan and the same passes in f32, each
+/// invocation under lavapipe's loop limiter (invocations are followed one by
+/// one; lavapipe runs them in SIMD groups that count their loops together).
 /// `cfg.max_buffer_bytes` (default 256 MiB) stands in for the binding limit.
 pub fn filter_bank_twin(
     models: &[FilterModel],
@@ -608,20 +610,62 @@ pub fn filter_bank_twin(
     run_plan(models, runs, cfg, budget, &mut exec).map(|(y, _)| y)
 }
 
-/// Twin of the shader's `drive`: sum_j B_j u(t - b_first_lag - j), output `o`.
-fn twin_drive(b: &Batch, m: &ModelDesc, job: &JobDesc, t: usize, o: usize) -> f32 {
+/// lavapipe's loop limiter (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS` in Mesa):
+/// one counter per shader invocation, shared by all its loops, decremented
+/// at the end of every pass through any loop; at zero every loop is left at
+/// the end of its current pass. Nothing reports it: the invocation just
+/// stops computing.
+const LAVAPIPE_LOOP_LIMIT: u64 = 65535;
+
+/// The twin's copy of one invocation's limiter.
+struct Limiter {
+    left: u64,
+}
+
+impl Limiter {
+    fn new() -> Limiter {
+        Limiter {
+            left: LAVAPIPE_LOOP_LIMIT,
+        }
+    }
+}
+
+/// `for i in 0..n { body(i) }` as lavapipe runs a shader loop, whose code
+/// executes under lane masks: every pass costs one, the last pass (which
+/// finds the condition false) included, and that last pass also runs the
+/// rest of the body masked, so each of the `inner` loops written inside the
+/// body makes one more (empty) pass. Measured on Mesa 22.3 with single
+/// invocations, to the pass.
+fn counted(lim: &mut Limiter, n: usize, inner: u64, mut body: impl FnMut(&mut Limiter, usize)) {
+    let mut i = 0;
+    loop {
+        let more = i < n;
+        if more {
+            body(lim, i);
+            i += 1;
+        }
+        lim.left = lim.left.saturating_sub(1);
+        if !more || lim.left == 0 {
+            break;
+        }
+    }
+    lim.left = lim.left.saturating_sub(inner);
+}
+
+fn twin_drive(lim: &mut Limiter, b: &Batch, m: &ModelDesc, job: &JobDesc, t: usize, o: usize) -> f32 {
     let (ny, nu) = (m.ny as usize, m.nu as usize);
     let mut acc = 0.0f32;
-    for j in 0..m.nb as usize {
+    counted(lim, m.nb as usize, 1, |lim, j| {
         let ti = t as i32 - m.b_first_lag - j as i32;
         if ti >= job.in_lo && ti < job.in_hi {
             let base = job.in_off as usize + (ti - job.in_lo) as usize * nu;
             let cb = m.b_off as usize + (j * ny + o) * nu;
-            for i in 0..nu {
-                acc += b.coef[cb + i] * b.input[base + i];
-            }
+            counted(lim, nu, 0, |_, i| acc += b.coef[cb + i] * b.input[base + i]);
+        } else {
+            // A false `if` still runs its body masked: one pass of the loop.
+            counted(lim, 0, 0, |_, _| {});
         }
-    }
+    });
     acc
 }
 
@@ -632,12 +676,15 @@ fn twin_fir(b: &Batch, output: &mut [f32]) {
         let m = &b.descs[job.model as usize];
         let ny = m.ny as usize;
         for tau in 0..lc {
-            let t = ch[1] as usize * lc + tau;
-            if m.na == 0 && t < job.len as usize {
-                for o in 0..ny {
-                    output[job.out_off as usize + t * ny + o] = twin_drive(b, m, job, t, o);
+            let mut lim = Limiter::new();
+            counted(&mut lim, 1, 3, |lim, _| {
+                let t = ch[1] as usize * lc + tau;
+                if m.na == 0 && t < job.len as usize {
+                    counted(lim, ny, 2, |lim, o| {
+                        output[job.out_off as usize + t * ny + o] = twin_drive(lim, b, m, job, t, o);
+                    });
                 }
-            }
+            });
         }
     }
 }
@@ -654,19 +701,21 @@ fn twin_zero_state(b: &Batch, output: &mut [f32]) {
         let out_off = job.out_off as usize;
         let t0 = ch[1] as usize * lc;
         let t1 = (t0 + lc).min(job.len as usize);
-        for t in t0..t1 {
-            for o in 0..ny {
-                let mut acc = twin_drive(b, m, job, t, o);
-                for k in 1..=(m.na as usize).min(t - t0) {
-                    let base = out_off + (t - k) * ny;
-                    let ca = m.a_off as usize + ((k - 1) * ny + o) * ny;
-                    for q in 0..ny {
-                        acc -= coef[ca + q] * output[base + q];
-                    }
-                }
-                output[out_off + t * ny + o] = acc;
-            }
-        }
+        let mut lim = Limiter::new();
+        counted(&mut lim, 1, 6, |lim, _| {
+            counted(lim, t1 - t0, 5, |lim, dt| {
+                let t = t0 + dt;
+                counted(lim, ny, 4, |lim, o| {
+                    let mut acc = twin_drive(lim, b, m, job, t, o);
+                    counted(lim, (m.na as usize).min(t - t0), 1, |lim, k1| {
+                        let base = out_off + (t - k1 - 1) * ny;
+                        let ca = m.a_off as usize + (k1 * ny + o) * ny;
+                        counted(lim, ny, 0, |_, q| acc -= coef[ca + q] * output[base + q]);
+                    });
+                    output[out_off + t * ny + o] = acc;
+                });
+            });
+        });
     }
 }
 
@@ -676,16 +725,32 @@ fn twin_carry(b: &Batch, output: &[f32], states: &mut [f32]) {
         let m = &b.descs[job.model as usize];
         let ny = m.ny as usize;
         let ns = ny * m.na as usize;
+        // One limiter per lane of the workgroup; lane `lid` owns s2 = lid + r WG.
+        let lanes = ns.min(WG as usize);
+        let mut lims: Vec<Limiter> = (0..lanes).map(|_| Limiter::new()).collect();
+        let mut alive = vec![true; lanes];
         for q in 0..(job.nchunks as usize).saturating_sub(1) {
             let cur = job.state_off as usize + q * ns;
-            for s2 in 0..ns {
-                let (l, o) = (s2 / ny, s2 % ny);
-                let tend = q * lc + lc - 1 - l;
-                let mut acc = output[job.out_off as usize + tend * ny + o];
-                for s in 0..ns {
-                    acc += b.coef[m.m_off as usize + s * ns + s2] * states[cur + s];
+            for lid in 0..lanes {
+                if !alive[lid] {
+                    continue;
                 }
-                states[cur + ns + s2] = acc;
+                let lim = &mut lims[lid];
+                let mine = (lid..ns).step_by(WG as usize).count();
+                counted(lim, mine, 1, |lim, r| {
+                    let s2 = lid + r * WG as usize;
+                    let (l, o) = (s2 / ny, s2 % ny);
+                    let tend = q * lc + lc - 1 - l;
+                    let mut acc = output[job.out_off as usize + tend * ny + o];
+                    counted(lim, ns, 0, |_, s| {
+                        acc += b.coef[m.m_off as usize + s * ns + s2] * states[cur + s]
+                    });
+                    states[cur + ns + s2] = acc;
+                });
+                lim.left = lim.left.saturating_sub(1);
+                if lim.left == 0 {
+                    alive[lid] = false;
+                }
             }
         }
     }
@@ -705,13 +770,16 @@ fn twin_correct(b: &Batch, output: &mut [f32], states: &[f32]) {
                 continue;
             }
             let st = job.state_off as usize + q * ns;
-            for o in 0..ny {
-                let mut acc = 0.0f32;
-                for s in 0..ns {
-                    acc += states[st + s] * b.coef[m.h_off as usize + (s * lc + tau) * ny + o];
-                }
-                output[job.out_off as usize + t * ny + o] += acc;
-            }
+            let mut lim = Limiter::new();
+            counted(&mut lim, 1, 2, |lim, _| {
+                counted(lim, ny, 1, |lim, o| {
+                    let mut acc = 0.0f32;
+                    counted(lim, ns, 0, |_, s| {
+                        acc += states[st + s] * b.coef[m.h_off as usize + (s * lc + tau) * ny + o]
+                    });
+                    output[job.out_off as usize + t * ny + o] += acc;
+                });
+            });
         }
     }
 }
