@@ -43,7 +43,7 @@ fn gpu() -> Option<(String, Box<dyn Backend>)> {
             };
             let label = format!("gpu-backend ({}, {kind})", a.name);
             eprintln!("GPU backend: {}", a.describe());
-            Some((label, Box::new(fleetgeom::compute::GpuBackend { ctx })))
+            Some((label, Box::new(fleetgeom::compute::GpuBackend::new(ctx))))
         }
         Ok(None) => {
             eprintln!("no GPU adapter: benchmarking the CPU backend only");

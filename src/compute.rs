@@ -88,6 +88,25 @@ pub trait Backend: Sync {
     /// Every model over every run: `out[model * runs.len() + run][channel][t]`;
     /// `runs[r][channel][t]`.
     fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError>;
+
+    /// Where this backend's filter banks ran since it was opened: `None` for
+    /// the CPU backend, which has nowhere else to run them.
+    fn filter_use(&self) -> Option<FilterUse> {
+        None
+    }
+}
+
+/// Counts of a GPU backend's filter-bank work, so that callers and tests can
+/// tell the GPU filter from the CPU fallback for models it does not admit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FilterUse {
+    /// Batches dispatched to the GPU filter shader.
+    pub gpu_batches: usize,
+    /// (model, run) pairs filtered on the GPU.
+    pub gpu_pairs: usize,
+    /// (model, run) pairs filtered on the CPU because their model is not
+    /// admitted to the GPU filter ([`gpu_filter_admits`]).
+    pub cpu_pairs: usize,
 }
 
 /// rayon over segments and (model, run) pairs; f64 throughout.
@@ -177,7 +196,7 @@ pub fn open(request: DeviceRequest) -> Result<Box<dyn Backend>, ComputeError> {
         DeviceRequest::Cpu => Ok(Box::new(CpuBackend)),
         #[cfg(feature = "gpu")]
         DeviceRequest::Auto => match crate::gpu::GpuContext::new(crate::gpu::DeviceChoice::Auto) {
-            Ok(Some(ctx)) => Ok(Box::new(GpuBackend { ctx })),
+            Ok(Some(ctx)) => Ok(Box::new(GpuBackend::new(ctx))),
             Ok(None) => Ok(Box::new(CpuBackend)),
             Err(e) => {
                 tracing::warn!("no usable GPU ({e}); using the CPU");
@@ -186,7 +205,7 @@ pub fn open(request: DeviceRequest) -> Result<Box<dyn Backend>, ComputeError> {
         },
         #[cfg(feature = "gpu")]
         DeviceRequest::Gpu => match crate::gpu::GpuContext::new(crate::gpu::DeviceChoice::Gpu)? {
-            Some(ctx) => Ok(Box::new(GpuBackend { ctx })),
+            Some(ctx) => Ok(Box::new(GpuBackend::new(ctx))),
             None => Err(ComputeError::NoAdapter),
         },
         #[cfg(not(feature = "gpu"))]
@@ -196,10 +215,156 @@ pub fn open(request: DeviceRequest) -> Result<Box<dyn Backend>, ComputeError> {
     }
 }
 
+/// Largest l1 gain of a model's AR part admitted to the GPU filter (see
+/// [`gpu_filter_admits`]).
+#[cfg(feature = "gpu")]
+pub const GPU_MAX_AR_GAIN: f64 = 1e4;
+
+/// Longest impulse response [`ar_l1_gain`] sums; a model whose slowest pole
+/// needs longer to decay (spectral radius above about 0.99998) is refused.
+const GAIN_HORIZON: usize = 1 << 20;
+
+/// Whether the GPU filter runs `poly`; `Err` says why not. Both `--device
+/// auto` and `--device gpu` run a refused model on the CPU instead (with a
+/// warning), so the GPU only ever filters models it holds parity for:
+///
+/// 1. the filter shader can run it within its loop budget
+///    ([`crate::gpu::filter::fits_loop_budget`]): about ny (ny + 2) na^2 and
+///    ny (nu + 2) nb up to 32,000, so na <= 46 with 3 outputs, nb <= 1,364
+///    with 3 outputs and 6 inputs;
+/// 2. its AR part is stable with an l1 gain ([`ar_l1_gain`]) of at most
+///    [`GPU_MAX_AR_GAIN`]: a rounding error made anywhere in the recursion
+///    grows by at most this gain, so the f32 filter stays within about
+///    2^-24 x 1e4 = 6e-4 of the signal's peak of the f64 one (measured: 3e-5
+///    of the signal RMS at gain 4e3, a 3 x 3 ARX(10, 10) with spectral radius
+///    0.9999). This refuses unstable models and those with a spectral radius
+///    above about 0.99998.
+#[cfg(feature = "gpu")]
+pub fn gpu_filter_admits(poly: &Poly) -> Result<(), String> {
+    crate::gpu::filter::fits_loop_budget(&filter_model(&BankModel {
+        poly: poly.clone(),
+        reverse: false,
+    }))?;
+    let gain = ar_l1_gain(poly, GPU_MAX_AR_GAIN)?;
+    if gain > GPU_MAX_AR_GAIN {
+        return Err(format!(
+            "the l1 gain of its AR part exceeds {GPU_MAX_AR_GAIN:e}, too much growth for f32 rounding"
+        ));
+    }
+    Ok(())
+}
+
+/// The l1 gain of `poly`'s AR part, sum_t max_o sum_p |H_t[o][p]| for
+/// H(q) = A(q)^-1 (1 for a FIR model), summed until the slowest pole has
+/// decayed by 1e-9, or until the sum passes `cap` (then the partial sum,
+/// over `cap`). `Err` when the model is unstable or decays too slowly to sum
+/// (spectral radius above about 0.99998).
+pub fn ar_l1_gain(poly: &Poly, cap: f64) -> Result<f64, String> {
+    let (ny, na) = (poly.ny, poly.a.len());
+    if na == 0 {
+        return Ok(1.0);
+    }
+    let rho = poly.spectral_radius();
+    if rho.is_nan() || rho >= 1.0 {
+        return Err(format!("its spectral radius {rho:.6} is not below 1"));
+    }
+    let horizon = ((1e-9f64).ln() / rho.ln()).ceil() + na as f64;
+    if horizon > GAIN_HORIZON as f64 {
+        return Err(format!("its spectral radius {rho:.6} is too close to 1"));
+    }
+    // H_t in a ring of na + 1 steps, each ny x ny row-major.
+    let block = ny * ny;
+    let mut ring = vec![0.0f64; (na + 1) * block];
+    let mut gain = 0.0;
+    for t in 0..horizon as usize {
+        let slot = t % (na + 1);
+        let mut worst = 0.0f64;
+        for o in 0..ny {
+            let mut row = 0.0;
+            for c in 0..ny {
+                let mut v = if t == 0 && o == c { 1.0 } else { 0.0 };
+                for k in 1..=na.min(t) {
+                    let past = &ring[((t - k) % (na + 1)) * block..][..block];
+                    for p in 0..ny {
+                        v -= poly.a[k - 1][o * ny + p] * past[p * ny + c];
+                    }
+                }
+                ring[slot * block + o * ny + c] = v;
+                row += v.abs();
+            }
+            worst = worst.max(row);
+        }
+        gain += worst;
+        if gain > cap {
+            break;
+        }
+    }
+    Ok(gain)
+}
+
+/// The GPU filter's form of a bank model (coefficients rounded to f32).
+#[cfg(feature = "gpu")]
+fn filter_model(m: &BankModel) -> crate::gpu::FilterModel {
+    crate::gpu::FilterModel {
+        ny: m.poly.ny,
+        nu: m.poly.nu,
+        a: m.poly.a.iter().flatten().map(|v| *v as f32).collect(),
+        na: m.poly.a.len(),
+        b: m.poly.b.iter().flatten().map(|v| *v as f32).collect(),
+        b_first_lag: m.poly.b_first_lag as i32,
+        reverse: m.reverse,
+    }
+}
+
 /// wgpu compute shaders (f32 kernels, f64 final reductions on the host).
 #[cfg(feature = "gpu")]
 pub struct GpuBackend {
     pub ctx: crate::gpu::GpuContext,
+    usage: std::sync::Mutex<FilterUse>,
+}
+
+#[cfg(feature = "gpu")]
+impl GpuBackend {
+    pub fn new(ctx: crate::gpu::GpuContext) -> GpuBackend {
+        GpuBackend {
+            ctx,
+            usage: std::sync::Mutex::new(FilterUse::default()),
+        }
+    }
+
+    /// Models admitted to the GPU over every run, `[model * runs + run]`;
+    /// counts the batches dispatched.
+    fn gpu_bank(&self, models: &[&BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+        use crate::gpu::{filter_bank_with, FilterConfig, RunInput};
+        let fm: Vec<_> = models.iter().map(|m| filter_model(m)).collect();
+        let packed: Vec<Vec<f32>> = runs
+            .iter()
+            .map(|u| {
+                let n = u.first().map_or(0, |c| c.len());
+                (0..n).flat_map(|t| u.iter().map(move |c| c[t] as f32)).collect()
+            })
+            .collect();
+        let inputs: Vec<RunInput> = packed
+            .iter()
+            .zip(runs)
+            .map(|(d, u)| RunInput {
+                data: d,
+                len: u.first().map_or(0, |c| c.len()),
+            })
+            .collect();
+        let (y, stats) = filter_bank_with(&self.ctx, &fm, &inputs, &FilterConfig::default())?;
+        self.usage.lock().unwrap_or_else(|e| e.into_inner()).gpu_batches += stats.batches;
+        Ok(y.into_iter()
+            .enumerate()
+            .map(|(k, v)| {
+                let ny = models[k / runs.len().max(1)].poly.ny;
+                let n = v.len() / ny.max(1);
+                (0..ny)
+                    .map(|i| (0..n).map(|t| v[t * ny + i] as f64).collect())
+                    .collect()
+            })
+            .collect())
+    }
 }
 
 #[cfg(feature = "gpu")]
@@ -246,46 +411,43 @@ impl Backend for GpuBackend {
         Ok(out)
     }
 
+    /// Admitted models ([`gpu_filter_admits`]) on the GPU, the others on the
+    /// CPU, each with a one-line warning naming why.
     fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
-        use crate::gpu::{filter_bank, FilterModel, RunInput};
-        let fm: Vec<FilterModel> = models
+        let verdicts: Vec<Result<(), String>> = models.iter().map(|m| gpu_filter_admits(&m.poly)).collect();
+        for (k, v) in verdicts.iter().enumerate() {
+            if let Err(why) = v {
+                tracing::warn!("model {k} is filtered on the CPU, not the GPU: {why}");
+            }
+        }
+        let admitted: Vec<&BankModel> = models
             .iter()
-            .map(|m| FilterModel {
-                ny: m.poly.ny,
-                nu: m.poly.nu,
-                a: m.poly.a.iter().flatten().map(|v| *v as f32).collect(),
-                na: m.poly.a.len(),
-                b: m.poly.b.iter().flatten().map(|v| *v as f32).collect(),
-                b_first_lag: m.poly.b_first_lag as i32,
-                reverse: m.reverse,
-            })
+            .zip(&verdicts)
+            .filter(|(_, v)| v.is_ok())
+            .map(|(m, _)| m)
             .collect();
-        let packed: Vec<Vec<f32>> = runs
-            .iter()
-            .map(|u| {
-                let n = u.first().map_or(0, |c| c.len());
-                (0..n).flat_map(|t| u.iter().map(move |c| c[t] as f32)).collect()
-            })
-            .collect();
-        let inputs: Vec<RunInput> = packed
-            .iter()
-            .zip(runs)
-            .map(|(d, u)| RunInput {
-                data: d,
-                len: u.first().map_or(0, |c| c.len()),
-            })
-            .collect();
-        let y = filter_bank(&self.ctx, &fm, &inputs)?;
-        Ok(y.into_iter()
-            .enumerate()
-            .map(|(k, v)| {
-                let ny = models[k / runs.len().max(1)].poly.ny;
-                let n = v.len() / ny.max(1);
-                (0..ny)
-                    .map(|i| (0..n).map(|t| v[t * ny + i] as f64).collect())
-                    .collect()
-            })
-            .collect())
+        let gpu_out = if admitted.is_empty() {
+            Vec::new()
+        } else {
+            self.gpu_bank(&admitted, runs)?
+        };
+        let mut gpu_out = gpu_out.into_iter();
+        let mut out = Vec::with_capacity(models.len() * runs.len());
+        for (m, v) in models.iter().zip(&verdicts) {
+            if v.is_ok() {
+                out.extend(gpu_out.by_ref().take(runs.len()));
+            } else {
+                out.extend(runs.par_iter().map(|u| simulate_one(m, u)).collect::<Vec<_>>());
+            }
+        }
+        let mut usage = self.usage.lock().unwrap_or_else(|e| e.into_inner());
+        usage.gpu_pairs += admitted.len() * runs.len();
+        usage.cpu_pairs += (models.len() - admitted.len()) * runs.len();
+        Ok(out)
+    }
+
+    fn filter_use(&self) -> Option<FilterUse> {
+        Some(*self.usage.lock().unwrap_or_else(|e| e.into_inner()))
     }
 }
 
@@ -317,6 +479,65 @@ mod tests {
         ) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
             CpuBackend.filter_bank(models, runs)
         }
+    }
+
+    fn ar1(a: f64) -> Poly {
+        Poly {
+            ny: 1,
+            nu: 1,
+            a: vec![vec![-a]],
+            b: vec![vec![1.0]],
+            b_first_lag: 1,
+        }
+    }
+
+    #[test]
+    fn ar_gain_matches_analytic_sums() {
+        // y(t) = a y(t-1): H_t = a^t, gain 1 / (1 - |a|).
+        for a in [0.5, -0.9, 0.999] {
+            let g = ar_l1_gain(&ar1(a), f64::INFINITY).unwrap();
+            assert!((g - 1.0 / (1.0 - f64::abs(a))).abs() <= 1e-6 * g, "{a}: {g}");
+        }
+        // Two outputs, y0 driven by y1: H_t = [[0.5^t, t 0.5^(t-1) c]; [0, 0.5^t]]
+        // for A_1 = -[[0.5, c], [0, 0.5]]; row 0 dominates, sum 2 + 4 c.
+        let c = 0.3;
+        let p = Poly {
+            ny: 2,
+            nu: 1,
+            a: vec![vec![-0.5, -c, 0.0, -0.5]],
+            b: vec![vec![1.0, 1.0]],
+            b_first_lag: 1,
+        };
+        let g = ar_l1_gain(&p, f64::INFINITY).unwrap();
+        assert!((g - (2.0 + 4.0 * c)).abs() <= 1e-6, "{g}");
+        assert!(ar_l1_gain(&ar1(1.01), f64::INFINITY)
+            .unwrap_err()
+            .contains("not below 1"));
+        assert!(ar_l1_gain(&ar1(0.999999), f64::INFINITY)
+            .unwrap_err()
+            .contains("too close"));
+        // Stops once past the cap.
+        let g = ar_l1_gain(&ar1(0.9999), 100.0).unwrap();
+        assert!(g > 100.0 && g < 102.0, "{g}");
+    }
+
+    #[cfg(feature = "gpu")]
+    #[test]
+    fn gpu_admission_follows_the_documented_criterion() {
+        // Gains 5,000 and 20,000 either side of the limit.
+        assert!(gpu_filter_admits(&ar1(0.9998)).is_ok());
+        assert!(gpu_filter_admits(&ar1(0.99995)).unwrap_err().contains("gain"));
+        assert!(gpu_filter_admits(&ar1(1.01)).unwrap_err().contains("spectral radius"));
+        // FIR models have gain 1: admitted unless over the loop budget.
+        let fir = |nb: usize| Poly {
+            ny: 3,
+            nu: 6,
+            a: vec![],
+            b: vec![vec![0.1; 18]; nb],
+            b_first_lag: -(nb as i64) / 2,
+        };
+        assert!(gpu_filter_admits(&fir(241)).is_ok());
+        assert!(gpu_filter_admits(&fir(3000)).unwrap_err().contains("loop passes"));
     }
 
     #[test]

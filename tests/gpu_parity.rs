@@ -1,12 +1,13 @@
 //! The GPU backend against the CPU backend at the level users see: per-cell
 //! Gram matrices, whole fits (coefficients to 1e-4 relative, estimates to
-//! 1e-3 of the signal RMS) and filter banks. Runs on any adapter, the
-//! software one included; skips with a notice when there is none, and fails
-//! instead when FLEETGEOM_REQUIRE_GPU=1.
+//! 1e-3 of the signal RMS) and filter banks, the latter asserting that the
+//! GPU filter ran (not the CPU fallback for models it does not admit). Runs
+//! on any adapter, the software one included; skips with a notice when there
+//! is none, and fails instead when FLEETGEOM_REQUIRE_GPU=1.
 
 use fleetgeom::bench::arx_data;
-use fleetgeom::compute::{open, Backend, BankModel, CellSegment, CpuBackend, DeviceRequest};
-use fleetgeom::ident::fit::fit_segments_with;
+use fleetgeom::compute::{open, Backend, BankModel, CellSegment, CpuBackend, DeviceRequest, FilterUse};
+use fleetgeom::ident::fit::{fit_segments, fit_segments_with};
 use fleetgeom::ident::{Poly, Segment, Structure};
 use fleetgeom::rng::Rng;
 
@@ -120,7 +121,9 @@ fn filter_banks_agree() {
     ];
     let runs: Vec<Vec<Vec<f64>>> = vec![seg.u.clone(), seg.u.iter().map(|c| c[..17].to_vec()).collect()];
     let cpu = CpuBackend.filter_bank(&models, &runs).unwrap();
+    let before = usage(g.as_ref());
     let gpu = g.filter_bank(&models, &runs).unwrap();
+    assert_gpu_ran(g.as_ref(), before, 6);
     assert_eq!(cpu.len(), 6);
     for (c, gg) in cpu.iter().zip(&gpu) {
         for (a, b) in c.iter().zip(gg) {
@@ -188,5 +191,176 @@ fn thesis_scenario_fit_agrees() {
         let diff = (pairs.iter().map(|(a, b)| (a - b).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
         eprintln!("validation estimate RMS difference {:e} of the signal RMS", diff / rms);
         assert!(diff <= 1e-3 * rms, "estimate RMS difference {diff} vs signal RMS {rms}");
+    }
+}
+
+fn usage(g: &dyn Backend) -> FilterUse {
+    g.filter_use().expect("the GPU backend counts its filter work")
+}
+
+/// The GPU filter ran `pairs` (model, run) pairs since `before`, in at
+/// least one dispatch, and none went to the CPU fallback.
+fn assert_gpu_ran(g: &dyn Backend, before: FilterUse, pairs: usize) {
+    let now = usage(g);
+    assert!(
+        now.gpu_batches > before.gpu_batches,
+        "no GPU dispatch: {before:?} -> {now:?}"
+    );
+    assert_eq!(now.gpu_pairs - before.gpu_pairs, pairs, "{before:?} -> {now:?}");
+    assert_eq!(
+        now.cpu_pairs, before.cpu_pairs,
+        "CPU fallback used: {before:?} -> {now:?}"
+    );
+}
+
+/// Issue 16's recordings: 3 inputs of AR(1)-coloured noise (pole 0.8), 3
+/// outputs the inputs through random 31-tap filters, plus noise.
+fn coloured_records(seed: u64, lens: &[usize]) -> Vec<Segment> {
+    let mut r = Rng::new(seed);
+    let taps: Vec<Vec<f64>> = (0..9).map(|_| (0..31).map(|_| 0.3 * r.normal()).collect()).collect();
+    lens.iter()
+        .map(|&n| {
+            let u: Vec<Vec<f64>> = (0..3)
+                .map(|_| {
+                    let mut x = 0.0;
+                    (0..n)
+                        .map(|_| {
+                            x = 0.8 * x + r.normal();
+                            x
+                        })
+                        .collect()
+                })
+                .collect();
+            let y = (0..3)
+                .map(|o| {
+                    (0..n)
+                        .map(|t| {
+                            let mut acc = 0.1 * r.normal();
+                            for (i, ui) in u.iter().enumerate() {
+                                for (j, h) in taps[o * 3 + i].iter().enumerate().take(t + 1) {
+                                    acc += h * ui[t - j];
+                                }
+                            }
+                            acc
+                        })
+                        .collect()
+                })
+                .collect();
+            Segment { y, u }
+        })
+        .collect()
+}
+
+/// `fit --structure arx --na NA --nb NB --nk 1 --reverse` on the training
+/// recordings, with the poles then scaled to spectral radius `rho`.
+fn reversed_fit(train: &[Segment], na: usize, nb: usize, rho: f64) -> BankModel {
+    let rev: Vec<Segment> = train.iter().cloned().map(Segment::reversed).collect();
+    let mut poly = fit_segments(&rev, &Structure::arx_scalar(3, 3, na, nb, 1), 0.0)
+        .unwrap()
+        .poly;
+    let fitted = poly.spectral_radius();
+    poly.contract_poles(rho / fitted);
+    assert!((poly.spectral_radius() - rho).abs() < 1e-9);
+    BankModel { poly, reverse: true }
+}
+
+/// GPU against CPU for every (model, run): RMS difference at most `rms_tol`
+/// of the CPU output's RMS, largest difference at most `peak_tol` of its
+/// peak; the GPU filter must have run every pair.
+fn assert_bank_agrees(g: &dyn Backend, models: &[BankModel], runs: &[Vec<Vec<f64>>], rms_tol: f64, peak_tol: f64) {
+    let cpu = CpuBackend.filter_bank(models, runs).unwrap();
+    let before = usage(g);
+    let gpu = g.filter_bank(models, runs).unwrap();
+    assert_gpu_ran(g, before, models.len() * runs.len());
+    for (i, (c, gg)) in cpu.iter().zip(&gpu).enumerate() {
+        let (mut sq, mut dsq, mut peak, mut worst, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
+        for (a, b) in c.iter().zip(gg) {
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(b) {
+                sq += x * x;
+                dsq += (x - y).powi(2);
+                peak = peak.max(x.abs());
+                worst = worst.max((x - y).abs());
+                n += 1;
+            }
+        }
+        let (rms, drms) = ((sq / n as f64).sqrt(), (dsq / n as f64).sqrt());
+        let m = &models[i / runs.len()];
+        eprintln!(
+            "ARX({}, {}) rho {:.4}, run {}: RMS difference {:.2e} of the RMS, largest {:.2e} of the peak",
+            m.poly.a.len(),
+            m.poly.b.len(),
+            m.poly.spectral_radius(),
+            i % runs.len(),
+            drms / rms,
+            worst / peak
+        );
+        assert!(
+            drms <= rms_tol * rms,
+            "pair {i}: RMS difference {drms} vs signal RMS {rms}"
+        );
+        assert!(
+            worst <= peak_tol * peak,
+            "pair {i}: largest difference {worst} vs peak {peak}"
+        );
+    }
+}
+
+/// Issue 16: the thesis structure, 3 x 3 ARX(10, 10, 1) reversed, fitted on
+/// two recordings and run over a third and over a record of 250,000
+/// samples (over a thousand chunks, two windows), with the issue's spectral
+/// radius and one close to 1. Before the fix the GPU was off by 0.51 of the
+/// signal RMS here; now by about 3e-7.
+#[test]
+fn thesis_structure_agrees_over_long_records() {
+    let Some(g) = gpu() else { return };
+    let recs = coloured_records(16, &[30_011, 31_965, 30_500, 250_000]);
+    let models = vec![
+        reversed_fit(&recs[..2], 10, 10, 0.977),
+        reversed_fit(&recs[..2], 10, 10, 0.9999),
+    ];
+    let runs = vec![recs[2].u.clone(), recs[3].u.clone()];
+    assert_bank_agrees(g.as_ref(), &models, &runs, 1e-4, 1e-3);
+}
+
+/// Higher orders, up to 20, with spectral radius 0.999, in both directions.
+#[test]
+fn higher_orders_agree() {
+    let Some(g) = gpu() else { return };
+    let recs = coloured_records(20, &[30_011, 31_965, 30_500]);
+    let mut models: Vec<BankModel> = [(8, 8), (15, 15), (20, 20), (20, 4), (4, 20)]
+        .iter()
+        .map(|&(na, nb)| reversed_fit(&recs[..2], na, nb, 0.999))
+        .collect();
+    let mut forward = reversed_fit(&recs[..2], 20, 20, 0.999);
+    forward.reverse = false;
+    models.push(forward);
+    assert_bank_agrees(g.as_ref(), &models, &[recs[2].u.clone()], 1e-4, 1e-3);
+}
+
+/// A model the GPU filter does not admit (spectral radius too close to 1)
+/// runs on the CPU, bit for bit as the CPU backend, beside an admitted one
+/// on the GPU.
+#[test]
+fn refused_models_run_on_the_cpu() {
+    let Some(g) = gpu() else { return };
+    let recs = coloured_records(3, &[20_000, 20_000, 8_000]);
+    let admitted = reversed_fit(&recs[..2], 10, 10, 0.977);
+    let refused = reversed_fit(&recs[..2], 10, 10, 0.999999);
+    assert!(fleetgeom::compute::gpu_filter_admits(&admitted.poly).is_ok());
+    let why = fleetgeom::compute::gpu_filter_admits(&refused.poly).unwrap_err();
+    assert!(why.contains("spectral radius"), "{why}");
+    let runs = vec![recs[2].u.clone()];
+    let models = vec![admitted, refused];
+    let cpu = CpuBackend.filter_bank(&models, &runs).unwrap();
+    let before = usage(g.as_ref());
+    let gpu = g.filter_bank(&models, &runs).unwrap();
+    let now = usage(g.as_ref());
+    assert_eq!(now.gpu_pairs - before.gpu_pairs, 1, "{now:?}");
+    assert_eq!(now.cpu_pairs - before.cpu_pairs, 1, "{now:?}");
+    assert_eq!(gpu[1], cpu[1]);
+    let peak = cpu[0].iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    for (a, b) in cpu[0].iter().flatten().zip(gpu[0].iter().flatten()) {
+        assert!((a - b).abs() <= 1e-3 * peak, "{a} vs {b}");
     }
 }

@@ -5,12 +5,34 @@
 //! true state across chunk boundaries (see the shader's header). Long runs are
 //! cut into windows that fit the device's buffers; the state at a window's
 //! end comes back to the host and seeds the next window.
+//!
+//! Chunks and windows are also sized to the shader's loop budget: lavapipe
+//! silently ends the loops of an invocation after 65535 passes, and before
+//! this budget the zero-state pass of a 3 x 3 ARX(10, 10) ran a whole
+//! 256-sample chunk (about 80,000 passes) in one invocation, so every chunk
+//! stopped near sample 206 and the rest of the record came out wrong (issue
+//! 16). [`LoopDims`] counts the passes as lavapipe does; the twin runs every
+//! invocation under the same limiter, so it fails as the shader would.
 
-use super::context::{groups, GpuContext, GpuError};
+use super::context::{GpuContext, GpuError};
 
 const SHADER: &str = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/filter.wgsl"));
 /// Must match `WG` in `filter.wgsl`.
 const WG: u64 = 64;
+/// Workgroups per dispatch the plan uses at most: WebGPU's guaranteed
+/// `max_compute_workgroups_per_dimension`, the same on every adapter, so
+/// that every adapter and the twin get one plan and the same bytes.
+const MAX_GROUPS: u64 = 65535;
+/// lavapipe's loop limiter (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS` in Mesa):
+/// one counter per shader invocation, shared by all its loops, decremented
+/// at the end of every pass through any loop; at zero every loop is left at
+/// the end of its current pass. Nothing reports it: the invocation just
+/// stops computing.
+const LAVAPIPE_LOOP_LIMIT: u64 = 65535;
+/// Loop passes the plan allows one invocation: half of lavapipe's limit, a
+/// margin for Mesa versions that lower loops into more passes than the
+/// count in [`counted`] (measured on Mesa 22.3).
+const LOOP_BUDGET: u64 = LAVAPIPE_LOOP_LIMIT / 2;
 /// Bound on |b_first_lag|, far beyond any model, so that the shader's i32
 /// time arithmetic cannot overflow.
 const MAX_LAG: u32 = 1 << 24;
@@ -60,7 +82,7 @@ pub struct RunInput<'a> {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct FilterConfig {
     /// Samples per chunk of the parallel-in-time recursion (raised to the
-    /// largest na).
+    /// largest na of a group of models, lowered to the loop budget).
     pub chunk_len: usize,
     /// Cap on the window a run is cut into per batch (rounded to chunks).
     pub window_len: Option<usize>,
@@ -84,8 +106,12 @@ pub struct FilterStats {
     pub bytes_uploaded: u64,
     pub bytes_read_back: u64,
     pub peak_device_bytes: u64,
+    /// Batches, each one dispatch of the four passes of `filter.wgsl`.
     pub batches: usize,
     pub chunks: usize,
+    /// The plan's bound on the loop passes of any one shader invocation
+    /// (never over the loop budget, half of lavapipe's limit).
+    pub loop_passes: u64,
 }
 
 #[repr(C)]
@@ -124,7 +150,127 @@ struct JobDesc {
     nchunks: u32,
 }
 
-/// Models of one direction whose coefficients and free responses share one buffer.
+/// The largest loop trip counts over a group of models, and from them upper
+/// bounds on the loop passes of one invocation of each entry point of
+/// `filter.wgsl`, counted as lavapipe counts them (see [`counted`]). lavapipe
+/// runs invocations in SIMD groups whose loops go on while any lane needs
+/// them, and a group's lanes may hold different models, so each loop is
+/// bounded by the largest trip count of any model in the group.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct LoopDims {
+    ny: u64,
+    nu: u64,
+    na: u64,
+    nb: u64,
+    /// ny * na.
+    ns: u64,
+}
+
+/// Passes of a loop of `n` iterations whose body costs `body` passes and has
+/// `inner` loops written in it: n + 1 passes of its own (the last finds the
+/// condition false) and one more for each inner loop in that last pass.
+fn loop_cost(n: u64, body: u64, inner: u64) -> u64 {
+    n * body + n + 1 + inner
+}
+
+impl LoopDims {
+    fn of(m: &FilterModel) -> LoopDims {
+        LoopDims {
+            ny: m.ny as u64,
+            nu: m.nu as u64,
+            na: m.na as u64,
+            nb: m.nb() as u64,
+            ns: (m.ny * m.na) as u64,
+        }
+    }
+
+    fn max(self, o: LoopDims) -> LoopDims {
+        LoopDims {
+            ny: self.ny.max(o.ny),
+            nu: self.nu.max(o.nu),
+            na: self.na.max(o.na),
+            nb: self.nb.max(o.nb),
+            ns: self.ns.max(o.ns),
+        }
+    }
+
+    /// `inputs`: o { j { if { i } } } (a false `if` still costs its loop one pass).
+    fn inputs(&self) -> u64 {
+        loop_cost(self.ny, loop_cost(self.nb, self.nu + 1, 1), 2)
+    }
+
+    /// One output sample of `zero_state`: o { k { q } }.
+    fn zero_state_sample(&self) -> u64 {
+        loop_cost(self.ny, loop_cost(self.na, self.ny + 1, 1), 2)
+    }
+
+    /// `zero_state` over a chunk of `len` samples: t { o { k { q } } }.
+    fn zero_state(&self, len: u64) -> u64 {
+        loop_cost(len, self.zero_state_sample(), 3)
+    }
+
+    /// One chunk step of `carry`: s2 { s }.
+    fn carry_step(&self) -> u64 {
+        loop_cost(self.ns.div_ceil(WG), self.ns + 1, 1)
+    }
+
+    /// `carry` over a window of `chunks` chunks: q { s2 { s } }.
+    fn carry(&self, chunks: u64) -> u64 {
+        loop_cost(chunks.saturating_sub(1), self.carry_step(), 2)
+    }
+
+    /// `correct`: o { s }.
+    fn correct(&self) -> u64 {
+        loop_cost(self.ny, self.ns + 1, 1)
+    }
+
+    /// The chunk length for a wish of `wanted` samples: at least na (the
+    /// carry reads a chunk's last na outputs), at most what keeps
+    /// `zero_state` within the budget; `None` when these cross or another
+    /// per-sample pass is over the budget.
+    fn chunk_len(&self, wanted: usize) -> Option<usize> {
+        let fit = (LOOP_BUDGET - 4) / (self.zero_state_sample() + 1);
+        let len = (wanted as u64).min(fit).max(self.na).max(1);
+        let ok = self.zero_state(len) <= LOOP_BUDGET && self.inputs() <= LOOP_BUDGET && self.correct() <= LOOP_BUDGET;
+        ok.then_some(len as usize)
+    }
+
+    /// Most chunks per window that keep `carry` within the budget.
+    fn window_chunks(&self) -> u64 {
+        (LOOP_BUDGET - 3) / (self.carry_step() + 1) + 1
+    }
+
+    /// The largest of the four bounds for windows of `chunks` chunks of `len`.
+    fn worst(&self, len: u64, chunks: u64) -> u64 {
+        self.inputs()
+            .max(self.zero_state(len))
+            .max(self.carry(chunks))
+            .max(self.correct())
+    }
+
+    fn refusal(&self) -> String {
+        let passes = self.zero_state(self.na.max(1)).max(self.inputs()).max(self.correct());
+        format!(
+            "ny {}, nu {}, na {}, nb {} need {passes} loop passes in one shader invocation, over the budget of {LOOP_BUDGET}",
+            self.ny, self.nu, self.na, self.nb
+        )
+    }
+}
+
+/// Whether the filter shader can run `model` within its loop budget (the
+/// per-invocation limit of software adapters, see [`LOOP_BUDGET`]); `Err`
+/// says why not. A bank's models are grouped so that each group fits, so a
+/// bank of admitted models always runs.
+pub fn fits_loop_budget(model: &FilterModel) -> Result<(), String> {
+    let dims = LoopDims::of(model);
+    match dims.chunk_len(1) {
+        Some(_) => Ok(()),
+        None => Err(dims.refusal()),
+    }
+}
+
+/// Models of one direction whose coefficients and free responses share one
+/// buffer, and whose loops fit the budget together.
 struct Group {
     /// Indices into the caller's models.
     members: Vec<usize>,
@@ -133,6 +279,8 @@ struct Group {
     reverse: bool,
     back: usize,
     ahead: usize,
+    dims: LoopDims,
+    chunk_len: usize,
     window: usize,
 }
 
@@ -224,83 +372,131 @@ fn free_responses(m: &FilterModel, chunk_len: usize) -> (Vec<f32>, Vec<f32>) {
     (h, mm)
 }
 
-fn plan_groups(
-    models: &[FilterModel],
-    nu: usize,
-    chunk_len: usize,
-    cfg: &FilterConfig,
-    budget: u64,
-) -> Result<Vec<Group>, GpuError> {
+/// Floats of a model's coefficients and free responses for chunks of `len`.
+fn coef_floats(m: &FilterModel, len: usize) -> usize {
+    let ns = m.ny * m.na;
+    m.a.len() + m.b.len() + ns * len * m.ny + ns * ns
+}
+
+/// Groups the models: by direction, then in order while the members' loops
+/// fit the budget together and their coefficients fit one buffer.
+fn plan_groups(models: &[FilterModel], nu: usize, cfg: &FilterConfig, budget: u64) -> Result<Vec<Group>, GpuError> {
     let floats = (budget / 4) as usize;
-    let mut groups: Vec<Group> = Vec::new();
+    let mut groups = Vec::new();
     for reverse in [false, true] {
-        let mut current: Option<Group> = None;
+        let mut members: Vec<usize> = Vec::new();
+        let mut dims = LoopDims::default();
         for (k, m) in models.iter().enumerate().filter(|(_, m)| m.reverse == reverse) {
-            let (h, mm) = free_responses(m, chunk_len);
-            let size = m.a.len() + m.b.len() + h.len() + mm.len();
-            if size > floats {
+            let own = LoopDims::of(m);
+            let Some(len) = own.chunk_len(cfg.chunk_len) else {
+                return Err(GpuError::TooLarge(format!("model {k}: {}", own.refusal())));
+            };
+            if coef_floats(m, len) > floats {
                 return Err(GpuError::TooLarge(format!(
-                    "model {k}: {size} coefficients and free responses exceed the buffer budget"
+                    "model {k}: {} coefficients and free responses exceed the buffer budget",
+                    coef_floats(m, len)
                 )));
             }
-            if current.as_ref().is_some_and(|g| g.coef.len() + size > floats) {
-                groups.extend(current.take());
-            }
-            let g = current.get_or_insert_with(|| Group {
-                members: Vec::new(),
-                descs: Vec::new(),
-                coef: Vec::new(),
-                reverse,
-                back: 0,
-                ahead: 0,
-                window: 0,
+            let joint = dims.max(own);
+            let fits = joint.chunk_len(cfg.chunk_len).is_some_and(|len| {
+                let size: usize = members.iter().chain([&k]).map(|&i| coef_floats(&models[i], len)).sum();
+                size <= floats && members.len() < MAX_GROUPS as usize
             });
-            let off = g.coef.len();
-            let desc = ModelDesc {
-                ny: m.ny as u32,
-                nu: m.nu as u32,
-                na: m.na as u32,
-                nb: m.nb() as u32,
-                b_first_lag: m.b_first_lag,
-                a_off: off as u32,
-                b_off: (off + m.a.len()) as u32,
-                h_off: (off + m.a.len() + m.b.len()) as u32,
-                m_off: (off + m.a.len() + m.b.len() + h.len()) as u32,
-            };
-            g.coef.extend_from_slice(&m.a);
-            g.coef.extend_from_slice(&m.b);
-            g.coef.extend_from_slice(&h);
-            g.coef.extend_from_slice(&mm);
-            g.members.push(k);
-            g.descs.push(desc);
-            let (back, ahead) = m.reach();
-            g.back = g.back.max(back);
-            g.ahead = g.ahead.max(ahead);
+            if !members.is_empty() && !fits {
+                groups.push(build_group(
+                    models,
+                    std::mem::take(&mut members),
+                    dims,
+                    reverse,
+                    nu,
+                    cfg,
+                    budget,
+                )?);
+                dims = LoopDims::default();
+            }
+            dims = dims.max(own);
+            members.push(k);
         }
-        groups.extend(current);
-    }
-    for g in &mut groups {
-        let ny_sum: usize = g.descs.iter().map(|d| d.ny as usize).sum();
-        let ns_sum: usize = g.descs.iter().map(|d| (d.ny * d.na) as usize).sum();
-        let members = g.members.len();
-        // Largest whole number of chunks per window that fits every buffer.
-        let mut chunks = (floats / ny_sum) / chunk_len;
-        chunks = chunks.min((floats / nu).saturating_sub(g.back + g.ahead) / chunk_len);
-        if let Some(fit) = floats.checked_div(ns_sum) {
-            chunks = chunks.min(fit);
+        if !members.is_empty() {
+            groups.push(build_group(models, members, dims, reverse, nu, cfg, budget)?);
         }
-        chunks = chunks.min((budget / 8) as usize / members);
-        if let Some(w) = cfg.window_len {
-            chunks = chunks.min((w / chunk_len).max(1));
-        }
-        if chunks == 0 {
-            return Err(GpuError::TooLarge(format!(
-                "one chunk of {chunk_len} samples for {members} models exceeds the {budget}-byte buffer budget"
-            )));
-        }
-        g.window = chunks * chunk_len;
     }
     Ok(groups)
+}
+
+/// A group's coefficient buffer, chunk length and window.
+fn build_group(
+    models: &[FilterModel],
+    members: Vec<usize>,
+    dims: LoopDims,
+    reverse: bool,
+    nu: usize,
+    cfg: &FilterConfig,
+    budget: u64,
+) -> Result<Group, GpuError> {
+    let floats = (budget / 4) as usize;
+    let chunk_len = dims
+        .chunk_len(cfg.chunk_len)
+        .ok_or_else(|| GpuError::TooLarge(format!("models {members:?} together: {}", dims.refusal())))?;
+    let mut g = Group {
+        members,
+        descs: Vec::new(),
+        coef: Vec::new(),
+        reverse,
+        back: 0,
+        ahead: 0,
+        dims,
+        chunk_len,
+        window: 0,
+    };
+    for &k in &g.members {
+        let m = &models[k];
+        let (h, mm) = free_responses(m, chunk_len);
+        let off = g.coef.len();
+        g.descs.push(ModelDesc {
+            ny: m.ny as u32,
+            nu: m.nu as u32,
+            na: m.na as u32,
+            nb: m.nb() as u32,
+            b_first_lag: m.b_first_lag,
+            a_off: off as u32,
+            b_off: (off + m.a.len()) as u32,
+            h_off: (off + m.a.len() + m.b.len()) as u32,
+            m_off: (off + m.a.len() + m.b.len() + h.len()) as u32,
+        });
+        g.coef.extend_from_slice(&m.a);
+        g.coef.extend_from_slice(&m.b);
+        g.coef.extend_from_slice(&h);
+        g.coef.extend_from_slice(&mm);
+        let (back, ahead) = m.reach();
+        g.back = g.back.max(back);
+        g.ahead = g.ahead.max(ahead);
+    }
+    let ny_sum: usize = g.descs.iter().map(|d| d.ny as usize).sum();
+    let ns_sum: usize = g.descs.iter().map(|d| (d.ny * d.na) as usize).sum();
+    let members = g.members.len();
+    // Largest whole number of chunks per window that fits every buffer, the
+    // carry pass's loop budget and one invocation per sample slot.
+    let mut chunks = (floats / ny_sum) / chunk_len;
+    chunks = chunks.min((floats / nu).saturating_sub(g.back + g.ahead) / chunk_len);
+    if let Some(fit) = floats.checked_div(ns_sum) {
+        chunks = chunks.min(fit);
+    }
+    chunks = chunks.min((budget / 8) as usize / members);
+    chunks = chunks.min(dims.window_chunks() as usize);
+    chunks = chunks.min((MAX_GROUPS * WG) as usize / chunk_len / members);
+    if let Some(w) = cfg.window_len {
+        chunks = chunks.min((w / chunk_len).max(1));
+    }
+    if chunks == 0 {
+        return Err(GpuError::TooLarge(format!(
+            "one chunk of {chunk_len} samples for {members} models exceeds the {budget}-byte buffer budget \
+             or the {}-invocation dispatch",
+            MAX_GROUPS * WG
+        )));
+    }
+    g.window = chunks * chunk_len;
+    Ok(g)
 }
 
 /// Runs the plan: groups, then batches of at most one window per run, each
@@ -321,9 +517,12 @@ fn run_plan(
     if models.is_empty() {
         return Ok((out, stats));
     }
-    let chunk_len = cfg.chunk_len.max(models.iter().map(|m| m.na).max().unwrap_or(0)).max(1);
     let floats = (budget / 4) as usize;
-    for (gi, g) in plan_groups(models, nu, chunk_len, cfg, budget)?.iter().enumerate() {
+    for (gi, g) in plan_groups(models, nu, cfg, budget)?.iter().enumerate() {
+        let chunk_len = g.chunk_len;
+        stats.loop_passes = stats
+            .loop_passes
+            .max(g.dims.worst(chunk_len as u64, (g.window / chunk_len) as u64));
         let ny_sum: usize = g.descs.iter().map(|d| d.ny as usize).sum();
         let ns_sum: usize = g.descs.iter().map(|d| (d.ny * d.na) as usize).sum();
         // Window start and carried states per run (states per member).
@@ -348,11 +547,14 @@ fn run_plan(
                     nch + nc * g.members.len(),
                 );
                 let jobs = (items.len() + 1) * g.members.len();
+                // One invocation per sample slot and one workgroup per job.
                 let fits = need.0 <= floats
                     && need.1 <= floats
                     && need.2 <= floats
                     && need.3 * 2 <= floats
-                    && jobs * 8 <= floats;
+                    && jobs * 8 <= floats
+                    && need.3 * chunk_len <= (MAX_GROUPS * WG) as usize
+                    && jobs <= MAX_GROUPS as usize;
                 if !items.is_empty() && !fits {
                     break;
                 }
@@ -516,7 +718,19 @@ pub fn filter_bank_with(
     let budget = ctx.buffer_budget(cfg.max_buffer_bytes);
     let mut io = FilterStats::default();
     let (y, plan) = ctx.capture(|| {
-        let kernel = ctx.kernel("filter", SHADER, 7, &[6, 7], &["fir", "zero_state", "carry", "correct"]);
+        if ctx.max_groups() < MAX_GROUPS as u32 {
+            return Err(GpuError::Device(format!(
+                "the adapter allows {} workgroups per dispatch, fewer than WebGPU's {MAX_GROUPS}",
+                ctx.max_groups()
+            )));
+        }
+        let kernel = ctx.kernel(
+            "filter",
+            SHADER,
+            7,
+            &[6, 7],
+            &["inputs", "zero_state", "carry", "correct"],
+        );
         let mut bufs: Option<(Buffers, wgpu::BindGroup)> = None;
         let mut loaded_group = None;
         let mut exec = |b: &Batch| -> Result<Vec<f32>, GpuError> {
@@ -556,14 +770,21 @@ pub fn filter_bank_with(
             io.bytes_uploaded +=
                 (16 + std::mem::size_of_val(&b.jobs[..]) + 8 * b.chunks.len() + 4 * (b.input.len() + b.states.len()))
                     as u64;
-            let max = ctx.max_groups();
+            // One invocation per sample slot, per chunk, one workgroup per
+            // job: the plan keeps each count within MAX_GROUPS workgroups.
             let nch = b.chunks.len() as u64;
+            let slots = nch * b.chunk_len as u64;
             let dispatch = [
-                groups(nch * b.chunk_len as u64, WG, max),
-                groups(nch, WG, max),
-                groups(b.jobs.len() as u64, 1, max),
-                groups(nch * b.chunk_len as u64, WG, max),
+                slots.div_ceil(WG),
+                nch.div_ceil(WG),
+                b.jobs.len() as u64,
+                slots.div_ceil(WG),
             ];
+            if dispatch.iter().any(|&n| n > MAX_GROUPS) {
+                return Err(GpuError::Device(format!(
+                    "plan exceeds {MAX_GROUPS} workgroups: {dispatch:?}"
+                )));
+            }
             let mut enc = ctx
                 .device
                 .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
@@ -571,7 +792,7 @@ pub fn filter_bank_with(
                 let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
                 pass.set_pipeline(pipe);
                 pass.set_bind_group(0, bind, &[]);
-                pass.dispatch_workgroups(n, 1, 1);
+                pass.dispatch_workgroups(n as u32, 1, 1);
             }
             enc.copy_buffer_to_buffer(&bb.output, 0, &bb.staging, 0, 4 * b.out_floats as u64);
             ctx.queue.submit([enc.finish()]);
@@ -583,6 +804,7 @@ pub fn filter_bank_with(
     let stats = FilterStats {
         batches: plan.batches,
         chunks: plan.chunks,
+        loop_passes: plan.loop_passes,
         ..io
     };
     Ok((y, stats))
@@ -590,32 +812,37 @@ pub fn filter_bank_with(
 
 /// CPU twin of `filter.wgsl`: the same plan and the same passes in f32, each
 /// invocation under lavapipe's loop limiter (invocations are followed one by
-/// one; lavapipe runs them in SIMD groups that count their loops together).
+/// one, where lavapipe runs SIMD groups of them whose loops count together).
 /// `cfg.max_buffer_bytes` (default 256 MiB) stands in for the binding limit.
 pub fn filter_bank_twin(
     models: &[FilterModel],
     runs: &[RunInput],
     cfg: &FilterConfig,
 ) -> Result<Vec<Vec<f32>>, GpuError> {
+    twin_counted(models, runs, cfg).map(|(y, _, _)| y)
+}
+
+/// The twin's output, the plan's stats and the most loop passes any of its
+/// invocations made.
+fn twin_counted(
+    models: &[FilterModel],
+    runs: &[RunInput],
+    cfg: &FilterConfig,
+) -> Result<(Vec<Vec<f32>>, FilterStats, u64), GpuError> {
     let budget = cfg.max_buffer_bytes.unwrap_or(256 << 20) & !3;
+    let mut peak = 0u64;
     let mut exec = |b: &Batch| {
         let mut y = vec![0.0f32; b.out_floats];
         let mut states = b.states.clone();
-        twin_fir(b, &mut y);
-        twin_zero_state(b, &mut y);
-        twin_carry(b, &y, &mut states);
-        twin_correct(b, &mut y, &states);
+        twin_inputs(b, &mut y, &mut peak);
+        twin_zero_state(b, &mut y, &mut peak);
+        twin_carry(b, &y, &mut states, &mut peak);
+        twin_correct(b, &mut y, &states, &mut peak);
         Ok(y)
     };
-    run_plan(models, runs, cfg, budget, &mut exec).map(|(y, _)| y)
+    let (y, stats) = run_plan(models, runs, cfg, budget, &mut exec)?;
+    Ok((y, stats, peak))
 }
-
-/// lavapipe's loop limiter (gallivm's `LP_MAX_TGSI_LOOP_ITERATIONS` in Mesa):
-/// one counter per shader invocation, shared by all its loops, decremented
-/// at the end of every pass through any loop; at zero every loop is left at
-/// the end of its current pass. Nothing reports it: the invocation just
-/// stops computing.
-const LAVAPIPE_LOOP_LIMIT: u64 = 65535;
 
 /// The twin's copy of one invocation's limiter.
 struct Limiter {
@@ -627,6 +854,11 @@ impl Limiter {
         Limiter {
             left: LAVAPIPE_LOOP_LIMIT,
         }
+    }
+
+    /// Records the passes this invocation made into `peak`.
+    fn record(&self, peak: &mut u64) {
+        *peak = (*peak).max(LAVAPIPE_LOOP_LIMIT - self.left);
     }
 }
 
@@ -652,6 +884,7 @@ fn counted(lim: &mut Limiter, n: usize, inner: u64, mut body: impl FnMut(&mut Li
     lim.left = lim.left.saturating_sub(inner);
 }
 
+/// Twin of the shader's `drive`: sum_j B_j u(t - b_first_lag - j), output `o`.
 fn twin_drive(lim: &mut Limiter, b: &Batch, m: &ModelDesc, job: &JobDesc, t: usize, o: usize) -> f32 {
     let (ny, nu) = (m.ny as usize, m.nu as usize);
     let mut acc = 0.0f32;
@@ -669,27 +902,26 @@ fn twin_drive(lim: &mut Limiter, b: &Batch, m: &ModelDesc, job: &JobDesc, t: usi
     acc
 }
 
-fn twin_fir(b: &Batch, output: &mut [f32]) {
+fn twin_inputs(b: &Batch, output: &mut [f32], peak: &mut u64) {
     let lc = b.chunk_len;
     for ch in &b.chunks {
         let job = &b.jobs[ch[0] as usize];
         let m = &b.descs[job.model as usize];
         let ny = m.ny as usize;
         for tau in 0..lc {
-            let mut lim = Limiter::new();
-            counted(&mut lim, 1, 3, |lim, _| {
-                let t = ch[1] as usize * lc + tau;
-                if m.na == 0 && t < job.len as usize {
-                    counted(lim, ny, 2, |lim, o| {
-                        output[job.out_off as usize + t * ny + o] = twin_drive(lim, b, m, job, t, o);
-                    });
-                }
-            });
+            let t = ch[1] as usize * lc + tau;
+            if t < job.len as usize {
+                let mut lim = Limiter::new();
+                counted(&mut lim, ny, 2, |lim, o| {
+                    output[job.out_off as usize + t * ny + o] = twin_drive(lim, b, m, job, t, o);
+                });
+                lim.record(peak);
+            }
         }
     }
 }
 
-fn twin_zero_state(b: &Batch, output: &mut [f32]) {
+fn twin_zero_state(b: &Batch, output: &mut [f32], peak: &mut u64) {
     let (coef, lc) = (b.coef, b.chunk_len);
     for ch in &b.chunks {
         let job = &b.jobs[ch[0] as usize];
@@ -702,40 +934,39 @@ fn twin_zero_state(b: &Batch, output: &mut [f32]) {
         let t0 = ch[1] as usize * lc;
         let t1 = (t0 + lc).min(job.len as usize);
         let mut lim = Limiter::new();
-        counted(&mut lim, 1, 6, |lim, _| {
-            counted(lim, t1 - t0, 5, |lim, dt| {
-                let t = t0 + dt;
-                counted(lim, ny, 4, |lim, o| {
-                    let mut acc = twin_drive(lim, b, m, job, t, o);
-                    counted(lim, (m.na as usize).min(t - t0), 1, |lim, k1| {
-                        let base = out_off + (t - k1 - 1) * ny;
-                        let ca = m.a_off as usize + (k1 * ny + o) * ny;
-                        counted(lim, ny, 0, |_, q| acc -= coef[ca + q] * output[base + q]);
-                    });
-                    output[out_off + t * ny + o] = acc;
+        counted(&mut lim, t1 - t0, 3, |lim, dt| {
+            let t = t0 + dt;
+            counted(lim, ny, 2, |lim, o| {
+                let mut acc = output[out_off + t * ny + o];
+                counted(lim, (m.na as usize).min(dt), 1, |lim, k1| {
+                    let base = out_off + (t - k1 - 1) * ny;
+                    let ca = m.a_off as usize + (k1 * ny + o) * ny;
+                    counted(lim, ny, 0, |_, q| acc -= coef[ca + q] * output[base + q]);
                 });
+                output[out_off + t * ny + o] = acc;
             });
         });
+        lim.record(peak);
     }
 }
 
-fn twin_carry(b: &Batch, output: &[f32], states: &mut [f32]) {
+fn twin_carry(b: &Batch, output: &[f32], states: &mut [f32], peak: &mut u64) {
     let lc = b.chunk_len;
     for job in &b.jobs {
         let m = &b.descs[job.model as usize];
         let ny = m.ny as usize;
         let ns = ny * m.na as usize;
-        // One limiter per lane of the workgroup; lane `lid` owns s2 = lid + r WG.
+        // One limiter per lane; lane `lid` owns s2 = lid, lid + WG, ... Steps
+        // go in order over all lanes, as the barrier makes them.
         let lanes = ns.min(WG as usize);
         let mut lims: Vec<Limiter> = (0..lanes).map(|_| Limiter::new()).collect();
-        let mut alive = vec![true; lanes];
-        for q in 0..(job.nchunks as usize).saturating_sub(1) {
+        let steps = (job.nchunks as usize).saturating_sub(1);
+        for q in 0..steps {
             let cur = job.state_off as usize + q * ns;
-            for lid in 0..lanes {
-                if !alive[lid] {
+            for (lid, lim) in lims.iter_mut().enumerate() {
+                if lim.left == 0 {
                     continue;
                 }
-                let lim = &mut lims[lid];
                 let mine = (lid..ns).step_by(WG as usize).count();
                 counted(lim, mine, 1, |lim, r| {
                     let s2 = lid + r * WG as usize;
@@ -747,16 +978,19 @@ fn twin_carry(b: &Batch, output: &[f32], states: &mut [f32]) {
                     });
                     states[cur + ns + s2] = acc;
                 });
+                // The pass of the step loop.
                 lim.left = lim.left.saturating_sub(1);
-                if lim.left == 0 {
-                    alive[lid] = false;
-                }
             }
+        }
+        for lim in &mut lims {
+            // The step loop's last pass, with its two inner loops.
+            lim.left = lim.left.saturating_sub(3);
+            lim.record(peak);
         }
     }
 }
 
-fn twin_correct(b: &Batch, output: &mut [f32], states: &[f32]) {
+fn twin_correct(b: &Batch, output: &mut [f32], states: &[f32], peak: &mut u64) {
     let lc = b.chunk_len;
     for ch in &b.chunks {
         let job = &b.jobs[ch[0] as usize];
@@ -771,15 +1005,14 @@ fn twin_correct(b: &Batch, output: &mut [f32], states: &[f32]) {
             }
             let st = job.state_off as usize + q * ns;
             let mut lim = Limiter::new();
-            counted(&mut lim, 1, 2, |lim, _| {
-                counted(lim, ny, 1, |lim, o| {
-                    let mut acc = 0.0f32;
-                    counted(lim, ns, 0, |_, s| {
-                        acc += states[st + s] * b.coef[m.h_off as usize + (s * lc + tau) * ny + o]
-                    });
-                    output[job.out_off as usize + t * ny + o] += acc;
+            counted(&mut lim, ny, 1, |lim, o| {
+                let mut acc = 0.0f32;
+                counted(lim, ns, 0, |_, s| {
+                    acc += states[st + s] * b.coef[m.h_off as usize + (s * lc + tau) * ny + o]
                 });
+                output[job.out_off as usize + t * ny + o] += acc;
             });
+            lim.record(peak);
         }
     }
 }
@@ -1114,6 +1347,247 @@ mod tests {
         }
         let (empty, st) = filter_bank_with(&ctx, &models, &[], &cfg).expect("no runs");
         assert!(empty.is_empty() && st.batches == 0);
+    }
+
+    /// A 3 x 3 ARX model like issue 16's fitted ones: stable sections of
+    /// radius up to 0.97, across several orders.
+    fn high_order(rng: &mut Rng, na: usize, nb: usize, reverse: bool) -> FilterModel {
+        let mut m = stable_model(rng, 3, 3, na, nb, 1);
+        m.reverse = reverse;
+        m
+    }
+
+    #[test]
+    fn plan_bounds_every_invocations_loop_passes() {
+        let mut rng = Rng::new(16);
+        let mut models = random_bank(&mut rng, 3, 6);
+        for (na, nb) in [(10, 10), (20, 20), (20, 2), (2, 20)] {
+            models.push(high_order(&mut rng, na, nb, na % 20 == 0));
+        }
+        // A long two-sided FIR, as in the nightly job's inverse filters.
+        models.push(stable_model(&mut rng, 3, 3, 0, 241, -120));
+        let data = random_runs(&mut rng, 3, &[7, 3000, 2500]);
+        let runs = inputs(&data, 3);
+        for cfg in [
+            FilterConfig::default(),
+            FilterConfig {
+                chunk_len: 100_000,
+                window_len: None,
+                max_buffer_bytes: None,
+            },
+            FilterConfig {
+                chunk_len: 8,
+                window_len: Some(400),
+                max_buffer_bytes: Some(64 * 1024),
+            },
+        ] {
+            let (y, stats, peak) = twin_counted(&models, &runs, &cfg).expect("valid");
+            assert!(peak > 0 && peak <= stats.loop_passes, "{peak} vs {stats:?}");
+            assert!(stats.loop_passes <= LOOP_BUDGET, "{stats:?}");
+            for (k, m) in models.iter().enumerate() {
+                for (r, run) in runs.iter().enumerate() {
+                    let want = filter_ref(m, run).expect("valid");
+                    // The FIR's 723-term f32 sums round to about 1e-6 of the peak.
+                    let rel = if m.na == 0 { 1e-5 } else { 1e-6 };
+                    assert_series(
+                        &format!("{cfg:?} model {k} run {r}"),
+                        &y[k * runs.len() + r],
+                        &want,
+                        m,
+                        rel,
+                    );
+                }
+            }
+        }
+    }
+
+    /// The thesis structure, 3 x 3 ARX(10, 10): a 256-sample chunk in one
+    /// invocation is over the budget, so the plan shortens its chunks.
+    #[test]
+    fn thesis_model_chunks_are_cut_to_the_budget() {
+        let dims = LoopDims {
+            ny: 3,
+            nu: 3,
+            na: 10,
+            nb: 10,
+            ns: 30,
+        };
+        assert!(dims.zero_state(256) > LOOP_BUDGET);
+        let len = dims.chunk_len(256).expect("fits");
+        assert!((10..256).contains(&len), "{len}");
+        assert!(dims.zero_state(len as u64) <= LOOP_BUDGET && dims.zero_state(len as u64 + 1) > LOOP_BUDGET);
+    }
+
+    #[test]
+    fn budget_refuses_models_the_shader_cannot_run() {
+        let mut rng = Rng::new(5);
+        let fits = high_order(&mut rng, 20, 20, true);
+        assert!(fits_loop_budget(&fits).is_ok());
+        let deep = stable_model(&mut rng, 3, 3, 120, 2, 1);
+        let long_fir = stable_model(&mut rng, 3, 6, 0, 3000, -1500);
+        for bad in [deep, long_fir] {
+            let why = fits_loop_budget(&bad).expect_err("over the budget");
+            assert!(why.contains("loop passes"), "{why}");
+            let u = vec![0.0f32; 6 * 10];
+            let run = RunInput {
+                data: &u[..bad.nu * 10],
+                len: 10,
+            };
+            let r = filter_bank_twin(&[bad], &[run], &FilterConfig::default());
+            assert!(matches!(r, Err(GpuError::TooLarge(_))), "{r:?}");
+        }
+    }
+
+    /// Two models that each fit the budget but not together (many outputs
+    /// with a short recursion, one output with a long one) go to separate
+    /// groups, each with its own chunk length.
+    #[test]
+    fn models_too_costly_together_get_their_own_groups() {
+        let mut rng = Rng::new(12);
+        let mut wide = stable_model(&mut rng, 6, 1, 2, 1, 1);
+        wide.reverse = false;
+        // sum |a_k| < 1 keeps it stable, and its coefficients small enough
+        // for an f32 recursion (a product of 30 sections would not be).
+        let deep = FilterModel {
+            ny: 1,
+            nu: 1,
+            a: (1..=60)
+                .map(|k| (0.9 * 0.5f64.powi(k) * rng.normal().signum()) as f32)
+                .collect(),
+            na: 60,
+            b: vec![1.0],
+            b_first_lag: 1,
+            reverse: false,
+        };
+        let models = vec![wide, deep];
+        let groups = plan_groups(&models, 1, &FilterConfig::default(), 256 << 20).expect("plan");
+        assert_eq!(groups.len(), 2);
+        assert!(groups[1].chunk_len >= 60 && groups[0].chunk_len != groups[1].chunk_len);
+        let data = random_runs(&mut rng, 1, &[5000]);
+        let runs = inputs(&data, 1);
+        let twin = filter_bank_twin(&models, &runs, &FilterConfig::default()).expect("valid");
+        let gpu = test_context().map(|ctx| filter_bank_with(&ctx, &models, &runs, &FilterConfig::default()));
+        for (k, m) in models.iter().enumerate() {
+            let want = filter_ref(m, &runs[0]).expect("valid");
+            assert_series(&format!("twin model {k}"), &twin[k], &want, m, 1e-6);
+            if let Some(g) = &gpu {
+                let (y, _) = g.as_ref().expect("gpu run");
+                assert_series(&format!("gpu model {k}"), &y[k], &want, m, 1e-6);
+            }
+        }
+    }
+
+    /// The twin's pass count against the adapter's own limiter: one
+    /// invocation runs t { o { j { i } } } until its loops are cut short.
+    /// A software adapter must cut them no earlier than [`counted`] predicts
+    /// (so the loop budget holds); other adapters must not cut them at all.
+    #[test]
+    fn twin_limiter_counts_no_fewer_passes_than_the_adapter() {
+        let Some(ctx) = test_context() else { return };
+        const SRC: &str = r#"
+struct P { n: u32, o: u32, j: u32, i: u32 }
+@group(0) @binding(0) var<uniform> p: P;
+@group(0) @binding(1) var<storage, read_write> out: array<f32>;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x != 0u) {
+        return;
+    }
+    for (var t = 0u; t < p.n; t++) {
+        var acc = 0.0;
+        for (var o = 0u; o < p.o; o++) {
+            for (var j = 0u; j < p.j; j++) {
+                for (var i = 0u; i < p.i; i++) {
+                    acc += 1.0;
+                }
+            }
+        }
+        out[t] = acc + 1.0;
+    }
+}
+"#;
+        let kernel = ctx.kernel("filter loop probe", SRC, 1, &[1], &["main"]);
+        let n = 40_000u32;
+        for (o, j, i) in [(1u32, 1u32, 1u32), (3, 10, 3), (2, 0, 5), (3, 20, 4)] {
+            let params = ctx.uniform_buffer("probe params", 16);
+            ctx.write(&params, &[n, o, j, i]);
+            let out = ctx.storage_buffer("probe out", 4 * n as u64, true);
+            let staging = ctx.staging_buffer("probe readback", 4 * n as u64);
+            let bind = ctx.bind_group(&kernel.layout, &[&params, &out]);
+            let mut enc = ctx
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
+                pass.set_pipeline(&kernel.pipelines[0]);
+                pass.set_bind_group(0, &bind, &[]);
+                pass.dispatch_workgroups(1, 1, 1);
+            }
+            enc.copy_buffer_to_buffer(&out, 0, &staging, 0, 4 * n as u64);
+            ctx.queue.submit([enc.finish()]);
+            let full = (o * j * i) as f32 + 1.0;
+            let got = ctx.read_f32(&staging, n as usize).expect("readback");
+            let adapter_cut = got.iter().position(|v| *v != full);
+            // The same loops in the twin's count.
+            let mut lim = Limiter::new();
+            let mut reached = 0;
+            counted(&mut lim, n as usize, 3, |lim, t| {
+                let mut acc = 1.0f32;
+                counted(lim, o as usize, 2, |lim, _| {
+                    counted(lim, j as usize, 1, |lim, _| {
+                        counted(lim, i as usize, 0, |_, _| acc += 1.0)
+                    })
+                });
+                if acc == full {
+                    reached = t + 1;
+                }
+            });
+            let twin_cut = (reached < n as usize).then_some(reached);
+            eprintln!("loops ({o}, {j}, {i}): adapter stops at {adapter_cut:?}, twin at {twin_cut:?}");
+            if ctx.is_software() {
+                let (a, t) = (
+                    adapter_cut.expect("a software adapter cuts the loops"),
+                    twin_cut.expect("cut"),
+                );
+                assert!(
+                    a >= t,
+                    "adapter stops at {a}, before the twin's {t}: the count misses passes"
+                );
+            } else {
+                assert_eq!(adapter_cut, None);
+            }
+        }
+    }
+
+    /// Issue 16's shape on the GPU: 3 x 3 ARX(10..20) models in both
+    /// directions over long runs of many chunks and several windows.
+    #[test]
+    fn gpu_high_orders_over_many_chunks_and_windows() {
+        let Some(ctx) = test_context() else { return };
+        let mut rng = Rng::new(1616);
+        let models: Vec<FilterModel> = [(10, 10, true), (20, 20, true), (20, 20, false), (15, 3, false)]
+            .iter()
+            .map(|&(na, nb, rev)| high_order(&mut rng, na, nb, rev))
+            .collect();
+        let data = random_runs(&mut rng, 3, &[60_000, 999]);
+        let runs = inputs(&data, 3);
+        let cfg = FilterConfig {
+            window_len: Some(20_000),
+            ..FilterConfig::default()
+        };
+        let (gpu, stats) = filter_bank_with(&ctx, &models, &runs, &cfg).expect("gpu run");
+        assert!(stats.chunks > 1000 && stats.batches >= 6, "{stats:?}");
+        assert!(stats.loop_passes <= LOOP_BUDGET, "{stats:?}");
+        let twin = filter_bank_twin(&models, &runs, &cfg).expect("valid");
+        for (k, m) in models.iter().enumerate() {
+            for (r, run) in runs.iter().enumerate() {
+                let i = k * runs.len() + r;
+                let want = filter_ref(m, run).expect("valid");
+                assert_series(&format!("model {k} run {r}"), &gpu[i], &want, m, 1e-6);
+                let twin64: Vec<f64> = twin[i].iter().map(|&v| v as f64).collect();
+                assert_series(&format!("model {k} run {r} vs twin"), &gpu[i], &twin64, m, 1e-6);
+            }
+        }
     }
 
     /// `cargo test --release -- --ignored --nocapture throughput`: output
