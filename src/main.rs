@@ -671,7 +671,7 @@ fn cmd_accuracy(a: AccuracyArgs, quiet: bool) -> Result<()> {
 }
 
 fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
-    use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
+    use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyError, NightlyParams};
     let mut inputs = Inputs::new([a.fleet.as_path(), a.bank.as_path()]);
     if let Some(l) = &a.limits {
         inputs.add(l);
@@ -692,7 +692,13 @@ fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
         params: NightlyParams::default(),
         quiet,
     };
-    let nights = run_nightly(&cfg, backend.as_ref())?;
+    // A night that graded nothing still wrote its folder: print every
+    // night's line first, then fail with the reason.
+    let (nights, nothing) = match run_nightly(&cfg, backend.as_ref()) {
+        Ok(nights) => (nights, None),
+        Err(NightlyError::NothingGraded { nights }) => (nights.clone(), Some(NightlyError::NothingGraded { nights })),
+        Err(e) => return Err(e.into()),
+    };
     if nights.is_empty() {
         bail!("{}: no runs match the filters", cfg.fleet.display());
     }
@@ -700,17 +706,36 @@ fn cmd_nightly(a: NightlyArgs, quiet: bool) -> Result<()> {
         for f in &n.failures {
             eprintln!("{}", skipped_line(f));
         }
-        println!(
-            "{}: {} runs used, {} files not used, {} lines, {} defects -> {}",
-            n.date,
-            n.runs_used,
-            n.runs_failed,
-            n.lines,
-            n.defects,
-            n.folder.display()
-        );
+        println!("{}", night_line(n));
+    }
+    if let Some(e) = nothing {
+        return Err(e.into());
     }
     Ok(())
+}
+
+/// One night in one line: what was used, what was graded and how much of
+/// the data was masked, so a partly masked night never reads as an all-clear.
+fn night_line(n: &fleetgeom::nightly::NightBrief) -> String {
+    let c = &n.coverage;
+    let graded = match &n.nothing_graded {
+        Some(_) => "NOTHING GRADED".to_string(),
+        None => format!(
+            "{:.1} km graded in {} segments, {:.1} % of samples masked, {} defects",
+            c.graded_m / 1000.0,
+            c.segments_graded,
+            100.0 * c.masked_share(),
+            n.defects
+        ),
+    };
+    format!(
+        "{}: {} runs used, {} files not used, {} lines, {graded} -> {}",
+        n.date,
+        n.runs_used,
+        n.runs_failed,
+        n.lines,
+        n.folder.display()
+    )
 }
 
 /// `skipped FILE: reason`, with the file named once even when the reason

@@ -609,6 +609,13 @@ fn nightly_end_to_end() {
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let stdout = String::from_utf8_lossy(&status.stdout);
     assert!(stdout.contains("2026-03-01: 4 runs used, 1 files not used"), "{stdout}");
+    // each night says how much was graded and how much was masked
+    for line in stdout.lines() {
+        assert!(
+            line.contains(" km graded in ") && line.contains(" % of samples masked, "),
+            "{line}"
+        );
+    }
     assert!(String::from_utf8_lossy(&status.stderr).contains("junk.parquet"));
     assert!(files(&cli_out) == before, "CLI output differs from the library's");
 }
@@ -716,6 +723,12 @@ fn nightly_refuses_what_it_cannot_do_safely() {
         .unwrap();
     assert_eq!(cli.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&cli.stderr).contains("nothing graded"));
+    // the night is still listed, loudly, on stdout
+    let stdout = String::from_utf8_lossy(&cli.stdout);
+    assert!(
+        stdout.starts_with(&format!("{}: 0 runs used", NIGHTS[0])) && stdout.contains("NOTHING GRADED"),
+        "{stdout}"
+    );
 }
 
 /// Ids from a scenario become path parts; folders that are not ours are

@@ -23,9 +23,10 @@ pub enum ValidateError {
     #[error("{0}: the recording has no truth columns (irr_*), so it cannot validate a model")]
     NoTruth(String),
     #[error(
-        "no samples inside the chainage window {from}..{to} m with the train moving (at least {MIN_SPEED_MPS} m/s)"
+        "no samples {} with the train moving (at least {MIN_SPEED_MPS} m/s)",
+        crate::ident::fit::window_text(*.from, *.to)
     )]
-    EmptyWindow { from: f64, to: f64 },
+    EmptyWindow { from: Option<f64>, to: Option<f64> },
 }
 
 /// How validation slots and thresholds are chosen.
@@ -186,8 +187,8 @@ pub fn score(
     }
     if stretches.is_empty() {
         return Err(ValidateError::EmptyWindow {
-            from: cfg.from_m.unwrap_or(f64::NAN),
-            to: cfg.to_m.unwrap_or(f64::NAN),
+            from: cfg.from_m,
+            to: cfg.to_m,
         });
     }
     let pairs = |i: usize| -> Vec<RunPair> {

@@ -356,6 +356,11 @@ pub fn check_uniform(path: &Path, column: &str, values: &[f64], rel_tol: f64) ->
         return Ok(0.0);
     }
     let step = (values[values.len() - 1] - values[0]) / (values.len() - 1) as f64;
+    // The typical step is the median difference: one gap moves the mean step
+    // away from every other sample's, and the first row would be blamed.
+    let mut diffs: Vec<f64> = values.windows(2).map(|w| w[1] - w[0]).collect();
+    let mid = diffs.len() / 2;
+    let typical = *diffs.select_nth_unstable_by(mid, f64::total_cmp).1;
     let bad = |row: usize, what: String| DataError::BadValue {
         path: path.to_path_buf(),
         column: column.to_string(),
@@ -370,8 +375,8 @@ pub fn check_uniform(path: &Path, column: &str, values: &[f64], rel_tol: f64) ->
                 format!("not increasing ({} after {})", values[i], values[i - 1]),
             ));
         }
-        if (d - step).abs() > rel_tol * step.abs() {
-            return Err(bad(i, format!("non-uniform step {d} (expected {step})")));
+        if (d - typical).abs() > rel_tol * typical.abs() {
+            return Err(bad(i, format!("non-uniform step {d} (the other steps are {typical})")));
         }
     }
     Ok(step)
@@ -427,4 +432,29 @@ pub fn write_folder_atomic<E: From<DataError>>(
         let _ = std::fs::remove_dir_all(&old);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A gap far into the column is blamed on its own row, not on row 1
+    /// (the mean step, moved by the gap, differs from every other step).
+    #[test]
+    fn a_gap_is_blamed_on_its_row() {
+        let mut t: Vec<f64> = (0..5000).map(|k| k as f64 * 0.02).collect();
+        for v in &mut t[3000..] {
+            *v += 0.013;
+        }
+        let e = check_uniform(Path::new("r.parquet"), "t", &t, 1e-6).unwrap_err();
+        let DataError::BadValue { row, what, .. } = &e else {
+            panic!("{e}");
+        };
+        assert_eq!(*row, 3000, "{e}");
+        assert!(what.contains("non-uniform step"), "{e}");
+        // uniform: the mean step comes back
+        let t: Vec<f64> = (0..5000).map(|k| k as f64 * 0.02).collect();
+        let step = check_uniform(Path::new("r.parquet"), "t", &t, 1e-6).unwrap();
+        assert!((step - 0.02).abs() < 1e-12);
+    }
 }

@@ -543,6 +543,17 @@ pub fn band_in_distance(x: &[f64], v: &[f64], lo: f64, hi: f64) -> Vec<f64> {
         .collect()
 }
 
+/// A chainage window in words, for messages: "in the whole record",
+/// "from 100 m", "up to 900 m" or "inside the chainage window 100..900 m".
+pub fn window_text(from_m: Option<f64>, to_m: Option<f64>) -> String {
+    match (from_m, to_m) {
+        (None, None) => "in the whole record".to_string(),
+        (Some(a), None) => format!("from {a} m"),
+        (None, Some(b)) => format!("up to {b} m"),
+        (Some(a), Some(b)) => format!("inside the chainage window {a}..{b} m"),
+    }
+}
+
 /// Splits a prepared recording into segments inside the chainage window and
 /// above the minimum speed.
 pub fn segments_of(p: &Prepared, from_m: Option<f64>, to_m: Option<f64>, detrend: bool) -> Vec<Segment> {
@@ -838,8 +849,8 @@ pub fn fit_within(
     }
     if segments.is_empty() {
         return Err(IdentError::NoData(format!(
-            "no samples inside the chainage window {:?}..{:?} m above {MIN_SPEED_MPS} m/s",
-            cfg.from_m, cfg.to_m
+            "no samples {} above {MIN_SPEED_MPS} m/s",
+            window_text(cfg.from_m, cfg.to_m)
         )));
     }
     let core = fit_segments_within(backend, &segments, &cfg.structure, cfg.ridge, memory_limit)?;
