@@ -8,9 +8,9 @@
 //! lavapipe) is labelled as running on the CPU.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fleetgeom::bench::arx_data;
 use fleetgeom::compute::{Backend, BankModel, CellSegment, CpuBackend};
 use fleetgeom::ident::{fit_segments, Structure};
+use fleetgeom::synthetic::arx_data;
 use std::time::Duration;
 
 const MODELS: [usize; 3] = [1, 7, 21];

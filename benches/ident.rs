@@ -3,10 +3,10 @@
 //! our own speed over sizes.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fleetgeom::bench::{arx_data, stable_siso};
 use fleetgeom::ident::bank::siso_bank;
 use fleetgeom::ident::gram::LagGram;
 use fleetgeom::ident::{fit_segments, Structure};
+use fleetgeom::synthetic::{arx_data, stable_siso};
 
 fn gram_and_fit(c: &mut Criterion) {
     let mut g = c.benchmark_group("arx_3x3_order10");

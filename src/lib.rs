@@ -6,10 +6,8 @@
 //! `uncertainty` and `report` judge the models and the track.
 
 pub mod accuracy;
-pub mod alloc;
 pub mod assess;
 pub mod batch;
-pub mod bench;
 pub mod compute;
 pub mod data;
 #[cfg(feature = "gpu")]
@@ -20,6 +18,7 @@ pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod simd;
+pub mod synthetic;
 pub mod track;
 pub mod uncertainty;
 pub mod vehicle;

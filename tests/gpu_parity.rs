@@ -5,11 +5,11 @@
 //! on any adapter, the software one included; skips with a notice when there
 //! is none, and fails instead when FLEETGEOM_REQUIRE_GPU=1.
 
-use fleetgeom::bench::arx_data;
 use fleetgeom::compute::{open, Backend, BankModel, CellSegment, CpuBackend, DeviceRequest, FilterUse};
 use fleetgeom::ident::fit::{fit_segments, fit_segments_with};
 use fleetgeom::ident::{Poly, Segment, Structure};
 use fleetgeom::rng::Rng;
+use fleetgeom::synthetic::arx_data;
 
 fn gpu() -> Option<Box<dyn Backend>> {
     let required = std::env::var("FLEETGEOM_REQUIRE_GPU").is_ok_and(|v| v == "1");

@@ -340,7 +340,7 @@ mod tests {
     #[test]
     fn reused_dirty_outputs_give_the_fresh_bytes() {
         let mut r = Rng::new(8);
-        let filters: Vec<Siso> = (0..9).map(|_| crate::bench::stable_siso(4, &mut r)).collect();
+        let filters: Vec<Siso> = (0..9).map(|_| crate::synthetic::stable_siso(4, &mut r)).collect();
         // Two lengths, so that some reused buffers grow and others shrink.
         let data: Vec<Vec<f64>> = [CHUNK + 3, 2 * CHUNK + 7]
             .iter()

@@ -99,6 +99,28 @@ impl Defect {
     }
 }
 
+/// A defects file (`track synth --defects FILE.toml`): `[[defect]]` tables,
+/// each a [`Defect`] (`kind = "dip"`, `chainage_m`, `length_m`, `depth_mm`, ...).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DefectFile {
+    #[serde(default)]
+    pub defect: Vec<Defect>,
+}
+
+impl DefectFile {
+    /// Parses a defects file; the error names the file and, for TOML, the
+    /// line at fault. Every defect is checked when it is applied.
+    pub fn load(path: &std::path::Path) -> Result<DefectFile, TrackError> {
+        let bad = |reason: String| TrackError::DefectFile {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        toml::from_str(&text).map_err(|e| bad(e.to_string()))
+    }
+}
+
 /// Adds the defects to the track's rails, after checking all of them (so a
 /// bad entry leaves the track untouched). A defect that covers no sample of
 /// the track is an error: it is almost surely a chainage typo.

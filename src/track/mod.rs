@@ -15,7 +15,7 @@ pub mod synth;
 pub mod welch;
 
 pub use bands::{band_pass, en_band, versine, versine_gain, Band, TRANSITION_OCTAVES};
-pub use defects::{apply_defects, Defect, Rail};
+pub use defects::{apply_defects, Defect, DefectFile, Rail};
 pub use spectrum::{Param, Spectrum};
 pub use synth::{synthesize, SynthConfig, MAX_SYNTH_SAMPLES};
 pub use welch::welch_psd;
@@ -33,6 +33,8 @@ pub enum TrackError {
     },
     #[error("track of {samples} samples exceeds the limit of {max}")]
     TooManySamples { samples: usize, max: usize },
+    #[error("{}: {reason}", .path.display())]
+    DefectFile { path: std::path::PathBuf, reason: String },
     #[error("defect {index}: {reason}")]
     InvalidDefect { index: usize, reason: String },
     #[error("defect {index} at {chainage_m} m touches no sample of the track ({from_m} m to {to_m} m)")]

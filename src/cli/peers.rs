@@ -1,10 +1,11 @@
-//! `fleetgeom bench`: our kernels and the peers a user would otherwise write
+//! The cases of `fleetgeom bench`: our kernels and the peers a user would otherwise write
 //! (numpy, scipy), side by side on the same data in the same run, with
 //! medians and ratios. Absolute times on shared machines are noisy; the
 //! ratios are what to quote.
 
-use crate::ident::{fit_segments, Poly, Segment, Structure};
-use crate::rng::Rng;
+use fleetgeom::ident::{fit_segments, Poly, Segment, Structure};
+use fleetgeom::rng::Rng;
+use fleetgeom::synthetic::{arx_data, stable_siso};
 use serde::Serialize;
 use std::path::Path;
 use std::process::Command;
@@ -34,27 +35,6 @@ pub fn median_time(reps: usize, mut f: impl FnMut()) -> f64 {
         .collect();
     t.sort_by(f64::total_cmp);
     t[t.len() / 2]
-}
-
-/// Data of the reference benchmark shape: a stable 3 x 3 ARX(10, 10, 1)
-/// driven by white noise, plus a little output noise.
-pub fn arx_data(n: usize, seed: u64) -> Segment {
-    let mut r = Rng::new(seed);
-    let (ny, nu, na, nb) = (3, 3, 10, 10);
-    let poly = Poly {
-        ny,
-        nu,
-        a: (0..na)
-            .map(|k: i32| (0..ny * ny).map(|_| 0.5f64.powi(k + 2) * r.normal()).collect())
-            .collect(),
-        b: (0..nb).map(|_| (0..ny * nu).map(|_| r.normal()).collect()).collect(),
-        b_first_lag: 1,
-    };
-    let u: Vec<Vec<f64>> = (0..nu).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
-    let ur: Vec<&[f64]> = u.iter().map(|c| c.as_slice()).collect();
-    let mut y = poly.simulate(&ur);
-    y.iter_mut().flatten().for_each(|v| *v += 0.1 * r.normal());
-    Segment { y, u }
 }
 
 const NUMPY_FIT: &str = r#"
@@ -156,7 +136,7 @@ fn run_python(
         .and_then(|_| std::fs::write(&path, bytes))
         .map_err(|e| e.to_string())?;
     let out = Command::new("python3")
-        .envs(crate::alloc::env())
+        .envs(crate::cli::alloc::env())
         .args(["-c", script])
         .args(args.iter().map(|v| v.to_string()))
         .arg(&path)
@@ -168,36 +148,6 @@ fn run_python(
         return Err(format!("python3 peer failed: {}", err.lines().last().unwrap_or("")));
     }
     serde_json::from_slice(&out.stdout).map_err(|e| format!("python3 peer output: {e}"))
-}
-
-/// A random stable SISO recurrence of order `order` (poles inside 0.95).
-pub fn stable_siso(order: usize, r: &mut Rng) -> crate::ident::bank::Siso {
-    // Multiply out prod (1 - p z^-1) over real poles and conjugate pairs.
-    let mut a = vec![1.0f64];
-    let mut k = 0;
-    while k < order {
-        let rad = 0.3 + 0.65 * r.uniform();
-        let factor: Vec<f64> = if order - k >= 2 {
-            let th = std::f64::consts::PI * r.uniform();
-            k += 2;
-            vec![1.0, -2.0 * rad * th.cos(), rad * rad]
-        } else {
-            k += 1;
-            vec![1.0, -rad]
-        };
-        let mut next = vec![0.0; a.len() + factor.len() - 1];
-        for (i, x) in a.iter().enumerate() {
-            for (j, y) in factor.iter().enumerate() {
-                next[i + j] += x * y;
-            }
-        }
-        a = next;
-    }
-    crate::ident::bank::Siso {
-        a: a[1..].to_vec(),
-        b: (0..=order).map(|_| r.normal()).collect(),
-        first_lag: 0,
-    }
 }
 
 const SCIPY_LFILTER: &str = r#"
@@ -224,7 +174,7 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 /// written into the buffers of the previous call, as chunked callers do
 /// (`lfilter` has no output argument, so its time is the same in both).
 pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scratch: &Path) -> Vec<Case> {
-    use crate::ident::bank::{siso_bank, siso_bank_into};
+    use fleetgeom::ident::bank::{siso_bank, siso_bank_into};
     let mut r = Rng::new(5);
     let filters: Vec<_> = (0..channels).map(|_| stable_siso(order, &mut r)).collect();
     let data: Vec<Vec<f64>> = (0..channels).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
@@ -273,7 +223,7 @@ pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scr
 /// scipy's median time over the same data and coefficients, as JSON.
 fn run_scipy(
     data: &[Vec<f64>],
-    filters: &[crate::ident::bank::Siso],
+    filters: &[fleetgeom::ident::bank::Siso],
     order: usize,
     reps: usize,
     scratch: &Path,
@@ -314,7 +264,7 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 /// `CpuBackend::filter_bank`, against scipy's overlap-add FFT convolution
 /// (`oaconvolve`, the fast way to apply a long FIR there) summed over inputs.
 pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
-    use crate::compute::{Backend, BankModel, CpuBackend};
+    use fleetgeom::compute::{Backend, BankModel, CpuBackend};
     let (ny, nu, taps, lead) = (3usize, 6usize, 241usize, 120usize);
     let mut r = Rng::new(9);
     let poly = Poly {
@@ -369,13 +319,13 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
 /// `copy_bytes_per_s`, the device's copy-kernel bandwidth measured in the
 /// same run, turns each row's bytes per second into a share of it.
 pub fn backend_cases(
-    other: &dyn crate::compute::Backend,
+    other: &dyn fleetgeom::compute::Backend,
     sizes: &[usize],
     models: &[usize],
     reps: usize,
     copy_bytes_per_s: Option<f64>,
 ) -> Vec<Case> {
-    use crate::compute::{Backend, BankModel, CellSegment, CpuBackend};
+    use fleetgeom::compute::{Backend, BankModel, CellSegment, CpuBackend};
     let rate = |bytes: f64, s: f64| {
         let r = bytes / s;
         match copy_bytes_per_s {
@@ -413,8 +363,9 @@ pub fn backend_cases(
             speedup: Some(cpu / gpu),
             note: String::new(),
         });
-        let fit = crate::ident::fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0)
-            .expect("fit");
+        let fit =
+            fleetgeom::ident::fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0)
+                .expect("fit");
         for &k in models {
             let bank: Vec<BankModel> = (0..k)
                 .map(|i| BankModel {
@@ -458,15 +409,15 @@ pub fn backend_cases(
 /// Nightly-job and refit throughput on a given fleet and bank, for each
 /// backend: km of recordings per second for the whole night, and samples
 /// per second for the refit's one-pass per-cell Grams.
-pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn crate::compute::Backend]) -> Vec<Case> {
-    use crate::data::{read_recording, scan_fleet, FleetFilter, Projection};
-    use crate::nightly::{nightly_throughput, NightlyConfig, NightlyParams};
-    use crate::uncertainty::refit::{cell_grams, load_bank};
+pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::compute::Backend]) -> Vec<Case> {
+    use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
+    use fleetgeom::nightly::{nightly_throughput, NightlyConfig, NightlyParams};
+    use fleetgeom::uncertainty::refit::{cell_grams, load_bank};
     let mut cases = Vec::new();
     let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
         return cases;
     };
-    let recs: Vec<(String, crate::data::Recording)> = scan
+    let recs: Vec<(String, fleetgeom::data::Recording)> = scan
         .entries
         .iter()
         .filter_map(|e| {
@@ -508,7 +459,7 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn crate::compute::B
         }
         let _ = std::fs::remove_dir_all(&scratch);
         if let Some(lb) = &lb {
-            let with_truth: Vec<(String, crate::data::Recording)> =
+            let with_truth: Vec<(String, fleetgeom::data::Recording)> =
                 recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
             let s = median_time(3, || {
                 std::hint::black_box(cell_grams(lb, &with_truth, *b).ok());

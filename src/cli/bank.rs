@@ -1,0 +1,160 @@
+//! `fleetgeom bank build` and `bank refit`: model banks over mass and speed.
+
+use super::{check_range, one_line, DeviceArg, Globals};
+use anyhow::Result;
+use clap::Subcommand;
+use fleetgeom::data::outputs::{FolderKind, Inputs};
+use std::path::{Path, PathBuf};
+
+#[derive(Subcommand)]
+pub enum BankCommand {
+    /// Simulate calibration runs over the scenario's [bank] grid, fit, and choose cells by singular values.
+    Build {
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Bank folder to write (bank.json, one model per cell, build_report.json).
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
+    /// Refit every cell from calibration runs (recordings with truth) in one pass; compare on held-out runs.
+    Refit {
+        /// Fleet dataset with calibration runs.
+        #[arg(long)]
+        fleet: PathBuf,
+        /// The bank to refit.
+        #[arg(long)]
+        bank: PathBuf,
+        /// Folder for the new bank (written beside the old one, atomically).
+        #[arg(long)]
+        out: PathBuf,
+        /// Share of runs held out for validation (seeded, by line/date/vehicle/run).
+        #[arg(long, default_value_t = 0.2)]
+        holdout: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Report what would change without writing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Replace the model of a cell that has training data but no held-out
+        /// run (its refit cannot be scored); by default such a cell keeps its old model.
+        #[arg(long)]
+        accept_unvalidated: bool,
+        #[command(flatten)]
+        device: DeviceArg,
+    },
+}
+
+pub fn run(c: BankCommand, g: &Globals) -> Result<()> {
+    match c {
+        BankCommand::Build { scenario, out, device } => build(&scenario, &out, &device, g.quiet),
+        BankCommand::Refit {
+            fleet,
+            bank,
+            out,
+            holdout,
+            seed,
+            dry_run,
+            accept_unvalidated,
+            device,
+        } => {
+            let opts = fleetgeom::uncertainty::refit::RefitOptions {
+                holdout,
+                seed,
+                dry_run,
+                accept_unvalidated,
+            };
+            refit(&fleet, &bank, &out, &opts, &device)
+        }
+    }
+}
+
+fn build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result<()> {
+    Inputs::new([scenario]).check_folder_replace(out, FolderKind::Bank)?;
+    let backend = device.open()?;
+    let pb = fleetgeom::batch::progress(0, "calibrating", quiet);
+    let started = std::time::Instant::now();
+    let rep = fleetgeom::uncertainty::build::build_bank(scenario, out, backend.as_ref(), &|run| {
+        pb.inc(1);
+        pb.set_message(run.to_string());
+    })?;
+    pb.finish_and_clear();
+    for (label, axis, unit) in [("mass", &rep.mass_axis, "kg"), ("speed", &rep.speed_axis, "m/s")] {
+        println!(
+            "{label} axis: deviation of the model at {} {unit} (thesis Tables 4.2/4.3)",
+            axis.grid[axis.nominal_index]
+        );
+        println!(
+            "  {:>10} {:>9} {:>9} {:>9}  within",
+            unit, "I_ll mm", "I_vl mm", "I_e mm"
+        );
+        for (g, v) in axis.grid.iter().zip(&axis.deviations.variants) {
+            let d = |k: &str| v.deviation_mm.get(k).copied().unwrap_or(f64::NAN);
+            println!(
+                "  {:>10.1} {:>9.3} {:>9.3} {:>9.3}  {}",
+                g,
+                d("I_ll"),
+                d("I_vl"),
+                d("I_e"),
+                if v.within_standards { "yes" } else { "no" }
+            );
+        }
+        if !axis.within_standards {
+            println!("  neighbouring grid points already differ beyond the standards: one cell per grid point (refine the grid)");
+        }
+        println!("  cells (thesis Tables 4.4/4.5):");
+        for c in &axis.cells {
+            println!("    {:.1}..{:.1} {unit}, model at {:.1}", c[0], c[2], c[1]);
+        }
+    }
+    if let Some(rows) = &rep.lpv {
+        println!("LPV model against the bank on fresh runs (D1 RMS, mean of I_ll, I_vl, I_e):");
+        println!("  {:>9} {:>7} {:>9} {:>9}", "kg", "m/s", "bank mm", "LPV mm");
+        for r in rows {
+            println!(
+                "  {:>9.0} {:>7.1} {:>9.3} {:>9.3}",
+                r.mass_kg, r.speed_mps, r.bank_d1_rms_mm, r.lpv_d1_rms_mm
+            );
+        }
+    }
+    println!(
+        "wrote {} ({} cells) in {:.1} s",
+        out.display(),
+        rep.cells,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn refit(
+    fleet: &Path,
+    bank: &Path,
+    out: &Path,
+    opts: &fleetgeom::uncertainty::refit::RefitOptions,
+    device: &DeviceArg,
+) -> Result<()> {
+    let (holdout, dry_run) = (opts.holdout, opts.dry_run);
+    check_range("--holdout", holdout, 0.0, 0.9, " (a share of the runs)")?;
+    if !dry_run {
+        Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
+    }
+    let backend = device.open()?;
+    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, opts, backend.as_ref())?;
+    for (file, why) in &rep.skipped {
+        eprintln!("skipped {file}: {}", one_line(why));
+    }
+    println!(
+        "{} calibration runs used, {} held out, {} skipped",
+        rep.used.len(),
+        rep.held_out.len(),
+        rep.skipped.len()
+    );
+    print!("{}", rep.table());
+    if dry_run {
+        println!("dry run: nothing written");
+    } else {
+        println!("wrote {}", out.display());
+    }
+    Ok(())
+}

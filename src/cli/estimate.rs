@@ -1,0 +1,124 @@
+//! `fleetgeom estimate`: apply a model or a bank to recordings.
+
+use super::{report_failures, DeviceArg, Globals};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::data::outputs::{check_distinct, Inputs};
+use fleetgeom::data::{read_recording, Projection};
+use fleetgeom::ident::{self, Model};
+use std::path::{Path, PathBuf};
+
+#[derive(Args)]
+pub struct EstimateArgs {
+    /// Model file, or a bank folder (bank.json): each recording gets the cell of its mass and mean speed.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recording files, or folders searched for .parquet files.
+    #[arg(long, num_args = 1.., required = true)]
+    data: Vec<PathBuf>,
+    /// Output folder (file names, and paths below a given folder, are kept).
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+fn output_path(out: &Path, roots: &[PathBuf], file: &Path) -> PathBuf {
+    for r in roots {
+        if r.is_dir() {
+            if let Ok(rel) = file.strip_prefix(r) {
+                return out.join(rel);
+            }
+        }
+    }
+    out.join(file.file_name().unwrap_or_default())
+}
+
+pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
+    // Every destination is known before any work: none may be an input, and
+    // no two recordings may share one.
+    let paths = expand_paths(&a.data);
+    let inputs = Inputs::new(a.data.iter().chain(&paths).chain([&a.model]).map(PathBuf::as_path));
+    inputs.check_folder_merge(&a.out)?;
+    let dests: Vec<(PathBuf, PathBuf)> = paths
+        .iter()
+        .map(|p| (p.clone(), output_path(&a.out, &a.data, p)))
+        .collect();
+    check_distinct(&dests)?;
+    for (_, d) in &dests {
+        inputs.check_file(d)?;
+    }
+    let backend = a.device.open()?;
+    // A model file, or a bank folder whose cell is chosen per recording by
+    // its mass and mean speed.
+    let (models, bank): (Vec<(String, Model)>, Option<fleetgeom::uncertainty::Bank>) = if a.model.is_dir() {
+        let lb = fleetgeom::uncertainty::refit::load_bank(&a.model)?;
+        let names = lb
+            .bank
+            .cells
+            .iter()
+            .map(|c| a.model.join(&c.model).display().to_string());
+        (names.zip(lb.models).collect(), Some(lb.bank))
+    } else {
+        (vec![(a.model.display().to_string(), Model::load(&a.model)?)], None)
+    };
+    let choose = |r: &fleetgeom::data::Recording| -> Result<usize> {
+        let Some(b) = &bank else { return Ok(0) };
+        let moving: Vec<f64> = r.speed.iter().copied().filter(|v| *v >= 1.0).collect();
+        let v = moving.iter().sum::<f64>() / moving.len().max(1) as f64;
+        b.select(r.meta.mass_kg, v)
+            .with_context(|| format!("mass {} kg at {v:.1} m/s is outside the bank's cells", r.meta.mass_kg))
+    };
+    let (read, mut failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::NoTruth));
+    let mut written = 0;
+    // Batches bound memory; each batch is one filter-bank call per model on the backend.
+    let pb = fleetgeom::batch::progress(read.len(), "estimating", g.quiet);
+    for chunk in read.chunks(64) {
+        let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
+        let picks: Vec<Result<usize>> = chunk.iter().map(|(_, r)| choose(r)).collect();
+        let mut results: Vec<Option<Result<ident::Estimate>>> = (0..chunk.len()).map(|_| None).collect();
+        for (k, (_, model)) in models.iter().enumerate() {
+            let idx: Vec<usize> = (0..chunk.len())
+                .filter(|i| matches!(picks[*i], Ok(m) if m == k))
+                .collect();
+            if idx.is_empty() {
+                continue;
+            }
+            let items: Vec<(&str, &fleetgeom::data::Recording)> =
+                idx.iter().map(|i| (names[*i].as_str(), &chunk[*i].1)).collect();
+            for (i, est) in idx.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
+                results[*i] = Some(est.map_err(anyhow::Error::from));
+            }
+        }
+        for (((p, _), pick), est) in chunk.iter().zip(picks).zip(results) {
+            let dest = output_path(&a.out, &a.data, p);
+            let mut src = std::collections::BTreeMap::new();
+            src.insert("source".to_string(), p.display().to_string());
+            let done = pick.and_then(|k| {
+                let e = est.unwrap_or_else(|| Err(anyhow::anyhow!("not estimated")))?;
+                // An all-null file would read as an estimate; it is a failure.
+                if e.masked >= e.t.len() {
+                    bail!("every one of its {} samples was masked (warm-up, stops or implausible values): nothing estimated", e.t.len());
+                }
+                ident::write_estimate(&dest, &e, &models[k].0, &src)?;
+                Ok((e.t.len(), e.masked))
+            });
+            match done {
+                Ok((n, masked)) => {
+                    written += 1;
+                    pb.suspend(|| println!("wrote {} ({n} samples, {masked} null)", dest.display()));
+                }
+                Err(e) => failed.push(fleetgeom::batch::Failure {
+                    path: p.clone(),
+                    reason: format!("{e:#}"),
+                }),
+            }
+            pb.inc(1);
+        }
+    }
+    pb.finish_and_clear();
+    report_failures(&failed, written)?;
+    println!("{written} estimated, {} failed", failed.len());
+    Ok(())
+}

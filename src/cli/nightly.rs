@@ -1,0 +1,102 @@
+//! `fleetgeom nightly`: the network-wide nightly assessment.
+
+use super::{skipped_line, DeviceArg, Globals};
+use anyhow::{bail, Result};
+use clap::Args;
+use fleetgeom::data::outputs::Inputs;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct NightlyArgs {
+    /// Fleet dataset (line=/date=/vehicle=/run.parquet); may hold _lines.json or _lines.toml (line geometry).
+    #[arg(long)]
+    fleet: PathBuf,
+    /// Model bank folder with bank.json, or a single model .json (a one-cell bank).
+    #[arg(long)]
+    bank: PathBuf,
+    /// Output folder: one subfolder per night (OUT/<date>/), kept across nights for trends.
+    #[arg(long)]
+    out: PathBuf,
+    /// Only this line.
+    #[arg(long)]
+    line: Option<String>,
+    /// Only this date (YYYY-MM-DD).
+    #[arg(long)]
+    date: Option<String>,
+    /// Only this vehicle.
+    #[arg(long)]
+    vehicle: Option<String>,
+    /// Limits file (TOML) with [grading] and [defects] tables.
+    #[arg(long)]
+    limits: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
+    use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyError, NightlyParams};
+    let mut inputs = Inputs::new([a.fleet.as_path(), a.bank.as_path()]);
+    if let Some(l) = &a.limits {
+        inputs.add(l);
+    }
+    inputs.check_folder_merge(&a.out)?;
+    inputs.check_holds_none(&a.out)?;
+    let backend = a.device.open()?;
+    let cfg = NightlyConfig {
+        fleet: a.fleet,
+        bank: a.bank,
+        out: a.out,
+        filter: fleetgeom::data::FleetFilter {
+            line: a.line,
+            date: a.date,
+            vehicle: a.vehicle,
+        },
+        limits: a.limits,
+        params: NightlyParams::default(),
+        quiet: g.quiet,
+    };
+    // A night that graded nothing still wrote its folder: print every
+    // night's line first, then fail with the reason.
+    let (nights, nothing) = match run_nightly(&cfg, backend.as_ref()) {
+        Ok(nights) => (nights, None),
+        Err(NightlyError::NothingGraded { nights }) => (nights.clone(), Some(NightlyError::NothingGraded { nights })),
+        Err(e) => return Err(e.into()),
+    };
+    if nights.is_empty() {
+        bail!("{}: no runs match the filters", cfg.fleet.display());
+    }
+    for n in &nights {
+        for f in &n.failures {
+            eprintln!("{}", skipped_line(f));
+        }
+        println!("{}", night_line(n));
+    }
+    if let Some(e) = nothing {
+        return Err(e.into());
+    }
+    Ok(())
+}
+
+/// One night in one line: what was used, what was graded and how much of
+/// the data was masked, so a partly masked night never reads as an all-clear.
+fn night_line(n: &fleetgeom::nightly::NightBrief) -> String {
+    let c = &n.coverage;
+    let graded = match &n.nothing_graded {
+        Some(_) => "NOTHING GRADED".to_string(),
+        None => format!(
+            "{:.1} km graded in {} segments, {:.1} % of samples masked, {} defects",
+            c.graded_m / 1000.0,
+            c.segments_graded,
+            100.0 * c.masked_share(),
+            n.defects
+        ),
+    };
+    format!(
+        "{}: {} runs used, {} files not used, {} lines, {graded} -> {}",
+        n.date,
+        n.runs_used,
+        n.runs_failed,
+        n.lines,
+        n.folder.display()
+    )
+}

@@ -1,0 +1,106 @@
+//! `fleetgeom validate`: score a model on recordings with truth (thesis 3.4).
+
+use super::{check_range, report_failures, usage, DeviceArg, Globals};
+use anyhow::Result;
+use clap::Args;
+use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::data::outputs::{check_distinct, Inputs};
+use fleetgeom::data::{read_recording, Projection};
+use fleetgeom::ident::{Model, Output};
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct ValidateArgs {
+    /// Model file.
+    #[arg(long)]
+    model: PathBuf,
+    /// Recordings with truth columns, or folders of them.
+    #[arg(long, num_args = 1.., required = true)]
+    data: Vec<PathBuf>,
+    /// Validation window start, chainage m.
+    #[arg(long)]
+    from: Option<f64>,
+    /// Validation window end, chainage m.
+    #[arg(long)]
+    to: Option<f64>,
+    /// Warning slot, s at the data's mean speed (thesis: 0.25 s).
+    #[arg(long, default_value_t = 0.25)]
+    slot_s: f64,
+    /// Warning threshold for one output, e.g. --threshold I_e=1.5 (defaults: lateral 3, vertical 5, level 1 mm).
+    #[arg(long = "threshold", value_name = "OUTPUT=MM")]
+    thresholds: Vec<String>,
+    /// Report file (JSON, keys as in the README).
+    #[arg(long)]
+    json: PathBuf,
+    /// Optional HTML report with plots and warning tables.
+    #[arg(long)]
+    html: Option<PathBuf>,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
+    use fleetgeom::assess::report::thesis_comparison;
+    use fleetgeom::assess::validate::{validate, ValidateConfig};
+    let paths = expand_paths(&a.data);
+    let inputs = Inputs::new(a.data.iter().chain(&paths).chain([&a.model]).map(PathBuf::as_path));
+    inputs.check_file(&a.json)?;
+    if let Some(h) = &a.html {
+        inputs.check_file(h)?;
+        check_distinct(&[
+            (PathBuf::from("--json"), a.json.clone()),
+            (PathBuf::from("--html"), h.clone()),
+        ])?;
+    }
+    for (flag, v) in [("--from", a.from), ("--to", a.to)] {
+        if let Some(v) = v {
+            check_range(flag, v, -1e9, 1e9, " m")?;
+        }
+    }
+    if let (Some(f), Some(t)) = (a.from, a.to) {
+        if t <= f {
+            usage!("--from {f} --to {t}: the window is empty (need --from < --to)");
+        }
+    }
+    check_range("--slot-s", a.slot_s, 0.01, 60.0, " s")?;
+    let model = Model::load(&a.model)?;
+    let (ok, failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::All));
+    report_failures(&failed, ok.len())?;
+    let recs: Vec<(String, fleetgeom::data::Recording)> =
+        ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
+    let mut thresholds = std::collections::BTreeMap::new();
+    for t in &a.thresholds {
+        let Some((k, v)) = t.split_once('=') else {
+            usage!("--threshold `{t}`: expected OUTPUT=MM, e.g. I_e=1.5");
+        };
+        let Ok(mm) = v.trim().parse::<f64>() else {
+            usage!("--threshold `{t}`: `{v}` is not a number");
+        };
+        if !(mm > 0.0 && mm.is_finite()) {
+            usage!("--threshold `{t}`: the threshold must be a positive number of mm");
+        }
+        let output = match Output::parse(k) {
+            Ok(o) => o,
+            Err(e) => usage!("--threshold `{t}`: {e}"),
+        };
+        thresholds.insert(output.symbol().to_string(), mm);
+    }
+    let cfg = ValidateConfig {
+        from_m: a.from,
+        to_m: a.to,
+        slot_s: a.slot_s,
+        thresholds_mm: thresholds,
+    };
+    let backend = a.device.open()?;
+    let (report, series) = validate(&model, &a.model.display().to_string(), &recs, &cfg, backend.as_ref())?;
+    let json = serde_json::to_string_pretty(&report)?;
+    fleetgeom::data::table::write_bytes_atomic(&a.json, json.as_bytes())?;
+    print!("{}", thesis_comparison(&report));
+    println!("wrote {}", a.json.display());
+    if let Some(h) = &a.html {
+        let page = fleetgeom::report::html::validation_html(&report, &series);
+        fleetgeom::data::table::write_bytes_atomic(h, page.as_bytes())?;
+        println!("wrote {}", h.display());
+    }
+    Ok(())
+}
