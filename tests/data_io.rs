@@ -376,21 +376,10 @@ fn pyarrow_recordings_with_floor_positions_read_and_fit() {
 
     // The fit the issue saw fail with "no usable input" now runs, and finds
     // the exact FIR the other tool wrote.
-    use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+    use fleetgeom::ident::{fit, FitConfig, Structure};
     let cfg = FitConfig {
         structure: Structure::Fir { lead: 4, lag: 4 },
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
-        reverse: false,
-        from_m: None,
-        to_m: None,
-        rate_hz: None,
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
-        stabilise: false,
-        lpv_orders: None,
+        ..FitConfig::default()
     };
     let model = fit(&[("xy".to_string(), rec)], &cfg, &fleetgeom::compute::CpuBackend).unwrap();
     assert_eq!(model.sample_rate_hz, 50.0);

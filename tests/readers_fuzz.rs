@@ -15,7 +15,7 @@ use arrow::record_batch::RecordBatch;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{read_recording, read_track, write_recording, write_track, Projection, Recording};
 use fleetgeom::data::{RecordingMeta, Track, Truth};
-use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, Model, Structure, TargetBand};
+use fleetgeom::ident::{fit, FitConfig, Model, Structure};
 use fleetgeom::rng::Rng;
 use fleetgeom::uncertainty::{Bank, BankCell, BankKind};
 use parquet::arrow::ArrowWriter;
@@ -630,18 +630,7 @@ fn base_models() -> Vec<Model> {
     let rec = base_recording(1500);
     let cfg = |structure| FitConfig {
         structure,
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
-        reverse: false,
-        from_m: None,
-        to_m: None,
-        rate_hz: None,
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
-        stabilise: false,
-        lpv_orders: None,
+        ..FitConfig::default()
     };
     [Structure::arx_scalar(3, 3, 2, 3, 0), Structure::Fir { lead: 3, lag: 3 }]
         .into_iter()
