@@ -324,7 +324,7 @@ fn triple(v: &[f64]) -> ChannelTriple {
 
 fn median_finite(v: &[f64]) -> f64 {
     let mut f: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    super::median(&mut f)
+    super::estimate::median(&mut f)
 }
 
 fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {

@@ -1,11 +1,20 @@
 //! Which model serves which sample: the bank (`bank.json` and its model
 //! files, or one model file taken as a one-cell bank) and the blend weights
 //! along a run, from its mass and its local speed (`Bank::blend`), so that a
-//! run crossing a speed border switches models without a step.
+//! run crossing a speed border switches models without a step; and the
+//! estimation of many recordings by the models each needs, one backend call
+//! per model ([`estimate_per_model`], shared with the `estimate` command).
+//!
+//! Layer: workflows (nightly). May import the analysis layer (`uncertainty`
+//! for the bank), identification (`ident`), the compute backends and the
+//! data types; nothing above.
 
 use super::NightlyError;
-use crate::ident::{Model, Output};
+use crate::compute::Backend;
+use crate::data::Recording;
+use crate::ident::{Estimate, IdentError, Model, Output};
 use crate::uncertainty::bank::{Bank, BankCell, BankKind};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 /// The three outputs the nightly job fuses (the thesis's channels).
@@ -108,6 +117,33 @@ impl LoadedBank {
     pub fn weights(&self, mass_kg: f64, speed: &[f64], zone_mps: f64) -> Vec<Weights> {
         speed.iter().map(|v| self.bank.blend(mass_kg, *v, zone_mps)).collect()
     }
+}
+
+/// Estimates `recordings` (`(name, recording)`) with the models, one
+/// `estimate_batch` call per model over the recordings that need it
+/// (`needs(recording index, model index)`), in model order: a filter bank
+/// is set up once per model and a backend call carries many recordings.
+/// Returns, per recording, each model it needed with that model's estimate
+/// or error, keyed by model index.
+pub fn estimate_per_model<'a>(
+    models: impl IntoIterator<Item = &'a Model>,
+    recordings: &[(&str, &Recording)],
+    needs: impl Fn(usize, usize) -> bool,
+    backend: &dyn Backend,
+) -> Vec<BTreeMap<usize, Result<Estimate, IdentError>>> {
+    let mut out: Vec<BTreeMap<usize, Result<Estimate, IdentError>>> =
+        recordings.iter().map(|_| BTreeMap::new()).collect();
+    for (m, model) in models.into_iter().enumerate() {
+        let users: Vec<usize> = (0..recordings.len()).filter(|&i| needs(i, m)).collect();
+        if users.is_empty() {
+            continue;
+        }
+        let items: Vec<(&str, &Recording)> = users.iter().map(|&i| recordings[i]).collect();
+        for (&i, r) in users.iter().zip(model.estimate_batch(&items, backend)) {
+            out[i].insert(m, r);
+        }
+    }
+    out
 }
 
 #[cfg(test)]

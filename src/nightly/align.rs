@@ -1,0 +1,91 @@
+//! Positioning alignment of a line's runs to each other: each run's
+//! linear correction (`chainage::Correction`) is found against the others'
+//! fused profile and kept centred over the fleet.
+//!
+//! Layer: workflows (nightly). May import the analysis layer and the data
+//! types; nothing above.
+
+use super::chainage::{align, d1_profile, to_grid, Correction, GridProfile};
+use super::fusion::{fuse, Sums};
+use super::{NightlyParams, RunResult};
+use rayon::prelude::*;
+
+/// Positioning corrections of every run of a line and their profiles on the
+/// grid. First each run is aligned to the run covering most of the line;
+/// then, `iterations` times, each run is aligned to the weighted mean of the
+/// others. Corrections are kept centred (mean offset and scale zero): the
+/// fleet's positioning is taken as right on average.
+pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> (Vec<Correction>, Vec<GridProfile>) {
+    let dx = p.dx_m;
+    let grid = |corr: &[Correction]| -> Vec<GridProfile> {
+        runs.par_iter()
+            .zip(corr)
+            .map(|(r, c)| to_grid(&r.pos, &r.values, c, dx, p.max_gap_m))
+            .collect()
+    };
+    let mut corr = vec![Correction::none(pivot); runs.len()];
+    let mut profiles = grid(&corr);
+    if runs.len() < 2 {
+        return (corr, profiles);
+    }
+    let coverage = |g: &GridProfile| g.values[0].iter().filter(|v| v.is_finite()).count();
+    let anchor = (0..runs.len())
+        .max_by_key(|&i| (coverage(&profiles[i]), std::cmp::Reverse(i)))
+        .unwrap_or(0);
+    let reference = d1_profile(&profiles[anchor], dx);
+    let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
+        .into_par_iter()
+        .map(|i| {
+            if i == anchor {
+                Some((0.0, 0.0))
+            } else {
+                align(&d1_profile(&profiles[i], dx), &reference, dx, pivot, &p.align)
+            }
+        })
+        .collect();
+    apply_steps(&mut corr, &steps, p.align.search_m);
+    profiles = grid(&corr);
+    for _ in 0..p.iterations {
+        let refs: Vec<&GridProfile> = profiles.iter().collect();
+        let (_, sigma) = fuse(&refs, &p.fusion);
+        let sums = Sums::new(&refs, &sigma, &p.fusion);
+        let margin = (p.align.search_m / dx).ceil() as i64 + 1;
+        let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
+            .into_par_iter()
+            .map(|i| {
+                let r = &profiles[i];
+                let others = sums.without(r, &sigma[i], &p.fusion, r.k0 - margin, r.k0 + r.len() as i64 + margin);
+                align(&d1_profile(r, dx), &d1_profile(&others, dx), dx, pivot, &p.align)
+            })
+            .collect();
+        let before = corr.clone();
+        apply_steps(&mut corr, &steps, p.align.search_m);
+        profiles = grid(&corr);
+        let moved = before
+            .iter()
+            .zip(&corr)
+            .map(|(a, b)| (a.offset_m - b.offset_m).abs() + (a.scale - b.scale).abs() * 1000.0)
+            .fold(0.0, f64::max);
+        if moved < 0.01 {
+            break;
+        }
+    }
+    (corr, profiles)
+}
+
+/// Composes each run's correction with its step, re-centres them and keeps
+/// every offset inside the search bound.
+fn apply_steps(corr: &mut [Correction], steps: &[Option<(f64, f64)>], bound_m: f64) {
+    for (c, s) in corr.iter_mut().zip(steps) {
+        if let Some((o, sc)) = s {
+            *c = c.then(*o, *sc);
+        }
+    }
+    let n = corr.len() as f64;
+    let mo = corr.iter().map(|c| c.offset_m).sum::<f64>() / n;
+    let ms = corr.iter().map(|c| c.scale).sum::<f64>() / n;
+    for c in corr.iter_mut() {
+        c.offset_m = (c.offset_m - mo).clamp(-bound_m, bound_m);
+        c.scale -= ms;
+    }
+}

@@ -1,0 +1,316 @@
+//! Per-run estimation, a chunk of runs at a time: each recording is read,
+//! its input faults are masked (`mask`), every model of the bank that some
+//! sample needs estimates it (one backend batch per model, `select`), and the
+//! models' estimates are blended sample by sample with the bank's weights
+//! into a [`RunResult`].
+//!
+//! Layer: workflows (nightly). May import the analysis layer, identification
+//! (`ident`), the compute backends and the data readers; nothing above.
+
+use super::mask::{self, MaskCounts, Reason};
+use super::select::{estimate_per_model, LoadedBank, Weights};
+use super::{rel_path, NightlyParams, RunResult};
+use crate::batch::{run_each, Failure};
+use crate::compute::Backend;
+use crate::data::{read_recording, FleetEntry, Projection, Recording};
+use crate::ident::Estimate;
+use rayon::prelude::*;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+/// What is known of a run before estimation.
+struct Prep {
+    entry: FleetEntry,
+    rec: Recording,
+    /// Per recording sample: input faults (dilated).
+    fault: Vec<Option<Reason>>,
+    /// Bank cells any sample may need.
+    needed: BTreeSet<usize>,
+}
+
+/// Reads a chunk of runs in parallel, masks input faults, estimates with
+/// every model any run needs (one batch per model), blends.
+pub(super) fn estimate_chunk(
+    root: &Path,
+    chunk: &[FleetEntry],
+    bank: &LoadedBank,
+    p: &NightlyParams,
+    backend: &dyn Backend,
+    quiet: bool,
+) -> (Vec<RunResult>, Vec<Failure>) {
+    let paths: Vec<PathBuf> = chunk.iter().map(|e| e.path.clone()).collect();
+    let (ok, bad) = run_each(&paths, "reading", quiet, |path| {
+        read_recording(path, Projection::NoTruth)
+    });
+    let mut failed: Vec<Failure> = bad
+        .into_iter()
+        .map(|f| Failure {
+            path: rel_path(root, &f.path).into(),
+            reason: f.reason,
+        })
+        .collect();
+    let by_path: BTreeMap<&Path, &FleetEntry> = chunk.iter().map(|e| (e.path.as_path(), e)).collect();
+    let preps: Vec<Result<Prep, Failure>> = ok
+        .into_par_iter()
+        .map(|(path, rec)| {
+            let entry = by_path
+                .get(path.as_path())
+                .map(|e| (*e).clone())
+                .ok_or_else(|| Failure {
+                    path: rel_path(root, &path).into(),
+                    reason: "not in the scan".into(),
+                })?;
+            prepare_run(entry, rec, bank, p).map_err(|reason| Failure {
+                path: rel_path(root, &path).into(),
+                reason,
+            })
+        })
+        .collect();
+    let mut good = Vec::new();
+    for r in preps {
+        match r {
+            Ok(pr) => good.push(pr),
+            Err(f) => failed.push(f),
+        }
+    }
+    let items: Vec<(&str, &Recording)> = good.iter().map(|g| (g.entry.run_id.as_str(), &g.rec)).collect();
+    let by_model = estimate_per_model(
+        bank.models.iter().map(|(_, m, _)| m),
+        &items,
+        |i, m| good[i].needed.contains(&m),
+        backend,
+    );
+    let mut runs = Vec::new();
+    for (pr, results) in good.into_iter().zip(by_model) {
+        // a run any of whose models failed is not used; the last failure is told
+        let mut e: BTreeMap<usize, Estimate> = BTreeMap::new();
+        let mut why = None;
+        for (m, r) in results {
+            match r {
+                Ok(x) => {
+                    e.insert(m, x);
+                }
+                Err(x) => why = Some(format!("model {}: {x}", bank.models[m].0)),
+            }
+        }
+        let path = rel_path(root, &pr.entry.path);
+        if let Some(reason) = why {
+            failed.push(Failure {
+                path: path.into(),
+                reason,
+            });
+            continue;
+        }
+        match combine(pr, &e, bank, p, path.clone()) {
+            Ok(r) => runs.push(r),
+            Err(reason) => failed.push(Failure {
+                path: path.into(),
+                reason,
+            }),
+        }
+    }
+    runs.sort_by(|a, b| a.id.cmp(&b.id));
+    (runs, failed)
+}
+
+fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &NightlyParams) -> Result<Prep, String> {
+    let mass = rec.meta.mass_kg;
+    if !bank.serves_mass(mass) {
+        return Err(format!("mass {mass} kg is outside every cell of the bank"));
+    }
+    if rec.len() < 2 {
+        return Err("fewer than two samples".into());
+    }
+    let fs = rec.meta.sample_rate_hz;
+    let guard = (p.guard_s * fs).round() as usize;
+    // input channels the bank's models read
+    let mut cols: BTreeSet<&str> = BTreeSet::new();
+    for (_, m, _) in &bank.models {
+        for e in &m.inputs {
+            cols.extend(e.columns());
+        }
+    }
+    let mut sat = vec![false; rec.len()];
+    for c in cols {
+        if let Some(a) = rec.channel(c) {
+            for (s, m) in sat.iter_mut().zip(mask::clipped(a, p.clip_fraction, p.clip_samples)) {
+                *s |= m;
+            }
+        }
+    }
+    let sat = mask::dilate(&sat, guard);
+    let pos = rec.x_reported.as_deref().unwrap_or(&rec.x);
+    let gap = mask::dilate(
+        &mask::position_jumps(pos, &rec.speed, 1.0 / fs, p.gap_tolerance_m),
+        guard,
+    );
+    let fault = sat
+        .iter()
+        .zip(&gap)
+        .map(|(s, g)| {
+            if *s {
+                Some(Reason::Saturated)
+            } else if *g {
+                Some(Reason::Gap)
+            } else {
+                None
+            }
+        })
+        .collect();
+    let mut needed = BTreeSet::new();
+    for w in bank.weights(mass, &rec.speed, p.zone_mps).into_iter().flatten() {
+        needed.extend(w.into_iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| c));
+    }
+    if needed.is_empty() {
+        return Err(format!(
+            "no sample within the bank's speeds (run at {:.1}..{:.1} m/s)",
+            rec.speed.iter().copied().fold(f64::INFINITY, f64::min),
+            rec.speed.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+        ));
+    }
+    Ok(Prep {
+        entry,
+        rec,
+        fault,
+        needed,
+    })
+}
+
+pub(super) fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+// one index walks the estimates of several models and the recording at once
+#[allow(clippy::needless_range_loop)]
+/// Blends the models' estimates sample by sample and applies the masks.
+fn combine(
+    pr: Prep,
+    est: &BTreeMap<usize, Estimate>,
+    bank: &LoadedBank,
+    p: &NightlyParams,
+    path: String,
+) -> Result<RunResult, String> {
+    let first = est.values().next().ok_or("no estimate")?;
+    let n = first.t.len();
+    if est.values().any(|e| e.t.len() != n) {
+        return Err("the bank's models gave estimates of different lengths".into());
+    }
+    let mass = pr.rec.meta.mass_kg;
+    let fs = pr.rec.meta.sample_rate_hz;
+    let t0 = pr.rec.t[0];
+    let floor = p.min_speed_mps.max(bank.lowest_speed(mass).unwrap_or(0.0));
+    let mut counts = MaskCounts {
+        samples: n,
+        ..Default::default()
+    };
+    let mut values = vec![vec![f64::NAN; n]; 3];
+    let mut share: BTreeMap<usize, f64> = BTreeMap::new();
+    let mut not_finite: BTreeMap<usize, usize> = BTreeMap::new();
+    let mut used = 0usize;
+    for k in 0..n {
+        let i = (((first.t[k] - t0) * fs).round().max(0.0) as usize).min(pr.rec.len() - 1);
+        let v = first.speed[k];
+        let w: Weights = bank.bank.blend(mass, v, p.zone_mps);
+        let reason = match (pr.fault[i], &w) {
+            (Some(r), _) => Some(r),
+            _ if v < floor => Some(Reason::LowSpeed),
+            (None, None) => Some(Reason::OutsideBank),
+            _ => None,
+        };
+        match reason {
+            Some(Reason::Saturated) => counts.saturated += 1,
+            Some(Reason::Gap) => counts.gap += 1,
+            Some(Reason::LowSpeed) => counts.low_speed += 1,
+            Some(Reason::OutsideBank) => counts.outside_bank += 1,
+            None => {}
+        }
+        if reason.is_some() {
+            counts.masked += 1;
+            continue;
+        }
+        let w = w.unwrap_or_default();
+        let mut acc = [0.0f64; 3];
+        let mut ok = true;
+        let mut finite = true;
+        for (cell, wt) in &w {
+            if *wt <= 0.0 {
+                continue;
+            }
+            let (Some(e), Some((_, _, idx))) = (est.get(cell), bank.models.get(*cell)) else {
+                ok = false;
+                break;
+            };
+            let v = [0, 1, 2].map(|c| e.values[idx[c]][k]);
+            if v.iter().any(|x| !x.is_finite()) {
+                *not_finite.entry(*cell).or_default() += 1;
+                finite = false;
+            }
+            for c in 0..3 {
+                acc[c] += wt * v[c];
+            }
+        }
+        if !ok {
+            counts.outside_bank += 1;
+            counts.masked += 1;
+            continue;
+        }
+        if !finite || acc.iter().any(|a| !a.is_finite()) {
+            counts.warm_up += 1;
+            counts.masked += 1;
+            continue;
+        }
+        for c in 0..3 {
+            values[c][k] = acc[c];
+        }
+        for (cell, wt) in &w {
+            *share.entry(*cell).or_default() += wt;
+        }
+        used += 1;
+    }
+    let mut speeds: Vec<f64> = first.speed.iter().copied().filter(|v| *v >= floor).collect();
+    let median_speed_mps = median(&mut speeds);
+    let pos = first.x_reported.clone().unwrap_or_else(|| first.x.clone());
+    // each sample counts the reported distance to the next one
+    let (mut estimated_m, mut masked_m) = (0.0, 0.0);
+    for k in 0..n.saturating_sub(1).min(pos.len().saturating_sub(1)) {
+        let d = (pos[k + 1] - pos[k]).abs();
+        if !d.is_finite() {
+            continue;
+        }
+        if values[0][k].is_finite() {
+            estimated_m += d;
+        } else {
+            masked_m += d;
+        }
+    }
+    let e = &pr.entry;
+    let name = |c: usize| bank.models[c].0.clone();
+    Ok(RunResult {
+        id: format!("{}/{}/{}/{}", e.line, e.date, e.vehicle, e.run_id),
+        path,
+        line: e.line.clone(),
+        vehicle: e.vehicle.clone(),
+        mass_kg: mass,
+        median_speed_mps,
+        counts,
+        estimated_m,
+        masked_m,
+        model_share: share
+            .into_iter()
+            .map(|(c, s)| (name(c), s / used.max(1) as f64))
+            .collect(),
+        not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
+        pos,
+        values,
+    })
+}
+

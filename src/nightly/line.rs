@@ -1,0 +1,202 @@
+//! One line's assessment for the night: its runs aligned to each other
+//! (`align`), fused per grid point (`fusion`), the fused profile graded per
+//! segment (`assess::grading`) and searched for isolated defects
+//! (`assess::defects`), each defect with the passes that show it on their own.
+//!
+//! Layer: workflows (nightly). May import the analysis layer (`assess`), the
+//! track and data types; nothing above.
+
+use super::align::align_runs;
+use super::chainage::GridProfile;
+use super::estimate::median;
+use super::fusion::{fuse, Fused};
+use super::{Coverage, DefectRow, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow};
+use crate::assess::defects::{detect_defects, DefectParameter};
+use crate::assess::grading::{grade, QualityClass};
+use crate::assess::metrics::en_band_masked;
+use crate::data::Track;
+use crate::track::bands::Band;
+use std::collections::BTreeMap;
+
+/// Aligns, fuses, grades and lists the defects of one line.
+pub fn assess_line(
+    line: &str,
+    runs: &[&RunResult],
+    p: &NightlyParams,
+    limits: &Limits,
+) -> Result<LineResult, NightlyError> {
+    let dx = p.dx_m;
+    let (lo, hi) = runs
+        .iter()
+        .flat_map(|r| r.pos.iter())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(*x), b.max(*x)));
+    if !(lo.is_finite() && hi.is_finite()) {
+        return Err(NightlyError::Assess {
+            line: line.into(),
+            what: "no positions".into(),
+        });
+    }
+    let pivot = (0.5 * (lo + hi) / dx).round() * dx;
+    let (corrections, profiles) = align_runs(runs, p, pivot);
+    let refs: Vec<&GridProfile> = profiles.iter().collect();
+    let (fused, sigmas) = fuse(&refs, &p.fusion);
+    let mut speeds: Vec<f64> = runs
+        .iter()
+        .map(|r| r.median_speed_mps)
+        .filter(|v| v.is_finite())
+        .collect();
+    let speed_kmh = 3.6 * median(&mut speeds);
+    let mut notes = Vec::new();
+    let track = line_track(&fused, dx, limits.grading.segment_m);
+    let grades = grade(&track, &limits.grading).map_err(|e| NightlyError::Assess {
+        line: line.into(),
+        what: e.to_string(),
+    })?;
+    let segments = grades
+        .iter()
+        .map(|g| {
+            let sd = [g.sd.longitudinal_level, g.sd.alignment, g.sd.cross_level, g.sd.twist];
+            let cl = [
+                g.class.longitudinal_level,
+                g.class.alignment,
+                g.class.cross_level,
+                g.class.twist,
+            ];
+            let overall = cl.iter().copied().max().unwrap_or(QualityClass::E);
+            SegmentRow {
+                line: line.into(),
+                start_m: g.start_m,
+                end_m: g.end_m,
+                sd,
+                class: cl.map(|c| format!("{c:?}")),
+                overall: format!("{overall:?}"),
+                d_sd: [f64::NAN; 4],
+                rate: [f64::NAN; 4],
+                nights: 1,
+            }
+        })
+        .collect();
+    let defects = match detect_defects(&track, speed_kmh, &limits.defects) {
+        Ok(d) => {
+            let al = limits.defects.limits_for(speed_kmh).ok();
+            d.into_iter()
+                .filter(|d| d.parameter != DefectParameter::AlignmentRight)
+                .map(|d| {
+                    let limit = al.map_or(f64::INFINITY, |l| match d.parameter {
+                        DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => l.alignment.al_mm,
+                        _ => l.longitudinal_level.al_mm,
+                    });
+                    let (seen, covering) =
+                        passes_seeing(&profiles, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
+                    DefectRow {
+                        line: line.into(),
+                        parameter: parameter_name(d.parameter).into(),
+                        start_m: d.start_m,
+                        end_m: d.end_m,
+                        peak_m: d.peak_m,
+                        peak_mm: d.peak_mm,
+                        limit_class: serde_json::to_value(d.limit_class)
+                            .ok()
+                            .and_then(|v| v.as_str().map(String::from))
+                            .unwrap_or_default(),
+                        passes_seen: seen,
+                        passes: covering,
+                        first_seen: String::new(),
+                        status: String::new(),
+                        previous_peak_mm: f64::NAN,
+                    }
+                })
+                .collect()
+        }
+        Err(e) => {
+            notes.push(format!("line {line}: defects not assessed: {e}"));
+            Vec::new()
+        }
+    };
+    let mut coverage = Coverage::of_runs(runs.iter().copied());
+    coverage.covered_m = fused.passes.iter().filter(|p| **p > 0).count() as f64 * dx;
+    coverage.graded_m = grades.iter().map(|g| g.end_m - g.start_m).sum();
+    coverage.segments_graded = grades.len();
+    Ok(LineResult {
+        line: line.into(),
+        runs: Vec::new(),
+        corrections,
+        sigmas,
+        fused,
+        dx_m: dx,
+        speed_kmh,
+        segments,
+        defects,
+        notes,
+        coverage,
+    })
+}
+
+pub fn parameter_name(p: DefectParameter) -> &'static str {
+    match p {
+        DefectParameter::LongitudinalLevelLeft => "longitudinal_level_left",
+        DefectParameter::LongitudinalLevelRight => "longitudinal_level_right",
+        DefectParameter::AlignmentLeft => "alignment_left",
+        DefectParameter::AlignmentRight => "alignment_right",
+    }
+}
+
+/// The graded track of a fused profile (DESIGN.md definitions): vert_left =
+/// I_vl, vert_right = I_vl - I_e, both lateral rails I_ll. The grid is
+/// padded with NaN in front to a multiple of `segment_m`, so that segments
+/// keep the same borders from night to night.
+pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
+    let x0 = f.k0 as f64 * dx;
+    let start = (x0 / segment_m).floor() * segment_m;
+    let pad = ((x0 - start) / dx).round().max(0.0) as usize;
+    let padded = |v: Vec<f64>| -> Vec<f64> { std::iter::repeat_n(f64::NAN, pad).chain(v).collect() };
+    let ll = f.values[0].clone();
+    let vl = f.values[1].clone();
+    let vr: Vec<f64> = f.values[1].iter().zip(&f.values[2]).map(|(v, e)| v - e).collect();
+    Track {
+        x0: start,
+        dx,
+        lat_left: padded(ll.clone()),
+        lat_right: padded(ll),
+        vert_left: padded(vl),
+        vert_right: padded(vr),
+        meta: BTreeMap::new(),
+    }
+}
+
+/// How many passes show the defect on their own (their D1 signal exceeds
+/// `limit` within the span, widened by 1 m), and how many cover its peak.
+fn passes_seeing(
+    profiles: &[GridProfile],
+    param: DefectParameter,
+    start: f64,
+    end: f64,
+    peak: f64,
+    limit: f64,
+    dx: f64,
+) -> (u32, u32) {
+    let (mut seen, mut covering) = (0u32, 0u32);
+    for pr in profiles {
+        let k_peak = (peak / dx).round() as i64;
+        if !pr.at(0, k_peak).is_finite() {
+            continue;
+        }
+        covering += 1;
+        let signal: Vec<f64> = match param {
+            DefectParameter::LongitudinalLevelLeft => pr.values[1].clone(),
+            DefectParameter::LongitudinalLevelRight => {
+                pr.values[1].iter().zip(&pr.values[2]).map(|(v, e)| v - e).collect()
+            }
+            _ => pr.values[0].clone(),
+        };
+        let d1 = en_band_masked(&signal, dx, Band::D1);
+        let k_lo = ((start - 1.0) / dx).floor() as i64 - pr.k0;
+        let k_hi = ((end + 1.0) / dx).ceil() as i64 - pr.k0;
+        let hit = (k_lo.max(0)..k_hi.min(d1.len() as i64)).any(|i| d1[i as usize].abs() > limit);
+        if hit {
+            seen += 1;
+        }
+    }
+    (seen, covering)
+}
+
