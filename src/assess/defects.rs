@@ -12,6 +12,9 @@
 //! longitudinal_level = { al_mm = 18.0, il_mm = 26.0, ial_mm = 35.0 }
 //! alignment = { al_mm = 11.0, il_mm = 17.0, ial_mm = 22.0 }
 //! ```
+//!
+//! Layer: analysis (assess). May import the track and data types and its
+//! sibling `metrics`/`grading`; never the workflows.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -52,6 +55,65 @@ pub enum LimitClass {
     Il,
     #[serde(rename = "IAL")]
     Ial,
+}
+
+impl DefectParameter {
+    pub const ALL: [DefectParameter; 4] = [
+        DefectParameter::LongitudinalLevelLeft,
+        DefectParameter::LongitudinalLevelRight,
+        DefectParameter::AlignmentLeft,
+        DefectParameter::AlignmentRight,
+    ];
+
+    /// Its name in files and reports (the serde name).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DefectParameter::LongitudinalLevelLeft => "longitudinal_level_left",
+            DefectParameter::LongitudinalLevelRight => "longitudinal_level_right",
+            DefectParameter::AlignmentLeft => "alignment_left",
+            DefectParameter::AlignmentRight => "alignment_right",
+        }
+    }
+
+    /// The parameter [`Self::as_str`] calls `name`.
+    pub fn from_name(name: &str) -> Option<DefectParameter> {
+        Self::ALL.into_iter().find(|p| p.as_str() == name)
+    }
+
+    /// An alignment (lateral) parameter, else a longitudinal level.
+    pub fn is_alignment(self) -> bool {
+        matches!(self, DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight)
+    }
+}
+
+impl std::fmt::Display for DefectParameter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
+}
+
+impl LimitClass {
+    pub const ALL: [LimitClass; 3] = [LimitClass::Al, LimitClass::Il, LimitClass::Ial];
+
+    /// Its name in files and reports (the serde name).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LimitClass::Al => "AL",
+            LimitClass::Il => "IL",
+            LimitClass::Ial => "IAL",
+        }
+    }
+
+    /// The class [`Self::as_str`] calls `name`.
+    pub fn from_name(name: &str) -> Option<LimitClass> {
+        Self::ALL.into_iter().find(|c| c.as_str() == name)
+    }
+}
+
+impl std::fmt::Display for LimitClass {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
 }
 
 /// Mean-to-peak limits of one parameter, mm, `al < il < ial`.
@@ -282,6 +344,21 @@ mod tests {
     use super::*;
     use std::collections::BTreeMap;
     use std::f64::consts::{PI, TAU};
+
+    #[test]
+    fn names_are_the_serde_names_and_read_back() {
+        for p in DefectParameter::ALL {
+            assert_eq!(serde_json::to_value(p).unwrap(), p.as_str());
+            assert_eq!(DefectParameter::from_name(p.as_str()), Some(p));
+            assert_eq!(format!("{p}"), p.as_str());
+        }
+        for c in LimitClass::ALL {
+            assert_eq!(serde_json::to_value(c).unwrap(), c.as_str());
+            assert_eq!(LimitClass::from_name(c.as_str()), Some(c));
+        }
+        assert_eq!(DefectParameter::from_name("gauge"), None);
+        assert_eq!(LimitClass::from_name("al"), None);
+    }
 
     fn flat_track(n: usize, dx: f64, x0: f64) -> Track {
         Track {

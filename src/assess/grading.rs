@@ -17,6 +17,9 @@
 //! [limits]            # upper SD bounds of classes A, B, C, D; above: E
 //! longitudinal_level = [1.0, 1.5, 2.0, 3.0]
 //! ```
+//!
+//! Layer: analysis (assess). May import the track and data types and its
+//! sibling `metrics`; never the workflows.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -49,6 +52,25 @@ pub enum QualityClass {
     C,
     D,
     E,
+}
+
+impl QualityClass {
+    /// Its name in files and reports (the serde name, the letter).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            QualityClass::A => "A",
+            QualityClass::B => "B",
+            QualityClass::C => "C",
+            QualityClass::D => "D",
+            QualityClass::E => "E",
+        }
+    }
+}
+
+impl std::fmt::Display for QualityClass {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
 }
 
 /// One value per graded parameter.
@@ -324,6 +346,15 @@ mod tests {
     use super::*;
     use std::collections::BTreeMap;
     use std::f64::consts::TAU;
+
+    #[test]
+    fn class_names_are_the_serde_names() {
+        use QualityClass::*;
+        for c in [A, B, C, D, E] {
+            assert_eq!(serde_json::to_value(c).unwrap(), c.as_str());
+            assert_eq!(format!("{c}"), format!("{c:?}"));
+        }
+    }
 
     fn track_from(n: usize, dx: f64, f: impl Fn(f64) -> [f64; 4]) -> Track {
         let mut t = Track {

@@ -4,6 +4,9 @@
 //! `x' = pivot + (1 + scale) (x - pivot) + offset`. The correction is found
 //! by cross-correlating the run's D1 profile with a reference profile of the
 //! line, window by window, and fitting offset and scale to the window lags.
+//!
+//! Layer: workflows (nightly). May import the analysis layer (`assess::metrics`) and the
+//! track bands; nothing above.
 
 use crate::assess::metrics::en_band_masked;
 use crate::track::bands::Band;

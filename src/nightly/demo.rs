@@ -4,6 +4,10 @@
 //! planted: each planted defect found at its chainage, false defects
 //! counted, and the fused profile's error against the truth next to a
 //! single pass's.
+//!
+//! Layer: workflows (nightly). It drives the other workflows end to end: may import the
+//! simulator, the bank builder (`uncertainty::build`), the data layer and
+//! the nightly job; nothing above (the CLI calls it).
 
 use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use crate::compute::Backend;

@@ -313,4 +313,3 @@ fn combine(
         values,
     })
 }
-

@@ -5,6 +5,8 @@
 //! `huber_k` sigma from the point's mean (M-estimation, Huber 1964). The
 //! uncertainty per point is the standard error of a weighted mean,
 //! `1 / sqrt(sum of weights)`, which falls as passes are added.
+//!
+//! Layer: workflows (nightly). May import its siblings' grid types only; nothing above.
 
 use super::chainage::GridProfile;
 

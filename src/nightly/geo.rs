@@ -4,6 +4,8 @@
 //! origin). Chainage maps to a point by distance along the polyline, each
 //! leg measured on the sphere (haversine, mean Earth radius 6,371,008.8 m,
 //! IUGG) and interpolated linearly in lon/lat inside the leg.
+//!
+//! Layer: workflows (nightly). Reads one fleet file; imports nothing of the crate.
 
 use serde::Deserialize;
 use std::collections::BTreeMap;

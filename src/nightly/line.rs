@@ -10,7 +10,9 @@ use super::align::align_runs;
 use super::chainage::GridProfile;
 use super::estimate::median;
 use super::fusion::{fuse, Fused};
-use super::{Coverage, DefectRow, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow};
+use super::{
+    Coverage, DefectRow, DefectStatus, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow,
+};
 use crate::assess::defects::{detect_defects, DefectParameter};
 use crate::assess::grading::{grade, QualityClass};
 use crate::assess::metrics::en_band_masked;
@@ -68,8 +70,8 @@ pub fn assess_line(
                 start_m: g.start_m,
                 end_m: g.end_m,
                 sd,
-                class: cl.map(|c| format!("{c:?}")),
-                overall: format!("{overall:?}"),
+                class: cl,
+                overall,
                 d_sd: [f64::NAN; 4],
                 rate: [f64::NAN; 4],
                 nights: 1,
@@ -82,27 +84,27 @@ pub fn assess_line(
             d.into_iter()
                 .filter(|d| d.parameter != DefectParameter::AlignmentRight)
                 .map(|d| {
-                    let limit = al.map_or(f64::INFINITY, |l| match d.parameter {
-                        DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => l.alignment.al_mm,
-                        _ => l.longitudinal_level.al_mm,
+                    let limit = al.map_or(f64::INFINITY, |l| {
+                        if d.parameter.is_alignment() {
+                            l.alignment.al_mm
+                        } else {
+                            l.longitudinal_level.al_mm
+                        }
                     });
                     let (seen, covering) =
                         passes_seeing(&profiles, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
                     DefectRow {
                         line: line.into(),
-                        parameter: parameter_name(d.parameter).into(),
+                        parameter: d.parameter,
                         start_m: d.start_m,
                         end_m: d.end_m,
                         peak_m: d.peak_m,
                         peak_mm: d.peak_mm,
-                        limit_class: serde_json::to_value(d.limit_class)
-                            .ok()
-                            .and_then(|v| v.as_str().map(String::from))
-                            .unwrap_or_default(),
+                        limit_class: d.limit_class,
                         passes_seen: seen,
                         passes: covering,
                         first_seen: String::new(),
-                        status: String::new(),
+                        status: DefectStatus::New,
                         previous_peak_mm: f64::NAN,
                     }
                 })
@@ -130,15 +132,6 @@ pub fn assess_line(
         notes,
         coverage,
     })
-}
-
-pub fn parameter_name(p: DefectParameter) -> &'static str {
-    match p {
-        DefectParameter::LongitudinalLevelLeft => "longitudinal_level_left",
-        DefectParameter::LongitudinalLevelRight => "longitudinal_level_right",
-        DefectParameter::AlignmentLeft => "alignment_left",
-        DefectParameter::AlignmentRight => "alignment_right",
-    }
 }
 
 /// The graded track of a fused profile (DESIGN.md definitions): vert_left =
@@ -199,4 +192,3 @@ fn passes_seeing(
     }
     (seen, covering)
 }
-

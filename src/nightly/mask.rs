@@ -3,6 +3,9 @@
 //! does not cover, jumps of the reported position (positioning gaps), and
 //! saturated (clipped) sensors. Input faults spoil a recursive filter's
 //! output for a while around them, so they are widened by a guard time.
+//!
+//! Layer: workflows (nightly). Plain arithmetic on a recording's samples; imports nothing
+//! of the crate.
 
 use serde::Serialize;
 

@@ -4,10 +4,20 @@
 //! manner of EN 13848-6 and searched for isolated defects (EN 13848-5), and
 //! compared with earlier nights; see DESIGN.md "nightly".
 //!
-//! Stages, one file each: [`select`] (bank and blend weights), [`mask`],
-//! [`chainage`] (time to track, positioning correction), [`fusion`],
-//! [`trend`], [`outputs`] (files of a night), [`report`] (HTML), with
-//! [`geo`] for line geometry and [`table`] for text-and-number tables.
+//! This file holds the job's config and result types and the orchestration
+//! ([`run_nightly`], [`assess_night`]). The stages, one file each, in the
+//! order the data flows: [`select`] (bank, blend weights, one backend batch
+//! per model), `estimate` (per run: read, mask, estimate, blend), [`mask`],
+//! [`chainage`] (time to track, positioning correction), `align` (the runs
+//! of a line to each other), [`fusion`], `line` (a line graded and searched
+//! for defects), [`trend`], [`outputs`] (files of a night), [`report`]
+//! (HTML), with [`geo`] for line geometry and [`table`] for text-and-number
+//! tables.
+//!
+//! Layer: workflows. May import the analysis layer (`assess`,
+//! `uncertainty`), identification (`ident`), the compute backends and the
+//! data layer; never the CLI. Its one other import: `sim::scenario`'s
+//! calendar-date check (the simulator sits beside the analysis layer).
 
 mod align;
 pub mod chainage;
@@ -23,8 +33,8 @@ pub mod select;
 pub mod table;
 pub mod trend;
 
-use crate::assess::defects::DefectConfig;
-use crate::assess::grading::GradingConfig;
+use crate::assess::defects::{DefectConfig, DefectParameter, LimitClass};
+use crate::assess::grading::{GradingConfig, QualityClass};
 use crate::batch::Failure;
 use crate::compute::Backend;
 use crate::data::outputs::{check_component, check_ours, lock_folder, FolderKind, OutputError};
@@ -32,7 +42,7 @@ use crate::data::{scan_fleet, DataError, FleetEntry, FleetFilter};
 use chainage::{AlignConfig, Correction};
 use estimate::estimate_chunk;
 use fusion::{Fused, FusionConfig};
-pub use line::{assess_line, line_track, parameter_name};
+pub use line::{assess_line, line_track};
 use mask::MaskCounts;
 use select::LoadedBank;
 use serde::{Deserialize, Serialize};
@@ -216,9 +226,9 @@ pub struct SegmentRow {
     pub end_m: f64,
     /// Standard deviation in D1 per SD_PARAMS, mm (twist mm/m).
     pub sd: [f64; 4],
-    pub class: [String; 4],
+    pub class: [QualityClass; 4],
     /// Worst class over SD_PARAMS.
-    pub overall: String,
+    pub overall: QualityClass,
     /// Change since the previous night that graded the segment (NaN if none).
     pub d_sd: [f64; 4],
     /// Least-squares slope over the nights, per day (NaN with one night).
@@ -231,20 +241,64 @@ pub struct SegmentRow {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DefectRow {
     pub line: String,
-    pub parameter: String,
+    pub parameter: DefectParameter,
     pub start_m: f64,
     pub end_m: f64,
     pub peak_m: f64,
     pub peak_mm: f64,
-    pub limit_class: String,
+    pub limit_class: LimitClass,
     /// Passes whose own profile exceeds the alert limit there.
     pub passes_seen: u32,
     /// Passes covering the defect's peak.
     pub passes: u32,
     pub first_seen: String,
-    /// new, growing, persisting (vanished ones are listed in the summary).
-    pub status: String,
+    /// New, growing, persisting (vanished ones are listed in the summary).
+    pub status: DefectStatus,
     pub previous_peak_mm: f64,
+}
+
+/// A defect against the previous night (`trend::match_defects`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DefectStatus {
+    /// Not found the night before (also every defect before matching).
+    New,
+    /// Found again, its |peak| grown by more than the tolerance.
+    Growing,
+    /// Found again, not grown.
+    Persisting,
+    /// Of the previous night, on track assessed tonight, not found again.
+    Vanished,
+}
+
+impl DefectStatus {
+    pub const ALL: [DefectStatus; 4] = [
+        DefectStatus::New,
+        DefectStatus::Growing,
+        DefectStatus::Persisting,
+        DefectStatus::Vanished,
+    ];
+
+    /// Its name in files and reports (the serde name).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DefectStatus::New => "new",
+            DefectStatus::Growing => "growing",
+            DefectStatus::Persisting => "persisting",
+            DefectStatus::Vanished => "vanished",
+        }
+    }
+
+    /// The status [`Self::as_str`] calls `name`.
+    pub fn from_name(name: &str) -> Option<DefectStatus> {
+        Self::ALL.into_iter().find(|s| s.as_str() == name)
+    }
+}
+
+impl std::fmt::Display for DefectStatus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
 }
 
 /// A line's results for the night.
@@ -613,4 +667,3 @@ pub fn assess_night(
         nothing_graded: None,
     }
 }
-

@@ -19,10 +19,15 @@
 //! (`data::outputs::lock_folder`), so no other run's temporary folders can
 //! be present, and an existing `OUT/<date>` is replaced only when it is a
 //! night of ours (it holds `summary.json`).
+//!
+//! Layer: workflows (nightly). May import the data writers and the analysis layer's
+//! types; nothing above. (`sim::scenario::is_calendar_date` is borrowed
+//! from the simulator for the date check of a night's folder name.)
 
 use super::geo::Polyline;
 use super::table::{write_mixed, Col};
-use super::{io_err, DefectRow, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
+use super::{io_err, DefectRow, DefectStatus, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
+use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
 use crate::data::table::{write_bytes_atomic, write_table, Column};
 use crate::sim::scenario::is_calendar_date;
@@ -165,14 +170,14 @@ fn write_files(
         cols.push((format!("sd_{p}"), Col::Num(segs.iter().map(|s| s.sd[k]).collect())));
         cols.push((
             format!("class_{p}"),
-            Col::Text(segs.iter().map(|s| s.class[k].clone()).collect()),
+            Col::Text(segs.iter().map(|s| s.class[k].to_string()).collect()),
         ));
         cols.push((format!("d_sd_{p}"), Col::Num(segs.iter().map(|s| s.d_sd[k]).collect())));
         cols.push((format!("rate_{p}"), Col::Num(segs.iter().map(|s| s.rate[k]).collect())));
     }
     cols.push((
         "overall".into(),
-        Col::Text(segs.iter().map(|s| s.overall.clone()).collect()),
+        Col::Text(segs.iter().map(|s| s.overall.to_string()).collect()),
     ));
     cols.push((
         "nights".into(),
@@ -214,14 +219,14 @@ fn defect_columns(d: &[&DefectRow]) -> Vec<(&'static str, Col)> {
         ("line", t(&|r| r.line.clone())),
         ("start_m", n(&|r| r.start_m)),
         ("end_m", n(&|r| r.end_m)),
-        ("parameter", t(&|r| r.parameter.clone())),
+        ("parameter", t(&|r| r.parameter.to_string())),
         ("peak_m", n(&|r| r.peak_m)),
         ("peak_mm", n(&|r| r.peak_mm)),
-        ("limit_class", t(&|r| r.limit_class.clone())),
+        ("limit_class", t(&|r| r.limit_class.to_string())),
         ("passes_seen", n(&|r| r.passes_seen as f64)),
         ("passes", n(&|r| r.passes as f64)),
         ("first_seen", t(&|r| r.first_seen.clone())),
-        ("status", t(&|r| r.status.clone())),
+        ("status", t(&|r| r.status.to_string())),
         ("previous_peak_mm", n(&|r| r.previous_peak_mm)),
     ]
 }
@@ -349,22 +354,23 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
         .map(|f| json!({"path": f.path.display().to_string(), "reason": f.reason}))
         .collect();
     let mut lines = BTreeMap::new();
-    let mut total: BTreeMap<String, usize> = ["AL", "IL", "IAL"].iter().map(|k| (k.to_string(), 0)).collect();
-    let mut status: BTreeMap<String, usize> = ["new", "growing", "persisting"]
+    let no_class = || -> BTreeMap<&str, usize> { LimitClass::ALL.iter().map(|c| (c.as_str(), 0)).collect() };
+    let mut total = no_class();
+    let mut status: BTreeMap<&str, usize> = [DefectStatus::New, DefectStatus::Growing, DefectStatus::Persisting]
         .iter()
-        .map(|k| (k.to_string(), 0))
+        .map(|s| (s.as_str(), 0))
         .collect();
     let (mut worse, mut better) = (0usize, 0usize);
     for l in &night.lines {
-        let mut by_class: BTreeMap<String, usize> = ["AL", "IL", "IAL"].iter().map(|k| (k.to_string(), 0)).collect();
+        let mut by_class = no_class();
         for d in &l.defects {
-            *by_class.entry(d.limit_class.clone()).or_default() += 1;
-            *total.entry(d.limit_class.clone()).or_default() += 1;
-            *status.entry(d.status.clone()).or_default() += 1;
+            *by_class.entry(d.limit_class.as_str()).or_default() += 1;
+            *total.entry(d.limit_class.as_str()).or_default() += 1;
+            *status.entry(d.status.as_str()).or_default() += 1;
         }
-        let mut grades: BTreeMap<String, usize> = BTreeMap::new();
+        let mut grades: BTreeMap<&str, usize> = BTreeMap::new();
         for s in &l.segments {
-            *grades.entry(s.overall.clone()).or_default() += 1;
+            *grades.entry(s.overall.as_str()).or_default() += 1;
             if s.d_sd[0] > 0.0 {
                 worse += 1;
             } else if s.d_sd[0] < 0.0 {
@@ -390,7 +396,7 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
             }),
         );
     }
-    status.insert("vanished".into(), night.vanished.len());
+    status.insert(DefectStatus::Vanished.as_str(), night.vanished.len());
     let vanished: Vec<Value> = night
         .vanished
         .iter()

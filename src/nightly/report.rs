@@ -2,6 +2,9 @@
 //! per line the fused profile with its defects marked, the segment SDs
 //! along the line, and the trend per segment; the runs with their masked
 //! shares and positioning corrections; the files that could not be used.
+//!
+//! Layer: workflows (nightly). May import `report::svg` (plots) and its siblings; nothing
+//! above.
 
 use super::{Coverage, Limits, Night, GAUGE_NOTE, SD_PARAMS};
 use crate::report::svg::{escape, LinePlot, Marker, Series};
@@ -114,7 +117,7 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
             });
         }
         for d in &l.defects {
-            let c = if d.parameter.starts_with("alignment") { 0 } else { 1 };
+            let c = if d.parameter.is_alignment() { 0 } else { 1 };
             let i = ((d.peak_m / dx).round() as i64 - f.k0).clamp(0, f.passes.len().saturating_sub(1) as i64) as usize;
             plot.markers.push(Marker {
                 x: d.peak_m,

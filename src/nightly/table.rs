@@ -2,6 +2,8 @@
 //! f64 column type of `data::table::write_table` has no text, and a `line`
 //! column keeps the files readable as one table by DuckDB or pyarrow.
 //! Written atomically; NaN is written as null and read back as NaN.
+//!
+//! Layer: workflows (nightly). May import the data layer's Parquet writer; nothing above.
 
 use crate::data::table::write_arrays;
 use crate::data::DataError;

@@ -4,9 +4,13 @@
 //! mm per day; twist mm/m per day), and defects matched to the previous
 //! night by parameter and overlapping chainage: new, growing, persisting;
 //! and those of the previous night not found again: vanished.
+//!
+//! Layer: workflows (nightly). May import the analysis layer's types and its siblings;
+//! nothing above.
 
 use super::table::{num, read_mixed, text};
-use super::{DefectRow, SegmentRow, SD_PARAMS};
+use super::{DefectRow, DefectStatus, SegmentRow, SD_PARAMS};
+use crate::assess::defects::{DefectParameter, LimitClass};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -100,6 +104,8 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
     let g = |n: &str| num(&t, &dp, n).map_err(|e| e.to_string());
     let s = |n: &str| text(&t, &dp, n).map_err(|e| e.to_string());
     let (line, param, class, first) = (s("line")?, s("parameter")?, s("limit_class")?, s("first_seen")?);
+    // the texts are ours; any other is a file we did not write
+    let unknown = |col: &str, v: &str| format!("{}: {col} `{v}` is not one this job writes", dp.display());
     let (start, end, peak_m, peak, seen, passes) = (
         g("start_m")?,
         g("end_m")?,
@@ -109,21 +115,24 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
         g("passes")?,
     );
     let defects = (0..line.len())
-        .map(|i| DefectRow {
-            line: line[i].clone(),
-            parameter: param[i].clone(),
-            start_m: start[i],
-            end_m: end[i],
-            peak_m: peak_m[i],
-            peak_mm: peak[i],
-            limit_class: class[i].clone(),
-            passes_seen: seen[i] as u32,
-            passes: passes[i] as u32,
-            first_seen: first[i].clone(),
-            status: String::new(),
-            previous_peak_mm: f64::NAN,
+        .map(|i| {
+            Ok(DefectRow {
+                line: line[i].clone(),
+                parameter: DefectParameter::from_name(&param[i]).ok_or_else(|| unknown("parameter", &param[i]))?,
+                start_m: start[i],
+                end_m: end[i],
+                peak_m: peak_m[i],
+                peak_mm: peak[i],
+                limit_class: LimitClass::from_name(&class[i]).ok_or_else(|| unknown("limit_class", &class[i]))?,
+                passes_seen: seen[i] as u32,
+                passes: passes[i] as u32,
+                first_seen: first[i].clone(),
+                // that night's status is not read back: tonight's matching sets it
+                status: DefectStatus::New,
+                previous_peak_mm: f64::NAN,
+            })
         })
-        .collect();
+        .collect::<Result<_, String>>()?;
     Ok(PastNight {
         date: date.to_string(),
         day: days_from_civil(date).ok_or_else(|| format!("`{date}` is not a date"))?,
@@ -217,14 +226,14 @@ pub fn match_defects(
                 r.first_seen = p.first_seen.clone();
                 r.previous_peak_mm = p.peak_mm;
                 r.status = if r.peak_mm.abs() - p.peak_mm.abs() > grow_mm {
-                    "growing".into()
+                    DefectStatus::Growing
                 } else {
-                    "persisting".into()
+                    DefectStatus::Persisting
                 };
             }
             None => {
                 r.first_seen = date.to_string();
-                r.status = "new".into();
+                r.status = DefectStatus::New;
             }
         }
     }
@@ -233,7 +242,7 @@ pub fn match_defects(
         .filter(|(p, u)| !**u && covered(&p.line, p.start_m, p.end_m))
         .map(|(p, _)| {
             let mut v = p.clone();
-            v.status = "vanished".into();
+            v.status = DefectStatus::Vanished;
             v
         })
         .collect()
@@ -242,6 +251,7 @@ pub fn match_defects(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::assess::grading::QualityClass;
 
     #[test]
     fn civil_days_and_slopes() {
@@ -319,8 +329,8 @@ mod tests {
             start_m: 200.0,
             end_m: 400.0,
             sd: [1.8; 4],
-            class: Default::default(),
-            overall: String::new(),
+            class: [QualityClass::A; 4],
+            overall: QualityClass::A,
             d_sd: [f64::NAN; 4],
             rate: [f64::NAN; 4],
             nights: 1,
@@ -332,49 +342,50 @@ mod tests {
         assert_eq!(nights[1].defects[0].first_seen, "2026-01-03");
     }
 
-    fn defect(line: &str, param: &str, start: f64, end: f64, peak: f64) -> DefectRow {
+    fn defect(line: &str, param: DefectParameter, start: f64, end: f64, peak: f64) -> DefectRow {
         DefectRow {
             line: line.into(),
-            parameter: param.into(),
+            parameter: param,
             start_m: start,
             end_m: end,
             peak_m: 0.5 * (start + end),
             peak_mm: peak,
-            limit_class: "AL".into(),
+            limit_class: LimitClass::Al,
             passes_seen: 1,
             passes: 1,
             first_seen: "2026-01-01".into(),
-            status: String::new(),
+            status: DefectStatus::New,
             previous_peak_mm: f64::NAN,
         }
     }
 
     #[test]
     fn defects_match_by_parameter_and_overlap() {
+        use DefectParameter::{AlignmentLeft as AlLeft, LongitudinalLevelLeft as LlLeft};
         let prev = PastNight {
             date: "2026-01-01".into(),
             day: 0,
             segments: BTreeMap::new(),
             defects: vec![
-                defect("a", "longitudinal_level_left", 100.0, 104.0, -15.0),
-                defect("a", "alignment_left", 500.0, 503.0, 10.0),
-                defect("a", "alignment_left", 900.0, 903.0, 10.0),
+                defect("a", LlLeft, 100.0, 104.0, -15.0),
+                defect("a", AlLeft, 500.0, 503.0, 10.0),
+                defect("a", AlLeft, 900.0, 903.0, 10.0),
             ],
         };
         let mut now = vec![
-            defect("a", "longitudinal_level_left", 101.0, 106.0, -19.0), // grew by 4
-            defect("a", "alignment_left", 502.0, 505.0, 10.5),           // same
-            defect("a", "alignment_left", 700.0, 702.0, 9.5),            // new
-            defect("a", "longitudinal_level_left", 96.0, 98.0, 7.0),     // overshoot beside the dip: new
+            defect("a", LlLeft, 101.0, 106.0, -19.0), // grew by 4
+            defect("a", AlLeft, 502.0, 505.0, 10.5),  // same
+            defect("a", AlLeft, 700.0, 702.0, 9.5),   // new
+            defect("a", LlLeft, 96.0, 98.0, 7.0),     // overshoot beside the dip: new
         ];
         let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, 2.0, |_, s, _| s < 800.0);
-        assert_eq!(now[0].status, "growing");
+        assert_eq!(now[0].status, DefectStatus::Growing);
         assert_eq!(now[0].first_seen, "2026-01-01");
         assert_eq!(now[0].previous_peak_mm, -15.0);
-        assert_eq!(now[1].status, "persisting");
-        assert_eq!(now[2].status, "new");
+        assert_eq!(now[1].status, DefectStatus::Persisting);
+        assert_eq!(now[2].status, DefectStatus::New);
         assert_eq!(now[2].first_seen, "2026-01-02");
-        assert_eq!(now[3].status, "new", "opposite sign must not match");
+        assert_eq!(now[3].status, DefectStatus::New, "opposite sign must not match");
         // the defect at 900 m lies outside tonight's coverage: not vanished
         assert!(gone.is_empty());
         let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, 2.0, |_, _, _| true);
