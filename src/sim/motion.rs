@@ -1,4 +1,7 @@
 //! Forward motion of the train along the run: speed as a function of chainage.
+//!
+//! Layer: simulation (a test-data generator beside the analysis layer).
+//! Imports only the simulator's error type.
 
 use super::SimError;
 

@@ -1,6 +1,10 @@
 //! Scenario files: lines (synthesized track with planted defects), vehicles,
 //! and runs (listed, or drawn from a seeded schedule), simulated in parallel
 //! into a Fleet dataset. The same file always gives the same bytes.
+//!
+//! Layer: simulation (a test-data generator beside the analysis layer). May
+//! import the vehicle model, the track synthesis, the data writers and the
+//! seeded RNG; never identification, analysis or the workflows.
 
 use super::{simulate, RunConfig, SimError};
 use crate::data::outputs::{check_component, check_ours, FolderKind, OutputError};

@@ -1,0 +1,450 @@
+//! Tests of the simulator: responses against closed-form references,
+//! the run checks, and recordings end to end.
+
+use super::integrate::{integrate, step_for};
+use super::*;
+use crate::vehicle::{preset, ContactModel, State};
+use std::collections::BTreeMap;
+use std::f64::consts::TAU;
+
+/// Track whose four channels are `f(channel, x)` in mm.
+fn track(len_m: f64, dx: f64, f: impl Fn(usize, f64) -> f64) -> Track {
+    let n = (len_m / dx) as usize + 1;
+    let ch = |c: usize| (0..n).map(|i| f(c, i as f64 * dx)).collect::<Vec<_>>();
+    Track {
+        x0: 0.0,
+        dx,
+        lat_left: ch(0),
+        lat_right: ch(1),
+        vert_left: ch(2),
+        vert_right: ch(3),
+        meta: BTreeMap::new(),
+    }
+}
+
+/// A few incommensurate sines, mm, amplitude ~`amp`, wavelengths 4-60 m.
+fn rough(amp: f64, phase: f64, x: f64) -> f64 {
+    [(4.3, 0.3), (7.9, 0.6), (13.1, 1.0), (29.0, 1.0), (61.0, 0.8)]
+        .iter()
+        .map(|&(l, a)| amp * a * (TAU * x / l + phase * l).sin())
+        .sum()
+}
+
+/// State at every output sample of a run.
+fn states(track: &Track, p: &VehicleParams, run: &RunConfig) -> Vec<State> {
+    let (dt, decim) = step_for(run.sample_rate_hz);
+    let model = Model::new(p, run.added_mass_kg(), dt).expect("model");
+    let mut motion = Motion::new(run.speed_profile().expect("speed"), run.stop_dwell_s, run.start_m).expect("motion");
+    let x_end = run.start_m + run.length_m;
+    let mut out = Vec::new();
+    let mut until_out = 0;
+    integrate(track, &model, &mut motion, dt, |sv| {
+        if until_out == 0 {
+            out.push(*sv.state);
+            until_out = decim;
+        }
+        until_out -= 1;
+        sv.x < x_end
+    })
+    .expect("integrate");
+    out
+}
+
+/// Amplitude of the `f` Hz component of `y` sampled at `fs`, least
+/// squares on [1, sin, cos] over samples from `skip` on.
+fn amplitude(y: &[f64], fs: f64, f: f64, skip: usize) -> f64 {
+    let mut ata = [[0.0; 3]; 3];
+    let mut atb = [0.0; 3];
+    for (k, &v) in y.iter().enumerate().skip(skip) {
+        let w = TAU * f * k as f64 / fs;
+        let r = [1.0, w.sin(), w.cos()];
+        for i in 0..3 {
+            atb[i] += r[i] * v;
+            for j in 0..3 {
+                ata[i][j] += r[i] * r[j];
+            }
+        }
+    }
+    // Cramer's rule on the 3x3 normal equations.
+    let det = |m: &[[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(&ata);
+    let sol = |c: usize| {
+        let mut m = ata;
+        for i in 0..3 {
+            m[i][c] = atb[i];
+        }
+        det(&m) / d
+    };
+    sol(1).hypot(sol(2))
+}
+
+fn rms(v: &[f64]) -> f64 {
+    (v.iter().map(|a| a * a).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+fn short_run(speed: f64, length: f64) -> RunConfig {
+    RunConfig {
+        speed_mps: Some(speed),
+        start_m: 30.0,
+        length_m: length,
+        ..RunConfig::default()
+    }
+}
+
+#[test]
+fn perfect_track_gives_zero_response() {
+    let p = preset("e2").expect("e2");
+    let t = track(400.0, 0.25, |_, _| 0.0);
+    let rec = simulate(&t, &p, &short_run(30.0, 300.0)).expect("sim");
+    assert!(rec.len() > 1900);
+    for (name, ch) in &rec.acc {
+        let m = ch.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        assert!(m < 1e-9, "{name}: {m}");
+    }
+    assert_eq!(rec.meta.vehicle_type, "e2");
+    assert_eq!(rec.meta.sensors.len(), 3);
+    assert!(rec.acc.contains_key("acc_lat_left") && rec.acc.contains_key("acc_vert_right"));
+}
+
+#[test]
+fn symmetric_and_antisymmetric_inputs_decouple() {
+    let p = preset("e2").expect("e2");
+    let run = short_run(25.0, 250.0);
+    let sym = track(300.0, 0.1, |c, x| if c >= 2 { rough(1.0, 0.0, x) } else { 0.0 });
+    let anti = track(300.0, 0.1, |c, x| match c {
+        2 => rough(1.0, 0.0, x),
+        3 => -rough(1.0, 0.0, x),
+        _ => 0.0,
+    });
+    let s_sym = states(&sym, &p, &run);
+    let s_anti = states(&anti, &p, &run);
+    let spread = |s: &[State], dof: usize| {
+        let v: Vec<f64> = s.iter().map(|st| st[dof]).collect();
+        let m = v.iter().sum::<f64>() / v.len() as f64;
+        rms(&v.iter().map(|a| a - m).collect::<Vec<_>>())
+    };
+    for body in 0..7 {
+        let o = body * 6;
+        // Vertical-plane DOFs respond to symmetric input; lateral ones to antisymmetric.
+        let (bounce, roll) = (spread(&s_sym, o + 2), spread(&s_anti, o + 3));
+        assert!(bounce > 1e-5 && roll > 1e-6, "body {body}: {bounce} {roll}");
+        for dof in [1, 3, 5] {
+            let v = spread(&s_sym, o + dof);
+            assert!(v < 1e-12, "symmetric input moved body {body} dof {dof}: {v}");
+        }
+        for dof in [2, 4] {
+            let v = spread(&s_anti, o + dof);
+            assert!(
+                v < 1e-3 * bounce,
+                "antisymmetric input moved body {body} dof {dof}: {v}"
+            );
+        }
+    }
+}
+
+#[test]
+fn small_inputs_respond_linearly() {
+    let p = preset("crh380a").expect("crh380a");
+    let run = short_run(30.0, 450.0);
+    let mk = |amp: f64| track(500.0, 0.1, move |c, x| rough(amp, 0.37 * c as f64 + 0.1, x));
+    let full = simulate(&mk(0.1), &p, &run).expect("sim");
+    let half = simulate(&mk(0.05), &p, &run).expect("sim");
+    for (name, a) in &full.acc {
+        let b = &half.acc[name];
+        let err: Vec<f64> = a.iter().zip(b).map(|(x, y)| x - 2.0 * y).collect();
+        let rel = rms(&err) / rms(a);
+        assert!(rel < 0.01, "{name}: {rel}");
+    }
+}
+
+#[test]
+fn rigid_contact_matches_two_mass_transmissibility() {
+    // With every wheel in phase (wavelength 2.5 m divides both the 2.5 m
+    // wheelbase and the 17.5 m bogie spacing) the bounce reduces to the
+    // chain rail -> primary -> bogies (m1) -> secondary -> car body (m2).
+    let mut p = preset("e2").expect("e2");
+    p.wheel_rail.contact = ContactModel::Rigid;
+    p.primary.vertical_damper.knee_velocity = 0.0;
+    let lam = 2.5;
+    let (m1, m2) = (2.0 * p.bogie.mass, p.car_body.mass);
+    let (k1, c1) = (8.0 * p.primary.kz, 8.0 * p.primary.vertical_damper.c);
+    let (k2, c2) = (4.0 * p.secondary.kz, 4.0 * p.secondary.vertical_damper.c);
+    for f in [0.6, 1.5, 4.0, 8.0] {
+        let w: f64 = TAU * f;
+        // Complex arithmetic by hand: (re, im).
+        let mul = |a: (f64, f64), b: (f64, f64)| (a.0 * b.0 - a.1 * b.1, a.0 * b.1 + a.1 * b.0);
+        let a11 = (k1 + k2 - w * w * m1, w * (c1 + c2));
+        let a12 = (-k2, -w * c2);
+        let a22 = (k2 - w * w * m2, w * c2);
+        let rhs1 = (k1, w * c1);
+        // X2 = -a12 rhs1 / (a11 a22 - a12^2)
+        let num = mul((k2, w * c2), rhs1);
+        let a12sq = mul(a12, a12);
+        let prod = mul(a11, a22);
+        let den = (prod.0 - a12sq.0, prod.1 - a12sq.1);
+        let want = num.0.hypot(num.1) / den.0.hypot(den.1);
+
+        let v = f * lam;
+        let dur = 14.0;
+        let t = track(
+            v * dur + 60.0,
+            0.02,
+            |c, x| {
+                if c >= 2 {
+                    (TAU * x / lam).sin()
+                } else {
+                    0.0
+                }
+            },
+        );
+        let mut run = short_run(v, v * dur);
+        run.sensors = Some(vec![SensorSpec {
+            place: "centre".into(),
+            direction: crate::vehicle::Direction::Vert,
+            x: 0.0,
+            y: 0.0,
+            z: None,
+            noise_ug_rthz: None,
+            bias_mps2: None,
+        }]);
+        let rec = simulate(&t, &p, &run).expect("sim");
+        let a = &rec.acc["acc_vert_centre"];
+        let got = amplitude(a, 200.0, f, 200 * 7) / (w * w * 1e-3);
+        assert!(((got - want) / want).abs() < 0.02, "{f} Hz: {got} vs {want}");
+    }
+}
+
+#[test]
+fn wheelbase_filters_bogie_bounce_and_pitch() {
+    let p = preset("e2").expect("e2");
+    let aw = p.geometry.semi_wheelbase;
+    let v = 20.0;
+    let resp = |lam: f64| {
+        let t = track(330.0, 0.02, |c, x| if c >= 2 { (TAU * x / lam).sin() } else { 0.0 });
+        let s = states(&t, &p, &short_run(v, 280.0));
+        // Leading bogie's coordinates.
+        let o = 6;
+        let z: Vec<f64> = s.iter().map(|st| st[o + 2]).collect();
+        let pitch: Vec<f64> = s.iter().map(|st| st[o + 4] * aw).collect();
+        let f = v / lam;
+        (amplitude(&z, 200.0, f, 600), amplitude(&pitch, 200.0, f, 600))
+    };
+    let (z_two, pitch_two) = resp(4.0 * aw);
+    let (z_one, pitch_one) = resp(2.0 * aw);
+    assert!(z_two < 0.03 * z_one, "bounce {z_two} vs {z_one}");
+    assert!(pitch_one < 0.03 * pitch_two, "pitch {pitch_one} vs {pitch_two}");
+}
+
+#[test]
+fn vehicle_follows_long_waves_quasi_statically() {
+    // At 0.05 Hz, far below every mode, the car body must ride the rails:
+    // 5 mm of alignment or level gives 5 mm of body motion, same sign.
+    let p = preset("e2").expect("e2");
+    let lam = 200.0;
+    for (chs, dof) in [([0usize, 1], 1usize), ([2, 3], 2)] {
+        let t = track(450.0, 0.25, |c, x| {
+            if chs.contains(&c) {
+                5.0 * (TAU * x / lam).sin()
+            } else {
+                0.0
+            }
+        });
+        let run = short_run(10.0, 400.0);
+        let s = states(&t, &p, &run);
+        let y: Vec<f64> = s.iter().map(|st| st[dof]).collect();
+        // Body centre lags the leading wheelset by the semi bogie spacing
+        // plus semi wheelbase; compare with the rails under the body centre.
+        let lag = p.geometry.semi_bogie_spacing + p.geometry.semi_wheelbase;
+        let want = |k: usize| {
+            let x = run.start_m + 10.0 * k as f64 / 200.0 - lag;
+            5e-3 * (TAU * x / lam).sin()
+        };
+        // The static sag (vertical) is the offset at the start.
+        let sag = y[0] - want(0);
+        let mut err = 0.0f64;
+        for (k, v) in y.iter().enumerate().skip(400) {
+            err = err.max((v - sag - want(k)).abs());
+        }
+        assert!(err < 0.3e-3, "dof {dof}: {err}");
+    }
+}
+
+#[test]
+fn stops_and_restarts_stay_finite() {
+    let p = preset("manchester1").expect("manchester1");
+    let t = track(400.0, 0.25, |c, x| rough(1.0, c as f64, x));
+    let run = RunConfig {
+        speed_mps: None,
+        speed_points: Some(vec![[0.0, 15.0], [100.0, 15.0], [160.0, 0.0], [220.0, 12.0]]),
+        stop_dwell_s: 3.0,
+        start_m: 30.0,
+        length_m: 300.0,
+        noise_ug_rthz: 50.0,
+        odometry_scale_error: 0.01,
+        odometry_jitter_m: 0.1,
+        seed: 3,
+        ..RunConfig::default()
+    };
+    let rec = simulate(&t, &p, &run).expect("sim");
+    let stopped = rec.speed.iter().filter(|&&s| s == 0.0).count();
+    assert!(stopped as f64 > 2.5 * 200.0, "dwell samples {stopped}");
+    assert!(*rec.x.last().expect("samples") > 325.0);
+    for (name, ch) in &rec.acc {
+        assert!(ch.iter().all(|a| a.is_finite() && a.abs() < 10.0), "{name}");
+    }
+    // Noise sigma D * 9.81e-6 * sqrt(fs / 2): the difference to a noise-free run.
+    let quiet = simulate(
+        &t,
+        &p,
+        &RunConfig {
+            noise_ug_rthz: 0.0,
+            ..run.clone()
+        },
+    )
+    .expect("sim");
+    let diff: Vec<f64> = rec.acc["acc_vert_left"]
+        .iter()
+        .zip(&quiet.acc["acc_vert_left"])
+        .map(|(a, b)| a - b)
+        .collect();
+    let sd = rms(&diff);
+    let want = 50.0 * 9.81e-6 * 10.0;
+    assert!((sd / want - 1.0).abs() < 0.1, "{sd} vs {want}");
+    let xr = rec.x_reported.as_ref().expect("reported");
+    let last = rec.len() - 1;
+    let drift = xr[last] - rec.x[last];
+    assert!((drift - 0.01 * (rec.x[last] - 30.0)).abs() < 0.5, "{drift}");
+}
+
+#[test]
+fn bad_configs_are_rejected() {
+    let p = preset("e2").expect("e2");
+    let t = track(100.0, 0.25, |_, _| 0.0);
+    assert!(matches!(
+        simulate(&t, &p, &short_run(20.0, 1000.0)),
+        Err(SimError::TrackTooShort { .. })
+    ));
+    let both = RunConfig {
+        speed_points: Some(vec![[0.0, 10.0]]),
+        ..short_run(20.0, 10.0)
+    };
+    assert!(matches!(simulate(&t, &p, &both), Err(SimError::Config { .. })));
+    let pts = RunConfig::from_toml("speed_points = [[0.0, 10.0], [50.0, 0.0]]\n").expect("toml");
+    assert!(pts.speed_profile().is_ok());
+    assert!(RunConfig::default().speed_profile().is_err());
+    let cfg = RunConfig::from_toml("speed_mps = 12.0\nlength_m = 50.0\nsample_rate_hz = 20.0\n").expect("toml");
+    assert_eq!(cfg.sample_rate_hz, 20.0);
+    assert!(RunConfig::from_toml("speed = 1").is_err());
+}
+
+#[test]
+fn out_of_range_runs_are_refused_before_any_work() {
+    let p = preset("e2").expect("e2");
+    let t = track(400.0, 0.25, |_, _| 0.0);
+    // each of these is refused from the configuration alone (unchecked,
+    // the slow and long ones would run for hours, the fast one write 1 row)
+    let refused = |run: RunConfig, field: &str, words: &str| match simulate(&t, &p, &run) {
+        Err(SimError::Config { field: f, reason }) => {
+            assert_eq!(f, field, "{reason}");
+            assert!(reason.contains(words), "{words:?} not in {reason}");
+        }
+        other => panic!("{field}: {other:?}"),
+    };
+    refused(short_run(1e-9, 300.0), "speed_mps", "outside 0.5..150");
+    refused(short_run(1e6, 300.0), "speed_mps", "outside 0.5..150");
+    refused(
+        RunConfig {
+            sample_rate_hz: 1e9,
+            ..short_run(30.0, 300.0)
+        },
+        "sample_rate_hz",
+        "outside 1..5000",
+    );
+    // 50 m at 150 m/s and 20 Hz: 7 samples
+    refused(
+        RunConfig {
+            sample_rate_hz: 20.0,
+            ..short_run(150.0, 50.0)
+        },
+        "length_m",
+        "at least 200",
+    );
+    // 10,000 km at 0.5 m/s: 2e7 s, 4e9 samples at 200 Hz
+    refused(short_run(0.5, 1e7), "length_m", "at most 5e7 per run");
+    // 1,000 km at 1 m/s and 1 Hz: 1e6 samples, but 1e9 steps of 1 ms
+    refused(
+        RunConfig {
+            sample_rate_hz: 1.0,
+            ..short_run(1.0, 1e6)
+        },
+        "length_m",
+        "integrator steps",
+    );
+    refused(
+        RunConfig {
+            speed_mps: None,
+            speed_points: Some(vec![[0.0, 20.0], [100.0, 1e-6]]),
+            ..short_run(1.0, 300.0)
+        },
+        "speed_points",
+        "0 (a stop)",
+    );
+    refused(
+        RunConfig {
+            passengers: 100_000,
+            ..short_run(30.0, 300.0)
+        },
+        "added mass (passengers x 80 kg + extra_mass_kg)",
+        "outside 0..100000",
+    );
+    refused(
+        RunConfig {
+            noise_ug_rthz: f64::NAN,
+            ..short_run(30.0, 300.0)
+        },
+        "noise_ug_rthz",
+        "NaN",
+    );
+    // a run within the ranges gives the samples its duration implies:
+    // 300 m at 30 m/s is 10 s, 2001 samples at 200 Hz
+    let rec = simulate(&t, &p, &short_run(30.0, 300.0)).expect("sim");
+    assert!((2000..=2002).contains(&rec.len()), "{}", rec.len());
+}
+
+/// Prints the figures for the report: `cargo test --release -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn report_modes_and_speed() {
+    for name in crate::vehicle::PRESETS {
+        let p = preset(name).expect("preset");
+        println!("== {name}");
+        for m in crate::vehicle::modes(&p, 20.0).expect("modes") {
+            if m.freq_hz < 30.0 {
+                println!("  {:<34} {:7.3} Hz  zeta {:6.3}", m.name, m.freq_hz, m.damping_ratio);
+            }
+        }
+        println!(
+            "  critical speed {:?} m/s, max service {:.1} m/s",
+            crate::vehicle::critical_speed(&p),
+            p.max_service_speed
+        );
+    }
+    let t = track(10_100.0, 0.25, |c, x| rough(1.0, c as f64, x));
+    let run = RunConfig {
+        speed_mps: Some(20.0),
+        start_m: 40.0,
+        length_m: 10_000.0,
+        ..RunConfig::default()
+    };
+    let p = preset("e2").expect("e2");
+    let start = std::time::Instant::now();
+    let rec = simulate(&t, &p, &run).expect("sim");
+    println!(
+        "10 km at 20 m/s, e2: {:.2} s wall for {} samples",
+        start.elapsed().as_secs_f64(),
+        rec.len()
+    );
+}
