@@ -272,13 +272,6 @@ pub enum DefectStatus {
 }
 
 impl DefectStatus {
-    pub const ALL: [DefectStatus; 4] = [
-        DefectStatus::New,
-        DefectStatus::Growing,
-        DefectStatus::Persisting,
-        DefectStatus::Vanished,
-    ];
-
     /// Its name in files and reports (the serde name).
     pub fn as_str(self) -> &'static str {
         match self {
@@ -287,11 +280,6 @@ impl DefectStatus {
             DefectStatus::Persisting => "persisting",
             DefectStatus::Vanished => "vanished",
         }
-    }
-
-    /// The status [`Self::as_str`] calls `name`.
-    pub fn from_name(name: &str) -> Option<DefectStatus> {
-        Self::ALL.into_iter().find(|s| s.as_str() == name)
     }
 }
 

@@ -360,6 +360,20 @@ mod tests {
     }
 
     #[test]
+    fn status_names_are_the_serde_names() {
+        use DefectStatus::*;
+        for (st, name) in [
+            (New, "new"),
+            (Growing, "growing"),
+            (Persisting, "persisting"),
+            (Vanished, "vanished"),
+        ] {
+            assert_eq!(st.as_str(), name);
+            assert_eq!(serde_json::to_value(st).unwrap(), name);
+        }
+    }
+
+    #[test]
     fn defects_match_by_parameter_and_overlap() {
         use DefectParameter::{AlignmentLeft as AlLeft, LongitudinalLevelLeft as LlLeft};
         let prev = PastNight {
