@@ -77,26 +77,20 @@ pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
     for chunk in read.chunks(64) {
         let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
         let picks: Vec<Result<usize>> = chunk.iter().map(|(_, r)| choose(r)).collect();
-        let mut results: Vec<Option<Result<ident::Estimate>>> = (0..chunk.len()).map(|_| None).collect();
-        for (k, (_, model)) in models.iter().enumerate() {
-            let idx: Vec<usize> = (0..chunk.len())
-                .filter(|i| matches!(picks[*i], Ok(m) if m == k))
-                .collect();
-            if idx.is_empty() {
-                continue;
-            }
-            let items: Vec<(&str, &fleetgeom::data::Recording)> =
-                idx.iter().map(|i| (names[*i].as_str(), &chunk[*i].1)).collect();
-            for (i, est) in idx.iter().zip(model.estimate_batch(&items, backend.as_ref())) {
-                results[*i] = Some(est.map_err(anyhow::Error::from));
-            }
-        }
-        for (((p, _), pick), est) in chunk.iter().zip(picks).zip(results) {
+        let items: Vec<(&str, &fleetgeom::data::Recording)> =
+            chunk.iter().zip(&names).map(|((_, r), n)| (n.as_str(), r)).collect();
+        let results = fleetgeom::nightly::select::estimate_per_model(
+            models.iter().map(|(_, m)| m),
+            &items,
+            |i, k| matches!(picks[i], Ok(m) if m == k),
+            backend.as_ref(),
+        );
+        for (((p, _), pick), mut est) in chunk.iter().zip(picks).zip(results) {
             let dest = output_path(&a.out, &a.data, p);
             let mut src = std::collections::BTreeMap::new();
             src.insert("source".to_string(), p.display().to_string());
             let done = pick.and_then(|k| {
-                let e = est.unwrap_or_else(|| Err(anyhow::anyhow!("not estimated")))?;
+                let e = est.remove(&k).ok_or_else(|| anyhow::anyhow!("not estimated"))??;
                 // An all-null file would read as an estimate; it is a failure.
                 if e.masked >= e.t.len() {
                     bail!("every one of its {} samples was masked (warm-up, stops or implausible values): nothing estimated", e.t.len());
