@@ -426,6 +426,13 @@ impl GpuContext {
 /// dispatch, small enough that a stage's few buffers stay well under 1 GiB.
 const DEFAULT_BUFFER_CAP: u64 = 256 << 20;
 
+/// The buffer budget a CPU twin plans with: `cap` (bytes) or the default
+/// cap standing in for a device's binding limit, whole floats, as
+/// [`GpuContext::buffer_budget`] gives on a device with larger limits.
+pub(crate) fn twin_buffer_budget(cap: Option<u64>) -> u64 {
+    cap.unwrap_or(DEFAULT_BUFFER_CAP) & !3
+}
+
 /// Buffers are never empty and always a multiple of 16 bytes (uniform rules).
 fn padded(bytes: u64) -> u64 {
     bytes.max(16).div_ceil(16) * 16
