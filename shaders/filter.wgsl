@@ -22,8 +22,8 @@
 // stopped part-way and left the rest of the chunk at zero (issue 16). So each
 // invocation handles one item (no grid-stride loops) and the host plans chunk
 // and window lengths that keep every entry point's passes below half that
-// cap (`LoopDims` in src/gpu/filter.rs counts them as lavapipe does). The CPU
-// twin in src/gpu/filter.rs follows these loops and the limiter.
+// cap (`LoopDims` in src/gpu/filter/plan.rs counts them as lavapipe does).
+// The CPU twin in src/gpu/filter/twin.rs follows these loops and the limiter.
 
 struct Params {
     jobs: u32,

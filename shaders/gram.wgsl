@@ -8,7 +8,7 @@
 // thread keeps z_j(t - d0 - k), k < 8, in a shift register (two vec4), so
 // each step costs two shared loads for eight multiply-adds. Sums run per tile (short) and
 // then per block, to keep f32 rounding small; blocks are summed in f64 on the
-// CPU. The CPU twin (src/gpu/gram.rs) follows this order.
+// CPU. The CPU twin (src/gpu/gram/twin.rs) follows this order.
 
 struct Params {
     channels: u32,

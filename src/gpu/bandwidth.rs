@@ -1,5 +1,7 @@
 //! Device memory bandwidth probe (shader `copy.wgsl`), so benchmark reports
 //! can put kernel throughput next to what the memory allows.
+//!
+//! Layer: kernels. May import std, wgpu and `super::context`.
 
 use std::time::Instant;
 

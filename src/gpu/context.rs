@@ -1,6 +1,9 @@
 //! Adapter choice, device creation and the plumbing the GPU stages share
 //! (buffers, readback, error capture). Nothing here prints: callers log
 //! [`GpuContext::describe`] or [`list_adapters`] themselves.
+//!
+//! Layer: kernels. May import std, wgpu and pollster; nothing from the
+//! crate's other modules (the tests use `crate::rng`).
 
 use std::collections::HashMap;
 use std::sync::{mpsc, Mutex};
