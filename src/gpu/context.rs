@@ -3,7 +3,7 @@
 //! [`GpuContext::describe`] or [`list_adapters`] themselves.
 //!
 //! Layer: kernels. May import std, wgpu and pollster; nothing from the
-//! crate's other modules (the tests use `crate::rng`).
+//! crate's other modules.
 
 use std::collections::HashMap;
 use std::sync::{mpsc, Mutex};

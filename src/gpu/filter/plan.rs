@@ -274,7 +274,12 @@ fn coef_floats(m: &FilterModel, len: usize) -> usize {
 
 /// Groups the models: by direction, then in order while the members' loops
 /// fit the budget together and their coefficients fit one buffer.
-pub(super) fn plan_groups(models: &[FilterModel], nu: usize, cfg: &FilterConfig, budget: u64) -> Result<Vec<Group>, GpuError> {
+pub(super) fn plan_groups(
+    models: &[FilterModel],
+    nu: usize,
+    cfg: &FilterConfig,
+    budget: u64,
+) -> Result<Vec<Group>, GpuError> {
     let floats = (budget / 4) as usize;
     let mut groups = Vec::new();
     for reverse in [false, true] {

@@ -105,11 +105,7 @@ pub fn lagged_correlations_with(
                 let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor::default());
                 pass.set_pipeline(&kernel.pipelines[0]);
                 pass.set_bind_group(0, &bind, &[]);
-                pass.dispatch_workgroups(
-                    groups(count as u64, 1, ctx.max_groups()),
-                    slots.div_ceil(WG) as u32,
-                    1,
-                );
+                pass.dispatch_workgroups(groups(count as u64, 1, ctx.max_groups()), slots.div_ceil(WG) as u32, 1);
             }
             enc.copy_buffer_to_buffer(&pbuf, 0, &staging, 0, 4 * floats as u64);
             ctx.queue.submit([enc.finish()]);

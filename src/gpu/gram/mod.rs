@@ -31,7 +31,6 @@ use super::context::GpuError;
 /// Must match `TILE_FLOATS` in `gram.wgsl`.
 const TILE_FLOATS: usize = 4096;
 
-
 /// A stretch of the stacked signal: samples `offset .. offset + len` of the
 /// data; sums run over t = `start` .. `len` (t relative to `offset`), so
 /// `start >= max_lag` keeps every lagged sample inside the segment.
@@ -74,7 +73,6 @@ pub struct GramStats {
     pub chunks: usize,
     pub blocks: usize,
 }
-
 
 /// Checks the segments against the data and the cells before anything is
 /// sized from them.

@@ -7,7 +7,6 @@
 use super::{out_index, validate, Segment};
 use crate::gpu::context::GpuError;
 
-
 /// Plain f64 reference: the defining double sum, nothing else.
 pub fn lagged_correlations_ref(
     data: &[f32],

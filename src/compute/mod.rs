@@ -1,0 +1,154 @@
+//! Compute backends: the data-heavy stages (lagged Gram sums per model cell,
+//! filter banks) behind one trait, with a rayon CPU implementation
+//! ([`cpu`]) and a wgpu one ([`gpu`]). `--device auto|cpu|gpu` picks; solves
+//! and SVDs stay on the CPU (faer).
+//!
+//! Layer: compute backends, above the kernels (`crate::gpu`, `crate::simd`,
+//! the Gram and filter kernels) and below identification. May import the
+//! kernel layer, rayon and tracing; nothing from `ident` and above, except
+//! the two kernel types imported together below, which live in `ident`
+//! until they move down.
+
+mod cpu;
+#[cfg(feature = "gpu")]
+mod gpu;
+
+pub use cpu::{simulate_one, CpuBackend};
+#[cfg(feature = "gpu")]
+pub use gpu::{ar_l1_gain, gpu_filter_admits, GpuBackend, GPU_MAX_AR_GAIN};
+
+// The lagged Gram and the polynomial model the backends compute with: kernel
+// types that still live in `ident`. When they move down, repoint these two
+// lines; `cpu` and `gpu` import them from here.
+use crate::ident::gram::LagGram;
+use crate::ident::Poly;
+
+use rayon::prelude::*;
+
+/// What the user asked for with `--device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Default)]
+pub enum DeviceRequest {
+    /// A real GPU when one exists, otherwise the CPU (a software adapter is
+    /// slower than rayon, so it is never picked automatically).
+    #[default]
+    Auto,
+    Cpu,
+    /// Any GPU adapter, the software one (lavapipe) included; an error if none.
+    Gpu,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ComputeError {
+    #[cfg(feature = "gpu")]
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+    #[error("--device gpu: this build has no GPU support (built without the `gpu` feature)")]
+    NoGpuBuild,
+    #[error("--device gpu: no GPU adapter found")]
+    NoAdapter,
+}
+
+/// One stretch of standardised stacked signal [y; u] (channel-major), tagged
+/// with the model cell whose Gram it feeds.
+pub struct CellSegment<'a> {
+    pub cell: usize,
+    pub z: Vec<&'a [f64]>,
+}
+
+/// A model to run over inputs: free simulation from zero state, on
+/// time-reversed input when `reverse`.
+#[derive(Debug, Clone)]
+pub struct BankModel {
+    pub poly: Poly,
+    pub reverse: bool,
+}
+
+pub trait Backend: Sync {
+    /// Adapter or CPU description for logs and reports.
+    fn describe(&self) -> String;
+
+    /// One lagged Gram per cell (`cells` of them) over the segments.
+    fn gram_cells(
+        &self,
+        segments: &[CellSegment],
+        channels: usize,
+        max_lag: usize,
+        cells: usize,
+    ) -> Result<Vec<LagGram>, ComputeError>;
+
+    /// The lagged Gram of segments (`segments[k][channel][t]`) standardised
+    /// channel by channel, `z / scales`. This default standardises copies of
+    /// the data, which the GPU path converts anyway.
+    fn gram_standardised(
+        &self,
+        segments: &[Vec<&[f64]>],
+        scales: &[f64],
+        max_lag: usize,
+    ) -> Result<LagGram, ComputeError> {
+        let scaled: Vec<Vec<Vec<f64>>> = segments
+            .par_iter()
+            .map(|z| {
+                z.iter()
+                    .zip(scales)
+                    .map(|(ch, s)| ch.iter().map(|v| v / s).collect())
+                    .collect()
+            })
+            .collect();
+        let cells: Vec<CellSegment> = scaled
+            .iter()
+            .map(|z| CellSegment {
+                cell: 0,
+                z: z.iter().map(|v| v.as_slice()).collect(),
+            })
+            .collect();
+        Ok(self.gram_cells(&cells, scales.len(), max_lag, 1)?.remove(0))
+    }
+
+    /// Every model over every run: `out[model * runs.len() + run][channel][t]`;
+    /// `runs[r][channel][t]`.
+    fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError>;
+
+    /// Where this backend's filter banks ran since it was opened: `None` for
+    /// the CPU backend, which has nowhere else to run them.
+    fn filter_use(&self) -> Option<FilterUse> {
+        None
+    }
+}
+
+/// Counts of a GPU backend's filter-bank work, so that callers and tests can
+/// tell the GPU filter from the CPU fallback for models it does not admit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FilterUse {
+    /// Batches dispatched to the GPU filter shader.
+    pub gpu_batches: usize,
+    /// (model, run) pairs filtered on the GPU.
+    pub gpu_pairs: usize,
+    /// (model, run) pairs filtered on the CPU because their model is not
+    /// admitted to the GPU filter ([`gpu_filter_admits`]).
+    pub cpu_pairs: usize,
+}
+
+/// Opens the backend the user asked for.
+pub fn open(request: DeviceRequest) -> Result<Box<dyn Backend>, ComputeError> {
+    match request {
+        DeviceRequest::Cpu => Ok(Box::new(CpuBackend)),
+        #[cfg(feature = "gpu")]
+        DeviceRequest::Auto => match crate::gpu::GpuContext::new(crate::gpu::DeviceChoice::Auto) {
+            Ok(Some(ctx)) => Ok(Box::new(GpuBackend::new(ctx))),
+            Ok(None) => Ok(Box::new(CpuBackend)),
+            Err(e) => {
+                tracing::warn!("no usable GPU ({e}); using the CPU");
+                Ok(Box::new(CpuBackend))
+            }
+        },
+        #[cfg(feature = "gpu")]
+        DeviceRequest::Gpu => match crate::gpu::GpuContext::new(crate::gpu::DeviceChoice::Gpu)? {
+            Some(ctx) => Ok(Box::new(GpuBackend::new(ctx))),
+            None => Err(ComputeError::NoAdapter),
+        },
+        #[cfg(not(feature = "gpu"))]
+        DeviceRequest::Auto => Ok(Box::new(CpuBackend)),
+        #[cfg(not(feature = "gpu"))]
+        DeviceRequest::Gpu => Err(ComputeError::NoGpuBuild),
+    }
+}
