@@ -56,11 +56,7 @@ pub fn lagged_correlations_with(
 ) -> Result<(Vec<f64>, GramStats), GpuError> {
     let budget = ctx.buffer_budget(cfg.max_buffer_bytes);
     let plan = GramPlan::new(data, channels, segments, max_lag, cells, cfg, budget)?;
-    let mut stats = GramStats {
-        chunks: plan.chunks.len(),
-        blocks: plan.blocks.len(),
-        ..GramStats::default()
-    };
+    let mut stats = plan.stats();
     if plan.chunks.is_empty() {
         return Ok((plan.zeros(), stats));
     }

@@ -8,7 +8,7 @@
 //! Layer: kernels (part of `gpu::gram`). Imports only its parent module and
 //! `gpu::context`'s error type.
 
-use super::{validate, GramConfig, Segment, TILE_FLOATS};
+use super::{validate, GramConfig, GramStats, Segment, TILE_FLOATS};
 use crate::gpu::context::GpuError;
 
 /// One block of time: absolute first sample, length, cell.
@@ -78,6 +78,15 @@ impl GramPlan {
             blocks,
             chunks,
         })
+    }
+
+    /// The plan's counts, before any device traffic.
+    pub(super) fn stats(&self) -> GramStats {
+        GramStats {
+            chunks: self.chunks.len(),
+            blocks: self.blocks.len(),
+            ..GramStats::default()
+        }
     }
 
     /// Zero sums, `[cell][d][i][j]`.

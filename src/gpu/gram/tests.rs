@@ -2,10 +2,9 @@
 //! against the reference (one chunk and many), the chunk plan against its
 //! budget, and the GPU against both.
 
-use super::plan::{plan_blocks, plan_chunks};
-use super::twin::twin_with_stats;
+use super::plan::{plan_blocks, plan_chunks, GramPlan};
 use super::*;
-use crate::gpu::context::test_context;
+use crate::gpu::context::{test_context, twin_buffer_budget};
 use crate::rng::Rng;
 
 struct Case {
@@ -110,8 +109,20 @@ fn twin_matches_reference() {
     }
 }
 
-/// Buffers for at most two blocks, so that chunk boundaries fall inside
-/// segments: the twin streams through the same chunks as the GPU would.
+/// Random blocks and tiles of up to `max_block` and `max_tile` samples, in
+/// buffers for at most two blocks: many chunks, so that chunk boundaries
+/// fall inside segments.
+fn two_block_buffers(rng: &mut Rng, c: usize, lag: usize, max_block: f64, max_tile: f64) -> GramConfig {
+    let block_len = 1 + (rng.uniform() * max_block) as usize;
+    let cap = (2 * c * c * (lag + 1)).max(c * (block_len + lag + 1));
+    GramConfig {
+        block_len,
+        tile_len: 1 + (rng.uniform() * max_tile) as usize,
+        max_buffer_bytes: Some(4 * cap as u64),
+    }
+}
+
+/// The twin streams through many chunks, as the GPU does.
 #[test]
 fn twin_streams_through_tiny_buffers() {
     let mut rng = Rng::new(29);
@@ -119,18 +130,16 @@ fn twin_streams_through_tiny_buffers() {
         let c = 1 + round % 5;
         let lag = (rng.uniform() * 10.0) as usize;
         let case = random_case(&mut rng, c, lag, 300);
-        let block_len = 1 + (rng.uniform() * 60.0) as usize;
-        let cap = (2 * c * c * (lag + 1)).max(c * (block_len + lag + 1));
-        let cfg = GramConfig {
-            block_len,
-            tile_len: 1 + (rng.uniform() * 30.0) as usize,
-            max_buffer_bytes: Some(4 * cap as u64),
-        };
-        let (twin, stats) = twin_with_stats(&case.data, c, &case.segments, lag, case.cells, &cfg).expect("valid");
+        let cfg = two_block_buffers(&mut rng, c, lag, 60.0, 30.0);
+        // The plan the twin runs, made with the twin's budget.
+        let budget = twin_buffer_budget(cfg.max_buffer_bytes);
+        let plan = GramPlan::new(&case.data, c, &case.segments, lag, case.cells, &cfg, budget).expect("fits");
+        let stats = plan.stats();
         assert!(
             stats.chunks >= stats.blocks.div_ceil(2) && stats.chunks > 1,
             "round {round}: {stats:?}"
         );
+        let twin = lagged_correlations_twin(&case.data, c, &case.segments, lag, case.cells, &cfg).expect("valid");
         let reference = lagged_correlations_ref(&case.data, c, &case.segments, lag, case.cells).expect("valid");
         assert_close("streamed twin", &twin, &reference, &abs_sums(&case), 1e-5);
     }
@@ -188,15 +197,7 @@ fn gpu_matches_twin_and_reference() {
         let c = 1 + round % 7;
         let lag = (rng.uniform() * 13.0) as usize;
         let case = random_case(&mut rng, c, lag, 400);
-        let block_len = 1 + (rng.uniform() * 100.0) as usize;
-        // Buffers for at most two blocks: many chunks, so chunk
-        // boundaries fall inside segments.
-        let cap = (2 * c * c * (lag + 1)).max(c * (block_len + lag + 1));
-        let cfg = GramConfig {
-            block_len,
-            tile_len: 1 + (rng.uniform() * 50.0) as usize,
-            max_buffer_bytes: Some(4 * cap as u64),
-        };
+        let cfg = two_block_buffers(&mut rng, c, lag, 100.0, 50.0);
         let (gpu, stats) =
             lagged_correlations_with(&ctx, &case.data, c, &case.segments, lag, case.cells, &cfg).expect("gpu run");
         assert!(

@@ -7,7 +7,7 @@
 //! `gpu::context`.
 
 use super::plan::{ChunkWork, GramPlan};
-use super::{out_index, GramConfig, GramStats, Segment};
+use super::{out_index, GramConfig, Segment};
 use crate::gpu::context::{twin_buffer_budget, GpuError};
 
 /// CPU twin of `gram.wgsl`: same blocks, chunks and tiles, f32 products and
@@ -21,27 +21,9 @@ pub fn lagged_correlations_twin(
     cells: usize,
     cfg: &GramConfig,
 ) -> Result<Vec<f64>, GpuError> {
-    twin_with_stats(data, channels, segments, max_lag, cells, cfg).map(|(sums, _)| sums)
-}
-
-/// The twin's sums and the plan's counts (no device traffic).
-pub(super) fn twin_with_stats(
-    data: &[f32],
-    channels: usize,
-    segments: &[Segment],
-    max_lag: usize,
-    cells: usize,
-    cfg: &GramConfig,
-) -> Result<(Vec<f64>, GramStats), GpuError> {
     let budget = twin_buffer_budget(cfg.max_buffer_bytes);
     let plan = GramPlan::new(data, channels, segments, max_lag, cells, cfg, budget)?;
-    let stats = GramStats {
-        chunks: plan.chunks.len(),
-        blocks: plan.blocks.len(),
-        ..GramStats::default()
-    };
-    let sums = plan.run(data, &mut |work| Ok(chunk_partials(&plan, work)))?;
-    Ok((sums, stats))
+    plan.run(data, &mut |work| Ok(chunk_partials(&plan, work)))
 }
 
 /// One chunk's block partials, `per_block` each, laid out as one cell's sums.
