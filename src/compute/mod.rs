@@ -5,9 +5,10 @@
 //!
 //! Layer: compute backends, above the kernels (`crate::gpu`, `crate::simd`,
 //! the Gram and filter kernels) and below identification. May import the
-//! kernel layer, rayon and tracing; nothing from `ident` and above, except
-//! the two kernel types imported together below, which live in `ident`
-//! until they move down.
+//! kernel layer, rayon and tracing (and clap, for `DeviceRequest`'s derive,
+//! until the CLI takes it over); nothing from `ident` and above, except the
+//! two kernel types imported together below, which live in `ident` until
+//! they move down.
 
 mod cpu;
 #[cfg(feature = "gpu")]
