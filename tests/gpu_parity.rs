@@ -4,6 +4,8 @@
 //! GPU filter ran (not the CPU fallback for models it does not admit). Runs
 //! on any adapter, the software one included; skips with a notice when there
 //! is none, and fails instead when FLEETGEOM_REQUIRE_GPU=1.
+#![cfg(feature = "gpu")]
+
 
 use fleetgeom::compute::{open, Backend, BankModel, CellSegment, CpuBackend, DeviceRequest, FilterUse};
 use fleetgeom::ident::fit::{fit_segments, fit_segments_with};
