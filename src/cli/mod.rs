@@ -100,11 +100,23 @@ pub fn check_range(flag: &str, value: f64, lo: f64, hi: f64, unit: &str) -> Resu
     Ok(())
 }
 
+/// A flag whose values are a library enum's names: `--help` lists them, and
+/// the enum's `FromStr` turns the chosen one into the value (the library
+/// itself knows nothing of clap).
+pub fn choice<T>(names: &'static [&'static str]) -> impl clap::builder::TypedValueParser<Value = T>
+where
+    T: std::str::FromStr + Clone + Send + Sync + 'static,
+    T::Err: std::fmt::Display,
+{
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(names).try_map(|s| s.parse::<T>().map_err(|e| e.to_string()))
+}
+
 /// Where compute runs.
 #[derive(Args, Clone)]
 pub struct DeviceArg {
     /// auto: a real GPU when present, else the CPU; cpu; gpu (any adapter, the software one included).
-    #[arg(long, value_enum, default_value_t = DeviceRequest::Auto)]
+    #[arg(long, default_value = "auto", value_parser = choice::<DeviceRequest>(&DeviceRequest::NAMES))]
     pub device: DeviceRequest,
 }
 
@@ -155,4 +167,19 @@ pub fn parse_pair<T: std::str::FromStr>(flag: &str, s: &str, what: &str, example
         }
     };
     Ok((p(a)?, p(b)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every name `--device` offers parses, each to its own variant, and a
+    /// wrong one is refused with the list.
+    #[test]
+    fn device_names_parse() {
+        let parsed: Vec<DeviceRequest> = DeviceRequest::NAMES.iter().map(|n| n.parse().unwrap()).collect();
+        assert_eq!(parsed, [DeviceRequest::Auto, DeviceRequest::Cpu, DeviceRequest::Gpu]);
+        let e = "tpu".parse::<DeviceRequest>().unwrap_err();
+        assert!(e.contains("auto, cpu, gpu"), "{e}");
+    }
 }

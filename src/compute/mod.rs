@@ -5,9 +5,8 @@
 //!
 //! Layer: compute backends, above the kernels (`crate::gpu`, `crate::simd`,
 //! the Gram and filter kernels) and below identification. May import the
-//! kernel layer, rayon and tracing (and clap, for `DeviceRequest`'s derive,
-//! until the CLI takes it over); nothing from `ident` and above, except the
-//! two kernel types imported together below, which live in `ident` until
+//! kernel layer, rayon and tracing; nothing from `ident` and above, except
+//! the two kernel types imported together below, which live in `ident` until
 //! they move down.
 
 mod cpu;
@@ -27,7 +26,7 @@ use crate::ident::Poly;
 use rayon::prelude::*;
 
 /// What the user asked for with `--device`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DeviceRequest {
     /// A real GPU when one exists, otherwise the CPU (a software adapter is
     /// slower than rayon, so it is never picked automatically).
@@ -36,6 +35,23 @@ pub enum DeviceRequest {
     Cpu,
     /// Any GPU adapter, the software one (lavapipe) included; an error if none.
     Gpu,
+}
+
+impl DeviceRequest {
+    /// The names `--device` takes, in the order of the variants.
+    pub const NAMES: [&'static str; 3] = ["auto", "cpu", "gpu"];
+}
+
+impl std::str::FromStr for DeviceRequest {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(DeviceRequest::Auto),
+            "cpu" => Ok(DeviceRequest::Cpu),
+            "gpu" => Ok(DeviceRequest::Gpu),
+            _ => Err(format!("unknown device `{s}` (known: {})", Self::NAMES.join(", "))),
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
