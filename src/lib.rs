@@ -15,6 +15,7 @@ pub mod data;
 #[cfg(feature = "gpu")]
 pub mod gpu;
 pub mod ident;
+pub mod kernel;
 pub mod nightly;
 pub mod report;
 pub mod rng;

@@ -2,8 +2,8 @@
 //! the leading wheelset, with samples the model cannot estimate left null.
 
 use super::channels::Output;
-use super::fit::{prepare, Prepared, MIN_SPEED_MPS};
 use super::model::Model;
+use super::prepare::{prepare, Prepared, MIN_SPEED_MPS};
 use super::structure::Structure;
 use super::IdentError;
 use crate::compute::{Backend, BankModel, CpuBackend};

@@ -25,14 +25,12 @@
 
 use super::structure::Structure;
 use super::IdentError;
+/// The stability check's size limit belongs to the kernel that runs it.
+pub use crate::kernel::poly::{companion_fits, MAX_COMPANION};
 
 /// Largest ARX output order (of one output; with several, see
 /// [`MAX_COMPANION`]). The thesis uses na = 10.
 pub const MAX_NA: usize = 1000;
-/// Largest companion matrix of the stability check, outputs x na: its
-/// eigenvalues take seconds at this size (every load of the model checks
-/// them) and grow with its cube (a minute at 3000).
-pub const MAX_COMPANION: usize = 1000;
 /// Largest input order, input delay, FIR look-ahead or look-behind, in
 /// samples (500 s at 20 Hz, 5 km on a 0.5 m grid).
 pub const MAX_LAG: usize = 10_000;
@@ -175,12 +173,6 @@ pub fn order_out_of_range(structure: &Structure) -> Option<(&'static str, usize,
     fields.into_iter().find(|(_, v, max)| v > max)
 }
 
-/// Whether the stability check of `ny` outputs at output order `na` is
-/// within [`MAX_COMPANION`].
-pub fn companion_fits(ny: usize, na: usize) -> bool {
-    ny.saturating_mul(na) <= MAX_COMPANION
-}
-
 /// [`order_out_of_range`] as a usage error naming the flag.
 pub fn check_orders(structure: &Structure) -> Result<(), IdentError> {
     match order_out_of_range(structure) {
@@ -267,6 +259,41 @@ impl MemoryEstimate {
             lower: top.lower.clone(),
         })
     }
+}
+
+/// The peak memory of building the Gram of `segments` segments (the longest
+/// `longest` samples) for `structure` and solving it: the Grams of
+/// [`gram_set_bytes`]; the per-block
+/// lagged correlations of the segments being summed; the normal matrix of
+/// one output with its factors; the companion matrix of the stability check.
+pub(crate) fn solve_memory(
+    ny: usize,
+    nu: usize,
+    structure: &Structure,
+    segments: usize,
+    longest: usize,
+    lower: &str,
+) -> MemoryEstimate {
+    let c = (ny + nu) as f64;
+    let lags = structure.max_lag(ny, nu) as f64 + 1.0;
+    let concurrent = rayon::current_num_threads().min(segments.max(1)) as f64;
+    let blocks = longest.div_ceil(crate::kernel::gram::BLOCK).max(1) as f64;
+    let params = structure.parameter_counts(ny, nu).into_iter().max().unwrap_or(0) as f64;
+    let companion = (ny * structure.layout(ny, nu).a_len) as f64;
+    let mut need = MemoryEstimate::default();
+    need.add("Gram matrices", gram_set_bytes(ny, nu, structure, segments), lower);
+    need.add("lagged correlations", concurrent * blocks * lags * c * c * 8.0, lower);
+    need.add("normal equations", 6.0 * params * params * 8.0, lower);
+    need.add("stability check", 4.0 * companion * companion * 8.0, "lower --na");
+    need
+}
+
+/// Bytes of the Grams held while `segments` segments are summed: one per
+/// group of eight (the CPU backend's task size), all held until they are
+/// added to the total.
+pub(crate) fn gram_set_bytes(ny: usize, nu: usize, structure: &Structure, segments: usize) -> f64 {
+    let dim = (structure.max_lag(ny, nu) as f64 + 1.0) * (ny + nu) as f64;
+    (segments.div_ceil(8) + 1) as f64 * dim * dim * 8.0
 }
 
 #[cfg(test)]

@@ -2,25 +2,30 @@
 //! FIR structures, structured Gram matrices, faer solves, order selection,
 //! free-run estimation.
 
-pub mod bank;
 pub mod channels;
+pub mod config;
 mod error;
 pub mod estimate;
-pub mod filter;
 pub mod fit;
-pub mod gram;
-mod input_terms;
+pub mod grid;
 pub mod limits;
 pub mod lpv;
 pub mod model;
 pub mod order;
+pub mod prepare;
 pub mod solve;
 pub mod structure;
 
+// The kernels this engine runs on, at the paths they had before they moved
+// down to `kernel` (below `compute`, which uses them too).
+pub use crate::kernel::gram;
+pub use crate::kernel::poly as filter;
+pub use crate::kernel::siso_bank as bank;
+
+pub use crate::kernel::Poly;
 pub use channels::{thesis_inputs, thesis_outputs, InputExpr, Output};
 pub use error::IdentError;
 pub use estimate::{write_estimate, Estimate};
-pub use filter::Poly;
 pub use fit::{fit, fit_segments, fit_within, FitConfig, Segment};
 pub use limits::memory_limit_bytes;
 pub use model::{Model, TargetBand};

@@ -2,13 +2,14 @@
 //! coefficients in physical units and a training summary, as versioned JSON.
 
 use super::channels::{InputExpr, Output};
-use super::filter::Poly;
+use super::grid::Grid;
 use super::limits::{
     companion_fits, fmt_num, human_bytes, order_out_of_range, MAX_COEFFICIENT, MAX_COMPANION, MAX_INPUTS,
     MAX_LPV_ORDER, MAX_MODEL_FILE_BYTES, MAX_RATE_HZ, MAX_STEP_M, MIN_RATE_HZ, MIN_STEP_M,
 };
 use super::structure::Structure;
 use super::IdentError;
+use crate::kernel::Poly;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -119,9 +120,8 @@ impl Model {
     }
 
     /// The grid the model's signals are sampled on.
-    pub fn grid(&self) -> super::fit::Grid {
-        self.step_m
-            .map_or(super::fit::Grid::Time(self.sample_rate_hz), super::fit::Grid::Distance)
+    pub fn grid(&self) -> Grid {
+        self.step_m.map_or(Grid::Time(self.sample_rate_hz), Grid::Distance)
     }
 
     /// Input channels the recursion sees: the base inputs, times the LPV
@@ -453,27 +453,6 @@ impl Model {
                 format!("arx na={} nb={} nk={}", one(na), one(nb), one(nk))
             }
             Structure::Fir { lead, lag } => format!("fir lead={lead} lag={lag}"),
-        }
-    }
-}
-
-impl Model {
-    /// The polynomial form the frequency-domain analysis reads.
-    pub fn poly_model(&self) -> crate::uncertainty::PolyModel {
-        if let Some(l) = &self.lpv {
-            // The analysis reads an LPV model at its reference condition.
-            return self.at_condition(l.speed_ref_mps, l.mass_ref_kg).poly_model();
-        }
-        let p = self.poly();
-        crate::uncertainty::PolyModel {
-            ny: p.ny,
-            nu: p.nu,
-            a: p.a,
-            b: p.b,
-            b_first_lag: p.b_first_lag as i32,
-            sample_rate_hz: self.sample_rate_hz,
-            output_names: self.outputs.iter().map(|o| o.symbol().to_string()).collect(),
-            input_names: self.inputs.iter().map(|e| e.text().to_string()).collect(),
         }
     }
 }

@@ -2,13 +2,14 @@
 //! the loss saturated): the losses of every nested ARX order from one
 //! factorisation, scored by validation loss, AIC, MDL and the saturation rule.
 
-use super::fit::{build_gram, channel_scales, check_rows, data_bytes, gram_set_bytes, solve_memory, Segment};
-use super::gram::LagGram;
+use super::fit::{build_gram, channel_scales, check_rows, data_bytes, Segment};
 use super::limits::{self, memory_limit_bytes, param, MAX_LAG, MAX_NA};
+use super::limits::{gram_set_bytes, solve_memory};
 use super::solve::{nested_rss, prefix_solution};
 use super::structure::Structure;
 use super::IdentError;
 use crate::compute::CpuBackend;
+use crate::kernel::LagGram;
 use serde::Serialize;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum, Default)]

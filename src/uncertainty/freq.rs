@@ -54,20 +54,20 @@ fn delay(omega: f64, k: f64) -> c64 {
 
 /// Evaluation for a model that already passed [`PolyModel::validate`].
 pub(crate) fn eval_checked_model(m: &PolyModel, omega: f64) -> Result<CMatrix, UncertaintyError> {
-    let (ny, nu) = (m.ny, m.nu);
+    let (ny, nu) = (m.poly.ny, m.poly.nu);
     let mut a = vec![c64::new(0.0, 0.0); ny * ny];
     for i in 0..ny {
         a[i * ny + i] = c64::new(1.0, 0.0);
     }
-    for (k, ak) in m.a.iter().enumerate() {
+    for (k, ak) in m.poly.a.iter().enumerate() {
         let z = delay(omega, (k + 1) as f64);
         for (dst, &x) in a.iter_mut().zip(ak) {
             *dst += z * x;
         }
     }
     let mut b = vec![c64::new(0.0, 0.0); ny * nu];
-    for (j, bj) in m.b.iter().enumerate() {
-        let z = delay(omega, f64::from(m.b_first_lag) + j as f64);
+    for (j, bj) in m.poly.b.iter().enumerate() {
+        let z = delay(omega, m.poly.b_first_lag as f64 + j as f64);
         for (dst, &x) in b.iter_mut().zip(bj) {
             *dst += z * x;
         }
@@ -131,14 +131,17 @@ fn lu_solve(a: &mut [c64], b: &mut [c64], n: usize, m: usize) -> Option<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernel::Poly;
 
-    fn model(ny: usize, nu: usize, a: Vec<Vec<f64>>, b: Vec<Vec<f64>>, lag: i32) -> PolyModel {
+    fn model(ny: usize, nu: usize, a: Vec<Vec<f64>>, b: Vec<Vec<f64>>, lag: i64) -> PolyModel {
         PolyModel {
-            ny,
-            nu,
-            a,
-            b,
-            b_first_lag: lag,
+            poly: Poly {
+                ny,
+                nu,
+                a,
+                b,
+                b_first_lag: lag,
+            },
             sample_rate_hz: 100.0,
             output_names: (0..ny).map(|i| format!("y{i}")).collect(),
             input_names: (0..nu).map(|i| format!("u{i}")).collect(),

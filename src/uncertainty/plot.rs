@@ -253,14 +253,17 @@ pub fn sigma_plot_svg(curves: &[SigmaCurves], band_hz: Option<(f64, f64)>, title
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernel::Poly;
 
     fn fir_gain(g: f64) -> PolyModel {
         PolyModel {
-            ny: 1,
-            nu: 1,
-            a: vec![],
-            b: vec![vec![g]],
-            b_first_lag: 0,
+            poly: Poly {
+                ny: 1,
+                nu: 1,
+                a: vec![],
+                b: vec![vec![g]],
+                b_first_lag: 0,
+            },
             sample_rate_hz: 100.0,
             output_names: vec!["I_ll".into()],
             input_names: vec!["a".into()],

@@ -99,8 +99,12 @@ pub(crate) fn check_pair(nominal: (&str, &PolyModel), variant: (&str, &PolyModel
     };
     n.validate()?;
     v.validate()?;
-    if (n.ny, n.nu) != (v.ny, v.nu) {
-        return mismatch(format!("shape {}x{} vs {}x{}", v.ny, v.nu, n.ny, n.nu));
+    let (n_shape, v_shape) = ((n.poly.ny, n.poly.nu), (v.poly.ny, v.poly.nu));
+    if n_shape != v_shape {
+        return mismatch(format!(
+            "shape {}x{} vs {}x{}",
+            v_shape.0, v_shape.1, n_shape.0, n_shape.1
+        ));
     }
     if n.output_names != v.output_names {
         return mismatch(format!("outputs {:?} vs {:?}", v.output_names, n.output_names));
@@ -202,7 +206,7 @@ pub fn analyse(
     grid_points: usize,
 ) -> Result<UncertaintyReport, UncertaintyError> {
     nominal.1.validate()?;
-    let mut limits = Vec::with_capacity(nominal.1.ny);
+    let mut limits = Vec::with_capacity(nominal.1.poly.ny);
     for name in &nominal.1.output_names {
         let value = *standards_mm
             .get(name)
@@ -319,6 +323,7 @@ pub fn format_table(report: &UncertaintyReport, outputs: &[String], standards_mm
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernel::Poly;
     use faer::c64;
 
     const FS: f64 = 100.0;
@@ -339,11 +344,13 @@ mod tests {
     /// Static gains diag(1, 2, 3): G is constant.
     fn nominal() -> PolyModel {
         PolyModel {
-            ny: 3,
-            nu: 3,
-            a: vec![],
-            b: vec![diag([1.0, 2.0, 3.0])],
-            b_first_lag: 0,
+            poly: Poly {
+                ny: 3,
+                nu: 3,
+                a: vec![],
+                b: vec![diag([1.0, 2.0, 3.0])],
+                b_first_lag: 0,
+            },
             sample_rate_hz: FS,
             output_names: names(),
             input_names: inputs(),
@@ -362,10 +369,14 @@ mod tests {
     /// Channel 0 resonant, channels 1 and 2 with gains 2.1 and 3.1.
     fn variant() -> PolyModel {
         let (a1, a2, b0) = resonance();
+        let n = nominal();
         PolyModel {
-            a: vec![diag([a1, 0.0, 0.0]), diag([a2, 0.0, 0.0])],
-            b: vec![diag([b0, 2.1, 3.1])],
-            ..nominal()
+            poly: Poly {
+                a: vec![diag([a1, 0.0, 0.0]), diag([a2, 0.0, 0.0])],
+                b: vec![diag([b0, 2.1, 3.1])],
+                ..n.poly
+            },
+            ..n
         }
     }
 

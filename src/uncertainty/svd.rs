@@ -95,6 +95,7 @@ pub fn sigma(m: &PolyModel, freqs_hz: &[f64]) -> Result<Vec<Vec<f64>>, Uncertain
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::kernel::Poly;
 
     /// Builds a 3x3 complex matrix from (re, im) pairs typed row by row.
     pub(crate) fn cmat3(rows: [[(f64, f64); 3]; 3]) -> CMatrix {
@@ -205,11 +206,13 @@ pub(crate) mod tests {
         let (c, s) = (0.6_f64, 0.8_f64);
         let b0 = vec![3.0 * c, 2.0 * s, 3.0 * s, -2.0 * c];
         let m = PolyModel {
-            ny: 2,
-            nu: 2,
-            a: vec![],
-            b: vec![b0],
-            b_first_lag: 0,
+            poly: Poly {
+                ny: 2,
+                nu: 2,
+                a: vec![],
+                b: vec![b0],
+                b_first_lag: 0,
+            },
             sample_rate_hz: 50.0,
             output_names: vec!["a".into(), "b".into()],
             input_names: vec!["x".into(), "y".into()],

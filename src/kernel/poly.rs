@@ -5,6 +5,17 @@
 use super::input_terms::input_terms;
 use rayon::prelude::*;
 
+/// Largest companion matrix of the stability check, outputs x na: its
+/// eigenvalues take seconds at this size (every load of the model checks
+/// them) and grow with its cube (a minute at 3000).
+pub const MAX_COMPANION: usize = 1000;
+
+/// Whether the stability check of `ny` outputs at output order `na` is
+/// within [`MAX_COMPANION`].
+pub fn companion_fits(ny: usize, na: usize) -> bool {
+    ny.saturating_mul(na) <= MAX_COMPANION
+}
+
 /// MIMO polynomial coefficients in physical units:
 /// y(t) = -sum_{k=1}^{na} A_k y(t-k) + sum_j B_j u(t - b_first_lag - j).
 #[derive(Debug, Clone, PartialEq)]
@@ -67,7 +78,7 @@ impl Poly {
     /// Spectral radius of the output recurrence (largest |pole| of det A(z));
     /// >= 1 means the free run diverges.
     ///
-    /// A recurrence beyond [`MAX_COMPANION`](super::limits::MAX_COMPANION)
+    /// A recurrence beyond [`MAX_COMPANION`]
     /// (outputs x na), which no checked configuration or model file has, is
     /// not analysed: it counts as unstable (infinity) instead of allocating
     /// its companion matrix (720 GB at 3 outputs and na = 100000).
@@ -76,7 +87,7 @@ impl Poly {
         if na == 0 {
             return 0.0;
         }
-        if !super::limits::companion_fits(ny, na) {
+        if !companion_fits(ny, na) {
             return f64::INFINITY;
         }
         let dim = ny * na;
@@ -259,7 +270,7 @@ mod tests {
         assert_eq!(p.spectral_radius(), f64::INFINITY);
         // At the limit it is analysed: zero coefficients put every pole at 0.
         let at_limit = Poly {
-            a: vec![vec![0.0; 9]; crate::ident::limits::MAX_COMPANION / 3],
+            a: vec![vec![0.0; 9]; MAX_COMPANION / 3],
             ..p
         };
         assert_eq!(at_limit.spectral_radius(), 0.0);

@@ -5,7 +5,7 @@
 //! along time: blocks of 64 samples, eight vectors of eight, accumulate tap
 //! after tap in registers, and blocks are spread over the threads.
 
-use super::Poly;
+use super::poly::Poly;
 use crate::simd::{F64x8, Isa, Kernel8};
 use rayon::prelude::*;
 

@@ -1,0 +1,13 @@
+//! Layer: kernels (the bottom layer, beside `simd`). Pure numerics over
+//! slices: the polynomial model form and its free run, lagged Gram matrices,
+//! SISO filter banks. May import only `simd`, `rng` (tests) and external
+//! crates; never `compute`, `ident` or anything above them, so that the
+//! compute backends and the identification engine can both build on it.
+
+pub mod gram;
+mod input_terms;
+pub mod poly;
+pub mod siso_bank;
+
+pub use gram::LagGram;
+pub use poly::Poly;
