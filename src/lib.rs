@@ -4,6 +4,14 @@
 //! Data flow (DESIGN.md): `track` and `vehicle` feed `sim`, which writes
 //! recordings (`data`); `ident` fits inverse models from them; `assess`,
 //! `uncertainty` and `report` judge the models and the track.
+//!
+//! Layers, bottom to top (a module imports only from its own layer and
+//! the ones below): kernels (`simd`, `kernel`: Gram, polynomial filters,
+//! SISO banks) -> compute backends (`compute`, `gpu`) -> identification
+//! (`ident`) -> analysis (`assess`, `uncertainty`, `report`) -> workflows
+//! (`nightly`, `accuracy`, `bank build`/`refit`) -> the CLI (`main.rs`).
+//! The simulator (`vehicle`, `track`, `sim`) and the file formats (`data`)
+//! sit at the bottom beside the kernels.
 
 pub mod accuracy;
 pub mod alloc;

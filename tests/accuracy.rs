@@ -244,21 +244,12 @@ fn runs() -> Vec<(String, fleetgeom::data::Recording)> {
 }
 
 fn fir(step_m: Option<f64>) -> fleetgeom::ident::FitConfig {
-    use fleetgeom::ident::{thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+    use fleetgeom::ident::{FitConfig, Structure};
     FitConfig {
         structure: Structure::Fir { lead: 10, lag: 10 },
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
-        reverse: false,
         from_m: Some(150.0),
-        to_m: None,
-        rate_hz: None,
         step_m,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
-        stabilise: false,
-        lpv_orders: None,
+        ..FitConfig::default()
     }
 }
 

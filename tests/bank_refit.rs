@@ -9,7 +9,7 @@
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{write_to_fleet, Recording, Track};
 use fleetgeom::ident::fit::FitConfig;
-use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, Structure, TargetBand};
+use fleetgeom::ident::{fit, Structure};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
 use fleetgeom::uncertainty::refit::{cell_grams, load_bank, refit, RefitError, RefitOptions, Verdict};
@@ -61,18 +61,8 @@ fn run(t: &Track, v: &VehicleParams, speed: f64, date: &str, id: &str, seed: u64
 fn fit_one(r: &Recording) -> fleetgeom::ident::Model {
     let cfg = FitConfig {
         structure: Structure::Fir { lead: 15, lag: 15 },
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
-        reverse: false,
         from_m: Some(150.0),
-        to_m: None,
-        rate_hz: None,
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
-        stabilise: false,
-        lpv_orders: None,
+        ..FitConfig::default()
     };
     fit(&[("cal".into(), r.clone())], &cfg, &CpuBackend).unwrap()
 }

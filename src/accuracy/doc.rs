@@ -1,5 +1,9 @@
 //! `docs/accuracy.md` from evaluation results: every number in it comes from
 //! the run that wrote it.
+//!
+//! Layer: workflows (above the analysis layer, below the CLI). May import
+//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
+//! `uncertainty`; never the CLI.
 
 use super::{EvalResult, Scored};
 use crate::assess::report::{thesis_validation, ChannelReport};

@@ -4,6 +4,12 @@
 //! layouts. Everything is simulated in memory, fitted, and scored by the
 //! same `validate` scoring the command line uses; `doc` turns the results
 //! into `docs/accuracy.md`.
+//!
+//! Layer: workflows (above the analysis layer, below the CLI). May import
+//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
+//! `uncertainty`; never the CLI.
+//!
+//! Layer: workflows. May import every layer below the CLI.
 
 pub mod doc;
 mod spec;

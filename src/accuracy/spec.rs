@@ -1,6 +1,11 @@
 //! The `[eval]` table of an evaluation scenario file.
+//!
+//! Layer: workflows (above the analysis layer, below the CLI). May import
+//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
+//! `uncertainty`; never the CLI.
 
-use crate::ident::{thesis_inputs, thesis_outputs, FitConfig, InputExpr, Output, Structure, TargetBand};
+use crate::ident::config::StructureSpec;
+use crate::ident::{thesis_inputs, thesis_outputs, FitConfig, InputExpr, Output, TargetBand};
 use crate::sim::scenario::Scenario;
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -38,20 +43,9 @@ pub struct MethodSpec {
     pub name: String,
     #[serde(default)]
     pub description: String,
-    /// `arx` or `fir`.
-    pub structure: String,
-    #[serde(default = "ten")]
-    pub na: usize,
-    #[serde(default = "ten")]
-    pub nb: usize,
-    #[serde(default = "one")]
-    pub nk: usize,
-    #[serde(default)]
-    pub reverse: bool,
-    #[serde(default = "forty")]
-    pub lead: usize,
-    #[serde(default = "forty")]
-    pub lag: usize,
+    /// `structure = "arx"` (na, nb, nk) or `"fir"` (lead, lag), and `reverse`.
+    #[serde(flatten)]
+    pub structure: StructureSpec,
     /// Time grid rate, Hz (default 20, the thesis's).
     #[serde(default)]
     pub rate_hz: Option<f64>,
@@ -84,15 +78,6 @@ pub struct LayoutSpec {
     pub inputs: Vec<String>,
 }
 
-fn ten() -> usize {
-    10
-}
-fn one() -> usize {
-    1
-}
-fn forty() -> usize {
-    40
-}
 fn d1() -> TargetBand {
     TargetBand::D1
 }
@@ -156,38 +141,29 @@ impl MethodSpec {
         }
     }
 
+    /// The method's fit, checked against the fit's ranges
+    /// ([`FitConfig::check`]) so that a bad method is refused on loading.
     pub fn fit_config(&self, spec: &EvalSpec) -> Result<FitConfig, String> {
-        let inputs = self.input_exprs()?;
-        let outputs = spec.outputs()?;
-        let (ny, nu) = (outputs.len(), inputs.len());
-        let structure = match self.structure.as_str() {
-            "arx" => Structure::arx_scalar(ny, nu, self.na, self.nb, self.nk),
-            "fir" => Structure::Fir {
-                lead: self.lead,
-                lag: self.lag,
-            },
-            other => return Err(format!("structure `{other}`: expected arx or fir")),
-        };
+        let base = self
+            .structure
+            .fit_config(self.input_exprs()?, spec.outputs()?)
+            .map_err(|why| format!("structure {why}"))?;
         if let Some(e) = &self.bank_masses_kg {
             if e.len() < 2 || e.windows(2).any(|w| w[1] <= w[0]) {
                 return Err("bank_masses_kg needs at least two increasing cell edges".into());
             }
         }
-        Ok(FitConfig {
-            structure,
-            inputs,
-            outputs,
-            reverse: self.reverse,
-            from_m: None,
-            to_m: None,
+        FitConfig {
             rate_hz: Some(self.rate_hz.unwrap_or(20.0)),
             step_m: self.step_m,
             target_band: self.target_band,
             ridge: self.ridge,
-            detrend: false,
             // An unstable free run would only measure its divergence.
             stabilise: true,
             lpv_orders: self.lpv.map(|[s, m]| (s, m)),
-        })
+            ..base
+        }
+        .check()
+        .map_err(|e| e.to_string())
     }
 }

@@ -3,6 +3,10 @@
 //!
 //! Samples where either signal is not finite (masked estimates are NaN) are
 //! left out of every figure, pair by pair.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use serde::{Deserialize, Deserializer, Serialize};
 use thiserror::Error;

@@ -1,5 +1,9 @@
 //! The Validation report (DESIGN.md, "Validation report", contract) and a
 //! plain-text comparison with the thesis's Tables 3.3, 3.4 and 3.6-3.8.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;

@@ -1,6 +1,10 @@
 //! The `validate` job: estimate on held-out recordings with a model and
 //! score every output channel (thesis 3.4) broadband, in D1 and D2, with the
 //! warning test, where the truth is known: at the recordings' own samples.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use super::report::{channel_report_runs, join_runs, run_gap, ReportError, RunPair, ValidationReport};
 use super::warning::{ChannelKind, Slot, WarningError};
@@ -9,8 +13,32 @@ use crate::data::resample::interp;
 use crate::data::Recording;
 use crate::ident::fit::{band_in_distance, MIN_SPEED_MPS};
 use crate::ident::{Estimate, IdentError, Model};
-use crate::report::html::{thesis_acceptable_mm, ChannelSeries};
 use std::collections::BTreeMap;
+
+/// Signals of one channel for the plots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelSeries {
+    /// Chainage of each sample, m.
+    pub x_m: Vec<f64>,
+    pub actual: Vec<f64>,
+    /// NaN where masked.
+    pub estimate: Vec<f64>,
+    /// Index ranges of the warning test's slots in these series.
+    pub slots: Vec<std::ops::Range<usize>>,
+    /// Half-width of the acceptable error band, mm; see [`thesis_acceptable_mm`].
+    pub acceptable_mm: Option<f64>,
+}
+
+/// The thesis's acceptable ranges (Table 4.1, the standards its error
+/// figures are drawn against): lateral +/-4, vertical +/-7, level +/-5 mm.
+pub fn thesis_acceptable_mm(channel: &str) -> Option<f64> {
+    match channel {
+        "I_ll" | "I_lr" => Some(4.0),
+        "I_vl" | "I_vr" => Some(7.0),
+        "I_e" => Some(5.0),
+        _ => None,
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ValidateError {

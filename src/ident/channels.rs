@@ -2,6 +2,10 @@
 //! acceleration columns (the thesis's third input is `acc_vert_right -
 //! acc_vert_left`); outputs are named irregularities with a fixed definition
 //! (DESIGN.md, "Definitions").
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use crate::data::{Recording, Truth};
 use serde::{Deserialize, Serialize};

@@ -1,3 +1,9 @@
+//! Why identification failed: one enum for the whole layer.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
+
 use super::channels::ChannelError;
 use super::limits::{human_bytes, MIN_ROWS_PER_PARAMETER};
 use super::structure::StructureError;

@@ -1,5 +1,9 @@
 //! Applying a model to a recording: the estimate of the irregularities under
 //! the leading wheelset, with samples the model cannot estimate left null.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use super::channels::Output;
 use super::model::Model;

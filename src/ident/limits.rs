@@ -22,6 +22,10 @@
 //! longer than the model's history, and an estimated
 //! peak memory (see [`MemoryEstimate`]) within the limit of
 //! [`memory_limit_bytes`].
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use super::structure::Structure;
 use super::IdentError;

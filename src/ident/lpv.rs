@@ -4,6 +4,10 @@
 //! squares problem over all conditions. It is an ordinary model on expanded
 //! inputs u_j * vn(t)^p * mn^q, so fitting, estimating, the GPU path and the
 //! nightly job need nothing new; the output recursion A stays constant.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use serde::{Deserialize, Serialize};
 

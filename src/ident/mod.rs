@@ -1,6 +1,11 @@
 //! Identification of inverse models (thesis 3.2-3.3): MIMO ARX and two-sided
 //! FIR structures, structured Gram matrices, faer solves, order selection,
 //! free-run estimation.
+//!
+//! Layer: identification. May import `kernel`, `compute`, `data` and
+//! `track`; never `assess`, `uncertainty`, the workflows or the CLI. The
+//! kernels it runs on (`Poly`, `LagGram`, the SISO bank) live in `kernel`
+//! and are re-exported here at their old paths.
 
 pub mod channels;
 pub mod config;

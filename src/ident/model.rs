@@ -1,5 +1,9 @@
 //! The model file (DESIGN.md, "Model"): structure, orders, channels, scales,
 //! coefficients in physical units and a training summary, as versioned JSON.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use super::channels::{InputExpr, Output};
 use super::grid::Grid;

@@ -1,6 +1,10 @@
 //! Order selection (thesis Table 3.2 chose orders by trial and error until
 //! the loss saturated): the losses of every nested ARX order from one
 //! factorisation, scored by validation loss, AIC, MDL and the saturation rule.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use super::fit::{build_gram, channel_scales, check_rows, data_bytes, Segment};
 use super::limits::{self, memory_limit_bytes, param, MAX_LAG, MAX_NA};

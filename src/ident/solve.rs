@@ -2,9 +2,21 @@
 //! definite, an eigenvalue pseudo-inverse when it is not. Matrices here hold
 //! tens to a few thousand regressors, one solve per output, so faer runs
 //! sequentially inside whatever rayon task called it.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
-use faer::linalg::solvers::Solve;
-use faer::{Mat, Side};
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::evd::{self_adjoint_evd, self_adjoint_evd_scratch, ComputeEigenvectors};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+
+/// How faer runs here: sequentially, inside the rayon task of one output.
+/// Passed to every call instead of set as faer's global parallelism, which
+/// would change how every other faer user in the process runs.
+const PAR: Par = Par::Seq;
 
 /// Condition numbers above this make the fit untrustworthy: a warning is logged.
 pub const POOR_CONDITION: f64 = 1e10;
@@ -27,15 +39,73 @@ pub struct Solution {
     pub method: Method,
 }
 
-fn seq() {
-    faer::set_global_parallelism(faer::Par::Seq);
+/// The Cholesky factor L (lower triangle, zeros above) of a symmetric `m`
+/// read from its lower triangle; None if `m` is not positive definite.
+fn cholesky(m: &Mat<f64>) -> Option<Mat<f64>> {
+    use faer::linalg::cholesky::llt::factor::{cholesky_in_place, cholesky_in_place_scratch};
+    let n = m.nrows();
+    let mut l = Mat::<f64>::from_fn(n, n, |i, j| if i >= j { m[(i, j)] } else { 0.0 });
+    let mut mem = MemBuffer::new(cholesky_in_place_scratch::<f64>(n, PAR, Default::default()));
+    cholesky_in_place(
+        l.as_mut(),
+        Default::default(),
+        PAR,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .ok()?;
+    // The factorisation leaves the strict upper triangle as it found it.
+    for j in 0..n {
+        for i in 0..j {
+            l[(i, j)] = 0.0;
+        }
+    }
+    Some(l)
+}
+
+/// `x` solving L L' x = `rhs` for a Cholesky factor `l`.
+fn cholesky_solve(l: &Mat<f64>, rhs: &Mat<f64>) -> Mat<f64> {
+    use faer::linalg::cholesky::llt::solve::{solve_in_place, solve_in_place_scratch};
+    let mut x = rhs.clone();
+    let mut mem = MemBuffer::new(solve_in_place_scratch::<f64>(l.nrows(), x.ncols(), PAR));
+    solve_in_place(l.as_ref(), x.as_mut(), PAR, MemStack::new(&mut mem));
+    x
+}
+
+/// Eigenvalues (nondecreasing) of a symmetric `m` read from its lower
+/// triangle, and the eigenvectors as columns when `vectors`.
+fn symmetric_eigen(m: &Mat<f64>, vectors: bool) -> Option<(Vec<f64>, Option<Mat<f64>>)> {
+    let n = m.nrows();
+    let (want, mut u) = if vectors {
+        (ComputeEigenvectors::Yes, Some(Mat::<f64>::zeros(n, n)))
+    } else {
+        (ComputeEigenvectors::No, None)
+    };
+    let mut s = Diag::<f64>::zeros(n);
+    let mut mem = MemBuffer::new(self_adjoint_evd_scratch::<f64>(n, want, PAR, Default::default()));
+    self_adjoint_evd(
+        m.as_ref(),
+        s.as_mut(),
+        u.as_mut().map(|u| u.as_mut()),
+        PAR,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .ok()?;
+    Some(((0..n).map(|k| s[k]).collect(), u))
+}
+
+/// `m v`.
+fn times(m: &Mat<f64>, v: &Mat<f64>) -> Mat<f64> {
+    let mut out = Mat::<f64>::zeros(m.nrows(), v.ncols());
+    matmul(out.as_mut(), Accum::Replace, m.as_ref(), v.as_ref(), 1.0, PAR);
+    out
 }
 
 /// Solves (A + R) theta = b for symmetric A (p x p, row-major), where R is the
 /// ridge matrix (`lambda * I` when `ridge_matrix` is None), and reports the
 /// residual sum of squares `yy - 2 theta'b + theta'A theta`.
 pub fn solve_normal(a: &[f64], b: &[f64], yy: f64, ridge: f64, ridge_matrix: Option<&[f64]>) -> Solution {
-    seq();
     let p = b.len();
     let m = Mat::<f64>::from_fn(p, p, |i, j| {
         let r = match ridge_matrix {
@@ -46,11 +116,11 @@ pub fn solve_normal(a: &[f64], b: &[f64], yy: f64, ridge: f64, ridge_matrix: Opt
         a[i * p + j] + r
     });
     let rhs = Mat::<f64>::from_fn(p, 1, |i, _| b[i]);
-    let llt = m.llt(Side::Lower).ok();
+    let llt = cholesky(&m);
     let condition = match &llt {
         Some(llt) if p > EXACT_CONDITION_MAX => estimated_condition(&m, llt),
         _ => {
-            let eig = m.self_adjoint_eigenvalues(Side::Lower).unwrap_or_default();
+            let eig = symmetric_eigen(&m, false).map(|(v, _)| v).unwrap_or_default();
             let (lo, hi) = eig
                 .iter()
                 .fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(*v), hi.max(v.abs())));
@@ -63,7 +133,7 @@ pub fn solve_normal(a: &[f64], b: &[f64], yy: f64, ridge: f64, ridge_matrix: Opt
     };
     let (theta, method) = match llt {
         Some(llt) if condition.is_finite() && condition < 1e15 => {
-            let x = llt.solve(&rhs);
+            let x = cholesky_solve(&llt, &rhs);
             ((0..p).map(|i| x[(i, 0)]).collect::<Vec<_>>(), Method::Cholesky)
         }
         _ => (pseudo_solve(&m, b), Method::Eigen),
@@ -95,7 +165,7 @@ const POWER_ITERATIONS: usize = 40;
 
 /// lambda_max / lambda_min of a positive definite `m`: power iteration on
 /// `m`, inverse iteration through its Cholesky factor. Deterministic start.
-fn estimated_condition(m: &Mat<f64>, llt: &faer::linalg::solvers::Llt<f64>) -> f64 {
+fn estimated_condition(m: &Mat<f64>, llt: &Mat<f64>) -> f64 {
     let p = m.nrows();
     let start = || Mat::<f64>::from_fn(p, 1, |i, _| 1.0 + 0.5 * ((i * 7919) % 13) as f64 / 13.0);
     let norm = |v: &Mat<f64>| (0..p).map(|i| v[(i, 0)] * v[(i, 0)]).sum::<f64>().sqrt();
@@ -113,8 +183,8 @@ fn estimated_condition(m: &Mat<f64>, llt: &faer::linalg::solvers::Llt<f64>) -> f
         }
         lam
     };
-    let hi = rayleigh(&|u| m * u);
-    let inv = rayleigh(&|u| llt.solve(u));
+    let hi = rayleigh(&|u| times(m, u));
+    let inv = rayleigh(&|u| cholesky_solve(llt, u));
     if inv > 0.0 && hi.is_finite() {
         hi * inv
     } else {
@@ -126,12 +196,9 @@ fn estimated_condition(m: &Mat<f64>, llt: &faer::linalg::solvers::Llt<f64>) -> f
 /// eigenvalues below p * eps * lambda_max (numerical rank).
 fn pseudo_solve(m: &Mat<f64>, b: &[f64]) -> Vec<f64> {
     let p = b.len();
-    let Ok(evd) = m.self_adjoint_eigen(Side::Lower) else {
+    let Some((vals, Some(u))) = symmetric_eigen(m, true) else {
         return vec![0.0; p];
     };
-    let u = evd.U();
-    let s = evd.S();
-    let vals: Vec<f64> = (0..p).map(|k| s[k]).collect();
     let top = vals.iter().fold(0.0f64, |a, v| a.max(v.abs()));
     let tol = p as f64 * f64::EPSILON * top;
     let mut theta = vec![0.0; p];
@@ -152,7 +219,6 @@ fn pseudo_solve(m: &Mat<f64>, b: &[f64]) -> Vec<f64> {
 /// RSS(p) = yy - sum_{k < p} l_k^2 where l is the last row of its factor.
 /// Returns None when A is not positive definite.
 pub fn nested_rss(a: &[f64], b: &[f64], yy: f64) -> Option<Vec<f64>> {
-    seq();
     let p = b.len();
     let m = Mat::<f64>::from_fn(p + 1, p + 1, |i, j| match (i == p, j == p) {
         (false, false) => a[i * p + j],
@@ -160,8 +226,7 @@ pub fn nested_rss(a: &[f64], b: &[f64], yy: f64) -> Option<Vec<f64>> {
         (false, true) => b[i],
         (true, true) => yy * (1.0 + 1e-13) + f64::MIN_POSITIVE,
     });
-    let llt = m.llt(Side::Lower).ok()?;
-    let l = llt.L();
+    let l = cholesky(&m)?;
     let mut out = Vec::with_capacity(p + 1);
     let mut acc = yy;
     out.push(acc);
@@ -183,6 +248,52 @@ pub fn prefix_solution(a: &[f64], b: &[f64], yy: f64, k: usize) -> Solution {
 mod tests {
     use super::*;
     use crate::rng::Rng;
+    use faer::linalg::solvers::Solve;
+    use faer::Side;
+
+    /// The explicit-parallelism calls give the bits of faer's high-level
+    /// API (which reads the global setting, sequential as the tests run it).
+    #[test]
+    fn explicit_parallelism_gives_the_high_level_results_bit_for_bit() {
+        faer::set_global_parallelism(Par::Seq);
+        let mut r = Rng::new(5);
+        let (n, p) = (200, 40);
+        let x: Vec<f64> = (0..n * p).map(|_| r.normal()).collect();
+        let m = Mat::<f64>::from_fn(p, p, |i, j| (0..n).map(|k| x[k * p + i] * x[k * p + j]).sum::<f64>());
+        let rhs = Mat::<f64>::from_fn(p, 2, |i, j| (i * 3 + j) as f64 - 20.0);
+        let bits = |m: &Mat<f64>| -> Vec<u64> {
+            (0..m.ncols())
+                .flat_map(|j| (0..m.nrows()).map(move |i| (i, j)))
+                .map(|(i, j)| m[(i, j)].to_bits())
+                .collect()
+        };
+        let llt = m.llt(Side::Lower).expect("positive definite");
+        let l = cholesky(&m).expect("positive definite");
+        assert_eq!(bits(&l), bits(&llt.L().to_owned()));
+        assert_eq!(bits(&cholesky_solve(&l, &rhs)), bits(&llt.solve(&rhs)));
+        assert_eq!(bits(&times(&m, &rhs)), bits(&(&m * &rhs)));
+        let evd = m.self_adjoint_eigen(Side::Lower).expect("eigen");
+        let (vals, u) = symmetric_eigen(&m, true).expect("eigen");
+        let want: Vec<u64> = (0..p).map(|k| evd.S()[k].to_bits()).collect();
+        assert_eq!(vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
+        assert_eq!(bits(&u.expect("vectors")), bits(&evd.U().to_owned()));
+        let only: Vec<u64> = symmetric_eigen(&m, false)
+            .expect("eigen")
+            .0
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        let high: Vec<u64> = m
+            .self_adjoint_eigenvalues(Side::Lower)
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        assert_eq!(only, high);
+        // Not positive definite: refused, as faer's own factorisation refuses it.
+        let neg = Mat::<f64>::from_fn(2, 2, |i, j| if i == j { -1.0 } else { 0.0 });
+        assert!(cholesky(&neg).is_none() && neg.llt(Side::Lower).is_err());
+    }
 
     #[test]
     fn estimated_condition_matches_the_eigenvalues() {
@@ -196,7 +307,7 @@ mod tests {
         });
         let eig = m.self_adjoint_eigenvalues(Side::Lower).expect("eigenvalues");
         let exact = eig.iter().fold(0.0f64, |a, v| a.max(*v)) / eig.iter().fold(f64::INFINITY, |a, v| a.min(*v));
-        let llt = m.llt(Side::Lower).expect("positive definite");
+        let llt = cholesky(&m).expect("positive definite");
         let est = estimated_condition(&m, &llt);
         assert!(exact > 1e3, "{exact}");
         assert!((est / exact - 1.0).abs() < 0.05, "estimate {est} vs exact {exact}");

@@ -1,6 +1,10 @@
 //! Model structures and the regressors they imply. Every regressor is a
 //! (channel, lag) pair of the stacked signal z = [y_1..y_ny, u_1..u_nu], so
 //! one lagged Gram of z serves every output and every order.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use serde::{Deserialize, Serialize};
 

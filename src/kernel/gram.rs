@@ -2,6 +2,8 @@
 //! structure: with regressors ordered lag-major, block (l1, l2) equals block
 //! (l1-1, l2-1) plus two edge corrections, so only the first block row — the
 //! lagged correlations S_d = sum_t z(t) z(t-d)^T — is computed from the data.
+//!
+//! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use crate::simd::{F64x4, Isa, Kernel};
 use rayon::prelude::*;

@@ -4,6 +4,8 @@
 //! sample). It does not depend on earlier outputs, so it runs in parallel
 //! along time: blocks of 64 samples, eight vectors of eight, accumulate tap
 //! after tap in registers, and blocks are spread over the threads.
+//!
+//! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use super::poly::Poly;
 use crate::simd::{F64x8, Isa, Kernel8};

@@ -1,6 +1,8 @@
 //! Running a model over data on the CPU: free-run simulation (what estimation
 //! does: the irregularity is never measured) and one-step prediction (what
 //! the least-squares fit minimises).
+//!
+//! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use super::input_terms::input_terms;
 use rayon::prelude::*;

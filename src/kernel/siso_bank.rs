@@ -3,6 +3,8 @@
 //! interleaved lanes (one AVX-512 register, or two AVX2 ones) so that the
 //! vector units stay busy and the output recursion's latency is hidden
 //! behind independent lanes.
+//!
+//! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use crate::simd::{F64x8, Isa, Kernel8};
 use rayon::prelude::*;

@@ -1,6 +1,10 @@
 //! Self-contained HTML validation page (no external assets, no script):
 //! per channel, actual against estimate and the error with its acceptable
 //! band (as thesis Figures 3.15-3.20), the metrics and the warning table.
+//!
+//! Layer: presentation of the analysis layer's results (beside `assess`,
+//! which it reads; nothing imports it but the command line). May import
+//! `assess` and `report::svg`; holds no domain constant of its own.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -9,34 +13,12 @@ use super::svg::{escape, LinePlot, Marker, Series, Shade};
 use crate::assess::metrics::Metrics;
 use crate::assess::report::ValidationReport;
 use crate::assess::warning::WarningTable;
+// The series and the acceptable bands are the analysis layer's: their old
+// paths here keep working.
+pub use crate::assess::validate::{thesis_acceptable_mm, ChannelSeries};
 
 /// At most this many "error outside the band" markers per plot.
 const MAX_MARKERS: usize = 60;
-
-/// Signals of one channel for the plots.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ChannelSeries {
-    /// Chainage of each sample, m.
-    pub x_m: Vec<f64>,
-    pub actual: Vec<f64>,
-    /// NaN where masked.
-    pub estimate: Vec<f64>,
-    /// Index ranges of the warning test's slots in these series.
-    pub slots: Vec<std::ops::Range<usize>>,
-    /// Half-width of the acceptable error band, mm; see [`thesis_acceptable_mm`].
-    pub acceptable_mm: Option<f64>,
-}
-
-/// The thesis's acceptable ranges (Table 4.1, the standards its error
-/// figures are drawn against): lateral +/-4, vertical +/-7, level +/-5 mm.
-pub fn thesis_acceptable_mm(channel: &str) -> Option<f64> {
-    match channel {
-        "I_ll" | "I_lr" => Some(4.0),
-        "I_vl" | "I_vr" => Some(7.0),
-        "I_e" => Some(5.0),
-        _ => None,
-    }
-}
 
 const STYLE: &str = "body{font-family:sans-serif;margin:2em;max-width:70em}\
 table{border-collapse:collapse;margin:0.5em 0 1.5em}\

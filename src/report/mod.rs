@@ -1,4 +1,6 @@
 //! Plots (SVG) and the self-contained HTML validation report.
+//!
+//! Layer: presentation of analysis results; read only by the CLI.
 
 pub mod html;
 pub mod svg;

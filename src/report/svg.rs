@@ -2,6 +2,9 @@
 //! labels, an optional shaded horizontal band and optional point markers.
 //! Non-finite values break a line. Long series are reduced to the minimum
 //! and maximum per pixel column so that peaks survive and files stay small.
+//!
+//! Layer: presentation (below `report::html` and `uncertainty::plot`'s
+//! callers). Imports nothing of the crate: plain SVG drawing.
 
 use std::fmt::Write;
 

@@ -7,6 +7,10 @@
 //! spectra are summed; the band is the central `share` of the summed power,
 //! i.e. from the `(1 - share) / 2` to the `(1 + share) / 2` quantile of the
 //! cumulative spectrum, interpolated linearly inside a bin.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use faer::c64;
 

@@ -10,6 +10,10 @@
 //! interval between adjacent grid points lies in exactly one cell, whose model
 //! was checked at both ends of it (as the thesis's Table 4.4 borders 57,300 and
 //! 62,600 kg belong to two neighbouring models).
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use serde::{Deserialize, Serialize};
 

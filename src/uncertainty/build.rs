@@ -3,6 +3,11 @@
 //! each model stays within the maintenance standards at its neighbours'
 //! conditions, and choose the fewest cells that cover the range (the
 //! thesis's Tables 4.4-4.5 procedure, automated).
+//!
+//! Layer: workflows (above the analysis layer, below the CLI). May import
+//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
+//! `uncertainty`; never the CLI.
+//! (It is a workflow kept beside the bank analysis it drives.)
 
 use super::bank::{select_cells, AxisCell, Bank};
 use super::report::{analyse, UncertaintyReport};
@@ -11,8 +16,9 @@ use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::outputs::{FolderKind, Inputs};
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
+use crate::ident::config::{Orders, StructureSpec};
 use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
-use crate::ident::{fit, thesis_inputs, thesis_outputs, Model, Structure, TargetBand};
+use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
 use crate::vehicle::preset;
@@ -37,20 +43,9 @@ pub struct BankSpec {
     /// Fit on a chainage grid with this step, m, instead of in time (`fit --step-m`).
     #[serde(default)]
     pub step_m: Option<f64>,
-    /// `arx` (na, nb, nk, reverse) or `fir` (lead, lag).
-    pub structure: String,
-    #[serde(default = "ten")]
-    pub na: usize,
-    #[serde(default = "ten")]
-    pub nb: usize,
-    #[serde(default = "one")]
-    pub nk: usize,
-    #[serde(default)]
-    pub reverse: bool,
-    #[serde(default = "forty")]
-    pub lead: usize,
-    #[serde(default = "forty")]
-    pub lag: usize,
+    /// `structure = "arx"` (na, nb, nk) or `"fir"` (lead, lag), and `reverse`.
+    #[serde(flatten)]
+    pub structure: StructureSpec,
     #[serde(default)]
     pub target_band: TargetBand,
     /// Band of interest, Hz (thesis Figures 4.2-4.3: 0.9-1.85 Hz).
@@ -71,15 +66,6 @@ pub struct BankSpec {
 
 fn default_rate() -> f64 {
     20.0
-}
-fn ten() -> usize {
-    10
-}
-fn one() -> usize {
-    1
-}
-fn forty() -> usize {
-    40
 }
 fn thesis_band() -> [f64; 2] {
     [0.9, 1.85]
@@ -277,22 +263,23 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
             return Err(("step_m", format!("{step} m is outside {lo}..={hi} m")));
         }
     }
+    let st = &spec.structure;
+    // The bank's own budget (many fits at once), tighter than a single fit's.
     for (field, v, max) in [
-        ("na", spec.na, limits::ORDER),
-        ("nb", spec.nb, limits::ORDER),
-        ("nk", spec.nk, limits::LAG),
-        ("lead", spec.lead, limits::LAG),
-        ("lag", spec.lag, limits::LAG),
+        ("na", st.na, limits::ORDER),
+        ("nb", st.nb, limits::ORDER),
+        ("nk", st.nk, limits::LAG),
+        ("lead", st.lead, limits::LAG),
+        ("lag", st.lag, limits::LAG),
     ] {
         if v > max {
             return Err((field, format!("{v} is above {max}")));
         }
     }
-    let (field, max_lag, terms_per_input, own_terms) = match spec.structure.as_str() {
-        "arx" if spec.nb == 0 => return Err(("nb", "0: an ARX model needs at least one input term".into())),
-        "arx" => ("na/nb/nk", spec.na.max(spec.nk + spec.nb - 1), spec.nb, 3 * spec.na),
-        "fir" => ("lead/lag", spec.lead + spec.lag, spec.lead + spec.lag + 1, 0),
-        other => return Err(("structure", format!("`{other}`: use arx or fir"))),
+    let (field, max_lag, terms_per_input, own_terms) = match st.orders().map_err(|why| ("structure", why))? {
+        Orders::Arx { nb: 0, .. } => return Err(("nb", "0: an ARX model needs at least one input term".into())),
+        Orders::Arx { na, nb, nk } => ("na/nb/nk", na.max(nk + nb - 1), nb, 3 * na),
+        Orders::Fir { lead, lag } => ("lead/lag", lead + lag, lead + lag + 1, 0),
     };
     let lpv_factor = match spec.lpv {
         None => 1,
@@ -387,7 +374,47 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
             format!("{noise} is outside 0..={} ug/sqrt(Hz)", limits::NOISE_UG_RTHZ),
         ));
     }
+    // What every fit of the build will be asked, refused now rather than
+    // after the simulations: the fit's own ranges (`FitConfig::check`).
+    let lpv = spec.lpv.map(|[s, m]| (s, m));
+    for orders in [None, lpv] {
+        fit_config(spec, orders)
+            .map_err(|why| ("structure", why))?
+            .check_ref()
+            .map_err(|e| (fit_field(&e), e.to_string()))?;
+    }
     Ok(())
+}
+
+/// The fit of one grid point (`lpv_orders` None) or of the LPV model.
+fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>) -> Result<FitConfig, String> {
+    Ok(FitConfig {
+        from_m: Some(FIT_FROM_M),
+        rate_hz: Some(spec.sample_rate_hz),
+        step_m: spec.step_m,
+        target_band: spec.target_band,
+        stabilise: true,
+        lpv_orders,
+        ..spec.structure.fit_config(thesis_inputs(), thesis_outputs())?
+    })
+}
+
+/// The `[bank]` key a refusal of [`FitConfig::check`] is about.
+fn fit_field(e: &IdentError) -> &'static str {
+    match e {
+        IdentError::Param { flag, .. } => match flag.as_str() {
+            "--na" => "na",
+            "--nb" => "nb",
+            "--nk" => "nk",
+            "--lead" => "lead",
+            "--lag" => "lag",
+            "--rate" => "sample_rate_hz",
+            "--step-m" => "step_m",
+            "--lpv-speed-order" | "--lpv-mass-order" => "lpv",
+            _ => "structure",
+        },
+        _ => "structure",
+    }
 }
 
 /// One cell per grid point, bordered at the midpoints.
@@ -454,14 +481,6 @@ pub fn build_bank(
     .map_err(|(f, why)| field(f, why))?;
     let spec = spec;
     let track = scenario.track(line, 0)?;
-    let structure = if spec.structure == "arx" {
-        Structure::arx_scalar(3, 3, spec.na, spec.nb, spec.nk)
-    } else {
-        Structure::Fir {
-            lead: spec.lead,
-            lag: spec.lag,
-        }
-    };
     let (mi, si) = (spec.masses_kg.len() / 2, spec.speeds_mps.len() / 2);
     // A calibration run at one condition on a given track.
     let simulate_at =
@@ -492,21 +511,7 @@ pub fn build_bank(
         };
     let fit_recs =
         |recs: &[(String, crate::data::Recording)], lpv_orders: Option<(usize, usize)>| -> Result<Model, BuildError> {
-            let fc = FitConfig {
-                structure: structure.clone(),
-                inputs: thesis_inputs(),
-                outputs: thesis_outputs(),
-                reverse: spec.reverse,
-                from_m: Some(FIT_FROM_M),
-                to_m: None,
-                rate_hz: Some(spec.sample_rate_hz),
-                step_m: spec.step_m,
-                target_band: spec.target_band,
-                ridge: 0.0,
-                detrend: false,
-                stabilise: true,
-                lpv_orders,
-            };
+            let fc = fit_config(&spec, lpv_orders).map_err(BuildError::Invalid)?;
             Ok(fit(recs, &fc, backend)?)
         };
     // Every grid point that an axis study or a cell needs, fitted once.

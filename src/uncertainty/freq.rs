@@ -4,6 +4,10 @@
 //! system is solved per frequency. Expanding `A^{-1} B` into one high-order
 //! transfer function per channel (as the thesis's MATLAB script did, Appendix
 //! C) loses accuracy quickly with the order, so it is never done here.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use faer::{c64, Mat};
 

@@ -2,6 +2,11 @@
 //! responses of polynomial models, singular values, additive uncertainty
 //! `Delta = G_variant - G_nominal` against the maintenance standards, the
 //! singular value plot, and the design of a model bank over mass and speed.
+//!
+//! Layer: analysis (`band`, `bank`, `freq`, `plot`, `poly`, `report`,
+//! `svd`), plus two workflows kept beside it: `build` (`bank build`) and
+//! `refit` (`bank refit`). The analysis modules import `kernel`, `ident`,
+//! `data` and `assess` only.
 
 pub mod band;
 pub mod bank;

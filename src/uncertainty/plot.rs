@@ -1,6 +1,10 @@
 //! Singular value plot as hand-written SVG: every singular value of the
 //! nominal `G` and of each `Delta` over frequency on log-log axes (thesis
 //! Figures 4.4-4.5, which plot MATLAB `sigma`; here the frequency is in Hz).
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use std::fmt::Write as _;
 

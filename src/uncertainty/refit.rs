@@ -6,6 +6,11 @@
 //! evidence (the refit is no worse on its held-out runs) or when the caller
 //! accepts unvalidated refits; every other cell keeps its old file byte for
 //! byte.
+//!
+//! Layer: workflows (above the analysis layer, below the CLI). May import
+//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
+//! `uncertainty`; never the CLI.
+//! (It is a workflow kept beside the bank analysis it drives.)
 
 use super::bank::Bank;
 use crate::assess::validate::{validate, ValidateConfig};

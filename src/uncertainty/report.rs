@@ -1,6 +1,10 @@
 //! Additive uncertainty of variant models against a nominal one, evaluated at
 //! the worst frequency of the band of interest (thesis section 4.2, eqs.
 //! 4.3-4.5), and the report that `fleetgeom uncertainty --json` writes.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -12,6 +16,7 @@ use super::freq::{eval_checked_model, omega_of_hz, CMatrix};
 use super::poly::PolyModel;
 use super::svd::{singular_values, svd, ComplexSvd};
 use super::UncertaintyError;
+use crate::assess::validate::thesis_acceptable_mm;
 
 /// Uncertainty report (DESIGN.md contract).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -60,10 +65,11 @@ pub struct WorstCase {
 
 /// Maintenance standards of thesis Table 4.1: 4, 7 and 5 mm for the lateral
 /// (I_ll), vertical (I_vl) and level (I_e) irregularities.
+/// The values are those of [`thesis_acceptable_mm`], the one place they are written.
 pub fn thesis_standards_mm() -> BTreeMap<String, f64> {
-    [("I_ll", 4.0), ("I_vl", 7.0), ("I_e", 5.0)]
+    ["I_ll", "I_vl", "I_e"]
         .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
+        .filter_map(|k| Some((k.to_string(), thesis_acceptable_mm(k)?)))
         .collect()
 }
 

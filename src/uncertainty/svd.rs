@@ -1,5 +1,9 @@
 //! Singular value decomposition of complex matrices and singular values of a
 //! model over frequency (MATLAB `sigma`), via faer.
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};

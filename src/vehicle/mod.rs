@@ -1,5 +1,8 @@
 //! Rail vehicle: parameters and presets, multibody equations, wheel-rail
 //! contact, suspension elements, sensors, and the linearised model.
+//!
+//! Layer: physical models (the simulator's side, at the bottom beside the
+//! kernels). Imports `track` only; nothing of the estimator.
 
 mod model;
 mod modes;

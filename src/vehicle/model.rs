@@ -7,6 +7,10 @@
 //! static sag of every spring is part of the solution; suspension moments use
 //! the rotated attachment arm, which gives the usual gravitational (M g h)
 //! roll and pitch stiffness of a body on springs below its centre of mass.
+//!
+//! Layer: physical models (`vehicle`, `track`, `sim` sit beside the kernels
+//! at the bottom: the simulator, not the estimator). May import `track` and
+//! the rest of `vehicle`; not `ident` or anything above (tests excepted).
 
 use super::params::{ContactModel, Damper, VehicleParams};
 use super::VehicleError;
@@ -584,7 +588,7 @@ impl Model {
                 }
             }
             let mut rhs: Vec<f64> = r0.iter().map(|v| -v).collect();
-            solve_dense(&mut jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
+            solve_dense(&jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
             // Backtracking keeps Newton from cycling where creep saturates.
             let norm = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
             let n0 = norm(&r0);
@@ -635,35 +639,18 @@ impl Model {
     }
 }
 
-/// Gaussian elimination with partial pivoting; `None` if singular.
-fn solve_dense(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
-    for k in 0..n {
-        let p = (k..n).max_by(|&i, &j| a[i * n + k].abs().total_cmp(&a[j * n + k].abs()))?;
-        if a[p * n + k].abs() < 1e-300 {
-            return None;
-        }
-        if p != k {
-            for c in 0..n {
-                a.swap(k * n + c, p * n + c);
-            }
-            b.swap(k, p);
-        }
-        for i in k + 1..n {
-            let m = a[i * n + k] / a[k * n + k];
-            if m != 0.0 {
-                for c in k..n {
-                    a[i * n + c] -= m * a[k * n + c];
-                }
-                b[i] -= m * b[k];
-            }
-        }
+/// Solves `a x = b` (`a` row-major n x n) by faer's LU with partial
+/// pivoting, leaving `x` in `b`; `None` if a pivot vanishes (singular).
+fn solve_dense(a: &[f64], b: &mut [f64], n: usize) -> Option<()> {
+    use faer::linalg::solvers::Solve;
+    let lu = faer::Mat::<f64>::from_fn(n, n, |i, j| a[i * n + j]).partial_piv_lu();
+    let u = lu.U();
+    if (0..n).any(|k| !(u[(k, k)].abs() >= 1e-300)) {
+        return None;
     }
-    for k in (0..n).rev() {
-        let mut acc = b[k];
-        for c in k + 1..n {
-            acc -= a[k * n + c] * b[c];
-        }
-        b[k] = acc / a[k * n + k];
+    let x = lu.solve(faer::Mat::<f64>::from_fn(n, 1, |i, _| b[i]));
+    for (i, v) in b.iter_mut().enumerate() {
+        *v = x[(i, 0)];
     }
     Some(())
 }
@@ -672,6 +659,27 @@ fn solve_dense(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
 mod tests {
     use super::*;
     use crate::vehicle::preset;
+
+    #[test]
+    fn dense_solve_recovers_a_known_solution_and_refuses_a_singular_system() {
+        // A non-symmetric system that needs row exchanges (zero leading
+        // pivot), with the solution x = (1, -2, 3, 0.5) chosen first.
+        let a = [
+            0.0, 2.0, 1.0, -1.0, //
+            4.0, 1.0, 0.0, 2.0, //
+            -2.0, 3.0, 5.0, 1.0, //
+            1.0, 0.0, -3.0, 6.0,
+        ];
+        let x = [1.0, -2.0, 3.0, 0.5];
+        let mut b: Vec<f64> = (0..4).map(|i| (0..4).map(|j| a[i * 4 + j] * x[j]).sum()).collect();
+        solve_dense(&a, &mut b, 4).expect("regular");
+        for (got, want) in b.iter().zip(x) {
+            assert!((got - want).abs() < 1e-13, "{got} vs {want}");
+        }
+        // Second row twice the first: elimination leaves an exact zero pivot.
+        let singular = [1.0, 2.0, 2.0, 4.0];
+        assert!(solve_dense(&singular, &mut [1.0, 2.0], 2).is_none());
+    }
 
     #[test]
     fn static_sag_matches_hand_calculation() {

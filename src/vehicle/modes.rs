@@ -1,4 +1,8 @@
 //! Linearised model: eigenmodes and the hunting (critical) speed.
+//!
+//! Layer: physical models (`vehicle`, `track`, `sim` sit beside the kernels
+//! at the bottom: the simulator, not the estimator). May import `track` and
+//! the rest of `vehicle`; not `ident` or anything above (tests excepted).
 
 use faer::Mat;
 

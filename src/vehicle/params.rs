@@ -1,4 +1,8 @@
 //! Vehicle parameters (all SI) and the built-in presets.
+//!
+//! Layer: physical models (`vehicle`, `track`, `sim` sit beside the kernels
+//! at the bottom: the simulator, not the estimator). May import `track` and
+//! the rest of `vehicle`; not `ident` or anything above (tests excepted).
 
 use serde::{Deserialize, Serialize};
 

@@ -1,5 +1,9 @@
 //! Floor accelerometers: where they sit, what they measure, and their
 //! anti-alias filter.
+//!
+//! Layer: physical models (`vehicle`, `track`, `sim` sit beside the kernels
+//! at the bottom: the simulator, not the estimator). May import `track` and
+//! the rest of `vehicle`; not `ident` or anything above (tests excepted).
 
 use serde::{Deserialize, Serialize};
 
