@@ -5,6 +5,10 @@
 //! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use super::input_terms::input_terms;
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::evd::{evd_real, evd_scratch, ComputeEigenvectors};
+use faer::Par;
 use rayon::prelude::*;
 
 /// Largest companion matrix of the stability check, outputs x na: its
@@ -102,10 +106,29 @@ impl Poly {
                 0.0
             }
         });
-        match comp.eigenvalues() {
-            Ok(ev) => ev
-                .iter()
-                .map(|z| (z.re * z.re + z.im * z.im).sqrt())
+        // Sequential, passed explicitly: faer's global setting is left alone.
+        let par = Par::Seq;
+        let (mut re, mut im) = (Diag::<f64>::zeros(dim), Diag::<f64>::zeros(dim));
+        let mut mem = MemBuffer::new(evd_scratch::<f64>(
+            dim,
+            ComputeEigenvectors::No,
+            ComputeEigenvectors::No,
+            par,
+            Default::default(),
+        ));
+        let done = evd_real(
+            comp.as_ref(),
+            re.as_mut(),
+            im.as_mut(),
+            None,
+            None,
+            par,
+            MemStack::new(&mut mem),
+            Default::default(),
+        );
+        match done {
+            Ok(_) => (0..dim)
+                .map(|k| (re[k] * re[k] + im[k] * im[k]).sqrt())
                 .fold(0.0, f64::max),
             Err(_) => f64::INFINITY,
         }

@@ -588,7 +588,7 @@ impl Model {
                 }
             }
             let mut rhs: Vec<f64> = r0.iter().map(|v| -v).collect();
-            solve_dense(&jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
+            solve_dense(&mut jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
             // Backtracking keeps Newton from cycling where creep saturates.
             let norm = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
             let n0 = norm(&r0);
@@ -639,18 +639,35 @@ impl Model {
     }
 }
 
-/// Solves `a x = b` (`a` row-major n x n) by faer's LU with partial
-/// pivoting, leaving `x` in `b`; `None` if a pivot vanishes (singular).
-fn solve_dense(a: &[f64], b: &mut [f64], n: usize) -> Option<()> {
-    use faer::linalg::solvers::Solve;
-    let lu = faer::Mat::<f64>::from_fn(n, n, |i, j| a[i * n + j]).partial_piv_lu();
-    let u = lu.U();
-    if (0..n).any(|k| !(u[(k, k)].abs() >= 1e-300)) {
-        return None;
+/// Gaussian elimination with partial pivoting; `None` if singular.
+fn solve_dense(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
+    for k in 0..n {
+        let p = (k..n).max_by(|&i, &j| a[i * n + k].abs().total_cmp(&a[j * n + k].abs()))?;
+        if a[p * n + k].abs() < 1e-300 {
+            return None;
+        }
+        if p != k {
+            for c in 0..n {
+                a.swap(k * n + c, p * n + c);
+            }
+            b.swap(k, p);
+        }
+        for i in k + 1..n {
+            let m = a[i * n + k] / a[k * n + k];
+            if m != 0.0 {
+                for c in k..n {
+                    a[i * n + c] -= m * a[k * n + c];
+                }
+                b[i] -= m * b[k];
+            }
+        }
     }
-    let x = lu.solve(faer::Mat::<f64>::from_fn(n, 1, |i, _| b[i]));
-    for (i, v) in b.iter_mut().enumerate() {
-        *v = x[(i, 0)];
+    for k in (0..n).rev() {
+        let mut acc = b[k];
+        for c in k + 1..n {
+            acc -= a[k * n + c] * b[c];
+        }
+        b[k] = acc / a[k * n + k];
     }
     Some(())
 }
@@ -672,13 +689,13 @@ mod tests {
         ];
         let x = [1.0, -2.0, 3.0, 0.5];
         let mut b: Vec<f64> = (0..4).map(|i| (0..4).map(|j| a[i * 4 + j] * x[j]).sum()).collect();
-        solve_dense(&a, &mut b, 4).expect("regular");
+        solve_dense(&mut a.clone(), &mut b, 4).expect("regular");
         for (got, want) in b.iter().zip(x) {
             assert!((got - want).abs() < 1e-13, "{got} vs {want}");
         }
         // Second row twice the first: elimination leaves an exact zero pivot.
         let singular = [1.0, 2.0, 2.0, 4.0];
-        assert!(solve_dense(&singular, &mut [1.0, 2.0], 2).is_none());
+        assert!(solve_dense(&mut singular.clone(), &mut [1.0, 2.0], 2).is_none());
     }
 
     #[test]
