@@ -1,9 +1,13 @@
 //! Applying a model to a recording: the estimate of the irregularities under
 //! the leading wheelset, with samples the model cannot estimate left null.
+//!
+//! Layer: identification (above `kernel` and `compute`, below the analysis
+//! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
+//! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
 use super::channels::Output;
-use super::fit::{prepare, Prepared, MIN_SPEED_MPS};
 use super::model::Model;
+use super::prepare::{prepare, Prepared, MIN_SPEED_MPS};
 use super::structure::Structure;
 use super::IdentError;
 use crate::compute::{Backend, BankModel, CpuBackend};

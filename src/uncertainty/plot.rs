@@ -1,6 +1,10 @@
 //! Singular value plot as hand-written SVG: every singular value of the
 //! nominal `G` and of each `Delta` over frequency on log-log axes (thesis
 //! Figures 4.4-4.5, which plot MATLAB `sigma`; here the frequency is in Hz).
+//!
+//! Layer: analysis (above `ident`). May import `kernel`, `ident`, `data`,
+//! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
+//! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use std::fmt::Write as _;
 
@@ -253,14 +257,17 @@ pub fn sigma_plot_svg(curves: &[SigmaCurves], band_hz: Option<(f64, f64)>, title
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernel::Poly;
 
     fn fir_gain(g: f64) -> PolyModel {
         PolyModel {
-            ny: 1,
-            nu: 1,
-            a: vec![],
-            b: vec![vec![g]],
-            b_first_lag: 0,
+            poly: Poly {
+                ny: 1,
+                nu: 1,
+                a: vec![],
+                b: vec![vec![g]],
+                b_first_lag: 0,
+            },
             sample_rate_hz: 100.0,
             output_names: vec!["I_ll".into()],
             input_names: vec!["a".into()],

@@ -6,6 +6,11 @@
 //! evidence (the refit is no worse on its held-out runs) or when the caller
 //! accepts unvalidated refits; every other cell keeps its old file byte for
 //! byte.
+//!
+//! Layer: workflows (above the analysis layer, below the CLI). May import
+//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
+//! `uncertainty`; never the CLI.
+//! (It is a workflow kept beside the bank analysis it drives.)
 
 use super::bank::Bank;
 use crate::assess::validate::{validate, ValidateConfig};
@@ -14,8 +19,8 @@ use crate::data::outputs::FolderKind;
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording};
 use crate::ident::fit::{prepare, solve_designs, MIN_SPEED_MPS};
-use crate::ident::gram::LagGram;
 use crate::ident::Model;
+use crate::kernel::LagGram;
 use rayon::prelude::*;
 use serde::{Serialize, Serializer};
 use std::path::{Path, PathBuf};

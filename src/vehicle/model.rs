@@ -7,6 +7,10 @@
 //! static sag of every spring is part of the solution; suspension moments use
 //! the rotated attachment arm, which gives the usual gravitational (M g h)
 //! roll and pitch stiffness of a body on springs below its centre of mass.
+//!
+//! Layer: physical models (`vehicle`, `track`, `sim` sit beside the kernels
+//! at the bottom: the simulator, not the estimator). May import `track` and
+//! the rest of `vehicle`; not `ident` or anything above (tests excepted).
 
 use super::params::{ContactModel, Damper, VehicleParams};
 use super::VehicleError;
@@ -672,6 +676,27 @@ fn solve_dense(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
 mod tests {
     use super::*;
     use crate::vehicle::preset;
+
+    #[test]
+    fn dense_solve_recovers_a_known_solution_and_refuses_a_singular_system() {
+        // A non-symmetric system that needs row exchanges (zero leading
+        // pivot), with the solution x = (1, -2, 3, 0.5) chosen first.
+        let a = [
+            0.0, 2.0, 1.0, -1.0, //
+            4.0, 1.0, 0.0, 2.0, //
+            -2.0, 3.0, 5.0, 1.0, //
+            1.0, 0.0, -3.0, 6.0,
+        ];
+        let x = [1.0, -2.0, 3.0, 0.5];
+        let mut b: Vec<f64> = (0..4).map(|i| (0..4).map(|j| a[i * 4 + j] * x[j]).sum()).collect();
+        solve_dense(&mut a.clone(), &mut b, 4).expect("regular");
+        for (got, want) in b.iter().zip(x) {
+            assert!((got - want).abs() < 1e-13, "{got} vs {want}");
+        }
+        // Second row twice the first: elimination leaves an exact zero pivot.
+        let singular = [1.0, 2.0, 2.0, 4.0];
+        assert!(solve_dense(&mut singular.clone(), &mut [1.0, 2.0], 2).is_none());
+    }
 
     #[test]
     fn static_sag_matches_hand_calculation() {
