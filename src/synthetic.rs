@@ -1,8 +1,9 @@
 //! Seeded synthetic data for tests and benchmarks: a stable MIMO ARX
 //! system with its simulated outputs, and random stable SISO recurrences.
-//! Layer: kernels (it uses only `ident::Poly`'s simulation and `rng`).
+//! Layer: identification (it builds `ident::Segment`s from a kernel `Poly`).
 
-use crate::ident::{Poly, Segment};
+use crate::ident::Segment;
+use crate::kernel::Poly;
 use crate::rng::Rng;
 
 /// Data of the reference benchmark shape: a stable 3 x 3 ARX(10, 10, 1)
@@ -27,7 +28,7 @@ pub fn arx_data(n: usize, seed: u64) -> Segment {
 }
 
 /// A random stable SISO recurrence of order `order` (poles inside 0.95).
-pub fn stable_siso(order: usize, r: &mut Rng) -> crate::ident::bank::Siso {
+pub fn stable_siso(order: usize, r: &mut Rng) -> crate::kernel::siso_bank::Siso {
     // Multiply out prod (1 - p z^-1) over real poles and conjugate pairs.
     let mut a = vec![1.0f64];
     let mut k = 0;
@@ -49,7 +50,7 @@ pub fn stable_siso(order: usize, r: &mut Rng) -> crate::ident::bank::Siso {
         }
         a = next;
     }
-    crate::ident::bank::Siso {
+    crate::kernel::siso_bank::Siso {
         a: a[1..].to_vec(),
         b: (0..=order).map(|_| r.normal()).collect(),
         first_lag: 0,

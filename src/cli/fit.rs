@@ -1,12 +1,12 @@
 //! `fleetgeom fit`: identify one inverse model from recordings with truth.
 
-use super::{parse_pair, report_failures, usage, DeviceArg, Globals};
+use super::{choice, parse_pair, report_failures, usage, DeviceArg, Globals};
 use anyhow::{Context, Result};
 use clap::Args;
 use fleetgeom::batch::{expand_paths, run_each};
 use fleetgeom::data::outputs::Inputs;
 use fleetgeom::data::{read_recording, Projection};
-use fleetgeom::ident::fit::FitConfig;
+use fleetgeom::ident::config::{self, FitConfig};
 use fleetgeom::ident::order::Criterion;
 use fleetgeom::ident::{self, InputExpr, Output, Structure, TargetBand};
 use std::path::PathBuf;
@@ -25,24 +25,25 @@ pub struct FitArgs {
     #[arg(long, value_enum, default_value_t = StructureKind::Arx)]
     structure: StructureKind,
     /// ARX output order (lags of every output in every equation).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = config::THESIS_NA)]
     na: usize,
     /// ARX input order (number of input lags per input).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = config::THESIS_NB)]
     nb: usize,
     /// ARX input delay: leading zeros of B (1 makes the first input term u(t-1)).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = config::THESIS_NK)]
     nk: usize,
     /// Choose na = nb in A..B by --criterion instead of fixing them, e.g. 2..20.
     #[arg(long, value_name = "A..B")]
     orders: Option<String>,
-    #[arg(long, value_enum, default_value_t = Criterion::Saturation)]
+    /// How --orders chooses: saturation (the thesis's 1 % rule), validation, aic or mdl.
+    #[arg(long, default_value = "saturation", value_parser = choice::<Criterion>(&Criterion::NAMES))]
     criterion: Criterion,
     /// FIR look-ahead in samples.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = config::DEFAULT_FIR_LEAD)]
     lead: usize,
     /// FIR look-behind in samples.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = config::DEFAULT_FIR_LAG)]
     lag: usize,
     /// Fit and apply on time-reversed data (thesis 3.2.1), making the inverse causal.
     #[arg(long)]
@@ -62,7 +63,7 @@ pub struct FitArgs {
     #[arg(long)]
     step_m: Option<f64>,
     /// Fit the raw irregularity, or its EN 13848 D1 (3-25 m) or D1+D2 (3-70 m) band.
-    #[arg(long, value_enum, default_value_t = TargetBand::Raw)]
+    #[arg(long, default_value = "raw", value_parser = choice::<TargetBand>(&TargetBand::NAMES))]
     target_band: TargetBand,
     /// Ridge: adds L x rows to the diagonal of the standardised normal matrix.
     #[arg(long, default_value_t = 0.0)]
@@ -165,7 +166,10 @@ pub fn run(a: FitArgs, g: &Globals) -> Result<()> {
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();
     if let Some((lo, hi)) = orders {
-        let table = order_table(&recs, &cfg, lo, hi, a.nk, a.criterion, memory_limit)?;
+        let table = ident::order::select_order_for(&recs, &cfg, lo, hi, a.nk, a.criterion, memory_limit)?;
+        if table.criterion != a.criterion {
+            eprintln!("note: no data outside the training window; choosing by saturation instead of validation loss");
+        }
         println!("order  params  train loss   valid loss          AIC          MDL");
         for row in &table.rows {
             let mark = if row.order == table.chosen { " <" } else { "" };
@@ -206,46 +210,4 @@ pub fn run(a: FitArgs, g: &Globals) -> Result<()> {
         }
     );
     Ok(())
-}
-
-/// Prepares training and validation segments (outside the training window)
-/// and scores the nested orders.
-fn order_table(
-    recs: &[(String, fleetgeom::data::Recording)],
-    cfg: &FitConfig,
-    lo: usize,
-    hi: usize,
-    nk: usize,
-    criterion: Criterion,
-    memory_limit: u64,
-) -> Result<ident::order::OrderTable> {
-    use fleetgeom::ident::fit::{prepare_training_within, segments_of};
-    let mut train = Vec::new();
-    let mut valid = Vec::new();
-    for p in prepare_training_within(recs, cfg, memory_limit)?.1 {
-        train.extend(segments_of(&p, cfg.from_m, cfg.to_m, cfg.detrend));
-        if cfg.from_m.is_some() || cfg.to_m.is_some() {
-            valid.extend(segments_of(&p, None, cfg.from_m, cfg.detrend));
-            valid.extend(segments_of(&p, cfg.to_m, None, cfg.detrend));
-        }
-    }
-    if cfg.reverse {
-        train = train.into_iter().map(ident::Segment::reversed).collect();
-        valid = valid.into_iter().map(ident::Segment::reversed).collect();
-    }
-    let criterion = if criterion == Criterion::Validation && valid.is_empty() {
-        eprintln!("note: no data outside the training window; choosing by saturation instead of validation loss");
-        Criterion::Saturation
-    } else {
-        criterion
-    };
-    Ok(ident::order::select_arx_order_within(
-        &train,
-        &valid,
-        lo,
-        hi,
-        nk,
-        criterion,
-        memory_limit,
-    )?)
 }

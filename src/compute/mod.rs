@@ -20,8 +20,8 @@ pub use gpu::{ar_l1_gain, gpu_filter_admits, GpuBackend, GPU_MAX_AR_GAIN};
 // The lagged Gram and the polynomial model the backends compute with: kernel
 // types that still live in `ident`. When they move down, repoint these two
 // lines; `cpu` and `gpu` import them from here.
-use crate::ident::gram::LagGram;
-use crate::ident::Poly;
+use crate::kernel::LagGram;
+use crate::kernel::Poly;
 
 use rayon::prelude::*;
 

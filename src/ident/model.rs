@@ -30,7 +30,7 @@ pub const MODEL_FORMAT: &str = "fleetgeom-model/1";
 
 /// What the outputs were fitted to: the raw irregularity, or its EN 13848
 /// band-passed part (wavelengths a car body cannot feel are not estimable).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum TargetBand {
     #[default]
@@ -40,12 +40,27 @@ pub enum TargetBand {
 }
 
 impl TargetBand {
+    /// The names `fit --target-band` takes (the serde names).
+    pub const NAMES: [&'static str; 3] = ["raw", "d1", "d1d2"];
+
     /// Wavelength range in m, None for raw.
     pub fn wavelengths(self) -> Option<(f64, f64)> {
         match self {
             TargetBand::Raw => None,
             TargetBand::D1 => Some((3.0, 25.0)),
             TargetBand::D1d2 => Some((3.0, 70.0)),
+        }
+    }
+}
+
+impl std::str::FromStr for TargetBand {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "raw" => Ok(TargetBand::Raw),
+            "d1" => Ok(TargetBand::D1),
+            "d1d2" => Ok(TargetBand::D1d2),
+            _ => Err(format!("unknown target band `{s}` (known: {})", Self::NAMES.join(", "))),
         }
     }
 }

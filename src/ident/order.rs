@@ -16,7 +16,7 @@ use crate::compute::CpuBackend;
 use crate::kernel::LagGram;
 use serde::Serialize;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Criterion {
     /// Lowest one-step loss on the validation segments.
@@ -29,6 +29,24 @@ pub enum Criterion {
     /// less than 1 %.
     #[default]
     Saturation,
+}
+
+impl Criterion {
+    /// The names `fit --criterion` takes (the serde names).
+    pub const NAMES: [&'static str; 4] = ["validation", "aic", "mdl", "saturation"];
+}
+
+impl std::str::FromStr for Criterion {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "validation" => Ok(Criterion::Validation),
+            "aic" => Ok(Criterion::Aic),
+            "mdl" => Ok(Criterion::Mdl),
+            "saturation" => Ok(Criterion::Saturation),
+            _ => Err(format!("unknown criterion `{s}` (known: {})", Self::NAMES.join(", "))),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -87,6 +105,41 @@ pub fn select_arx_order(
     criterion: Criterion,
 ) -> Result<OrderTable, IdentError> {
     select_arx_order_within(training, validation, lo, hi, nk, criterion, memory_limit_bytes(None))
+}
+
+/// Chooses na = nb in `lo..=hi` for recordings and a fit configuration:
+/// trains inside the configuration's chainage window and validates on the
+/// data outside it. With no data outside the window, validation falls back
+/// to saturation (the returned table's `criterion` says which was used).
+pub fn select_order_for(
+    recordings: &[(String, crate::data::Recording)],
+    cfg: &super::FitConfig,
+    lo: usize,
+    hi: usize,
+    nk: usize,
+    criterion: Criterion,
+    memory_limit: u64,
+) -> Result<OrderTable, IdentError> {
+    use super::prepare::{prepare_training_within, segments_of};
+    let mut train = Vec::new();
+    let mut valid = Vec::new();
+    for p in prepare_training_within(recordings, cfg, memory_limit)?.1 {
+        train.extend(segments_of(&p, cfg.from_m, cfg.to_m, cfg.detrend));
+        if cfg.from_m.is_some() || cfg.to_m.is_some() {
+            valid.extend(segments_of(&p, None, cfg.from_m, cfg.detrend));
+            valid.extend(segments_of(&p, cfg.to_m, None, cfg.detrend));
+        }
+    }
+    if cfg.reverse {
+        train = train.into_iter().map(Segment::reversed).collect();
+        valid = valid.into_iter().map(Segment::reversed).collect();
+    }
+    let criterion = if criterion == Criterion::Validation && valid.is_empty() {
+        Criterion::Saturation
+    } else {
+        criterion
+    };
+    select_arx_order_within(&train, &valid, lo, hi, nk, criterion, memory_limit)
 }
 
 /// [`select_arx_order`] within `memory_limit` bytes. Before any Gram is
