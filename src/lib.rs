@@ -6,15 +6,16 @@
 //! `uncertainty` and `report` judge the models and the track.
 //!
 //! Layers, bottom to top (a module imports only from its own layer and
-//! the ones below): kernels (`simd`, `kernel`: Gram, polynomial filters,
-//! SISO banks) -> compute backends (`compute`, `gpu`) -> identification
-//! (`ident`) -> analysis (`assess`, `uncertainty`, `report`) -> workflows
-//! (`nightly`, `accuracy`, `bank build`/`refit`) -> the CLI (`main.rs`).
-//! The simulator (`vehicle`, `track`, `sim`) and the file formats (`data`)
-//! sit at the bottom beside the kernels.
+//! the ones below; `tests/layers.rs` checks it): data (`data`, `rng`,
+//! `batch`) -> domain (`track`, `vehicle`, `sim`) -> kernels (`simd`,
+//! `kernel`) -> compute backends (`compute`, `gpu`) -> identification
+//! (`ident`, `synthetic`) -> analysis (`assess`, `uncertainty`, `report`) ->
+//! workflows (`nightly`, `accuracy`, `banks`); the binary's `cli` sits on
+//! top. `docs/ARCHITECTURE.md` says where a new piece goes.
 
 pub mod accuracy;
 pub mod assess;
+pub mod banks;
 pub mod batch;
 pub mod compute;
 pub mod data;

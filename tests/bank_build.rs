@@ -4,8 +4,8 @@
 //! `[bank]` table or output is refused before any simulation, naming the
 //! scenario file and the field, and nothing of the user's is touched.
 
+use fleetgeom::banks::build::{build_bank, BuildError};
 use fleetgeom::compute::CpuBackend;
-use fleetgeom::uncertainty::build::{build_bank, BuildError};
 use fleetgeom::uncertainty::Bank;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

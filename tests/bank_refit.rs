@@ -6,13 +6,13 @@
 //! matrices, and an estimate names the bank and the cell model behind it.
 //! Bad shares and outputs that are not banks are refused before any work.
 
+use fleetgeom::banks::refit::{cell_grams, load_bank, refit, RefitError, RefitOptions, Verdict};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{write_to_fleet, Recording, Track};
 use fleetgeom::ident::fit::FitConfig;
 use fleetgeom::ident::{fit, Structure};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
-use fleetgeom::uncertainty::refit::{cell_grams, load_bank, refit, RefitError, RefitOptions, Verdict};
 use fleetgeom::uncertainty::{Bank, BankCell, BankKind};
 use fleetgeom::vehicle::{preset, VehicleParams};
 use std::collections::BTreeMap;

@@ -762,14 +762,14 @@ fn bank_readers_survive_damage() {
     let base = json_tree(&serde_json::to_string(&bank).unwrap());
     let file = dir.path().join("bank.json");
     std::fs::write(&file, serde_json::to_string(&bank).unwrap()).unwrap();
-    fleetgeom::uncertainty::refit::load_bank(dir.path()).unwrap();
+    fleetgeom::banks::refit::load_bank(dir.path()).unwrap();
     fleetgeom::nightly::select::LoadedBank::load(dir.path()).unwrap();
     run_reader(
         "bank.json",
         |rng| Some(text_case(rng, &base, false, &file)),
         || {
             vec![
-                outcome(fleetgeom::uncertainty::refit::load_bank(dir.path())),
+                outcome(fleetgeom::banks::refit::load_bank(dir.path())),
                 outcome(fleetgeom::nightly::select::LoadedBank::load(dir.path())),
             ]
         },

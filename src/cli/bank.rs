@@ -59,7 +59,7 @@ pub fn run(c: BankCommand, g: &Globals) -> Result<()> {
             accept_unvalidated,
             device,
         } => {
-            let opts = fleetgeom::uncertainty::refit::RefitOptions {
+            let opts = fleetgeom::banks::refit::RefitOptions {
                 holdout,
                 seed,
                 dry_run,
@@ -75,7 +75,7 @@ fn build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result
     let backend = device.open()?;
     let pb = fleetgeom::batch::progress(0, "calibrating", quiet);
     let started = std::time::Instant::now();
-    let rep = fleetgeom::uncertainty::build::build_bank(scenario, out, backend.as_ref(), &|run| {
+    let rep = fleetgeom::banks::build::build_bank(scenario, out, backend.as_ref(), &|run| {
         pb.inc(1);
         pb.set_message(run.to_string());
     })?;
@@ -131,7 +131,7 @@ fn refit(
     fleet: &Path,
     bank: &Path,
     out: &Path,
-    opts: &fleetgeom::uncertainty::refit::RefitOptions,
+    opts: &fleetgeom::banks::refit::RefitOptions,
     device: &DeviceArg,
 ) -> Result<()> {
     let (holdout, dry_run) = (opts.holdout, opts.dry_run);
@@ -140,7 +140,7 @@ fn refit(
         Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
     }
     let backend = device.open()?;
-    let rep = fleetgeom::uncertainty::refit::refit(fleet, bank, out, opts, backend.as_ref())?;
+    let rep = fleetgeom::banks::refit::refit(fleet, bank, out, opts, backend.as_ref())?;
     for (file, why) in &rep.skipped {
         eprintln!("skipped {file}: {}", one_line(why));
     }

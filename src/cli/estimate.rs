@@ -53,7 +53,7 @@ pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
     // A model file, or a bank folder whose cell is chosen per recording by
     // its mass and mean speed.
     let (models, bank): (Vec<(String, Model)>, Option<fleetgeom::uncertainty::Bank>) = if a.model.is_dir() {
-        let lb = fleetgeom::uncertainty::refit::load_bank(&a.model)?;
+        let lb = fleetgeom::banks::refit::load_bank(&a.model)?;
         let names = lb
             .bank
             .cells

@@ -410,9 +410,9 @@ pub fn backend_cases(
 /// backend: km of recordings per second for the whole night, and samples
 /// per second for the refit's one-pass per-cell Grams.
 pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::compute::Backend]) -> Vec<Case> {
+    use fleetgeom::banks::refit::{cell_grams, load_bank};
     use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
     use fleetgeom::nightly::{nightly_throughput, NightlyConfig, NightlyParams};
-    use fleetgeom::uncertainty::refit::{cell_grams, load_bank};
     let mut cases = Vec::new();
     let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
         return cases;

@@ -6,10 +6,11 @@
 //! single pass's.
 //!
 //! Layer: workflows (nightly). It drives the other workflows end to end: may import the
-//! simulator, the bank builder (`uncertainty::build`), the data layer and
+//! simulator, the bank builder (`banks::build`), the data layer and
 //! the nightly job; nothing above (the CLI calls it).
 
 use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
+use crate::banks::build::build_bank;
 use crate::compute::Backend;
 use crate::data::outputs::{check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::resample::interp;
@@ -17,7 +18,6 @@ use crate::data::table::Table;
 use crate::data::{read_track, FleetFilter};
 use crate::sim::scenario::{check_fleet_folder, generate, Scenario};
 use crate::track::{en_band, Band, Defect as Planted};
-use crate::uncertainty::build::build_bank;
 use std::path::{Path, PathBuf};
 
 /// The demo scenario, shipped in the repository.
@@ -34,7 +34,7 @@ pub enum DemoError {
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),
     #[error(transparent)]
-    Build(#[from] crate::uncertainty::build::BuildError),
+    Build(#[from] crate::banks::build::BuildError),
     #[error(transparent)]
     Nightly(#[from] NightlyError),
     #[error(transparent)]

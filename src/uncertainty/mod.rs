@@ -3,18 +3,14 @@
 //! `Delta = G_variant - G_nominal` against the maintenance standards, the
 //! singular value plot, and the design of a model bank over mass and speed.
 //!
-//! Layer: analysis (`band`, `bank`, `freq`, `plot`, `poly`, `report`,
-//! `svd`), plus two workflows kept beside it: `build` (`bank build`) and
-//! `refit` (`bank refit`). The analysis modules import `kernel`, `ident`,
-//! `data` and `assess` only.
+//! Layer: analysis. Imports `kernel`, `ident`, `data` and `assess` only;
+//! the jobs that build and refit banks are in `crate::banks`.
 
 pub mod band;
 pub mod bank;
-pub mod build;
 pub mod freq;
 pub mod plot;
 pub mod poly;
-pub mod refit;
 pub mod report;
 pub mod svd;
 

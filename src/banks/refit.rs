@@ -7,12 +7,8 @@
 //! accepts unvalidated refits; every other cell keeps its old file byte for
 //! byte.
 //!
-//! Layer: workflows (above the analysis layer, below the CLI). May import
-//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
-//! `uncertainty`; never the CLI.
-//! (It is a workflow kept beside the bank analysis it drives.)
+//! Layer: workflows (see `crate::banks`).
 
-use super::bank::Bank;
 use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::{Backend, CellSegment};
 use crate::data::outputs::FolderKind;
@@ -21,6 +17,7 @@ use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording
 use crate::ident::fit::{prepare, solve_designs, MIN_SPEED_MPS};
 use crate::ident::Model;
 use crate::kernel::LagGram;
+use crate::uncertainty::bank::Bank;
 use rayon::prelude::*;
 use serde::{Serialize, Serializer};
 use std::path::{Path, PathBuf};
@@ -38,7 +35,7 @@ pub enum RefitError {
     #[error(transparent)]
     Ident(#[from] crate::ident::IdentError),
     #[error(transparent)]
-    Bank(#[from] super::bank::BankError),
+    Bank(#[from] crate::uncertainty::bank::BankError),
 }
 
 /// A bank as loaded: its cells and their models.

@@ -4,14 +4,8 @@
 //! conditions, and choose the fewest cells that cover the range (the
 //! thesis's Tables 4.4-4.5 procedure, automated).
 //!
-//! Layer: workflows (above the analysis layer, below the CLI). May import
-//! every layer below: `sim`, `kernel`, `compute`, `ident`, `assess`,
-//! `uncertainty`; never the CLI.
-//! (It is a workflow kept beside the bank analysis it drives.)
+//! Layer: workflows (see `crate::banks`).
 
-use super::bank::{select_cells, AxisCell, Bank};
-use super::report::{analyse, UncertaintyReport};
-use super::thesis_standards_mm;
 use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::outputs::{FolderKind, Inputs};
@@ -21,6 +15,9 @@ use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
 use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
+use crate::uncertainty::bank::{select_cells, AxisCell, Bank};
+use crate::uncertainty::report::{analyse, UncertaintyReport};
+use crate::uncertainty::thesis_standards_mm;
 use crate::vehicle::preset;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -88,9 +85,9 @@ pub enum BuildError {
     #[error(transparent)]
     Ident(#[from] crate::ident::IdentError),
     #[error(transparent)]
-    Uncertainty(#[from] super::UncertaintyError),
+    Uncertainty(#[from] crate::uncertainty::UncertaintyError),
     #[error(transparent)]
-    Bank(#[from] super::bank::BankError),
+    Bank(#[from] crate::uncertainty::bank::BankError),
     #[error(transparent)]
     Data(#[from] crate::data::DataError),
 }
@@ -538,7 +535,7 @@ pub fn build_bank(
             let mut ok = vec![vec![false; grid.len()]; grid.len()];
             let mut central = None;
             for a in 0..grid.len() {
-                let variants: Vec<(&str, &super::PolyModel)> =
+                let variants: Vec<(&str, &crate::uncertainty::PolyModel)> =
                     names.iter().map(|n| n.as_str()).zip(polys.iter()).collect();
                 let rep = analyse((&names[a], &polys[a]), &variants, band, &standards, 60)?;
                 for (b, v) in rep.variants.iter().enumerate() {
