@@ -3,7 +3,7 @@
 //! grid step, on time-domain signals `speed / sample_rate` (wavelengths are
 //! then speed / frequency).
 
-use super::fft::{fft_pow2, Complex};
+use super::fft;
 
 /// Width of each raised-cosine transition, in octaves of wavenumber, centred
 /// on the nominal band edge (gain 1/2 there). Gains are exactly 1 from a
@@ -122,19 +122,32 @@ pub fn band_pass(signal: &[f64], dx_m: f64, lo_wavelength_m: f64, hi_wavelength_
     } else {
         n
     };
+    // A power of two: rustfft's fastest lengths, and the grid the filter has
+    // always been sampled on.
     let m = (n + 2 * pad).next_power_of_two();
     let left = (m - n) / 2;
-    let mut buf: Vec<Complex> = (0..m)
-        .map(|j| Complex::new(odd_extension(signal, j as i64 - left as i64), 0.0))
-        .collect();
-    fft_pow2(&mut buf, false);
+    let mut buf: Vec<f64> = (0..m).map(|j| odd_extension(signal, j as i64 - left as i64)).collect();
+    let (forward, inverse) = (fft::real_forward(m), fft::real_inverse(m));
+    let mut spectrum = forward.make_output_vec();
+    let mut scratch = forward.make_scratch_vec();
+    scratch.resize(scratch.len().max(inverse.get_scratch_len()), fft::Complex64::default());
+    forward
+        .process_with_scratch(&mut buf, &mut spectrum, &mut scratch)
+        .expect("buffers sized by the plan");
     let df = 1.0 / (m as f64 * dx_m);
-    for (k, v) in buf.iter_mut().enumerate() {
-        let f = k.min(m - k) as f64 * df;
-        *v = v.scale(band_gain(f, f_lo, f_hi) / m as f64);
+    for (k, v) in spectrum.iter_mut().enumerate() {
+        *v *= band_gain(k as f64 * df, f_lo, f_hi) / m as f64;
     }
-    fft_pow2(&mut buf, true);
-    buf[left..left + n].iter().map(|z| z.re).collect()
+    // A real signal's DC and Nyquist bins are real; zero whatever rounding
+    // left in their imaginary parts, as the inverse requires.
+    spectrum[0].im = 0.0;
+    spectrum[m / 2].im = 0.0;
+    inverse
+        .process_with_scratch(&mut spectrum, &mut buf, &mut scratch)
+        .expect("buffers sized by the plan, real DC and Nyquist");
+    buf.truncate(left + n);
+    buf.drain(..left);
+    buf
 }
 
 /// The signal restricted to an EN 13848 band (see [`band_pass`]).
@@ -267,6 +280,65 @@ mod tests {
         assert!(band_pass(&[], dx, 3.0, 25.0).is_empty());
         let one = band_pass(&[2.0], dx, 3.0, 25.0);
         assert!(one.len() == 1 && one[0].abs() < 1e-12, "{one:?}");
+    }
+
+    /// The band-pass by its definition, with O(m^2) DFTs: extend, transform,
+    /// weight every bin k (and its mirror m - k) by the gain at its
+    /// wavenumber, transform back, cut out the signal.
+    fn naive_band_pass(x: &[f64], dx: f64, lo: f64, hi: f64) -> Vec<f64> {
+        let n = x.len();
+        let pad = (8.0 * hi * 2f64.powf(TRANSITION_OCTAVES / 2.0) / dx).ceil() as usize;
+        let m = (n + 2 * pad).next_power_of_two();
+        let left = (m - n) / 2;
+        let ext: Vec<f64> = (0..m).map(|j| odd_extension(x, j as i64 - left as i64)).collect();
+        let phase = |k: usize, j: usize| 2.0 * PI * ((k * j) % m) as f64 / m as f64;
+        let spectrum: Vec<(f64, f64)> = (0..m)
+            .map(|k| {
+                let g = band_gain(k.min(m - k) as f64 / (m as f64 * dx), 1.0 / hi, 1.0 / lo);
+                let (re, im) = ext.iter().enumerate().fold((0.0, 0.0), |(re, im), (j, v)| {
+                    (re + v * phase(k, j).cos(), im - v * phase(k, j).sin())
+                });
+                (g * re, g * im)
+            })
+            .collect();
+        (left..left + n)
+            .map(|j| {
+                let sum: f64 = spectrum
+                    .iter()
+                    .enumerate()
+                    .map(|(k, (re, im))| re * phase(k, j).cos() - im * phase(k, j).sin())
+                    .sum();
+                sum / m as f64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fft_band_pass_matches_the_naive_dft_definition() {
+        // 200 samples of noise at 0.25 m in D1: pads to m = 4096.
+        let dx = 0.25;
+        let mut r = crate::rng::Rng::new(12);
+        let x: Vec<f64> = (0..200).map(|_| r.normal()).collect();
+        let (lo, hi) = Band::D1.wavelengths();
+        let got = band_pass(&x, dx, lo, hi);
+        let want = naive_band_pass(&x, dx, lo, hi);
+        let err = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-10, "max difference {err}");
+    }
+
+    /// On a band edge the gain is exactly 1/2 (zero phase): a sine at 3 m or
+    /// 25 m comes out of D1 at half its amplitude, sample by sample.
+    #[test]
+    fn sine_on_a_band_edge_passes_at_half_gain() {
+        let dx = 0.25;
+        let n = 16_000;
+        for wl in [3.0, 25.0] {
+            let x = sine(n, dx, wl, 0.7);
+            let y = en_band(&x, dx, Band::D1);
+            let skip = (4.0 * 25.0 / dx) as usize;
+            let err = (skip..n - skip).map(|i| (y[i] - 0.5 * x[i]).abs()).fold(0.0, f64::max);
+            assert!(err < 0.01, "{wl} m: max error {err}");
+        }
     }
 
     /// Thesis 2.2.1: the 10 m versine of a 10 m sine is twice its amplitude,

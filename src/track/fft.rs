@@ -1,231 +1,216 @@
-//! Small FFT for the track module: iterative radix-2 for powers of two and
-//! Bluestein's chirp-z for other lengths, so the crate needs no FFT dependency.
+//! FFT plans for the track module, from the realfft and rustfft crates.
+//!
+//! Planning a transform (choosing its algorithm, computing its twiddle
+//! factors) costs about as much as running it, and the track module runs the
+//! same few lengths many times (the band-pass pads to powers of two, Welch
+//! repeats one segment length), so plans are kept in small caches keyed by
+//! length and shared by all threads (plans are immutable). Each cache holds
+//! plans whose lengths add up to at most [`CACHE_BUDGET`], evicting the least
+//! recently used, so a one-off huge transform (a long synthesis) does not pin
+//! its twiddles in memory for the life of the process.
+//!
+//! rustfft picks its kernels (AVX, SSE or scalar) for the CPU it runs on, so
+//! results are the same bytes run to run on one machine but may differ at
+//! rounding level between CPUs.
 
-use std::f64::consts::PI;
+use std::sync::{Arc, Mutex, MutexGuard};
 
-/// A complex number, just enough arithmetic for the transforms below.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub(crate) struct Complex {
-    pub re: f64,
-    pub im: f64,
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+use rustfft::{Fft, FftPlanner};
+
+pub(crate) use rustfft::num_complex::Complex64;
+
+/// Largest sum of the lengths of the plans one cache keeps: a plan's twiddles
+/// take about its length in complex numbers, so this bounds each cache near
+/// 256 MiB, far above the band-pass and Welch lengths of a night.
+const CACHE_BUDGET: usize = 1 << 24;
+
+/// Plans by length, least recently used first.
+struct PlanCache<P> {
+    budget: usize,
+    plans: Vec<(usize, P)>,
 }
 
-impl Complex {
-    pub fn new(re: f64, im: f64) -> Self {
-        Complex { re, im }
-    }
-
-    /// `e^{i theta}`.
-    pub fn cis(theta: f64) -> Self {
-        Complex::new(theta.cos(), theta.sin())
-    }
-
-    pub fn conj(self) -> Self {
-        Complex::new(self.re, -self.im)
-    }
-
-    pub fn norm_sqr(self) -> f64 {
-        self.re * self.re + self.im * self.im
-    }
-
-    pub fn scale(self, s: f64) -> Self {
-        Complex::new(self.re * s, self.im * s)
-    }
-}
-
-impl std::ops::Add for Complex {
-    type Output = Complex;
-    fn add(self, o: Complex) -> Complex {
-        Complex::new(self.re + o.re, self.im + o.im)
-    }
-}
-
-impl std::ops::Sub for Complex {
-    type Output = Complex;
-    fn sub(self, o: Complex) -> Complex {
-        Complex::new(self.re - o.re, self.im - o.im)
-    }
-}
-
-impl std::ops::Mul for Complex {
-    type Output = Complex;
-    fn mul(self, o: Complex) -> Complex {
-        Complex::new(self.re * o.re - self.im * o.im, self.re * o.im + self.im * o.re)
-    }
-}
-
-/// `(cos, sin)` of `2 pi k / n` for k < n / 2 (n a power of two), each
-/// computed directly, not by repeated multiplication, to keep round-off at
-/// machine precision for long transforms; only the first octant calls
-/// `cos` and `sin`, the rest follow by the circle's exact symmetries.
-fn unit_circle(n: usize) -> Vec<(f64, f64)> {
-    let (quarter, eighth) = (n / 4, n / 8);
-    let octant: Vec<(f64, f64)> = (0..=eighth)
-        .map(|k| {
-            let t = 2.0 * PI * k as f64 / n as f64;
-            (t.cos(), t.sin())
-        })
-        .collect();
-    // 0 <= k <= n / 4: reflect about the diagonal beyond the first octant.
-    let first_quadrant = |k: usize| {
-        if k <= eighth {
-            octant[k]
-        } else {
-            let (c, s) = octant[quarter - k];
-            (s, c)
-        }
-    };
-    (0..n / 2)
-        .map(|k| {
-            if k <= quarter {
-                first_quadrant(k)
-            } else {
-                let (c, s) = first_quadrant(n / 2 - k);
-                (-c, s)
-            }
-        })
-        .collect()
-}
-
-/// Unnormalised in-place transform of a power-of-two length:
-/// `X_k = sum_n x_n e^{-+ 2 pi i k n / N}` (minus sign forward, plus inverse).
-///
-/// # Panics
-/// If the length is not a power of two (an internal invariant of callers).
-pub(crate) fn fft_pow2(data: &mut [Complex], inverse: bool) {
-    let n = data.len();
-    if n <= 1 {
-        return;
-    }
-    assert!(n.is_power_of_two(), "fft_pow2 needs a power-of-two length");
-    let bits = n.trailing_zeros();
-    for i in 0..n {
-        let j = i.reverse_bits() >> (usize::BITS - bits);
-        if j > i {
-            data.swap(i, j);
+impl<P: Clone> PlanCache<P> {
+    const fn new(budget: usize) -> Self {
+        PlanCache {
+            budget,
+            plans: Vec::new(),
         }
     }
-    let sign = if inverse { 1.0 } else { -1.0 };
-    let twiddles: Vec<Complex> = unit_circle(n)
-        .into_iter()
-        .map(|(c, s)| Complex::new(c, sign * s))
-        .collect();
-    let mut len = 2;
-    while len <= n {
-        let half = len / 2;
-        let stride = n / len;
-        for start in (0..n).step_by(len) {
-            for k in 0..half {
-                let w = twiddles[k * stride];
-                let a = data[start + k];
-                let b = data[start + k + half] * w;
-                data[start + k] = a + b;
-                data[start + k + half] = a - b;
-            }
+
+    /// The cached plan for `len`, now the most recently used.
+    fn take(&mut self, len: usize) -> Option<P> {
+        let i = self.plans.iter().position(|(l, _)| *l == len)?;
+        let entry = self.plans.remove(i);
+        let plan = entry.1.clone();
+        self.plans.push(entry);
+        Some(plan)
+    }
+
+    /// Keeps `plan` unless it alone exceeds the budget, then evicts the
+    /// least recently used until the rest fit.
+    fn keep(&mut self, len: usize, plan: P) {
+        if len > self.budget || self.plans.iter().any(|(l, _)| *l == len) {
+            return;
         }
-        len *= 2;
+        self.plans.push((len, plan));
+        while self.plans.iter().map(|(l, _)| l).sum::<usize>() > self.budget {
+            self.plans.remove(0);
+        }
     }
 }
 
-/// Forward unnormalised DFT of any length (Bluestein when not a power of two).
-pub(crate) fn dft(input: &[Complex]) -> Vec<Complex> {
-    let n = input.len();
-    if n.is_power_of_two() || n <= 1 {
-        let mut out = input.to_vec();
-        fft_pow2(&mut out, false);
-        return out;
+fn lock<P>(cache: &Mutex<PlanCache<P>>) -> MutexGuard<'_, PlanCache<P>> {
+    // The cache is consistent between statements, so a panic elsewhere while
+    // it was held leaves nothing to repair.
+    cache.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// The plan for `len` from `cache`, made by `make` on a miss. Planning runs
+/// outside the lock so one thread planning a long transform does not hold up
+/// the others (two threads may then plan the same length; one plan is kept).
+fn cached<P: Clone>(cache: &Mutex<PlanCache<P>>, len: usize, make: impl FnOnce() -> P) -> P {
+    if let Some(plan) = lock(cache).take(len) {
+        return plan;
     }
-    // Chirp w_k = e^{-i pi k^2 / n}; k^2 reduced modulo 2n keeps the phase exact.
-    let chirp: Vec<Complex> = (0..n)
-        .map(|k| {
-            let k2 = (k as u128 * k as u128) % (2 * n as u128);
-            Complex::cis(-PI * k2 as f64 / n as f64)
-        })
-        .collect();
-    let m = (2 * n - 1).next_power_of_two();
-    let mut a = vec![Complex::default(); m];
-    for k in 0..n {
-        a[k] = input[k] * chirp[k];
-    }
-    let mut b = vec![Complex::default(); m];
-    b[0] = chirp[0].conj();
-    for k in 1..n {
-        b[k] = chirp[k].conj();
-        b[m - k] = chirp[k].conj();
-    }
-    fft_pow2(&mut a, false);
-    fft_pow2(&mut b, false);
-    for (x, y) in a.iter_mut().zip(&b) {
-        *x = *x * *y;
-    }
-    fft_pow2(&mut a, true);
-    let inv_m = 1.0 / m as f64;
-    (0..n).map(|k| a[k].scale(inv_m) * chirp[k]).collect()
+    let plan = make();
+    lock(cache).keep(len, plan.clone());
+    plan
+}
+
+type RealForward = Arc<dyn RealToComplex<f64>>;
+type RealInverse = Arc<dyn ComplexToReal<f64>>;
+type ComplexPlan = Arc<dyn Fft<f64>>;
+
+static REAL_FORWARD: Mutex<PlanCache<RealForward>> = Mutex::new(PlanCache::new(CACHE_BUDGET));
+static REAL_INVERSE: Mutex<PlanCache<RealInverse>> = Mutex::new(PlanCache::new(CACHE_BUDGET));
+static COMPLEX_INVERSE: Mutex<PlanCache<ComplexPlan>> = Mutex::new(PlanCache::new(CACHE_BUDGET));
+
+/// Forward real-to-complex transform of `len` samples (`len / 2 + 1` bins,
+/// unnormalised: `X_k = sum_j x_j e^{-2 pi i k j / len}`), any length.
+pub(crate) fn real_forward(len: usize) -> RealForward {
+    cached(&REAL_FORWARD, len, || RealFftPlanner::new().plan_fft_forward(len))
+}
+
+/// Inverse complex-to-real transform of `len` samples from `len / 2 + 1`
+/// bins, unnormalised (`x_j = sum_k X_k e^{+2 pi i k j / len}` over the
+/// Hermitian spectrum); the imaginary parts of DC and, for even `len`,
+/// Nyquist must be zero.
+pub(crate) fn real_inverse(len: usize) -> RealInverse {
+    cached(&REAL_INVERSE, len, || RealFftPlanner::new().plan_fft_inverse(len))
+}
+
+/// In-place inverse complex transform of `len` points, unnormalised
+/// (`x_j = sum_k X_k e^{+2 pi i k j / len}`), any length.
+pub(crate) fn complex_inverse(len: usize) -> ComplexPlan {
+    cached(&COMPLEX_INVERSE, len, || FftPlanner::new().plan_fft_inverse(len))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
-    #[test]
-    fn unit_circle_equals_direct_cos_and_sin() {
-        for n in [2usize, 4, 8, 16, 64, 1 << 12] {
-            let got = unit_circle(n);
-            assert_eq!(got.len(), n / 2);
-            for (k, (c, s)) in got.iter().enumerate() {
-                let t = 2.0 * PI * k as f64 / n as f64;
-                assert!(
-                    (c - t.cos()).abs() < 1e-15 && (s - t.sin()).abs() < 1e-15,
-                    "n {n} k {k}"
-                );
-            }
-        }
-    }
-
-    fn naive_dft(x: &[Complex], inverse: bool) -> Vec<Complex> {
+    /// The DFT by its definition, O(n^2), with the phase index reduced
+    /// modulo n so long sums keep their accuracy.
+    fn naive_dft(x: &[Complex64], sign: f64) -> Vec<Complex64> {
         let n = x.len();
-        let sign = if inverse { 1.0 } else { -1.0 };
         (0..n)
             .map(|k| {
-                x.iter().enumerate().fold(Complex::default(), |acc, (j, v)| {
-                    let ph = sign * 2.0 * PI * ((k * j) % n) as f64 / n as f64;
-                    acc + *v * Complex::cis(ph)
-                })
+                x.iter()
+                    .enumerate()
+                    .map(|(j, v)| v * Complex64::cis(sign * 2.0 * PI * ((k * j) % n) as f64 / n as f64))
+                    .sum()
             })
             .collect()
     }
 
-    fn test_signal(n: usize) -> Vec<Complex> {
-        let mut r = crate::rng::Rng::new(n as u64);
-        (0..n).map(|_| Complex::new(r.normal(), r.normal())).collect()
+    fn noise(n: usize, seed: u64) -> Vec<f64> {
+        let mut r = crate::rng::Rng::new(seed);
+        (0..n).map(|_| r.normal()).collect()
     }
 
-    fn max_err(a: &[Complex], b: &[Complex]) -> f64 {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (*x - *y).norm_sqr().sqrt())
-            .fold(0.0, f64::max)
+    // Powers of two, smooth, odd and prime lengths (realfft and rustfft use
+    // different algorithms for each).
+    const LENGTHS: [usize; 10] = [1, 2, 3, 8, 12, 64, 100, 243, 257, 1000];
+
+    #[test]
+    fn real_forward_matches_the_naive_dft() {
+        for n in LENGTHS {
+            let x = noise(n, n as u64);
+            let xc: Vec<Complex64> = x.iter().map(|&v| Complex64::new(v, 0.0)).collect();
+            let want = naive_dft(&xc, -1.0);
+            let plan = real_forward(n);
+            let (mut input, mut out) = (x.clone(), plan.make_output_vec());
+            plan.process(&mut input, &mut out).expect("lengths from the plan");
+            assert_eq!(out.len(), n / 2 + 1);
+            let e = out.iter().zip(&want).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+            assert!(e < 1e-10 * n as f64, "n {n}: error {e}");
+        }
     }
 
     #[test]
-    fn radix2_matches_naive_dft_both_directions() {
-        for &n in &[1usize, 2, 8, 64, 256] {
-            let x = test_signal(n);
-            for inverse in [false, true] {
-                let mut y = x.clone();
-                fft_pow2(&mut y, inverse);
-                let e = max_err(&y, &naive_dft(&x, inverse));
-                assert!(e < 1e-9, "n {n} inverse {inverse}: error {e}");
+    fn real_inverse_matches_the_naive_dft_of_the_hermitian_spectrum() {
+        for n in LENGTHS {
+            let mut half: Vec<Complex64> = noise(2 * (n / 2 + 1), 7 + n as u64)
+                .chunks(2)
+                .map(|c| Complex64::new(c[0], c[1]))
+                .collect();
+            half[0].im = 0.0;
+            if n % 2 == 0 {
+                half[n / 2].im = 0.0;
             }
+            let full: Vec<Complex64> = (0..n)
+                .map(|k| if k <= n / 2 { half[k] } else { half[n - k].conj() })
+                .collect();
+            let want = naive_dft(&full, 1.0);
+            let plan = real_inverse(n);
+            let mut out = plan.make_output_vec();
+            plan.process(&mut half, &mut out).expect("lengths and Hermitian ends");
+            let e = out.iter().zip(&want).map(|(a, b)| (a - b.re).abs()).fold(0.0, f64::max);
+            assert!(e < 1e-10 * n as f64, "n {n}: error {e}");
         }
     }
 
     #[test]
-    fn bluestein_matches_naive_dft() {
-        for &n in &[3usize, 5, 12, 100, 243, 1000] {
-            let x = test_signal(n);
-            let e = max_err(&dft(&x), &naive_dft(&x, false));
-            assert!(e < 1e-8, "n {n}: error {e}");
+    fn complex_inverse_matches_the_naive_dft() {
+        for n in LENGTHS {
+            let x: Vec<Complex64> = noise(2 * n, 3 + n as u64)
+                .chunks(2)
+                .map(|c| Complex64::new(c[0], c[1]))
+                .collect();
+            let want = naive_dft(&x, 1.0);
+            let mut y = x.clone();
+            complex_inverse(n).process(&mut y);
+            let e = y.iter().zip(&want).map(|(a, b)| (a - b).norm()).fold(0.0, f64::max);
+            assert!(e < 1e-10 * n as f64, "n {n}: error {e}");
         }
+    }
+
+    #[test]
+    fn plans_are_reused_per_length() {
+        let a = real_forward(4096);
+        let b = real_forward(4096);
+        assert!(Arc::ptr_eq(&a, &b));
+        assert_eq!(a.len(), 4096);
+        assert_eq!(real_inverse(4096).len(), 4096);
+        assert_eq!(complex_inverse(4096).len(), 4096);
+    }
+
+    #[test]
+    fn cache_keeps_within_its_budget_least_recently_used_out() {
+        let mut c = PlanCache::new(10);
+        c.keep(4, 'a');
+        c.keep(4, 'x'); // already there: the first plan stays
+        c.keep(3, 'b');
+        assert_eq!(c.take(4), Some('a')); // 4 is now the most recent
+        c.keep(5, 'c'); // 4 + 3 + 5 > 10: 3 goes
+        assert_eq!(c.take(3), None);
+        assert_eq!(c.take(4), Some('a'));
+        assert_eq!(c.take(5), Some('c'));
+        c.keep(11, 'd'); // alone over the budget: not kept
+        assert_eq!(c.take(11), None);
+        assert_eq!(c.plans.len(), 2);
     }
 }

@@ -5,8 +5,8 @@
 //! integral of the PSD over the bin [Omega_k - dOmega/2, Omega_k + dOmega/2]
 //! clipped to the wavelength band (rather than S(Omega_k) dOmega, which the
 //! steep low end of the spectra would bias on short tracks). The DFT period
-//! is the track itself (N = length / dx + 1 samples, any N, Bluestein when
-//! not a power of two), so each track's mean square equals the band integral
+//! is the track itself (N = length / dx + 1 samples, any N: rustfft plans
+//! mixed radices, and Rader or Bluestein for large prime factors), so each track's mean square equals the band integral
 //! of the PSD exactly; only when the track is shorter than two longest
 //! wavelengths is the period longer and the track a part of it. (A track
 //! that is its own period also joins smoothly end to start.)
@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::f64::consts::PI;
 
-use super::fft::{dft, Complex};
+use super::fft::{self, Complex64};
 use super::spectrum::{gauss_legendre, Param, Spectrum};
 use serde::{Deserialize, Serialize};
 
@@ -133,7 +133,7 @@ pub fn synthesize(cfg: &SynthConfig) -> Result<Track, TrackError> {
     // below Nyquist).
     let k_lo = ((om_lo / d_omega - 0.5).floor() as usize + 1).max(1);
     let k_hi = (((om_hi / d_omega + 0.5).ceil() as usize).saturating_sub(1)).min((m - 1) / 2);
-    let mut half_spectra: Vec<Vec<Complex>> = Vec::with_capacity(4);
+    let mut half_spectra: Vec<Vec<Complex64>> = Vec::with_capacity(4);
     for (index, param) in Param::ALL.into_iter().enumerate() {
         let mut rng = Rng::derive(cfg.seed, index as u64);
         let coeffs = (k_lo..=k_hi)
@@ -147,7 +147,7 @@ pub fn synthesize(cfg: &SynthConfig) -> Result<Track, TrackError> {
                 } else {
                     0.0
                 };
-                Complex::cis(phase).scale((2.0 * power).sqrt())
+                Complex64::from_polar((2.0 * power).sqrt(), phase)
             })
             .collect();
         half_spectra.push(coeffs);
@@ -185,20 +185,21 @@ pub fn synthesize(cfg: &SynthConfig) -> Result<Track, TrackError> {
 }
 
 /// Two real sums z_j = Re sum_k Y_k e^{i 2 pi k j / m} (k from `k0`) by one
-/// complex inverse DFT: with Hermitian halves H1, H2 of Y1, Y2, the inverse
-/// transform of H1 + i H2 is z1 + i z2 (computed as conj(DFT(conj(W)))).
-fn two_real_syntheses(y1: &[Complex], y2: &[Complex], k0: usize, m: usize, n: usize) -> (Vec<f64>, Vec<f64>) {
-    let i = Complex::new(0.0, 1.0);
-    let mut w = vec![Complex::default(); m];
+/// complex inverse DFT: the Hermitian halves H1, H2 of Y1, Y2 (H_k = Y_k / 2,
+/// H_{m-k} = conj(Y_k) / 2) have real inverse transforms, so the inverse
+/// transform of H1 + i H2 is z1 + i z2.
+fn two_real_syntheses(y1: &[Complex64], y2: &[Complex64], k0: usize, m: usize, n: usize) -> (Vec<f64>, Vec<f64>) {
+    let i = Complex64::i();
+    let mut w = vec![Complex64::default(); m];
     for (offset, (a, b)) in y1.iter().zip(y2).enumerate() {
         let k = k0 + offset;
-        w[k] = (*a + i * *b).scale(0.5).conj();
-        w[m - k] = (a.conj() + i * b.conj()).scale(0.5).conj();
+        w[k] = 0.5 * (a + i * b);
+        w[m - k] = 0.5 * (a.conj() + i * b.conj());
     }
-    let z = dft(&w);
+    fft::complex_inverse(m).process(&mut w);
     (
-        z[..n].iter().map(|v| v.re).collect(),
-        z[..n].iter().map(|v| -v.im).collect(),
+        w[..n].iter().map(|v| v.re).collect(),
+        w[..n].iter().map(|v| v.im).collect(),
     )
 }
 

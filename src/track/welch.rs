@@ -4,13 +4,14 @@
 
 use std::f64::consts::PI;
 
-use super::fft::{dft, Complex};
+use super::fft;
 
 /// Welch estimate with a periodic Hann window, 50 % overlap and each
 /// segment's mean removed. Returns `(omega, psd)` for bins 0..=segment_len/2,
 /// with omega_k = 2 pi k / (segment_len dx_m). A `segment_len` longer than the
 /// signal is cut to the signal's length; fewer than 2 samples give empty
-/// vectors. Any segment length works (non powers of two use Bluestein).
+/// vectors. Any segment length works (rustfft plans mixed radices and
+/// Rader or Bluestein for large prime factors).
 ///
 /// Scaling: PSD_k = c |X_k|^2 dx / (2 pi sum w^2), c = 2 except at DC and
 /// Nyquist, so the sum of PSD_k dOmega is the mean square of the windowed data.
@@ -26,18 +27,21 @@ pub fn welch_psd(signal: &[f64], dx_m: f64, segment_len: usize) -> (Vec<f64>, Ve
     let hop = (l / 2).max(1);
     let bins = l / 2 + 1;
     let mut acc = vec![0.0; bins];
+    let plan = fft::real_forward(l);
+    let mut buf = vec![0.0; l];
+    let mut spectrum = plan.make_output_vec();
+    let mut scratch = plan.make_scratch_vec();
     let mut segments = 0usize;
     let mut start = 0;
     while start + l <= signal.len() {
         let seg = &signal[start..start + l];
         let mean = seg.iter().sum::<f64>() / l as f64;
-        let buf: Vec<Complex> = seg
-            .iter()
-            .zip(&window)
-            .map(|(x, w)| Complex::new((x - mean) * w, 0.0))
-            .collect();
-        let spec = dft(&buf);
-        for (a, s) in acc.iter_mut().zip(&spec) {
+        for ((b, x), w) in buf.iter_mut().zip(seg).zip(&window) {
+            *b = (x - mean) * w;
+        }
+        plan.process_with_scratch(&mut buf, &mut spectrum, &mut scratch)
+            .expect("buffers sized by the plan");
+        for (a, s) in acc.iter_mut().zip(&spectrum) {
             *a += s.norm_sqr();
         }
         segments += 1;
