@@ -10,6 +10,8 @@
 
 use crate::assess::metrics::en_band_masked;
 use crate::track::bands::Band;
+use realfft::num_complex::Complex;
+use realfft::RealFftPlanner;
 use serde::Serialize;
 
 /// A run's profile on the grid: sample `i` of each channel sits at
@@ -162,59 +164,113 @@ impl Default for AlignConfig {
 /// indices `lo..hi` of the run, at each lag in `-max_lag..=max_lag` samples
 /// (positive lag: the run's feature at k matches the reference at k + lag).
 /// Only points where both profiles have a value count: missing values are
-/// copied as zeros beside a mask of ones and zeros, so that every lag is
-/// three plain dot products (in eight interleaved sums, which vectorise).
-fn correlation(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, max_lag: i64) -> Vec<f64> {
-    let width = (hi - lo).max(0) as usize;
-    let lags = (2 * max_lag + 1) as usize;
-    // Per channel: the run's values and squares over lo..hi, and the
-    // reference's over lo - max_lag .. hi + max_lag, each with its mask.
-    let copy = |p: &GridProfile, c: usize, from: i64, len: usize| {
-        let (mut v, mut v2, mut m) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
-        for i in 0..len {
-            let x = p.at(c, from + i as i64);
-            if x.is_finite() {
-                (v[i], v2[i], m[i]) = (x, x * x, 1.0);
-            }
-        }
-        (v, v2, m)
-    };
-    let channels: Vec<_> = (0..run.values.len())
-        .map(|c| {
-            (
-                copy(run, c, lo, width),
-                copy(reference, c, lo - max_lag, width + lags - 1),
-            )
-        })
-        .collect();
-    (0..lags)
-        .map(|l| {
-            let (mut num, mut ea, mut eb) = (0.0, 0.0, 0.0);
-            for ((a, a2, ma), (b, b2, mb)) in &channels {
-                num += dot(a, &b[l..l + width]);
-                ea += dot(a2, &mb[l..l + width]);
-                eb += dot(ma, &b2[l..l + width]);
-            }
-            if ea > 0.0 && eb > 0.0 {
-                num / (ea * eb).sqrt()
-            } else {
-                f64::NAN
-            }
-        })
-        .collect()
+/// zeros beside a mask of ones and zeros, and the numerator and both
+/// energies are correlations of those, computed for every lag at once by
+/// FFT (`sum_i a[i] b[i + l]` is the inverse transform of `conj(A) B`; the
+/// transform is long enough that no lag wraps around).
+struct Correlator {
+    planner: RealFftPlanner<f64>,
+    /// Real input of one transform.
+    input: Vec<f64>,
+    /// Spectra of the run's values, squares and mask, then of the reference's.
+    spectra: [Vec<Complex<f64>>; 6],
+    /// Sums over channels: numerator, run energy, reference energy, overlap.
+    sums: [Vec<Complex<f64>>; 4],
+    /// One inverse transform per sum, real.
+    out: [Vec<f64>; 4],
+    scratch: Vec<Complex<f64>>,
 }
 
-/// `sum x[i] y[i]` in eight interleaved partial sums, added in a fixed order.
-fn dot(x: &[f64], y: &[f64]) -> f64 {
-    let mut acc = [0.0; 8];
-    let (xc, yc) = (x.chunks_exact(8), y.chunks_exact(8));
-    let tail: f64 = xc.remainder().iter().zip(yc.remainder()).map(|(a, b)| a * b).sum();
-    for (a, b) in xc.zip(yc) {
-        for l in 0..8 {
-            acc[l] += a[l] * b[l];
+impl Correlator {
+    fn new() -> Self {
+        Correlator {
+            planner: RealFftPlanner::new(),
+            input: Vec::new(),
+            spectra: Default::default(),
+            sums: Default::default(),
+            out: Default::default(),
+            scratch: Vec::new(),
         }
     }
-    acc.iter().sum::<f64>() + tail
+
+    /// Forward transform of `len` values of channel `c` of `p` from grid
+    /// index `from` (as `kind`: 0 values, 1 squares, 2 mask), zero-padded,
+    /// into `self.spectra[slot]`.
+    fn forward(&mut self, p: &GridProfile, c: usize, from: i64, len: usize, kind: usize, slot: usize) -> bool {
+        let n = self.input.len();
+        let fft = self.planner.plan_fft_forward(n);
+        self.input.fill(0.0);
+        for (i, v) in self.input[..len].iter_mut().enumerate() {
+            let x = p.at(c, from + i as i64);
+            if x.is_finite() {
+                *v = match kind {
+                    0 => x,
+                    1 => x * x,
+                    _ => 1.0,
+                };
+            }
+        }
+        self.scratch.resize(fft.get_scratch_len(), Complex::default());
+        fft.process_with_scratch(&mut self.input, &mut self.spectra[slot], &mut self.scratch)
+            .is_ok()
+    }
+
+    fn correlation(&mut self, run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, max_lag: i64) -> Vec<f64> {
+        let width = (hi - lo).max(0) as usize;
+        let lags = (2 * max_lag + 1) as usize;
+        let span = width + lags - 1;
+        // even (the last bin is then real), at least the reference's span
+        let n = span.next_power_of_two().max(2);
+        let bins = n / 2 + 1;
+        self.input.resize(n, 0.0);
+        for v in self.spectra.iter_mut().chain(self.sums.iter_mut()) {
+            v.clear();
+            v.resize(bins, Complex::default());
+        }
+        let nan = || vec![f64::NAN; lags];
+        for c in 0..run.values.len() {
+            for kind in 0..3 {
+                if !self.forward(run, c, lo, width, kind, kind)
+                    || !self.forward(reference, c, lo - max_lag, span, kind, 3 + kind)
+                {
+                    return nan();
+                }
+            }
+            let [a, a2, ma, b, b2, mb] = &self.spectra;
+            let [num, ea, eb, both] = &mut self.sums;
+            for k in 0..bins {
+                num[k] += a[k].conj() * b[k];
+                ea[k] += a2[k].conj() * mb[k];
+                eb[k] += ma[k].conj() * b2[k];
+                both[k] += ma[k].conj() * mb[k];
+            }
+        }
+        let inv = self.planner.plan_fft_inverse(n);
+        self.scratch.resize(inv.get_scratch_len(), Complex::default());
+        for (s, o) in self.sums.iter_mut().zip(self.out.iter_mut()) {
+            // the spectrum of a real correlation: its end bins are real
+            s[0].im = 0.0;
+            s[bins - 1].im = 0.0;
+            o.resize(n, 0.0);
+            if inv.process_with_scratch(s, o, &mut self.scratch).is_err() {
+                return nan();
+            }
+        }
+        let [num, ea, eb, both] = &self.out;
+        // energies below this are rounding left-overs of the transform
+        let tiny = 1e-9 * ea.iter().chain(eb.iter()).fold(0.0f64, |m, v| m.max(v.abs()));
+        (0..lags)
+            .map(|l| {
+                let (ea, eb) = (ea[l], eb[l]);
+                // the overlap is a count: at least one point in common
+                if both[l] >= 0.5 * n as f64 && ea > tiny && eb > tiny {
+                    num[l] / (ea * eb).sqrt()
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
 }
 
 /// Best lag (in samples, sub-sample by a parabola through the peak and its
@@ -255,10 +311,11 @@ pub fn align(
     let windows = (n / win).max(1);
     // (centre m, lag m, weight)
     let mut pts: Vec<(f64, f64, f64)> = Vec::new();
+    let mut correlator = Correlator::new();
     for w in 0..windows {
         let lo = run.k0 + w * win;
         let hi = if w + 1 == windows { run.k0 + n } else { lo + win };
-        let corr = correlation(run, reference, lo, hi, max_lag);
+        let corr = correlator.correlation(run, reference, lo, hi, max_lag);
         if let Some((lag, q)) = peak(&corr, max_lag) {
             if q >= cfg.min_correlation {
                 pts.push((0.5 * (lo + hi) as f64 * dx, lag * dx, q));
@@ -341,6 +398,62 @@ mod tests {
         let fixed = to_grid(&pos, &vals, &c, dx, 5.0);
         let k = 2000i64;
         assert!((fixed.at(1, k) - reference.at(1, k)).abs() < 0.1);
+    }
+
+    /// The normalised correlation lag by lag, as defined: three sums over
+    /// the points where both profiles have a value.
+    fn direct_correlation(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, max_lag: i64) -> Vec<f64> {
+        (-max_lag..=max_lag)
+            .map(|lag| {
+                let (mut num, mut ea, mut eb) = (0.0, 0.0, 0.0);
+                for c in 0..run.values.len() {
+                    for k in lo..hi {
+                        let (a, b) = (run.at(c, k), reference.at(c, k + lag));
+                        if a.is_finite() && b.is_finite() {
+                            num += a * b;
+                            ea += a * a;
+                            eb += b * b;
+                        }
+                    }
+                }
+                if ea > 0.0 && eb > 0.0 {
+                    num / (ea * eb).sqrt()
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn fft_correlation_matches_the_direct_sums() {
+        let dx = 0.25;
+        let (x, mut v) = profile(400.0, dx, 5);
+        // gaps in both: the sums count only points where both have a value
+        for c in v.iter_mut() {
+            c[300..340].fill(f64::NAN);
+        }
+        let reference = to_grid(&x, &v, &Correction::none(0.0), dx, 5.0);
+        let shifted: Vec<f64> = x.iter().map(|x| x + 3.1).collect();
+        let mut w = v.clone();
+        w[1][900..960].fill(f64::NAN);
+        let run = to_grid(&shifted, &w, &Correction::none(0.0), dx, 5.0);
+        let mut cor = Correlator::new();
+        for (lo, hi, max_lag) in [(run.k0 + 100, run.k0 + 1300, 40), (run.k0, run.k0 + 77, 5)] {
+            let fast = cor.correlation(&run, &reference, lo, hi, max_lag);
+            let slow = direct_correlation(&run, &reference, lo, hi, max_lag);
+            assert_eq!(fast.len(), slow.len());
+            for (l, (f, s)) in fast.iter().zip(&slow).enumerate() {
+                assert!((f - s).abs() < 1e-12, "lag {l}: {f} vs {s}");
+            }
+        }
+        // no overlap at all: no correlation at any lag
+        let far = GridProfile {
+            k0: reference.k0 + reference.len() as i64 + 500,
+            values: run.values.clone(),
+        };
+        let none = cor.correlation(&far, &reference, far.k0, far.k0 + 200, 20);
+        assert!(none.iter().all(|v| v.is_nan()), "{none:?}");
     }
 
     #[test]

@@ -9,11 +9,12 @@
 
 use super::mask::{self, MaskCounts, Reason};
 use super::select::{estimate_per_model, LoadedBank, Weights};
+use super::timing::StageTimes;
 use super::{rel_path, NightlyParams, RunResult};
 use crate::batch::{run_each, Failure};
 use crate::compute::Backend;
 use crate::data::{read_recording, FleetEntry, Projection, Recording};
-use crate::ident::Estimate;
+use crate::ident::{Estimate, IdentError};
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -37,10 +38,13 @@ pub(super) fn estimate_chunk(
     p: &NightlyParams,
     backend: &dyn Backend,
     quiet: bool,
+    times: &mut StageTimes,
 ) -> (Vec<RunResult>, Vec<Failure>) {
     let paths: Vec<PathBuf> = chunk.iter().map(|e| e.path.clone()).collect();
-    let (ok, bad) = run_each(&paths, "reading", quiet, |path| {
-        read_recording(path, Projection::NoTruth)
+    let (ok, bad) = times.time("read", || {
+        run_each(&paths, "reading", quiet, |path| {
+            read_recording(path, Projection::NoTruth)
+        })
     });
     let mut failed: Vec<Failure> = bad
         .into_iter()
@@ -50,22 +54,23 @@ pub(super) fn estimate_chunk(
         })
         .collect();
     let by_path: BTreeMap<&Path, &FleetEntry> = chunk.iter().map(|e| (e.path.as_path(), e)).collect();
-    let preps: Vec<Result<Prep, Failure>> = ok
-        .into_par_iter()
-        .map(|(path, rec)| {
-            let entry = by_path
-                .get(path.as_path())
-                .map(|e| (*e).clone())
-                .ok_or_else(|| Failure {
+    let preps: Vec<Result<Prep, Failure>> = times.time("mask", || {
+        ok.into_par_iter()
+            .map(|(path, rec)| {
+                let entry = by_path
+                    .get(path.as_path())
+                    .map(|e| (*e).clone())
+                    .ok_or_else(|| Failure {
+                        path: rel_path(root, &path).into(),
+                        reason: "not in the scan".into(),
+                    })?;
+                prepare_run(entry, rec, bank, p).map_err(|reason| Failure {
                     path: rel_path(root, &path).into(),
-                    reason: "not in the scan".into(),
-                })?;
-            prepare_run(entry, rec, bank, p).map_err(|reason| Failure {
-                path: rel_path(root, &path).into(),
-                reason,
+                    reason,
+                })
             })
-        })
-        .collect();
+            .collect()
+    });
     let mut good = Vec::new();
     for r in preps {
         match r {
@@ -74,43 +79,62 @@ pub(super) fn estimate_chunk(
         }
     }
     let items: Vec<(&str, &Recording)> = good.iter().map(|g| (g.entry.run_id.as_str(), &g.rec)).collect();
-    let by_model = estimate_per_model(
-        bank.models.iter().map(|(_, m, _)| m),
-        &items,
-        |i, m| good[i].needed.contains(&m),
-        backend,
-    );
+    let by_model = times.time("estimate", || {
+        estimate_per_model(
+            bank.models.iter().map(|(_, m, _)| m),
+            &items,
+            |i, m| good[i].needed.contains(&m),
+            backend,
+        )
+    });
+    // runs are blended in parallel; their results keep the input order
+    let blended: Vec<Result<RunResult, Failure>> = times.time("blend", || {
+        good.into_par_iter()
+            .zip(by_model)
+            .map(|(pr, results)| blend_run(root, pr, results, bank, p))
+            .collect()
+    });
     let mut runs = Vec::new();
-    for (pr, results) in good.into_iter().zip(by_model) {
-        // a run any of whose models failed is not used; the last failure is told
-        let mut e: BTreeMap<usize, Estimate> = BTreeMap::new();
-        let mut why = None;
-        for (m, r) in results {
-            match r {
-                Ok(x) => {
-                    e.insert(m, x);
-                }
-                Err(x) => why = Some(format!("model {}: {x}", bank.models[m].0)),
-            }
-        }
-        let path = rel_path(root, &pr.entry.path);
-        if let Some(reason) = why {
-            failed.push(Failure {
-                path: path.into(),
-                reason,
-            });
-            continue;
-        }
-        match combine(pr, &e, bank, p, path.clone()) {
+    for r in blended {
+        match r {
             Ok(r) => runs.push(r),
-            Err(reason) => failed.push(Failure {
-                path: path.into(),
-                reason,
-            }),
+            Err(f) => failed.push(f),
         }
     }
     runs.sort_by(|a, b| a.id.cmp(&b.id));
     (runs, failed)
+}
+
+/// One run's model results blended into its [`RunResult`]; a run any of
+/// whose models failed is not used (the last failure is told).
+fn blend_run(
+    root: &Path,
+    pr: Prep,
+    results: BTreeMap<usize, Result<Estimate, IdentError>>,
+    bank: &LoadedBank,
+    p: &NightlyParams,
+) -> Result<RunResult, Failure> {
+    let mut e: BTreeMap<usize, Estimate> = BTreeMap::new();
+    let mut why = None;
+    for (m, r) in results {
+        match r {
+            Ok(x) => {
+                e.insert(m, x);
+            }
+            Err(x) => why = Some(format!("model {}: {x}", bank.models[m].0)),
+        }
+    }
+    let path = rel_path(root, &pr.entry.path);
+    if let Some(reason) = why {
+        return Err(Failure {
+            path: path.into(),
+            reason,
+        });
+    }
+    combine(pr, &e, bank, p, path.clone()).map_err(|reason| Failure {
+        path: path.into(),
+        reason,
+    })
 }
 
 fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &NightlyParams) -> Result<Prep, String> {

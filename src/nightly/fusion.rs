@@ -9,6 +9,7 @@
 //! Layer: workflows (nightly). May import its siblings' grid types only; nothing above.
 
 use super::chainage::GridProfile;
+use rayon::prelude::*;
 
 /// Fused profile of a line on the grid.
 #[derive(Debug, Clone, PartialEq)]
@@ -59,9 +60,32 @@ pub fn span(profiles: &[&GridProfile]) -> (i64, usize) {
     }
 }
 
+/// Grid points fused by one task (the points are independent).
+const BLOCK: usize = 8192;
+
 /// Weighted mean of the profiles with per-run, per-channel sigmas and Huber
-/// weights about the mean of each point.
+/// weights about the mean of each point, in blocks of points in parallel.
 fn weighted(profiles: &[&GridProfile], sigma: &[Vec<f64>], k0: i64, n: usize, cfg: &FusionConfig) -> Fused {
+    let nc = profiles.first().map_or(0, |p| p.values.len());
+    let blocks: Vec<Fused> = (0..n.div_ceil(BLOCK))
+        .into_par_iter()
+        .map(|b| weighted_block(profiles, sigma, k0 + (b * BLOCK) as i64, BLOCK.min(n - b * BLOCK), cfg))
+        .collect();
+    let mut values = vec![Vec::with_capacity(n); nc];
+    let mut se = vec![Vec::with_capacity(n); nc];
+    let mut passes = Vec::with_capacity(n);
+    for b in blocks {
+        for c in 0..nc {
+            values[c].extend_from_slice(&b.values[c]);
+            se[c].extend_from_slice(&b.se[c]);
+        }
+        passes.extend_from_slice(&b.passes);
+    }
+    Fused { k0, values, se, passes }
+}
+
+/// [`weighted`] on the `n` grid points from `k0`.
+fn weighted_block(profiles: &[&GridProfile], sigma: &[Vec<f64>], k0: i64, n: usize, cfg: &FusionConfig) -> Fused {
     let nc = profiles.first().map_or(0, |p| p.values.len());
     let mut values = vec![vec![f64::NAN; n]; nc];
     let mut se = vec![vec![f64::NAN; n]; nc];
@@ -135,20 +159,24 @@ impl Sums {
     pub fn new(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig) -> Sums {
         let (k0, n) = span(profiles);
         let nc = profiles.first().map_or(0, |p| p.values.len());
-        let mut sy = vec![vec![0.0; n]; nc];
-        let mut sw = vec![vec![0.0; n]; nc];
-        for (p, sg) in profiles.iter().zip(sigma) {
-            let off = (p.k0 - k0) as usize;
-            for c in 0..nc {
-                let w = weight(sg[c], cfg);
-                for (i, y) in p.values[c].iter().enumerate() {
-                    if y.is_finite() {
-                        sy[c][off + i] += w * y;
-                        sw[c][off + i] += w;
+        // channels in parallel; each adds the runs in their order
+        let (sy, sw): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (0..nc)
+            .into_par_iter()
+            .map(|c| {
+                let (mut sy, mut sw) = (vec![0.0; n], vec![0.0; n]);
+                for (p, sg) in profiles.iter().zip(sigma) {
+                    let off = (p.k0 - k0) as usize;
+                    let w = weight(sg[c], cfg);
+                    for (i, y) in p.values[c].iter().enumerate() {
+                        if y.is_finite() {
+                            sy[off + i] += w * y;
+                            sw[off + i] += w;
+                        }
                     }
                 }
-            }
-        }
+                (sy, sw)
+            })
+            .unzip();
         Sums { k0, sy, sw }
     }
 
@@ -192,7 +220,7 @@ impl Sums {
 fn loo_sigmas(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig) -> Vec<Vec<f64>> {
     let sums = Sums::new(profiles, sigma, cfg);
     profiles
-        .iter()
+        .par_iter()
         .zip(sigma)
         .map(|(p, sg)| {
             let others = sums.without(p, sg, cfg, p.k0, p.k0 + p.len() as i64);

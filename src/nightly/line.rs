@@ -10,6 +10,7 @@ use super::align::align_runs;
 use super::chainage::GridProfile;
 use super::estimate::median;
 use super::fusion::{fuse, Fused};
+use super::timing::StageTimes;
 use super::{
     Coverage, DefectRow, DefectStatus, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow,
 };
@@ -26,6 +27,7 @@ pub fn assess_line(
     runs: &[&RunResult],
     p: &NightlyParams,
     limits: &Limits,
+    times: &mut StageTimes,
 ) -> Result<LineResult, NightlyError> {
     let dx = p.dx_m;
     let (lo, hi) = runs
@@ -39,9 +41,10 @@ pub fn assess_line(
         });
     }
     let pivot = (0.5 * (lo + hi) / dx).round() * dx;
-    let (corrections, profiles) = align_runs(runs, p, pivot);
+    let (corrections, profiles) = times.time("align", || align_runs(runs, p, pivot));
     let refs: Vec<&GridProfile> = profiles.iter().collect();
-    let (fused, sigmas) = fuse(&refs, &p.fusion);
+    let (fused, sigmas) = times.time("fuse", || fuse(&refs, &p.fusion));
+    let t_grade = std::time::Instant::now();
     let mut speeds: Vec<f64> = runs
         .iter()
         .map(|r| r.median_speed_mps)
@@ -81,6 +84,7 @@ pub fn assess_line(
     let defects = match detect_defects(&track, speed_kmh, &limits.defects) {
         Ok(d) => {
             let al = limits.defects.limits_for(speed_kmh).ok();
+            let mut d1 = PassSignals::new(&profiles, dx);
             d.into_iter()
                 .filter(|d| d.parameter != DefectParameter::AlignmentRight)
                 .map(|d| {
@@ -91,8 +95,7 @@ pub fn assess_line(
                             l.longitudinal_level.al_mm
                         }
                     });
-                    let (seen, covering) =
-                        passes_seeing(&profiles, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
+                    let (seen, covering) = passes_seeing(&mut d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
                     DefectRow {
                         line: line.into(),
                         parameter: d.parameter,
@@ -119,6 +122,7 @@ pub fn assess_line(
     coverage.covered_m = fused.passes.iter().filter(|p| **p > 0).count() as f64 * dx;
     coverage.graded_m = grades.iter().map(|g| g.end_m - g.start_m).sum();
     coverage.segments_graded = grades.len();
+    times.add("grade", t_grade.elapsed().as_secs_f64());
     Ok(LineResult {
         line: line.into(),
         runs: Vec::new(),
@@ -157,10 +161,52 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
     }
 }
 
+/// The signals a defect is judged by, per pass: D1 of the left rail's
+/// level, of the right rail's level or of the alignment, each band-passed
+/// once per pass when first asked for (a line's defects share them).
+struct PassSignals<'a> {
+    profiles: &'a [GridProfile],
+    dx: f64,
+    /// Per pass, per signal kind (see `kind`).
+    d1: Vec<[Option<Vec<f64>>; 3]>,
+}
+
+impl<'a> PassSignals<'a> {
+    fn new(profiles: &'a [GridProfile], dx: f64) -> Self {
+        PassSignals {
+            profiles,
+            dx,
+            d1: profiles.iter().map(|_| [None, None, None]).collect(),
+        }
+    }
+
+    fn kind(param: DefectParameter) -> usize {
+        match param {
+            DefectParameter::LongitudinalLevelLeft => 0,
+            DefectParameter::LongitudinalLevelRight => 1,
+            _ => 2,
+        }
+    }
+
+    /// D1 of pass `r`'s signal for `param`.
+    fn get(&mut self, r: usize, param: DefectParameter) -> &[f64] {
+        let k = Self::kind(param);
+        let (pr, dx) = (&self.profiles[r], self.dx);
+        self.d1[r][k].get_or_insert_with(|| {
+            let signal: Vec<f64> = match k {
+                0 => pr.values[1].clone(),
+                1 => pr.values[1].iter().zip(&pr.values[2]).map(|(v, e)| v - e).collect(),
+                _ => pr.values[0].clone(),
+            };
+            en_band_masked(&signal, dx, Band::D1)
+        })
+    }
+}
+
 /// How many passes show the defect on their own (their D1 signal exceeds
 /// `limit` within the span, widened by 1 m), and how many cover its peak.
 fn passes_seeing(
-    profiles: &[GridProfile],
+    passes: &mut PassSignals,
     param: DefectParameter,
     start: f64,
     end: f64,
@@ -169,22 +215,17 @@ fn passes_seeing(
     dx: f64,
 ) -> (u32, u32) {
     let (mut seen, mut covering) = (0u32, 0u32);
-    for pr in profiles {
+    for r in 0..passes.profiles.len() {
+        let pr = &passes.profiles[r];
         let k_peak = (peak / dx).round() as i64;
         if !pr.at(0, k_peak).is_finite() {
             continue;
         }
         covering += 1;
-        let signal: Vec<f64> = match param {
-            DefectParameter::LongitudinalLevelLeft => pr.values[1].clone(),
-            DefectParameter::LongitudinalLevelRight => {
-                pr.values[1].iter().zip(&pr.values[2]).map(|(v, e)| v - e).collect()
-            }
-            _ => pr.values[0].clone(),
-        };
-        let d1 = en_band_masked(&signal, dx, Band::D1);
-        let k_lo = ((start - 1.0) / dx).floor() as i64 - pr.k0;
-        let k_hi = ((end + 1.0) / dx).ceil() as i64 - pr.k0;
+        let k0 = pr.k0;
+        let d1 = passes.get(r, param);
+        let k_lo = ((start - 1.0) / dx).floor() as i64 - k0;
+        let k_hi = ((end + 1.0) / dx).ceil() as i64 - k0;
         let hit = (k_lo.max(0)..k_hi.min(d1.len() as i64)).any(|i| d1[i as usize].abs() > limit);
         if hit {
             seen += 1;

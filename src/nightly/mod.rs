@@ -31,6 +31,7 @@ pub mod outputs;
 pub mod report;
 pub mod select;
 pub mod table;
+pub mod timing;
 pub mod trend;
 
 use crate::assess::defects::{DefectConfig, DefectParameter, LimitClass};
@@ -48,6 +49,7 @@ use select::LoadedBank;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use timing::StageTimes;
 
 /// Graded parameters reported per segment (gauge is left out: the thesis
 /// channels do not estimate it).
@@ -212,9 +214,10 @@ pub struct RunResult {
     /// Model file -> samples masked because that model's estimate was not
     /// finite there (warm-up, or a model that diverges).
     pub not_finite: BTreeMap<String, usize>,
-    /// Reported chainage (`x_reported`, else `x`) of each sample, m.
+    /// Reported chainage (`x_reported`, else `x`) of each sample, m (emptied
+    /// once the run's line is assessed: `Night::runs` keeps no samples).
     pub pos: Vec<f64>,
-    /// I_ll, I_vl, I_e, mm; NaN where masked.
+    /// I_ll, I_vl, I_e, mm; NaN where masked (emptied with `pos`).
     pub values: Vec<Vec<f64>>,
 }
 
@@ -369,6 +372,10 @@ pub struct Night {
     pub coverage: Coverage,
     /// Why nothing was graded, when no segment was.
     pub nothing_graded: Option<String>,
+    /// Wall seconds per stage (`timing::STAGES`); `write` is filled in by
+    /// `run_nightly` before the summary is written and covers the files
+    /// written before it.
+    pub timings: StageTimes,
 }
 
 /// What the command prints per night.
@@ -387,6 +394,11 @@ pub struct NightBrief {
     /// Why nothing was graded, when no segment was (then `run_nightly`
     /// returns [`NightlyError::NothingGraded`]).
     pub nothing_graded: Option<String>,
+    /// Wall seconds per stage, in `timing::STAGES` order (as in `summary.json`).
+    pub timings_s: Vec<(&'static str, f64)>,
+    /// Peak resident memory of the process when the night was written, MB
+    /// (None where the system does not tell).
+    pub peak_rss_mb: Option<f64>,
 }
 
 /// Runs the nightly job: one night per date found by the scan, in date
@@ -457,10 +469,10 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
         night.failed.sort_by(|a, b| a.path.cmp(&b.path));
         night.notes.extend(notes.iter().cloned());
         night.nothing_graded = nothing_graded(&night, &limits);
-        let folder = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref(), &lock)?;
+        let written = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref(), &lock)?;
         briefs.push(NightBrief {
             date: date.clone(),
-            folder,
+            folder: written.folder,
             runs_used: night.runs.len(),
             runs_failed: night.failed.len(),
             lines: night.lines.len(),
@@ -469,6 +481,8 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
             lines_graded: night.lines.iter().filter(|l| l.coverage.segments_graded > 0).count(),
             coverage: night.coverage,
             nothing_graded: night.nothing_graded.clone(),
+            timings_s: written.timings.ordered(),
+            peak_rss_mb: written.peak_rss_mb,
         });
     }
     if briefs.iter().any(|b| b.nothing_graded.is_some()) {
@@ -572,7 +586,11 @@ pub(super) fn rel_path(root: &Path, p: &Path) -> String {
     p.strip_prefix(root).unwrap_or(p).display().to_string()
 }
 
-/// Estimates, fuses, grades and trends one night.
+/// Estimates, fuses, grades and trends one night, a line at a time: the
+/// line's runs are estimated (in chunks of `batch_runs`), aligned, fused
+/// and graded, and then their samples are dropped, so that memory holds one
+/// line's recordings and profiles at a time (plus every line's fused
+/// profile, which the files and the report need).
 pub fn assess_night(
     cfg: &NightlyConfig,
     bank: &LoadedBank,
@@ -582,31 +600,45 @@ pub fn assess_night(
     backend: &dyn Backend,
 ) -> Night {
     let p = &cfg.params;
-    let mut runs = Vec::new();
-    let mut failed = Vec::new();
-    for chunk in entries.chunks(p.batch_runs.max(1)) {
-        let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, cfg.quiet);
-        runs.extend(ok);
-        failed.extend(bad);
+    let mut times = StageTimes::new();
+    let mut by_line: BTreeMap<&str, Vec<FleetEntry>> = BTreeMap::new();
+    for e in entries {
+        by_line.entry(e.line.as_str()).or_default().push(e.clone());
     }
-    let mut by_line: BTreeMap<String, Vec<usize>> = BTreeMap::new();
-    for (i, r) in runs.iter().enumerate() {
-        by_line.entry(r.line.clone()).or_default().push(i);
-    }
-    let (past, mut notes) = trend::past_nights(&cfg.out, date);
+    let (past, mut notes) = times.time("trend", || trend::past_nights(&cfg.out, date));
     let today = trend::days_from_civil(date).unwrap_or(0);
+    let mut runs: Vec<RunResult> = Vec::new();
+    let mut failed = Vec::new();
     let mut lines = Vec::new();
-    for (line, idx) in by_line {
-        let members: Vec<&RunResult> = idx.iter().map(|&i| &runs[i]).collect();
-        match assess_line(&line, &members, p, limits) {
+    for (line, line_entries) in by_line {
+        let mut line_runs = Vec::new();
+        for chunk in line_entries.chunks(p.batch_runs.max(1)) {
+            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, cfg.quiet, &mut times);
+            line_runs.extend(ok);
+            failed.extend(bad);
+        }
+        if line_runs.is_empty() {
+            continue;
+        }
+        line_runs.sort_by(|a, b| a.id.cmp(&b.id));
+        let idx: Vec<usize> = (runs.len()..runs.len() + line_runs.len()).collect();
+        let members: Vec<&RunResult> = line_runs.iter().collect();
+        match assess_line(line, &members, p, limits, &mut times) {
             Ok(mut lr) => {
                 lr.runs = idx;
-                trend::segment_trends(&mut lr.segments, &past, today);
+                times.time("trend", || trend::segment_trends(&mut lr.segments, &past, today));
                 lines.push(lr);
             }
             Err(e) => notes.push(e.to_string()),
         }
+        // the samples were needed by the line only; the rest of the run stays
+        for r in line_runs.iter_mut() {
+            r.pos = Vec::new();
+            r.values = Vec::new();
+        }
+        runs.extend(line_runs);
     }
+    let t_trend = std::time::Instant::now();
     let previous = past.last();
     let mut all: Vec<DefectRow> = lines.iter().flat_map(|l| l.defects.clone()).collect();
     let covered = |line: &str, s: f64, e: f64| {
@@ -637,6 +669,7 @@ pub fn assess_night(
             }
         }
     }
+    times.add("trend", t_trend.elapsed().as_secs_f64());
     let mut coverage = Coverage::of_runs(&runs);
     for l in &lines {
         coverage.covered_m += l.coverage.covered_m;
@@ -653,5 +686,6 @@ pub fn assess_night(
         notes,
         coverage,
         nothing_graded: None,
+        timings: times,
     }
 }

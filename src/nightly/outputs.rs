@@ -26,6 +26,7 @@
 
 use super::geo::Polyline;
 use super::table::{write_mixed, Col};
+use super::timing::{peak_rss_mb, StageTimes};
 use super::{io_err, DefectRow, DefectStatus, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
 use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
@@ -36,10 +37,22 @@ use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 pub const SUMMARY_FORMAT: &str = "fleetgeom-nightly/1";
 
-/// Writes the night and moves it into `out/<date>`; returns that folder.
+/// A night as written.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Written {
+    /// `out/<date>`.
+    pub folder: PathBuf,
+    /// The night's stage times with `write` (every file but the summary).
+    pub timings: StageTimes,
+    /// Peak resident memory of the process just before the summary, MB.
+    pub peak_rss_mb: Option<f64>,
+}
+
+/// Writes the night and moves it into `out/<date>`.
 /// `_held` is the lock on `out` (taken by the caller for its whole run).
 pub fn write_night(
     out: &Path,
@@ -47,7 +60,7 @@ pub fn write_night(
     limits: &Limits,
     geometry: Option<&BTreeMap<String, Polyline>>,
     _held: &FolderLock,
-) -> Result<PathBuf, NightlyError> {
+) -> Result<Written, NightlyError> {
     let dest = out.join(&night.date);
     check_ours(&dest, FolderKind::Night)?;
     let tmp = out.join(format!(".tmp-{}-{}", night.date, std::process::id()));
@@ -56,11 +69,13 @@ pub fn write_night(
         std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
     }
     std::fs::create_dir_all(tmp.join("estimates")).map_err(io_err(&tmp))?;
-    let result = write_files(&tmp, night, limits, geometry);
-    if let Err(e) = result {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
+    let (timings, peak_rss_mb) = match write_files(&tmp, night, limits, geometry) {
+        Ok(t) => t,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
     let old = out.join(format!(".old-{}-{}", night.date, std::process::id()));
     if dest.exists() {
         std::fs::rename(&dest, &old).map_err(io_err(&dest))?;
@@ -69,7 +84,11 @@ pub fn write_night(
     if old.exists() {
         std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
     }
-    Ok(dest)
+    Ok(Written {
+        folder: dest,
+        timings,
+        peak_rss_mb,
+    })
 }
 
 /// Cleans up after runs killed while writing into `out`. Under the lock
@@ -128,7 +147,8 @@ fn write_files(
     night: &Night,
     limits: &Limits,
     geometry: Option<&BTreeMap<String, Polyline>>,
-) -> Result<(), NightlyError> {
+) -> Result<(StageTimes, Option<f64>), NightlyError> {
+    let t_write = Instant::now();
     let dx = limits_dx(night);
     for l in &night.lines {
         let f = &l.fused;
@@ -198,13 +218,16 @@ fn write_files(
         write_bytes_atomic(&dir.join("defects.geojson"), text.as_bytes())?;
         geo_notes = missing;
     }
-    let summary = summary_json(night, limits, &geo_notes);
+    let html = super::report::night_html(night, limits, dx, &geo_notes);
+    write_bytes_atomic(&dir.join("report.html"), html.as_bytes())?;
+    let mut timings = night.timings.clone();
+    timings.add("write", t_write.elapsed().as_secs_f64());
+    let rss = peak_rss_mb();
+    let summary = summary_json(night, limits, &geo_notes, &timings, rss);
     let mut text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     text.push('\n');
     write_bytes_atomic(&dir.join("summary.json"), text.as_bytes())?;
-    let html = super::report::night_html(night, limits, dx, &geo_notes);
-    write_bytes_atomic(&dir.join("report.html"), html.as_bytes())?;
-    Ok(())
+    Ok((timings, rss))
 }
 
 /// The grid step the night used (every line shares it).
@@ -332,7 +355,15 @@ fn median_finite(v: &[f64]) -> f64 {
     super::estimate::median(&mut f)
 }
 
-fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
+/// The night's summary. `timings_s` and `peak_rss_mb` are what the run
+/// cost; everything else is the same bytes for the same inputs.
+fn summary_json(
+    night: &Night,
+    limits: &Limits,
+    geo_notes: &[String],
+    timings: &StageTimes,
+    peak_rss: Option<f64>,
+) -> Value {
     let mut runs_used = Vec::new();
     for l in &night.lines {
         for (j, &ri) in l.runs.iter().enumerate() {
@@ -438,6 +469,13 @@ fn summary_json(night: &Night, limits: &Limits, geo_notes: &[String]) -> Value {
         },
         "limits": limits,
         "notes": notes,
+        // rounded to the millisecond and the tenth of a MB: a cost, not a result
+        "timings_s": timings
+            .ordered()
+            .into_iter()
+            .map(|(k, t)| (k, (t * 1000.0).round() / 1000.0))
+            .map(|(k, t)| (k.to_string(), json!(t))).collect::<serde_json::Map<String, Value>>(),
+        "peak_rss_mb": peak_rss.map(|m| (m * 10.0).round() / 10.0),
     })
 }
 
@@ -507,6 +545,7 @@ mod tests {
             notes: vec![],
             coverage: Default::default(),
             nothing_graded: Some(why.into()),
+            timings: StageTimes::new(),
         }
     }
 
@@ -526,7 +565,9 @@ mod tests {
         assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
         // a night of ours is replaced
         let why = "none of the 0 files could be used";
-        let dest = write_night(out, &empty_night("2026-03-02", why), &limits, None, &lock).unwrap();
+        let dest = write_night(out, &empty_night("2026-03-02", why), &limits, None, &lock)
+            .unwrap()
+            .folder;
         write_night(out, &empty_night("2026-03-02", why), &limits, None, &lock).unwrap();
         let s: Value = serde_json::from_str(&std::fs::read_to_string(dest.join("summary.json")).unwrap()).unwrap();
         // a night that graded nothing says so and never reads as an all-clear
@@ -537,5 +578,11 @@ mod tests {
         assert!(s["notes"][0].as_str().unwrap().starts_with("NOTHING GRADED"));
         let html = std::fs::read_to_string(dest.join("report.html")).unwrap();
         assert!(html.contains("Nothing graded"));
+        // what the night cost: every stage, and the process's peak memory
+        let t = s["timings_s"].as_object().unwrap();
+        assert_eq!(t.len(), super::super::timing::STAGES.len(), "{t:?}");
+        assert!(t["write"].as_f64().unwrap() >= 0.0);
+        #[cfg(target_os = "linux")]
+        assert!(s["peak_rss_mb"].as_f64().unwrap() > 1.0, "{s}");
     }
 }
