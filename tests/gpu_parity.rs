@@ -6,6 +6,7 @@
 //! is none, and fails instead when FLEETGEOM_REQUIRE_GPU=1.
 #![cfg(feature = "gpu")]
 
+
 use fleetgeom::compute::{open, Backend, BankModel, CellSegment, CpuBackend, DeviceRequest, FilterUse};
 use fleetgeom::ident::fit::{fit_segments, fit_segments_with};
 use fleetgeom::ident::{Poly, Segment, Structure};
