@@ -303,6 +303,9 @@ fn config(f: &Fleet, out: &Path, vehicle: Option<&str>, date: Option<&str>) -> N
     }
 }
 
+/// Every file's bytes under `dir`; `summary.json` without `timings_s` and
+/// `peak_rss_mb`, what the run cost, which differs from run to run (both
+/// must be there: the time of every stage, the process's peak memory).
 fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     let mut out = BTreeMap::new();
     let mut stack = vec![dir.to_path_buf()];
@@ -311,6 +314,18 @@ fn files(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             let p = e.path();
             if p.is_dir() {
                 stack.push(p);
+            } else if p.file_name().is_some_and(|n| n == "summary.json") {
+                let mut s: serde_json::Value = serde_json::from_slice(&std::fs::read(&p).unwrap()).unwrap();
+                let o = s.as_object_mut().unwrap();
+                let t = o.remove("timings_s").expect("timings_s in the summary");
+                for stage in [
+                    "read", "mask", "estimate", "blend", "align", "fuse", "grade", "trend", "write",
+                ] {
+                    assert!(t[stage].as_f64().is_some_and(|v| v >= 0.0), "{stage}: {t}");
+                }
+                let rss = o.remove("peak_rss_mb").expect("peak_rss_mb in the summary");
+                assert!(rss.as_f64().is_some_and(|v| v > 0.0), "peak_rss_mb {rss}");
+                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), s.to_string().into_bytes());
             } else {
                 out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
             }

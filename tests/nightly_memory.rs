@@ -21,8 +21,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Length of each line, m, and runs per line.
-const LINE_M: f64 = 6000.0;
-const RUNS: usize = 8;
+const LINE_M: f64 = 10000.0;
+const RUNS: usize = 10;
 const DATE: &str = "2026-05-04";
 
 fn track(seed: u64, length_m: f64) -> Track {
