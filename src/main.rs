@@ -96,6 +96,7 @@ fn run(args: Cli) -> anyhow::Result<ExitCode> {
     let g = cli::Globals {
         quiet: args.quiet,
         memory_limit: fleetgeom::ident::memory_limit_bytes(args.max_memory),
+        verbose: args.verbose > 0,
     };
     match args.command {
         Command::Demo(a) => cli::demo::run(a, &g),

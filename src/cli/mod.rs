@@ -30,6 +30,8 @@ pub struct Globals {
     pub quiet: bool,
     /// The memory a job may use, bytes (from `--max-memory` or the default share).
     pub memory_limit: u64,
+    /// `-v` given once or more: commands say more (e.g. the nightly job's time per stage).
+    pub verbose: bool,
 }
 
 /// A usage error found after parsing (a flag's value out of range, flags

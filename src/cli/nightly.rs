@@ -70,6 +70,11 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
             eprintln!("{}", skipped_line(f));
         }
         println!("{}", night_line(n));
+        if g.verbose {
+            let stages: Vec<String> = n.timings_s.iter().map(|(s, t)| format!("{s} {t:.2} s")).collect();
+            let rss = n.peak_rss_mb.map_or("unknown".to_string(), |m| format!("{m:.0} MB"));
+            println!("  {}: {}; peak memory {rss}", n.date, stages.join(", "));
+        }
     }
     if let Some(e) = nothing {
         return Err(e.into());
