@@ -9,7 +9,7 @@
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::table::Table;
 use fleetgeom::data::{write_to_fleet, FleetFilter, Recording, Track};
-use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+use fleetgeom::ident::{fit, FitConfig};
 use fleetgeom::nightly::table::{num, read_mixed, text};
 use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyParams};
 use fleetgeom::sim::{simulate, RunConfig};
@@ -184,20 +184,12 @@ fn build() -> Fleet {
         },
         "2026-01-01",
     );
+    // the thesis structure (ARX 10/10/1, reversed) at 20 Hz, stabilised
     let cfg = FitConfig {
-        structure: Structure::arx_scalar(3, 3, 10, 10, 1),
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
         reverse: true,
-        from_m: None,
-        to_m: None,
         rate_hz: Some(20.0),
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
         stabilise: true,
-        lpv_orders: None,
+        ..FitConfig::default()
     };
     let model = fit(&[("cal".into(), cal)], &cfg, &CpuBackend).unwrap();
     // a two-cell bank of the same model: exercises blending at 25 m/s

@@ -14,7 +14,7 @@
 
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{write_to_fleet, Recording, Track};
-use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, Structure, TargetBand};
+use fleetgeom::ident::{fit, FitConfig};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
 use std::path::{Path, PathBuf};
@@ -59,20 +59,12 @@ fn run(t: &Track, length_m: f64, rate_hz: f64, seed: u64) -> Recording {
 /// A one-model bank fitted on its own calibration track.
 fn bank(dir: &Path) -> PathBuf {
     let cal = run(&track(99, 1700.0), 1500.0, 20.0, 1);
+    // the thesis structure (ARX 10/10/1, reversed) at 20 Hz, stabilised
     let cfg = FitConfig {
-        structure: Structure::arx_scalar(3, 3, 10, 10, 1),
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
         reverse: true,
-        from_m: None,
-        to_m: None,
         rate_hz: Some(20.0),
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
         stabilise: true,
-        lpv_orders: None,
+        ..FitConfig::default()
     };
     let model = fit(&[("cal".into(), cal)], &cfg, &CpuBackend).unwrap();
     let path = dir.join("model.json");
