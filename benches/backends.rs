@@ -1,5 +1,5 @@
 //! Criterion benchmarks of the compute backends side by side: the lagged Gram
-//! (`gram_cells`) and the filter bank (`filter_bank`) on the CPU (rayon) and
+//! (`gram_cells`) and the filter bank (`run_filters`) on the CPU (rayon) and
 //! on the GPU backend, same data in the same run, per size. Sizes go up by
 //! 10x from 1e5 samples to FLEETGEOM_BENCH_MAX_SAMPLES (default 1e5, so that
 //! a software adapter finishes in minutes; 1e8 on a big machine); banks of 1,
@@ -8,7 +8,7 @@
 //! lavapipe) is labelled as running on the CPU.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fleetgeom::compute::{Backend, BankModel, CellSegment, CpuBackend};
+use fleetgeom::compute::{Backend, CellSegment, CpuBackend, Filter};
 use fleetgeom::ident::{fit_segments, Structure};
 use fleetgeom::synthetic::arx_data;
 use std::time::Duration;
@@ -93,11 +93,11 @@ fn backends(c: &mut Criterion) {
         g.measurement_time(Duration::from_secs(3));
         for k in MODELS {
             if k * n > MAX_MODEL_SAMPLES {
-                eprintln!("skipping filter_bank {k} models x {n} samples: outputs would pass 10 GB");
+                eprintln!("skipping run_filters {k} models x {n} samples: outputs would pass 10 GB");
                 continue;
             }
-            let bank: Vec<BankModel> = (0..k)
-                .map(|i| BankModel {
+            let bank: Vec<Filter> = (0..k)
+                .map(|i| Filter {
                     poly: fit.poly.clone(),
                     reverse: i % 2 == 1,
                 })
@@ -106,7 +106,7 @@ fn backends(c: &mut Criterion) {
             for (label, b) in &all {
                 let id = BenchmarkId::new(label.as_str(), format!("{k}x{n}"));
                 g.bench_with_input(id, &bank, |bench, bank| {
-                    bench.iter(|| b.filter_bank(bank, &runs).expect("filter bank"))
+                    bench.iter(|| b.run_filters(bank, &runs).expect("filter bank"))
                 });
             }
         }

@@ -32,7 +32,7 @@ fn gram_and_fit(c: &mut Criterion) {
 
 /// The CPU filter bank (the scipy `lfilter` workload) at small sizes: 16
 /// order-10 filters (two full lane groups) over each input length.
-fn filter_bank(c: &mut Criterion) {
+fn run_filters(c: &mut Criterion) {
     let mut g = c.benchmark_group("siso_bank_16x_order10");
     g.sample_size(20);
     let mut r = fleetgeom::rng::Rng::new(5);
@@ -49,5 +49,5 @@ fn filter_bank(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, gram_and_fit, filter_bank);
+criterion_group!(benches, gram_and_fit, run_filters);
 criterion_main!(benches);

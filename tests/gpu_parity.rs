@@ -6,7 +6,7 @@
 //! is none, and fails instead when FLEETGEOM_REQUIRE_GPU=1.
 #![cfg(feature = "gpu")]
 
-use fleetgeom::compute::{open, Backend, BankModel, CellSegment, CpuBackend, DeviceRequest, FilterUse};
+use fleetgeom::compute::{open, Backend, CellSegment, CpuBackend, DeviceRequest, Filter, FilterUse};
 use fleetgeom::ident::fit::{fit_segments, fit_segments_with};
 use fleetgeom::ident::{Poly, Segment, Structure};
 use fleetgeom::rng::Rng;
@@ -107,23 +107,23 @@ fn filter_banks_agree() {
     )
     .unwrap();
     let models = vec![
-        BankModel {
+        Filter {
             poly: fit.poly.clone(),
             reverse: false,
         },
-        BankModel {
+        Filter {
             poly: fit.poly,
             reverse: true,
         },
-        BankModel {
+        Filter {
             poly: fir.poly,
             reverse: false,
         },
     ];
     let runs: Vec<Vec<Vec<f64>>> = vec![seg.u.clone(), seg.u.iter().map(|c| c[..17].to_vec()).collect()];
-    let cpu = CpuBackend.filter_bank(&models, &runs).unwrap();
+    let cpu = CpuBackend.run_filters(&models, &runs).unwrap();
     let before = usage(g.as_ref());
-    let gpu = g.filter_bank(&models, &runs).unwrap();
+    let gpu = g.run_filters(&models, &runs).unwrap();
     assert_gpu_ran(g.as_ref(), before, 6);
     assert_eq!(cpu.len(), 6);
     for (c, gg) in cpu.iter().zip(&gpu) {
@@ -254,7 +254,7 @@ fn coloured_records(seed: u64, lens: &[usize]) -> Vec<Segment> {
 
 /// `fit --structure arx --na NA --nb NB --nk 1 --reverse` on the training
 /// recordings, with the poles then scaled to spectral radius `rho`.
-fn reversed_fit(train: &[Segment], na: usize, nb: usize, rho: f64) -> BankModel {
+fn reversed_fit(train: &[Segment], na: usize, nb: usize, rho: f64) -> Filter {
     let rev: Vec<Segment> = train.iter().cloned().map(Segment::reversed).collect();
     let mut poly = fit_segments(&rev, &Structure::arx_scalar(3, 3, na, nb, 1), 0.0)
         .unwrap()
@@ -262,16 +262,16 @@ fn reversed_fit(train: &[Segment], na: usize, nb: usize, rho: f64) -> BankModel 
     let fitted = poly.spectral_radius();
     poly.contract_poles(rho / fitted);
     assert!((poly.spectral_radius() - rho).abs() < 1e-9);
-    BankModel { poly, reverse: true }
+    Filter { poly, reverse: true }
 }
 
 /// GPU against CPU for every (model, run): RMS difference at most `rms_tol`
 /// of the CPU output's RMS, largest difference at most `peak_tol` of its
 /// peak; the GPU filter must have run every pair.
-fn assert_bank_agrees(g: &dyn Backend, models: &[BankModel], runs: &[Vec<Vec<f64>>], rms_tol: f64, peak_tol: f64) {
-    let cpu = CpuBackend.filter_bank(models, runs).unwrap();
+fn assert_bank_agrees(g: &dyn Backend, models: &[Filter], runs: &[Vec<Vec<f64>>], rms_tol: f64, peak_tol: f64) {
+    let cpu = CpuBackend.run_filters(models, runs).unwrap();
     let before = usage(g);
-    let gpu = g.filter_bank(models, runs).unwrap();
+    let gpu = g.run_filters(models, runs).unwrap();
     assert_gpu_ran(g, before, models.len() * runs.len());
     for (i, (c, gg)) in cpu.iter().zip(&gpu).enumerate() {
         let (mut sq, mut dsq, mut peak, mut worst, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0usize);
@@ -329,7 +329,7 @@ fn thesis_structure_agrees_over_long_records() {
 fn higher_orders_agree() {
     let Some(g) = gpu() else { return };
     let recs = coloured_records(20, &[30_011, 31_965, 30_500]);
-    let mut models: Vec<BankModel> = [(8, 8), (15, 15), (20, 20), (20, 4), (4, 20)]
+    let mut models: Vec<Filter> = [(8, 8), (15, 15), (20, 20), (20, 4), (4, 20)]
         .iter()
         .map(|&(na, nb)| reversed_fit(&recs[..2], na, nb, 0.999))
         .collect();
@@ -353,9 +353,9 @@ fn refused_models_run_on_the_cpu() {
     assert!(why.contains("spectral radius"), "{why}");
     let runs = vec![recs[2].u.clone()];
     let models = vec![admitted, refused];
-    let cpu = CpuBackend.filter_bank(&models, &runs).unwrap();
+    let cpu = CpuBackend.run_filters(&models, &runs).unwrap();
     let before = usage(g.as_ref());
-    let gpu = g.filter_bank(&models, &runs).unwrap();
+    let gpu = g.run_filters(&models, &runs).unwrap();
     let now = usage(g.as_ref());
     assert_eq!(now.gpu_pairs - before.gpu_pairs, 1, "{now:?}");
     assert_eq!(now.cpu_pairs - before.cpu_pairs, 1, "{now:?}");

@@ -261,10 +261,10 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 
 /// A model run as the nightly job does it: a two-sided FIR on the chainage
 /// grid (3 outputs, 6 inputs, 241 taps, 120 ahead), through
-/// `CpuBackend::filter_bank`, against scipy's overlap-add FFT convolution
+/// `CpuBackend::run_filters`, against scipy's overlap-add FFT convolution
 /// (`oaconvolve`, the fast way to apply a long FIR there) summed over inputs.
 pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
-    use fleetgeom::compute::{Backend, BankModel, CpuBackend};
+    use fleetgeom::compute::{Backend, CpuBackend, Filter};
     let (ny, nu, taps, lead) = (3usize, 6usize, 241usize, 120usize);
     let mut r = Rng::new(9);
     let poly = Poly {
@@ -275,10 +275,10 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
         b_first_lag: -(lead as i64),
     };
     let u: Vec<Vec<f64>> = (0..nu).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
-    let bank = [BankModel { poly, reverse: false }];
+    let bank = [Filter { poly, reverse: false }];
     let runs = [u];
     let ours = median_time(reps, || {
-        std::hint::black_box(CpuBackend.filter_bank(&bank, &runs).expect("cpu filter"));
+        std::hint::black_box(CpuBackend.run_filters(&bank, &runs).expect("cpu filter"));
     });
     let mut bytes: Vec<u8> = runs[0].iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
     for i in 0..ny {
@@ -298,7 +298,7 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
         name: "model run vs scipy oaconvolve".into(),
         size: format!("{n} samples, two-sided FIR, {ny} outputs x {nu} inputs x {taps} taps"),
         ours: format!(
-            "fleetgeom CpuBackend::filter_bank (time-blocked input terms): {:.1} M samples/s",
+            "fleetgeom CpuBackend::run_filters (time-blocked input terms): {:.1} M samples/s",
             n as f64 / ours / 1e6
         ),
         ours_median_s: ours,
@@ -325,7 +325,7 @@ pub fn backend_cases(
     reps: usize,
     copy_bytes_per_s: Option<f64>,
 ) -> Vec<Case> {
-    use fleetgeom::compute::{Backend, BankModel, CellSegment, CpuBackend};
+    use fleetgeom::compute::{Backend, CellSegment, CpuBackend, Filter};
     let rate = |bytes: f64, s: f64| {
         let r = bytes / s;
         match copy_bytes_per_s {
@@ -367,18 +367,18 @@ pub fn backend_cases(
             fleetgeom::ident::fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0)
                 .expect("fit");
         for &k in models {
-            let bank: Vec<BankModel> = (0..k)
-                .map(|i| BankModel {
+            let bank: Vec<Filter> = (0..k)
+                .map(|i| Filter {
                     poly: fit.poly.clone(),
                     reverse: i % 2 == 1,
                 })
                 .collect();
             let runs = vec![seg.u.clone()];
             let cpu = median_time(reps, || {
-                std::hint::black_box(CpuBackend.filter_bank(&bank, &runs).expect("cpu filter"));
+                std::hint::black_box(CpuBackend.run_filters(&bank, &runs).expect("cpu filter"));
             });
             let gpu = median_time(reps, || {
-                std::hint::black_box(other.filter_bank(&bank, &runs).expect("filter"));
+                std::hint::black_box(other.run_filters(&bank, &runs).expect("filter"));
             });
             let samples = (n * k) as f64;
             cases.push(Case {

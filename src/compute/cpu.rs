@@ -4,7 +4,7 @@
 //! Layer: compute backends. May import the kernel layer and rayon, and the
 //! shared types of `super`.
 
-use super::{Backend, BankModel, CellSegment, ComputeError, LagGram};
+use super::{Backend, CellSegment, ComputeError, Filter, LagGram};
 use rayon::prelude::*;
 
 /// rayon over segments and (model, run) pairs; f64 throughout.
@@ -63,7 +63,7 @@ impl Backend for CpuBackend {
         Ok(g)
     }
 
-    fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+    fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
         let pairs: Vec<(usize, usize)> = (0..models.len())
             .flat_map(|m| (0..runs.len()).map(move |r| (m, r)))
             .collect();
@@ -75,7 +75,7 @@ impl Backend for CpuBackend {
 }
 
 /// The CPU free run of one model over one run (the reference for the GPU).
-pub fn simulate_one(model: &BankModel, u: &[Vec<f64>]) -> Vec<Vec<f64>> {
+pub fn simulate_one(model: &Filter, u: &[Vec<f64>]) -> Vec<Vec<f64>> {
     if model.reverse {
         let rev: Vec<Vec<f64>> = u.iter().map(|c| c.iter().rev().copied().collect()).collect();
         let rr: Vec<&[f64]> = rev.iter().map(|c| c.as_slice()).collect();
@@ -91,7 +91,7 @@ pub fn simulate_one(model: &BankModel, u: &[Vec<f64>]) -> Vec<Vec<f64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::compute::{BankModel, CellSegment};
+    use crate::compute::{CellSegment, Filter};
 
     /// The CPU Gram without its `gram_standardised` override: the trait's
     /// default, which standardises copies of the data.
@@ -110,12 +110,8 @@ mod tests {
         ) -> Result<Vec<LagGram>, ComputeError> {
             CpuBackend.gram_cells(segments, channels, max_lag, cells)
         }
-        fn filter_bank(
-            &self,
-            models: &[BankModel],
-            runs: &[Vec<Vec<f64>>],
-        ) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
-            CpuBackend.filter_bank(models, runs)
+        fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+            CpuBackend.run_filters(models, runs)
         }
     }
 

@@ -6,7 +6,7 @@
 //! Layer: compute backends. May import the kernel layer (`crate::gpu`),
 //! rayon and tracing, and the shared types of `super`.
 
-use super::{simulate_one, Backend, BankModel, CellSegment, ComputeError, FilterUse, LagGram, Poly};
+use super::{simulate_one, Backend, CellSegment, ComputeError, Filter, FilterUse, LagGram, Poly};
 use rayon::prelude::*;
 
 /// Largest l1 gain of a model's AR part admitted to the GPU filter (see
@@ -33,7 +33,7 @@ const GAIN_HORIZON: usize = 1 << 20;
 ///    0.9999). This refuses unstable models and those with a spectral radius
 ///    above about 0.99998.
 pub fn gpu_filter_admits(poly: &Poly) -> Result<(), String> {
-    crate::gpu::filter::fits_loop_budget(&filter_model(&BankModel {
+    crate::gpu::filter::fits_loop_budget(&filter_model(&Filter {
         poly: poly.clone(),
         reverse: false,
     }))?;
@@ -95,8 +95,8 @@ pub fn ar_l1_gain(poly: &Poly, cap: f64) -> Result<f64, String> {
 }
 
 /// The GPU filter's form of a bank model (coefficients rounded to f32).
-fn filter_model(m: &BankModel) -> crate::gpu::FilterModel {
-    crate::gpu::FilterModel {
+fn filter_model(m: &Filter) -> crate::gpu::PackedFilter {
+    crate::gpu::PackedFilter {
         ny: m.poly.ny,
         nu: m.poly.nu,
         a: m.poly.a.iter().flatten().map(|v| *v as f32).collect(),
@@ -123,8 +123,8 @@ impl GpuBackend {
 
     /// Models admitted to the GPU over every run, `[model * runs + run]`;
     /// counts the batches dispatched.
-    fn gpu_bank(&self, models: &[&BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
-        use crate::gpu::{filter_bank_with, FilterConfig, RunInput};
+    fn gpu_bank(&self, models: &[&Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+        use crate::gpu::{run_filters_with, FilterConfig, RunInput};
         let fm: Vec<_> = models.iter().map(|m| filter_model(m)).collect();
         let packed: Vec<Vec<f32>> = runs
             .iter()
@@ -141,7 +141,7 @@ impl GpuBackend {
                 len: u.first().map_or(0, |c| c.len()),
             })
             .collect();
-        let (y, stats) = filter_bank_with(&self.ctx, &fm, &inputs, &FilterConfig::default())?;
+        let (y, stats) = run_filters_with(&self.ctx, &fm, &inputs, &FilterConfig::default())?;
         self.usage.lock().unwrap_or_else(|e| e.into_inner()).gpu_batches += stats.batches;
         Ok(y.into_iter()
             .enumerate()
@@ -201,14 +201,14 @@ impl Backend for GpuBackend {
 
     /// Admitted models ([`gpu_filter_admits`]) on the GPU, the others on the
     /// CPU, each with a one-line warning naming why.
-    fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+    fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
         let verdicts: Vec<Result<(), String>> = models.iter().map(|m| gpu_filter_admits(&m.poly)).collect();
         for (k, v) in verdicts.iter().enumerate() {
             if let Err(why) = v {
                 tracing::warn!("model {k} is filtered on the CPU, not the GPU: {why}");
             }
         }
-        let admitted: Vec<&BankModel> = models
+        let admitted: Vec<&Filter> = models
             .iter()
             .zip(&verdicts)
             .filter(|(_, v)| v.is_ok())

@@ -72,10 +72,11 @@ pub struct CellSegment<'a> {
     pub z: Vec<&'a [f64]>,
 }
 
-/// A model to run over inputs: free simulation from zero state, on
-/// time-reversed input when `reverse`.
+/// A polynomial model run as a filter over inputs: free simulation from zero
+/// state, on time-reversed input when `reverse`. (A model *bank* is the mass
+/// x speed cells of `uncertainty::Bank`; this is one filter of a batch.)
 #[derive(Debug, Clone)]
-pub struct BankModel {
+pub struct Filter {
     pub poly: Poly,
     pub reverse: bool,
 }
@@ -123,7 +124,7 @@ pub trait Backend: Sync {
 
     /// Every model over every run: `out[model * runs.len() + run][channel][t]`;
     /// `runs[r][channel][t]`.
-    fn filter_bank(&self, models: &[BankModel], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError>;
+    fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError>;
 
     /// Where this backend's filter banks ran since it was opened: `None` for
     /// the CPU backend, which has nowhere else to run them.

@@ -20,8 +20,8 @@ pub mod gram;
 pub use bandwidth::copy_bandwidth;
 pub use context::{list_adapters, AdapterSummary, DeviceChoice, GpuContext, GpuError};
 pub use filter::{
-    filter_bank, filter_bank_twin, filter_bank_with, filter_ref, fits_loop_budget, FilterConfig, FilterModel,
-    FilterStats, RunInput,
+    filter_ref, fits_loop_budget, run_filters, run_filters_twin, run_filters_with, FilterConfig, FilterStats,
+    PackedFilter, RunInput,
 };
 pub use gram::{
     lagged_correlations, lagged_correlations_ref, lagged_correlations_twin, lagged_correlations_with, GramConfig,

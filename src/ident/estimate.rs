@@ -10,7 +10,7 @@ use super::model::Model;
 use super::prepare::{prepare, Prepared, MIN_SPEED_MPS};
 use super::structure::Structure;
 use super::IdentError;
-use crate::compute::{Backend, BankModel, CpuBackend};
+use crate::compute::{Backend, CpuBackend, Filter};
 use crate::data::table::{write_table, Column};
 use crate::data::{DataError, Recording};
 use rayon::prelude::*;
@@ -71,11 +71,11 @@ impl Model {
             .filter_map(|p| p.as_ref().ok())
             .map(|p| p.u.clone())
             .collect();
-        let bank = [BankModel {
+        let bank = [Filter {
             poly: self.poly(),
             reverse: self.reverse,
         }];
-        let outputs = match backend.filter_bank(&bank, &runs) {
+        let outputs = match backend.run_filters(&bank, &runs) {
             Ok(y) => y,
             Err(e) => {
                 let msg = e.to_string();

@@ -7,7 +7,7 @@
 //! `gpu::context`.
 
 use super::plan::{run_plan, Batch};
-use super::{FilterConfig, FilterModel, FilterStats, RunInput, MAX_GROUPS, WG};
+use super::{FilterConfig, FilterStats, PackedFilter, RunInput, MAX_GROUPS, WG};
 use crate::gpu::context::{GpuContext, GpuError, Kernel};
 
 const SHADER: &str = include_str!(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders/filter.wgsl"));
@@ -22,10 +22,10 @@ struct Params {
     pad: u32,
 }
 
-/// [`filter_bank_with`] with the default chunking; output `[model * R + run]`,
+/// [`run_filters_with`] with the default chunking; output `[model * R + run]`,
 /// time-major ny channels.
-pub fn filter_bank(ctx: &GpuContext, models: &[FilterModel], runs: &[RunInput]) -> Result<Vec<Vec<f32>>, GpuError> {
-    filter_bank_with(ctx, models, runs, &FilterConfig::default()).map(|(y, _)| y)
+pub fn run_filters(ctx: &GpuContext, models: &[PackedFilter], runs: &[RunInput]) -> Result<Vec<Vec<f32>>, GpuError> {
+    run_filters_with(ctx, models, runs, &FilterConfig::default()).map(|(y, _)| y)
 }
 
 /// Device buffers, grown on demand and reused across batches.
@@ -87,9 +87,9 @@ impl Buffers {
 
 /// The bank on the GPU, streaming long runs in windows that fit the binding
 /// limit (or `cfg.max_buffer_bytes`).
-pub fn filter_bank_with(
+pub fn run_filters_with(
     ctx: &GpuContext,
-    models: &[FilterModel],
+    models: &[PackedFilter],
     runs: &[RunInput],
     cfg: &FilterConfig,
 ) -> Result<(Vec<Vec<f32>>, FilterStats), GpuError> {

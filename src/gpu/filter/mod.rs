@@ -31,10 +31,10 @@ mod reference;
 mod tests;
 mod twin;
 
-pub use dispatch::{filter_bank, filter_bank_with};
+pub use dispatch::{run_filters, run_filters_with};
 pub use plan::fits_loop_budget;
 pub use reference::filter_ref;
-pub use twin::filter_bank_twin;
+pub use twin::run_filters_twin;
 
 use super::context::GpuError;
 
@@ -58,11 +58,11 @@ const LOOP_BUDGET: u64 = LAVAPIPE_LOOP_LIMIT / 2;
 /// time arithmetic cannot overflow.
 const MAX_LAG: u32 = 1 << 24;
 
-/// A MIMO model in the MATLAB ARX convention:
+/// A [`crate::kernel::Poly`] packed for the shader (f32, row-major), in the MATLAB ARX convention:
 /// y(t) = -sum_{k=1}^{na} A_k y(t-k) + sum_j B_j u(t - b_first_lag - j),
 /// zero initial state, u = 0 outside the run. `na = 0` is a FIR filter.
 #[derive(Debug, Clone, PartialEq)]
-pub struct FilterModel {
+pub struct PackedFilter {
     pub ny: usize,
     pub nu: usize,
     /// A_k row-major ny x ny for k = 1..=na.
@@ -76,7 +76,7 @@ pub struct FilterModel {
     pub reverse: bool,
 }
 
-impl FilterModel {
+impl PackedFilter {
     fn nb(&self) -> usize {
         self.b.len() / (self.ny * self.nu).max(1)
     }
@@ -159,7 +159,7 @@ pub struct FilterStats {
 
 /// Checks the models against each other and the runs against the models'
 /// inputs before anything is sized from them; returns nu (0 for no models).
-fn validate(models: &[FilterModel], runs: &[RunInput]) -> Result<usize, GpuError> {
+fn validate(models: &[PackedFilter], runs: &[RunInput]) -> Result<usize, GpuError> {
     let Some(first) = models.first() else {
         return Ok(0);
     };

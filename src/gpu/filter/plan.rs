@@ -8,7 +8,7 @@
 //! Layer: kernels (part of `gpu::filter`). Imports only its parent module
 //! and `gpu::context`'s error type.
 
-use super::{validate, FilterConfig, FilterModel, FilterStats, Reach, RunInput, LOOP_BUDGET, MAX_GROUPS, WG};
+use super::{validate, FilterConfig, FilterStats, PackedFilter, Reach, RunInput, LOOP_BUDGET, MAX_GROUPS, WG};
 use crate::gpu::context::GpuError;
 
 /// One model as the shader reads it: sizes and where its coefficients lie
@@ -77,7 +77,7 @@ fn loop_cost(n: u64, body: u64, inner: u64) -> u64 {
 }
 
 impl LoopDims {
-    fn of(m: &FilterModel) -> LoopDims {
+    fn of(m: &PackedFilter) -> LoopDims {
         LoopDims {
             ny: m.ny as u64,
             nu: m.nu as u64,
@@ -164,7 +164,7 @@ impl LoopDims {
 /// per-invocation limit of software adapters, see [`LOOP_BUDGET`]); `Err`
 /// says why not. A bank's models are grouped so that each group fits, so a
 /// bank of admitted models always runs.
-pub fn fits_loop_budget(model: &FilterModel) -> Result<(), String> {
+pub fn fits_loop_budget(model: &PackedFilter) -> Result<(), String> {
     let dims = LoopDims::of(model);
     match dims.chunk_len(1) {
         Some(_) => Ok(()),
@@ -236,7 +236,7 @@ pub(super) struct FreeResponses {
 }
 
 /// The free responses of `m` over chunks of `chunk_len` samples.
-pub(super) fn free_responses(m: &FilterModel, chunk_len: usize) -> FreeResponses {
+pub(super) fn free_responses(m: &PackedFilter, chunk_len: usize) -> FreeResponses {
     let (ny, na) = (m.ny, m.na);
     let ns = ny * na;
     let mut h = vec![0.0f32; ns * chunk_len * ny];
@@ -267,7 +267,7 @@ pub(super) fn free_responses(m: &FilterModel, chunk_len: usize) -> FreeResponses
 }
 
 /// Floats of a model's coefficients and free responses for chunks of `len`.
-fn coef_floats(m: &FilterModel, len: usize) -> usize {
+fn coef_floats(m: &PackedFilter, len: usize) -> usize {
     let ns = m.ny * m.na;
     m.a.len() + m.b.len() + ns * len * m.ny + ns * ns
 }
@@ -275,7 +275,7 @@ fn coef_floats(m: &FilterModel, len: usize) -> usize {
 /// Groups the models: by direction, then in order while the members' loops
 /// fit the budget together and their coefficients fit one buffer.
 pub(super) fn plan_groups(
-    models: &[FilterModel],
+    models: &[PackedFilter],
     nu: usize,
     cfg: &FilterConfig,
     budget: u64,
@@ -325,7 +325,7 @@ pub(super) fn plan_groups(
 
 /// A group's coefficient buffer, chunk length and window.
 fn build_group(
-    models: &[FilterModel],
+    models: &[PackedFilter],
     members: Vec<usize>,
     dims: LoopDims,
     reverse: bool,
@@ -440,7 +440,7 @@ struct RunProgress {
 /// Runs the plan: groups, then batches of at most one window per run, each
 /// handed to `exec`, which returns the batch's output (filter time).
 pub(super) fn run_plan(
-    models: &[FilterModel],
+    models: &[PackedFilter],
     runs: &[RunInput],
     cfg: &FilterConfig,
     budget: u64,

@@ -5,11 +5,11 @@
 //! Layer: kernels (part of `gpu::filter`). Imports its parent module and
 //! `gpu::context`'s error type.
 
-use super::{validate, FilterModel, RunInput};
+use super::{validate, PackedFilter, RunInput};
 use crate::gpu::context::GpuError;
 
 /// Plain f64 reference: the defining recurrence, sample by sample.
-pub fn filter_ref(model: &FilterModel, run: &RunInput) -> Result<Vec<f64>, GpuError> {
+pub fn filter_ref(model: &PackedFilter, run: &RunInput) -> Result<Vec<f64>, GpuError> {
     validate(std::slice::from_ref(model), std::slice::from_ref(run))?;
     let (ny, nu, n) = (model.ny, model.nu, run.len);
     let phys = |t: usize| if model.reverse { n - 1 - t } else { t };

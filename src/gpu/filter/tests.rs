@@ -11,7 +11,7 @@ use crate::rng::Rng;
 /// A stable MIMO ARX model: A(q) lower triangular, so det A(q) is the
 /// product of its diagonal polynomials, each built from sections with
 /// poles of radius < 0.9 (stable by construction).
-fn stable_model(rng: &mut Rng, ny: usize, nu: usize, na: usize, nb: usize, lag: i32) -> FilterModel {
+fn stable_model(rng: &mut Rng, ny: usize, nu: usize, na: usize, nb: usize, lag: i32) -> PackedFilter {
     let mut a = vec![0.0f32; na * ny * ny];
     for o in 0..ny {
         let mut poly = vec![1.0f64];
@@ -39,7 +39,7 @@ fn stable_model(rng: &mut Rng, ny: usize, nu: usize, na: usize, nb: usize, lag: 
         }
     }
     let b = (0..nb * ny * nu).map(|_| rng.normal() as f32).collect();
-    FilterModel {
+    PackedFilter {
         ny,
         nu,
         a,
@@ -50,7 +50,7 @@ fn stable_model(rng: &mut Rng, ny: usize, nu: usize, na: usize, nb: usize, lag: 
     }
 }
 
-fn random_bank(rng: &mut Rng, nu: usize, count: usize) -> Vec<FilterModel> {
+fn random_bank(rng: &mut Rng, nu: usize, count: usize) -> Vec<PackedFilter> {
     (0..count)
         .map(|k| {
             let ny = 1 + (rng.uniform() * 3.0) as usize;
@@ -86,7 +86,7 @@ fn inputs(data: &[Vec<f32>], nu: usize) -> Vec<RunInput<'_>> {
 
 /// l1 gain of the AR part, sum_t max_o sum_p |H_t[o][p]| for
 /// H(q) = A(q)^-1: how much a rounding error made at one step can grow.
-fn ar_gain(m: &FilterModel) -> f64 {
+fn ar_gain(m: &PackedFilter) -> f64 {
     let (ny, na) = (m.ny, m.na);
     let steps = 2000;
     let mut h = vec![0.0f64; steps * ny * ny];
@@ -114,7 +114,7 @@ fn ar_gain(m: &FilterModel) -> f64 {
 
 /// |got - want| <= rel * gain * (largest |want| of the series): f32
 /// rounding made anywhere grows by at most the AR part's l1 gain.
-fn assert_series(what: &str, got: &[f32], want: &[f64], model: &FilterModel, rel: f64) {
+fn assert_series(what: &str, got: &[f32], want: &[f64], model: &PackedFilter, rel: f64) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     let scale = ar_gain(model) * want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     for (t, (g, w)) in got.iter().zip(want).enumerate() {
@@ -129,7 +129,7 @@ fn assert_series(what: &str, got: &[f32], want: &[f64], model: &FilterModel, rel
 #[test]
 fn reference_matches_analytic_responses() {
     // y(t) = 0.5 y(t-1) + 2 u(t-1): impulse at 0 gives y(t) = 2 * 0.5^(t-1).
-    let m = FilterModel {
+    let m = PackedFilter {
         ny: 1,
         nu: 1,
         a: vec![-0.5],
@@ -147,7 +147,7 @@ fn reference_matches_analytic_responses() {
     }
     // FIR look-ahead y(t) = u(t+2) + 3 u(t+1), time-reversed: on reversed
     // time the taps look back, y(t) = u(t-2) + 3 u(t-1).
-    let fir = FilterModel {
+    let fir = PackedFilter {
         ny: 1,
         nu: 1,
         a: vec![],
@@ -166,7 +166,7 @@ fn reference_matches_analytic_responses() {
 fn free_responses_follow_the_recursion() {
     // Scalar AR(2): y(t) = 1.2 y(t-1) - 0.5 y(t-2); state s=0 is y(-1)=1,
     // s=1 is y(-2)=1.
-    let m = FilterModel {
+    let m = PackedFilter {
         ny: 1,
         nu: 1,
         a: vec![-1.2, 0.5],
@@ -200,7 +200,7 @@ fn twin_matches_reference_across_chunks_and_windows() {
             window_len: Some(20 + 7 * round),
             max_buffer_bytes: None,
         };
-        let twin = filter_bank_twin(&models, &runs, &cfg).expect("valid");
+        let twin = run_filters_twin(&models, &runs, &cfg).expect("valid");
         for (k, m) in models.iter().enumerate() {
             for (r, run) in runs.iter().enumerate() {
                 let want = filter_ref(m, run).expect("valid");
@@ -233,10 +233,10 @@ fn invalid_inputs_are_refused() {
     let mut nan = m.clone();
     nan.b[0] = f32::NAN;
     for bad in [bad_a, nan] {
-        let r = filter_bank_twin(&[bad], &[ok], &FilterConfig::default());
+        let r = run_filters_twin(&[bad], &[ok], &FilterConfig::default());
         assert!(matches!(r, Err(GpuError::InvalidInput(_))), "{r:?}");
     }
-    let r = filter_bank_twin(&[m, bad_nu], &[ok], &FilterConfig::default());
+    let r = run_filters_twin(&[m, bad_nu], &[ok], &FilterConfig::default());
     assert!(matches!(r, Err(GpuError::InvalidInput(_))), "{r:?}");
 }
 
@@ -254,9 +254,9 @@ fn gpu_matches_twin_and_reference() {
             window_len: Some(30 + 11 * round),
             max_buffer_bytes: None,
         };
-        let (gpu, stats) = filter_bank_with(&ctx, &models, &runs, &cfg).expect("gpu run");
+        let (gpu, stats) = run_filters_with(&ctx, &models, &runs, &cfg).expect("gpu run");
         assert!(stats.batches > 2, "{stats:?}");
-        let twin = filter_bank_twin(&models, &runs, &cfg).expect("valid");
+        let twin = run_filters_twin(&models, &runs, &cfg).expect("valid");
         for (k, m) in models.iter().enumerate() {
             for (r, run) in runs.iter().enumerate() {
                 let i = k * runs.len() + r;
@@ -284,7 +284,7 @@ fn gpu_streams_through_tiny_buffers() {
         window_len: None,
         max_buffer_bytes: Some(cap),
     };
-    let (gpu, stats) = filter_bank_with(&ctx, &models, &runs, &cfg).expect("gpu run");
+    let (gpu, stats) = run_filters_with(&ctx, &models, &runs, &cfg).expect("gpu run");
     assert!(stats.batches > 4, "{stats:?}");
     assert!(stats.peak_device_bytes <= 9 * cap, "{stats:?}");
     for (k, m) in models.iter().enumerate() {
@@ -293,13 +293,13 @@ fn gpu_streams_through_tiny_buffers() {
             assert_series(&format!("model {k} run {r}"), &gpu[k * runs.len() + r], &want, m, 1e-6);
         }
     }
-    let (empty, st) = filter_bank_with(&ctx, &models, &[], &cfg).expect("no runs");
+    let (empty, st) = run_filters_with(&ctx, &models, &[], &cfg).expect("no runs");
     assert!(empty.is_empty() && st.batches == 0);
 }
 
 /// A 3 x 3 ARX model like issue 16's fitted ones: stable sections of
 /// radius up to 0.97, across several orders.
-fn high_order(rng: &mut Rng, na: usize, nb: usize, reverse: bool) -> FilterModel {
+fn high_order(rng: &mut Rng, na: usize, nb: usize, reverse: bool) -> PackedFilter {
     let mut m = stable_model(rng, 3, 3, na, nb, 1);
     m.reverse = reverse;
     m
@@ -382,7 +382,7 @@ fn budget_refuses_models_the_shader_cannot_run() {
             data: &u[..bad.nu * 10],
             len: 10,
         };
-        let r = filter_bank_twin(&[bad], &[run], &FilterConfig::default());
+        let r = run_filters_twin(&[bad], &[run], &FilterConfig::default());
         assert!(matches!(r, Err(GpuError::TooLarge(_))), "{r:?}");
     }
 }
@@ -397,7 +397,7 @@ fn models_too_costly_together_get_their_own_groups() {
     wide.reverse = false;
     // sum |a_k| < 1 keeps it stable, and its coefficients small enough
     // for an f32 recursion (a product of 30 sections would not be).
-    let deep = FilterModel {
+    let deep = PackedFilter {
         ny: 1,
         nu: 1,
         a: (1..=60)
@@ -414,8 +414,8 @@ fn models_too_costly_together_get_their_own_groups() {
     assert!(groups[1].chunk_len >= 60 && groups[0].chunk_len != groups[1].chunk_len);
     let data = random_runs(&mut rng, 1, &[5000]);
     let runs = inputs(&data, 1);
-    let twin = filter_bank_twin(&models, &runs, &FilterConfig::default()).expect("valid");
-    let gpu = test_context().map(|ctx| filter_bank_with(&ctx, &models, &runs, &FilterConfig::default()));
+    let twin = run_filters_twin(&models, &runs, &FilterConfig::default()).expect("valid");
+    let gpu = test_context().map(|ctx| run_filters_with(&ctx, &models, &runs, &FilterConfig::default()));
     for (k, m) in models.iter().enumerate() {
         let want = filter_ref(m, &runs[0]).expect("valid");
         assert_series(&format!("twin model {k}"), &twin[k], &want, m, 1e-6);
@@ -514,7 +514,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
 fn gpu_high_orders_over_many_chunks_and_windows() {
     let Some(ctx) = test_context() else { return };
     let mut rng = Rng::new(1616);
-    let models: Vec<FilterModel> = [(10, 10, true), (20, 20, true), (20, 20, false), (15, 3, false)]
+    let models: Vec<PackedFilter> = [(10, 10, true), (20, 20, true), (20, 20, false), (15, 3, false)]
         .iter()
         .map(|&(na, nb, rev)| high_order(&mut rng, na, nb, rev))
         .collect();
@@ -524,10 +524,10 @@ fn gpu_high_orders_over_many_chunks_and_windows() {
         window_len: Some(20_000),
         ..FilterConfig::default()
     };
-    let (gpu, stats) = filter_bank_with(&ctx, &models, &runs, &cfg).expect("gpu run");
+    let (gpu, stats) = run_filters_with(&ctx, &models, &runs, &cfg).expect("gpu run");
     assert!(stats.chunks > 1000 && stats.batches >= 6, "{stats:?}");
     assert!(stats.loop_passes <= LOOP_BUDGET, "{stats:?}");
-    let twin = filter_bank_twin(&models, &runs, &cfg).expect("valid");
+    let twin = run_filters_twin(&models, &runs, &cfg).expect("valid");
     for (k, m) in models.iter().enumerate() {
         for (r, run) in runs.iter().enumerate() {
             let i = k * runs.len() + r;
@@ -548,18 +548,18 @@ fn filter_throughput() {
     let Some(ctx) = test_context() else { return };
     let mut rng = Rng::new(4);
     let nu = 3;
-    let mut models: Vec<FilterModel> = (0..2).map(|_| stable_model(&mut rng, 3, nu, 10, 20, 1)).collect();
+    let mut models: Vec<PackedFilter> = (0..2).map(|_| stable_model(&mut rng, 3, nu, 10, 20, 1)).collect();
     models.extend((0..2).map(|_| stable_model(&mut rng, 3, nu, 0, 81, -40)));
     let data = random_runs(&mut rng, nu, &[1 << 17; 4]);
     let runs = inputs(&data, nu);
     let cfg = FilterConfig::default();
-    filter_bank_with(&ctx, &models, &runs, &cfg).expect("warm-up");
+    run_filters_with(&ctx, &models, &runs, &cfg).expect("warm-up");
     let start = std::time::Instant::now();
-    let (_, stats) = filter_bank_with(&ctx, &models, &runs, &cfg).expect("gpu run");
+    let (_, stats) = run_filters_with(&ctx, &models, &runs, &cfg).expect("gpu run");
     let secs = start.elapsed().as_secs_f64();
     let samples = (models.len() * runs.len() * (1 << 17)) as f64;
     let cpu = std::time::Instant::now();
-    filter_bank_twin(&models, &runs, &cfg).expect("twin");
+    run_filters_twin(&models, &runs, &cfg).expect("twin");
     let cpu_secs = cpu.elapsed().as_secs_f64();
     eprintln!(
         "filter on {}: {} models x {} runs x {} samples: {:.3} s, {:.3e} samples/s \

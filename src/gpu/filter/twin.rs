@@ -7,15 +7,15 @@
 //! `gpu::context`.
 
 use super::plan::{run_plan, Batch, JobDesc, ModelDesc};
-use super::{FilterConfig, FilterModel, FilterStats, RunInput, LAVAPIPE_LOOP_LIMIT, WG};
+use super::{FilterConfig, FilterStats, PackedFilter, RunInput, LAVAPIPE_LOOP_LIMIT, WG};
 use crate::gpu::context::{twin_buffer_budget, GpuError};
 
 /// CPU twin of `filter.wgsl`: the same plan and the same passes in f32, each
 /// invocation under lavapipe's loop limiter (invocations are followed one by
 /// one, where lavapipe runs SIMD groups of them whose loops count together).
 /// `cfg.max_buffer_bytes` (default 256 MiB) stands in for the binding limit.
-pub fn filter_bank_twin(
-    models: &[FilterModel],
+pub fn run_filters_twin(
+    models: &[PackedFilter],
     runs: &[RunInput],
     cfg: &FilterConfig,
 ) -> Result<Vec<Vec<f32>>, GpuError> {
@@ -26,7 +26,7 @@ pub fn filter_bank_twin(
 /// by the tests, which check the plan's loop bound against them).
 #[cfg_attr(not(test), expect(dead_code, reason = "the counts are read by the tests only"))]
 pub(super) struct CountedRun {
-    /// Output `[model * R + run]`, as [`filter_bank_twin`] returns it.
+    /// Output `[model * R + run]`, as [`run_filters_twin`] returns it.
     pub(super) outputs: Vec<Vec<f32>>,
     /// The plan's counts (no device traffic).
     pub(super) stats: FilterStats,
@@ -36,7 +36,7 @@ pub(super) struct CountedRun {
 
 /// The twin, counting loop passes.
 pub(super) fn twin_counted(
-    models: &[FilterModel],
+    models: &[PackedFilter],
     runs: &[RunInput],
     cfg: &FilterConfig,
 ) -> Result<CountedRun, GpuError> {
