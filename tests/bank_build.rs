@@ -4,11 +4,12 @@
 //! `[bank]` table or output is refused before any simulation, naming the
 //! scenario file and the field, and nothing of the user's is touched.
 
+mod common;
+use common::snapshot;
 use fleetgeom::banks::build::{build_bank, BuildError};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::uncertainty::Bank;
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 const SCENARIO: &str = r#"
@@ -113,24 +114,6 @@ fn refused(scenario: &Path, out: &Path) -> (BuildError, usize) {
     })
     .expect_err("refused");
     (e, simulated.load(Ordering::Relaxed))
-}
-
-/// Every file below `dir` with its bytes.
-fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p.clone());
-                out.insert(p, b"<dir>".to_vec());
-            } else {
-                out.insert(p.clone(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
 }
 
 /// `[bank]` keys changed, the field the error must name, and text it must hold.

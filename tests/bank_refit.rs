@@ -6,6 +6,8 @@
 //! matrices, and an estimate names the bank and the cell model behind it.
 //! Bad shares and outputs that are not banks are refused before any work.
 
+mod common;
+use common::snapshot;
 use fleetgeom::banks::refit::{cell_grams, load_bank, refit, RefitError, RefitOptions, Verdict};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{write_to_fleet, Recording, Track};
@@ -358,24 +360,6 @@ fn a_cell_without_held_out_runs_keeps_its_model_unless_unvalidated_refits_are_ac
     assert!(slow.changed);
     assert_ne!(s.bytes("bank/slow.json"), s.bytes("accepted/slow.json"));
     assert_eq!(s.bytes("bank/fast.json"), s.bytes("accepted/fast.json"));
-}
-
-/// Every file below `dir` with its bytes.
-fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p.clone());
-                out.insert(p, b"<dir>".to_vec());
-            } else {
-                out.insert(p.clone(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
 }
 
 #[test]
