@@ -57,15 +57,15 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     };
     // A night that graded nothing still wrote its folder: print every
     // night's line first, then fail with the reason.
-    let (nights, nothing) = match run_nightly(&cfg, backend.as_ref()) {
-        Ok(nights) => (nights, None),
-        Err(NightlyError::NothingGraded { nights }) => (nights.clone(), Some(NightlyError::NothingGraded { nights })),
-        Err(e) => return Err(e.into()),
+    let outcome = run_nightly(&cfg, backend.as_ref());
+    let nights = match &outcome {
+        Ok(nights) | Err(NightlyError::NothingGraded { nights }) => nights,
+        Err(_) => return outcome.map(|_| ()).map_err(Into::into),
     };
     if nights.is_empty() {
         bail!("{}: no runs match the filters", cfg.fleet.display());
     }
-    for n in &nights {
+    for n in nights {
         for f in &n.failures {
             eprintln!("{}", skipped_line(f));
         }
@@ -76,10 +76,7 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
             println!("  {}: {}; peak memory {rss}", n.date, stages.join(", "));
         }
     }
-    if let Some(e) = nothing {
-        return Err(e.into());
-    }
-    Ok(())
+    outcome.map(|_| ()).map_err(Into::into)
 }
 
 /// One night in one line: what was used, what was graded and how much of
