@@ -356,30 +356,35 @@ pub fn check_uniform(path: &Path, column: &str, values: &[f64], rel_tol: f64) ->
         return Ok(0.0);
     }
     let step = (values[values.len() - 1] - values[0]) / (values.len() - 1) as f64;
-    // The typical step is the median difference: one gap moves the mean step
-    // away from every other sample's, and the first row would be blamed.
-    let mut diffs: Vec<f64> = values.windows(2).map(|w| w[1] - w[0]).collect();
-    let mid = diffs.len() / 2;
-    let typical = *diffs.select_nth_unstable_by(mid, f64::total_cmp).1;
-    let bad = |row: usize, what: String| DataError::BadValue {
+    let diff = |i: usize| values[i] - values[i - 1];
+    let off = |d: f64, reference: f64| (d - reference).abs() > rel_tol * reference.abs();
+    let Some(first) = (1..values.len()).find(|&i| diff(i) <= 0.0 || off(diff(i), step)) else {
+        return Ok(step);
+    };
+    // Only a refused column pays for the median: one gap moves the mean step
+    // away from every other sample's, so the row to blame is the first that
+    // differs from the typical (median) step, not the first row.
+    let typical = if diff(first) <= 0.0 {
+        step
+    } else {
+        let mut diffs: Vec<f64> = (1..values.len()).map(diff).collect();
+        let mid = diffs.len() / 2;
+        *diffs.select_nth_unstable_by(mid, f64::total_cmp).1
+    };
+    let row = (1..values.len())
+        .find(|&i| diff(i) <= 0.0 || off(diff(i), typical))
+        .unwrap_or(first);
+    let what = if diff(row) <= 0.0 {
+        format!("not increasing ({} after {})", values[row], values[row - 1])
+    } else {
+        format!("non-uniform step {} (the other steps are {typical})", diff(row))
+    };
+    Err(DataError::BadValue {
         path: path.to_path_buf(),
         column: column.to_string(),
         row,
         what,
-    };
-    for i in 1..values.len() {
-        let d = values[i] - values[i - 1];
-        if d <= 0.0 {
-            return Err(bad(
-                i,
-                format!("not increasing ({} after {})", values[i], values[i - 1]),
-            ));
-        }
-        if (d - typical).abs() > rel_tol * typical.abs() {
-            return Err(bad(i, format!("non-uniform step {d} (the other steps are {typical})")));
-        }
-    }
-    Ok(step)
+    })
 }
 
 /// Checks that a column never decreases (a chainage with stops).
