@@ -89,18 +89,21 @@ fn deviation_grows_with_mass_difference_and_bank_covers_range() {
 }
 
 /// The scenario with `key = value` lines of its [bank] table replaced (or
-/// added when absent).
+/// added when absent; removed when the value is empty).
 fn with_bank(changes: &[(&str, &str)]) -> String {
     let (head, bank) = SCENARIO.split_once("[bank]").unwrap();
     let mut lines: Vec<String> = bank.lines().map(String::from).collect();
     for (key, value) in changes {
         let new = format!("{key} = {value}");
-        match lines
-            .iter_mut()
-            .find(|l| l.split('=').next().map(str::trim) == Some(key))
-        {
-            Some(l) => *l = new,
-            None => lines.push(new),
+        let at = lines
+            .iter()
+            .position(|l| l.split('=').next().map(str::trim) == Some(key));
+        match (at, value.is_empty()) {
+            (Some(i), true) => {
+                lines.remove(i);
+            }
+            (Some(i), false) => lines[i] = new,
+            (None, _) => lines.push(new),
         }
     }
     format!("{head}[bank]{}\n", lines.join("\n"))
@@ -132,9 +135,8 @@ fn bad_bank_tables_are_refused_before_any_simulation_naming_file_and_field() {
         (&[("speeds_mps", "[25.0, inf]")], "speeds_mps", "inf m/s"),
         (&[("lead", "100000")], "lead", "100000 is above"),
         (&[("lag", "100000")], "lag", "100000 is above"),
-        (&[("structure", "\"arx\""), ("na", "100000")], "na", "100000 is above"),
-        (&[("structure", "\"arx\""), ("nb", "0")], "nb", "at least one"),
-        (&[("structure", "\"ssm\"")], "structure", "`ssm`"),
+        (&[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("na", "100000")], "na", "100000 is above"),
+        (&[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("nb", "0")], "nb", "at least one"),
         (&[("lead", "400"), ("lag", "400")], "lead/lag", "parameters per output"),
         (
             &[("lead", "500"), ("lag", "500"), ("lpv", "[1, 4]")],
@@ -203,6 +205,31 @@ fn bad_bank_tables_are_refused_before_any_simulation_naming_file_and_field() {
             "{changes:?}: {msg}"
         );
         assert!(!msg.contains('\n'), "one line: {msg}");
+        assert_eq!(simulated, 0, "{changes:?}: refused before any simulation");
+        assert!(!out.exists(), "{changes:?}: nothing written");
+    }
+}
+
+/// A structure word or order that does not belong is refused while the
+/// table is read, before any simulation, naming the key.
+#[test]
+fn structure_keys_of_the_wrong_kind_are_refused_on_reading() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&[(&str, &str)], &str)] = &[
+        (&[("structure", "\"ssm\"")], "structure `ssm`: expected arx or fir"),
+        (&[("structure", "\"arx\"")], "`lead` is an order of structure = \"fir\", not of \"arx\""),
+        (&[("na", "4")], "`na` is an order of structure = \"arx\", not of \"fir\""),
+    ];
+    for (k, (changes, why)) in cases.iter().enumerate() {
+        let sc = dir.path().join(format!("case{k}.toml"));
+        std::fs::write(&sc, with_bank(changes)).unwrap();
+        let out = dir.path().join(format!("bank{k}"));
+        let (e, simulated) = refused(&sc, &out);
+        let msg = e.to_string();
+        assert!(
+            msg.contains(&format!("{}: [bank] table", sc.display())) && msg.contains(why),
+            "{changes:?}: {msg}"
+        );
         assert_eq!(simulated, 0, "{changes:?}: refused before any simulation");
         assert!(!out.exists(), "{changes:?}: nothing written");
     }

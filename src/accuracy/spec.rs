@@ -146,8 +146,7 @@ impl MethodSpec {
     pub fn fit_config(&self, spec: &EvalSpec) -> Result<FitConfig, String> {
         let base = self
             .structure
-            .fit_config(self.input_exprs()?, spec.outputs()?)
-            .map_err(|why| format!("structure {why}"))?;
+            .fit_config(self.input_exprs()?, spec.outputs()?);
         if let Some(e) = &self.bank_masses_kg {
             if e.len() < 2 || e.windows(2).any(|w| w[1] <= w[0]) {
                 return Err("bank_masses_kg needs at least two increasing cell edges".into());

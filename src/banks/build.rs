@@ -10,7 +10,7 @@ use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::outputs::{FolderKind, Inputs};
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
-use crate::ident::config::{Orders, StructureSpec};
+use crate::ident::config::StructureSpec;
 use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
 use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
@@ -260,23 +260,24 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
             return Err(("step_m", format!("{step} m is outside {lo}..={hi} m")));
         }
     }
-    let st = &spec.structure;
     // The bank's own budget (many fits at once), tighter than a single fit's.
-    for (field, v, max) in [
-        ("na", st.na, limits::ORDER),
-        ("nb", st.nb, limits::ORDER),
-        ("nk", st.nk, limits::LAG),
-        ("lead", st.lead, limits::LAG),
-        ("lag", st.lag, limits::LAG),
-    ] {
+    let orders: &[(&'static str, usize, usize)] = match spec.structure {
+        StructureSpec::Arx { na, nb, nk, .. } => &[
+            ("na", na, limits::ORDER),
+            ("nb", nb, limits::ORDER),
+            ("nk", nk, limits::LAG),
+        ],
+        StructureSpec::Fir { lead, lag, .. } => &[("lead", lead, limits::LAG), ("lag", lag, limits::LAG)],
+    };
+    for &(field, v, max) in orders {
         if v > max {
             return Err((field, format!("{v} is above {max}")));
         }
     }
-    let (field, max_lag, terms_per_input, own_terms) = match st.orders().map_err(|why| ("structure", why))? {
-        Orders::Arx { nb: 0, .. } => return Err(("nb", "0: an ARX model needs at least one input term".into())),
-        Orders::Arx { na, nb, nk } => ("na/nb/nk", na.max(nk + nb - 1), nb, 3 * na),
-        Orders::Fir { lead, lag } => ("lead/lag", lead + lag, lead + lag + 1, 0),
+    let (field, max_lag, terms_per_input, own_terms) = match spec.structure {
+        StructureSpec::Arx { nb: 0, .. } => return Err(("nb", "0: an ARX model needs at least one input term".into())),
+        StructureSpec::Arx { na, nb, nk, .. } => ("na/nb/nk", na.max(nk + nb - 1), nb, 3 * na),
+        StructureSpec::Fir { lead, lag, .. } => ("lead/lag", lead + lag, lead + lag + 1, 0),
     };
     let lpv_factor = match spec.lpv {
         None => 1,
@@ -376,7 +377,6 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
     let lpv = spec.lpv.map(|[s, m]| (s, m));
     for orders in [None, lpv] {
         fit_config(spec, orders)
-            .map_err(|why| ("structure", why))?
             .check_ref()
             .map_err(|e| (fit_field(&e), e.to_string()))?;
     }
@@ -384,16 +384,16 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
 }
 
 /// The fit of one grid point (`lpv_orders` None) or of the LPV model.
-fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>) -> Result<FitConfig, String> {
-    Ok(FitConfig {
+fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>) -> FitConfig {
+    FitConfig {
         from_m: Some(FIT_FROM_M),
         rate_hz: Some(spec.sample_rate_hz),
         step_m: spec.step_m,
         target_band: spec.target_band,
         stabilise: true,
         lpv_orders,
-        ..spec.structure.fit_config(thesis_inputs(), thesis_outputs())?
-    })
+        ..spec.structure.fit_config(thesis_inputs(), thesis_outputs())
+    }
 }
 
 /// The `[bank]` key a refusal of [`FitConfig::check`] is about.
@@ -508,7 +508,7 @@ pub fn build_bank(
         };
     let fit_recs =
         |recs: &[(String, crate::data::Recording)], lpv_orders: Option<(usize, usize)>| -> Result<Model, BuildError> {
-            let fc = fit_config(&spec, lpv_orders).map_err(BuildError::Invalid)?;
+            let fc = fit_config(&spec, lpv_orders);
             Ok(fit(recs, &fc, backend)?)
         };
     // Every grid point that an axis study or a cell needs, fitted once.

@@ -151,91 +151,138 @@ impl FitConfig {
 /// `[[eval.method]]`), flattened among the table's other keys:
 /// `structure = "arx"` with `na`, `nb`, `nk`, or `structure = "fir"` with
 /// `lead`, `lag`; `reverse` fits on time-reversed data either way. Missing
-/// orders take the defaults above.
+/// orders take the defaults above; the orders of the other kind are refused.
 ///
-/// Why a word and flat orders, not a tagged enum: serde cannot flatten an
-/// internally tagged enum into a table that refuses unknown keys (every
-/// key of the variant then counts as unknown to the table), and the tables
-/// must keep refusing misspelt keys. [`StructureSpec::orders`] turns the
-/// word into the typed [`Orders`]; the orders of the other kind are read
-/// (and range-checked by the bank) but unused, as they always were.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StructureSpec {
+/// Read through [`RawStructureSpec`] (`serde(try_from)`): serde cannot
+/// flatten an internally tagged enum into a table that refuses unknown keys
+/// (every key of the variant then counts as unknown to the table), but it
+/// can flatten a plain struct of known keys, which is then checked into
+/// this enum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "RawStructureSpec", into = "RawStructureSpec")]
+pub enum StructureSpec {
+    Arx { na: usize, nb: usize, nk: usize, reverse: bool },
+    Fir { lead: usize, lag: usize, reverse: bool },
+}
+
+/// The keys of a [`StructureSpec`] as a table writes them, before the
+/// `structure` word decides which of them belong.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RawStructureSpec {
     /// `arx` or `fir`.
     pub structure: String,
-    #[serde(default = "thesis_na")]
-    pub na: usize,
-    #[serde(default = "thesis_nb")]
-    pub nb: usize,
-    #[serde(default = "thesis_nk")]
-    pub nk: usize,
-    #[serde(default = "default_fir_lead")]
-    pub lead: usize,
-    #[serde(default = "default_fir_lag")]
-    pub lag: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub na: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nb: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nk: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lead: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lag: Option<usize>,
     #[serde(default)]
     pub reverse: bool,
 }
 
-fn thesis_na() -> usize {
-    THESIS_NA
-}
-fn thesis_nb() -> usize {
-    THESIS_NB
-}
-fn thesis_nk() -> usize {
-    THESIS_NK
-}
-fn default_fir_lead() -> usize {
-    DEFAULT_FIR_LEAD
-}
-fn default_fir_lag() -> usize {
-    DEFAULT_FIR_LAG
+/// Why a table's structure keys do not make a [`StructureSpec`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum StructureSpecError {
+    #[error("structure `{0}`: expected arx or fir")]
+    Unknown(String),
+    #[error("`{key}` is an order of structure = \"{owner}\", not of \"{given}\"")]
+    Misplaced {
+        key: &'static str,
+        owner: &'static str,
+        given: &'static str,
+    },
 }
 
-/// The orders of the structure a [`StructureSpec`] names.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Orders {
-    Arx { na: usize, nb: usize, nk: usize },
-    Fir { lead: usize, lag: usize },
+impl TryFrom<RawStructureSpec> for StructureSpec {
+    type Error = StructureSpecError;
+
+    fn try_from(r: RawStructureSpec) -> Result<Self, Self::Error> {
+        let (given, owner, foreign): (_, _, &[(&'static str, Option<usize>)]) = match r.structure.as_str() {
+            "arx" => ("arx", "fir", &[("lead", r.lead), ("lag", r.lag)]),
+            "fir" => ("fir", "arx", &[("na", r.na), ("nb", r.nb), ("nk", r.nk)]),
+            _ => return Err(StructureSpecError::Unknown(r.structure)),
+        };
+        if let Some(&(key, _)) = foreign.iter().find(|(_, v)| v.is_some()) {
+            return Err(StructureSpecError::Misplaced { key, owner, given });
+        }
+        Ok(if given == "arx" {
+            StructureSpec::Arx {
+                na: r.na.unwrap_or(THESIS_NA),
+                nb: r.nb.unwrap_or(THESIS_NB),
+                nk: r.nk.unwrap_or(THESIS_NK),
+                reverse: r.reverse,
+            }
+        } else {
+            StructureSpec::Fir {
+                lead: r.lead.unwrap_or(DEFAULT_FIR_LEAD),
+                lag: r.lag.unwrap_or(DEFAULT_FIR_LAG),
+                reverse: r.reverse,
+            }
+        })
+    }
+}
+
+impl From<StructureSpec> for RawStructureSpec {
+    fn from(s: StructureSpec) -> Self {
+        let none = RawStructureSpec {
+            structure: String::new(),
+            na: None,
+            nb: None,
+            nk: None,
+            lead: None,
+            lag: None,
+            reverse: s.reverse(),
+        };
+        match s {
+            StructureSpec::Arx { na, nb, nk, .. } => RawStructureSpec {
+                structure: "arx".into(),
+                na: Some(na),
+                nb: Some(nb),
+                nk: Some(nk),
+                ..none
+            },
+            StructureSpec::Fir { lead, lag, .. } => RawStructureSpec {
+                structure: "fir".into(),
+                lead: Some(lead),
+                lag: Some(lag),
+                ..none
+            },
+        }
+    }
 }
 
 impl StructureSpec {
-    /// The kind and its orders; for any word but `arx` or `fir`, why not.
-    pub fn orders(&self) -> Result<Orders, String> {
-        match self.structure.as_str() {
-            "arx" => Ok(Orders::Arx {
-                na: self.na,
-                nb: self.nb,
-                nk: self.nk,
-            }),
-            "fir" => Ok(Orders::Fir {
-                lead: self.lead,
-                lag: self.lag,
-            }),
-            other => Err(format!("`{other}`: expected arx or fir")),
+    /// Fit (and run) on time-reversed data.
+    pub fn reverse(&self) -> bool {
+        match *self {
+            StructureSpec::Arx { reverse, .. } | StructureSpec::Fir { reverse, .. } => reverse,
         }
     }
 
     /// The structure between `ny` outputs and `nu` inputs, every pair with
     /// the same orders.
-    pub fn structure(&self, ny: usize, nu: usize) -> Result<Structure, String> {
-        Ok(match self.orders()? {
-            Orders::Arx { na, nb, nk } => Structure::arx_scalar(ny, nu, na, nb, nk),
-            Orders::Fir { lead, lag } => Structure::Fir { lead, lag },
-        })
+    pub fn structure(&self, ny: usize, nu: usize) -> Structure {
+        match *self {
+            StructureSpec::Arx { na, nb, nk, .. } => Structure::arx_scalar(ny, nu, na, nb, nk),
+            StructureSpec::Fir { lead, lag, .. } => Structure::Fir { lead, lag },
+        }
     }
 
     /// A fit of this structure (and direction) on these channels, every
     /// other setting at [`FitConfig::default`]: callers set the rest.
-    pub fn fit_config(&self, inputs: Vec<InputExpr>, outputs: Vec<Output>) -> Result<FitConfig, String> {
-        Ok(FitConfig {
-            structure: self.structure(outputs.len(), inputs.len())?,
+    pub fn fit_config(&self, inputs: Vec<InputExpr>, outputs: Vec<Output>) -> FitConfig {
+        FitConfig {
+            structure: self.structure(outputs.len(), inputs.len()),
             inputs,
             outputs,
-            reverse: self.reverse,
+            reverse: self.reverse(),
             ..FitConfig::default()
-        })
+        }
     }
 }
 
@@ -259,24 +306,72 @@ mod tests {
     fn flattened_keys_parse_with_their_defaults_and_misspelt_keys_are_refused() {
         let t = parse("name = \"m\"\nstructure = \"arx\"\nna = 4\nreverse = true").unwrap();
         assert_eq!(t.name, "m");
-        assert_eq!(t.structure.orders(), Ok(Orders::Arx { na: 4, nb: 10, nk: 1 }));
-        assert!(t.structure.reverse);
+        assert_eq!(
+            t.structure,
+            StructureSpec::Arx {
+                na: 4,
+                nb: 10,
+                nk: 1,
+                reverse: true
+            }
+        );
         let fir = parse("name = \"f\"\nstructure = \"fir\"\nlead = 7").unwrap().structure;
-        assert_eq!(fir.orders(), Ok(Orders::Fir { lead: 7, lag: 20 }));
-        assert_eq!(fir.structure(3, 2), Ok(Structure::Fir { lead: 7, lag: 20 }));
+        assert_eq!(
+            fir,
+            StructureSpec::Fir {
+                lead: 7,
+                lag: 20,
+                reverse: false
+            }
+        );
+        assert_eq!(fir.structure(3, 2), Structure::Fir { lead: 7, lag: 20 });
         assert!(parse("name = \"f\"\nstructure = \"fir\"\nleed = 7")
             .unwrap_err()
             .contains("leed"));
         assert!(parse("name = \"f\"\nlead = 7").unwrap_err().contains("structure"));
-        let ssm = parse("name = \"s\"\nstructure = \"ssm\"").unwrap().structure;
-        assert_eq!(ssm.orders(), Err("`ssm`: expected arx or fir".to_string()));
+        assert_eq!(
+            parse("name = \"s\"\nstructure = \"ssm\"").unwrap_err(),
+            "structure `ssm`: expected arx or fir"
+        );
+    }
+
+    #[test]
+    fn the_orders_of_the_other_kind_are_refused() {
+        assert_eq!(
+            parse("name = \"m\"\nstructure = \"arx\"\nlag = 4").unwrap_err(),
+            "`lag` is an order of structure = \"fir\", not of \"arx\""
+        );
+        for key in ["na", "nb", "nk"] {
+            let err = parse(&format!("name = \"m\"\nstructure = \"fir\"\n{key} = 4")).unwrap_err();
+            assert!(err.starts_with(&format!("`{key}` is an order of structure = \"arx\"")), "{err}");
+        }
+    }
+
+    #[test]
+    fn a_spec_written_out_reads_back_the_same() {
+        for s in [
+            StructureSpec::Arx {
+                na: 3,
+                nb: 5,
+                nk: 2,
+                reverse: true,
+            },
+            StructureSpec::Fir {
+                lead: 9,
+                lag: 11,
+                reverse: false,
+            },
+        ] {
+            let text = toml::to_string(&s).unwrap();
+            assert_eq!(toml::from_str::<StructureSpec>(&text).unwrap(), s, "{text}");
+        }
     }
 
     #[test]
     fn the_defaults_are_the_fit_defaults() {
         let arx = parse("name = \"m\"\nstructure = \"arx\"").unwrap().structure;
         let d = FitConfig::default();
-        let c = arx.fit_config(d.inputs.clone(), d.outputs.clone()).unwrap();
+        let c = arx.fit_config(d.inputs.clone(), d.outputs.clone());
         assert_eq!(c.structure, d.structure);
         assert_eq!(c.reverse, d.reverse);
     }
