@@ -90,7 +90,7 @@ fn parse_inputs(v: &[String]) -> Result<Vec<InputExpr>, String> {
 
 impl EvalSpec {
     /// The scenario's `[eval]` table, checked against its lines.
-    pub fn of(s: &Scenario) -> Result<EvalSpec, String> {
+    pub(crate) fn of(s: &Scenario) -> Result<EvalSpec, String> {
         let t = s.eval.clone().ok_or("no [eval] table: not an evaluation scenario")?;
         let spec: EvalSpec = toml::Value::Table(t).try_into().map_err(|e| format!("[eval]: {e}"))?;
         for l in spec.train_lines.iter().chain(&spec.validate_lines) {
@@ -114,7 +114,7 @@ impl EvalSpec {
         Ok(spec)
     }
 
-    pub fn outputs(&self) -> Result<Vec<Output>, String> {
+    pub(crate) fn outputs(&self) -> Result<Vec<Output>, String> {
         match &self.outputs {
             None => Ok(thesis_outputs()),
             Some(v) => v.iter().map(|s| Output::parse(s).map_err(|e| e.to_string())).collect(),
@@ -123,13 +123,13 @@ impl EvalSpec {
 }
 
 impl LayoutSpec {
-    pub fn input_exprs(&self) -> Result<Vec<InputExpr>, String> {
+    pub(crate) fn input_exprs(&self) -> Result<Vec<InputExpr>, String> {
         parse_inputs(&self.inputs)
     }
 }
 
 impl MethodSpec {
-    pub fn input_exprs(&self) -> Result<Vec<InputExpr>, String> {
+    pub(crate) fn input_exprs(&self) -> Result<Vec<InputExpr>, String> {
         self.inputs.as_deref().map_or(Ok(thesis_inputs()), parse_inputs)
     }
 
@@ -143,7 +143,7 @@ impl MethodSpec {
 
     /// The method's fit, checked against the fit's ranges
     /// ([`FitConfig::check`]) so that a bad method is refused on loading.
-    pub fn fit_config(&self, spec: &EvalSpec) -> Result<FitConfig, String> {
+    pub(crate) fn fit_config(&self, spec: &EvalSpec) -> Result<FitConfig, String> {
         let base = self
             .structure
             .fit_config(self.input_exprs()?, spec.outputs()?);

@@ -4,6 +4,16 @@
 
 use std::path::PathBuf;
 
+/// A word that is not one of a fixed set of names: a flag's or a file's
+/// choice (`FromStr` of the library's named enums).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown {what} `{given}` (known: {})", known.join(", "))]
+pub struct UnknownName {
+    pub what: &'static str,
+    pub given: String,
+    pub known: &'static [&'static str],
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     #[error("{path}: {source}")]

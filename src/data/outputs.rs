@@ -234,20 +234,37 @@ pub fn check_distinct(pairs: &[(PathBuf, PathBuf)]) -> Result<(), OutputError> {
 /// Checks that `name` (an id from a scenario or from metadata) can be one
 /// path component: not empty, not `.`/`..`, no separator, no control
 /// character, no leading dot (hidden files are ours: temporary folders).
-pub fn check_component(name: &str) -> Result<(), String> {
+pub fn check_component(name: &str) -> Result<(), BadComponent> {
     if name.is_empty() {
-        return Err("is empty".into());
+        return Err(BadComponent::Empty);
     }
-    if name == "." || name == ".." || name.starts_with('.') {
-        return Err(format!("`{name}` may not start with a dot"));
+    if name.starts_with('.') {
+        return Err(BadComponent::Dot(name.to_string()));
     }
     if let Some(c) = name.chars().find(|c| matches!(c, '/' | '\\' | '\0') || c.is_control()) {
-        return Err(format!("`{name}` holds {c:?}, which cannot be part of a file name"));
+        return Err(BadComponent::Char(name.to_string(), c));
     }
-    if name.len() > 200 {
-        return Err(format!("`{}...` is longer than 200 bytes", &name[..40.min(name.len())]));
+    if name.len() > MAX_COMPONENT_BYTES {
+        let head = name.char_indices().nth(40).map_or(name, |(i, _)| &name[..i]);
+        return Err(BadComponent::Long(head.to_string()));
     }
     Ok(())
+}
+
+/// The longest id [`check_component`] takes, bytes.
+const MAX_COMPONENT_BYTES: usize = 200;
+
+/// Why an id cannot be one path component ([`check_component`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BadComponent {
+    #[error("is empty")]
+    Empty,
+    #[error("`{0}` may not start with a dot")]
+    Dot(String),
+    #[error("`{0}` holds {1:?}, which cannot be part of a file name")]
+    Char(String, char),
+    #[error("`{0}...` is longer than {MAX_COMPONENT_BYTES} bytes")]
+    Long(String),
 }
 
 /// An exclusive lock on a folder that a run writes into, held until dropped.
@@ -386,6 +403,15 @@ mod tests {
         for good in ["north", "2026-01-01", "e2-07", "run_3"] {
             assert!(check_component(good).is_ok(), "{good:?} refused");
         }
+    }
+
+    #[test]
+    fn a_long_id_is_shortened_on_a_character_boundary() {
+        // 39 ASCII bytes, then two-byte characters: byte 40 falls inside one.
+        let name = format!("{}{}", "a".repeat(39), "é".repeat(100));
+        let e = check_component(&name).unwrap_err();
+        assert_eq!(e, BadComponent::Long(format!("{}é", "a".repeat(39))));
+        assert!(e.to_string().ends_with("...` is longer than 200 bytes"), "{e}");
     }
 
     #[cfg(target_os = "linux")]

@@ -96,17 +96,19 @@ impl From<[f64; 3]> for SensorPosition {
     }
 }
 
-impl TryFrom<Vec<f64>> for SensorPosition {
-    type Error = String;
+/// A sensor position given with other than two or three numbers.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("a position is [x, y] or [x, y, z] in m, not {0} numbers")]
+pub struct PositionLength(pub usize);
 
-    fn try_from(v: Vec<f64>) -> Result<Self, String> {
+impl TryFrom<Vec<f64>> for SensorPosition {
+    type Error = PositionLength;
+
+    fn try_from(v: Vec<f64>) -> Result<Self, PositionLength> {
         match v[..] {
             [x, y] => Ok(SensorPosition { x, y, z: None }),
             [x, y, z] => Ok(SensorPosition { x, y, z: Some(z) }),
-            _ => Err(format!(
-                "a position is [x, y] or [x, y, z] in m, not {} numbers",
-                v.len()
-            )),
+            _ => Err(PositionLength(v.len())),
         }
     }
 }

@@ -13,6 +13,7 @@ use super::limits::{
 };
 use super::structure::Structure;
 use super::IdentError;
+use crate::data::UnknownName;
 use crate::kernel::Poly;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -54,13 +55,17 @@ impl TargetBand {
 }
 
 impl std::str::FromStr for TargetBand {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = UnknownName;
+    fn from_str(s: &str) -> Result<Self, UnknownName> {
         match s {
             "raw" => Ok(TargetBand::Raw),
             "d1" => Ok(TargetBand::D1),
             "d1d2" => Ok(TargetBand::D1d2),
-            _ => Err(format!("unknown target band `{s}` (known: {})", Self::NAMES.join(", "))),
+            _ => Err(UnknownName {
+                what: "target band",
+                given: s.to_string(),
+                known: &Self::NAMES,
+            }),
         }
     }
 }
@@ -239,7 +244,7 @@ impl Model {
     /// and at most [`MAX_COEFFICIENT`] in magnitude) and the summary
     /// numbers. Stability is [`Model::check_stable`]. Messages name the
     /// field.
-    pub fn check_fields(&self) -> Result<(), String> {
+    pub(crate) fn check_fields(&self) -> Result<(), String> {
         let (ny, n_base) = (self.outputs.len(), self.inputs.len());
         if ny == 0 || n_base == 0 {
             return Err("a model needs at least one input and one output".into());
@@ -435,7 +440,7 @@ impl Model {
     /// Refuses a model whose output recursion diverges (spectral radius of
     /// its coefficients >= 1): its free run, which estimation is, would
     /// only measure the divergence. Needs [`Model::check_fields`] first.
-    pub fn check_stable(&self) -> Result<(), String> {
+    pub(crate) fn check_stable(&self) -> Result<(), String> {
         let rho = self.poly().spectral_radius();
         if rho < 1.0 {
             Ok(())

@@ -37,14 +37,18 @@ impl Criterion {
 }
 
 impl std::str::FromStr for Criterion {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::data::UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "validation" => Ok(Criterion::Validation),
             "aic" => Ok(Criterion::Aic),
             "mdl" => Ok(Criterion::Mdl),
             "saturation" => Ok(Criterion::Saturation),
-            _ => Err(format!("unknown criterion `{s}` (known: {})", Self::NAMES.join(", "))),
+            _ => Err(crate::data::UnknownName {
+                what: "criterion",
+                given: s.to_string(),
+                known: &Self::NAMES,
+            }),
         }
     }
 }

@@ -40,7 +40,7 @@ pub fn haversine_m(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 impl Polyline {
-    pub fn new(start_m: f64, points: Vec<[f64; 2]>) -> Result<Polyline, String> {
+    fn new(start_m: f64, points: Vec<[f64; 2]>) -> Result<Polyline, String> {
         if points.len() < 2 {
             return Err("a polyline needs at least two points".into());
         }
