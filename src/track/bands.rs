@@ -36,12 +36,28 @@ impl Band {
     }
 }
 
+/// `2^(TRANSITION_OCTAVES / 2)`: a transition spans wavenumbers from its
+/// edge over this to its edge times this.
+const HALF_TRANSITION: f64 = 1.189_207_115_002_721;
+
 /// Gain of the band-pass at wavenumber `f` (1/m). `f_lo` = 0 means no
 /// high-pass, `f_hi` = infinity no low-pass.
 fn band_gain(f: f64, f_lo: f64, f_hi: f64) -> f64 {
     let step = |f: f64, edge: f64| {
         // 0 below the transition, 1 above, raised cosine in log2(f) between.
-        let t = ((f / edge).log2() / TRANSITION_OCTAVES + 0.5).clamp(0.0, 1.0);
+        // Most bins of a long signal lie outside both transitions, where the
+        // clamp gives exactly 0 or 1 (cos 0 = 1 and cos pi = -1 exactly): they
+        // skip log2 and cos, which were most of the filter's time. The margin
+        // keeps every bin that rounding in log2 could put inside on the exact
+        // path, so the gains are the same bits as without the shortcut.
+        let r = f / edge;
+        if r <= (1.0 - 1e-9) / HALF_TRANSITION {
+            return 0.0;
+        }
+        if r >= (1.0 + 1e-9) * HALF_TRANSITION {
+            return 1.0;
+        }
+        let t = (r.log2() / TRANSITION_OCTAVES + 0.5).clamp(0.0, 1.0);
         0.5 - 0.5 * (std::f64::consts::PI * t).cos()
     };
     let high_pass = if f_lo > 0.0 {
@@ -231,6 +247,30 @@ mod tests {
                 let skip = (4.0 * hi / dx) as usize;
                 let ratio = rms(&y[skip..n - skip]) / rms(&x[skip..n - skip]);
                 assert!(ratio < 0.1, "{band:?} at {wl} m: gain {ratio}");
+            }
+        }
+    }
+
+    /// The shortcut outside the transitions gives the same bits as the
+    /// raised cosine, including on the bins nearest the transitions.
+    #[test]
+    fn gain_outside_the_transitions_is_exactly_the_clamped_cosine() {
+        assert!((HALF_TRANSITION - 2f64.powf(TRANSITION_OCTAVES / 2.0)).abs() < 1e-15);
+        let full = |f: f64, edge: f64| {
+            let t = ((f / edge).log2() / TRANSITION_OCTAVES + 0.5).clamp(0.0, 1.0);
+            0.5 - 0.5 * (std::f64::consts::PI * t).cos()
+        };
+        let reference = |f: f64, lo: f64, hi: f64| {
+            let hp = if f > 0.0 { full(f, lo) } else { 0.0 };
+            let lp = if f > 0.0 { 1.0 - full(f, hi) } else { 1.0 };
+            hp * lp
+        };
+        let (lo, hi) = (1.0 / 25.0, 1.0 / 3.0);
+        for m in [1usize << 10, 1 << 16, 1 << 20] {
+            let df = 1.0 / (m as f64 * 0.25);
+            for k in 0..=m / 2 {
+                let f = k as f64 * df;
+                assert_eq!(band_gain(f, lo, hi).to_bits(), reference(f, lo, hi).to_bits(), "m {m} bin {k}");
             }
         }
     }
