@@ -19,6 +19,8 @@ pub mod banks;
 pub mod batch;
 pub mod compute;
 pub mod data;
+#[cfg(feature = "cluster")]
+pub mod engine;
 #[cfg(feature = "gpu")]
 pub mod gpu;
 pub mod ident;

@@ -61,6 +61,13 @@ enum Command {
     Nightly(cli::nightly::NightlyArgs),
     /// Accuracy evaluation: simulate the eval scenarios, fit every method, score on held-out track, write docs/accuracy.md.
     Accuracy(cli::accuracy::AccuracyArgs),
+    /// SQL over a Fleet dataset (Apache DataFusion), in this process or on a cluster (--cluster).
+    #[cfg(feature = "cluster")]
+    Sql(cli::sql::SqlArgs),
+    /// The processes of a Ballista cluster that runs fleetgeom's plans: scheduler, executor.
+    #[cfg(feature = "cluster")]
+    #[command(subcommand)]
+    Cluster(cli::cluster::ClusterCommand),
 }
 
 fn main() -> ExitCode {
@@ -111,6 +118,10 @@ fn run(args: Cli) -> anyhow::Result<ExitCode> {
         Command::Bank(c) => cli::bank::run(c, &g),
         Command::Nightly(a) => cli::nightly::run(a, &g),
         Command::Accuracy(a) => cli::accuracy::run(a, &g),
+        #[cfg(feature = "cluster")]
+        Command::Sql(a) => cli::sql::run(a, &g),
+        #[cfg(feature = "cluster")]
+        Command::Cluster(c) => cli::cluster::run(c),
     }?;
     Ok(ExitCode::SUCCESS)
 }

@@ -8,6 +8,8 @@ pub mod accuracy;
 pub mod alloc;
 pub mod bank;
 pub mod bench;
+#[cfg(feature = "cluster")]
+pub mod cluster;
 pub mod demo;
 pub mod estimate;
 pub mod fit;
@@ -15,6 +17,8 @@ pub mod nightly;
 pub mod peers;
 pub mod setup;
 pub mod simulate;
+#[cfg(feature = "cluster")]
+pub mod sql;
 pub mod track;
 pub mod uncertainty;
 pub mod validate;

@@ -582,6 +582,21 @@ pub fn nightly_throughput(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<
     })
 }
 
+/// The nightly job's map for a chunk of runs, as `run_nightly` does it
+/// (read, mask, estimate, blend), for engines that spread the job over
+/// machines (`engine::estimates`): the runs in id order, with their samples,
+/// and the files that could not be used (paths relative to `fleet`).
+pub fn estimate_runs(
+    fleet: &Path,
+    entries: &[FleetEntry],
+    bank: &LoadedBank,
+    p: &NightlyParams,
+    backend: &dyn Backend,
+) -> (Vec<RunResult>, Vec<Failure>) {
+    let mut times = StageTimes::new();
+    estimate_chunk(fleet, entries, bank, p, backend, true, &mut times)
+}
+
 pub(super) fn rel_path(root: &Path, p: &Path) -> String {
     p.strip_prefix(root).unwrap_or(p).display().to_string()
 }

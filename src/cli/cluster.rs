@@ -1,0 +1,69 @@
+//! `fleetgeom cluster scheduler|executor`: the processes of a Ballista
+//! cluster that runs fleetgeom's plans (`sql --cluster`).
+
+use super::{check_range, usage};
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use fleetgeom::engine::cluster::{parse_url, serve_executor, serve_scheduler, ExecutorOptions};
+use fleetgeom::engine::runtime;
+use std::net::SocketAddr;
+
+#[derive(Subcommand)]
+pub enum ClusterCommand {
+    /// The scheduler: clients send it their queries, executors ask it for tasks.
+    Scheduler(SchedulerArgs),
+    /// An executor: runs tasks of the scheduler's jobs; it reads the recordings at the paths the clients name.
+    Executor(ExecutorArgs),
+}
+
+#[derive(Args)]
+pub struct SchedulerArgs {
+    /// Address to listen on (gRPC).
+    #[arg(long, default_value = "127.0.0.1:50050")]
+    bind: SocketAddr,
+}
+
+#[derive(Args)]
+pub struct ExecutorArgs {
+    /// The scheduler's address, HOST:PORT.
+    #[arg(long, value_name = "HOST:PORT")]
+    scheduler: String,
+    /// Address to listen on (Arrow Flight: results are fetched from here).
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    bind: SocketAddr,
+    /// Tasks run at once (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    concurrency: usize,
+}
+
+pub fn run(c: ClusterCommand) -> Result<()> {
+    match c {
+        ClusterCommand::Scheduler(a) => {
+            let rt = runtime()?;
+            rt.block_on(async {
+                let listener = tokio::net::TcpListener::bind(a.bind)
+                    .await
+                    .with_context(|| format!("--bind {}", a.bind))?;
+                eprintln!("scheduler listening on {}", a.bind);
+                serve_scheduler(listener).await?;
+                Ok(())
+            })
+        }
+        ClusterCommand::Executor(a) => {
+            let (scheduler_host, scheduler_port) = match parse_url(&format!("df://{}", a.scheduler)) {
+                Ok(hp) => hp,
+                Err(_) => usage!("--scheduler `{}`: expected HOST:PORT", a.scheduler),
+            };
+            check_range("--concurrency", a.concurrency as f64, 0.0, 1024.0, "")?;
+            let o = ExecutorOptions {
+                bind: a.bind,
+                scheduler_host,
+                scheduler_port,
+                concurrency: a.concurrency,
+            };
+            eprintln!("executor on {} for scheduler {}", a.bind, a.scheduler);
+            runtime()?.block_on(serve_executor(&o))?;
+            Ok(())
+        }
+    }
+}

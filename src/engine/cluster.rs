@@ -1,0 +1,138 @@
+//! A Ballista cluster made of fleetgeom processes: the scheduler and the
+//! executors run from the `ballista-scheduler` and `ballista-executor`
+//! library entry points with our codecs ([`super::codec`]) installed, and a
+//! client session sends its plans to the scheduler. Stock Ballista binaries
+//! cannot decode the `estimates` plan; every process must be this build.
+//!
+//! Tasks are pulled: an idle executor asks the scheduler for work, so an
+//! executor needs one port (Arrow Flight, which serves its results) and the
+//! scheduler one (gRPC).
+
+use super::codec::{FleetLogicalCodec, FleetPhysicalCodec};
+use super::EngineError;
+use ballista_core::config::TaskSchedulingPolicy;
+use ballista_core::extension::{SessionConfigExt, SessionStateExt};
+use ballista_executor::executor_process::{start_executor_process, ExecutorProcessConfig};
+use ballista_scheduler::cluster::BallistaCluster;
+use ballista_scheduler::config::SchedulerConfig;
+use ballista_scheduler::scheduler_process::{create_scheduler, start_grpc_service_with_listener};
+use datafusion::execution::SessionStateBuilder;
+use datafusion::prelude::{SessionConfig, SessionContext};
+use datafusion_proto::protobuf::{LogicalPlanNode, PhysicalPlanNode};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// How long a client waits for the scheduler to accept a connection.
+pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// `(host, port)` of `df://HOST:PORT`.
+pub fn parse_url(url: &str) -> Result<(String, u16), String> {
+    let rest = url
+        .strip_prefix("df://")
+        .ok_or_else(|| format!("cluster `{url}`: expected df://HOST:PORT"))?;
+    let rest = rest.strip_suffix('/').unwrap_or(rest);
+    let (host, port) = rest
+        .rsplit_once(':')
+        .ok_or_else(|| format!("cluster `{url}`: no port (expected df://HOST:PORT)"))?;
+    let port: u16 = port
+        .parse()
+        .ok()
+        .filter(|p| *p > 0)
+        .ok_or_else(|| format!("cluster `{url}`: port `{port}` is not a number from 1 to 65535"))?;
+    if host.is_empty() {
+        return Err(format!("cluster `{url}`: no host (expected df://HOST:PORT)"));
+    }
+    Ok((host.to_string(), port))
+}
+
+/// A session whose queries run on the cluster at `url` (`df://HOST:PORT`).
+/// The scheduler must accept a connection within [`CONNECT_TIMEOUT`]: a
+/// cluster that is down is one line at once, not a hang at the first query.
+pub async fn client(url: &str) -> Result<SessionContext, EngineError> {
+    let (host, port) = parse_url(url).map_err(EngineError::Cluster)?;
+    match tokio::time::timeout(CONNECT_TIMEOUT, tokio::net::TcpStream::connect((host.as_str(), port))).await {
+        Ok(Ok(_)) => {}
+        Ok(Err(e)) => return Err(EngineError::Cluster(format!("scheduler {host}:{port}: {e}"))),
+        Err(_) => {
+            return Err(EngineError::Cluster(format!(
+                "scheduler {host}:{port}: no answer within {} s",
+                CONNECT_TIMEOUT.as_secs()
+            )))
+        }
+    }
+    let config = SessionConfig::new_with_ballista()
+        .with_ballista_logical_extension_codec(Arc::new(FleetLogicalCodec::default()))
+        .with_ballista_physical_extension_codec(Arc::new(FleetPhysicalCodec::default()));
+    let state = SessionStateBuilder::new()
+        .with_config(config)
+        .with_default_features()
+        .build()
+        .upgrade_for_ballista(format!("http://{host}:{port}"))?;
+    Ok(SessionContext::new_with_state(state))
+}
+
+fn cluster_err(what: &str) -> impl FnOnce(ballista_core::error::BallistaError) -> EngineError + '_ {
+    move |e| EngineError::Cluster(format!("{what}: {e}"))
+}
+
+/// Runs a scheduler on `listener` until the process ends.
+pub async fn serve_scheduler(listener: tokio::net::TcpListener) -> Result<(), EngineError> {
+    let addr = listener
+        .local_addr()
+        .map_err(|e| EngineError::Cluster(format!("scheduler: {e}")))?;
+    let mut config = SchedulerConfig::default()
+        .with_hostname(addr.ip().to_string())
+        .with_port(addr.port())
+        .with_scheduler_policy(TaskSchedulingPolicy::PullStaged);
+    config.bind_host = addr.ip().to_string();
+    config.override_logical_codec = Some(Arc::new(FleetLogicalCodec::default()));
+    config.override_physical_codec = Some(Arc::new(FleetPhysicalCodec::default()));
+    let cluster = BallistaCluster::new_from_config(&config)
+        .await
+        .map_err(cluster_err("scheduler"))?;
+    let server = create_scheduler::<LogicalPlanNode, PhysicalPlanNode>(cluster, Arc::new(config))
+        .await
+        .map_err(cluster_err("scheduler"))?;
+    start_grpc_service_with_listener(listener, server)
+        .await
+        .map_err(cluster_err("scheduler"))
+}
+
+/// Where an executor listens and whom it works for.
+#[derive(Debug, Clone)]
+pub struct ExecutorOptions {
+    /// Its Arrow Flight address (clients and other executors fetch results there).
+    pub bind: SocketAddr,
+    pub scheduler_host: String,
+    pub scheduler_port: u16,
+    /// Tasks run at once; 0 takes every core.
+    pub concurrency: usize,
+}
+
+/// Runs an executor until the process ends (or it is told to stop). The
+/// scheduler must be reachable at start: an executor that cannot register
+/// fails at once.
+pub async fn serve_executor(o: &ExecutorOptions) -> Result<(), EngineError> {
+    let host = o.bind.ip().to_string();
+    let config = ExecutorProcessConfig {
+        bind_host: host.clone(),
+        // an unspecified address (0.0.0.0) cannot be advertised: Ballista
+        // then tells its own default
+        external_host: (!o.bind.ip().is_unspecified()).then_some(host),
+        port: o.bind.port(),
+        // the push-scheduling port, unused with pulled tasks
+        grpc_port: o.bind.port().checked_add(1).unwrap_or(o.bind.port() - 1),
+        scheduler_host: o.scheduler_host.clone(),
+        scheduler_port: o.scheduler_port,
+        vcores: o.concurrency,
+        task_scheduling_policy: TaskSchedulingPolicy::PullStaged,
+        print_thread_info: false,
+        override_logical_codec: Some(Arc::new(FleetLogicalCodec::default())),
+        override_physical_codec: Some(Arc::new(FleetPhysicalCodec::default())),
+        ..ExecutorProcessConfig::default()
+    };
+    start_executor_process(Arc::new(config))
+        .await
+        .map_err(cluster_err("executor"))
+}
