@@ -4,6 +4,7 @@
 
 use fleetgeom::accuracy::{doc::markdown, run_file};
 use fleetgeom::compute::CpuBackend;
+use fleetgeom::ident::Output;
 use std::path::Path;
 
 const EVAL: &str = r#"
@@ -130,7 +131,7 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     assert!(r.skipped.is_empty(), "{:?}", r.skipped);
     assert_eq!(r.train.runs, 2);
     assert_eq!(r.validate.runs, 1);
-    assert_eq!(r.outputs, ["I_ll", "I_vl", "I_e"]);
+    assert_eq!(r.outputs, [Output::LatLeft, Output::VertLeft, Output::Level]);
 
     // The bound (a longer FIR of the same inputs fitted on the validation
     // run itself) is no worse than the FIR fitted on other track.
@@ -159,7 +160,7 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     let md = markdown(std::slice::from_ref(&r), "fleetgeom accuracy --eval tiny.toml");
     assert!(md.contains("fleetgeom accuracy --eval tiny.toml"));
     for m in &r.methods {
-        let d = &m.report.channels["I_vl"].d1;
+        let d = &m.report.channels[&Output::VertLeft].d1;
         let row = format!("| {} | {} | ", m.name, m.inputs.len());
         let line = md.lines().find(|l| l.starts_with(&row)).expect("method row");
         assert!(line.contains(&format!("{:.2}", d.rms_mm)), "{line}");
@@ -310,7 +311,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         .collect();
     let (rep, series) = score(&model, "m", &fast, vec![Ok(est)], &cfg).expect("score");
     for (o, t) in model.outputs.iter().zip(&targets) {
-        let c = &rep.channels[o.symbol()];
+        let c = &rep.channels[o];
         let a: Vec<f64> = inside.iter().map(|&k| t[k]).collect();
         let e: Vec<f64> = inside.iter().map(|&k| t[k] + err[k]).collect();
         let want = naive_rms(&a, &e);
@@ -345,7 +346,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         let w = &c.warning;
         assert_eq!((w.tp, w.fp, w.fn_, w.tn), (tp, fp, fn_, tn), "{}", o.symbol());
         assert_eq!(w.slot_s, 0.25);
-        assert_eq!(series[o.symbol()].slots.len(), a.len() / 5);
+        assert_eq!(series[o].slots.len(), a.len() / 5);
     }
 
     // The model's real estimate, on the recording's samples
@@ -355,7 +356,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         let a: Vec<f64> = inside.iter().map(|&k| targets[i][k]).collect();
         let e: Vec<f64> = inside.iter().map(|&k| est.values[i][k]).collect();
         let want = naive_rms(&a, &e);
-        let got = rep.channels[o.symbol()].broadband.rms_mm;
+        let got = rep.channels[o].broadband.rms_mm;
         assert!((got - want).abs() < 1e-12, "{}: {got} vs {want}", o.symbol());
     }
 
@@ -369,7 +370,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         let a: Vec<f64> = inside.iter().map(|&k| targets[i][k]).collect();
         let e: Vec<f64> = inside.iter().map(|&k| lerp(&est.x, &est.values[i], rec.x[k])).collect();
         let want = naive_rms(&a, &e);
-        let got = rep.channels[o.symbol()].broadband.rms_mm;
+        let got = rep.channels[o].broadband.rms_mm;
         assert!((got - want).abs() < 1e-12, "{}: {got} vs {want}", o.symbol());
     }
 }
@@ -419,7 +420,7 @@ fn runs_at_different_speeds_are_band_filtered_at_their_own_spacing() {
         }
     }
     let (rep, _) = score(&model, "m", &all, estimates, &cfg).expect("score");
-    let c = &rep.channels[model.outputs[0].symbol()];
+    let c = &rep.channels[&model.outputs[0]];
     for (got, (a, e), what) in [
         (c.broadband.rms_mm, &pooled[0], "broadband"),
         (c.d1.rms_mm, &pooled[1], "d1"),

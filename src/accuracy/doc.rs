@@ -7,11 +7,12 @@
 
 use super::{EvalResult, Scored};
 use crate::assess::report::{thesis_validation, ChannelReport};
+use crate::ident::Output;
 use std::fmt::Write;
 
 /// Target of the accuracy issue on held-out data in band D1: resolving
 /// power twice the thesis's, rounded (19, 22 and 14).
-pub fn target_resolving_power(channel: &str) -> Option<f64> {
+pub fn target_resolving_power(channel: Output) -> Option<f64> {
     thesis_validation(channel).map(|(_, rp)| (2.0 * rp).round())
 }
 
@@ -117,17 +118,21 @@ fn bound_of<'a>(r: &'a EvalResult, m: &Scored) -> Option<&'a Scored> {
     r.bounds.get(&m.inputs.join(", "))
 }
 
-fn method_table(s: &mut String, r: &EvalResult, channels: &[String]) {
+fn method_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let _ = writeln!(s, "### Methods, band D1\n");
     let _ = write!(s, "| Method | Inputs |");
     for c in channels {
         let _ = write!(s, " {c} RMS mm | {c} RP | {c} corr |");
     }
-    let _ = writeln!(s, " Bound RMS mm ({}) |", channels.join(" / "));
+    let _ = writeln!(
+        s,
+        " Bound RMS mm ({}) |",
+        channels.iter().map(|c| c.symbol()).collect::<Vec<_>>().join(" / ")
+    );
     let _ = writeln!(s, "|---|---|{}---|", "---|---|---|".repeat(channels.len()));
     let _ = write!(s, "| Thesis (own data, broadband) | 3 |");
     for c in channels {
-        match thesis_validation(c) {
+        match thesis_validation(*c) {
             Some((rms, rp)) => {
                 let _ = write!(s, " {rms:.2} | {rp:.1} | – |");
             }
@@ -198,7 +203,7 @@ fn warning_cells(c: &ChannelReport) -> String {
     format!("{} | {} | {}", pct(w.reliability), pct(w.recall), pct(w.type2_rate))
 }
 
-fn warning_table(s: &mut String, r: &EvalResult, channels: &[String]) {
+fn warning_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let Some(first) = r.methods.first() else {
         return;
     };
@@ -229,7 +234,7 @@ fn warning_table(s: &mut String, r: &EvalResult, channels: &[String]) {
     let _ = writeln!(s);
 }
 
-fn layout_table(s: &mut String, r: &EvalResult, channels: &[String]) {
+fn layout_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let Some((base, _)) = r.layouts.first() else {
         return;
     };
@@ -267,16 +272,16 @@ fn layout_table(s: &mut String, r: &EvalResult, channels: &[String]) {
 }
 
 /// The method with the lowest D1 RMS on a channel.
-fn best<'a>(r: &'a EvalResult, c: &str) -> Option<&'a Scored> {
+fn best<'a>(r: &'a EvalResult, c: Output) -> Option<&'a Scored> {
     r.methods.iter().chain(r.layouts.iter().map(|(m, _)| m)).min_by(|a, b| {
-        a.report.channels[c]
+        a.report.channels[&c]
             .d1
             .rms_mm
-            .total_cmp(&b.report.channels[c].d1.rms_mm)
+            .total_cmp(&b.report.channels[&c].d1.rms_mm)
     })
 }
 
-fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
+fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let _ = writeln!(s, "### Targets (best method per channel)\n");
     let _ = writeln!(
         s,
@@ -288,10 +293,10 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
     );
     let mut notes: Vec<String> = Vec::new();
     let mut bound_rows: Vec<String> = Vec::new();
-    for c in channels {
+    for &c in channels {
         let Some(m) = best(r, c) else { continue };
-        let ch = &m.report.channels[c];
-        let ratio = bound_of(r, m).map(|b| ch.d1.rms_mm / b.report.channels[c].d1.rms_mm);
+        let ch = &m.report.channels[&c];
+        let ratio = bound_of(r, m).map(|b| ch.d1.rms_mm / b.report.channels[&c].d1.rms_mm);
         let _ = writeln!(
             s,
             "| {c} | {} | {} | {} |",
@@ -304,12 +309,12 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[String]) {
             )),
         );
         if let Some(b) = bound_of(r, m) {
-            bound_rows.push(format!("| {c} | {} |", target_cells(c, &b.report.channels[c])));
+            bound_rows.push(format!("| {c} | {} |", target_cells(c, &b.report.channels[&c])));
         }
         let w = &ch.warning;
         notes.push(format!(
             "{c}: {} of slots have a true peak within ±{} mm (the best method's RMS error) of the {} mm threshold; {} are abnormal.",
-            pct(m.near_threshold_share[c]),
+            pct(m.near_threshold_share[&c]),
             f(ch.broadband.rms_mm, 2),
             f(w.threshold_mm, 1),
             pct(w.abnormal_share())
@@ -356,7 +361,7 @@ fn mark(ok: bool) -> &'static str {
 
 /// Resolving power and the three warning rates of one channel, each marked
 /// against its target: four table cells.
-fn target_cells(c: &str, ch: &crate::assess::report::ChannelReport) -> String {
+fn target_cells(c: Output, ch: &crate::assess::report::ChannelReport) -> String {
     let w = &ch.warning;
     let rp = match target_resolving_power(c) {
         Some(t) => format!(
@@ -384,10 +389,10 @@ mod tests {
     #[test]
     fn resolving_power_targets_are_the_issues() {
         // The issue states them outright: at least 19 lateral, 22 vertical, 14 level.
-        assert_eq!(target_resolving_power("I_ll"), Some(19.0));
-        assert_eq!(target_resolving_power("I_vl"), Some(22.0));
-        assert_eq!(target_resolving_power("I_e"), Some(14.0));
-        assert_eq!(target_resolving_power("I_a"), None);
+        assert_eq!(target_resolving_power(Output::LatLeft), Some(19.0));
+        assert_eq!(target_resolving_power(Output::VertLeft), Some(22.0));
+        assert_eq!(target_resolving_power(Output::Level), Some(14.0));
+        assert_eq!(target_resolving_power(Output::Alignment), None);
     }
 
     #[test]

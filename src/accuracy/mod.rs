@@ -21,7 +21,7 @@ use crate::assess::validate::{score, validate, ValidateConfig};
 use crate::compute::Backend;
 use crate::data::Recording;
 use crate::ident::fit::MIN_SPEED_MPS;
-use crate::ident::{fit, InputExpr, Model};
+use crate::ident::{fit, InputExpr, Model, Output};
 use crate::sim::scenario::{simulate_runs, Scenario};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -62,7 +62,7 @@ pub struct Scored {
     pub report: ValidationReport,
     /// Share of warning slots whose true peak lies within one RMS error of
     /// the threshold: slots an estimate this accurate cannot classify surely.
-    pub near_threshold_share: BTreeMap<String, f64>,
+    pub near_threshold_share: BTreeMap<Output, f64>,
     /// Fitted coefficients per output, and the samples they were fitted on.
     pub coefficients: usize,
     pub samples: usize,
@@ -74,8 +74,8 @@ pub struct EvalResult {
     pub file: String,
     pub name: String,
     pub description: String,
-    /// Output symbols in the evaluation's order.
-    pub outputs: Vec<String>,
+    /// Outputs in the evaluation's order.
+    pub outputs: Vec<Output>,
     pub train: DataSummary,
     pub validate: DataSummary,
     pub methods: Vec<Scored>,
@@ -139,7 +139,7 @@ pub fn run_file(
         return Err(spec_err(path, "no runs on the training or the validation lines".into()));
     }
     let vcfg = ValidateConfig {
-        thresholds_mm: spec.thresholds_mm.clone(),
+        thresholds_mm: spec.thresholds_mm().map_err(|w| spec_err(path, w))?,
         ..ValidateConfig::default()
     };
     let method_err = |m: &MethodSpec, what: String| AccuracyError::Method {
@@ -201,12 +201,7 @@ pub fn run_file(
         file,
         name: scenario.name.clone(),
         description: scenario.description.clone(),
-        outputs: spec
-            .outputs()
-            .map_err(|w| spec_err(path, w))?
-            .iter()
-            .map(|o| o.symbol().to_string())
-            .collect(),
+        outputs: spec.outputs().map_err(|w| spec_err(path, w))?,
         train: summary(&scenario, &spec.train_lines, &train),
         validate: summary(&scenario, &spec.validate_lines, &valid),
         methods,
@@ -290,7 +285,7 @@ fn run_method(
                 c.warning.threshold_mm,
                 c.broadband.rms_mm,
             );
-            (k.clone(), share)
+            (*k, share)
         })
         .collect();
     Ok(Scored {

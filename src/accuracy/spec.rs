@@ -105,6 +105,7 @@ impl EvalSpec {
             return Err("[eval] has no [[eval.method]]".into());
         }
         spec.outputs()?;
+        spec.thresholds_mm()?;
         for m in spec.methods.iter().chain([&spec.bound]) {
             m.fit_config(&spec).map_err(|e| format!("method `{}`: {e}", m.name))?;
         }
@@ -119,6 +120,14 @@ impl EvalSpec {
             None => Ok(thesis_outputs()),
             Some(v) => v.iter().map(|s| Output::parse(s).map_err(|e| e.to_string())).collect(),
         }
+    }
+
+    /// The warning thresholds by output; a name that is no output is refused.
+    pub fn thresholds_mm(&self) -> Result<BTreeMap<Output, f64>, String> {
+        self.thresholds_mm
+            .iter()
+            .map(|(k, v)| Ok((Output::parse(k).map_err(|e| format!("thresholds_mm: {e}"))?, *v)))
+            .collect()
     }
 }
 

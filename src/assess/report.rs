@@ -13,6 +13,7 @@ use thiserror::Error;
 
 use super::metrics::{en_band_masked, metrics, Metrics, MetricsError, DEFAULT_MAX_LAG_M};
 use super::warning::{warning_test, Slot, WarningError, WarningTable};
+use crate::ident::Output;
 use crate::track::bands::Band;
 
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -30,8 +31,8 @@ pub struct ValidationReport {
     pub data: Vec<String>,
     pub from_m: f64,
     pub to_m: f64,
-    /// Keyed by output name (`I_ll`, `I_vl`, `I_e`, ...).
-    pub channels: BTreeMap<String, ChannelReport>,
+    /// Keyed by output, written by its name (`I_ll`, `I_vl`, `I_e`, ...).
+    pub channels: BTreeMap<Output, ChannelReport>,
 }
 
 /// Figures of one output channel.
@@ -194,7 +195,7 @@ pub fn channel_report_runs(runs: &[RunPair], threshold_mm: f64) -> Result<Channe
 
 /// The thesis's figures for one channel (Tables 3.3, 3.4, 3.6-3.8).
 struct ThesisChannel {
-    name: &'static str,
+    output: Output,
     label: &'static str,
     /// Table 3.3, validation column.
     rms_validation: f64,
@@ -215,7 +216,7 @@ struct ThesisChannel {
 
 const THESIS: [ThesisChannel; 3] = [
     ThesisChannel {
-        name: "I_ll",
+        output: Output::LatLeft,
         label: "lateral",
         rms_validation: 1.070,
         rms_model: 0.948,
@@ -228,7 +229,7 @@ const THESIS: [ThesisChannel; 3] = [
         printed: [98.1, 18.2, 1.9, 81.8, 94.5, 5.5],
     },
     ThesisChannel {
-        name: "I_vl",
+        output: Output::VertLeft,
         label: "vertical",
         rms_validation: 1.336,
         rms_model: 1.336,
@@ -241,7 +242,7 @@ const THESIS: [ThesisChannel; 3] = [
         printed: [99.2, 14.2, 0.8, 85.7, 93.0, 7.0],
     },
     ThesisChannel {
-        name: "I_e",
+        output: Output::Level,
         label: "level",
         rms_validation: 0.761,
         rms_model: 0.718,
@@ -258,10 +259,10 @@ const THESIS: [ThesisChannel; 3] = [
 
 /// The thesis's validation RMS (mm) and resolving power of one channel
 /// (Tables 3.3, 3.4), for reports that set ours beside them.
-pub fn thesis_validation(channel: &str) -> Option<(f64, f64)> {
+pub fn thesis_validation(channel: Output) -> Option<(f64, f64)> {
     THESIS
         .iter()
-        .find(|t| t.name == channel)
+        .find(|t| t.output == channel)
         .map(|t| (t.rms_validation, t.resolving_power))
 }
 
@@ -297,12 +298,12 @@ pub fn thesis_comparison(report: &ValidationReport) -> String {
         "chan", "", "RMS", "thesis", "th.fit", "range", "thesis", "resol", "thesis", "power", "thesis"
     );
     for t in &THESIS {
-        let c = report.channels.get(t.name);
+        let c = report.channels.get(&t.output);
         let b = c.map(|c| c.broadband);
         let _ = writeln!(
             s,
             "{:<5} {:<9} | {:>7} {:>7.3} {:>7.3} | {:>6} {:>6.1} | {:>6} {:>6.3} | {:>7} {:>7.3}",
-            t.name,
+            t.output.symbol(),
             t.label,
             f(b.map(|m| m.rms_mm), 3),
             t.rms_validation,
@@ -316,7 +317,7 @@ pub fn thesis_comparison(report: &ValidationReport) -> String {
         );
     }
     for t in &THESIS {
-        let Some(c) = report.channels.get(t.name) else {
+        let Some(c) = report.channels.get(&t.output) else {
             continue;
         };
         let w = &c.warning;
@@ -325,7 +326,11 @@ pub fn thesis_comparison(report: &ValidationReport) -> String {
         let _ = writeln!(
             s,
             "\nWarning test {} (Table {}): ours at {} mm, {} s slots | thesis at {} mm, 0.25 s",
-            t.name, t.table, w.threshold_mm, w.slot_s, t.threshold
+            t.output.symbol(),
+            t.table,
+            w.threshold_mm,
+            w.slot_s,
+            t.threshold
         );
         let _ = writeln!(
             s,
@@ -425,8 +430,8 @@ mod tests {
         // 0.25 s at 20 m/s on a 0.25 m step
         let slot = Slot::from_time(0.25, 80.0).unwrap();
         let mut channels = BTreeMap::new();
-        for name in ["I_vl", "I_ll"] {
-            channels.insert(name.to_string(), channel_report(&a, &e, dx, slot, 5.0).unwrap());
+        for o in [Output::VertLeft, Output::LatLeft] {
+            channels.insert(o, channel_report(&a, &e, dx, slot, 5.0).unwrap());
         }
         let rep = ValidationReport {
             model: "m.json".into(),
@@ -464,14 +469,18 @@ mod tests {
         // resolving power = range / resolution, resolution = 2 x model RMS,
         // printed column percentages match the counts to a printed digit
         for t in &THESIS {
-            assert!((t.resolution - 2.0 * t.rms_model).abs() < 1e-9, "{}", t.name);
-            assert!((t.range / t.resolution - t.resolving_power).abs() < 5e-4, "{}", t.name);
+            assert!((t.resolution - 2.0 * t.rms_model).abs() < 1e-9, "{}", t.output);
+            assert!(
+                (t.range / t.resolution - t.resolving_power).abs() < 5e-4,
+                "{}",
+                t.output
+            );
             let [tn, fp, fn_, tp] = t.counts;
             assert_eq!(tn + fp + fn_ + tp, 400);
             let col = [(tn, tn + fn_), (fp, fp + tp), (fn_, tn + fn_), (tp, fp + tp)];
             for (k, (a, b)) in col.iter().enumerate() {
                 let v = 100.0 * *a as f64 / *b as f64;
-                assert!((v - t.printed[k]).abs() < 0.1, "{} cell {k}: {v}", t.name);
+                assert!((v - t.printed[k]).abs() < 0.1, "{} cell {k}: {v}", t.output);
             }
         }
     }

@@ -12,7 +12,7 @@ use crate::compute::Backend;
 use crate::data::resample::interp;
 use crate::data::Recording;
 use crate::ident::fit::{band_in_distance, MIN_SPEED_MPS};
-use crate::ident::{Estimate, IdentError, Model};
+use crate::ident::{Estimate, IdentError, Model, Output};
 use std::collections::BTreeMap;
 
 /// Signals of one channel for the plots.
@@ -31,12 +31,12 @@ pub struct ChannelSeries {
 
 /// The thesis's acceptable ranges (Table 4.1, the standards its error
 /// figures are drawn against): lateral +/-4, vertical +/-7, level +/-5 mm.
-pub fn thesis_acceptable_mm(channel: &str) -> Option<f64> {
+pub fn thesis_acceptable_mm(channel: Output) -> Option<f64> {
     match channel {
-        "I_ll" | "I_lr" => Some(4.0),
-        "I_vl" | "I_vr" => Some(7.0),
-        "I_e" => Some(5.0),
-        _ => None,
+        Output::LatLeft | Output::LatRight => Some(4.0),
+        Output::VertLeft | Output::VertRight => Some(7.0),
+        Output::Level => Some(5.0),
+        Output::Gauge | Output::Alignment | Output::LongitudinalLevel => None,
     }
 }
 
@@ -64,8 +64,8 @@ pub struct ValidateConfig {
     pub to_m: Option<f64>,
     /// Warning slot length in seconds at the data's mean speed (thesis: 0.25 s).
     pub slot_s: f64,
-    /// Thresholds per output symbol; missing ones take the thesis's defaults.
-    pub thresholds_mm: BTreeMap<String, f64>,
+    /// Thresholds per output; missing ones take the thesis's defaults.
+    pub thresholds_mm: BTreeMap<Output, f64>,
 }
 
 impl Default for ValidateConfig {
@@ -86,7 +86,7 @@ pub fn validate(
     recordings: &[(String, Recording)],
     cfg: &ValidateConfig,
     backend: &dyn Backend,
-) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
     let items: Vec<(&str, &Recording)> = recordings.iter().map(|(n, r)| (n.as_str(), r)).collect();
     let estimates = model.estimate_batch(&items, backend);
     score(model, model_name, recordings, estimates, cfg)
@@ -174,7 +174,7 @@ pub fn score(
     recordings: &[(String, Recording)],
     estimates: Vec<Result<Estimate, IdentError>>,
     cfg: &ValidateConfig,
-) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
     let mut estimates = estimates.into_iter();
     let mut stretches: Vec<Stretch> = Vec::new();
     for (name, rec) in recordings {
@@ -246,24 +246,23 @@ pub fn score(
     }
     let mut channels = BTreeMap::new();
     let mut series = BTreeMap::new();
-    for (i, o) in model.outputs.iter().enumerate() {
-        let sym = o.symbol();
+    for (i, &o) in model.outputs.iter().enumerate() {
         let threshold = cfg
             .thresholds_mm
-            .get(sym)
+            .get(&o)
             .copied()
-            .or_else(|| ChannelKind::of(sym).map(|k| k.default_threshold_mm()))
+            .or_else(|| ChannelKind::of(o).map(|k| k.default_threshold_mm()))
             .unwrap_or(3.0);
         let runs = pairs(i);
-        channels.insert(sym.to_string(), channel_report_runs(&runs, threshold)?);
+        channels.insert(o, channel_report_runs(&runs, threshold)?);
         series.insert(
-            sym.to_string(),
+            o,
             ChannelSeries {
                 x_m: x_m.clone(),
                 actual: join_runs(runs.iter().map(|r| r.actual), gap),
                 estimate: join_runs(runs.iter().map(|r| r.estimate), gap),
                 slots: slots.clone(),
-                acceptable_mm: thesis_acceptable_mm(sym),
+                acceptable_mm: thesis_acceptable_mm(o),
             },
         );
     }

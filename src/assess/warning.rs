@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::metrics::nullable;
+use crate::ident::Output;
 
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum WarningError {
@@ -75,13 +76,13 @@ pub enum ChannelKind {
 }
 
 impl ChannelKind {
-    /// Kind of a DESIGN.md output name (`I_ll`, `I_lr`, `I_vl`, `I_vr`, `I_e`).
-    pub fn of(name: &str) -> Option<ChannelKind> {
-        match name {
-            "I_ll" | "I_lr" => Some(ChannelKind::Lateral),
-            "I_vl" | "I_vr" => Some(ChannelKind::Vertical),
-            "I_e" => Some(ChannelKind::Level),
-            _ => None,
+    /// Kind of an output; the thesis sets no threshold for the others.
+    pub fn of(output: Output) -> Option<ChannelKind> {
+        match output {
+            Output::LatLeft | Output::LatRight => Some(ChannelKind::Lateral),
+            Output::VertLeft | Output::VertRight => Some(ChannelKind::Vertical),
+            Output::Level => Some(ChannelKind::Level),
+            Output::Gauge | Output::Alignment | Output::LongitudinalLevel => None,
         }
     }
 
@@ -426,9 +427,11 @@ mod tests {
         assert!(Slot::from_time(0.5, 1.5).is_err(), "0.75 samples");
         assert!(Slot::from_time(-1.0, 100.0).is_err());
         assert!(warning_test(&[0.0], &[0.0], s, f64::NAN).is_err());
-        assert_eq!(ChannelKind::of("I_e").map(|k| k.default_threshold_mm()), Some(1.0));
-        assert_eq!(ChannelKind::of("I_ll").map(|k| k.default_threshold_mm()), Some(3.0));
-        assert_eq!(ChannelKind::of("I_vl").map(|k| k.default_threshold_mm()), Some(5.0));
-        assert_eq!(ChannelKind::of("x"), None);
+        let threshold = |o| ChannelKind::of(o).map(|k| k.default_threshold_mm());
+        assert_eq!(threshold(Output::Level), Some(1.0));
+        assert_eq!(threshold(Output::LatLeft), Some(3.0));
+        assert_eq!(threshold(Output::LatRight), Some(3.0));
+        assert_eq!(threshold(Output::VertLeft), Some(5.0));
+        assert_eq!(threshold(Output::Gauge), None);
     }
 }

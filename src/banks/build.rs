@@ -12,7 +12,7 @@ use crate::data::outputs::{FolderKind, Inputs};
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::ident::config::{Orders, StructureSpec};
 use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
-use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, TargetBand};
+use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, Output, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
 use crate::uncertainty::bank::{select_cells, AxisCell, Bank};
@@ -525,7 +525,14 @@ pub fn build_bank(
         .map(|&(i, j)| fit_at(spec.masses_kg[i], spec.speeds_mps[j]).map(|m| ((i, j), m)))
         .collect::<Result<_, _>>()?;
     let models: BTreeMap<(usize, usize), Model> = fitted.into_iter().collect();
-    let standards = spec.standards_mm.clone().unwrap_or_else(thesis_standards_mm);
+    let standards = match &spec.standards_mm {
+        // the names were checked with the spec
+        Some(st) => st
+            .iter()
+            .map(|(k, v)| Ok((Output::parse(k).map_err(|e| BuildError::Invalid(e.to_string()))?, *v)))
+            .collect::<Result<_, BuildError>>()?,
+        None => thesis_standards_mm(),
+    };
     let band = (spec.band_hz[0], spec.band_hz[1]);
     let axis =
         |keys: Vec<(usize, usize)>, grid: &[f64], centre: usize| -> Result<(AxisReport, Vec<AxisCell>), BuildError> {

@@ -90,13 +90,13 @@ fn build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result
             unit, "I_ll mm", "I_vl mm", "I_e mm"
         );
         for (g, v) in axis.grid.iter().zip(&axis.deviations.variants) {
-            let d = |k: &str| v.deviation_mm.get(k).copied().unwrap_or(f64::NAN);
+            let d = |k: fleetgeom::ident::Output| v.deviation_mm.get(&k).copied().unwrap_or(f64::NAN);
             println!(
                 "  {:>10.1} {:>9.3} {:>9.3} {:>9.3}  {}",
                 g,
-                d("I_ll"),
-                d("I_vl"),
-                d("I_e"),
+                d(fleetgeom::ident::Output::LatLeft),
+                d(fleetgeom::ident::Output::VertLeft),
+                d(fleetgeom::ident::Output::Level),
                 if v.within_standards { "yes" } else { "no" }
             );
         }

@@ -47,7 +47,14 @@ pub fn run(a: DemoArgs, g: &Globals) -> Result<()> {
     for e in &rep.errors {
         println!(
             "  {:<6} single pass {:.2} {:.2} {:.2}   fused ({} passes) {:.2} {:.2} {:.2}",
-            e.line, e.single_pass[0], e.single_pass[1], e.single_pass[2], e.passes, e.fused[0], e.fused[1], e.fused[2]
+            e.line,
+            e.single_pass.lat_left,
+            e.single_pass.vert_left,
+            e.single_pass.level,
+            e.passes,
+            e.fused.lat_left,
+            e.fused.vert_left,
+            e.fused.level
         );
     }
     println!("report: {}", rep.report.display());

@@ -96,8 +96,7 @@ pub fn run(a: UncertaintyArgs, g: &Globals) -> Result<()> {
     let standards = thesis_standards_mm();
     let report = analyse((&nominal_name, &np), &pairs, band, &standards, a.grid)?;
     fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&report)?.as_bytes())?;
-    let outputs: Vec<String> = nominal.outputs.iter().map(|o| o.symbol().to_string()).collect();
-    print!("{}", format_table(&report, &outputs, &standards));
+    print!("{}", format_table(&report, &nominal.outputs, &standards));
     println!("wrote {}", a.json.display());
     if let Some(p) = &a.plot {
         let nyq = nominal.sample_rate_hz / 2.0;

@@ -83,7 +83,7 @@ pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
             Ok(o) => o,
             Err(e) => usage!("--threshold `{t}`: {e}"),
         };
-        thresholds.insert(output.symbol().to_string(), mm);
+        thresholds.insert(output, mm);
     }
     let cfg = ValidateConfig {
         from_m: a.from,

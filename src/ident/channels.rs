@@ -123,8 +123,10 @@ impl From<InputExpr> for String {
     }
 }
 
-/// An estimated irregularity, by the thesis's symbol.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+/// An estimated irregularity, by the thesis's symbol. Maps of channels are
+/// keyed by it; its symbol is written only where a file or a printout names
+/// the channel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum Output {
     /// Lateral position of the left rail.
     #[serde(rename = "I_ll")]
@@ -150,6 +152,27 @@ pub enum Output {
     LongitudinalLevel,
 }
 
+/// Outputs sort by symbol (`I_e` < `I_ll` < `I_vl`), so that a map keyed by
+/// them writes its keys in the order the files have always had, from when
+/// they were keyed by the symbol text.
+impl Ord for Output {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.symbol().cmp(other.symbol())
+    }
+}
+
+impl PartialOrd for Output {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl std::fmt::Display for Output {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.symbol())
+    }
+}
+
 impl Output {
     pub const ALL: [Output; 8] = [
         Output::LatLeft,
@@ -162,6 +185,8 @@ impl Output {
         Output::LongitudinalLevel,
     ];
 
+    /// The one name of the output in files and printouts (serde's renames
+    /// above spell the same; a test checks them).
     pub fn symbol(self) -> &'static str {
         match self {
             Output::LatLeft => "I_ll",
@@ -264,5 +289,21 @@ mod tests {
         assert_eq!(Output::LongitudinalLevel.truth(&t), vec![1.0]);
         assert_eq!(Output::parse("I_e").unwrap(), Output::Level);
         assert_eq!(serde_json::to_string(&Output::VertLeft).unwrap(), "\"I_vl\"");
+    }
+
+    #[test]
+    fn serde_names_and_order_follow_the_symbol() {
+        for o in Output::ALL {
+            assert_eq!(serde_json::to_string(&o).unwrap(), format!("\"{}\"", o.symbol()));
+            assert_eq!(serde_json::from_str::<Output>(&format!("\"{o}\"")).unwrap(), o);
+            assert_eq!(Output::parse(o.symbol()).unwrap(), o);
+        }
+        // a map keyed by outputs writes its keys as one keyed by the symbols did
+        let by_output: std::collections::BTreeMap<Output, usize> = Output::ALL.iter().map(|o| (*o, 0)).collect();
+        let by_text: std::collections::BTreeMap<&str, usize> = Output::ALL.iter().map(|o| (o.symbol(), 0)).collect();
+        assert_eq!(
+            serde_json::to_string(&by_output).unwrap(),
+            serde_json::to_string(&by_text).unwrap()
+        );
     }
 }

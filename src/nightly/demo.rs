@@ -9,13 +9,14 @@
 //! simulator, the bank builder (`banks::build`), the data layer and
 //! the nightly job; nothing above (the CLI calls it).
 
+use super::select::PerFused;
 use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use crate::banks::build::build_bank;
 use crate::compute::Backend;
 use crate::data::outputs::{check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::resample::interp;
 use crate::data::table::Table;
-use crate::data::{read_track, FleetFilter};
+use crate::data::{read_track, FleetFilter, Truth};
 use crate::sim::scenario::{check_fleet_folder, generate, Scenario};
 use crate::track::{en_band, Band, Defect as Planted};
 use std::path::{Path, PathBuf};
@@ -55,8 +56,8 @@ pub struct PlantedCheck {
 #[derive(Debug, Clone)]
 pub struct ErrorCheck {
     pub line: String,
-    pub single_pass: [f64; 3],
-    pub fused: [f64; 3],
+    pub single_pass: PerFused<f64>,
+    pub fused: PerFused<f64>,
     pub passes: usize,
 }
 
@@ -259,47 +260,52 @@ fn read_defects(path: &Path) -> Vec<(String, f64, f64, String)> {
         .collect()
 }
 
-/// D1 RMS error of a fused profile against the truth track (I_ll, I_vl,
-/// I_e), and the most passes at any point.
-fn d1_errors(path: &Path, truth: &crate::data::Track) -> (Option<[f64; 3]>, usize) {
+/// D1 RMS error of a fused profile against the truth track, per fused
+/// output, and the most passes at any point.
+fn d1_errors(path: &Path, track: &crate::data::Track) -> (Option<PerFused<f64>>, usize) {
     let Ok(mut t) = Table::read(path, None, &[]) else {
         return (None, 0);
     };
-    let (Ok(x), Ok(ll), Ok(vl), Ok(e)) = (t.take("x"), t.take("I_ll"), t.take("I_vl"), t.take("I_e")) else {
+    let Ok(x) = t.take("x") else {
+        return (None, 0);
+    };
+    let Ok(est) = PerFused::try_from_fn(|o| t.take(o.symbol())) else {
         return (None, 0);
     };
     let passes = t
         .take("passes")
         .map(|p| p.iter().fold(0.0f64, |m, v| m.max(*v)) as usize)
         .unwrap_or(0);
-    let tx: Vec<f64> = (0..truth.len()).map(|i| truth.x(i)).collect();
-    let level: Vec<f64> = truth
-        .vert_left
+    let tx: Vec<f64> = (0..track.len()).map(|i| track.x(i)).collect();
+    let truth = Truth {
+        lat_left: track.lat_left.clone(),
+        lat_right: track.lat_right.clone(),
+        vert_left: track.vert_left.clone(),
+        vert_right: track.vert_right.clone(),
+    };
+    let errors = est
+        .zip(PerFused::from_fn(|o| o.truth(&truth)))
+        .map(|(est, tr)| d1_error(&x, &est, &tx, &tr));
+    (errors.transpose(), passes)
+}
+
+/// D1 RMS error of one estimated channel at chainages `x` against the
+/// truth `tr` at `tx`; `None` where the profile is too short to judge.
+fn d1_error(x: &[f64], est: &[f64], tx: &[f64], tr: &[f64]) -> Option<f64> {
+    // Compare where the fused profile exists, away from its ends.
+    let on: Vec<(f64, f64)> = x
         .iter()
-        .zip(&truth.vert_right)
-        .map(|(a, b)| a - b)
+        .zip(est.iter())
+        .filter(|(_, v)| v.is_finite())
+        .map(|(xi, v)| (interp(tx, tr, *xi), *v))
         .collect();
-    let mut out = [0.0; 3];
-    for (k, (est, tr)) in [(&ll, &truth.lat_left), (&vl, &truth.vert_left), (&e, &level)]
-        .into_iter()
-        .enumerate()
-    {
-        // Compare where the fused profile exists, away from its ends.
-        let on: Vec<(f64, f64)> = x
-            .iter()
-            .zip(est.iter())
-            .filter(|(_, v)| v.is_finite())
-            .map(|(xi, v)| (interp(&tx, tr, *xi), *v))
-            .collect();
-        if on.len() < 400 {
-            return (None, passes);
-        }
-        let a: Vec<f64> = on.iter().map(|p| p.0).collect();
-        let b: Vec<f64> = on.iter().map(|p| p.1).collect();
-        let (a1, b1) = (en_band(&a, 0.25, Band::D1), en_band(&b, 0.25, Band::D1));
-        out[k] = windowed_rms(&a1, &b1);
+    if on.len() < 400 {
+        return None;
     }
-    (Some(out), passes)
+    let a: Vec<f64> = on.iter().map(|p| p.0).collect();
+    let b: Vec<f64> = on.iter().map(|p| p.1).collect();
+    let (a1, b1) = (en_band(&a, 0.25, Band::D1), en_band(&b, 0.25, Band::D1));
+    Some(windowed_rms(&a1, &b1))
 }
 
 /// RMS difference after aligning each 500 m window by its best shift within

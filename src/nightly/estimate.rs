@@ -8,7 +8,7 @@
 //! (`ident`), the compute backends and the data readers; nothing above.
 
 use super::mask::{self, MaskCounts, Reason};
-use super::select::{estimate_per_model, LoadedBank, Weights};
+use super::select::{estimate_per_model, LoadedBank, PerFused, Weights};
 use super::timing::StageTimes;
 use super::{rel_path, NightlyParams, RunResult};
 use crate::batch::{run_each, Failure};
@@ -236,7 +236,7 @@ fn combine(
         samples: n,
         ..Default::default()
     };
-    let mut values = vec![vec![f64::NAN; n]; 3];
+    let mut values: PerFused<Vec<f64>> = PerFused::from_fn(|_| vec![f64::NAN; n]);
     let mut share: BTreeMap<usize, f64> = BTreeMap::new();
     let mut not_finite: BTreeMap<usize, usize> = BTreeMap::new();
     let mut used = 0usize;
@@ -262,7 +262,7 @@ fn combine(
             continue;
         }
         let w = w.unwrap_or_default();
-        let mut acc = [0.0f64; 3];
+        let mut acc = PerFused::<f64>::default();
         let mut ok = true;
         let mut finite = true;
         for (cell, wt) in &w {
@@ -273,27 +273,25 @@ fn combine(
                 ok = false;
                 break;
             };
-            let v = [0, 1, 2].map(|c| e.values[idx[c]][k]);
-            if v.iter().any(|x| !x.is_finite()) {
+            let v = idx.map(|i| e.values[i][k]);
+            if v.iter().any(|(_, x)| !x.is_finite()) {
                 *not_finite.entry(*cell).or_default() += 1;
                 finite = false;
             }
-            for c in 0..3 {
-                acc[c] += wt * v[c];
-            }
+            acc = acc.zip(v).map(|(a, x)| a + wt * x);
         }
         if !ok {
             counts.outside_bank += 1;
             counts.masked += 1;
             continue;
         }
-        if !finite || acc.iter().any(|a| !a.is_finite()) {
+        if !finite || acc.iter().any(|(_, a)| !a.is_finite()) {
             counts.warm_up += 1;
             counts.masked += 1;
             continue;
         }
-        for c in 0..3 {
-            values[c][k] = acc[c];
+        for (column, a) in values.as_mut().zip(acc).into_array() {
+            column[k] = a;
         }
         for (cell, wt) in &w {
             *share.entry(*cell).or_default() += wt;
@@ -310,7 +308,8 @@ fn combine(
         if !d.is_finite() {
             continue;
         }
-        if values[0][k].is_finite() {
+        // the three outputs are masked together
+        if values.lat_left[k].is_finite() {
             estimated_m += d;
         } else {
             masked_m += d;
@@ -334,6 +333,6 @@ fn combine(
             .collect(),
         not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
         pos,
-        values,
+        values: values.into_array().into(),
     })
 }

@@ -10,6 +10,7 @@ use super::align::align_runs;
 use super::chainage::GridProfile;
 use super::estimate::median;
 use super::fusion::{fuse, Fused};
+use super::select::PerFused;
 use super::timing::StageTimes;
 use super::{
     Coverage, DefectRow, DefectStatus, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow,
@@ -167,8 +168,19 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
 struct PassSignals<'a> {
     profiles: &'a [GridProfile],
     dx: f64,
-    /// Per pass, per signal kind (see `kind`).
-    d1: Vec<[Option<Vec<f64>>; 3]>,
+    /// Per pass, each signal once computed.
+    d1: Vec<D1Signals>,
+}
+
+/// The D1 signals of one pass that defects are judged by.
+#[derive(Default)]
+struct D1Signals {
+    /// Longitudinal level of the left rail: I_vl.
+    level_left: Option<Vec<f64>>,
+    /// Longitudinal level of the right rail: I_vl - I_e.
+    level_right: Option<Vec<f64>>,
+    /// Alignment, for both rails: I_ll (the fused lateral output).
+    alignment: Option<Vec<f64>>,
 }
 
 impl<'a> PassSignals<'a> {
@@ -176,27 +188,28 @@ impl<'a> PassSignals<'a> {
         PassSignals {
             profiles,
             dx,
-            d1: profiles.iter().map(|_| [None, None, None]).collect(),
-        }
-    }
-
-    fn kind(param: DefectParameter) -> usize {
-        match param {
-            DefectParameter::LongitudinalLevelLeft => 0,
-            DefectParameter::LongitudinalLevelRight => 1,
-            _ => 2,
+            d1: profiles.iter().map(|_| D1Signals::default()).collect(),
         }
     }
 
     /// D1 of pass `r`'s signal for `param`.
     fn get(&mut self, r: usize, param: DefectParameter) -> &[f64] {
-        let k = Self::kind(param);
         let (pr, dx) = (&self.profiles[r], self.dx);
-        self.d1[r][k].get_or_insert_with(|| {
-            let signal: Vec<f64> = match k {
-                0 => pr.values[1].clone(),
-                1 => pr.values[1].iter().zip(&pr.values[2]).map(|(v, e)| v - e).collect(),
-                _ => pr.values[0].clone(),
+        let ch = PerFused::CHANNEL;
+        let signals = &mut self.d1[r];
+        let slot = match param {
+            DefectParameter::LongitudinalLevelLeft => &mut signals.level_left,
+            DefectParameter::LongitudinalLevelRight => &mut signals.level_right,
+            DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => &mut signals.alignment,
+        };
+        slot.get_or_insert_with(|| {
+            let signal: Vec<f64> = match param {
+                DefectParameter::LongitudinalLevelLeft => pr.values[ch.vert_left].clone(),
+                DefectParameter::LongitudinalLevelRight => {
+                    let (vl, e) = (&pr.values[ch.vert_left], &pr.values[ch.level]);
+                    vl.iter().zip(e).map(|(v, e)| v - e).collect()
+                }
+                DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => pr.values[ch.lat_left].clone(),
             };
             en_band_masked(&signal, dx, Band::D1)
         })

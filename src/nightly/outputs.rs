@@ -25,6 +25,7 @@
 //! from the simulator for the date check of a night's folder name.)
 
 use super::geo::Polyline;
+use super::select::{PerFused, FUSED_OUTPUTS};
 use super::table::{write_mixed, Col};
 use super::timing::{peak_rss_mb, StageTimes};
 use super::{io_err, DefectRow, DefectStatus, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
@@ -32,7 +33,6 @@ use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
 use crate::data::table::{write_bytes_atomic, write_table, Column};
 use crate::sim::scenario::is_calendar_date;
-use serde::Serialize;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -161,11 +161,16 @@ fn write_files(
             .chain(&f.se)
             .map(|c| c.iter().map(|v| v.is_finite()).collect())
             .collect();
-        let names = ["I_ll", "I_vl", "I_e", "I_ll_se", "I_vl_se", "I_e_se"];
+        // the values, then their standard errors, each in channel order
+        let names: Vec<String> = FUSED_OUTPUTS
+            .iter()
+            .map(|o| o.symbol().to_string())
+            .chain(FUSED_OUTPUTS.iter().map(|o| format!("{}_se", o.symbol())))
+            .collect();
         let mut cols = vec![Column::new("x", &x)];
         for (k, c) in f.values.iter().chain(&f.se).enumerate() {
             cols.push(Column {
-                name: names[k],
+                name: &names[k],
                 values: c,
                 valid: Some(&valid[k]),
             });
@@ -331,23 +336,9 @@ pub fn defects_geojson(d: &[&DefectRow], lines: &BTreeMap<String, Polyline>) -> 
     (s, notes)
 }
 
-#[derive(Serialize)]
-struct ChannelTriple {
-    #[serde(rename = "I_ll")]
-    ll: f64,
-    #[serde(rename = "I_vl")]
-    vl: f64,
-    #[serde(rename = "I_e")]
-    e: f64,
-}
-
-fn triple(v: &[f64]) -> ChannelTriple {
-    let g = |k: usize| v.get(k).copied().unwrap_or(f64::NAN);
-    ChannelTriple {
-        ll: g(0),
-        vl: g(1),
-        e: g(2),
-    }
+/// One figure per fused output from a value per channel (NaN where missing).
+fn triple(v: &[f64]) -> PerFused<f64> {
+    PerFused::CHANNEL.map(|c| v.get(c).copied().unwrap_or(f64::NAN))
 }
 
 fn median_finite(v: &[f64]) -> f64 {

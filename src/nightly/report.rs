@@ -6,6 +6,7 @@
 //! Layer: workflows (nightly). May import `report::svg` (plots) and its siblings; nothing
 //! above.
 
+use super::select::PerFused;
 use super::{Coverage, Limits, Night, GAUGE_NOTE, SD_PARAMS};
 use crate::report::svg::{escape, LinePlot, Marker, Series};
 use std::fmt::Write;
@@ -105,19 +106,27 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
         let f = &l.fused;
         let x: Vec<f64> = (0..f.passes.len()).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
         let mut plot = LinePlot::new("Fused profile", "chainage (m)", "mm");
-        for (c, name) in ["I_ll (lateral left)", "I_vl (vertical left)", "I_e (cross level)"]
-            .iter()
-            .enumerate()
-        {
+        let what = PerFused {
+            lat_left: "lateral left",
+            vert_left: "vertical left",
+            level: "cross level",
+        };
+        for (o, (c, what)) in PerFused::CHANNEL.zip(what).iter() {
             plot.series.push(Series {
-                label: name.to_string(),
+                label: format!("{} ({what})", o.symbol()),
                 x: x.clone(),
-                y: f.values[c].clone(),
+                y: f.values[*c].clone(),
                 color: None,
             });
         }
         for d in &l.defects {
-            let c = if d.parameter.is_alignment() { 0 } else { 1 };
+            // the alignment defects are drawn on I_ll, the level ones on I_vl
+            let ch = PerFused::CHANNEL;
+            let c = if d.parameter.is_alignment() {
+                ch.lat_left
+            } else {
+                ch.vert_left
+            };
             let i = ((d.peak_m / dx).round() as i64 - f.k0).clamp(0, f.passes.len().saturating_sub(1) as i64) as usize;
             plot.markers.push(Marker {
                 x: d.peak_m,

@@ -17,15 +17,119 @@ use crate::uncertainty::bank::{Bank, BankCell, BankKind};
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The three outputs the nightly job fuses (the thesis's channels).
+/// The three outputs the nightly job fuses (the thesis's channels), in the
+/// order of the profiles' channels (`values[c]`, see [`PerFused::CHANNEL`]).
 pub const FUSED_OUTPUTS: [Output; 3] = [Output::LatLeft, Output::VertLeft, Output::Level];
+
+/// One value for each fused output, named by output rather than by position.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PerFused<T> {
+    pub lat_left: T,
+    pub vert_left: T,
+    pub level: T,
+}
+
+impl PerFused<usize> {
+    /// Where each fused output sits among a run's or a profile's channels
+    /// (`RunResult::values`, `GridProfile::values`, `Fused::values`), which
+    /// stay plain vectors because alignment and fusion treat every channel
+    /// alike.
+    pub const CHANNEL: PerFused<usize> = PerFused {
+        lat_left: 0,
+        vert_left: 1,
+        level: 2,
+    };
+}
+
+impl<T> PerFused<T> {
+    /// The value of each output of [`FUSED_OUTPUTS`].
+    pub fn from_fn(mut f: impl FnMut(Output) -> T) -> Self {
+        let [lat_left, vert_left, level] = FUSED_OUTPUTS.map(&mut f);
+        PerFused {
+            lat_left,
+            vert_left,
+            level,
+        }
+    }
+
+    /// [`PerFused::from_fn`] with a function that may fail; the first failure
+    /// in [`FUSED_OUTPUTS`] order is returned.
+    pub fn try_from_fn<E>(mut f: impl FnMut(Output) -> Result<T, E>) -> Result<Self, E> {
+        let [lat_left, vert_left, level] = FUSED_OUTPUTS;
+        Ok(PerFused {
+            lat_left: f(lat_left)?,
+            vert_left: f(vert_left)?,
+            level: f(level)?,
+        })
+    }
+
+    pub fn map<U>(self, mut f: impl FnMut(T) -> U) -> PerFused<U> {
+        PerFused {
+            lat_left: f(self.lat_left),
+            vert_left: f(self.vert_left),
+            level: f(self.level),
+        }
+    }
+
+    pub fn zip<U>(self, other: PerFused<U>) -> PerFused<(T, U)> {
+        PerFused {
+            lat_left: (self.lat_left, other.lat_left),
+            vert_left: (self.vert_left, other.vert_left),
+            level: (self.level, other.level),
+        }
+    }
+
+    pub fn as_mut(&mut self) -> PerFused<&mut T> {
+        PerFused {
+            lat_left: &mut self.lat_left,
+            vert_left: &mut self.vert_left,
+            level: &mut self.level,
+        }
+    }
+
+    /// The values in channel order ([`PerFused::CHANNEL`]).
+    pub fn into_array(self) -> [T; 3] {
+        [self.lat_left, self.vert_left, self.level]
+    }
+
+    /// `(output, &value)` in channel order.
+    pub fn iter(&self) -> impl Iterator<Item = (Output, &T)> {
+        FUSED_OUTPUTS
+            .into_iter()
+            .zip([&self.lat_left, &self.vert_left, &self.level])
+    }
+}
+
+impl<T> PerFused<Option<T>> {
+    /// Every value, or `None` when one is missing.
+    pub fn transpose(self) -> Option<PerFused<T>> {
+        Some(PerFused {
+            lat_left: self.lat_left?,
+            vert_left: self.vert_left?,
+            level: self.level?,
+        })
+    }
+}
+
+/// Written as an object keyed by the outputs' names, in channel order
+/// (`{"I_ll": .., "I_vl": .., "I_e": ..}`).
+impl<T: serde::Serialize> serde::Serialize for PerFused<T> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let mut m = s.serialize_map(Some(FUSED_OUTPUTS.len()))?;
+        for (o, v) in self.iter() {
+            m.serialize_entry(o.symbol(), v)?;
+        }
+        m.end()
+    }
+}
 
 /// A bank with its models loaded, in `bank.cells` order.
 #[derive(Debug, Clone)]
 pub struct LoadedBank {
     pub bank: Bank,
-    /// `(file name, model, index of each of FUSED_OUTPUTS in the model's outputs)`.
-    pub models: Vec<(String, Model, [usize; 3])>,
+    /// `(file name, model, index of each fused output among the model's outputs)`.
+    pub models: Vec<(String, Model, PerFused<usize>)>,
     /// The grid every model shares (one rate, or one chainage step).
     pub grid: crate::ident::fit::Grid,
 }
@@ -73,16 +177,15 @@ impl LoadedBank {
         let mut models = Vec::with_capacity(bank.cells.len());
         for c in &bank.cells {
             let m = Model::load(&dir.join(&c.model)).map_err(|e| bad(e.to_string()))?;
-            let mut idx = [0usize; 3];
-            for (k, o) in FUSED_OUTPUTS.iter().enumerate() {
-                idx[k] = m.outputs.iter().position(|x| x == o).ok_or_else(|| {
+            let idx = PerFused::try_from_fn(|o| {
+                m.outputs.iter().position(|x| *x == o).ok_or_else(|| {
                     bad(format!(
                         "model `{}` has no output {} (the nightly job fuses I_ll, I_vl, I_e)",
                         c.model,
                         o.symbol()
                     ))
-                })?;
-            }
+                })
+            })?;
             models.push((c.model.clone(), m, idx));
         }
         // Distance-grid models differ in their equivalent rates (speed / step)
@@ -149,6 +252,18 @@ pub fn estimate_per_model<'a>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn per_fused_channels_follow_fused_outputs() {
+        let ch = PerFused::CHANNEL;
+        for (o, c) in ch.iter() {
+            assert_eq!(FUSED_OUTPUTS[*c], o);
+        }
+        assert_eq!(PerFused::from_fn(|o| o), PerFused::CHANNEL.map(|c| FUSED_OUTPUTS[c]));
+        assert_eq!(PerFused::from_fn(|o| o).into_array(), FUSED_OUTPUTS);
+        let failed = PerFused::try_from_fn(|o| if o == Output::Level { Err(o) } else { Ok(0) });
+        assert_eq!(failed, Err(Output::Level));
+    }
 
     fn two_cell_bank() -> LoadedBank {
         let cell = |name: &str, lo: f64, hi: f64| BankCell {

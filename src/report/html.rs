@@ -13,6 +13,7 @@ use super::svg::{escape, LinePlot, Marker, Series, Shade};
 use crate::assess::metrics::Metrics;
 use crate::assess::report::ValidationReport;
 use crate::assess::warning::WarningTable;
+use crate::ident::Output;
 // The series and the acceptable bands are the analysis layer's: their old
 // paths here keep working.
 pub use crate::assess::validate::{thesis_acceptable_mm, ChannelSeries};
@@ -27,7 +28,7 @@ th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}\
 h2{border-bottom:1px solid #888;margin-top:2em}figure{margin:0.5em 0}";
 
 /// The page. Channels of the report without series get tables only.
-pub fn validation_html(report: &ValidationReport, series: &BTreeMap<String, ChannelSeries>) -> String {
+pub fn validation_html(report: &ValidationReport, series: &BTreeMap<Output, ChannelSeries>) -> String {
     let mut h = String::new();
     // writing into a String cannot fail
     let _ = write!(
@@ -43,9 +44,10 @@ pub fn validation_html(report: &ValidationReport, series: &BTreeMap<String, Chan
         report.to_m,
         escape(&report.data.join(", "))
     );
-    for (name, ch) in &report.channels {
+    for (output, ch) in &report.channels {
+        let name = output.symbol();
         let _ = write!(h, "<h2>{}</h2>", escape(name));
-        if let Some(s) = series.get(name) {
+        if let Some(s) = series.get(output) {
             h.push_str(&plots(name, s));
         }
         h.push_str(&metrics_table(&[
@@ -213,17 +215,17 @@ mod tests {
         let slot = Slot::from_time(0.25, 80.0).unwrap();
         let mut channels = BTreeMap::new();
         let mut series = BTreeMap::new();
-        for name in ["I_e", "I_ll"] {
-            channels.insert(name.to_string(), channel_report(&a, &e, dx, slot, 3.0).unwrap());
+        for o in [Output::Level, Output::LatLeft] {
+            channels.insert(o, channel_report(&a, &e, dx, slot, 3.0).unwrap());
         }
         series.insert(
-            "I_ll".to_string(),
+            Output::LatLeft,
             ChannelSeries {
                 x_m: x.clone(),
                 actual: a.clone(),
                 estimate: e.clone(),
                 slots: slot.ranges(n).collect(),
-                acceptable_mm: thesis_acceptable_mm("I_ll"),
+                acceptable_mm: thesis_acceptable_mm(Output::LatLeft),
             },
         );
         let rep = ValidationReport {
@@ -243,7 +245,7 @@ mod tests {
         for bad in ["<script", "src=", "href=", "@import", "url("] {
             assert!(!html.contains(bad), "{bad}");
         }
-        let ch = &rep.channels["I_ll"];
+        let ch = &rep.channels[&Output::LatLeft];
         assert!((ch.broadband.lag_m - 4.0).abs() < 0.02, "{}", ch.broadband.lag_m);
         assert!(html.contains(&format!("<td>{:.2}</td>", ch.broadband.lag_m)));
         assert!(html.contains(&format!("<td>{:.3}</td>", ch.broadband.rms_mm)));

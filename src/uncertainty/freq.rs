@@ -147,7 +147,7 @@ mod tests {
                 b_first_lag: lag,
             },
             sample_rate_hz: 100.0,
-            output_names: (0..ny).map(|i| format!("y{i}")).collect(),
+            outputs: crate::ident::Output::ALL[..ny].to_vec(),
             input_names: (0..nu).map(|i| format!("u{i}")).collect(),
         }
     }

@@ -14,6 +14,7 @@ pub mod poly;
 pub mod report;
 pub mod svd;
 
+use crate::ident::Output;
 pub use band::dominant_band;
 pub use bank::{select_cells, AxisCell, Bank, BankCell, BankError, BankKind};
 pub use freq::{freq_response, freq_response_hz, CMatrix};
@@ -53,9 +54,9 @@ pub enum UncertaintyError {
     #[error("grid_points = {0}: need 2 to {max} frequencies (exactly 1 only for a single-frequency band)", max = report::MAX_GRID_POINTS)]
     InvalidGrid(usize),
     #[error("no maintenance standard given for output '{0}'")]
-    MissingStandard(String),
+    MissingStandard(Output),
     #[error("maintenance standard for '{name}' is {value} mm: must be a positive number")]
-    InvalidStandard { name: String, value: f64 },
+    InvalidStandard { name: Output, value: f64 },
     #[error("share {0} must lie in (0, 1]")]
     InvalidShare(f64),
     #[error("sample rate {0} Hz must be a positive number")]

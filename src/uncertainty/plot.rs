@@ -269,7 +269,7 @@ mod tests {
                 b_first_lag: 0,
             },
             sample_rate_hz: 100.0,
-            output_names: vec!["I_ll".into()],
+            outputs: vec![crate::ident::Output::LatLeft],
             input_names: vec!["a".into()],
         }
     }

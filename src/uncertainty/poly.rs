@@ -8,7 +8,7 @@
 //! that identification does not depend on the analysis layer.
 
 use super::UncertaintyError;
-use crate::ident::Model;
+use crate::ident::{Model, Output};
 use crate::kernel::Poly;
 
 /// A MIMO polynomial model
@@ -22,8 +22,8 @@ pub struct PolyModel {
     pub poly: Poly,
     /// Sample rate the coefficients were identified at.
     pub sample_rate_hz: f64,
-    /// One name per output (e.g. `I_ll`, `I_vl`, `I_e`).
-    pub output_names: Vec<String>,
+    /// The outputs, in row order (e.g. `I_ll`, `I_vl`, `I_e`).
+    pub outputs: Vec<Output>,
     /// One name per input (e.g. `acc_lat_left`).
     pub input_names: Vec<String>,
 }
@@ -64,8 +64,8 @@ impl PolyModel {
         if let Some(x) = a.iter().chain(b.iter()).flatten().find(|x| !x.is_finite()) {
             return bad(format!("coefficient {x} is not finite"));
         }
-        if self.output_names.len() != ny {
-            return bad(format!("{} output names for ny = {}", self.output_names.len(), ny));
+        if self.outputs.len() != ny {
+            return bad(format!("{} output names for ny = {}", self.outputs.len(), ny));
         }
         if self.input_names.len() != nu {
             return bad(format!("{} input names for nu = {}", self.input_names.len(), nu));
@@ -90,7 +90,7 @@ impl Model {
         PolyModel {
             poly: self.poly(),
             sample_rate_hz: self.sample_rate_hz,
-            output_names: self.outputs.iter().map(|o| o.symbol().to_string()).collect(),
+            outputs: self.outputs.clone(),
             input_names: self.inputs.iter().map(|e| e.text().to_string()).collect(),
         }
     }

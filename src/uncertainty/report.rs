@@ -17,6 +17,7 @@ use super::poly::PolyModel;
 use super::svd::{singular_values, svd, ComplexSvd};
 use super::UncertaintyError;
 use crate::assess::validate::thesis_acceptable_mm;
+use crate::ident::Output;
 
 /// Uncertainty report (DESIGN.md contract).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,9 +41,9 @@ pub struct VariantReport {
     pub sigma_max_delta: f64,
     /// `sigma_max(G_nominal)` at the same frequency, for scale.
     pub sigma_max_nominal: f64,
-    /// `|sigma_max U_max|` per output (mm for irregularity outputs), keyed by
-    /// output name (thesis eq. 4.5).
-    pub deviation_mm: BTreeMap<String, f64>,
+    /// `|sigma_max U_max|` per output (mm for irregularity outputs), written
+    /// keyed by the output's name (thesis eq. 4.5).
+    pub deviation_mm: BTreeMap<Output, f64>,
     /// Every deviation is at most its maintenance standard.
     pub within_standards: bool,
 }
@@ -66,10 +67,10 @@ pub struct WorstCase {
 /// Maintenance standards of thesis Table 4.1: 4, 7 and 5 mm for the lateral
 /// (I_ll), vertical (I_vl) and level (I_e) irregularities.
 /// The values are those of [`thesis_acceptable_mm`], the one place they are written.
-pub fn thesis_standards_mm() -> BTreeMap<String, f64> {
-    ["I_ll", "I_vl", "I_e"]
+pub fn thesis_standards_mm() -> BTreeMap<Output, f64> {
+    [Output::LatLeft, Output::VertLeft, Output::Level]
         .into_iter()
-        .filter_map(|k| Some((k.to_string(), thesis_acceptable_mm(k)?)))
+        .filter_map(|o| Some((o, thesis_acceptable_mm(o)?)))
         .collect()
 }
 
@@ -112,8 +113,9 @@ pub(crate) fn check_pair(nominal: (&str, &PolyModel), variant: (&str, &PolyModel
             v_shape.0, v_shape.1, n_shape.0, n_shape.1
         ));
     }
-    if n.output_names != v.output_names {
-        return mismatch(format!("outputs {:?} vs {:?}", v.output_names, n.output_names));
+    if n.outputs != v.outputs {
+        let names = |m: &PolyModel| m.outputs.iter().map(|o| o.symbol()).collect::<Vec<_>>();
+        return mismatch(format!("outputs {:?} vs {:?}", names(v), names(n)));
     }
     if n.input_names != v.input_names {
         return mismatch(format!("inputs {:?} vs {:?}", v.input_names, n.input_names));
@@ -208,20 +210,15 @@ pub fn analyse(
     nominal: (&str, &PolyModel),
     variants: &[(&str, &PolyModel)],
     band_hz: (f64, f64),
-    standards_mm: &BTreeMap<String, f64>,
+    standards_mm: &BTreeMap<Output, f64>,
     grid_points: usize,
 ) -> Result<UncertaintyReport, UncertaintyError> {
     nominal.1.validate()?;
     let mut limits = Vec::with_capacity(nominal.1.poly.ny);
-    for name in &nominal.1.output_names {
-        let value = *standards_mm
-            .get(name)
-            .ok_or_else(|| UncertaintyError::MissingStandard(name.clone()))?;
+    for &name in &nominal.1.outputs {
+        let value = *standards_mm.get(&name).ok_or(UncertaintyError::MissingStandard(name))?;
         if !(value.is_finite() && value > 0.0) {
-            return Err(UncertaintyError::InvalidStandard {
-                name: name.clone(),
-                value,
-            });
+            return Err(UncertaintyError::InvalidStandard { name, value });
         }
         limits.push(value);
     }
@@ -243,9 +240,9 @@ pub fn analyse(
             sigma_max_nominal: w.sigma_max_nominal,
             deviation_mm: nominal
                 .1
-                .output_names
+                .outputs
                 .iter()
-                .cloned()
+                .copied()
                 .zip(w.deviation.iter().copied())
                 .collect(),
             within_standards,
@@ -261,8 +258,13 @@ pub fn analyse(
 /// Plain-text table like thesis Tables 4.2-4.3: one column per variant plus
 /// the standard, one row per output in `outputs` order (names absent from the
 /// report print as `-`).
-pub fn format_table(report: &UncertaintyReport, outputs: &[String], standards_mm: &BTreeMap<String, f64>) -> String {
-    let label_w = outputs.iter().map(|o| o.len() + 5).chain([18]).max().unwrap_or(18);
+pub fn format_table(report: &UncertaintyReport, outputs: &[Output], standards_mm: &BTreeMap<Output, f64>) -> String {
+    let label_w = outputs
+        .iter()
+        .map(|o| o.symbol().len() + 5)
+        .chain([18])
+        .max()
+        .unwrap_or(18);
     let col_w = report
         .variants
         .iter()
@@ -335,8 +337,8 @@ mod tests {
     const FS: f64 = 100.0;
     const F_RES: f64 = 1.2;
 
-    fn names() -> Vec<String> {
-        vec!["I_ll".into(), "I_vl".into(), "I_e".into()]
+    fn names() -> Vec<Output> {
+        vec![Output::LatLeft, Output::VertLeft, Output::Level]
     }
 
     fn inputs() -> Vec<String> {
@@ -358,7 +360,7 @@ mod tests {
                 b_first_lag: 0,
             },
             sample_rate_hz: FS,
-            output_names: names(),
+            outputs: names(),
             input_names: inputs(),
         }
     }
@@ -434,15 +436,15 @@ mod tests {
         assert!((f_want - F_RES).abs() < 0.05, "peak at {f_want}");
         assert!((v.sigma_max_delta - d_want).abs() < 1e-9 * d_want);
         assert!((v.sigma_max_nominal - 3.0).abs() < 1e-12);
-        assert!((v.deviation_mm["I_ll"] - d_want).abs() < 1e-9 * d_want);
-        assert!(v.deviation_mm["I_vl"] < 1e-9 && v.deviation_mm["I_e"] < 1e-9);
+        assert!((v.deviation_mm[&Output::LatLeft] - d_want).abs() < 1e-9 * d_want);
+        assert!(v.deviation_mm[&Output::VertLeft] < 1e-9 && v.deviation_mm[&Output::Level] < 1e-9);
         assert_eq!(v.within_standards, d_want <= 4.0);
         // A looser lateral standard flips the verdict exactly at the deviation.
         let mut loose = thesis_standards_mm();
-        loose.insert("I_ll".into(), d_want * 1.0001);
+        loose.insert(Output::LatLeft, d_want * 1.0001);
         let r2 = analyse(("n", &nominal()), &[("v", &variant())], (0.9, 1.85), &loose, 200).unwrap();
         assert!(r2.variants[0].within_standards);
-        loose.insert("I_ll".into(), d_want * 0.9999);
+        loose.insert(Output::LatLeft, d_want * 0.9999);
         let r3 = analyse(("n", &nominal()), &[("v", &variant())], (0.9, 1.85), &loose, 200).unwrap();
         assert!(!r3.variants[0].within_standards);
     }
@@ -496,7 +498,7 @@ mod tests {
             assert!(t.contains(needle), "{needle} missing in\n{t}");
         }
         let ll = t.lines().find(|l| l.starts_with("I_ll")).unwrap();
-        assert!(ll.contains(&format!("{:.2}", r.variants[0].deviation_mm["I_ll"])));
+        assert!(ll.contains(&format!("{:.2}", r.variants[0].deviation_mm[&Output::LatLeft])));
     }
 
     #[test]
@@ -508,11 +510,11 @@ mod tests {
         let above = analyse(("n", &n), &[("v", &variant())], (1.0, 60.0), &std, 10);
         assert!(matches!(above, Err(UncertaintyError::InvalidBand { .. })));
         let mut fewer = std.clone();
-        fewer.remove("I_e");
+        fewer.remove(&Output::Level);
         let missing = analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &fewer, 10);
-        assert!(matches!(missing, Err(UncertaintyError::MissingStandard(s)) if s == "I_e"));
+        assert!(matches!(missing, Err(UncertaintyError::MissingStandard(s)) if s == Output::Level));
         let mut other = variant();
-        other.output_names.swap(0, 1);
+        other.outputs.swap(0, 1);
         let mism = analyse(("n", &n), &[("v", &other)], (1.0, 2.0), &std, 10);
         assert!(matches!(mism, Err(UncertaintyError::ModelMismatch { .. })));
         let grid = analyse(("n", &n), &[("v", &variant())], (1.0, 2.0), &std, 1);

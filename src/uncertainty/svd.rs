@@ -218,7 +218,7 @@ pub(crate) mod tests {
                 b_first_lag: 0,
             },
             sample_rate_hz: 50.0,
-            output_names: vec!["a".into(), "b".into()],
+            outputs: vec![crate::ident::Output::LatLeft, crate::ident::Output::VertLeft],
             input_names: vec!["x".into(), "y".into()],
         };
         let sv = sigma(&m, &[0.0, 3.0, 25.0]).unwrap();
