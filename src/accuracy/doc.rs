@@ -272,7 +272,7 @@ fn layout_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
 }
 
 /// The method with the lowest D1 RMS on a channel.
-fn best<'a>(r: &'a EvalResult, c: Output) -> Option<&'a Scored> {
+fn best(r: &EvalResult, c: Output) -> Option<&Scored> {
     r.methods.iter().chain(r.layouts.iter().map(|(m, _)| m)).min_by(|a, b| {
         a.report.channels[&c]
             .d1

@@ -263,6 +263,16 @@ mod tests {
         assert_eq!(PerFused::from_fn(|o| o).into_array(), FUSED_OUTPUTS);
         let failed = PerFused::try_from_fn(|o| if o == Output::Level { Err(o) } else { Ok(0) });
         assert_eq!(failed, Err(Output::Level));
+        // written keyed by name, in channel order
+        let v = PerFused {
+            lat_left: 1.0,
+            vert_left: 2.0,
+            level: 3.0,
+        };
+        assert_eq!(
+            serde_json::to_string(&v).unwrap(),
+            r#"{"I_ll":1.0,"I_vl":2.0,"I_e":3.0}"#
+        );
     }
 
     fn two_cell_bank() -> LoadedBank {
