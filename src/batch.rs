@@ -1,10 +1,8 @@
 //! Many files, one job: each file is processed on its own (in parallel), a
-//! bad file is named with its reason and the rest go on, and a progress bar
-//! shows the work when stderr is a terminal.
+//! bad file is named with its reason and the rest go on. Long work reports
+//! how far it has got through [`Progress`]; the binary draws it.
 
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 /// One file that could not be processed, and why.
@@ -14,51 +12,70 @@ pub struct Failure {
     pub reason: String,
 }
 
-/// A progress bar on stderr, hidden when `quiet` or when stderr is not a terminal.
-pub fn progress(len: usize, what: &str, quiet: bool) -> ProgressBar {
-    if quiet || !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let pb = ProgressBar::new(len as u64);
-    pb.set_style(
-        ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb
+/// Where long work says how far it has got. The library only reports; how
+/// (or whether) it is shown is the caller's: the binary draws bars on
+/// stderr, tests and benchmarks pass [`NoProgress`]. Called from worker
+/// threads, hence `Sync`.
+pub trait Progress: Sync {
+    /// Work called `what` begins, of `len` steps when the count is known.
+    fn start(&self, what: &str, len: Option<u64>);
+    /// `n` more steps of it are done.
+    fn advance(&self, n: u64);
+    /// Names what is being worked on now (a stage, a run).
+    fn note(&self, what: &str);
+    /// The work begun by the last `start` is over.
+    fn finish(&self);
 }
 
-/// A spinner with a message for work of unknown length (hidden like `progress`).
-pub fn spinner(what: &str, quiet: bool) -> ProgressBar {
-    if quiet || !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
+/// Reports nothing.
+pub struct NoProgress;
+
+impl Progress for NoProgress {
+    fn start(&self, _: &str, _: Option<u64>) {}
+    fn advance(&self, _: u64) {}
+    fn note(&self, _: &str) {}
+    fn finish(&self) {}
+}
+
+/// Shows a job run inside a larger one as notes on the larger one's line:
+/// its start and notes name what is being done, its steps and end are not
+/// shown (the larger job's line stays until the larger job ends).
+pub struct Nested<'a>(pub &'a dyn Progress);
+
+impl Progress for Nested<'_> {
+    fn start(&self, what: &str, _: Option<u64>) {
+        self.0.note(what);
     }
-    let pb = ProgressBar::new_spinner();
-    pb.set_style(ProgressStyle::with_template("{spinner} {prefix} {elapsed_precise} {msg}").expect("valid template"));
-    pb.set_prefix(what.to_string());
-    pb.enable_steady_tick(std::time::Duration::from_millis(120));
-    pb
+    fn advance(&self, _: u64) {}
+    fn note(&self, what: &str) {
+        self.0.note(what);
+    }
+    fn finish(&self) {}
 }
 
 /// Runs `job` over `paths` in parallel; returns the successes in input
 /// order and the failures with their reasons.
-pub fn run_each<T, E, F>(paths: &[PathBuf], what: &str, quiet: bool, job: F) -> (Vec<(PathBuf, T)>, Vec<Failure>)
+pub fn run_each<T, E, F>(
+    paths: &[PathBuf],
+    what: &str,
+    progress: &dyn Progress,
+    job: F,
+) -> (Vec<(PathBuf, T)>, Vec<Failure>)
 where
     T: Send,
     E: std::fmt::Display,
     F: Fn(&Path) -> Result<T, E> + Sync,
 {
-    let pb = progress(paths.len(), what, quiet);
+    progress.start(what, Some(paths.len() as u64));
     let results: Vec<(PathBuf, Result<T, String>)> = paths
         .par_iter()
         .map(|p| {
             let r = job(p).map_err(|e| e.to_string());
-            pb.inc(1);
+            progress.advance(1);
             (p.clone(), r)
         })
         .collect();
-    pb.finish_and_clear();
+    progress.finish();
     let mut ok = Vec::new();
     let mut failed = Vec::new();
     for (p, r) in results {
@@ -100,4 +117,63 @@ pub fn expand_paths(args: &[PathBuf]) -> Vec<PathBuf> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Mutex;
+
+    /// Writes down every report, in order, as text.
+    #[derive(Default)]
+    struct Log(Mutex<Vec<String>>);
+
+    impl Progress for Log {
+        fn start(&self, what: &str, len: Option<u64>) {
+            self.0.lock().unwrap().push(format!("start {what} {len:?}"));
+        }
+        fn advance(&self, n: u64) {
+            self.0.lock().unwrap().push(format!("advance {n}"));
+        }
+        fn note(&self, what: &str) {
+            self.0.lock().unwrap().push(format!("note {what}"));
+        }
+        fn finish(&self) {
+            self.0.lock().unwrap().push("finish".into());
+        }
+    }
+
+    #[test]
+    fn run_each_counts_every_file_and_keeps_input_order() {
+        let paths: Vec<PathBuf> = ["a", "bad1", "b", "bad2", "c"].iter().map(PathBuf::from).collect();
+        let log = Log::default();
+        let (ok, failed) = run_each(&paths, "reading", &log, |p| {
+            let name = p.display().to_string();
+            if name.starts_with("bad") {
+                Err(format!("{name} is bad"))
+            } else {
+                Ok(name.len())
+            }
+        });
+        let names = |v: Vec<&PathBuf>| v.iter().map(|p| p.display().to_string()).collect::<Vec<_>>();
+        assert_eq!(names(ok.iter().map(|(p, _)| p).collect()), ["a", "b", "c"]);
+        assert_eq!(names(failed.iter().map(|f| &f.path).collect()), ["bad1", "bad2"]);
+        assert_eq!(failed[1].reason, "bad2 is bad");
+        let log = log.0.into_inner().unwrap();
+        assert_eq!(log.first().map(String::as_str), Some("start reading Some(5)"));
+        assert_eq!(log.last().map(String::as_str), Some("finish"));
+        assert_eq!(log.iter().filter(|l| *l == "advance 1").count(), 5);
+        assert_eq!(log.len(), 7);
+    }
+
+    #[test]
+    fn nested_work_shows_as_notes_only() {
+        let outer = Log::default();
+        let inner = Nested(&outer);
+        inner.start("simulating", Some(3));
+        inner.advance(1);
+        inner.note("run 1");
+        inner.finish();
+        assert_eq!(outer.0.into_inner().unwrap(), ["note simulating", "note run 1"]);
+    }
 }

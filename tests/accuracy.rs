@@ -3,6 +3,7 @@
 //! deterministic, and the document shows the measured figures.
 
 use fleetgeom::accuracy::{doc::markdown, run_file};
+use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use std::path::Path;
 
@@ -117,7 +118,7 @@ fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
 fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = write(dir.path(), "tiny.toml", EVAL);
-    let r = run_file(&path, &CpuBackend, &|_| {}).expect("evaluation runs");
+    let r = run_file(&path, &CpuBackend, &NoProgress).expect("evaluation runs");
     let names: Vec<&str> = r.methods.iter().map(|m| m.name.as_str()).collect();
     assert_eq!(
         names,
@@ -167,7 +168,7 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     assert!(md.contains("### Targets"));
 
     // Same inputs, same bytes.
-    let again = run_file(&path, &CpuBackend, &|_| {}).expect("second run");
+    let again = run_file(&path, &CpuBackend, &NoProgress).expect("second run");
     assert_eq!(
         serde_json::to_string(&again).expect("json"),
         serde_json::to_string(&r).expect("json")
@@ -182,7 +183,7 @@ fn bad_evaluation_files_are_named_and_explained() {
         "same.toml",
         &EVAL.replace(r#"validate_lines = ["heldout"]"#, r#"validate_lines = ["train"]"#),
     );
-    let err = run_file(&same, &CpuBackend, &|_| {}).expect_err("same line");
+    let err = run_file(&same, &CpuBackend, &NoProgress).expect_err("same line");
     assert!(
         err.to_string().contains("same.toml") && err.to_string().contains("held-out"),
         "{err}"
@@ -192,14 +193,14 @@ fn bad_evaluation_files_are_named_and_explained() {
         "bad.toml",
         &EVAL.replace(r#"structure = "arx""#, r#"structure = "ssm""#),
     );
-    let err = run_file(&bad, &CpuBackend, &|_| {}).expect_err("unknown structure");
+    let err = run_file(&bad, &CpuBackend, &NoProgress).expect_err("unknown structure");
     assert!(err.to_string().contains("ssm"), "{err}");
     let plain = write(
         dir.path(),
         "plain.toml",
         &EVAL[..EVAL.find("[eval]").expect("eval table")],
     );
-    let err = run_file(&plain, &CpuBackend, &|_| {}).expect_err("no eval table");
+    let err = run_file(&plain, &CpuBackend, &NoProgress).expect_err("no eval table");
     assert!(err.to_string().contains("[eval]"), "{err}");
 }
 
@@ -240,7 +241,7 @@ sample_rate_hz = 20.0
 
 fn runs() -> Vec<(String, fleetgeom::data::Recording)> {
     let s = fleetgeom::sim::scenario::Scenario::from_toml(RUNS).expect("scenario");
-    fleetgeom::sim::scenario::simulate_runs(&s, &|_| true, &|| {}).expect("simulation")
+    fleetgeom::sim::scenario::simulate_runs(&s, &|_| true, &NoProgress).expect("simulation")
 }
 
 fn fir(step_m: Option<f64>) -> fleetgeom::ident::FitConfig {

@@ -7,6 +7,7 @@
 mod common;
 use common::snapshot;
 use fleetgeom::banks::build::{build_bank, BuildError};
+use fleetgeom::batch::{NoProgress, Progress};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::uncertainty::Bank;
 use std::path::Path;
@@ -45,7 +46,7 @@ fn deviation_grows_with_mass_difference_and_bank_covers_range() {
     let sc = dir.path().join("s.toml");
     std::fs::write(&sc, SCENARIO).unwrap();
     let out = dir.path().join("bank");
-    let rep = build_bank(&sc, &out, &CpuBackend, &|_| {}).unwrap();
+    let rep = build_bank(&sc, &out, &CpuBackend, &NoProgress).unwrap();
     let m = &rep.mass_axis;
     assert_eq!(m.nominal_index, 2);
     let dev = |k: usize| -> f64 {
@@ -106,14 +107,23 @@ fn with_bank(changes: &[(&str, &str)]) -> String {
     format!("{head}[bank]{}\n", lines.join("\n"))
 }
 
+/// Counts the runs `build_bank` simulates: it notes each one's id.
+struct Simulated(AtomicUsize);
+
+impl Progress for Simulated {
+    fn start(&self, _: &str, _: Option<u64>) {}
+    fn advance(&self, _: u64) {}
+    fn note(&self, _: &str) {
+        self.0.fetch_add(1, Ordering::Relaxed);
+    }
+    fn finish(&self) {}
+}
+
 /// Runs `build_bank` and returns its error and how many runs it simulated.
 fn refused(scenario: &Path, out: &Path) -> (BuildError, usize) {
-    let simulated = AtomicUsize::new(0);
-    let e = build_bank(scenario, out, &CpuBackend, &|_| {
-        simulated.fetch_add(1, Ordering::Relaxed);
-    })
-    .expect_err("refused");
-    (e, simulated.load(Ordering::Relaxed))
+    let simulated = Simulated(AtomicUsize::new(0));
+    let e = build_bank(scenario, out, &CpuBackend, &simulated).expect_err("refused");
+    (e, simulated.0.load(Ordering::Relaxed))
 }
 
 /// `[bank]` keys changed, the field the error must name, and text it must hold.

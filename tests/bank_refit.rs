@@ -9,6 +9,7 @@
 mod common;
 use common::snapshot;
 use fleetgeom::banks::refit::{cell_grams, load_bank, refit, RefitError, RefitOptions, Verdict};
+use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{write_to_fleet, Recording, Track};
 use fleetgeom::ident::fit::FitConfig;
@@ -302,9 +303,8 @@ fn estimates_name_the_bank_and_cell_model(s: &Setup) {
         filter: Default::default(),
         limits: None,
         params: Default::default(),
-        quiet: true,
     };
-    fleetgeom::nightly::run_nightly(&cfg, &CpuBackend).unwrap();
+    fleetgeom::nightly::run_nightly(&cfg, &CpuBackend, &NoProgress).unwrap();
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(s.path("nights/2026-12-01/summary.json")).unwrap()).unwrap();
     let runs = summary["runs_used"].as_array().unwrap();

@@ -147,7 +147,7 @@ fn thesis_scenario_fit_agrees() {
     let Some(g) = gpu() else { return };
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios/thesis.toml");
     let scenario = Scenario::load(&path).unwrap();
-    let recs = simulate_runs(&scenario, &|_| true, &|| {}).unwrap();
+    let recs = simulate_runs(&scenario, &|_| true, &fleetgeom::batch::NoProgress).unwrap();
     let cfg = FitConfig {
         structure: Structure::arx_scalar(3, 3, 10, 10, 1),
         inputs: thesis_inputs(),

@@ -6,6 +6,7 @@
 //! (where the defects were planted, which offsets were added, what the
 //! truth is), not taken from the code under test.
 
+use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::table::Table;
 use fleetgeom::data::{write_to_fleet, FleetFilter, Recording, Track};
@@ -291,7 +292,6 @@ fn config(f: &Fleet, out: &Path, vehicle: Option<&str>, date: Option<&str>) -> N
         },
         limits: Some(f.limits.clone()),
         params: NightlyParams::default(),
-        quiet: true,
     }
 }
 
@@ -365,7 +365,7 @@ fn d1_errors(est: &Path, truth: &Track, true_x: impl Fn(f64) -> f64) -> [f64; 2]
 fn nightly_end_to_end() {
     let f = build();
     let out = f.root.join("out");
-    let briefs = run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap();
+    let briefs = run_nightly(&config(&f, &out, None, None), &CpuBackend, &NoProgress).unwrap();
     assert_eq!(briefs.len(), 2);
     assert_eq!(briefs.iter().map(|b| b.runs_used).collect::<Vec<_>>(), [4, 3]);
     for (n, date) in NIGHTS.iter().enumerate() {
@@ -565,7 +565,12 @@ fn nightly_end_to_end() {
     let mut single = Vec::new();
     for p in &PLANS[0] {
         let o = f.root.join(format!("out-{}", p.vehicle));
-        run_nightly(&config(&f, &o, Some(p.vehicle), Some(NIGHTS[0])), &CpuBackend).unwrap();
+        run_nightly(
+            &config(&f, &o, Some(p.vehicle), Some(NIGHTS[0])),
+            &CpuBackend,
+            &NoProgress,
+        )
+        .unwrap();
         let p = *p;
         single.push(d1_errors(&est(&o), &f.tracks[0], move |u| {
             START_M + (u - START_M - p.offset_m) / (1.0 + p.scale)
@@ -582,7 +587,7 @@ fn nightly_end_to_end() {
     }
     // rerunning gives the same bytes
     let before = files(&out);
-    run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap();
+    run_nightly(&config(&f, &out, None, None), &CpuBackend, &NoProgress).unwrap();
     let after = files(&out);
     assert_eq!(before.keys().collect::<Vec<_>>(), after.keys().collect::<Vec<_>>());
     for (k, v) in &before {
@@ -593,7 +598,7 @@ fn nightly_end_to_end() {
     let one = f.root.join("out-one-model");
     let mut c = config(&f, &one, None, Some(NIGHTS[0]));
     c.bank = f.bank.join("slow.json");
-    run_nightly(&c, &CpuBackend).unwrap();
+    run_nightly(&c, &CpuBackend, &NoProgress).unwrap();
     let read = |o: &Path| std::fs::read_to_string(o.join(NIGHTS[0]).join("defects.csv")).unwrap();
     assert_eq!(read(&one), read(&out));
     let tp = fleetgeom::nightly::nightly_throughput(&config(&f, &f.root.join("out-bench"), None, None), &CpuBackend)
@@ -641,7 +646,7 @@ fn nightly_refuses_what_it_cannot_do_safely() {
     let held = lock_folder(&out).unwrap();
     let running = out.join(format!(".tmp-{}-999999", NIGHTS[0]));
     std::fs::create_dir_all(running.join("estimates")).unwrap();
-    let e = run_nightly(&config(&f, &out, None, None), &CpuBackend).unwrap_err();
+    let e = run_nightly(&config(&f, &out, None, None), &CpuBackend, &NoProgress).unwrap_err();
     assert!(matches!(e, NightlyError::Output(OutputError::Locked { .. })), "{e}");
     let cli = std::process::Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
         .args(["nightly", "--quiet", "--device", "cpu", "--fleet"])
@@ -664,7 +669,7 @@ fn nightly_refuses_what_it_cannot_do_safely() {
     );
     drop(held);
     // once the lock is free the stale folder is cleaned up and the job runs
-    run_nightly(&config(&f, &out, None, Some(NIGHTS[0])), &CpuBackend).unwrap();
+    run_nightly(&config(&f, &out, None, Some(NIGHTS[0])), &CpuBackend, &NoProgress).unwrap();
     assert!(!running.exists());
     assert!(out.join(NIGHTS[0]).join("summary.json").is_file());
 
@@ -672,7 +677,7 @@ fn nightly_refuses_what_it_cannot_do_safely() {
     let theirs = f.root.join("out-theirs");
     std::fs::create_dir_all(theirs.join(NIGHTS[1])).unwrap();
     std::fs::write(theirs.join(NIGHTS[1]).join("thesis.pdf"), "precious").unwrap();
-    let e = run_nightly(&config(&f, &theirs, None, None), &CpuBackend).unwrap_err();
+    let e = run_nightly(&config(&f, &theirs, None, None), &CpuBackend, &NoProgress).unwrap_err();
     assert!(matches!(e, NightlyError::Output(OutputError::NotOurs { .. })), "{e}");
     assert_eq!(
         std::fs::read_to_string(theirs.join(NIGHTS[1]).join("thesis.pdf")).unwrap(),
@@ -685,7 +690,7 @@ fn nightly_refuses_what_it_cannot_do_safely() {
     let masked = f.root.join("out-masked");
     let mut c = config(&f, &masked, None, Some(NIGHTS[1]));
     c.params.min_speed_mps = 100.0;
-    let e = run_nightly(&c, &CpuBackend).unwrap_err();
+    let e = run_nightly(&c, &CpuBackend, &NoProgress).unwrap_err();
     let NightlyError::NothingGraded { nights } = &e else {
         panic!("not NothingGraded: {e}");
     };
@@ -712,7 +717,12 @@ fn nightly_refuses_what_it_cannot_do_safely() {
 
     // no usable file at all (only the corrupt one): nothing graded too
     let none = f.root.join("out-none");
-    let e = run_nightly(&config(&f, &none, Some("v9"), Some(NIGHTS[0])), &CpuBackend).unwrap_err();
+    let e = run_nightly(
+        &config(&f, &none, Some("v9"), Some(NIGHTS[0])),
+        &CpuBackend,
+        &NoProgress,
+    )
+    .unwrap_err();
     assert!(
         e.to_string()
             .contains("nothing graded: none of the 1 files could be used"),

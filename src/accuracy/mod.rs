@@ -18,6 +18,7 @@ pub use spec::{EvalSpec, LayoutSpec, MethodSpec};
 
 use crate::assess::report::ValidationReport;
 use crate::assess::validate::{score, validate, ValidateConfig};
+use crate::batch::{NoProgress, Progress};
 use crate::compute::Backend;
 use crate::data::Recording;
 use crate::ident::fit::MIN_SPEED_MPS;
@@ -89,11 +90,7 @@ pub struct EvalResult {
 
 /// Runs every `.toml` evaluation file in `dir` (or the one file `dir` names),
 /// in name order.
-pub fn run_all(
-    dir: &Path,
-    backend: &dyn Backend,
-    progress: &(dyn Fn(&str) + Sync),
-) -> Result<Vec<EvalResult>, AccuracyError> {
+pub fn run_all(dir: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<Vec<EvalResult>, AccuracyError> {
     let mut files: Vec<std::path::PathBuf> = if dir.is_dir() {
         std::fs::read_dir(dir)
             .map_err(|e| spec_err(dir, e.to_string()))?
@@ -118,17 +115,13 @@ fn spec_err(p: &Path, what: String) -> AccuracyError {
 }
 
 /// Simulates, fits and scores one evaluation file.
-pub fn run_file(
-    path: &Path,
-    backend: &dyn Backend,
-    progress: &(dyn Fn(&str) + Sync),
-) -> Result<EvalResult, AccuracyError> {
+pub fn run_file(path: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<EvalResult, AccuracyError> {
     let file = path.display().to_string();
     let scenario = Scenario::load(path).map_err(|e| spec_err(path, e.to_string()))?;
     let spec = EvalSpec::of(&scenario).map_err(|what| spec_err(path, what))?;
     let sim = |lines: &[String], what: &str| {
-        progress(&format!("{}: simulating {what} runs", scenario.name));
-        simulate_runs(&scenario, &|r| lines.contains(&r.line), &|| {}).map_err(|source| AccuracyError::Scenario {
+        progress.note(&format!("{}: simulating {what} runs", scenario.name));
+        simulate_runs(&scenario, &|r| lines.contains(&r.line), &NoProgress).map_err(|source| AccuracyError::Scenario {
             file: file.clone(),
             source,
         })
@@ -151,7 +144,7 @@ pub fn run_file(
     let mut bound_for = |inputs: &[InputExpr]| -> Result<String, AccuracyError> {
         let key = inputs_key(inputs);
         if !bounds.contains_key(&key) {
-            progress(&format!("{}: linear bound on [{key}]", scenario.name));
+            progress.note(&format!("{}: linear bound on [{key}]", scenario.name));
             let m = spec.bound.with_inputs(inputs);
             let s = run_method(&m, &spec, &valid, &valid, &vcfg, backend).map_err(|w| method_err(&m, w))?;
             bounds.insert(key.clone(), s);
@@ -161,7 +154,7 @@ pub fn run_file(
     let mut methods = Vec::new();
     let mut skipped = Vec::new();
     for m in &spec.methods {
-        progress(&format!("{}: {}", scenario.name, m.name));
+        progress.note(&format!("{}: {}", scenario.name, m.name));
         match run_method(m, &spec, &train, &valid, &vcfg, backend) {
             Ok(s) => {
                 bound_for(&m.input_exprs().map_err(|w| method_err(m, w))?)?;
@@ -179,7 +172,7 @@ pub fn run_file(
             .find(|m| &m.name == name)
             .ok_or_else(|| spec_err(path, format!("layout_method `{name}` is not one of the methods")))?;
         for l in &spec.layouts {
-            progress(&format!("{}: layout {}", scenario.name, l.name));
+            progress.note(&format!("{}: layout {}", scenario.name, l.name));
             let exprs = l.input_exprs().map_err(|w| spec_err(path, w))?;
             let texts: Vec<String> = exprs.iter().map(|e| e.text().to_string()).collect();
             // A layout with the layout method's own inputs is that method's result.

@@ -7,6 +7,7 @@
 //! Layer: workflows (see `crate::banks`).
 
 use crate::assess::validate::{validate, ValidateConfig};
+use crate::batch::Progress;
 use crate::compute::Backend;
 use crate::data::outputs::{FolderKind, Inputs};
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
@@ -439,7 +440,7 @@ pub fn build_bank(
     scenario_path: &Path,
     out: &Path,
     backend: &dyn Backend,
-    progress: &(dyn Fn(&str) + Sync),
+    progress: &dyn Progress,
 ) -> Result<BuildReport, BuildError> {
     Inputs::new([scenario_path]).check_folder_replace(out, FolderKind::Bank)?;
     let scenario = Scenario::load(scenario_path)?;
@@ -477,6 +478,8 @@ pub fn build_bank(
     )
     .map_err(|(f, why)| field(f, why))?;
     let spec = spec;
+    // the number of calibration runs follows from the cell choice: not known yet
+    progress.start("calibrating", None);
     let track = scenario.track(line, 0)?;
     let (mi, si) = (spec.masses_kg.len() / 2, spec.speeds_mps.len() / 2);
     // A calibration run at one condition on a given track.
@@ -503,7 +506,7 @@ pub fn build_bank(
             let cfg = run_config(&scenario, &run, vehicle);
             let rec =
                 simulate(track, &params, &cfg).map_err(|e| BuildError::Invalid(format!("{}: {e}", cfg.run_id)))?;
-            progress(&cfg.run_id);
+            progress.note(&cfg.run_id);
             Ok(rec)
         };
     let fit_recs =
@@ -664,6 +667,7 @@ pub fn build_bank(
         write_bytes_atomic(&tmp.join("build_report.json"), rep_json.as_bytes())?;
         Ok(())
     })?;
+    progress.finish();
     Ok(report)
 }
 

@@ -1,8 +1,10 @@
 //! `fleetgeom accuracy`: the evaluation harness and `docs/accuracy.md`.
 
+use super::progress::Bars;
 use super::{DeviceArg, Globals};
 use anyhow::{Context, Result};
 use clap::Args;
+use fleetgeom::batch::Progress;
 use fleetgeom::data::outputs::Inputs;
 use std::path::PathBuf;
 
@@ -29,9 +31,10 @@ pub fn run(a: AccuracyArgs, g: &Globals) -> Result<()> {
     }
     let backend = a.device.open()?;
     let started = std::time::Instant::now();
-    let pb = fleetgeom::batch::spinner("accuracy", g.quiet);
-    let results = fleetgeom::accuracy::run_all(&a.eval, backend.as_ref(), &|step| pb.set_message(step.to_string()))?;
-    pb.finish_and_clear();
+    let bars = Bars::new(g.quiet);
+    bars.start("accuracy", None);
+    let results = fleetgeom::accuracy::run_all(&a.eval, backend.as_ref(), &bars)?;
+    bars.finish();
     let command = format!(
         "fleetgeom accuracy --eval {} --doc {}",
         a.eval.display(),

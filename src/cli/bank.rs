@@ -1,5 +1,6 @@
 //! `fleetgeom bank build` and `bank refit`: model banks over mass and speed.
 
+use super::progress::Bars;
 use super::{check_range, one_line, DeviceArg, Globals};
 use anyhow::Result;
 use clap::Subcommand;
@@ -73,13 +74,8 @@ pub fn run(c: BankCommand, g: &Globals) -> Result<()> {
 fn build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result<()> {
     Inputs::new([scenario]).check_folder_replace(out, FolderKind::Bank)?;
     let backend = device.open()?;
-    let pb = fleetgeom::batch::progress(0, "calibrating", quiet);
     let started = std::time::Instant::now();
-    let rep = fleetgeom::banks::build::build_bank(scenario, out, backend.as_ref(), &|run| {
-        pb.inc(1);
-        pb.set_message(run.to_string());
-    })?;
-    pb.finish_and_clear();
+    let rep = fleetgeom::banks::build::build_bank(scenario, out, backend.as_ref(), &Bars::new(quiet))?;
     for (label, axis, unit) in [("mass", &rep.mass_axis, "kg"), ("speed", &rep.speed_axis, "m/s")] {
         println!(
             "{label} axis: deviation of the model at {} {unit} (thesis Tables 4.2/4.3)",

@@ -1,8 +1,10 @@
 //! `fleetgeom demo`: the whole nightly job on the built-in sample.
 
+use super::progress::Bars;
 use super::{DeviceArg, Globals};
 use anyhow::Result;
 use clap::Args;
+use fleetgeom::batch::Progress;
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -18,10 +20,10 @@ pub fn run(a: DemoArgs, g: &Globals) -> Result<()> {
     let (out, device): (&Path, &DeviceArg) = (&a.out, &a.device);
     let backend = device.open()?;
     let started = std::time::Instant::now();
-    let pb = fleetgeom::batch::spinner("demo", g.quiet);
-    let rep =
-        fleetgeom::nightly::demo::run_demo(out, backend.as_ref(), true, &|what| pb.set_message(what.to_string()))?;
-    pb.finish_and_clear();
+    let bars = Bars::new(g.quiet);
+    bars.start("demo", None);
+    let rep = fleetgeom::nightly::demo::run_demo(out, backend.as_ref(), &bars)?;
+    bars.finish();
     for n in &rep.nights {
         println!(
             "night {}: {} runs used, {} files not used, {} defects -> {}",

@@ -1,9 +1,10 @@
 //! `fleetgeom estimate`: apply a model or a bank to recordings.
 
+use super::progress::Bars;
 use super::{report_failures, DeviceArg, Globals};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::batch::{expand_paths, run_each, Progress};
 use fleetgeom::data::outputs::{check_distinct, Inputs};
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::{self, Model};
@@ -70,10 +71,11 @@ pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
         b.select(r.meta.mass_kg, v)
             .with_context(|| format!("mass {} kg at {v:.1} m/s is outside the bank's cells", r.meta.mass_kg))
     };
-    let (read, mut failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::NoTruth));
+    let bars = Bars::new(g.quiet);
+    let (read, mut failed) = run_each(&paths, "reading", &bars, |p| read_recording(p, Projection::NoTruth));
     let mut written = 0;
     // Batches bound memory; each batch is one filter-bank call per model on the backend.
-    let pb = fleetgeom::batch::progress(read.len(), "estimating", g.quiet);
+    bars.start("estimating", Some(read.len() as u64));
     for chunk in read.chunks(64) {
         let names: Vec<String> = chunk.iter().map(|(p, _)| p.display().to_string()).collect();
         let picks: Vec<Result<usize>> = chunk.iter().map(|(_, r)| choose(r)).collect();
@@ -101,17 +103,17 @@ pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
             match done {
                 Ok((n, masked)) => {
                     written += 1;
-                    pb.suspend(|| println!("wrote {} ({n} samples, {masked} null)", dest.display()));
+                    bars.suspend(|| println!("wrote {} ({n} samples, {masked} null)", dest.display()));
                 }
                 Err(e) => failed.push(fleetgeom::batch::Failure {
                     path: p.clone(),
                     reason: format!("{e:#}"),
                 }),
             }
-            pb.inc(1);
+            bars.advance(1);
         }
     }
-    pb.finish_and_clear();
+    bars.finish();
     report_failures(&failed, written)?;
     println!("{written} estimated, {} failed", failed.len());
     Ok(())

@@ -1,5 +1,6 @@
 //! `fleetgeom fit`: identify one inverse model from recordings with truth.
 
+use super::progress::Bars;
 use super::{choice, parse_pair, report_failures, usage, DeviceArg, Globals};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -161,7 +162,9 @@ pub fn run(a: FitArgs, g: &Globals) -> Result<()> {
         ident::order::check_order_range(lo, hi, a.nk, ny)?;
     }
     let backend = a.device.open()?;
-    let (ok, failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::All));
+    let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+        read_recording(p, Projection::All)
+    });
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();

@@ -13,6 +13,7 @@ pub mod estimate;
 pub mod fit;
 pub mod nightly;
 pub mod peers;
+pub mod progress;
 pub mod setup;
 pub mod simulate;
 pub mod track;

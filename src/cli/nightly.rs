@@ -1,5 +1,6 @@
 //! `fleetgeom nightly`: the network-wide nightly assessment.
 
+use super::progress::Bars;
 use super::{skipped_line, DeviceArg, Globals};
 use anyhow::{bail, Result};
 use clap::Args;
@@ -53,11 +54,10 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
         },
         limits: a.limits,
         params: NightlyParams::default(),
-        quiet: g.quiet,
     };
     // A night that graded nothing still wrote its folder: print every
     // night's line first, then fail with the reason.
-    let outcome = run_nightly(&cfg, backend.as_ref());
+    let outcome = run_nightly(&cfg, backend.as_ref(), &Bars::new(g.quiet));
     let nights = match &outcome {
         Ok(nights) | Err(NightlyError::NothingGraded { nights }) => nights,
         Err(_) => return outcome.map(|_| ()).map_err(Into::into),

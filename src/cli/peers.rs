@@ -438,7 +438,6 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
             filter: FleetFilter::default(),
             limits: None,
             params: NightlyParams::default(),
-            quiet: true,
         };
         if let Ok(t) = nightly_throughput(&cfg, *b) {
             cases.push(Case {

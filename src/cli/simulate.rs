@@ -1,5 +1,6 @@
 //! `fleetgeom simulate`: one run over a track file, or a scenario into a Fleet dataset.
 
+use super::progress::Bars;
 use super::{check_range, usage, Globals};
 use anyhow::{bail, Result};
 use clap::Args;
@@ -52,11 +53,8 @@ pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
         inputs.check_folder_merge(&a.out)?;
         inputs.check_holds_none(&a.out)?;
         let s = Scenario::load(path)?;
-        let runs = s.all_runs().len();
-        let pb = fleetgeom::batch::progress(runs, "simulating", g.quiet);
         let started = std::time::Instant::now();
-        let gen = generate(&s, &a.out, &|| pb.inc(1))?;
-        pb.finish_and_clear();
+        let gen = generate(&s, &a.out, &Bars::new(g.quiet))?;
         println!(
             "scenario `{}`: {} recordings, {} tracks under {} in {:.1} s",
             s.name,

@@ -1,5 +1,6 @@
 //! `fleetgeom uncertainty`: singular-value uncertainty of variant models (thesis 4.2).
 
+use super::progress::Bars;
 use super::{check_range, parse_pair, report_failures, usage, Globals};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -74,7 +75,9 @@ pub fn run(a: UncertaintyArgs, g: &Globals) -> Result<()> {
         (Some(b), _) => parse_band(b)?,
         (None, false) => {
             let paths = expand_paths(&a.data);
-            let (ok, failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::NoTruth));
+            let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+                read_recording(p, Projection::NoTruth)
+            });
             report_failures(&failed, ok.len())?;
             let mut signals = Vec::new();
             for (p, r) in &ok {

@@ -1,5 +1,6 @@
 //! `fleetgeom validate`: score a model on recordings with truth (thesis 3.4).
 
+use super::progress::Bars;
 use super::{check_range, report_failures, usage, DeviceArg, Globals};
 use anyhow::Result;
 use clap::Args;
@@ -64,7 +65,9 @@ pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
     }
     check_range("--slot-s", a.slot_s, 0.01, 60.0, " s")?;
     let model = Model::load(&a.model)?;
-    let (ok, failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::All));
+    let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+        read_recording(p, Projection::All)
+    });
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();

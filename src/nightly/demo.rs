@@ -11,6 +11,7 @@
 
 use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use crate::banks::build::build_bank;
+use crate::batch::{Nested, NoProgress, Progress};
 use crate::compute::Backend;
 use crate::data::outputs::{check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::resample::interp;
@@ -105,12 +106,7 @@ pub fn check_demo_folder(out: &Path) -> Result<(), OutputError> {
 /// Runs the demo into `out` (fleet, bank and nights beneath it). `out` must
 /// be new, empty or the demo's ([`check_demo_folder`]); it is locked for
 /// the run and marked with `demo.json`.
-pub fn run_demo(
-    out: &Path,
-    backend: &dyn Backend,
-    quiet: bool,
-    progress: &(dyn Fn(&str) + Sync),
-) -> Result<DemoReport, DemoError> {
+pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<DemoReport, DemoError> {
     let sc_path = demo_scenario();
     let scenario = Scenario::load(&sc_path)?;
     check_demo_folder(out)?;
@@ -122,7 +118,7 @@ pub fn run_demo(
     let fleet = out.join("fleet");
     let marker = fleet.join("_complete");
     if !marker.exists() {
-        progress("simulating the demo fleet");
+        progress.note("simulating the demo fleet");
         // an interrupted simulation's leftovers go, but only from a fleet of ours
         check_fleet_folder(&fleet)?;
         if fleet.exists() {
@@ -131,15 +127,16 @@ pub fn run_demo(
                 source,
             })?;
         }
-        generate(&scenario, &fleet, &|| progress("simulated a run"))?;
+        generate(&scenario, &fleet, &Nested(progress))?;
         crate::data::table::write_bytes_atomic(&marker, b"demo fleet complete\n")?;
     }
     let bank = out.join("bank");
     if !bank.join("bank.json").exists() {
-        progress("building the model bank");
-        build_bank(&sc_path, &bank, backend, &|run| progress(run))?;
+        progress.note("building the model bank");
+        build_bank(&sc_path, &bank, backend, &Nested(progress))?;
     }
-    progress("running the nights");
+    progress.note("running the nights");
+    // the nights' own bars (one per chunk of files) would hide the demo's line
     let nights_dir = out.join("nights");
     let cfg = |fleet_filter: FleetFilter, dir: PathBuf| NightlyConfig {
         fleet: fleet.clone(),
@@ -148,9 +145,8 @@ pub fn run_demo(
         filter: fleet_filter,
         limits: None,
         params: NightlyParams::default(),
-        quiet,
     };
-    let nights = run_nightly(&cfg(FleetFilter::default(), nights_dir.clone()), backend)?;
+    let nights = run_nightly(&cfg(FleetFilter::default(), nights_dir.clone()), backend, &NoProgress)?;
     let last = scenario.nights().last().cloned().unwrap_or_default();
     // One car alone on the last night: the single-pass baseline.
     let single_dir = out.join("single-pass");
@@ -165,6 +161,7 @@ pub fn run_demo(
             single_dir.clone(),
         ),
         backend,
+        &NoProgress,
     )?;
     let night = nights_dir.join(&last);
     let reported = read_defects(&night.join("defects.csv"));

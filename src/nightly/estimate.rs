@@ -11,7 +11,7 @@ use super::mask::{self, MaskCounts, Reason};
 use super::select::{estimate_per_model, LoadedBank, Weights};
 use super::timing::StageTimes;
 use super::{rel_path, NightlyParams, RunResult};
-use crate::batch::{run_each, Failure};
+use crate::batch::{run_each, Failure, Progress};
 use crate::compute::Backend;
 use crate::data::{read_recording, FleetEntry, Projection, Recording};
 use crate::ident::{Estimate, IdentError};
@@ -37,12 +37,12 @@ pub(super) fn estimate_chunk(
     bank: &LoadedBank,
     p: &NightlyParams,
     backend: &dyn Backend,
-    quiet: bool,
+    progress: &dyn Progress,
     times: &mut StageTimes,
 ) -> (Vec<RunResult>, Vec<Failure>) {
     let paths: Vec<PathBuf> = chunk.iter().map(|e| e.path.clone()).collect();
     let (ok, bad) = times.time("read", || {
-        run_each(&paths, "reading", quiet, |path| {
+        run_each(&paths, "reading", progress, |path| {
             read_recording(path, Projection::NoTruth)
         })
     });

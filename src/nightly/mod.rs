@@ -36,7 +36,7 @@ pub mod trend;
 
 use crate::assess::defects::{DefectConfig, DefectParameter, LimitClass};
 use crate::assess::grading::{GradingConfig, QualityClass};
-use crate::batch::Failure;
+use crate::batch::{Failure, NoProgress, Progress};
 use crate::compute::Backend;
 use crate::data::outputs::{check_component, check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::{scan_fleet, DataError, FleetEntry, FleetFilter};
@@ -189,7 +189,6 @@ pub struct NightlyConfig {
     pub filter: FleetFilter,
     pub limits: Option<PathBuf>,
     pub params: NightlyParams,
-    pub quiet: bool,
 }
 
 /// One run as estimated: positions and the three channels at the model rate.
@@ -416,7 +415,11 @@ pub struct NightBrief {
 /// summary, and then the whole call returns [`NightlyError::NothingGraded`]
 /// carrying every night's brief: such a night must never read as an
 /// all-clear.
-pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<NightBrief>, NightlyError> {
+pub fn run_nightly(
+    cfg: &NightlyConfig,
+    backend: &dyn Backend,
+    progress: &dyn Progress,
+) -> Result<Vec<NightBrief>, NightlyError> {
     let bank = LoadedBank::load(&cfg.bank)?;
     let limits = Limits::load(cfg.limits.as_deref())?;
     let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
@@ -463,7 +466,7 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
     }
     let mut briefs = Vec::new();
     for (date, entries) in by_date {
-        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, backend);
+        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, backend, progress);
         night.failed.extend(layout_failures.iter().cloned());
         night.failed.extend(id_failures.remove(&date).unwrap_or_default());
         night.failed.sort_by(|a, b| a.path.cmp(&b.path));
@@ -571,7 +574,7 @@ pub struct Throughput {
 /// Runs the nightly job once and measures it.
 pub fn nightly_throughput(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Throughput, NightlyError> {
     let t0 = std::time::Instant::now();
-    let briefs = run_nightly(cfg, backend)?;
+    let briefs = run_nightly(cfg, backend, &NoProgress)?;
     let seconds = t0.elapsed().as_secs_f64();
     let runs: usize = briefs.iter().map(|b| b.runs_used).sum();
     Ok(Throughput {
@@ -598,6 +601,7 @@ pub fn assess_night(
     date: &str,
     entries: &[FleetEntry],
     backend: &dyn Backend,
+    progress: &dyn Progress,
 ) -> Night {
     let p = &cfg.params;
     let mut times = StageTimes::new();
@@ -613,7 +617,7 @@ pub fn assess_night(
     for (line, line_entries) in by_line {
         let mut line_runs = Vec::new();
         for chunk in line_entries.chunks(p.batch_runs.max(1)) {
-            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, cfg.quiet, &mut times);
+            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, &mut times);
             line_runs.extend(ok);
             failed.extend(bad);
         }

@@ -7,6 +7,7 @@
 //! seeded RNG; never identification, analysis or the workflows.
 
 use super::{simulate, RunConfig, SimError};
+use crate::batch::Progress;
 use crate::data::outputs::{check_component, check_ours, FolderKind, OutputError};
 use crate::data::{write_to_fleet, write_track, DataError, Recording, Track};
 use crate::rng::Rng;
@@ -661,8 +662,8 @@ fn fleet_marker(s: &Scenario) -> Result<String, ScenarioError> {
 /// such as pyarrow from taking them for data files). `out` must be new,
 /// empty or a fleet of ours ([`check_fleet_folder`]); the marker is written
 /// first, so an interrupted run leaves a folder still known as ours.
-/// `progress` is called once per finished run.
-pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Result<Generated, ScenarioError> {
+/// `progress` counts the runs as they finish.
+pub fn generate(s: &Scenario, out: &Path, progress: &dyn Progress) -> Result<Generated, ScenarioError> {
     // a Scenario may also be built or edited in code: its ids become paths
     s.check().map_err(ScenarioError::Invalid)?;
     check_fleet_folder(out)?;
@@ -686,15 +687,17 @@ pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Resul
         crate::data::table::write_bytes_atomic(&out.join("_lines.json"), json.as_bytes())?;
     }
     let runs = s.all_runs();
+    progress.start("simulating", Some(runs.len() as u64));
     let results: Vec<Result<PathBuf, ScenarioError>> = runs
         .par_iter()
         .map(|r| {
             let rec = simulate_one(s, r, &nights, &tracks, &vehicles)?;
             let p = write_to_fleet(out, &rec)?;
-            progress();
+            progress.advance(1);
             Ok(p)
         })
         .collect();
+    progress.finish();
     for r in results {
         gen.recordings.push(r?);
     }
@@ -702,24 +705,28 @@ pub fn generate(s: &Scenario, out: &Path, progress: &(dyn Fn() + Sync)) -> Resul
 }
 
 /// Simulates, in memory, the scenario's runs for which `keep` holds, in run
-/// order, each named by its run id.
+/// order, each named by its run id; `progress` counts them as they finish.
 pub fn simulate_runs(
     s: &Scenario,
     keep: &(dyn Fn(&RunSpec) -> bool + Sync),
-    progress: &(dyn Fn() + Sync),
+    progress: &dyn Progress,
 ) -> Result<Vec<(String, Recording)>, ScenarioError> {
     s.check().map_err(ScenarioError::Invalid)?;
     let nights = s.nights();
     let vehicles = vehicle_params(s)?;
     let tracks = tracks_of(s, &nights)?;
     let runs: Vec<RunSpec> = s.all_runs().into_iter().filter(|r| keep(r)).collect();
-    runs.par_iter()
+    progress.start("simulating", Some(runs.len() as u64));
+    let recs: Result<Vec<_>, ScenarioError> = runs
+        .par_iter()
         .map(|r| {
             let rec = simulate_one(s, r, &nights, &tracks, &vehicles)?;
-            progress();
+            progress.advance(1);
             Ok((r.run_id.clone().unwrap_or_default(), rec))
         })
-        .collect()
+        .collect();
+    progress.finish();
+    recs
 }
 
 fn vehicle_params(s: &Scenario) -> Result<BTreeMap<String, VehicleParams>, ScenarioError> {
@@ -766,6 +773,7 @@ fn simulate_one(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::batch::NoProgress;
 
     /// One line, one vehicle, one run given by `run` (TOML keys of [[run]]).
     fn tiny(run: &str) -> String {
@@ -919,7 +927,7 @@ mod tests {
         let theirs = d.path().join("theirs");
         std::fs::create_dir_all(&theirs).unwrap();
         std::fs::write(theirs.join("thesis.pdf"), "precious").unwrap();
-        let e = generate(&s, &theirs, &|| {}).unwrap_err();
+        let e = generate(&s, &theirs, &NoProgress).unwrap_err();
         assert!(matches!(e, ScenarioError::Output(OutputError::NotOurs { .. })), "{e}");
         assert!(e.to_string().contains("_scenario.json"), "{e}");
         assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
@@ -937,7 +945,7 @@ mod tests {
         assert!(check_fleet_folder(&bare).is_err());
         // a new folder gets the marker and the recording; writing again is accepted
         let fleet = d.path().join("fleet");
-        let gen = generate(&s, &fleet, &|| {}).unwrap();
+        let gen = generate(&s, &fleet, &NoProgress).unwrap();
         assert_eq!(gen.recordings.len(), 1);
         let marker: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(fleet.join("_scenario.json")).unwrap()).unwrap();
@@ -945,7 +953,7 @@ mod tests {
         assert_eq!(marker["scenario"], "tiny");
         assert_eq!(marker["definition"]["run"][0]["line"], "l1");
         std::fs::write(fleet.join("notes.txt"), "a file of the user's, in our fleet").unwrap();
-        assert!(generate(&s, &fleet, &|| {}).is_ok());
+        assert!(generate(&s, &fleet, &NoProgress).is_ok());
     }
 
     #[test]
@@ -953,9 +961,11 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let mut s = Scenario::from_toml(&tiny("date = \"2026-12-01\"")).unwrap();
         s.runs[0].run_id = Some("../../pwn".into());
-        let e = generate(&s, &d.path().join("fleet"), &|| {}).unwrap_err().to_string();
+        let e = generate(&s, &d.path().join("fleet"), &NoProgress)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("run_id `../../pwn`"), "{e}");
         assert!(!d.path().join("fleet").exists());
-        assert!(simulate_runs(&s, &|_| true, &|| {}).is_err());
+        assert!(simulate_runs(&s, &|_| true, &NoProgress).is_err());
     }
 }
