@@ -14,6 +14,7 @@
 
 use super::params::{ContactModel, Damper, VehicleParams};
 use super::VehicleError;
+use faer::{Mat, Par};
 
 /// Gravitational acceleration, m/s^2.
 pub(crate) const G: f64 = 9.81;
@@ -588,7 +589,7 @@ impl Model {
                 }
             }
             let mut rhs: Vec<f64> = r0.iter().map(|v| -v).collect();
-            solve_dense(&mut jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
+            solve_dense(&jac, &mut rhs, n).ok_or(VehicleError::NoEquilibrium)?;
             // Backtracking keeps Newton from cycling where creep saturates.
             let norm = |r: &[f64]| r.iter().map(|v| v * v).sum::<f64>();
             let n0 = norm(&r0);
@@ -639,35 +640,41 @@ impl Model {
     }
 }
 
-/// Gaussian elimination with partial pivoting; `None` if singular.
-fn solve_dense(a: &mut [f64], b: &mut [f64], n: usize) -> Option<()> {
-    for k in 0..n {
-        let p = (k..n).max_by(|&i, &j| a[i * n + k].abs().total_cmp(&a[j * n + k].abs()))?;
-        if a[p * n + k].abs() < 1e-300 {
-            return None;
-        }
-        if p != k {
-            for c in 0..n {
-                a.swap(k * n + c, p * n + c);
-            }
-            b.swap(k, p);
-        }
-        for i in k + 1..n {
-            let m = a[i * n + k] / a[k * n + k];
-            if m != 0.0 {
-                for c in k..n {
-                    a[i * n + c] -= m * a[k * n + c];
-                }
-                b[i] -= m * b[k];
-            }
-        }
+/// Solves `a x = b` for a row-major `n x n` matrix `a`, leaving `x` in `b`:
+/// faer's LU with partial pivoting, sequential because vehicles are
+/// simulated inside rayon tasks. `None` when a pivot is zero (or not a
+/// number): then no unique solution exists.
+fn solve_dense(a: &[f64], b: &mut [f64], n: usize) -> Option<()> {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::linalg::lu::partial_pivoting::{factor, solve};
+    let par = Par::Seq;
+    let mut lu = Mat::<f64>::from_fn(n, n, |i, j| a[i * n + j]);
+    let (mut fwd, mut bwd) = (vec![0usize; n], vec![0usize; n]);
+    let mut mem = MemBuffer::new(factor::lu_in_place_scratch::<usize, f64>(n, n, par, Default::default()));
+    let (_, perm) = factor::lu_in_place(
+        lu.as_mut(),
+        &mut fwd,
+        &mut bwd,
+        par,
+        MemStack::new(&mut mem),
+        Default::default(),
+    );
+    if (0..n).any(|k| !(lu[(k, k)].abs() >= 1e-300)) {
+        return None;
     }
-    for k in (0..n).rev() {
-        let mut acc = b[k];
-        for c in k + 1..n {
-            acc -= a[k * n + c] * b[c];
-        }
-        b[k] = acc / a[k * n + k];
+    // The factors share one matrix; the triangular solves get them apart
+    // (L with its unit diagonal), so neither reads the other's half.
+    let l = Mat::<f64>::from_fn(n, n, |i, j| match i.cmp(&j) {
+        std::cmp::Ordering::Greater => lu[(i, j)],
+        std::cmp::Ordering::Equal => 1.0,
+        std::cmp::Ordering::Less => 0.0,
+    });
+    let u = Mat::<f64>::from_fn(n, n, |i, j| if i <= j { lu[(i, j)] } else { 0.0 });
+    let mut x = Mat::<f64>::from_fn(n, 1, |i, _| b[i]);
+    let mut mem = MemBuffer::new(solve::solve_in_place_scratch::<usize, f64>(n, 1, par));
+    solve::solve_in_place(l.as_ref(), u.as_ref(), perm, x.as_mut(), par, MemStack::new(&mut mem));
+    for (i, v) in b.iter_mut().enumerate() {
+        *v = x[(i, 0)];
     }
     Some(())
 }
@@ -689,13 +696,37 @@ mod tests {
         ];
         let x = [1.0, -2.0, 3.0, 0.5];
         let mut b: Vec<f64> = (0..4).map(|i| (0..4).map(|j| a[i * 4 + j] * x[j]).sum()).collect();
-        solve_dense(&mut a.clone(), &mut b, 4).expect("regular");
+        solve_dense(&a, &mut b, 4).expect("regular");
         for (got, want) in b.iter().zip(x) {
             assert!((got - want).abs() < 1e-13, "{got} vs {want}");
         }
         // Second row twice the first: elimination leaves an exact zero pivot.
         let singular = [1.0, 2.0, 2.0, 4.0];
-        assert!(solve_dense(&mut singular.clone(), &mut [1.0, 2.0], 2).is_none());
+        assert!(solve_dense(&singular, &mut [1.0, 2.0], 2).is_none());
+    }
+
+    #[test]
+    fn dense_solve_agrees_with_cramers_rule() {
+        // Cramer's rule, determinants by cofactor expansion: no elimination
+        // at all, so it shares no steps with the LU.
+        let a = [2.0, -1.0, 0.5, 1.0, 3.0, -2.0, -4.0, 0.25, 1.5];
+        let b = [1.0, -2.0, 0.75];
+        let det = |m: &[f64; 9]| {
+            m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) + m[2] * (m[3] * m[7] - m[4] * m[6])
+        };
+        let mut x = b;
+        solve_dense(&a, &mut x, 3).expect("regular");
+        for (i, got) in x.iter().enumerate() {
+            let mut m = a;
+            for r in 0..3 {
+                m[r * 3 + i] = b[r];
+            }
+            let want = det(&m) / det(&a);
+            assert!(
+                (got - want).abs() < 1e-14 * want.abs().max(1.0),
+                "x{i}: {got} vs {want}"
+            );
+        }
     }
 
     #[test]

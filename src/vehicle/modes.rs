@@ -4,7 +4,10 @@
 //! at the bottom: the simulator, not the estimator). May import `track` and
 //! the rest of `vehicle`; not `ident` or anything above (tests excepted).
 
-use faer::Mat;
+use faer::diag::Diag;
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::evd::{evd_real, evd_scratch, ComputeEigenvectors};
+use faer::{Mat, Par};
 
 use super::model::{Inputs, Model, CAR, NB, NQ};
 use super::{VehicleError, VehicleParams};
@@ -97,35 +100,83 @@ fn eigen(params: &VehicleParams, speed: f64, vectors: bool) -> Result<Vec<Eig>, 
     // badly scaled matrix (seen on manchester1 at 23.5 m/s).
     let d = balance(&mut jac, n);
     let a = Mat::<f64>::from_fn(n, n, |i, j| jac[i * n + j]);
-    if !vectors {
-        let ev = a.eigenvalues().map_err(|_| VehicleError::Eigen)?;
-        return Ok(ev
-            .iter()
-            .map(|l| Eig {
-                lambda: (l.re, l.im),
-                q: Vec::new(),
-            })
-            .collect());
-    }
-    let e = a.eigen().map_err(|_| VehicleError::Eigen)?;
-    let u = e.U();
-    let s = e.S().column_vector();
-    let mut out = Vec::with_capacity(n);
-    for k in 0..n {
-        let l = s[k];
-        let mut q = vec![(0.0, 0.0); NQ];
-        for (r, &i) in act.iter().enumerate() {
-            if i < NQ {
-                let z = u[(r, k)];
-                q[i] = (d[r] * z.re, d[r] * z.im);
+    let (lambda, z) = real_eigen(&a, vectors)?;
+    let Some(z) = z else {
+        return Ok(lambda.into_iter().map(|lambda| Eig { lambda, q: Vec::new() }).collect());
+    };
+    Ok(lambda
+        .into_iter()
+        .zip(z)
+        .map(|(lambda, zk)| {
+            let mut q = vec![(0.0, 0.0); NQ];
+            for (r, &i) in act.iter().enumerate() {
+                if i < NQ {
+                    q[i] = (d[r] * zk[r].0, d[r] * zk[r].1);
+                }
             }
+            Eig { lambda, q }
+        })
+        .collect())
+}
+
+/// Eigenvectors of a real matrix, one list of (re, im) entries per eigenvalue.
+type Vectors = Vec<Vec<(f64, f64)>>;
+
+/// The eigenvalues (re, im) of a real square matrix, and its right
+/// eigenvectors when `vectors`, by faer's real eigen-decomposition run
+/// sequentially: `Mat::eigen` would follow the process-wide parallelism
+/// setting, which other code may change.
+fn real_eigen(a: &Mat<f64>, vectors: bool) -> Result<(Vec<(f64, f64)>, Option<Vectors>), VehicleError> {
+    let par = Par::Seq;
+    let n = a.nrows();
+    let (mut re, mut im) = (Diag::<f64>::zeros(n), Diag::<f64>::zeros(n));
+    let mut u = vectors.then(|| Mat::<f64>::zeros(n, n));
+    let right = if vectors {
+        ComputeEigenvectors::Yes
+    } else {
+        ComputeEigenvectors::No
+    };
+    let mut mem = MemBuffer::new(evd_scratch::<f64>(
+        n,
+        ComputeEigenvectors::No,
+        right,
+        par,
+        Default::default(),
+    ));
+    evd_real(
+        a.as_ref(),
+        re.as_mut(),
+        im.as_mut(),
+        None,
+        u.as_mut().map(|u| u.as_mut()),
+        par,
+        MemStack::new(&mut mem),
+        Default::default(),
+    )
+    .map_err(|_| VehicleError::Eigen)?;
+    let (re, im) = (re.column_vector(), im.column_vector());
+    let Some(u) = u else {
+        return Ok(((0..n).map(|k| (re[k], im[k])).collect(), None));
+    };
+    // A complex pair (j, j + 1) comes as the value at j and two real
+    // columns: the vectors are u_j + i u_(j+1) and its conjugate.
+    let mut lambda = Vec::with_capacity(n);
+    let mut z: Vectors = Vec::with_capacity(n);
+    let mut j = 0;
+    while j < n {
+        if im[j] == 0.0 || j + 1 == n {
+            lambda.push((re[j], 0.0));
+            z.push((0..n).map(|r| (u[(r, j)], 0.0)).collect());
+            j += 1;
+        } else {
+            lambda.push((re[j], im[j]));
+            lambda.push((re[j], -im[j]));
+            z.push((0..n).map(|r| (u[(r, j)], u[(r, j + 1)])).collect());
+            z.push((0..n).map(|r| (u[(r, j)], -u[(r, j + 1)])).collect());
+            j += 2;
         }
-        out.push(Eig {
-            lambda: (l.re, l.im),
-            q,
-        });
     }
-    Ok(out)
+    Ok((lambda, Some(z)))
 }
 
 const MOTION: [&str; 6] = ["longitudinal", "lateral", "bounce", "roll", "pitch", "yaw"];
