@@ -659,7 +659,7 @@ fn solve_dense(a: &[f64], b: &mut [f64], n: usize) -> Option<()> {
         MemStack::new(&mut mem),
         Default::default(),
     );
-    if (0..n).any(|k| !(lu[(k, k)].abs() >= 1e-300)) {
+    if (0..n).any(|k| lu[(k, k)].is_nan() || lu[(k, k)].abs() < 1e-300) {
         return None;
     }
     // The factors share one matrix; the triangular solves get them apart

@@ -119,14 +119,16 @@ fn eigen(params: &VehicleParams, speed: f64, vectors: bool) -> Result<Vec<Eig>, 
         .collect())
 }
 
-/// Eigenvectors of a real matrix, one list of (re, im) entries per eigenvalue.
+/// Eigenvalues of a real matrix, (re, im).
+type Values = Vec<(f64, f64)>;
+/// Its eigenvectors, one list of (re, im) entries per eigenvalue.
 type Vectors = Vec<Vec<(f64, f64)>>;
 
 /// The eigenvalues (re, im) of a real square matrix, and its right
 /// eigenvectors when `vectors`, by faer's real eigen-decomposition run
 /// sequentially: `Mat::eigen` would follow the process-wide parallelism
 /// setting, which other code may change.
-fn real_eigen(a: &Mat<f64>, vectors: bool) -> Result<(Vec<(f64, f64)>, Option<Vectors>), VehicleError> {
+fn real_eigen(a: &Mat<f64>, vectors: bool) -> Result<(Values, Option<Vectors>), VehicleError> {
     let par = Par::Seq;
     let n = a.nrows();
     let (mut re, mut im) = (Diag::<f64>::zeros(n), Diag::<f64>::zeros(n));
