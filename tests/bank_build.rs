@@ -145,8 +145,16 @@ fn bad_bank_tables_are_refused_before_any_simulation_naming_file_and_field() {
         (&[("speeds_mps", "[25.0, inf]")], "speeds_mps", "inf m/s"),
         (&[("lead", "100000")], "lead", "100000 is above"),
         (&[("lag", "100000")], "lag", "100000 is above"),
-        (&[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("na", "100000")], "na", "100000 is above"),
-        (&[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("nb", "0")], "nb", "at least one"),
+        (
+            &[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("na", "100000")],
+            "na",
+            "100000 is above",
+        ),
+        (
+            &[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("nb", "0")],
+            "nb",
+            "at least one",
+        ),
         (&[("lead", "400"), ("lag", "400")], "lead/lag", "parameters per output"),
         (
             &[("lead", "500"), ("lag", "500"), ("lpv", "[1, 4]")],
@@ -227,8 +235,14 @@ fn structure_keys_of_the_wrong_kind_are_refused_on_reading() {
     let dir = tempfile::tempdir().unwrap();
     let cases: &[(&[(&str, &str)], &str)] = &[
         (&[("structure", "\"ssm\"")], "structure `ssm`: expected arx or fir"),
-        (&[("structure", "\"arx\"")], "`lead` is an order of structure = \"fir\", not of \"arx\""),
-        (&[("na", "4")], "`na` is an order of structure = \"arx\", not of \"fir\""),
+        (
+            &[("structure", "\"arx\"")],
+            "`lead` is an order of structure = \"fir\", not of \"arx\"",
+        ),
+        (
+            &[("na", "4")],
+            "`na` is an order of structure = \"arx\", not of \"fir\"",
+        ),
     ];
     for (k, (changes, why)) in cases.iter().enumerate() {
         let sc = dir.path().join(format!("case{k}.toml"));

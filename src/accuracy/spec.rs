@@ -153,9 +153,7 @@ impl MethodSpec {
     /// The method's fit, checked against the fit's ranges
     /// ([`FitConfig::check`]) so that a bad method is refused on loading.
     pub(crate) fn fit_config(&self, spec: &EvalSpec) -> Result<FitConfig, String> {
-        let base = self
-            .structure
-            .fit_config(self.input_exprs()?, spec.outputs()?);
+        let base = self.structure.fit_config(self.input_exprs()?, spec.outputs()?);
         if let Some(e) = &self.bank_masses_kg {
             if e.len() < 2 || e.windows(2).any(|w| w[1] <= w[0]) {
                 return Err("bank_masses_kg needs at least two increasing cell edges".into());

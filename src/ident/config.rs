@@ -161,8 +161,17 @@ impl FitConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(try_from = "RawStructureSpec", into = "RawStructureSpec")]
 pub enum StructureSpec {
-    Arx { na: usize, nb: usize, nk: usize, reverse: bool },
-    Fir { lead: usize, lag: usize, reverse: bool },
+    Arx {
+        na: usize,
+        nb: usize,
+        nk: usize,
+        reverse: bool,
+    },
+    Fir {
+        lead: usize,
+        lag: usize,
+        reverse: bool,
+    },
 }
 
 /// The keys of a [`StructureSpec`] as a table writes them, before the
@@ -343,7 +352,10 @@ mod tests {
         );
         for key in ["na", "nb", "nk"] {
             let err = parse(&format!("name = \"m\"\nstructure = \"fir\"\n{key} = 4")).unwrap_err();
-            assert!(err.starts_with(&format!("`{key}` is an order of structure = \"arx\"")), "{err}");
+            assert!(
+                err.starts_with(&format!("`{key}` is an order of structure = \"arx\"")),
+                "{err}"
+            );
         }
     }
 

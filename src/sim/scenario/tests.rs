@@ -1,0 +1,196 @@
+use super::*;
+use crate::batch::NoProgress;
+
+/// One line, one vehicle, one run given by `run` (TOML keys of [[run]]).
+fn tiny(run: &str) -> String {
+    format!(
+        "name = \"tiny\"\n[[line]]\nid = \"l1\"\nlength_m = 700.0\nspectrum = \"erri-low\"\nseed = 3\n\
+         [[vehicle]]\nid = \"v1\"\npreset = \"e2\"\n\
+         [[run]]\nline = \"l1\"\nvehicle = \"v1\"\nspeed_mps = 30.0\nsample_rate_hz = 50.0\n{run}\n"
+    )
+}
+
+/// The one-line error of loading `text` from a file named demo.toml.
+fn load_error(text: &str) -> String {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("demo.toml");
+    std::fs::write(&p, text).unwrap();
+    let e = Scenario::load(&p).unwrap_err().to_string();
+    assert!(e.starts_with(&p.display().to_string()), "names the file: {e}");
+    assert_eq!(e.lines().count(), 1, "one line: {e}");
+    e
+}
+
+#[test]
+fn every_shipped_scenario_passes_the_checks() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios");
+    let mut files = vec![];
+    for dir in [root.clone(), root.join("eval")] {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            if e.path().extension().is_some_and(|x| x == "toml") {
+                files.push(e.path());
+            }
+        }
+    }
+    assert!(files.len() >= 4, "{files:?}");
+    for f in files {
+        if let Err(e) = Scenario::load(&f) {
+            panic!("{e}");
+        }
+    }
+}
+
+#[test]
+fn calendar_dates_only() {
+    for good in ["2026-01-01", "2024-02-29", "2000-02-29", "9999-12-31", "0001-01-01"] {
+        assert!(is_calendar_date(good), "{good} refused");
+    }
+    for bad in [
+        "2026/01/01",
+        "2023-02-29",
+        "1900-02-29",
+        "2026-04-31",
+        "2026-13-01",
+        "2026-00-10",
+        "2026-01-00",
+        "0000-01-01",
+        "2026-1-01",
+        "2026-01-01 ",
+        "+026-01-01",
+        "",
+    ] {
+        assert!(!is_calendar_date(bad), "{bad:?} accepted");
+    }
+}
+
+#[test]
+fn ids_that_become_paths_are_refused_at_load_naming_file_and_field() {
+    let cases = [
+        (
+            tiny("date = \"2026-12-01\"\nrun_id = \"../../../../pwn\""),
+            "run 1: run_id `../../../../pwn`",
+        ),
+        (
+            tiny("date = \"2026/01/01\""),
+            "run 1: date `2026/01/01` is not a calendar date",
+        ),
+        (tiny("date = \"2026-02-30\""), "run 1: date `2026-02-30`"),
+        (tiny("date = \"2026-12-01\"\nrun_id = \".hidden\""), "run_id `.hidden`"),
+        (
+            tiny("date = \"2026-12-01\"")
+                .replace("id = \"l1\"", "id = \"..\"")
+                .replace("line = \"l1\"", "line = \"..\""),
+            "line 1: id `..`",
+        ),
+        (
+            tiny("date = \"2026-12-01\"")
+                .replace("id = \"v1\"", "id = \"a/b\"")
+                .replace("vehicle = \"v1\"", "vehicle = \"a/b\""),
+            "vehicle 1: id `a/b`",
+        ),
+    ];
+    for (text, want) in cases {
+        let e = load_error(&text);
+        assert!(e.contains(want), "{want:?} not in {e}");
+    }
+    // two runs that would be written to one file
+    let twice = tiny("date = \"2026-12-01\"\nrun_id = \"r\"")
+        + "[[run]]\nline = \"l1\"\nvehicle = \"v1\"\ndate = \"2026-12-01\"\nrun_id = \"r\"\nspeed_mps = 20.0\n";
+    assert!(load_error(&twice).contains("run 2 (`r`): a second run"));
+    // a schedule's nights are dates too
+    let sched = tiny("date = \"2026-12-01\"")
+        + "[schedule]\nnights = [\"2026-12-02\", \"yesterday\"]\nspeed_mps = [20.0, 25.0]\nseed = 1\n";
+    assert!(load_error(&sched).contains("schedule: night `yesterday`"));
+    // a syntax error is one line with its place
+    let e = load_error("name = \"x\"\n[[line]\n");
+    assert!(e.contains("line 2"), "{e}");
+}
+
+#[test]
+fn run_values_out_of_range_are_refused_at_load() {
+    let cases = [
+        ("speed_mps = 1e-9", "speed_mps: 0.000000001 m/s is outside 0.5..150"),
+        (
+            "sample_rate_hz = 1e9",
+            "sample_rate_hz: 1000000000 Hz is outside 1..5000",
+        ),
+        ("speed_mps = 1e6", "speed_mps: 1000000 m/s is outside"),
+        // 620 m at 150 m/s and 20 Hz: 83 samples
+        ("speed_mps = 150.0\nsample_rate_hz = 20.0", "at least 200 are needed"),
+        ("length_m = 1000.0", "line `l1` covers 0 to 700 m"),
+        ("noise_ug_rthz = -1.0", "noise_ug_rthz"),
+        ("extra_mass_kg = 1e9", "added mass"),
+        ("odometry_scale_error = 2.0", "odometry_scale_error"),
+    ];
+    for (set, want) in cases {
+        // the case's keys replace the defaults of `tiny`
+        let mut text = tiny(&format!("date = \"2026-12-01\"\n{set}"));
+        for key in ["speed_mps", "sample_rate_hz"] {
+            if set.contains(key) {
+                let default = text.find(&format!("\n{key} = ")).unwrap();
+                let end = text[default + 1..].find('\n').unwrap() + default + 1;
+                text.replace_range(default..end, "");
+            }
+        }
+        let e = load_error(&text);
+        assert!(
+            e.contains("run 1 (`run-0001`)") && e.contains(want),
+            "{want:?} not in {e}"
+        );
+    }
+    // a schedule: passengers beyond the mass range, speeds swapped
+    let sched = |s: &str| tiny("date = \"2026-12-01\"") + "[schedule]\nnights = [\"2026-12-02\"]\nseed = 1\n" + s;
+    assert!(load_error(&sched("speed_mps = [20.0, 25.0]\npassengers = [0, 5000]\n")).contains("passengers"));
+    assert!(load_error(&sched("speed_mps = [25.0, 20.0]\n")).contains("lowest first"));
+    assert!(load_error(&sched("speed_mps = [20.0, 25.0]\nruns_per_night = 1000000\n")).contains("runs_per_night"));
+}
+
+#[test]
+fn a_fleet_is_written_only_into_a_new_empty_or_own_folder() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Scenario::from_toml(&tiny("date = \"2026-12-01\"")).unwrap();
+    // someone's folder: refused before anything is written
+    let theirs = d.path().join("theirs");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("thesis.pdf"), "precious").unwrap();
+    let e = generate(&s, &theirs, &NoProgress).unwrap_err();
+    assert!(matches!(e, ScenarioError::Output(OutputError::NotOurs { .. })), "{e}");
+    assert!(e.to_string().contains("_scenario.json"), "{e}");
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+    // a fleet of an older version (no marker) is accepted; a stray file is not
+    let old = d.path().join("old");
+    std::fs::create_dir_all(old.join("line=l1/date=2026-12-01/vehicle=v1")).unwrap();
+    std::fs::create_dir_all(old.join("_tracks")).unwrap();
+    std::fs::write(old.join("_lines.json"), "{}").unwrap();
+    assert!(check_fleet_folder(&old).is_ok());
+    std::fs::write(old.join("notes.txt"), "mine").unwrap();
+    assert!(check_fleet_folder(&old).is_err());
+    // only hidden files and underscored names, no partition: not a fleet
+    let bare = d.path().join("bare");
+    std::fs::create_dir_all(bare.join("_tracks")).unwrap();
+    assert!(check_fleet_folder(&bare).is_err());
+    // a new folder gets the marker and the recording; writing again is accepted
+    let fleet = d.path().join("fleet");
+    let gen = generate(&s, &fleet, &NoProgress).unwrap();
+    assert_eq!(gen.recordings.len(), 1);
+    let marker: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fleet.join("_scenario.json")).unwrap()).unwrap();
+    assert_eq!(marker["format"], FLEET_FORMAT);
+    assert_eq!(marker["scenario"], "tiny");
+    assert_eq!(marker["definition"]["run"][0]["line"], "l1");
+    std::fs::write(fleet.join("notes.txt"), "a file of the user's, in our fleet").unwrap();
+    assert!(generate(&s, &fleet, &NoProgress).is_ok());
+}
+
+#[test]
+fn a_scenario_edited_in_code_is_checked_again_before_writing() {
+    let d = tempfile::tempdir().unwrap();
+    let mut s = Scenario::from_toml(&tiny("date = \"2026-12-01\"")).unwrap();
+    s.runs[0].run_id = Some("../../pwn".into());
+    let e = generate(&s, &d.path().join("fleet"), &NoProgress)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("run_id `../../pwn`"), "{e}");
+    assert!(!d.path().join("fleet").exists());
+    assert!(simulate_runs(&s, &|_| true, &NoProgress).is_err());
+}
