@@ -10,6 +10,7 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use fleetgeom::compute::{Backend, CellSegment, CpuBackend, Filter};
 use fleetgeom::ident::{fit_segments, Structure};
+use fleetgeom::kernel::Signals;
 use fleetgeom::synthetic::arx_data;
 use std::time::Duration;
 
@@ -87,7 +88,7 @@ fn backends(c: &mut Criterion) {
         g.finish();
 
         let fit = fit_segments(std::slice::from_ref(&seg), &Structure::arx_scalar(3, 3, 10, 10, 1), 0.0).expect("fit");
-        let runs = vec![seg.u.clone()];
+        let u = Signals::from_channels(seg.u.clone()).expect("equal lengths");
         let mut g = c.benchmark_group("filter_bank_3x3_arx10");
         g.sample_size(10).warm_up_time(Duration::from_secs(1));
         g.measurement_time(Duration::from_secs(3));
@@ -96,7 +97,7 @@ fn backends(c: &mut Criterion) {
                 eprintln!("skipping run_filters {k} models x {n} samples: outputs would pass 10 GB");
                 continue;
             }
-            let bank: Vec<Filter> = (0..k)
+            let models: Vec<Filter> = (0..k)
                 .map(|i| Filter {
                     poly: fit.poly.clone(),
                     reverse: i % 2 == 1,
@@ -105,8 +106,8 @@ fn backends(c: &mut Criterion) {
             g.throughput(Throughput::Elements((k * n) as u64));
             for (label, b) in &all {
                 let id = BenchmarkId::new(label.as_str(), format!("{k}x{n}"));
-                g.bench_with_input(id, &bank, |bench, bank| {
-                    bench.iter(|| b.run_filters(bank, &runs).expect("filter bank"))
+                g.bench_with_input(id, &models, |bench, models| {
+                    bench.iter(|| b.run_filters(models, &[&u]).expect("filter batch"))
                 });
             }
         }

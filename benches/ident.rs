@@ -3,9 +3,9 @@
 //! our own speed over sizes.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use fleetgeom::ident::bank::siso_bank;
 use fleetgeom::ident::gram::LagGram;
 use fleetgeom::ident::{fit_segments, Structure};
+use fleetgeom::kernel::siso_filters::filter_pairs;
 use fleetgeom::synthetic::{arx_data, stable_siso};
 
 fn gram_and_fit(c: &mut Criterion) {
@@ -43,7 +43,7 @@ fn run_filters(c: &mut Criterion) {
         let pairs: Vec<(usize, usize)> = (0..16).map(|k| (k, k)).collect();
         g.throughput(Throughput::Elements((16 * n) as u64));
         g.bench_with_input(BenchmarkId::new("lanes", n), &inputs, |b, inputs| {
-            b.iter(|| siso_bank(&filters, inputs, &pairs))
+            b.iter(|| filter_pairs(&filters, inputs, &pairs))
         });
     }
     g.finish();

@@ -24,11 +24,14 @@ pub fn arx_data(n: usize, seed: u64) -> Segment {
     let ur: Vec<&[f64]> = u.iter().map(|c| c.as_slice()).collect();
     let mut y = poly.simulate(&ur);
     y.iter_mut().flatten().for_each(|v| *v += 0.1 * r.normal());
-    Segment { y, u }
+    Segment {
+        y: y.into_channels(),
+        u,
+    }
 }
 
 /// A random stable SISO recurrence of order `order` (poles inside 0.95).
-pub fn stable_siso(order: usize, r: &mut Rng) -> crate::kernel::siso_bank::Siso {
+pub fn stable_siso(order: usize, r: &mut Rng) -> crate::kernel::siso_filters::Siso {
     // Multiply out prod (1 - p z^-1) over real poles and conjugate pairs.
     let mut a = vec![1.0f64];
     let mut k = 0;
@@ -50,7 +53,7 @@ pub fn stable_siso(order: usize, r: &mut Rng) -> crate::kernel::siso_bank::Siso 
         }
         a = next;
     }
-    crate::kernel::siso_bank::Siso {
+    crate::kernel::siso_filters::Siso {
         a: a[1..].to_vec(),
         b: (0..=order).map(|_| r.normal()).collect(),
         first_lag: 0,

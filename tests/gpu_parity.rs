@@ -1,6 +1,6 @@
 //! The GPU backend against the CPU backend at the level users see: per-cell
 //! Gram matrices, whole fits (coefficients to 1e-4 relative, estimates to
-//! 1e-3 of the signal RMS) and filter banks, the latter asserting that the
+//! 1e-3 of the signal RMS) and model filters, the latter asserting that the
 //! GPU filter ran (not the CPU fallback for models it does not admit). Runs
 //! on any adapter, the software one included; skips with a notice when there
 //! is none, and fails instead when FLEETGEOM_REQUIRE_GPU=1.
@@ -9,8 +9,14 @@
 use fleetgeom::compute::{open, Backend, CellSegment, CpuBackend, DeviceRequest, Filter, FilterUse};
 use fleetgeom::ident::fit::{fit_segments, fit_segments_with};
 use fleetgeom::ident::{Poly, Segment, Structure};
+use fleetgeom::kernel::Signals;
 use fleetgeom::rng::Rng;
 use fleetgeom::synthetic::arx_data;
+
+/// Channels as a signal matrix, the form the backends run over.
+fn signals(channels: &[Vec<f64>]) -> Signals {
+    Signals::from_channels(channels.to_vec()).expect("equal lengths")
+}
 
 fn gpu() -> Option<Box<dyn Backend>> {
     let required = std::env::var("FLEETGEOM_REQUIRE_GPU").is_ok_and(|v| v == "1");
@@ -89,7 +95,7 @@ fn fit_and_estimate_agree_on_thesis_sized_problem() {
 }
 
 #[test]
-fn filter_banks_agree() {
+fn model_filters_agree() {
     let Some(g) = gpu() else { return };
     let seg: Segment = arx_data(3_001, 9);
     let fit = fit_segments_with(
@@ -120,7 +126,9 @@ fn filter_banks_agree() {
             reverse: false,
         },
     ];
-    let runs: Vec<Vec<Vec<f64>>> = vec![seg.u.clone(), seg.u.iter().map(|c| c[..17].to_vec()).collect()];
+    let short: Vec<Vec<f64>> = seg.u.iter().map(|c| c[..17].to_vec()).collect();
+    let (long, short) = (signals(&seg.u), signals(&short));
+    let runs = [&long, &short];
     let cpu = CpuBackend.run_filters(&models, &runs).unwrap();
     let before = usage(g.as_ref());
     let gpu = g.run_filters(&models, &runs).unwrap();
@@ -268,7 +276,7 @@ fn reversed_fit(train: &[Segment], na: usize, nb: usize, rho: f64) -> Filter {
 /// GPU against CPU for every (model, run): RMS difference at most `rms_tol`
 /// of the CPU output's RMS, largest difference at most `peak_tol` of its
 /// peak; the GPU filter must have run every pair.
-fn assert_bank_agrees(g: &dyn Backend, models: &[Filter], runs: &[Vec<Vec<f64>>], rms_tol: f64, peak_tol: f64) {
+fn assert_filters_agree(g: &dyn Backend, models: &[Filter], runs: &[&Signals], rms_tol: f64, peak_tol: f64) {
     let cpu = CpuBackend.run_filters(models, runs).unwrap();
     let before = usage(g);
     let gpu = g.run_filters(models, runs).unwrap();
@@ -320,8 +328,8 @@ fn thesis_structure_agrees_over_long_records() {
         reversed_fit(&recs[..2], 10, 10, 0.977),
         reversed_fit(&recs[..2], 10, 10, 0.9999),
     ];
-    let runs = vec![recs[2].u.clone(), recs[3].u.clone()];
-    assert_bank_agrees(g.as_ref(), &models, &runs, 1e-4, 1e-3);
+    let (a, b) = (signals(&recs[2].u), signals(&recs[3].u));
+    assert_filters_agree(g.as_ref(), &models, &[&a, &b], 1e-4, 1e-3);
 }
 
 /// Higher orders, up to 20, with spectral radius 0.999, in both directions.
@@ -336,7 +344,7 @@ fn higher_orders_agree() {
     let mut forward = reversed_fit(&recs[..2], 20, 20, 0.999);
     forward.reverse = false;
     models.push(forward);
-    assert_bank_agrees(g.as_ref(), &models, &[recs[2].u.clone()], 1e-4, 1e-3);
+    assert_filters_agree(g.as_ref(), &models, &[&signals(&recs[2].u)], 1e-4, 1e-3);
 }
 
 /// A model the GPU filter does not admit (spectral radius too close to 1)
@@ -349,9 +357,12 @@ fn refused_models_run_on_the_cpu() {
     let admitted = reversed_fit(&recs[..2], 10, 10, 0.977);
     let refused = reversed_fit(&recs[..2], 10, 10, 0.999999);
     assert!(fleetgeom::compute::gpu_filter_admits(&admitted.poly).is_ok());
-    let why = fleetgeom::compute::gpu_filter_admits(&refused.poly).unwrap_err();
+    let why = fleetgeom::compute::gpu_filter_admits(&refused.poly)
+        .unwrap_err()
+        .to_string();
     assert!(why.contains("spectral radius"), "{why}");
-    let runs = vec![recs[2].u.clone()];
+    let run = signals(&recs[2].u);
+    let runs = [&run];
     let models = vec![admitted, refused];
     let cpu = CpuBackend.run_filters(&models, &runs).unwrap();
     let before = usage(g.as_ref());

@@ -124,7 +124,10 @@ fn nested_order_losses_equal_separate_fits() {
     let e: Vec<Vec<f64>> = (0..2).map(|_| (0..2500).map(|_| r.normal()).collect()).collect();
     let ue: Vec<&[f64]> = u.iter().chain(&e).map(|c| c.as_slice()).collect();
     let y = with_noise.simulate(&ue);
-    let seg = Segment { y, u };
+    let seg = Segment {
+        y: y.into_channels(),
+        u,
+    };
     let top = 5;
     let table = select_arx_order(std::slice::from_ref(&seg), &[], 1, top, 1, Criterion::Aic).unwrap();
     let (sy, _) = channel_scales(std::slice::from_ref(&seg));

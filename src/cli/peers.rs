@@ -174,18 +174,18 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 /// written into the buffers of the previous call, as chunked callers do
 /// (`lfilter` has no output argument, so its time is the same in both).
 pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scratch: &Path) -> Vec<Case> {
-    use fleetgeom::ident::bank::{siso_bank, siso_bank_into};
+    use fleetgeom::kernel::siso_filters::{filter_pairs, filter_pairs_into};
     let mut r = Rng::new(5);
     let filters: Vec<_> = (0..channels).map(|_| stable_siso(order, &mut r)).collect();
     let data: Vec<Vec<f64>> = (0..channels).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
     let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
     let pairs: Vec<(usize, usize)> = (0..channels).map(|k| (k, k)).collect();
     let fresh = median_time(reps, || {
-        std::hint::black_box(siso_bank(&filters, &inputs, &pairs));
+        std::hint::black_box(filter_pairs(&filters, &inputs, &pairs));
     });
-    let mut out = siso_bank(&filters, &inputs, &pairs);
+    let mut out = filter_pairs(&filters, &inputs, &pairs);
     let reused = median_time(reps, || {
-        siso_bank_into(&filters, &inputs, &pairs, &mut out);
+        filter_pairs_into(&filters, &inputs, &pairs, &mut out);
         std::hint::black_box(&out);
     });
     drop(out);
@@ -215,15 +215,15 @@ pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scr
         }
     };
     vec![
-        case("fresh outputs", "siso_bank", fresh),
-        case("reused outputs", "siso_bank_into", reused),
+        case("fresh outputs", "filter_pairs", fresh),
+        case("reused outputs", "filter_pairs_into", reused),
     ]
 }
 
 /// scipy's median time over the same data and coefficients, as JSON.
 fn run_scipy(
     data: &[Vec<f64>],
-    filters: &[fleetgeom::ident::bank::Siso],
+    filters: &[fleetgeom::kernel::siso_filters::Siso],
     order: usize,
     reps: usize,
     scratch: &Path,
@@ -265,6 +265,7 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 /// (`oaconvolve`, the fast way to apply a long FIR there) summed over inputs.
 pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
     use fleetgeom::compute::{Backend, CpuBackend, Filter};
+    use fleetgeom::kernel::Signals;
     let (ny, nu, taps, lead) = (3usize, 6usize, 241usize, 120usize);
     let mut r = Rng::new(9);
     let poly = Poly {
@@ -274,13 +275,12 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
         b: (0..taps).map(|_| (0..ny * nu).map(|_| r.normal()).collect()).collect(),
         b_first_lag: -(lead as i64),
     };
-    let u: Vec<Vec<f64>> = (0..nu).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+    let u = Signals::from_channels((0..nu).map(|_| (0..n).map(|_| r.normal()).collect())).expect("equal lengths");
     let bank = [Filter { poly, reverse: false }];
-    let runs = [u];
     let ours = median_time(reps, || {
-        std::hint::black_box(CpuBackend.run_filters(&bank, &runs).expect("cpu filter"));
+        std::hint::black_box(CpuBackend.run_filters(&bank, &[&u]).expect("cpu filter"));
     });
-    let mut bytes: Vec<u8> = runs[0].iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    let mut bytes: Vec<u8> = u.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
     for i in 0..ny {
         for j in 0..nu {
             bytes.extend(bank[0].poly.b.iter().flat_map(|bk| bk[i * nu + j].to_le_bytes()));
@@ -326,6 +326,7 @@ pub fn backend_cases(
     copy_bytes_per_s: Option<f64>,
 ) -> Vec<Case> {
     use fleetgeom::compute::{Backend, CellSegment, CpuBackend, Filter};
+    use fleetgeom::kernel::Signals;
     let rate = |bytes: f64, s: f64| {
         let r = bytes / s;
         match copy_bytes_per_s {
@@ -373,12 +374,12 @@ pub fn backend_cases(
                     reverse: i % 2 == 1,
                 })
                 .collect();
-            let runs = vec![seg.u.clone()];
+            let u = Signals::from_channels(seg.u.clone()).expect("equal lengths");
             let cpu = median_time(reps, || {
-                std::hint::black_box(CpuBackend.run_filters(&bank, &runs).expect("cpu filter"));
+                std::hint::black_box(CpuBackend.run_filters(&bank, &[&u]).expect("cpu filter"));
             });
             let gpu = median_time(reps, || {
-                std::hint::black_box(other.run_filters(&bank, &runs).expect("filter"));
+                std::hint::black_box(other.run_filters(&bank, &[&u]).expect("filter"));
             });
             let samples = (n * k) as f64;
             cases.push(Case {

@@ -4,7 +4,7 @@
 //! Layer: compute backends. May import the kernel layer and rayon, and the
 //! shared types of `super`.
 
-use super::{Backend, CellSegment, ComputeError, Filter, LagGram};
+use super::{Backend, CellSegment, ComputeError, Filter, LagGram, Signals};
 use rayon::prelude::*;
 
 /// rayon over segments and (model, run) pairs; f64 throughout.
@@ -63,28 +63,25 @@ impl Backend for CpuBackend {
         Ok(g)
     }
 
-    fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+    fn run_filters(&self, models: &[Filter], runs: &[&Signals]) -> Result<Vec<Signals>, ComputeError> {
         let pairs: Vec<(usize, usize)> = (0..models.len())
             .flat_map(|m| (0..runs.len()).map(move |r| (m, r)))
             .collect();
         Ok(pairs
             .par_iter()
-            .map(|&(m, r)| simulate_one(&models[m], &runs[r]))
+            .map(|&(m, r)| simulate_one(&models[m], runs[r]))
             .collect())
     }
 }
 
 /// The CPU free run of one model over one run (the reference for the GPU).
-pub fn simulate_one(model: &Filter, u: &[Vec<f64>]) -> Vec<Vec<f64>> {
+pub fn simulate_one(model: &Filter, u: &Signals) -> Signals {
     if model.reverse {
-        let rev: Vec<Vec<f64>> = u.iter().map(|c| c.iter().rev().copied().collect()).collect();
-        let rr: Vec<&[f64]> = rev.iter().map(|c| c.as_slice()).collect();
-        let mut y = model.poly.simulate(&rr);
+        let mut y = model.poly.simulate(&u.reversed().slices());
         y.iter_mut().for_each(|c| c.reverse());
         y
     } else {
-        let ur: Vec<&[f64]> = u.iter().map(|c| c.as_slice()).collect();
-        model.poly.simulate(&ur)
+        model.poly.simulate(&u.slices())
     }
 }
 
@@ -110,7 +107,7 @@ mod tests {
         ) -> Result<Vec<LagGram>, ComputeError> {
             CpuBackend.gram_cells(segments, channels, max_lag, cells)
         }
-        fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+        fn run_filters(&self, models: &[Filter], runs: &[&Signals]) -> Result<Vec<Signals>, ComputeError> {
             CpuBackend.run_filters(models, runs)
         }
     }

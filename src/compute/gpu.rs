@@ -1,4 +1,4 @@
-//! The GPU backend: the Gram sums and the filter bank on wgpu shaders
+//! The GPU backend: the Gram sums and the model filters on wgpu shaders
 //! (`crate::gpu`), f32 kernels with f64 final reductions on the host, and
 //! the admission rule that keeps a model off the GPU filter unless f32
 //! holds parity for it (refused models run on the CPU backend).
@@ -6,7 +6,8 @@
 //! Layer: compute backends. May import the kernel layer (`crate::gpu`),
 //! rayon and tracing, and the shared types of `super`.
 
-use super::{simulate_one, Backend, CellSegment, ComputeError, Filter, FilterUse, LagGram, Poly};
+use super::{simulate_one, Backend, CellSegment, ComputeError, Filter, FilterUse, LagGram, Poly, Signals};
+use crate::gpu::OverLoopBudget;
 use rayon::prelude::*;
 
 /// Largest l1 gain of a model's AR part admitted to the GPU filter (see
@@ -16,6 +17,29 @@ pub const GPU_MAX_AR_GAIN: f64 = 1e4;
 /// Longest impulse response [`ar_l1_gain`] sums; a model whose slowest pole
 /// needs longer to decay (spectral radius above about 0.99998) is refused.
 const GAIN_HORIZON: usize = 1 << 20;
+
+/// Why the GPU filter does not run a model ([`gpu_filter_admits`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GpuRefusal {
+    #[error(transparent)]
+    LoopBudget(#[from] OverLoopBudget),
+    #[error(transparent)]
+    ArGain(#[from] ArGainError),
+    #[error(
+        "the l1 gain of its AR part exceeds {:e}, too much growth for f32 rounding",
+        GPU_MAX_AR_GAIN
+    )]
+    GainTooLarge,
+}
+
+/// Why [`ar_l1_gain`] cannot sum a model's impulse response.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ArGainError {
+    #[error("its spectral radius {0:.6} is not below 1")]
+    Unstable(f64),
+    #[error("its spectral radius {0:.6} is too close to 1")]
+    SlowDecay(f64),
+}
 
 /// Whether the GPU filter runs `poly`; `Err` says why not. Both `--device
 /// auto` and `--device gpu` run a refused model on the CPU instead (with a
@@ -32,16 +56,14 @@ const GAIN_HORIZON: usize = 1 << 20;
 ///    of the signal RMS at gain 4e3, a 3 x 3 ARX(10, 10) with spectral radius
 ///    0.9999). This refuses unstable models and those with a spectral radius
 ///    above about 0.99998.
-pub fn gpu_filter_admits(poly: &Poly) -> Result<(), String> {
+pub fn gpu_filter_admits(poly: &Poly) -> Result<(), GpuRefusal> {
     crate::gpu::filter::fits_loop_budget(&filter_model(&Filter {
         poly: poly.clone(),
         reverse: false,
     }))?;
     let gain = ar_l1_gain(poly, GPU_MAX_AR_GAIN)?;
     if gain > GPU_MAX_AR_GAIN {
-        return Err(format!(
-            "the l1 gain of its AR part exceeds {GPU_MAX_AR_GAIN:e}, too much growth for f32 rounding"
-        ));
+        return Err(GpuRefusal::GainTooLarge);
     }
     Ok(())
 }
@@ -51,18 +73,18 @@ pub fn gpu_filter_admits(poly: &Poly) -> Result<(), String> {
 /// decayed by 1e-9, or until the sum passes `cap` (then the partial sum,
 /// over `cap`). `Err` when the model is unstable or decays too slowly to sum
 /// (spectral radius above about 0.99998).
-pub fn ar_l1_gain(poly: &Poly, cap: f64) -> Result<f64, String> {
+pub fn ar_l1_gain(poly: &Poly, cap: f64) -> Result<f64, ArGainError> {
     let (ny, na) = (poly.ny, poly.a.len());
     if na == 0 {
         return Ok(1.0);
     }
     let rho = poly.spectral_radius();
     if rho.is_nan() || rho >= 1.0 {
-        return Err(format!("its spectral radius {rho:.6} is not below 1"));
+        return Err(ArGainError::Unstable(rho));
     }
     let horizon = ((1e-9f64).ln() / rho.ln()).ceil() + na as f64;
     if horizon > GAIN_HORIZON as f64 {
-        return Err(format!("its spectral radius {rho:.6} is too close to 1"));
+        return Err(ArGainError::SlowDecay(rho));
     }
     // H_t in a ring of na + 1 steps, each ny x ny row-major.
     let block = ny * ny;
@@ -94,7 +116,7 @@ pub fn ar_l1_gain(poly: &Poly, cap: f64) -> Result<f64, String> {
     Ok(gain)
 }
 
-/// The GPU filter's form of a bank model (coefficients rounded to f32).
+/// The GPU filter's form of a model (coefficients rounded to f32).
 fn filter_model(m: &Filter) -> crate::gpu::PackedFilter {
     crate::gpu::PackedFilter {
         ny: m.poly.ny,
@@ -123,36 +145,34 @@ impl GpuBackend {
 
     /// Models admitted to the GPU over every run, `[model * runs + run]`;
     /// counts the batches dispatched.
-    fn gpu_bank(&self, models: &[&Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
+    fn run_on_gpu(&self, models: &[&Filter], runs: &[&Signals]) -> Result<Vec<Signals>, ComputeError> {
         use crate::gpu::{run_filters_with, FilterConfig, RunInput};
         let fm: Vec<_> = models.iter().map(|m| filter_model(m)).collect();
         let packed: Vec<Vec<f32>> = runs
             .iter()
-            .map(|u| {
-                let n = u.first().map_or(0, |c| c.len());
-                (0..n).flat_map(|t| u.iter().map(move |c| c[t] as f32)).collect()
-            })
+            .map(|u| (0..u.len()).flat_map(|t| u.iter().map(move |c| c[t] as f32)).collect())
             .collect();
         let inputs: Vec<RunInput> = packed
             .iter()
             .zip(runs)
-            .map(|(d, u)| RunInput {
-                data: d,
-                len: u.first().map_or(0, |c| c.len()),
-            })
+            .map(|(d, u)| RunInput { data: d, len: u.len() })
             .collect();
         let (y, stats) = run_filters_with(&self.ctx, &fm, &inputs, &FilterConfig::default())?;
         self.usage.lock().unwrap_or_else(|e| e.into_inner()).gpu_batches += stats.batches;
-        Ok(y.into_iter()
+        y.into_iter()
             .enumerate()
             .map(|(k, v)| {
                 let ny = models[k / runs.len().max(1)].poly.ny;
                 let n = v.len() / ny.max(1);
-                (0..ny)
-                    .map(|i| (0..n).map(|t| v[t * ny + i] as f64).collect())
-                    .collect()
+                let mut out = Signals::zeros(ny, n)?;
+                for (i, c) in out.iter_mut().enumerate() {
+                    c.iter_mut()
+                        .zip(v[i..].iter().step_by(ny))
+                        .for_each(|(o, x)| *o = *x as f64);
+                }
+                Ok(out)
             })
-            .collect())
+            .collect()
     }
 }
 
@@ -201,8 +221,8 @@ impl Backend for GpuBackend {
 
     /// Admitted models ([`gpu_filter_admits`]) on the GPU, the others on the
     /// CPU, each with a one-line warning naming why.
-    fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError> {
-        let verdicts: Vec<Result<(), String>> = models.iter().map(|m| gpu_filter_admits(&m.poly)).collect();
+    fn run_filters(&self, models: &[Filter], runs: &[&Signals]) -> Result<Vec<Signals>, ComputeError> {
+        let verdicts: Vec<Result<(), GpuRefusal>> = models.iter().map(|m| gpu_filter_admits(&m.poly)).collect();
         for (k, v) in verdicts.iter().enumerate() {
             if let Err(why) = v {
                 tracing::warn!("model {k} is filtered on the CPU, not the GPU: {why}");
@@ -217,7 +237,7 @@ impl Backend for GpuBackend {
         let gpu_out = if admitted.is_empty() {
             Vec::new()
         } else {
-            self.gpu_bank(&admitted, runs)?
+            self.run_on_gpu(&admitted, runs)?
         };
         let mut gpu_out = gpu_out.into_iter();
         let mut out = Vec::with_capacity(models.len() * runs.len());
@@ -272,12 +292,9 @@ mod tests {
         };
         let g = ar_l1_gain(&p, f64::INFINITY).unwrap();
         assert!((g - (2.0 + 4.0 * c)).abs() <= 1e-6, "{g}");
-        assert!(ar_l1_gain(&ar1(1.01), f64::INFINITY)
-            .unwrap_err()
-            .contains("not below 1"));
-        assert!(ar_l1_gain(&ar1(0.999999), f64::INFINITY)
-            .unwrap_err()
-            .contains("too close"));
+        let msg = |e: ArGainError| e.to_string();
+        assert!(msg(ar_l1_gain(&ar1(1.01), f64::INFINITY).unwrap_err()).contains("not below 1"));
+        assert!(msg(ar_l1_gain(&ar1(0.999999), f64::INFINITY).unwrap_err()).contains("too close"));
         // Stops once past the cap.
         let g = ar_l1_gain(&ar1(0.9999), 100.0).unwrap();
         assert!(g > 100.0 && g < 102.0, "{g}");
@@ -287,8 +304,12 @@ mod tests {
     fn gpu_admission_follows_the_documented_criterion() {
         // Gains 5,000 and 20,000 either side of the limit.
         assert!(gpu_filter_admits(&ar1(0.9998)).is_ok());
-        assert!(gpu_filter_admits(&ar1(0.99995)).unwrap_err().contains("gain"));
-        assert!(gpu_filter_admits(&ar1(1.01)).unwrap_err().contains("spectral radius"));
+        let why = |p: &Poly| gpu_filter_admits(p).unwrap_err().to_string();
+        assert_eq!(
+            why(&ar1(0.99995)),
+            "the l1 gain of its AR part exceeds 1e4, too much growth for f32 rounding"
+        );
+        assert_eq!(why(&ar1(1.01)), "its spectral radius 1.010000 is not below 1");
         // FIR models have gain 1: admitted unless over the loop budget.
         let fir = |nb: usize| Poly {
             ny: 3,
@@ -298,6 +319,6 @@ mod tests {
             b_first_lag: -(nb as i64) / 2,
         };
         assert!(gpu_filter_admits(&fir(241)).is_ok());
-        assert!(gpu_filter_admits(&fir(3000)).unwrap_err().contains("loop passes"));
+        assert!(why(&fir(3000)).contains("loop passes"));
     }
 }

@@ -1,13 +1,11 @@
 //! Compute backends: the data-heavy stages (lagged Gram sums per model cell,
-//! filter banks) behind one trait, with a rayon CPU implementation
-//! ([`cpu`]) and a wgpu one ([`gpu`]). `--device auto|cpu|gpu` picks; solves
+//! many models run as filters over many runs) behind one trait, with a
+//! rayon CPU implementation ([`cpu`]) and a wgpu one ([`gpu`]). `--device auto|cpu|gpu` picks; solves
 //! and SVDs stay on the CPU (faer).
 //!
 //! Layer: compute backends, above the kernels (`crate::gpu`, `crate::simd`,
 //! the Gram and filter kernels) and below identification. May import the
-//! kernel layer, rayon and tracing; nothing from `ident` and above, except
-//! the two kernel types imported together below, which live in `ident` until
-//! they move down.
+//! kernel layer, rayon and tracing; nothing from `ident` and above.
 
 mod cpu;
 #[cfg(feature = "gpu")]
@@ -15,13 +13,13 @@ mod gpu;
 
 pub use cpu::{simulate_one, CpuBackend};
 #[cfg(feature = "gpu")]
-pub use gpu::{ar_l1_gain, gpu_filter_admits, GpuBackend, GPU_MAX_AR_GAIN};
+pub use gpu::{ar_l1_gain, gpu_filter_admits, ArGainError, GpuBackend, GpuRefusal, GPU_MAX_AR_GAIN};
 
-// The lagged Gram and the polynomial model the backends compute with: kernel
-// types that still live in `ident`. When they move down, repoint these two
-// lines; `cpu` and `gpu` import them from here.
+// The kernel types the backends compute with; `cpu` and `gpu` import them
+// from here.
 use crate::kernel::LagGram;
 use crate::kernel::Poly;
+use crate::kernel::Signals;
 
 use rayon::prelude::*;
 
@@ -63,6 +61,8 @@ pub enum ComputeError {
     NoGpuBuild,
     #[error("--device gpu: no GPU adapter found")]
     NoAdapter,
+    #[error(transparent)]
+    Signals(#[from] crate::kernel::SignalsError),
 }
 
 /// One stretch of standardised stacked signal [y; u] (channel-major), tagged
@@ -122,18 +122,19 @@ pub trait Backend: Sync {
         Ok(self.gram_cells(&cells, scales.len(), max_lag, 1)?.remove(0))
     }
 
-    /// Every model over every run: `out[model * runs.len() + run][channel][t]`;
-    /// `runs[r][channel][t]`.
-    fn run_filters(&self, models: &[Filter], runs: &[Vec<Vec<f64>>]) -> Result<Vec<Vec<Vec<f64>>>, ComputeError>;
+    /// Every model over every run: `out[model * runs.len() + run]`, each
+    /// with the model's outputs as channels. The runs are borrowed, so a
+    /// caller lends the inputs it holds instead of copying them.
+    fn run_filters(&self, models: &[Filter], runs: &[&Signals]) -> Result<Vec<Signals>, ComputeError>;
 
-    /// Where this backend's filter banks ran since it was opened: `None` for
+    /// Where this backend's filters ran since it was opened: `None` for
     /// the CPU backend, which has nowhere else to run them.
     fn filter_use(&self) -> Option<FilterUse> {
         None
     }
 }
 
-/// Counts of a GPU backend's filter-bank work, so that callers and tests can
+/// Counts of a GPU backend's filter work, so that callers and tests can
 /// tell the GPU filter from the CPU fallback for models it does not admit.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct FilterUse {

@@ -21,7 +21,7 @@ pub use bandwidth::copy_bandwidth;
 pub use context::{list_adapters, AdapterSummary, DeviceChoice, GpuContext, GpuError};
 pub use filter::{
     filter_ref, fits_loop_budget, run_filters, run_filters_twin, run_filters_with, FilterConfig, FilterStats,
-    PackedFilter, RunInput,
+    OverLoopBudget, PackedFilter, RunInput,
 };
 pub use gram::{
     lagged_correlations, lagged_correlations_ref, lagged_correlations_twin, lagged_correlations_with, GramConfig,

@@ -13,6 +13,7 @@ use super::IdentError;
 use crate::compute::{Backend, CpuBackend, Filter};
 use crate::data::table::{write_table, Column};
 use crate::data::{DataError, Recording};
+use crate::kernel::Signals;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -39,8 +40,8 @@ impl Model {
             .expect("one result per recording")
     }
 
-    /// Estimates many recordings at once: their inputs go to the backend as
-    /// one filter bank (on the GPU, one dispatch for the whole batch).
+    /// Estimates many recordings at once: their inputs go to the backend,
+    /// borrowed, as one batch of runs (on the GPU, one dispatch for them all).
     pub fn estimate_batch(
         &self,
         items: &[(&str, &Recording)],
@@ -66,16 +67,12 @@ impl Model {
                 })
             })
             .collect();
-        let runs: Vec<Vec<Vec<f64>>> = prepared
-            .iter()
-            .filter_map(|p| p.as_ref().ok())
-            .map(|p| p.u.clone())
-            .collect();
-        let bank = [Filter {
+        let runs: Vec<&Signals> = prepared.iter().filter_map(|p| p.as_ref().ok()).map(|p| &p.u).collect();
+        let model = [Filter {
             poly: self.poly(),
             reverse: self.reverse,
         }];
-        let outputs = match backend.run_filters(&bank, &runs) {
+        let outputs = match backend.run_filters(&model, &runs) {
             Ok(y) => y,
             Err(e) => {
                 let msg = e.to_string();
@@ -98,7 +95,8 @@ impl Model {
 
     /// Masks what the model cannot estimate: the warm-up at the start of the
     /// processing direction, a look-ahead filter's missing future, stops.
-    fn finish(&self, p: Prepared, mut y: Vec<Vec<f64>>) -> Estimate {
+    fn finish(&self, p: Prepared, y: Signals) -> Estimate {
+        let mut y = y.into_channels();
         let n = p.t.len();
         let warm = self.poly().warm_up().min(n);
         let lead = match &self.structure {

@@ -9,6 +9,7 @@
 //! layer). May import `kernel`, `compute`, `data`, `track` and the rest of
 //! `ident`; never `assess`, `uncertainty`, the workflows or the CLI.
 
+use crate::kernel::Signals;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,16 +43,17 @@ impl Lpv {
     }
 
     /// Expands base inputs `u[j][t]` into `u[j * K + k][t] = u[j][t] * basis_k(v(t), m)`.
-    pub fn expand(&self, u: &[Vec<f64>], speed: &[f64], mass: f64) -> Vec<Vec<f64>> {
+    /// `speed` has one value per sample of `u`.
+    pub fn expand(&self, u: &Signals, speed: &[f64], mass: f64) -> Signals {
         let basis: Vec<Vec<f64>> = speed.iter().map(|v| self.basis(*v, mass)).collect();
         let k = self.terms().len();
-        u.iter()
-            .flat_map(|ch| {
-                (0..k)
-                    .map(|b| ch.iter().zip(&basis).map(|(x, bs)| x * bs[b]).collect::<Vec<f64>>())
-                    .collect::<Vec<_>>()
-            })
-            .collect()
+        let expanded = u
+            .iter()
+            .flat_map(|ch| (0..k).map(move |b| (ch, b)))
+            .map(|(ch, b)| ch.iter().zip(&basis).map(|(x, bs)| x * bs[b]).collect::<Vec<f64>>());
+        // Equal lengths by construction; the size was counted in the fit's
+        // and the estimate's memory before the inputs were prepared.
+        Signals::from_channels(expanded).expect("expanded channels of one length")
     }
 
     /// Collapses expanded input coefficients (`b[m]` row-major ny x (nu K))
@@ -91,8 +93,9 @@ mod tests {
         assert_eq!(b, vec![1.0, -1.0, 1.0, 0.0]);
         // One output, one input: y = sum_k theta_k u * basis_k equals the collapsed coefficient times u.
         let theta = vec![vec![0.5, 1.0, -2.0, 0.25]];
-        let u = vec![vec![2.0]];
+        let u = Signals::from_channels(vec![vec![2.0]]).unwrap();
         let e = l.expand(&u, &[27.0], 58_000.0);
+        assert_eq!((e.channels(), e.len()), (4, 1));
         let direct: f64 = theta[0].iter().zip(&e).map(|(t, c)| t * c[0]).sum();
         let c = l.collapse(&theta, 1, 1, 27.0, 58_000.0);
         assert!((c[0][0] * 2.0 - direct).abs() < 1e-12);

@@ -4,8 +4,8 @@
 //!
 //! Layer: identification. May import `kernel`, `compute`, `data` and
 //! `track`; never `assess`, `uncertainty`, the workflows or the CLI. The
-//! kernels it runs on (`Poly`, `LagGram`, the SISO bank) live in `kernel`
-//! and are re-exported here at their old paths.
+//! kernels it runs on (`Poly`, `LagGram`) live in `kernel` and are
+//! re-exported here at their old paths.
 
 pub mod channels;
 pub mod config;
@@ -25,7 +25,6 @@ pub mod structure;
 // down to `kernel` (below `compute`, which uses them too).
 pub use crate::kernel::gram;
 pub use crate::kernel::poly as filter;
-pub use crate::kernel::siso_bank as bank;
 
 pub use crate::kernel::Poly;
 pub use channels::{thesis_inputs, thesis_outputs, InputExpr, Output};

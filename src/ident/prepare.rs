@@ -13,6 +13,7 @@ use super::model::TargetBand;
 use super::IdentError;
 use crate::data::resample::{interp, resample};
 use crate::data::Recording;
+use crate::kernel::Signals;
 use rayon::prelude::*;
 
 /// Below this speed (m/s) samples are dropped: a standing car feels no track.
@@ -47,7 +48,9 @@ pub struct Prepared {
     pub x: Vec<f64>,
     pub x_reported: Option<Vec<f64>>,
     pub speed: Vec<f64>,
-    pub u: Vec<Vec<f64>>,
+    /// The model's inputs, in the form the compute backends run over, so
+    /// that estimation lends them instead of copying them.
+    pub u: Signals,
     pub y: Option<Vec<Vec<f64>>>,
 }
 
@@ -90,17 +93,29 @@ pub fn prepare(
         None
     };
     match grid {
-        Grid::Time(rate_hz) => Ok(on_time_grid(rec, u, y, rate_hz)),
+        Grid::Time(rate_hz) => on_time_grid(rec, u, y, rate_hz),
         Grid::Distance(step_m) => on_distance_grid(rec, u, y, step_m, name),
     }
 }
 
-fn on_time_grid(rec: &Recording, u: Vec<Vec<f64>>, y: Option<Vec<Vec<f64>>>, rate_hz: f64) -> Prepared {
+/// Packs channels made on the grid into the inputs' signal matrix. They all
+/// come from channels of the recording's length, so they are of one length.
+fn packed(channels: impl Iterator<Item = Vec<f64>>) -> Result<Signals, IdentError> {
+    Signals::from_channels(channels).map_err(|e| IdentError::Invalid(format!("model inputs: {e}")))
+}
+
+fn on_time_grid(
+    rec: &Recording,
+    u: Vec<Vec<f64>>,
+    y: Option<Vec<Vec<f64>>>,
+    rate_hz: f64,
+) -> Result<Prepared, IdentError> {
     let from = rec.meta.sample_rate_hz;
     let rs = |v: &[f64]| resample(v, from, rate_hz);
-    let u: Vec<Vec<f64>> = u.iter().map(|c| rs(c)).collect();
+    // Each evaluated channel is dropped once its resampled copy is packed.
+    let u = packed(u.into_iter().map(|c| rs(&c)))?;
     let y = y.map(|y| y.iter().map(|c| rs(c)).collect());
-    let n_out = u.first().map_or(0, |c| c.len());
+    let n_out = u.len();
     // Positions and speed are interpolated, not low-passed: they are smooth.
     let resample_lin = |v: &[f64]| -> Vec<f64> {
         if (from - rate_hz).abs() <= 1e-12 * from {
@@ -120,14 +135,14 @@ fn on_time_grid(rec: &Recording, u: Vec<Vec<f64>>, y: Option<Vec<Vec<f64>>>, rat
             .collect()
     };
     let t0 = rec.t.first().copied().unwrap_or(0.0);
-    Prepared {
+    Ok(Prepared {
         t: (0..n_out).map(|k| t0 + k as f64 / rate_hz).collect(),
         x: resample_lin(&rec.x),
         x_reported: rec.x_reported.as_deref().map(resample_lin),
         speed: resample_lin(&rec.speed),
         u,
         y,
-    }
+    })
 }
 
 /// Linear interpolation onto distances `k step_m` run since the start, as
@@ -165,7 +180,7 @@ fn on_distance_grid(
         x: at(&rec.x),
         x_reported: rec.x_reported.as_deref().map(at),
         speed: at(&rec.speed),
-        u: u.iter().map(|c| at(c)).collect(),
+        u: packed(u.into_iter().map(|c| at(&c)))?,
         y: y.map(|y| y.iter().map(|c| at(c)).collect()),
     })
 }
@@ -222,9 +237,9 @@ pub fn segments_of(p: &Prepared, from_m: Option<f64>, to_m: Option<f64>, detrend
         while k < keep.len() && keep[k] {
             k += 1;
         }
-        let cut = |c: &Vec<f64>| c[start..k].to_vec();
+        let cut = |c: &[f64]| c[start..k].to_vec();
         let mut seg = Segment {
-            y: y.iter().map(cut).collect(),
+            y: y.iter().map(|c| cut(c)).collect(),
             u: p.u.iter().map(cut).collect(),
         };
         if detrend {

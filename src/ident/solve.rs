@@ -251,45 +251,53 @@ mod tests {
     use faer::linalg::solvers::Solve;
     use faer::Side;
 
-    /// The explicit-parallelism calls give the bits of faer's high-level
-    /// API (which reads the global setting, sequential as the tests run it).
+    /// The explicit-parallelism calls agree with faer's high-level API,
+    /// which runs at faer's global parallelism: never set here (setting it
+    /// would change every other test in the process), so it may be
+    /// parallel and round differently; hence a tolerance, not the bits.
     #[test]
-    fn explicit_parallelism_gives_the_high_level_results_bit_for_bit() {
-        faer::set_global_parallelism(Par::Seq);
+    fn explicit_parallelism_agrees_with_the_high_level_api() {
         let mut r = Rng::new(5);
         let (n, p) = (200, 40);
         let x: Vec<f64> = (0..n * p).map(|_| r.normal()).collect();
         let m = Mat::<f64>::from_fn(p, p, |i, j| (0..n).map(|k| x[k * p + i] * x[k * p + j]).sum::<f64>());
         let rhs = Mat::<f64>::from_fn(p, 2, |i, j| (i * 3 + j) as f64 - 20.0);
-        let bits = |m: &Mat<f64>| -> Vec<u64> {
-            (0..m.ncols())
-                .flat_map(|j| (0..m.nrows()).map(move |i| (i, j)))
-                .map(|(i, j)| m[(i, j)].to_bits())
-                .collect()
+        // Largest difference relative to the largest entry of `want`.
+        let off = |got: &Mat<f64>, want: &Mat<f64>| -> f64 {
+            assert_eq!((got.nrows(), got.ncols()), (want.nrows(), want.ncols()));
+            let (mut diff, mut scale) = (0.0f64, 0.0f64);
+            for j in 0..want.ncols() {
+                for i in 0..want.nrows() {
+                    diff = diff.max((got[(i, j)] - want[(i, j)]).abs());
+                    scale = scale.max(want[(i, j)].abs());
+                }
+            }
+            diff / scale
         };
         let llt = m.llt(Side::Lower).expect("positive definite");
         let l = cholesky(&m).expect("positive definite");
-        assert_eq!(bits(&l), bits(&llt.L().to_owned()));
-        assert_eq!(bits(&cholesky_solve(&l, &rhs)), bits(&llt.solve(&rhs)));
-        assert_eq!(bits(&times(&m, &rhs)), bits(&(&m * &rhs)));
+        assert!(off(&l, &llt.L().to_owned()) <= 1e-12);
+        assert!(off(&cholesky_solve(&l, &rhs), &llt.solve(&rhs)) <= 1e-10);
+        assert!(off(&times(&m, &rhs), &(&m * &rhs)) <= 1e-12);
         let evd = m.self_adjoint_eigen(Side::Lower).expect("eigen");
         let (vals, u) = symmetric_eigen(&m, true).expect("eigen");
-        let want: Vec<u64> = (0..p).map(|k| evd.S()[k].to_bits()).collect();
-        assert_eq!(vals.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
-        assert_eq!(bits(&u.expect("vectors")), bits(&evd.U().to_owned()));
-        let only: Vec<u64> = symmetric_eigen(&m, false)
-            .expect("eigen")
-            .0
-            .iter()
-            .map(|v| v.to_bits())
-            .collect();
-        let high: Vec<u64> = m
-            .self_adjoint_eigenvalues(Side::Lower)
-            .unwrap()
-            .iter()
-            .map(|v| v.to_bits())
-            .collect();
-        assert_eq!(only, high);
+        let top = evd.S()[p - 1].abs();
+        for k in 0..p {
+            assert!((vals[k] - evd.S()[k]).abs() <= 1e-12 * top, "eigenvalue {k}");
+        }
+        // Eigenvectors agree up to sign (the eigenvalues of this Gram are distinct).
+        let u = u.expect("vectors");
+        let high_u = evd.U().to_owned();
+        for k in 0..p {
+            let dot: f64 = (0..p).map(|i| u[(i, k)] * high_u[(i, k)]).sum();
+            assert!((dot.abs() - 1.0).abs() <= 1e-8, "eigenvector {k}: {dot}");
+        }
+        let only = symmetric_eigen(&m, false).expect("eigen").0;
+        let high = m.self_adjoint_eigenvalues(Side::Lower).unwrap();
+        assert_eq!(only.len(), high.len());
+        for (a, b) in only.iter().zip(&high) {
+            assert!((a - b).abs() <= 1e-12 * top, "{a} vs {b}");
+        }
         // Not positive definite: refused, as faer's own factorisation refuses it.
         let neg = Mat::<f64>::from_fn(2, 2, |i, j| if i == j { -1.0 } else { 0.0 });
         assert!(cholesky(&neg).is_none() && neg.llt(Side::Lower).is_err());

@@ -8,6 +8,7 @@
 //! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use super::poly::Poly;
+use super::signals::Signals;
 use crate::simd::{F64x8, Isa, Kernel8};
 use rayon::prelude::*;
 
@@ -19,17 +20,20 @@ const TASK: usize = 64 * BLOCK;
 
 /// `v[i][t] = sum_j sum_k b[k][i nu + j] u[j][t - first - k]`, input samples
 /// outside the record counting as zero; `v[i]` has `u[0].len()` values.
-pub fn input_terms(poly: &Poly, u: &[&[f64]]) -> Vec<Vec<f64>> {
+pub fn input_terms(poly: &Poly, u: &[&[f64]]) -> Signals {
     input_terms_on(Isa::best(), poly, u)
 }
 
 /// [`input_terms`] on a chosen instruction set (every one gives the same bytes).
-pub fn input_terms_on(isa: Isa, poly: &Poly, u: &[&[f64]]) -> Vec<Vec<f64>> {
+pub fn input_terms_on(isa: Isa, poly: &Poly, u: &[&[f64]]) -> Signals {
     let (ny, nu, nb) = (poly.ny, poly.nu, poly.b.len());
     let n = u.first().map_or(0, |c| c.len());
     let rounded = n.next_multiple_of(BLOCK);
+    // As the nested vectors this replaced, a size past memory is a panic:
+    // models have a handful of outputs, and the record is already in memory.
+    let mut v = Signals::zeros(ny, n).expect("outputs x samples fit in memory");
     if nb == 0 || nu == 0 {
-        return vec![vec![0.0; n]; ny];
+        return v;
     }
     let first = poly.b_first_lag;
     // Zero padding so that every tap of every block reads inside the copy:
@@ -46,30 +50,27 @@ pub fn input_terms_on(isa: Isa, poly: &Poly, u: &[&[f64]]) -> Vec<Vec<f64>> {
         .collect();
     // Tap k of block sample t reads padded[start + t - k].
     let start = (front as i64 - first) as usize;
-    (0..ny)
-        .map(|i| {
-            // coef[j nb + k] multiplies input j at tap k.
-            let coef: Vec<f64> = (0..nu)
-                .flat_map(|j| poly.b.iter().map(move |bk| bk[i * nu + j]))
-                .collect();
-            let mut v = vec![0.0; rounded];
-            v.par_chunks_mut(TASK).enumerate().for_each(|(c, out)| {
-                isa.run8(Blocks {
-                    padded: &padded,
-                    coef: &coef,
-                    nb,
-                    start: start + c * TASK,
-                    out,
-                })
-            });
-            v.truncate(n);
-            v
-        })
-        .collect()
+    for (i, vi) in v.iter_mut().enumerate() {
+        // coef[j nb + k] multiplies input j at tap k.
+        let coef: Vec<f64> = (0..nu)
+            .flat_map(|j| poly.b.iter().map(move |bk| bk[i * nu + j]))
+            .collect();
+        vi.par_chunks_mut(TASK).enumerate().for_each(|(c, out)| {
+            isa.run8(Blocks {
+                padded: &padded,
+                coef: &coef,
+                nb,
+                start: start + c * TASK,
+                out,
+            })
+        });
+    }
+    v
 }
 
-/// One output's input terms over `out` (a whole number of blocks), whose
-/// first sample reads `padded[j][start - k]` at tap k.
+/// One output's input terms over `out`, whose first sample reads
+/// `padded[j][start - k]` at tap k. A short last block is computed whole
+/// (the padding covers it) and only its first samples kept.
 struct Blocks<'a> {
     padded: &'a [Vec<f64>],
     coef: &'a [f64],
@@ -90,7 +91,7 @@ impl Kernel8 for Blocks<'_> {
             start,
             out,
         } = self;
-        for (b, block) in out.chunks_exact_mut(BLOCK).enumerate() {
+        for (b, block) in out.chunks_mut(BLOCK).enumerate() {
             let t0 = start + b * BLOCK;
             let mut acc = [V::zero(); BLOCK / 8];
             for (p, cj) in padded.iter().zip(coef.chunks_exact(nb)) {
@@ -102,8 +103,16 @@ impl Kernel8 for Blocks<'_> {
                     }
                 }
             }
-            for (q, a) in acc.iter().enumerate() {
-                a.store(&mut block[8 * q..]);
+            if block.len() == BLOCK {
+                for (q, a) in acc.iter().enumerate() {
+                    a.store(&mut block[8 * q..]);
+                }
+            } else {
+                let mut whole = [0.0; BLOCK];
+                for (q, a) in acc.iter().enumerate() {
+                    a.store(&mut whole[8 * q..]);
+                }
+                block.copy_from_slice(&whole[..block.len()]);
             }
         }
     }
@@ -163,6 +172,7 @@ mod tests {
             let u: Vec<&[f64]> = data.iter().map(|c| c.as_slice()).collect();
             let want = naive(&p, &u);
             let plain = input_terms_on(Isa::Plain, &p, &u);
+            assert_eq!(plain.channels(), ny);
             for (w, g) in want.iter().zip(&plain) {
                 assert_eq!(w.len(), g.len());
                 for (a, b) in w.iter().zip(g) {

@@ -5,11 +5,11 @@
 //! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
 
 use super::input_terms::input_terms;
+use super::signals::Signals;
 use faer::diag::Diag;
 use faer::dyn_stack::{MemBuffer, MemStack};
 use faer::linalg::evd::{evd_real, evd_scratch, ComputeEigenvectors};
 use faer::Par;
-use rayon::prelude::*;
 
 /// Largest companion matrix of the stability check, outputs x na: its
 /// eigenvalues take seconds at this size (every load of the model checks
@@ -38,25 +38,25 @@ pub struct Poly {
 impl Poly {
     /// Free run from zero initial state over inputs `u[channel][t]`; input
     /// samples outside the record count as zero. Returns `y[channel][t]`.
-    pub fn simulate(&self, u: &[&[f64]]) -> Vec<Vec<f64>> {
+    pub fn simulate(&self, u: &[&[f64]]) -> Signals {
         self.run(u, None)
     }
 
     /// One-step-ahead prediction: past outputs are the measured `y`.
-    pub fn predict(&self, u: &[&[f64]], y: &[&[f64]]) -> Vec<Vec<f64>> {
+    pub fn predict(&self, u: &[&[f64]], y: &[&[f64]]) -> Signals {
         self.run(u, Some(y))
     }
 
     /// The input terms (vectorised along time, in parallel), then the output
     /// terms in time order: over the model's own outputs for a free run,
     /// over the `measured` ones for a prediction.
-    fn run(&self, u: &[&[f64]], measured: Option<&[&[f64]]>) -> Vec<Vec<f64>> {
+    fn run(&self, u: &[&[f64]], measured: Option<&[&[f64]]>) -> Signals {
         let mut y = input_terms(self, u);
         if self.a.is_empty() {
             return y;
         }
-        let (ny, n) = (self.ny, y.first().map_or(0, |c| c.len()));
-        let mut yt = time_major(&y, n);
+        let (ny, n) = (self.ny, y.len());
+        let mut yt = time_major(&y.slices(), n);
         let mt = measured.map(|m| time_major(m, n));
         for t in 0..n {
             for i in 0..ny {
@@ -160,16 +160,6 @@ impl Poly {
         };
         reach.saturating_add(decay)
     }
-
-    /// Runs the model over many independent records in parallel (rayon).
-    pub fn simulate_many(&self, runs: &[Vec<Vec<f64>>]) -> Vec<Vec<Vec<f64>>> {
-        runs.par_iter()
-            .map(|u| {
-                let r: Vec<&[f64]> = u.iter().map(|c| c.as_slice()).collect();
-                self.simulate(&r)
-            })
-            .collect()
-    }
 }
 
 /// Channels `c[channel][t]` as one time-major vector, so that each step's
@@ -194,10 +184,10 @@ mod tests {
         };
         let u = [1.0, 0.0, 0.0, 1.0];
         let y = p.simulate(&[&u]);
-        assert_eq!(y[0], vec![0.0, 2.0, 1.0, 0.5]);
+        assert_eq!(y[0], [0.0, 2.0, 1.0, 0.5]);
         let meas = [0.0, 10.0, 0.0, 0.0];
         let yp = p.predict(&[&u], &[&meas]);
-        assert_eq!(yp[0], vec![0.0, 2.0, 5.0, 0.0]);
+        assert_eq!(yp[0], [0.0, 2.0, 5.0, 0.0]);
         assert!((p.spectral_radius() - 0.5).abs() < 1e-12);
         assert_eq!(p.warm_up(), 1 + 7);
     }
@@ -253,7 +243,7 @@ mod tests {
                 for (g, w) in got.iter().flatten().zip(want.iter().flatten()) {
                     assert!((g - w).abs() <= 1e-9 * (1.0 + w.abs()), "{g} vs {w}");
                 }
-                assert_eq!(got.iter().map(|c| c.len()).collect::<Vec<_>>(), vec![n; ny]);
+                assert_eq!((got.channels(), got.len()), (ny, n));
             }
         }
     }
@@ -269,7 +259,7 @@ mod tests {
             b_first_lag: -1,
         };
         let u = [1.0, 2.0, 4.0, 8.0];
-        assert_eq!(p.simulate(&[&u])[0], vec![2.0, 3.0, 6.0, -4.0]);
+        assert_eq!(p.simulate(&[&u])[0], [2.0, 3.0, 6.0, -4.0]);
         let mut q = Poly {
             ny: 1,
             nu: 1,

@@ -32,7 +32,7 @@ mod tests;
 mod twin;
 
 pub use dispatch::{run_filters, run_filters_with};
-pub use plan::fits_loop_budget;
+pub use plan::{fits_loop_budget, OverLoopBudget};
 pub use reference::filter_ref;
 pub use twin::run_filters_twin;
 

@@ -1,4 +1,4 @@
-//! The filter bank's plan: everything that decides what each batch, job and
+//! The filter batch's plan: everything that decides what each batch, job and
 //! shader invocation does. Models are grouped (by direction, within the loop
 //! budget and one coefficient buffer together), each group gets a chunk
 //! length and a window; runs go through in windows, one batch per round, and
@@ -151,20 +151,37 @@ impl LoopDims {
             .max(self.correct())
     }
 
-    fn refusal(&self) -> String {
-        let passes = self.zero_state(self.na.max(1)).max(self.inputs()).max(self.correct());
-        format!(
-            "ny {}, nu {}, na {}, nb {} need {passes} loop passes in one shader invocation, over the budget of {LOOP_BUDGET}",
-            self.ny, self.nu, self.na, self.nb
-        )
+    fn refusal(&self) -> OverLoopBudget {
+        OverLoopBudget {
+            ny: self.ny,
+            nu: self.nu,
+            na: self.na,
+            nb: self.nb,
+            passes: self.zero_state(self.na.max(1)).max(self.inputs()).max(self.correct()),
+        }
     }
+}
+
+/// A model (or group of models) whose shader loops would pass the budget.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "ny {ny}, nu {nu}, na {na}, nb {nb} need {passes} loop passes in one shader invocation, over the budget of {}",
+    LOOP_BUDGET
+)]
+pub struct OverLoopBudget {
+    pub ny: u64,
+    pub nu: u64,
+    pub na: u64,
+    pub nb: u64,
+    /// Loop passes of the costliest entry point for one chunk of na samples.
+    pub passes: u64,
 }
 
 /// Whether the filter shader can run `model` within its loop budget (the
 /// per-invocation limit of software adapters, see [`LOOP_BUDGET`]); `Err`
-/// says why not. A bank's models are grouped so that each group fits, so a
-/// bank of admitted models always runs.
-pub fn fits_loop_budget(model: &PackedFilter) -> Result<(), String> {
+/// says why not. Models are grouped so that each group fits, so a batch of
+/// admitted models always runs.
+pub fn fits_loop_budget(model: &PackedFilter) -> Result<(), OverLoopBudget> {
     let dims = LoopDims::of(model);
     match dims.chunk_len(1) {
         Some(_) => Ok(()),

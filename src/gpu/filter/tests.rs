@@ -375,7 +375,7 @@ fn budget_refuses_models_the_shader_cannot_run() {
     let deep = stable_model(&mut rng, 3, 3, 120, 2, 1);
     let long_fir = stable_model(&mut rng, 3, 6, 0, 3000, -1500);
     for bad in [deep, long_fir] {
-        let why = fits_loop_budget(&bad).expect_err("over the budget");
+        let why = fits_loop_budget(&bad).expect_err("over the budget").to_string();
         assert!(why.contains("loop passes"), "{why}");
         let u = vec![0.0f32; 6 * 10];
         let run = RunInput {

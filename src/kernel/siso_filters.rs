@@ -1,5 +1,5 @@
-//! Filter banks on the CPU: many single-input single-output recurrences over
-//! many signals (the scipy `lfilter` workload), run eight at a time in
+//! Many single-input single-output recurrences over many signals on the CPU
+//! (the scipy `lfilter` workload), run eight at a time in
 //! interleaved lanes (one AVX-512 register, or two AVX2 ones) so that the
 //! vector units stay busy and the output recursion's latency is hidden
 //! behind independent lanes.
@@ -54,25 +54,25 @@ impl Siso {
 
 /// Applies `filters[p.0]` to `inputs[p.1]` for every pair; all filters share
 /// one shape (orders and first lag). Returns outputs in pair order.
-pub fn siso_bank(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)]) -> Vec<Vec<f64>> {
+pub fn filter_pairs(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)]) -> Vec<Vec<f64>> {
     let mut out: Vec<Vec<f64>> = pairs.iter().map(|p| output_buffer(inputs[p.1].len())).collect();
-    siso_bank_into(filters, inputs, pairs, &mut out);
+    filter_pairs_into(filters, inputs, pairs, &mut out);
     out
 }
 
-/// [`siso_bank`] into caller-owned `outputs` (one per pair), each replaced
+/// [`filter_pairs`] into caller-owned `outputs` (one per pair), each replaced
 /// by its input's filtered values. Buffers kept from an earlier call of the
 /// same sizes, as chunked callers do, need no allocation and no page faults,
 /// which for fresh outputs cost about as much as the filtering.
-pub fn siso_bank_into(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
-    siso_bank_on(Isa::best(), filters, inputs, pairs, outputs)
+pub fn filter_pairs_into(filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
+    filter_pairs_on(Isa::best(), filters, inputs, pairs, outputs)
 }
 
-/// [`siso_bank_into`] on a chosen instruction set. Outputs are filled by
+/// [`filter_pairs_into`] on a chosen instruction set. Outputs are filled by
 /// appending, chunk after chunk, in the thread that filters them: no pass
 /// zeroes them first, and the first touches of fresh memory are spread over
 /// the threads.
-fn siso_bank_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
+fn filter_pairs_on(isa: Isa, filters: &[Siso], inputs: &[&[f64]], pairs: &[(usize, usize)], outputs: &mut [Vec<f64>]) {
     assert_eq!(outputs.len(), pairs.len(), "one output per pair");
     pairs
         .par_chunks(LANES)
@@ -315,16 +315,16 @@ mod tests {
             let data: Vec<Vec<f64>> = (0..4).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
             let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
             let pairs: Vec<(usize, usize)> = (0..5).flat_map(|m| (0..4).map(move |i| (m, i))).collect();
-            let bank = |isa| {
+            let run = |isa| {
                 let mut out = vec![Vec::new(); pairs.len()];
-                siso_bank_on(isa, &filters, &inputs, &pairs, &mut out);
+                filter_pairs_on(isa, &filters, &inputs, &pairs, &mut out);
                 out
             };
-            let out = bank(Isa::Plain);
+            let out = run(Isa::Plain);
             assert_eq!(out.len(), 20);
             let bits = |v: &Vec<Vec<f64>>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
             for isa in Isa::available() {
-                assert_eq!(bits(&bank(isa)), bits(&out), "{isa:?}");
+                assert_eq!(bits(&run(isa)), bits(&out), "{isa:?}");
             }
             for (o, p) in out.iter().zip(&pairs) {
                 let want = filters[p.0].filter(inputs[p.1]);
@@ -351,10 +351,10 @@ mod tests {
             .collect();
         let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
         let pairs: Vec<(usize, usize)> = (0..18).map(|k| (k % 9, k)).collect();
-        let want = siso_bank(&filters, &inputs, &pairs);
+        let want = filter_pairs(&filters, &inputs, &pairs);
         let mut out: Vec<Vec<f64>> = (0..18).map(|k| vec![f64::NAN; 40 * k]).collect();
         for _ in 0..2 {
-            siso_bank_into(&filters, &inputs, &pairs, &mut out);
+            filter_pairs_into(&filters, &inputs, &pairs, &mut out);
             assert_eq!(out.len(), want.len());
             for (o, w) in out.iter().zip(&want) {
                 assert_eq!(o.len(), w.len());
@@ -364,10 +364,10 @@ mod tests {
         assert!(want.iter().flatten().all(|v| v.is_finite()));
         // Shorter inputs into the same buffers: no stale tail survives.
         let short: Vec<&[f64]> = inputs.iter().map(|u| &u[..50]).collect();
-        siso_bank_into(&filters, &short, &pairs, &mut out);
+        filter_pairs_into(&filters, &short, &pairs, &mut out);
         let bits = |v: &Vec<Vec<f64>>| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert!(out.iter().all(|o| o.len() == 50));
-        assert_eq!(bits(&out), bits(&siso_bank(&filters, &short, &pairs)));
+        assert_eq!(bits(&out), bits(&filter_pairs(&filters, &short, &pairs)));
     }
 
     #[test]
