@@ -282,8 +282,8 @@ mod tests {
         let evd = m.self_adjoint_eigen(Side::Lower).expect("eigen");
         let (vals, u) = symmetric_eigen(&m, true).expect("eigen");
         let top = evd.S()[p - 1].abs();
-        for k in 0..p {
-            assert!((vals[k] - evd.S()[k]).abs() <= 1e-12 * top, "eigenvalue {k}");
+        for (k, v) in vals.iter().enumerate() {
+            assert!((v - evd.S()[k]).abs() <= 1e-12 * top, "eigenvalue {k}");
         }
         // Eigenvectors agree up to sign (the eigenvalues of this Gram are distinct).
         let u = u.expect("vectors");
