@@ -41,13 +41,17 @@ impl DeviceRequest {
 }
 
 impl std::str::FromStr for DeviceRequest {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = crate::data::UnknownName;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s {
             "auto" => Ok(DeviceRequest::Auto),
             "cpu" => Ok(DeviceRequest::Cpu),
             "gpu" => Ok(DeviceRequest::Gpu),
-            _ => Err(format!("unknown device `{s}` (known: {})", Self::NAMES.join(", "))),
+            _ => Err(crate::data::UnknownName {
+                what: "device",
+                given: s.to_string(),
+                known: &Self::NAMES,
+            }),
         }
     }
 }
