@@ -182,7 +182,7 @@ mod tests {
     fn device_names_parse() {
         let parsed: Vec<DeviceRequest> = DeviceRequest::NAMES.iter().map(|n| n.parse().unwrap()).collect();
         assert_eq!(parsed, [DeviceRequest::Auto, DeviceRequest::Cpu, DeviceRequest::Gpu]);
-        let e = "tpu".parse::<DeviceRequest>().unwrap_err();
-        assert!(e.contains("auto, cpu, gpu"), "{e}");
+        let e = "tpu".parse::<DeviceRequest>().unwrap_err().to_string();
+        assert_eq!(e, "unknown device `tpu` (known: auto, cpu, gpu)");
     }
 }

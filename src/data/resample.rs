@@ -97,9 +97,92 @@ pub fn interp(xs: &[f64], ys: &[f64], x: f64) -> f64 {
     ys[j - 1] + f * (ys[j] - ys[j - 1])
 }
 
+/// Where each of a list of points falls among the knots `xs` (non-decreasing),
+/// found once so that several channels sampled at `xs` are interpolated at
+/// the same points without searching again: [`Interpolation::apply`] gives
+/// exactly [`interp`]'s values, channel by channel.
+pub struct Interpolation {
+    steps: Vec<Step>,
+}
+
+#[derive(Clone, Copy)]
+enum Step {
+    /// Outside the knots.
+    Outside,
+    /// The value of knot `j`.
+    Knot(usize),
+    /// Between knots `j - 1` and `j`, fraction `f` of the way.
+    Between(usize, f64),
+}
+
+impl Interpolation {
+    /// The steps of `points` among `xs`. Points in increasing order (the
+    /// usual case: a grid) search only from the last point's knot on.
+    pub fn new(xs: &[f64], points: impl IntoIterator<Item = f64>) -> Self {
+        let n = xs.len();
+        let mut from = 0usize;
+        let mut last = f64::NEG_INFINITY;
+        let steps = points
+            .into_iter()
+            .map(|x| {
+                if n == 0 || x < xs[0] || x > xs[n - 1] {
+                    return Step::Outside;
+                }
+                // `partition_point` over the whole of `xs`, started later
+                // when the points increase (the knots before `from` are all
+                // <= the last point, hence <= this one); a NaN point searches
+                // all of `xs`, as `interp` does.
+                if x.is_nan() || x < last {
+                    from = 0;
+                }
+                last = x;
+                let j = from + xs[from..].partition_point(|v| *v <= x);
+                from = j.saturating_sub(1);
+                if j == 0 {
+                    Step::Knot(0)
+                } else if j >= n {
+                    Step::Knot(n - 1)
+                } else if xs[j] <= xs[j - 1] {
+                    Step::Knot(j)
+                } else {
+                    Step::Between(j, (x - xs[j - 1]) / (xs[j] - xs[j - 1]))
+                }
+            })
+            .collect();
+        Interpolation { steps }
+    }
+
+    /// The channel `ys` (one value per knot) at the points.
+    pub fn apply(&self, ys: &[f64]) -> Vec<f64> {
+        self.steps
+            .iter()
+            .map(|s| match *s {
+                Step::Outside => f64::NAN,
+                Step::Knot(j) => ys[j],
+                Step::Between(j, f) => ys[j - 1] + f * (ys[j] - ys[j - 1]),
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The shared steps give `interp`'s bits, on knots with stops (repeated
+    /// positions), points outside, points on knots and points out of order.
+    #[test]
+    fn interpolation_steps_give_interps_values() {
+        let xs = [0.0, 0.5, 0.5, 0.5, 1.25, 2.0, 2.0, 3.0];
+        let ys = [1.0, -2.0, 4.0, 0.25, 3.0, f64::NAN, 7.0, -1.5];
+        let mut points: Vec<f64> = (-4..=34).map(|k| k as f64 * 0.1).collect();
+        points.extend([0.5, 2.0, 3.0, 0.0, 1.3, -0.0, f64::NAN, 0.7, 2.5]);
+        let shared = Interpolation::new(&xs, points.iter().copied()).apply(&ys);
+        for (x, got) in points.iter().zip(&shared) {
+            assert_eq!(got.to_bits(), interp(&xs, &ys, *x).to_bits(), "at {x}");
+        }
+        assert!(Interpolation::new(&[], [0.0]).apply(&[])[0].is_nan());
+    }
 
     #[test]
     fn decimation_keeps_slow_sine_and_removes_fast_one() {

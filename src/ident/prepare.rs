@@ -11,7 +11,7 @@ use super::grid::Grid;
 use super::limits::{memory_limit_bytes, order_flags, solve_memory, MemoryEstimate};
 use super::model::TargetBand;
 use super::IdentError;
-use crate::data::resample::{interp, resample};
+use crate::data::resample::{resample, Interpolation};
 use crate::data::Recording;
 use crate::kernel::Signals;
 use rayon::prelude::*;
@@ -174,7 +174,8 @@ fn on_distance_grid(
     let n = (end / step_m + 1e-9).floor() as usize + 1;
     // The last point may overshoot the end by rounding: it is the end.
     let grid: Vec<f64> = (0..n).map(|k| (k as f64 * step_m).min(end)).collect();
-    let at = |v: &[f64]| -> Vec<f64> { grid.iter().map(|g| interp(&run, v, *g)).collect() };
+    let steps = Interpolation::new(&run, grid);
+    let at = |v: &[f64]| steps.apply(v);
     Ok(Prepared {
         t: at(&rec.t),
         x: at(&rec.x),
@@ -193,18 +194,13 @@ pub fn band_in_distance(x: &[f64], v: &[f64], lo: f64, hi: f64) -> Vec<f64> {
         return vec![0.0; v.len()];
     }
     let n = ((x[x.len() - 1] - x[0]) / DX).floor() as usize + 1;
-    let grid: Vec<f64> = (0..n).map(|k| interp(x, v, x[0] + k as f64 * DX)).collect();
+    let grid = Interpolation::new(x, (0..n).map(|k| x[0] + k as f64 * DX)).apply(v);
     let f = crate::track::bands::band_pass(&grid, DX, lo, hi);
     let gx: Vec<f64> = (0..n).map(|k| x[0] + k as f64 * DX).collect();
-    x.iter()
-        .map(|xi| {
-            let r = interp(&gx, &f, *xi);
-            if r.is_nan() {
-                f[n - 1]
-            } else {
-                r
-            }
-        })
+    Interpolation::new(&gx, x.iter().copied())
+        .apply(&f)
+        .into_iter()
+        .map(|r| if r.is_nan() { f[n - 1] } else { r })
         .collect()
 }
 

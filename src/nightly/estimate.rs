@@ -183,7 +183,7 @@ fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &Nightly
         .collect();
     let mut needed = BTreeSet::new();
     for w in bank.weights(mass, &rec.speed, p.zone_mps).into_iter().flatten() {
-        needed.extend(w.into_iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| c));
+        needed.extend(w.iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| *c));
     }
     if needed.is_empty() {
         return Err(format!(
@@ -240,10 +240,11 @@ fn combine(
     let mut share: BTreeMap<usize, f64> = BTreeMap::new();
     let mut not_finite: BTreeMap<usize, usize> = BTreeMap::new();
     let mut used = 0usize;
+    let blender = bank.bank.blender(mass, p.zone_mps);
     for k in 0..n {
         let i = (((first.t[k] - t0) * fs).round().max(0.0) as usize).min(pr.rec.len() - 1);
         let v = first.speed[k];
-        let w: Weights = bank.bank.blend(mass, v, p.zone_mps);
+        let w: Weights = blender.as_ref().and_then(|b| b.at(v));
         let reason = match (pr.fault[i], &w) {
             (Some(r), _) => Some(r),
             _ if v < floor => Some(Reason::LowSpeed),
@@ -265,7 +266,7 @@ fn combine(
         let mut acc = PerFused::<f64>::default();
         let mut ok = true;
         let mut finite = true;
-        for (cell, wt) in &w {
+        for (cell, wt) in w.iter() {
             if *wt <= 0.0 {
                 continue;
             }
@@ -293,7 +294,7 @@ fn combine(
         for (column, a) in values.as_mut().zip(acc).into_array() {
             column[k] = a;
         }
-        for (cell, wt) in &w {
+        for (cell, wt) in w.iter() {
             *share.entry(*cell).or_default() += wt;
         }
         used += 1;

@@ -135,7 +135,7 @@ pub struct LoadedBank {
 }
 
 /// Per-sample blend: cells and weights summing to 1; `None` outside the bank.
-pub type Weights = Option<Vec<(usize, f64)>>;
+pub type Weights = Option<crate::uncertainty::bank::Blend>;
 
 impl LoadedBank {
     /// Reads `DIR/bank.json` and every model it names, or, when `path` is a
@@ -218,7 +218,10 @@ impl LoadedBank {
 
     /// Blend weights at each speed sample (`zone_mps` wide blending zones).
     pub fn weights(&self, mass_kg: f64, speed: &[f64], zone_mps: f64) -> Vec<Weights> {
-        speed.iter().map(|v| self.bank.blend(mass_kg, *v, zone_mps)).collect()
+        match self.bank.blender(mass_kg, zone_mps) {
+            Some(b) => speed.iter().map(|v| b.at(*v)).collect(),
+            None => vec![None; speed.len()],
+        }
     }
 }
 

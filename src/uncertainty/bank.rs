@@ -352,17 +352,50 @@ impl Bank {
     /// narrowed where a neighbouring cell is shorter than it, so zones never
     /// overlap. Mass is not blended: it is constant during a run. `None`
     /// outside the bank; `zone_mps <= 0` gives hard switching.
-    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64) -> Option<Vec<(usize, f64)>> {
+    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64) -> Option<Blend> {
+        self.blender(mass_kg, zone_mps)?.at(speed_mps)
+    }
+
+    /// [`Bank::blend`] for one mass, its row of cells found once: a run has
+    /// one mass and a weight per sample.
+    pub fn blender(&self, mass_kg: f64, zone_mps: f64) -> Option<Blender<'_>> {
         let rows = self.rows();
         let row = Self::row_of(&rows, mass_kg)?;
-        let p = self.pos_in_row(row, speed_mps)?;
-        let cell = |q: usize| &self.cells[row.cells[q]];
+        Some(Blender {
+            bank: self,
+            row: Row {
+                lo: row.lo,
+                hi: row.hi,
+                cells: row.cells.clone(),
+            },
+            zone_mps,
+        })
+    }
+}
+
+/// The blending weights of one mass row of a [`Bank`] ([`Bank::blender`]).
+pub struct Blender<'a> {
+    bank: &'a Bank,
+    row: Row,
+    zone_mps: f64,
+}
+
+impl Blender<'_> {
+    /// The weights at `speed_mps` ([`Bank::blend`]); `None` outside the row.
+    pub fn at(&self, speed_mps: f64) -> Option<Blend> {
+        let (row, cells) = (&self.row, &self.bank.cells);
+        let p = self.bank.pos_in_row(row, speed_mps)?;
+        let cell = |q: usize| &cells[row.cells[q]];
         let width = |q: usize| cell(q).speed_mps[1] - cell(q).speed_mps[0];
-        let half = |lower: usize| (0.5 * zone_mps).min(0.5 * width(lower)).min(0.5 * width(lower + 1));
+        let half = |lower: usize| {
+            (0.5 * self.zone_mps)
+                .min(0.5 * width(lower))
+                .min(0.5 * width(lower + 1))
+        };
         // Mix of the pair (lower, lower + 1) around their border b.
         let mix = |lower: usize, b: f64, h: f64| {
             let up = (speed_mps - (b - h)) / (2.0 * h);
-            vec![(row.cells[lower], 1.0 - up), (row.cells[lower + 1], up)]
+            Blend::two((row.cells[lower], 1.0 - up), (row.cells[lower + 1], up))
         };
         if p > 0 {
             let b = cell(p).speed_mps[0];
@@ -378,7 +411,36 @@ impl Bank {
                 return Some(mix(p, b, h));
             }
         }
-        Some(vec![(row.cells[p], 1.0)])
+        Some(Blend::one(row.cells[p]))
+    }
+}
+
+/// One or two `(cell, weight)` pairs, weights summing to 1, held inline:
+/// the nightly job asks for them at every sample. Reads as a slice.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Blend {
+    pairs: [(usize, f64); 2],
+    len: usize,
+}
+
+impl Blend {
+    fn one(cell: usize) -> Blend {
+        Blend {
+            pairs: [(cell, 1.0), (0, 0.0)],
+            len: 1,
+        }
+    }
+
+    fn two(a: (usize, f64), b: (usize, f64)) -> Blend {
+        Blend { pairs: [a, b], len: 2 }
+    }
+}
+
+impl std::ops::Deref for Blend {
+    type Target = [(usize, f64)];
+
+    fn deref(&self) -> &[(usize, f64)] {
+        &self.pairs[..self.len]
     }
 }
 

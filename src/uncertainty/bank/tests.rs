@@ -160,8 +160,8 @@ fn blend_weights_sum_to_one_and_are_continuous() {
     let k = bank.select(60_000.0, 30.0).unwrap();
     let mid = 0.5 * (bank.cells[k].speed_mps[0] + bank.cells[k].speed_mps[1]);
     assert_eq!(
-        bank.blend(60_000.0, mid, zone).unwrap(),
-        vec![(bank.select(60_000.0, mid).unwrap(), 1.0)]
+        *bank.blend(60_000.0, mid, zone).unwrap(),
+        [(bank.select(60_000.0, mid).unwrap(), 1.0)]
     );
     let b = bank.cells[k].speed_mps[0];
     if b > 0.0 {
