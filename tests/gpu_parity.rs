@@ -150,27 +150,22 @@ fn model_filters_agree() {
 /// 1e-4 relative and the validation estimates to 1e-3 of their RMS.
 #[test]
 fn thesis_scenario_fit_agrees() {
-    use fleetgeom::ident::{fit, thesis_inputs, thesis_outputs, FitConfig, TargetBand};
+    use fleetgeom::ident::{fit, FitConfig};
     use fleetgeom::sim::scenario::{simulate_runs, Scenario};
     let Some(g) = gpu() else { return };
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios/thesis.toml");
     let scenario = Scenario::load(&path).unwrap();
     let recs = simulate_runs(&scenario, &|_| true, &fleetgeom::batch::NoProgress).unwrap();
+    // The thesis's ARX(10, 10, 1) on its inputs and outputs (the defaults),
+    // reversed, on the scenario's training window at 20 Hz.
     let cfg = FitConfig {
-        structure: Structure::arx_scalar(3, 3, 10, 10, 1),
-        inputs: thesis_inputs(),
-        outputs: thesis_outputs(),
         reverse: true,
         from_m: Some(300.0),
         to_m: Some(8300.0),
         rate_hz: Some(20.0),
-        step_m: None,
-        target_band: TargetBand::Raw,
-        ridge: 0.0,
-        detrend: false,
-        stabilise: false,
-        lpv_orders: None,
+        ..FitConfig::default()
     };
+    assert_eq!(cfg.structure, Structure::arx_scalar(3, 3, 10, 10, 1));
     let cpu = fit(&recs, &cfg, &CpuBackend).unwrap();
     let gpu = fit(&recs, &cfg, g.as_ref()).unwrap();
     let (fc, fg) = (cpu.poly(), gpu.poly());
