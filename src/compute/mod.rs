@@ -24,7 +24,8 @@ use crate::kernel::Signals;
 use rayon::prelude::*;
 
 /// What the user asked for with `--device`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum DeviceRequest {
     /// A real GPU when one exists, otherwise the CPU (a software adapter is
     /// slower than rayon, so it is never picked automatically).
@@ -43,16 +44,7 @@ impl DeviceRequest {
 impl std::str::FromStr for DeviceRequest {
     type Err = crate::data::UnknownName;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "auto" => Ok(DeviceRequest::Auto),
-            "cpu" => Ok(DeviceRequest::Cpu),
-            "gpu" => Ok(DeviceRequest::Gpu),
-            _ => Err(crate::data::UnknownName {
-                what: "device",
-                given: s.to_string(),
-                known: &Self::NAMES,
-            }),
-        }
+        crate::data::parse_name("device", s, &Self::NAMES)
     }
 }
 

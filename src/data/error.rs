@@ -14,6 +14,23 @@ pub struct UnknownName {
     pub known: &'static [&'static str],
 }
 
+/// `given` as the named enum `T`, read by its serde names (which `known`,
+/// the enum's `NAMES`, lists for the message): the names have one
+/// definition, the enum's serde attributes.
+pub fn parse_name<T: serde::de::DeserializeOwned>(
+    what: &'static str,
+    given: &str,
+    known: &'static [&'static str],
+) -> Result<T, UnknownName> {
+    use serde::de::IntoDeserializer;
+    let de: serde::de::value::StrDeserializer<'_, serde::de::value::Error> = given.into_deserializer();
+    T::deserialize(de).map_err(|_| UnknownName {
+        what,
+        given: given.to_string(),
+        known,
+    })
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     #[error("{path}: {source}")]

@@ -11,7 +11,7 @@ pub mod resample;
 pub mod table;
 mod track_file;
 
-pub use error::{DataError, UnknownName};
+pub use error::{parse_name, DataError, UnknownName};
 pub use fleet::{fleet_path, scan_fleet, write_to_fleet, FleetEntry, FleetFilter, FleetScan};
 pub use recording::{Recording, RecordingMeta, SensorPosition, Track, Truth};
 pub use recording_file::{read_recording, write_recording, Projection, REQUIRED_ACC, TRUTH_COLUMNS};

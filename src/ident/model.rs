@@ -57,16 +57,7 @@ impl TargetBand {
 impl std::str::FromStr for TargetBand {
     type Err = UnknownName;
     fn from_str(s: &str) -> Result<Self, UnknownName> {
-        match s {
-            "raw" => Ok(TargetBand::Raw),
-            "d1" => Ok(TargetBand::D1),
-            "d1d2" => Ok(TargetBand::D1d2),
-            _ => Err(UnknownName {
-                what: "target band",
-                given: s.to_string(),
-                known: &Self::NAMES,
-            }),
-        }
+        crate::data::parse_name("target band", s, &Self::NAMES)
     }
 }
 

@@ -14,9 +14,9 @@ use super::structure::Structure;
 use super::IdentError;
 use crate::compute::CpuBackend;
 use crate::kernel::LagGram;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Criterion {
     /// Lowest one-step loss on the validation segments.
@@ -39,17 +39,7 @@ impl Criterion {
 impl std::str::FromStr for Criterion {
     type Err = crate::data::UnknownName;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "validation" => Ok(Criterion::Validation),
-            "aic" => Ok(Criterion::Aic),
-            "mdl" => Ok(Criterion::Mdl),
-            "saturation" => Ok(Criterion::Saturation),
-            _ => Err(crate::data::UnknownName {
-                what: "criterion",
-                given: s.to_string(),
-                known: &Self::NAMES,
-            }),
-        }
+        crate::data::parse_name("criterion", s, &Self::NAMES)
     }
 }
 
@@ -281,4 +271,32 @@ fn extract(g: &LagGram, d: &super::structure::Design) -> (Vec<f64>, Vec<f64>, f6
         .collect();
     let b = idx.iter().map(|r| g.g[r * dim + ti]).collect();
     (a, b, g.g[ti * dim + ti])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ident::TargetBand;
+
+    /// Every listed name reads back as the variant that writes it, and a
+    /// wrong one is refused with the list: `NAMES` and the serde names agree.
+    #[test]
+    fn flag_names_are_the_serde_names() {
+        for n in Criterion::NAMES {
+            let c: Criterion = n.parse().unwrap();
+            assert_eq!(serde_json::to_string(&c).unwrap(), format!("\"{n}\""));
+        }
+        for n in TargetBand::NAMES {
+            let t: TargetBand = n.parse().unwrap();
+            assert_eq!(serde_json::to_string(&t).unwrap(), format!("\"{n}\""));
+        }
+        assert_eq!(
+            "bic".parse::<Criterion>().unwrap_err().to_string(),
+            "unknown criterion `bic` (known: validation, aic, mdl, saturation)"
+        );
+        assert_eq!(
+            "d3".parse::<TargetBand>().unwrap_err().to_string(),
+            "unknown target band `d3` (known: raw, d1, d1d2)"
+        );
+    }
 }
