@@ -5,8 +5,8 @@
 //! Layer: workflows (nightly). May import the analysis layer and the data
 //! types; nothing above.
 
-use super::chainage::{align, d1_profile, to_grid, Correction, GridProfile};
-use super::fusion::{fuse, Sums};
+use super::chainage::{align, d1_profile, regrid, to_grid, Correction, GridProfile};
+use super::fusion::{run_sigmas, Sums};
 use super::{NightlyParams, RunResult};
 use rayon::prelude::*;
 
@@ -15,6 +15,12 @@ use rayon::prelude::*;
 /// then, `iterations` times, each run is aligned to the weighted mean of the
 /// others. Corrections are kept centred (mean offset and scale zero): the
 /// fleet's positioning is taken as right on average.
+///
+/// Each run's D1 profile is band-passed once, on the uncorrected grid; a
+/// round moves it with the run's correction (`chainage::regrid`), and the
+/// others' reference is the weighted mean of their moved D1 profiles (the
+/// band-pass is linear, so this is the D1 of their weighted mean wherever
+/// the same runs cover a stretch).
 pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> (Vec<Correction>, Vec<GridProfile>) {
     let dx = p.dx_m;
     let grid = |corr: &[Correction]| -> Vec<GridProfile> {
@@ -28,18 +34,18 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
     if runs.len() < 2 {
         return (corr, profiles);
     }
+    let d1: Vec<GridProfile> = profiles.par_iter().map(|g| d1_profile(g, dx)).collect();
     let coverage = |g: &GridProfile| g.values[0].iter().filter(|v| v.is_finite()).count();
     let anchor = (0..runs.len())
         .max_by_key(|&i| (coverage(&profiles[i]), std::cmp::Reverse(i)))
         .unwrap_or(0);
-    let reference = d1_profile(&profiles[anchor], dx);
     let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
         .into_par_iter()
         .map(|i| {
             if i == anchor {
                 Some((0.0, 0.0))
             } else {
-                align(&d1_profile(&profiles[i], dx), &reference, dx, pivot, &p.align)
+                align(&d1[i], &d1[anchor], dx, pivot, &p.align)
             }
         })
         .collect();
@@ -47,15 +53,21 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
     profiles = grid(&corr);
     for _ in 0..p.iterations {
         let refs: Vec<&GridProfile> = profiles.iter().collect();
-        let (_, sigma) = fuse(&refs, &p.fusion);
-        let sums = Sums::new(&refs, &sigma, &p.fusion);
+        let sigma = run_sigmas(&refs, &p.fusion);
+        let moved_d1: Vec<GridProfile> = d1
+            .par_iter()
+            .zip(&corr)
+            .map(|(g, c)| regrid(g, c, dx, p.max_gap_m))
+            .collect();
+        let d1_refs: Vec<&GridProfile> = moved_d1.iter().collect();
+        let sums = Sums::new(&d1_refs, &sigma, &p.fusion);
         let margin = (p.align.search_m / dx).ceil() as i64 + 1;
         let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
             .into_par_iter()
             .map(|i| {
-                let r = &profiles[i];
+                let r = &moved_d1[i];
                 let others = sums.without(r, &sigma[i], &p.fusion, r.k0 - margin, r.k0 + r.len() as i64 + margin);
-                align(&d1_profile(r, dx), &d1_profile(&others, dx), dx, pivot, &p.align)
+                align(r, &others, dx, pivot, &p.align)
             })
             .collect();
         let before = corr.clone();

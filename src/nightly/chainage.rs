@@ -136,6 +136,14 @@ pub fn d1_profile(p: &GridProfile, dx: f64) -> GridProfile {
     }
 }
 
+/// A profile on the uncorrected grid moved by `corr`: its points are taken
+/// as samples at their grid chainage and resampled onto the grid as
+/// [`to_grid`] does.
+pub fn regrid(p: &GridProfile, corr: &Correction, dx: f64, max_gap_m: f64) -> GridProfile {
+    let pos: Vec<f64> = (0..p.len()).map(|i| (p.k0 + i as i64) as f64 * dx).collect();
+    to_grid(&pos, &p.values, corr, dx, max_gap_m)
+}
+
 /// Alignment settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct AlignConfig {
@@ -273,14 +281,21 @@ impl Correlator {
     }
 }
 
-/// Best lag (in samples, sub-sample by a parabola through the peak and its
-/// neighbours) and the peak correlation.
-fn peak(corr: &[f64], max_lag: i64) -> Option<(f64, f64)> {
-    let (i, &best) = corr
-        .iter()
+/// Index of the largest finite value (the last of equals).
+fn best_index(corr: &[f64]) -> Option<usize> {
+    corr.iter()
         .enumerate()
         .filter(|(_, v)| v.is_finite())
-        .max_by(|a, b| a.1.total_cmp(b.1))?;
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| i)
+}
+
+/// Best lag (in samples, sub-sample by a parabola through the peak and its
+/// neighbours) and the peak correlation; `corr[i]` is the correlation at lag
+/// `i - max_lag`.
+fn peak(corr: &[f64], max_lag: i64) -> Option<(f64, f64)> {
+    let i = best_index(corr)?;
+    let best = corr[i];
     let mut frac = 0.0;
     if i > 0 && i + 1 < corr.len() && corr[i - 1].is_finite() && corr[i + 1].is_finite() {
         let (a, b, c) = (corr[i - 1], best, corr[i + 1]);
@@ -292,9 +307,96 @@ fn peak(corr: &[f64], max_lag: i64) -> Option<(f64, f64)> {
     Some((i as f64 - max_lag as f64 + frac, best))
 }
 
+/// Spacing of the coarse grid the lag search runs on, m. D1 holds
+/// wavelengths of 3 m and more (its transition reaches down to about
+/// 2.5 m), below the coarse grid's Nyquist wavelength of 2 m, so taking
+/// every q-th point keeps the band unaliased.
+const COARSE_DX_M: f64 = 1.0;
+
+/// Every `q`-th grid point of `p` (those with `k` a multiple of `q`), as a
+/// profile on the grid of spacing `q dx`.
+fn decimate(p: &GridProfile, q: i64) -> GridProfile {
+    let k0 = p.k0.div_euclid(q) + i64::from(p.k0.rem_euclid(q) != 0);
+    let first = (k0 * q - p.k0) as usize;
+    GridProfile {
+        k0,
+        values: p
+            .values
+            .iter()
+            .map(|c| c.iter().skip(first).step_by(q as usize).copied().collect())
+            .collect(),
+    }
+}
+
+/// Normalised correlation of `run` on grid indices `lo..hi` against
+/// `reference` shifted by `lag`, over the points where both have a value
+/// (the definition [`Correlator::correlation`] computes for all lags at
+/// once); NaN without a point in common.
+fn correlation_at(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, lag: i64) -> f64 {
+    // the run's indices whose shifted partner lies inside the reference
+    let a = lo.max(reference.k0 - lag);
+    let b = hi.min(reference.k0 + reference.len() as i64 - lag);
+    let (mut num, mut ea, mut eb) = (0.0, 0.0, 0.0);
+    if a < b {
+        let (ra, rb) = ((a - run.k0) as usize, (b - run.k0) as usize);
+        let fa = (a + lag - reference.k0) as usize;
+        for (x, y) in run.values.iter().zip(&reference.values) {
+            for (u, v) in x[ra..rb].iter().zip(&y[fa..fa + (rb - ra)]) {
+                if u.is_finite() && v.is_finite() {
+                    num += u * v;
+                    ea += u * u;
+                    eb += v * v;
+                }
+            }
+        }
+    }
+    if ea > 0.0 && eb > 0.0 {
+        num / (ea * eb).sqrt()
+    } else {
+        f64::NAN
+    }
+}
+
+/// The best lag of window `lo..hi` on the full grid, starting from `guess`
+/// (samples): the normalised correlation is computed lag by lag around the
+/// guess and the search walks uphill until the best lag has a lower lag on
+/// either side or sits on the bound. Returns the sub-sample lag and its
+/// peak correlation, as [`peak`] does over all lags.
+fn refine(
+    run: &GridProfile,
+    reference: &GridProfile,
+    lo: i64,
+    hi: i64,
+    guess: i64,
+    step: i64,
+    max_lag: i64,
+) -> Option<(f64, f64)> {
+    let (mut a, mut b) = ((guess - step).max(-max_lag), (guess + step).min(max_lag));
+    let mut corr: Vec<f64> = (a..=b).map(|l| correlation_at(run, reference, lo, hi, l)).collect();
+    loop {
+        let i = best_index(&corr)? as i64;
+        if i == 0 && a > -max_lag {
+            let na = (a - step).max(-max_lag);
+            let mut head: Vec<f64> = (na..a).map(|l| correlation_at(run, reference, lo, hi, l)).collect();
+            head.extend_from_slice(&corr);
+            corr = head;
+            a = na;
+        } else if i == b - a && b < max_lag {
+            let nb = (b + step).min(max_lag);
+            corr.extend((b + 1..=nb).map(|l| correlation_at(run, reference, lo, hi, l)));
+            b = nb;
+        } else {
+            // corr[j] is the lag a + j
+            return peak(&corr, -a);
+        }
+    }
+}
+
 /// The correction that moves `run` (D1, already on the grid) onto
 /// `reference` (D1): `(offset_m, scale)` about `pivot_m`, or `None` when no
-/// window correlates well enough.
+/// window correlates well enough. Each window's lag is searched over the
+/// whole range on a coarse grid (every q-th point, by FFT) and then refined
+/// on the full grid around the coarse peak ([`refine`]).
 pub fn align(
     run: &GridProfile,
     reference: &GridProfile,
@@ -309,16 +411,28 @@ pub fn align(
     let max_lag = (cfg.search_m / dx).round() as i64;
     let win = ((cfg.window_m / dx).round() as i64).clamp(1, n);
     let windows = (n / win).max(1);
+    let q = ((COARSE_DX_M / dx).floor() as i64).max(1);
+    let (coarse_run, coarse_ref) = (decimate(run, q), decimate(reference, q));
+    let coarse_lag = (max_lag + q - 1) / q;
     // (centre m, lag m, weight)
     let mut pts: Vec<(f64, f64, f64)> = Vec::new();
     let mut correlator = Correlator::new();
     for w in 0..windows {
         let lo = run.k0 + w * win;
         let hi = if w + 1 == windows { run.k0 + n } else { lo + win };
-        let corr = correlator.correlation(run, reference, lo, hi, max_lag);
-        if let Some((lag, q)) = peak(&corr, max_lag) {
-            if q >= cfg.min_correlation {
-                pts.push((0.5 * (lo + hi) as f64 * dx, lag * dx, q));
+        let (clo, chi) = (lo.div_euclid(q) + i64::from(lo.rem_euclid(q) != 0), hi.div_euclid(q));
+        let found = if q > 1 && chi - clo >= 8 {
+            let corr = correlator.correlation(&coarse_run, &coarse_ref, clo, chi, coarse_lag);
+            peak(&corr, coarse_lag).and_then(|(lag, _)| {
+                let guess = (lag.round() as i64 * q).clamp(-max_lag, max_lag);
+                refine(run, reference, lo, hi, guess, q, max_lag)
+            })
+        } else {
+            peak(&correlator.correlation(run, reference, lo, hi, max_lag), max_lag)
+        };
+        if let Some((lag, qual)) = found {
+            if qual >= cfg.min_correlation {
+                pts.push((0.5 * (lo + hi) as f64 * dx, lag * dx, qual));
             }
         }
     }
@@ -454,6 +568,70 @@ mod tests {
         };
         let none = cor.correlation(&far, &reference, far.k0, far.k0 + 200, 20);
         assert!(none.iter().all(|v| v.is_nan()), "{none:?}");
+    }
+
+    #[test]
+    fn coarse_search_then_refinement_finds_the_peak_of_the_full_search() {
+        let dx = 0.25;
+        let (x, v) = profile(2000.0, dx, 7);
+        let reference = to_grid(&x, &v, &Correction::none(0.0), dx, 5.0);
+        let mut r = Rng::new(11);
+        let mut cor = Correlator::new();
+        let max_lag = 120;
+        let mut checked = 0;
+        for shift in [-23.4, -4.1, 0.3, 2.65, 17.9] {
+            // a shifted, noisy, partly missing copy
+            let pos: Vec<f64> = x.iter().map(|x| x + shift).collect();
+            let mut w: Vec<Vec<f64>> = v
+                .iter()
+                .map(|c| c.iter().map(|y| y + 0.3 * r.normal()).collect())
+                .collect();
+            w[0][2000..2100].fill(f64::NAN);
+            let run = to_grid(&pos, &w, &Correction::none(0.0), dx, 5.0);
+            let coarse = (decimate(&run, 4), decimate(&reference, 4));
+            for lo in (run.k0 + 200..run.k0 + run.len() as i64 - 1400).step_by(1300) {
+                let hi = lo + 1200;
+                let full = peak(&cor.correlation(&run, &reference, lo, hi, max_lag), max_lag).unwrap();
+                let (clo, chi) = (lo.div_euclid(4) + i64::from(lo.rem_euclid(4) != 0), hi.div_euclid(4));
+                let (cl, _) = peak(&cor.correlation(&coarse.0, &coarse.1, clo, chi, 30), 30).unwrap();
+                let fast = refine(&run, &reference, lo, hi, cl.round() as i64 * 4, 4, max_lag).unwrap();
+                assert!(
+                    (full.0 - fast.0).abs() < 1e-6,
+                    "shift {shift}, window {lo}: {full:?} vs {fast:?}"
+                );
+                assert!(
+                    (full.1 - fast.1).abs() < 1e-9,
+                    "shift {shift}, window {lo}: {full:?} vs {fast:?}"
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked >= 20, "{checked} windows");
+    }
+
+    #[test]
+    fn refinement_walks_uphill_from_a_poor_guess() {
+        let dx = 0.25;
+        let (x, v) = profile(800.0, dx, 8);
+        let reference = to_grid(&x, &v, &Correction::none(0.0), dx, 5.0);
+        let pos: Vec<f64> = x.iter().map(|x| x - 6.0).collect();
+        let run = to_grid(&pos, &v, &Correction::none(0.0), dx, 5.0);
+        let (lo, hi) = (run.k0 + 400, run.k0 + 1600);
+        // the run's feature at k sits at k + 24 in the reference
+        let (lag, q) = refine(&run, &reference, lo, hi, 12, 4, 120).unwrap();
+        assert!((lag - 24.0).abs() < 1e-3 && q > 0.999, "{lag} {q}");
+    }
+
+    #[test]
+    fn decimation_keeps_the_points_on_multiples_of_the_step() {
+        let p = GridProfile {
+            k0: -5,
+            values: vec![(0..11).map(|i| i as f64).collect()],
+        };
+        // k = -5..=5: the multiples of 4 are -4, 0 and 4
+        let d = decimate(&p, 4);
+        assert_eq!(d.k0, -1);
+        assert_eq!(d.values[0], vec![1.0, 5.0, 9.0]);
     }
 
     #[test]

@@ -150,6 +150,19 @@ pub struct Sums {
     sw: Vec<Vec<f64>>,
 }
 
+/// The weighted mean of sums `sy`, `sw` once a value `y` of weight `w` is
+/// taken out (`y` NaN: nothing to take out).
+#[inline]
+fn left_out(sy: f64, sw: f64, y: f64, w: f64) -> f64 {
+    let (sy, sw) = if y.is_finite() { (sy - w * y, sw - w) } else { (sy, sw) };
+    // below a thousandth of one run's weight: rounding left-overs
+    if sw > 1e-3 * w {
+        sy / sw
+    } else {
+        f64::NAN
+    }
+}
+
 fn weight(sigma: f64, cfg: &FusionConfig) -> f64 {
     let s = sigma.max(cfg.sigma_floor_mm);
     1.0 / (s * s)
@@ -188,27 +201,29 @@ impl Sums {
         let values = (0..self.sy.len())
             .map(|c| {
                 let w = weight(sigma_run[c], cfg);
-                (0..n)
-                    .map(|i| {
-                        let k = lo + i as i64;
-                        let j = k - self.k0;
-                        if j < 0 || j as usize >= self.sy[c].len() {
-                            return f64::NAN;
-                        }
-                        let (mut sy, mut sw) = (self.sy[c][j as usize], self.sw[c][j as usize]);
-                        let y = run.at(c, k);
-                        if y.is_finite() {
-                            sy -= w * y;
-                            sw -= w;
-                        }
-                        // below a thousandth of one run's weight: rounding left-overs
-                        if sw > 1e-3 * w {
-                            sy / sw
-                        } else {
-                            f64::NAN
-                        }
-                    })
-                    .collect()
+                let mut out = vec![f64::NAN; n];
+                // the indices of lo..hi that the sums cover, and of those the run's
+                let a = lo.max(self.k0);
+                let b = hi.min(self.k0 + self.sy[c].len() as i64).max(a);
+                let r0 = run.k0.clamp(a, b);
+                let r1 = (run.k0 + run.len() as i64).clamp(r0, b);
+                let sums = |k: i64, m: i64| {
+                    let (i, j) = ((k - self.k0) as usize, (m - self.k0) as usize);
+                    self.sy[c][i..j].iter().zip(&self.sw[c][i..j])
+                };
+                let at = |k: i64| (k - lo) as usize;
+                // slices, not lookups per point, so that the loops vectorise
+                for (o, (sy, sw)) in out[at(a)..at(r0)].iter_mut().zip(sums(a, r0)) {
+                    *o = left_out(*sy, *sw, f64::NAN, w);
+                }
+                let ys = &run.values[c][(r0 - run.k0) as usize..(r1 - run.k0) as usize];
+                for ((o, (sy, sw)), y) in out[at(r0)..at(r1)].iter_mut().zip(sums(r0, r1)).zip(ys) {
+                    *o = left_out(*sy, *sw, *y, w);
+                }
+                for (o, (sy, sw)) in out[at(r1)..at(b)].iter_mut().zip(sums(r1, b)) {
+                    *o = left_out(*sy, *sw, f64::NAN, w);
+                }
+                out
             })
             .collect();
         GridProfile { k0: lo, values }
@@ -249,6 +264,22 @@ fn loo_sigmas(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig)
 /// profile and the per-run sigmas (mm, per channel).
 pub fn fuse(profiles: &[&GridProfile], cfg: &FusionConfig) -> (Fused, Vec<Vec<f64>>) {
     let (k0, n) = span(profiles);
+    let mut sigma = run_sigmas(profiles, cfg);
+    let mut fused = weighted(profiles, &sigma, k0, n, cfg);
+    if profiles.len() < 2 {
+        fused
+            .se
+            .iter_mut()
+            .for_each(|c| c.iter_mut().for_each(|v| *v = f64::NAN));
+        sigma.iter_mut().for_each(|v| v.iter_mut().for_each(|s| *s = f64::NAN));
+    }
+    (fused, sigma)
+}
+
+/// The per-run sigmas of [`fuse`] (mm, per channel) without the fused
+/// profile: what alignment weighs the other runs by. With fewer than two
+/// runs every sigma is 1 (fusion then reports them as NaN).
+pub fn run_sigmas(profiles: &[&GridProfile], cfg: &FusionConfig) -> Vec<Vec<f64>> {
     let nc = profiles.first().map_or(0, |p| p.values.len());
     let mut sigma = vec![vec![1.0; nc]; profiles.len()];
     if profiles.len() >= 2 {
@@ -265,15 +296,7 @@ pub fn fuse(profiles: &[&GridProfile], cfg: &FusionConfig) -> (Fused, Vec<Vec<f6
             }
         }
     }
-    let mut fused = weighted(profiles, &sigma, k0, n, cfg);
-    if profiles.len() < 2 {
-        fused
-            .se
-            .iter_mut()
-            .for_each(|c| c.iter_mut().for_each(|v| *v = f64::NAN));
-        sigma.iter_mut().for_each(|v| v.iter_mut().for_each(|s| *s = f64::NAN));
-    }
-    (fused, sigma)
+    sigma
 }
 
 #[cfg(test)]
