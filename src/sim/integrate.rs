@@ -64,6 +64,9 @@ pub(crate) fn integrate(
     let mut tmp: State = [0.0; _];
     let act = model.active_states();
     let mut t = 0.0;
+    // The rails at the end of a step are those at the start of the next
+    // (they depend on chainage and speed only): read the track once for both.
+    let mut rails_next = None;
     loop {
         if t > MAX_DURATION_S {
             return Err(SimError::TooLong);
@@ -74,9 +77,17 @@ pub(crate) fn integrate(
         let accel = (v1 - v0) / dt;
         let xm = 0.5 * (x0 + x1) - 0.125 * accel * dt * dt;
         let vm = 0.5 * (v0 + v1);
-        let in0 = inputs(track, model, x0, v0, accel);
+        let in0 = match rails_next {
+            Some(rails) => Inputs {
+                speed: v0,
+                accel,
+                rails,
+            },
+            None => inputs(track, model, x0, v0, accel),
+        };
         let inm = inputs(track, model, xm, vm, accel);
         let in1 = inputs(track, model, x1, v1, accel);
+        rails_next = Some(in1.rails);
         model.deriv(&s, &in0, &mut k1);
         let view = StepView {
             t,

@@ -95,6 +95,8 @@ pub(crate) struct Model {
     pub mass: [f64; NQ],
     pub free: [bool; NQ],
     elements: Vec<Element>,
+    /// Each element's [`Axis`], in the order of `elements`.
+    axes: Vec<Axis>,
     rigid: bool,
     r0: f64,
     b: f64,
@@ -115,37 +117,63 @@ pub(crate) struct Model {
     n_maxwell: usize,
 }
 
-fn disp(q: &[f64], body: usize, p: &[f64; 3], axis: usize) -> f64 {
-    let o = body * 6;
-    match axis {
-        0 => q[o] + q[o + 4] * p[2] - q[o + 5] * p[1],
-        1 => q[o + 1] + q[o + 5] * p[0] - q[o + 3] * p[2],
-        _ => q[o + 2] + q[o + 3] * p[1] - q[o + 4] * p[0],
+/// The regularised creep speeds of [`Model::creep_speed`].
+#[derive(Clone, Copy)]
+struct CreepSpeed {
+    ve: f64,
+    kin: f64,
+}
+
+/// The coordinates an element along `axis` touches on each body, resolved
+/// once when the model is built so the element loop indexes instead of
+/// branching three ways at every end: the translation `t`, the two
+/// rotations `r1`, `r2` that move the attachment point along the axis, and
+/// for each the arm components in the order the rotated arm needs them.
+#[derive(Debug, Clone, Copy)]
+struct Axis {
+    t: usize,
+    r1: usize,
+    r2: usize,
+    /// `[k, k + 1, k + 2]` (mod 3): arm component `k` pairs with rotation `r1`.
+    c1: [usize; 3],
+    /// The same for rotation `r2`.
+    c2: [usize; 3],
+}
+
+impl Axis {
+    fn new(axis: usize) -> Axis {
+        let cycle = |k: usize| [k, (k + 1) % 3, (k + 2) % 3];
+        Axis {
+            t: axis,
+            r1: 3 + (axis + 1) % 3,
+            r2: 3 + (axis + 2) % 3,
+            c1: cycle((axis + 2) % 3),
+            c2: cycle((axis + 1) % 3),
+        }
     }
 }
 
-/// Adds a force along `axis` at arm `p` of `body`, with the arm rotated.
-fn apply(f: &mut [f64; NQ], q: &[f64], body: usize, p: &[f64; 3], axis: usize, force: f64) {
-    let o = body * 6;
-    let (rx, ry, rz) = (q[o + 3], q[o + 4], q[o + 5]);
-    let px = p[0] + ry * p[2] - rz * p[1];
-    let py = p[1] + rz * p[0] - rx * p[2];
-    let pz = p[2] + rx * p[1] - ry * p[0];
-    f[o + axis] += force;
-    match axis {
-        0 => {
-            f[o + 4] += pz * force;
-            f[o + 5] -= py * force;
-        }
-        1 => {
-            f[o + 3] -= pz * force;
-            f[o + 5] += px * force;
-        }
-        _ => {
-            f[o + 3] += py * force;
-            f[o + 4] -= px * force;
-        }
-    }
+// Both run a few hundred times per derivative, once per suspension element
+// end: inlined and indexed through `Axis`, the element loop is straight-line
+// arithmetic. The operations and their order are those of the per-axis
+// formulas (x: q0 + q4 pz - q5 py; y: q1 + q5 px - q3 pz; z: q2 + q3 py - q4 px),
+// so the results are the same to the bit.
+/// Displacement along the element's axis of the point at arm `p` of the body
+/// whose coordinates start at `o`.
+#[inline(always)]
+fn disp(q: &[f64], o: usize, p: &[f64; 3], ax: &Axis) -> f64 {
+    q[o + ax.t] + q[o + ax.r1] * p[ax.c1[0]] - q[o + ax.r2] * p[ax.c2[0]]
+}
+
+/// Adds a force along the element's axis at arm `p` of the body whose
+/// coordinates start at `o`, with the arm rotated (component k of the
+/// rotated arm is p[k] + rot[k+1] p[k+2] - rot[k+2] p[k+1]).
+#[inline(always)]
+fn apply(f: &mut [f64; NQ], q: &[f64], o: usize, p: &[f64; 3], ax: &Axis, force: f64) {
+    let arm = |[k, k1, k2]: [usize; 3]| p[k] + q[o + 3 + k1] * p[k2] - q[o + 3 + k2] * p[k1];
+    f[o + ax.t] += force;
+    f[o + ax.r1] += arm(ax.c1) * force;
+    f[o + ax.r2] -= arm(ax.c2) * force;
 }
 
 impl Model {
@@ -319,6 +347,7 @@ impl Model {
         Ok(Model {
             mass,
             free,
+            axes: el.iter().map(|e| Axis::new(e.axis)).collect(),
             elements: el,
             rigid,
             r0,
@@ -373,14 +402,15 @@ impl Model {
             f[o] -= self.mass[o] * inp.accel;
         }
         ds[MAXW0..].iter_mut().for_each(|d| *d = 0.0);
-        for e in &self.elements {
+        for (e, ax) in self.elements.iter().zip(&self.axes) {
+            let (oa, ob) = (e.a * 6, e.b * 6);
             let (d, dd) = if e.rot {
-                let (ia, ib) = (e.a * 6 + 3 + e.axis, e.b * 6 + 3 + e.axis);
+                let (ia, ib) = (oa + 3 + e.axis, ob + 3 + e.axis);
                 (q[ia] - q[ib], v[ia] - v[ib])
             } else {
                 (
-                    disp(q, e.a, &e.pa, e.axis) - disp(q, e.b, &e.pb, e.axis),
-                    disp(v, e.a, &e.pa, e.axis) - disp(v, e.b, &e.pb, e.axis),
+                    disp(q, oa, &e.pa, ax) - disp(q, ob, &e.pb, ax),
+                    disp(v, oa, &e.pa, ax) - disp(v, ob, &e.pb, ax),
                 )
             };
             let force = match &e.law {
@@ -403,15 +433,16 @@ impl Model {
                 f[e.a * 6 + 3 + e.axis] -= force;
                 f[e.b * 6 + 3 + e.axis] += force;
             } else {
-                apply(&mut f, q, e.a, &e.pa, e.axis, -force);
-                apply(&mut f, q, e.b, &e.pb, e.axis, force);
+                apply(&mut f, q, oa, &e.pa, ax, -force);
+                apply(&mut f, q, ob, &e.pb, ax, force);
             }
         }
         if self.rigid {
             ds[RAIL0..MAXW0].iter_mut().for_each(|d| *d = 0.0);
         } else {
+            let speed = self.creep_speed(inp.speed);
             for j in 0..NW {
-                self.contact(j, s, q, v, inp, &mut f, ds);
+                self.contact(j, s, q, v, inp, speed, &mut f, ds);
             }
         }
         for i in 0..NQ {
@@ -425,9 +456,29 @@ impl Model {
         }
     }
 
+    /// Creep speeds at forward speed `speed`, the same for every wheelset:
+    /// the regularised speed v_eff that the damping terms divide by, and
+    /// v / v_eff, which scales the kinematic (rolling) terms so they vanish
+    /// at a stop. Found once per derivative: `powf` is costly.
+    fn creep_speed(&self, speed: f64) -> CreepSpeed {
+        let vs = speed.abs();
+        let ve = (vs.powi(4) + self.v_reg.powi(4)).powf(0.25);
+        CreepSpeed { ve, kin: vs / ve }
+    }
+
     /// Wheel-rail forces on wheelset `j` and the rail deflection rates.
     #[allow(clippy::too_many_arguments)]
-    fn contact(&self, j: usize, s: &State, q: &[f64], v: &[f64], inp: &Inputs, f: &mut [f64; NQ], ds: &mut State) {
+    fn contact(
+        &self,
+        j: usize,
+        s: &State,
+        q: &[f64],
+        v: &[f64],
+        inp: &Inputs,
+        CreepSpeed { ve, kin }: CreepSpeed,
+        f: &mut [f64; NQ],
+        ds: &mut State,
+    ) {
         let o = wheelset(j) * 6;
         let r = &inp.rails[j];
         let (y, z, phi, psi) = (q[o + 1], q[o + 2], q[o + 3], q[o + 5]);
@@ -451,11 +502,7 @@ impl Model {
             (-(self.rail_k[1] * w[0] + self.rail_c[1] * dw[0])).max(0.0),
             (-(self.rail_k[1] * w[1] + self.rail_c[1] * dw[1])).max(0.0),
         ];
-        // Creepages with speed regularised: damping terms use v_eff, the
-        // kinematic (rolling) terms v / v_eff so they vanish at a stop.
-        let vs = inp.speed.abs();
-        let ve = (vs.powi(4) + self.v_reg.powi(4)).powf(0.25);
-        let kin = vs / ve;
+        // Creepages with speed regularised (`creep_speed`).
         let xi_x = [
             -(b * dpsi) / ve - kin * lam * y_rel / r0,
             (b * dpsi) / ve + kin * lam * y_rel / r0,
