@@ -5,7 +5,11 @@ use anyhow::Result;
 use clap::Args;
 use fleetgeom::compute::{self, Backend, DeviceRequest};
 use fleetgeom::data::outputs::Inputs;
-use std::path::PathBuf;
+use fleetgeom::sim::scenario::{ensure_fleet, run_km, Scenario};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum BenchDevice {
@@ -31,8 +35,13 @@ pub struct BenchArgs {
     /// A Fleet dataset for the nightly-job and refit throughput cases (with --bank).
     #[arg(long, requires = "bank")]
     fleet: Option<PathBuf>,
+    /// The scale night (issue #18): simulates datasets/scenarios/scale.toml
+    /// (about 1,000 km) into this folder unless it already holds that fleet,
+    /// then times the nightly job on it with --bank (wall, CPU, peak memory).
+    #[arg(long, requires = "bank")]
+    scale_fleet: Option<PathBuf>,
     /// The bank for the nightly-job and refit throughput cases.
-    #[arg(long, requires = "fleet")]
+    #[arg(long)]
     bank: Option<PathBuf>,
     /// Results as JSON.
     #[arg(long)]
@@ -41,10 +50,18 @@ pub struct BenchArgs {
 
 pub fn run(a: BenchArgs) -> Result<()> {
     use super::peers::{backend_cases, filter_vs_scipy, fit_vs_numpy, model_vs_scipy};
+    if a.bank.is_some() && a.fleet.is_none() && a.scale_fleet.is_none() {
+        super::usage!("--bank needs --fleet or --scale-fleet");
+    }
     Inputs::new(a.fleet.iter().chain(&a.bank).map(PathBuf::as_path)).check_file(&a.json)?;
     check_range("--samples", a.samples as f64, 1000.0, 1e8, "")?;
     check_range("--max-samples", a.max_samples as f64, 1000.0, 1e8, "")?;
     check_range("--reps", a.reps as f64, 1.0, 1000.0, "")?;
+    // Before the other cases: a folder it may not use is refused at once.
+    let scale = match (&a.scale_fleet, &a.bank) {
+        (Some(dir), Some(bank)) => Some(scale_night(dir, bank, a.reps)?),
+        _ => None,
+    };
     let scratch = std::env::temp_dir();
     let mut cases = Vec::new();
     let mut adapter = None;
@@ -99,6 +116,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
         }
         cases.extend(super::peers::fleet_cases(fleet, bank, &backends));
     }
+    if let Some(sc) = &scale {
+        cases.extend(sc.cases());
+    }
     println!(
         "{:<46} {:<34} {:>10} {:>10} {:>8}",
         "case", "size", "ours s", "peer s", "ratio"
@@ -130,8 +150,189 @@ pub fn run(a: BenchArgs) -> Result<()> {
         "adapter": adapter,
         "copy_bandwidth_bytes_per_s": bandwidth,
         "cases": cases,
+        "scale_night": scale,
     });
     fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&out)?.as_bytes())?;
     println!("wrote {}", a.json.display());
     Ok(())
+}
+
+/// The scale scenario of issue #18, the fleet `--scale-fleet` builds.
+const SCALE_SCENARIO: &str = include_str!("../../datasets/scenarios/scale.toml");
+
+/// The simulator's cost of building a fleet.
+#[derive(Serialize)]
+struct SimCost {
+    wall_s: f64,
+    cpu_s: f64,
+    /// CPU seconds per 10 km of one car's run.
+    s_per_10km_per_core: f64,
+    /// CPU time over wall time and threads, 0..1.
+    cpu_utilisation: f64,
+}
+
+/// One nightly job as a child process: its own wall, CPU and peak memory.
+#[derive(Serialize, Clone, Copy)]
+struct JobCost {
+    wall_s: f64,
+    cpu_s: f64,
+    peak_rss_mb: f64,
+}
+
+/// The scale night's figures (medians over the repetitions).
+#[derive(Serialize)]
+struct ScaleNight {
+    fleet: PathBuf,
+    runs: usize,
+    km: f64,
+    threads: usize,
+    /// `None` when the folder already held the fleet.
+    simulator: Option<SimCost>,
+    reps: usize,
+    nightly_wall_s: f64,
+    nightly_km_per_s: f64,
+    nightly_cpu_s: f64,
+    nightly_cpu_utilisation: f64,
+    nightly_peak_rss_mb: f64,
+}
+
+impl ScaleNight {
+    fn cases(&self) -> Vec<super::peers::Case> {
+        let size = format!("{} runs, {:.1} km, {} threads", self.runs, self.km, self.threads);
+        let mut cases = Vec::new();
+        if let Some(sim) = &self.simulator {
+            cases.push(super::peers::Case {
+                name: "simulator: scale fleet (scenario path)".into(),
+                size: size.clone(),
+                ours: format!(
+                    "{:.2} s per 10 km per core, {:.0} CPU s, CPU {:.0} % of {}",
+                    sim.s_per_10km_per_core,
+                    sim.cpu_s,
+                    100.0 * sim.cpu_utilisation * self.threads as f64,
+                    100 * self.threads
+                ),
+                ours_median_s: sim.wall_s,
+                peer: None,
+                peer_median_s: None,
+                speedup: None,
+                note: String::new(),
+            });
+        }
+        cases.push(super::peers::Case {
+            name: "nightly job on the scale fleet (process)".into(),
+            size,
+            ours: format!(
+                "{:.1} km/s, {:.1} CPU s, CPU {:.0} % of {}, peak RSS {:.0} MB",
+                self.nightly_km_per_s,
+                self.nightly_cpu_s,
+                100.0 * self.nightly_cpu_utilisation * self.threads as f64,
+                100 * self.threads,
+                self.nightly_peak_rss_mb
+            ),
+            ours_median_s: self.nightly_wall_s,
+            peer: None,
+            peer_median_s: None,
+            speedup: None,
+            note: format!("median of {}; the fleet is {}", self.reps, self.fleet.display()),
+        });
+        cases
+    }
+}
+
+/// This process's CPU time so far (user and system), s.
+fn own_cpu_s() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+    cpu_of(&ru)
+}
+
+fn cpu_of(ru: &libc::rusage) -> f64 {
+    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    s(ru.ru_utime) + s(ru.ru_stime)
+}
+
+/// Runs `cmd` to its end and returns its own wall time, CPU time and peak
+/// memory (waited for with `wait4`, so earlier children do not count).
+fn measured(cmd: &mut Command) -> Result<JobCost> {
+    let start = Instant::now();
+    let child = cmd.spawn()?;
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: wait4 only writes the status and the struct it is given; the
+    // child is ours and not waited for elsewhere.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    let got = unsafe { libc::wait4(pid, &mut status, 0, &mut ru) };
+    let wall_s = start.elapsed().as_secs_f64();
+    if got != pid {
+        anyhow::bail!("waiting for the nightly job: {}", std::io::Error::last_os_error());
+    }
+    if !(libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0) {
+        anyhow::bail!("the nightly job failed (status {status}): {cmd:?}");
+    }
+    Ok(JobCost {
+        wall_s,
+        cpu_s: cpu_of(&ru),
+        // Linux gives ru_maxrss in KiB.
+        peak_rss_mb: ru.ru_maxrss as f64 / 1024.0,
+    })
+}
+
+/// Builds the scale fleet into `dir` when it does not hold it yet, then runs
+/// the nightly job on it `reps` times as a child process of this binary.
+fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
+    let scenario = Scenario::from_toml(SCALE_SCENARIO)?;
+    let km = run_km(&scenario);
+    let threads = rayon::current_num_threads();
+    eprintln!("scale fleet in {} ...", dir.display());
+    let (wall0, cpu0) = (Instant::now(), own_cpu_s());
+    let built = ensure_fleet(&scenario, dir, &fleetgeom::batch::NoProgress)?;
+    let simulator = built.map(|_| {
+        let (wall_s, cpu_s) = (wall0.elapsed().as_secs_f64(), own_cpu_s() - cpu0);
+        SimCost {
+            wall_s,
+            cpu_s,
+            s_per_10km_per_core: cpu_s / (km / 10.0),
+            cpu_utilisation: cpu_s / wall_s / threads as f64,
+        }
+    });
+    let exe = std::env::current_exe()?;
+    let mut jobs = Vec::new();
+    for rep in 0..reps {
+        eprintln!("nightly job on the scale fleet, {} of {reps} ...", rep + 1);
+        let out = std::env::temp_dir().join(format!("fleetgeom-bench-scale-{}-{rep}", std::process::id()));
+        let job = measured(
+            Command::new(&exe)
+                .arg("--quiet")
+                .arg("nightly")
+                .arg("--fleet")
+                .arg(dir)
+                .arg("--bank")
+                .arg(bank)
+                .arg("--out")
+                .arg(&out),
+        );
+        let _ = std::fs::remove_dir_all(&out);
+        jobs.push(job?);
+    }
+    let median = |f: fn(&JobCost) -> f64| {
+        let mut v: Vec<f64> = jobs.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let wall = median(|j| j.wall_s);
+    let cpu = median(|j| j.cpu_s);
+    Ok(ScaleNight {
+        fleet: dir.to_path_buf(),
+        runs: scenario.all_runs().len(),
+        km,
+        threads,
+        simulator,
+        reps,
+        nightly_wall_s: wall,
+        nightly_km_per_s: km / wall,
+        nightly_cpu_s: cpu,
+        nightly_cpu_utilisation: cpu / wall / threads as f64,
+        nightly_peak_rss_mb: median(|j| j.peak_rss_mb),
+    })
 }

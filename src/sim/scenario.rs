@@ -37,6 +37,8 @@ pub enum ScenarioError {
     Sim { run: String, source: SimError },
     #[error(transparent)]
     Data(#[from] DataError),
+    #[error("{path}: not empty and not a finished `{scenario}` fleet (its `{FLEET_FINISHED}` file is missing or the scenario differs); give a new or empty folder")]
+    NotFinished { path: PathBuf, scenario: String },
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -702,6 +704,49 @@ pub fn generate(s: &Scenario, out: &Path, progress: &dyn Progress) -> Result<Gen
         gen.recordings.push(r?);
     }
     Ok(gen)
+}
+
+/// Written into a fleet by [`ensure_fleet`] once every run is simulated:
+/// the fleet marker's text again, so a folder whose build was interrupted
+/// (the marker is written first) is told from a finished one.
+pub const FLEET_FINISHED: &str = "_finished.json";
+
+/// Makes `out` hold scenario `s`'s finished fleet, simulating it only when
+/// needed: a folder already holding it (its marker and [`FLEET_FINISHED`]
+/// both describe `s`) is kept as it is and `None` returned; a missing or
+/// empty folder is simulated into ([`generate`]) and the files returned;
+/// anything else, an interrupted build included, is refused untouched.
+pub fn ensure_fleet(s: &Scenario, out: &Path, progress: &dyn Progress) -> Result<Option<Generated>, ScenarioError> {
+    let marker = fleet_marker(s)?;
+    let holds = |name: &str| std::fs::read_to_string(out.join(name)).is_ok_and(|t| t == marker);
+    if holds(FolderKind::Fleet.marker()) && holds(FLEET_FINISHED) {
+        return Ok(None);
+    }
+    let empty = match std::fs::read_dir(out) {
+        Ok(mut rd) => rd.next().is_none(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => true,
+        Err(_) => false,
+    };
+    if !empty {
+        return Err(ScenarioError::NotFinished {
+            path: out.to_path_buf(),
+            scenario: s.name.clone(),
+        });
+    }
+    let generated = generate(s, out, progress)?;
+    crate::data::table::write_bytes_atomic(&out.join(FLEET_FINISHED), marker.as_bytes())?;
+    Ok(Some(generated))
+}
+
+/// Total distance of the scenario's runs, km (each run's `length_m`).
+pub fn run_km(s: &Scenario) -> f64 {
+    s.all_runs()
+        .iter()
+        .map(|r| {
+            let v = s.vehicles.iter().find(|v| v.id == r.vehicle).expect("checked vehicle");
+            run_config(s, r, v).length_m / 1000.0
+        })
+        .sum()
 }
 
 /// Simulates, in memory, the scenario's runs for which `keep` holds, in run

@@ -194,3 +194,92 @@ fn a_scenario_edited_in_code_is_checked_again_before_writing() {
     assert!(!d.path().join("fleet").exists());
     assert!(simulate_runs(&s, &|_| true, &NoProgress).is_err());
 }
+
+/// Every file under `dir` by its path below `dir`, with its bytes.
+fn listing(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut files = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                let rel = p.strip_prefix(dir).unwrap().to_path_buf();
+                files.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    files
+}
+
+#[test]
+fn a_scenario_gives_the_same_bytes_on_one_thread_and_on_two() {
+    // Two lines and two cars: four scheduled runs that rayon spreads over the
+    // threads in a different order each time; every run is seeded by itself.
+    let text = "name = \"threads\"\n\
+        [[line]]\nid = \"a\"\nlength_m = 700.0\nspectrum = \"fra6\"\nseed = 3\n\
+        [[line]]\nid = \"b\"\nlength_m = 700.0\nspectrum = \"fra6\"\nseed = 4\n\
+        [[vehicle]]\nid = \"v1\"\npreset = \"e2\"\n\
+        [[vehicle]]\nid = \"v2\"\npreset = \"e2\"\n\
+        [schedule]\nnights = [\"2026-12-01\"]\nspeed_mps = [22.0, 30.0]\nspeed_variation = 0.1\n\
+        passengers = [10, 110]\nsample_rate_hz = 50.0\nnoise_ug_rthz = 50.0\n\
+        odometry_scale_error = 0.002\nodometry_jitter_m = 0.3\nseed = 18\n";
+    let s = Scenario::from_toml(text).unwrap();
+    let build = |threads: usize| {
+        let d = tempfile::tempdir().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let g = pool.install(|| generate(&s, d.path(), &NoProgress)).unwrap();
+        assert_eq!(g.recordings.len(), 4);
+        (listing(d.path()), d)
+    };
+    let (one, _d1) = build(1);
+    let (two, _d2) = build(2);
+    assert_eq!(one.keys().collect::<Vec<_>>(), two.keys().collect::<Vec<_>>());
+    for (path, bytes) in &one {
+        assert!(
+            two[path] == *bytes,
+            "{} differs between 1 and 2 threads",
+            path.display()
+        );
+    }
+}
+
+#[test]
+fn ensure_fleet_builds_once_reuses_the_finished_fleet_and_refuses_other_folders() {
+    let s = Scenario::from_toml(&tiny("date = \"2026-01-01\"")).unwrap();
+    let d = tempfile::tempdir().unwrap();
+    let refused = |dir: &Path, s: &Scenario| match ensure_fleet(s, dir, &NoProgress) {
+        Err(e @ ScenarioError::NotFinished { .. }) => {
+            assert!(e.to_string().starts_with(&dir.display().to_string()), "{e}");
+        }
+        other => panic!("{}: expected a refusal, got {other:?}", dir.display()),
+    };
+    // someone else's folder: refused and left as it was
+    let foreign = d.path().join("foreign");
+    std::fs::create_dir(&foreign).unwrap();
+    std::fs::write(foreign.join("notes.txt"), "mine").unwrap();
+    refused(&foreign, &s);
+    assert_eq!(
+        listing(&foreign),
+        BTreeMap::from([("notes.txt".into(), b"mine".to_vec())])
+    );
+    // a new folder: simulated, with the finished file
+    let fleet = d.path().join("fleet");
+    let g = ensure_fleet(&s, &fleet, &NoProgress).unwrap().expect("built");
+    assert_eq!(g.recordings.len(), 1);
+    let built = listing(&fleet);
+    assert!(built.contains_key(Path::new(FLEET_FINISHED)), "{:?}", built.keys());
+    // again: kept as it is, nothing simulated or written
+    assert!(ensure_fleet(&s, &fleet, &NoProgress).unwrap().is_none());
+    assert_eq!(listing(&fleet), built);
+    // a finished fleet of another scenario is not this one
+    refused(
+        &fleet,
+        &Scenario::from_toml(&tiny("date = \"2026-01-01\"\nseed = 5")).unwrap(),
+    );
+    // an interrupted build (marker written, finished file not) is refused
+    std::fs::remove_file(fleet.join(FLEET_FINISHED)).unwrap();
+    refused(&fleet, &s);
+    assert_eq!(listing(&fleet).len(), built.len() - 1);
+}
