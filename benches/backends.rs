@@ -6,11 +6,18 @@
 //! 7 and 21 models. The GPU half is skipped with
 //! a notice when there is no adapter, and a software adapter (llvmpipe,
 //! lavapipe) is labelled as running on the CPU.
+//!
+//! `fir_direct_vs_fft` runs a pure two-sided FIR (3 outputs x 6 inputs, the
+//! nightly job's shape) in the direct form and by overlap-save FFT over a
+//! range of tap counts, the measurement behind the CPU backend's choice
+//! between them (`kernel::fft_fir`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use fleetgeom::compute::{Backend, CellSegment, CpuBackend, Filter};
 use fleetgeom::ident::{fit_segments, Structure};
-use fleetgeom::kernel::Signals;
+use fleetgeom::kernel::fft_fir::{fft_pays, FftFir};
+use fleetgeom::kernel::{Poly, Signals};
+use fleetgeom::rng::Rng;
 use fleetgeom::synthetic::arx_data;
 use std::time::Duration;
 
@@ -115,5 +122,39 @@ fn backends(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, backends);
+/// Tap counts of `fir_direct_vs_fft`, around the crossover and up to the
+/// nightly job's 241 and beyond.
+const FIR_TAPS: [usize; 7] = [8, 16, 24, 32, 64, 241, 1001];
+
+fn fir_direct_vs_fft(c: &mut Criterion) {
+    let (ny, nu, n) = (3usize, 6usize, 200_000usize);
+    let mut r = Rng::new(4);
+    let u: Vec<Vec<f64>> = (0..nu).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+    let u: Vec<&[f64]> = u.iter().map(|c| c.as_slice()).collect();
+    let mut g = c.benchmark_group("fir_direct_vs_fft_3x6");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500));
+    g.measurement_time(Duration::from_secs(2));
+    g.throughput(Throughput::Elements(n as u64));
+    for nb in FIR_TAPS {
+        let poly = Poly {
+            ny,
+            nu,
+            a: vec![],
+            b: (0..nb).map(|_| (0..ny * nu).map(|_| r.normal()).collect()).collect(),
+            b_first_lag: -(nb as i64) / 2,
+        };
+        let plan = FftFir::new(&poly).expect("a pure FIR");
+        eprintln!(
+            "{nb} taps: the CPU backend picks {}",
+            if fft_pays(&poly, n) { "fft" } else { "direct" }
+        );
+        g.bench_with_input(BenchmarkId::new("direct", nb), &u, |bench, u| {
+            bench.iter(|| poly.simulate(u))
+        });
+        g.bench_with_input(BenchmarkId::new("fft", nb), &u, |bench, u| bench.iter(|| plan.run(u)));
+    }
+    g.finish();
+}
+
+criterion_group!(benches, backends, fir_direct_vs_fft);
 criterion_main!(benches);

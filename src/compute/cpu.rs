@@ -4,7 +4,8 @@
 //! Layer: compute backends. May import the kernel layer and rayon, and the
 //! shared types of `super`.
 
-use super::{Backend, CellSegment, ComputeError, Filter, LagGram, Signals};
+use super::{Backend, CellSegment, ComputeError, Filter, LagGram, Poly, Signals};
+use crate::kernel::fft_fir::{fft_pays, FftFir};
 use rayon::prelude::*;
 
 /// rayon over segments and (model, run) pairs; f64 throughout.
@@ -63,25 +64,64 @@ impl Backend for CpuBackend {
         Ok(g)
     }
 
+    /// A pure FIR runs by overlap-save FFT convolution wherever the cost
+    /// model says it is cheaper than the direct form
+    /// (`kernel::fft_fir::fft_pays`); its tap spectra are made once per
+    /// model, for all runs.
     fn run_filters(&self, models: &[Filter], runs: &[&Signals]) -> Result<Vec<Signals>, ComputeError> {
+        let plans: Vec<Option<FftFir>> = models
+            .par_iter()
+            .map(|m| {
+                let pays = runs.iter().any(|u| uses_fft(&m.poly, u));
+                if pays {
+                    FftFir::new(&m.poly)
+                } else {
+                    None
+                }
+            })
+            .collect();
         let pairs: Vec<(usize, usize)> = (0..models.len())
             .flat_map(|m| (0..runs.len()).map(move |r| (m, r)))
             .collect();
         Ok(pairs
             .par_iter()
-            .map(|&(m, r)| simulate_one(&models[m], runs[r]))
+            .map(|&(m, r)| simulate_with(&models[m], plans[m].as_ref(), runs[r]))
             .collect())
     }
 }
 
-/// The CPU free run of one model over one run (the reference for the GPU).
+/// Whether `poly` over `u` goes through the FFT: a pure FIR, one channel
+/// per model input, and cheaper so by the cost model.
+fn uses_fft(poly: &Poly, u: &Signals) -> bool {
+    u.channels() == poly.nu && fft_pays(poly, u.len())
+}
+
+/// The CPU free run of one model over one run (the reference for the GPU):
+/// by FFT where [`CpuBackend::run_filters`] would use it, otherwise the
+/// direct form (`Poly::simulate`).
 pub fn simulate_one(model: &Filter, u: &Signals) -> Signals {
+    let plan = if uses_fft(&model.poly, u) {
+        FftFir::new(&model.poly)
+    } else {
+        None
+    };
+    simulate_with(model, plan.as_ref(), u)
+}
+
+/// One model over one run, through `plan` (the model's tap spectra) where
+/// this run's length pays for it.
+fn simulate_with(model: &Filter, plan: Option<&FftFir>, u: &Signals) -> Signals {
+    let plan = plan.filter(|_| uses_fft(&model.poly, u));
+    let run = |u: &Signals| match plan {
+        Some(p) => p.run(&u.slices()),
+        None => model.poly.simulate(&u.slices()),
+    };
     if model.reverse {
-        let mut y = model.poly.simulate(&u.reversed().slices());
+        let mut y = run(&u.reversed());
         y.iter_mut().for_each(|c| c.reverse());
         y
     } else {
-        model.poly.simulate(&u.slices())
+        run(u)
     }
 }
 
