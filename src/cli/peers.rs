@@ -298,7 +298,7 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
         name: "model run vs scipy oaconvolve".into(),
         size: format!("{n} samples, two-sided FIR, {ny} outputs x {nu} inputs x {taps} taps"),
         ours: format!(
-            "fleetgeom CpuBackend::run_filters (time-blocked input terms): {:.1} M samples/s",
+            "fleetgeom CpuBackend::run_filters (overlap-save FFT, kernel::fft_fir): {:.1} M samples/s",
             n as f64 / ours / 1e6
         ),
         ours_median_s: ours,
