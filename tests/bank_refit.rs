@@ -243,9 +243,9 @@ fn refit_restores_accuracy_after_a_suspension_change_and_grams_merge_by_sum() {
     assert!(!s.path("bank_dry").exists());
     // Split refits merge: Gram(A) + Gram(B) = Gram(A and B).
     let lb = load_bank(&s.path("bank")).unwrap();
-    let ga = cell_grams(&lb, &read_fleet(&s.path("fleet_a")), &CpuBackend).unwrap();
-    let gb = cell_grams(&lb, &read_fleet(&s.path("fleet_b")), &CpuBackend).unwrap();
-    let gall = cell_grams(&lb, &read_fleet(&s.path("fleet_all")), &CpuBackend).unwrap();
+    let ga = cell_grams(&lb, &read_fleet(&s.path("fleet_a"))).unwrap();
+    let gb = cell_grams(&lb, &read_fleet(&s.path("fleet_b"))).unwrap();
+    let gall = cell_grams(&lb, &read_fleet(&s.path("fleet_all"))).unwrap();
     for ((a, b), all) in ga.iter().zip(&gb).zip(&gall) {
         let mut sum = a.clone();
         sum.merge(b);

@@ -10,12 +10,13 @@
 //! Layer: workflows (see `crate::banks`).
 
 use crate::assess::validate::{validate, ValidateConfig};
-use crate::compute::{Backend, CellSegment};
+use crate::compute::Backend;
 use crate::data::outputs::FolderKind;
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording};
 use crate::ident::fit::{prepare, solve_designs, MIN_SPEED_MPS};
 use crate::ident::Model;
+use crate::kernel::gram::LagSums;
 use crate::kernel::LagGram;
 use crate::uncertainty::bank::Bank;
 use rayon::prelude::*;
@@ -242,11 +243,11 @@ impl RefitReport {
 
 /// Per-cell Grams of the calibration recordings (standardised by each cell's
 /// model scales). Grams add, so refits split across machines merge by sum.
-pub fn cell_grams(
-    lb: &LoadedBank,
-    recs: &[(String, Recording)],
-    backend: &dyn Backend,
-) -> Result<Vec<LagGram>, RefitError> {
+/// Each run is prepared once and cut into stretches of constant cell; each
+/// cell sums its stretches' lagged correlations and edge terms
+/// ([`LagSums`]) and forms its Gram once, on the CPU in f64 whatever the
+/// device, instead of a pass over a full Gram per stretch.
+pub fn cell_grams(lb: &LoadedBank, recs: &[(String, Recording)]) -> Result<Vec<LagGram>, RefitError> {
     let m0 = &lb.models[0];
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let max_lag = m0.structure.max_lag(ny, nu);
@@ -299,16 +300,18 @@ pub fn cell_grams(
             stretches.push((c, z));
         }
     }
-    let segs: Vec<CellSegment> = stretches
-        .iter()
-        .map(|(c, z)| CellSegment {
-            cell: *c,
-            z: z.iter().map(|v| v.as_slice()).collect(),
+    // Cells in parallel, each summing its stretches in run order, so the
+    // bytes do not depend on the thread count.
+    Ok((0..lb.models.len())
+        .into_par_iter()
+        .map(|c| {
+            let mut sums = LagSums::new(ny + nu, max_lag);
+            for (_, z) in stretches.iter().filter(|(sc, _)| *sc == c) {
+                sums.add_segment(&z.iter().map(Vec::as_slice).collect::<Vec<_>>());
+            }
+            sums.gram()
         })
-        .collect();
-    Ok(backend
-        .gram_cells(&segs, ny + nu, max_lag, lb.models.len())
-        .map_err(crate::ident::IdentError::from)?)
+        .collect())
 }
 
 /// A run's identity across the fleet (run ids repeat across nights).
@@ -389,7 +392,7 @@ pub fn refit(
             fleet.display()
         )));
     }
-    let grams = cell_grams(&lb, &train, backend)?;
+    let grams = cell_grams(&lb, &train)?;
     let m0 = &lb.models[0];
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let params: usize = m0

@@ -458,28 +458,27 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
             });
         }
         let _ = std::fs::remove_dir_all(&scratch);
-        if let Some(lb) = &lb {
-            let with_truth: Vec<(String, fleetgeom::data::Recording)> =
-                recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
-            let s = median_time(3, || {
-                std::hint::black_box(cell_grams(lb, &with_truth, *b).ok());
-            });
-            let m0 = &lb.models[0];
-            cases.push(Case {
-                name: "bank refit: per-cell Grams, one pass".into(),
-                size: format!("{} cells, {}, {samples} samples", lb.models.len(), m0.describe()),
-                ours: format!(
-                    "{}: {:.2} M samples/s (channel transforms and resampling included)",
-                    b.describe(),
-                    samples as f64 / s / 1e6
-                ),
-                ours_median_s: s,
-                peer: None,
-                peer_median_s: None,
-                speedup: None,
-                note: String::new(),
-            });
-        }
+    }
+    if let Some(lb) = &lb {
+        let with_truth: Vec<(String, fleetgeom::data::Recording)> =
+            recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
+        let s = median_time(3, || {
+            std::hint::black_box(cell_grams(lb, &with_truth).ok());
+        });
+        let m0 = &lb.models[0];
+        cases.push(Case {
+            name: "bank refit: per-cell Grams, one pass".into(),
+            size: format!("{} cells, {}, {samples} samples", lb.models.len(), m0.describe()),
+            ours: format!(
+                "CPU f64 on any device: {:.2} M samples/s (channel transforms and resampling included)",
+                samples as f64 / s / 1e6
+            ),
+            ours_median_s: s,
+            peer: None,
+            peer_median_s: None,
+            speedup: None,
+            note: String::new(),
+        });
     }
     cases
 }

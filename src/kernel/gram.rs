@@ -138,6 +138,116 @@ impl LagGram {
     }
 }
 
+/// What a lagged Gram is assembled from, summed over many segments before
+/// the Gram is formed once ([`LagSums::gram`]): the lagged correlations S_d
+/// and the edge increments of [`LagGram::add_edges`]. Both are small beside
+/// the Gram (S_d has `(max_lag + 1) c^2` entries, the increments about half
+/// the Gram's upper triangle) and are written in order, so a segment costs
+/// its products only, not a pass over the whole Gram as `add_segment` does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LagSums {
+    channels: usize,
+    max_lag: usize,
+    /// S_d, layout `[(d * c + i) * c + j]`.
+    s: Vec<f64>,
+    /// For step k in 1..=max_lag and lag d in 0..=max_lag-k, the sum over
+    /// segments of z_i(L-k) z_j(L-k-d) - z_i(n-k) z_j(n-k-d) (L = max_lag,
+    /// n the segment's length), at `edge_offset(k) + (d * c + i) * c + j`.
+    e: Vec<f64>,
+    rows: usize,
+    segments: usize,
+}
+
+impl LagSums {
+    pub fn new(channels: usize, max_lag: usize) -> Self {
+        let c2 = channels * channels;
+        LagSums {
+            channels,
+            max_lag,
+            s: vec![0.0; (max_lag + 1) * c2],
+            e: vec![0.0; max_lag * (max_lag + 1) / 2 * c2],
+            rows: 0,
+            segments: 0,
+        }
+    }
+
+    /// Start of step k's increments in `e`: steps 1..k hold L, L-1, ... lags.
+    fn edge_offset(&self, k: usize) -> usize {
+        let l = self.max_lag;
+        ((k - 1) * l - (k - 1) * (k - 2) / 2) * self.channels * self.channels
+    }
+
+    /// Adds one segment given channel-major (`z[channel][t]`, equal lengths);
+    /// one no longer than `max_lag` has no scored row and adds nothing.
+    pub fn add_segment(&mut self, z: &[&[f64]]) {
+        let (c, l) = (self.channels, self.max_lag);
+        assert_eq!(z.len(), c);
+        let n = z.first().map_or(0, |ch| ch.len());
+        if n <= l {
+            return;
+        }
+        for (a, b) in self.s.iter_mut().zip(lagged_correlations(z, l, l, n)) {
+            *a += b;
+        }
+        // The first and last max_lag samples, time-major: step k and lag d
+        // multiply rows L-k and L-k-d of both.
+        let time_major =
+            |from: usize| -> Vec<f64> { (from..from + l).flat_map(|t| z.iter().map(move |ch| ch[t])).collect() };
+        let (head, tail) = (time_major(0), time_major(n - l));
+        for k in 1..=l {
+            let off = self.edge_offset(k);
+            let a = l - k;
+            let (ha, ta) = (&head[a * c..(a + 1) * c], &tail[a * c..(a + 1) * c]);
+            for d in 0..=a {
+                let b = a - d;
+                let (hb, tb) = (&head[b * c..(b + 1) * c], &tail[b * c..(b + 1) * c]);
+                let out = &mut self.e[off + d * c * c..off + (d + 1) * c * c];
+                for i in 0..c {
+                    for j in 0..c {
+                        out[i * c + j] += ha[i] * hb[j] - ta[i] * tb[j];
+                    }
+                }
+            }
+        }
+        self.rows += n - l;
+        self.segments += 1;
+    }
+
+    /// The Gram of every segment added: block (l1, l1 + d) is S_d plus the
+    /// increments of steps 1..=l1, computed for the upper block triangle and
+    /// copied to the lower one (the Gram is symmetric).
+    pub fn gram(&self) -> LagGram {
+        let (c, l) = (self.channels, self.max_lag);
+        let c2 = c * c;
+        let mut out = LagGram::new(c, l);
+        let dim = out.dim();
+        let mut acc = self.s.clone();
+        for l1 in 0..=l {
+            if l1 > 0 {
+                let inc = &self.e[self.edge_offset(l1)..];
+                for (a, b) in acc[..(l - l1 + 1) * c2].iter_mut().zip(inc) {
+                    *a += b;
+                }
+            }
+            for i in 0..c {
+                let row = &mut out.g[(l1 * c + i) * dim..(l1 * c + i + 1) * dim];
+                for d in 0..=l - l1 {
+                    let l2 = l1 + d;
+                    row[l2 * c..(l2 + 1) * c].copy_from_slice(&acc[(d * c + i) * c..(d * c + i + 1) * c]);
+                }
+            }
+        }
+        for r in 0..dim {
+            for q in 0..r {
+                out.g[r * dim + q] = out.g[q * dim + r];
+            }
+        }
+        out.rows = self.rows;
+        out.segments = self.segments;
+        out
+    }
+}
+
 /// S_d for d = 0..=max_d over rows t = first .. n-1, in parallel over time
 /// blocks; layout `[(d * c + i) * c + j]`. Needs `first >= max_d`.
 pub fn lagged_correlations(z: &[&[f64]], max_d: usize, first: usize, n: usize) -> Vec<f64> {
@@ -370,6 +480,57 @@ mod tests {
         let scale = r.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for (k, (a, b)) in g.g.iter().zip(&r.g).enumerate() {
             assert!((a - b).abs() <= 1e-12 * scale, "entry {k}: {a} vs {b}");
+        }
+    }
+
+    /// Several segments (short ones included, ragged time blocks) summed
+    /// by `LagSums` against the plain definition per segment, and against
+    /// the per-segment structured build to rounding.
+    #[test]
+    fn lag_sums_equal_naive_and_per_segment_grams() {
+        for (c, lag, lens) in [
+            (3, 4, vec![50, 3, 4, 5, 61]),
+            (2, 13, vec![2 * BLOCK + 7, 14, 9, 300]),
+            (1, 0, vec![7, 1, 30]),
+            (4, 1, vec![2, 2, 3]),
+        ] {
+            let data: Vec<Vec<Vec<f64>>> = lens
+                .iter()
+                .enumerate()
+                .map(|(k, &n)| random_signal(c, n, 40 + k as u64))
+                .collect();
+            let mut sums = LagSums::new(c, lag);
+            let mut naive = LagGram::new(c, lag);
+            let mut each = LagGram::new(c, lag);
+            for z in &data {
+                let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
+                sums.add_segment(&zr);
+                naive.merge(&naive_gram(&zr, lag));
+                each.add_segment(&zr);
+            }
+            let got = sums.gram();
+            assert_eq!(
+                (got.rows, got.segments),
+                (naive.rows, naive.segments),
+                "c={c} lag={lag}"
+            );
+            let scale = naive.g.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
+            for (k, ((a, b), e)) in got.g.iter().zip(&naive.g).zip(&each.g).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-12 * scale,
+                    "c={c} lag={lag} entry {k}: {a} vs naive {b}"
+                );
+                assert!(
+                    (a - e).abs() <= 1e-13 * scale,
+                    "c={c} lag={lag} entry {k}: {a} vs add_segment {e}"
+                );
+            }
+            let dim = got.dim();
+            for r in 0..dim {
+                for q in 0..dim {
+                    assert_eq!(got.g[r * dim + q].to_bits(), got.g[q * dim + r].to_bits());
+                }
+            }
         }
     }
 
