@@ -204,52 +204,65 @@ impl Table {
                 }
             }
         }
-        let groups = meta.metadata().num_row_groups();
-        let parts: Vec<Result<Vec<RecordBatch>, DataError>> = (0..groups)
-            .into_par_iter()
-            .map(|g| {
+        // Each column is decoded by its own reader, batch by batch straight
+        // into its vector, so the data is held once rather than as decoded
+        // batches and again as columns. The footer's row count only sizes
+        // the vectors: a damaged file's claim that cannot be reserved leaves
+        // them to grow as they fill, and the rows are those decoded.
+        let claimed = usize::try_from(meta.metadata().file_metadata().num_rows()).unwrap_or(0);
+        let decoded: Vec<Result<(Vec<f64>, usize), DataError>> = names
+            .par_iter()
+            .map(|n| {
                 let file = File::open(path).map_err(|e| DataError::io(path, e))?;
                 let builder = ParquetRecordBatchReaderBuilder::new_with_metadata(file, meta.clone());
-                let mask = ProjectionMask::columns(builder.parquet_schema(), names.iter().map(|s| s.as_str()));
+                let mask = ProjectionMask::columns(builder.parquet_schema(), [n.as_str()]);
                 let reader = builder
-                    .with_row_groups(vec![g])
                     .with_projection(mask)
                     .with_batch_size(ROW_GROUP_ROWS)
                     .build()
                     .map_err(|e| DataError::parquet(path, e))?;
-                reader
-                    .collect::<Result<Vec<_>, _>>()
-                    .map_err(|e| DataError::parquet(path, e))
+                let mut out = Vec::new();
+                if out.try_reserve_exact(claimed).is_err() {
+                    tracing::debug!("{}: footer claims {claimed} rows; not reserved", path.display());
+                }
+                let mut nulls = 0;
+                for batch in reader {
+                    let batch = batch.map_err(|e| DataError::parquet(path, e))?;
+                    let arr = batch.column_by_name(n).ok_or_else(|| DataError::MissingColumn {
+                        path: path.to_path_buf(),
+                        column: n.clone(),
+                    })?;
+                    nulls += arr.null_count();
+                    append_f64(arr.as_ref(), &mut out).map_err(|found| DataError::BadType {
+                        path: path.to_path_buf(),
+                        column: n.clone(),
+                        found,
+                        expected: "f64 or f32",
+                    })?;
+                }
+                Ok((out, nulls))
             })
             .collect();
-        let parts = parts.into_iter().collect::<Result<Vec<_>, _>>()?;
-        // The row count comes from the data decoded, not from the footer's
-        // claim, which a damaged file can get wrong.
-        let decoded: usize = parts.iter().flatten().map(|b| b.num_rows()).sum();
-        let rows = if names.is_empty() {
-            usize::try_from(meta.metadata().file_metadata().num_rows()).unwrap_or(0)
-        } else {
-            decoded
-        };
-        let mut columns: BTreeMap<String, Vec<f64>> =
-            names.iter().map(|n| (n.clone(), Vec::with_capacity(decoded))).collect();
+        let mut columns: BTreeMap<String, Vec<f64>> = BTreeMap::new();
         let mut nulls: BTreeMap<String, usize> = BTreeMap::new();
-        for batch in parts.iter().flatten() {
-            for n in &names {
-                let arr = batch.column_by_name(n).ok_or_else(|| DataError::MissingColumn {
-                    path: path.to_path_buf(),
-                    column: n.clone(),
-                })?;
-                let out = columns.get_mut(n).expect("column listed");
-                *nulls.entry(n.clone()).or_default() += arr.null_count();
-                append_f64(arr.as_ref(), out).map_err(|found| DataError::BadType {
-                    path: path.to_path_buf(),
-                    column: n.clone(),
-                    found,
-                    expected: "f64 or f32",
-                })?;
+        let mut rows = None;
+        for (n, d) in names.iter().zip(decoded) {
+            let (values, null_count) = d?;
+            match rows {
+                None => rows = Some(values.len()),
+                Some(r) if r != values.len() => {
+                    return Err(DataError::parquet(
+                        path,
+                        format!("column `{n}` decodes to {} rows, others to {r}", values.len()),
+                    ))
+                }
+                Some(_) => {}
             }
+            nulls.insert(n.clone(), null_count);
+            columns.insert(n.clone(), values);
         }
+        // With no column asked for, the footer's count is all there is.
+        let rows = rows.unwrap_or(claimed);
         Ok(Table {
             path: path.to_path_buf(),
             meta: kv,

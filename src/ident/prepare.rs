@@ -111,10 +111,13 @@ fn on_time_grid(
     rate_hz: f64,
 ) -> Result<Prepared, IdentError> {
     let from = rec.meta.sample_rate_hz;
-    let rs = |v: &[f64]| resample(v, from, rate_hz);
-    // Each evaluated channel is dropped once its resampled copy is packed.
-    let u = packed(u.into_iter().map(|c| rs(&c)))?;
-    let y = y.map(|y| y.iter().map(|c| rs(c)).collect());
+    // At the recording's own rate a channel is already on the grid: it is
+    // moved, not copied. Otherwise each evaluated channel is dropped once
+    // its resampled copy is made.
+    let same_rate = (from - rate_hz).abs() <= 1e-12 * from;
+    let rs = |v: Vec<f64>| if same_rate { v } else { resample(&v, from, rate_hz) };
+    let u = packed(u.into_iter().map(rs))?;
+    let y = y.map(|y| y.into_iter().map(rs).collect());
     let n_out = u.len();
     // Positions and speed are interpolated, not low-passed: they are smooth.
     let resample_lin = |v: &[f64]| -> Vec<f64> {
