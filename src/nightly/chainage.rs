@@ -236,6 +236,12 @@ impl Correlator {
             v.resize(bins, Complex::default());
         }
         let nan = || vec![f64::NAN; lags];
+        if width == 0 {
+            return nan();
+        }
+        if dense(run, lo, width) && dense(reference, lo - max_lag, span) {
+            return self.dense_correlation(run, reference, lo, width, max_lag, n);
+        }
         for c in 0..run.values.len() {
             for kind in 0..3 {
                 if !self.forward(run, c, lo, width, kind, kind)
@@ -279,6 +285,75 @@ impl Correlator {
             })
             .collect()
     }
+    /// [`Correlator::correlation`] where both stretches have every value:
+    /// the overlap is the whole window at every lag, so the run's energy is
+    /// one sum and the reference's a sliding sum (prefix differences), and
+    /// only the numerator needs transforms (two per channel and one inverse
+    /// instead of six and four).
+    fn dense_correlation(
+        &mut self,
+        run: &GridProfile,
+        reference: &GridProfile,
+        lo: i64,
+        width: usize,
+        max_lag: i64,
+        n: usize,
+    ) -> Vec<f64> {
+        let lags = (2 * max_lag + 1) as usize;
+        let span = width + lags - 1;
+        let bins = n / 2 + 1;
+        let nan = || vec![f64::NAN; lags];
+        let (ra, fa) = ((lo - run.k0) as usize, (lo - max_lag - reference.k0) as usize);
+        let mut ea = 0.0;
+        let mut prefix = vec![0.0; span + 1];
+        for c in 0..run.values.len() {
+            ea += run.values[c][ra..ra + width].iter().map(|v| v * v).sum::<f64>();
+            let mut acc = 0.0;
+            for (p, v) in prefix[1..].iter_mut().zip(&reference.values[c][fa..fa + span]) {
+                acc += v * v;
+                *p += acc;
+            }
+            if !self.forward(run, c, lo, width, 0, 0) || !self.forward(reference, c, lo - max_lag, span, 0, 3) {
+                return nan();
+            }
+            let (head, tail) = self.spectra.split_at(3);
+            for ((s, a), b) in self.sums[0].iter_mut().zip(&head[0]).zip(&tail[0]) {
+                *s += a.conj() * b;
+            }
+        }
+        let inv = self.planner.plan_fft_inverse(n);
+        self.scratch.resize(inv.get_scratch_len(), Complex::default());
+        let (s, o) = (&mut self.sums[0], &mut self.out[0]);
+        s[0].im = 0.0;
+        s[bins - 1].im = 0.0;
+        o.resize(n, 0.0);
+        if inv.process_with_scratch(s, o, &mut self.scratch).is_err() {
+            return nan();
+        }
+        let eb: Vec<f64> = (0..lags).map(|l| prefix[l + width] - prefix[l]).collect();
+        // energies below this are rounding left-overs of the differences
+        let tiny = 1e-9 * eb.iter().fold(ea, |m: f64, v| m.max(v.abs()));
+        (0..lags)
+            .map(|l| {
+                if ea > tiny && eb[l] > tiny {
+                    o[l] / n as f64 / (ea * eb[l]).sqrt()
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
+}
+
+/// Whether every channel of `p` has a value at each of the `len` grid
+/// indices from `from`.
+fn dense(p: &GridProfile, from: i64, len: usize) -> bool {
+    let i = from - p.k0;
+    i >= 0
+        && i as usize + len <= p.len()
+        && p.values
+            .iter()
+            .all(|c| c[i as usize..i as usize + len].iter().all(|v| v.is_finite()))
 }
 
 /// Index of the largest finite value (the last of equals).
@@ -336,20 +411,37 @@ fn correlation_at(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, 
     // the run's indices whose shifted partner lies inside the reference
     let a = lo.max(reference.k0 - lag);
     let b = hi.min(reference.k0 + reference.len() as i64 - lag);
-    let (mut num, mut ea, mut eb) = (0.0, 0.0, 0.0);
+    // four independent partial sums per quantity, so that the loop vectorises
+    let (mut num, mut ea, mut eb) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+    let mut add = |j: usize, u: f64, v: f64| {
+        let (u, v) = if u.is_finite() && v.is_finite() {
+            (u, v)
+        } else {
+            (0.0, 0.0)
+        };
+        num[j] += u * v;
+        ea[j] += u * u;
+        eb[j] += v * v;
+    };
     if a < b {
         let (ra, rb) = ((a - run.k0) as usize, (b - run.k0) as usize);
         let fa = (a + lag - reference.k0) as usize;
         for (x, y) in run.values.iter().zip(&reference.values) {
-            for (u, v) in x[ra..rb].iter().zip(&y[fa..fa + (rb - ra)]) {
-                if u.is_finite() && v.is_finite() {
-                    num += u * v;
-                    ea += u * u;
-                    eb += v * v;
+            let (x, y) = (&x[ra..rb], &y[fa..fa + (rb - ra)]);
+            let (xs, ys) = (x.chunks_exact(4), y.chunks_exact(4));
+            let (xr, yr) = (xs.remainder(), ys.remainder());
+            for (u, v) in xs.zip(ys) {
+                for j in 0..4 {
+                    add(j, u[j], v[j]);
                 }
+            }
+            for (u, v) in xr.iter().zip(yr) {
+                add(0, *u, *v);
             }
         }
     }
+    let total = |s: [f64; 4]| (s[0] + s[1]) + (s[2] + s[3]);
+    let (num, ea, eb) = (total(num), total(ea), total(eb));
     if ea > 0.0 && eb > 0.0 {
         num / (ea * eb).sqrt()
     } else {
@@ -568,6 +660,33 @@ mod tests {
         };
         let none = cor.correlation(&far, &reference, far.k0, far.k0 + 200, 20);
         assert!(none.iter().all(|v| v.is_nan()), "{none:?}");
+    }
+
+    #[test]
+    fn correlation_of_stretches_without_gaps_matches_the_direct_sums() {
+        let dx = 0.25;
+        let (x, v) = profile(600.0, dx, 9);
+        let reference = to_grid(&x, &v, &Correction::none(0.0), dx, 5.0);
+        let shifted: Vec<f64> = x.iter().map(|x| x - 2.2).collect();
+        let run = to_grid(&shifted, &v, &Correction::none(0.0), dx, 5.0);
+        let mut cor = Correlator::new();
+        let (lo, hi, max_lag) = (run.k0 + 300, run.k0 + 1500, 60);
+        assert!(dense(&run, lo, 1200) && dense(&reference, lo - max_lag, 1200 + 120));
+        let fast = cor.correlation(&run, &reference, lo, hi, max_lag);
+        let slow = direct_correlation(&run, &reference, lo, hi, max_lag);
+        for (l, (f, s)) in fast.iter().zip(&slow).enumerate() {
+            assert!((f - s).abs() < 1e-12, "lag {l}: {f} vs {s}");
+            assert!((correlation_at(&run, &reference, lo, hi, l as i64 - max_lag) - s).abs() < 1e-12);
+        }
+        // a gap anywhere in the reference's span takes the masked path, same sums
+        let mut gappy = reference.clone();
+        gappy.values[2][(lo - max_lag - gappy.k0) as usize + 3] = f64::NAN;
+        assert!(!dense(&gappy, lo - max_lag, 1200 + 120));
+        let fast = cor.correlation(&run, &gappy, lo, hi, max_lag);
+        let slow = direct_correlation(&run, &gappy, lo, hi, max_lag);
+        for (l, (f, s)) in fast.iter().zip(&slow).enumerate() {
+            assert!((f - s).abs() < 1e-12, "lag {l}: {f} vs {s}");
+        }
     }
 
     #[test]
