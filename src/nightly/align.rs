@@ -20,7 +20,8 @@ use rayon::prelude::*;
 /// round moves it with the run's correction (`chainage::regrid`), and the
 /// others' reference is the weighted mean of their moved D1 profiles (the
 /// band-pass is linear, so this is the D1 of their weighted mean wherever
-/// the same runs cover a stretch).
+/// the same runs cover a stretch), weighted by the fusion's sigmas of the
+/// runs as placed by the first round.
 pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> (Vec<Correction>, Vec<GridProfile>) {
     let dx = p.dx_m;
     let grid = |corr: &[Correction]| -> Vec<GridProfile> {
@@ -50,10 +51,13 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
         })
         .collect();
     apply_steps(&mut corr, &steps, p.align.search_m);
-    profiles = grid(&corr);
+    // each run's weight: its sigma once it is roughly in place (the sigmas
+    // barely move in the later, finer rounds)
+    let placed = grid(&corr);
+    let sigma = run_sigmas(&placed.iter().collect::<Vec<_>>(), &p.fusion);
+    drop(placed);
+    let margin = (p.align.search_m / dx).ceil() as i64 + 1;
     for _ in 0..p.iterations {
-        let refs: Vec<&GridProfile> = profiles.iter().collect();
-        let sigma = run_sigmas(&refs, &p.fusion);
         let moved_d1: Vec<GridProfile> = d1
             .par_iter()
             .zip(&corr)
@@ -61,7 +65,6 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             .collect();
         let d1_refs: Vec<&GridProfile> = moved_d1.iter().collect();
         let sums = Sums::new(&d1_refs, &sigma, &p.fusion);
-        let margin = (p.align.search_m / dx).ceil() as i64 + 1;
         let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
             .into_par_iter()
             .map(|i| {
@@ -72,7 +75,6 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             .collect();
         let before = corr.clone();
         apply_steps(&mut corr, &steps, p.align.search_m);
-        profiles = grid(&corr);
         let moved = before
             .iter()
             .zip(&corr)
@@ -82,6 +84,7 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             break;
         }
     }
+    profiles = grid(&corr);
     (corr, profiles)
 }
 

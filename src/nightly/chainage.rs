@@ -5,10 +5,12 @@
 //! by cross-correlating the run's D1 profile with a reference profile of the
 //! line, window by window, and fitting offset and scale to the window lags.
 //!
-//! Layer: workflows (nightly). May import the analysis layer (`assess::metrics`) and the
+//! Layer: workflows (nightly). May import the analysis layer (`assess::metrics`), the
+//! kernels layer (`simd`) and the
 //! track bands; nothing above.
 
 use crate::assess::metrics::en_band_masked;
+use crate::simd::{F64x4, Isa, Kernel};
 use crate::track::bands::Band;
 use realfft::num_complex::Complex;
 use realfft::RealFftPlanner;
@@ -449,34 +451,128 @@ fn correlation_at(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, 
     }
 }
 
-/// The best lag of window `lo..hi` on the full grid, starting from `guess`
-/// (samples): the normalised correlation is computed lag by lag around the
-/// guess and the search walks uphill until the best lag has a lower lag on
-/// either side or sits on the bound. Returns the sub-sample lag and its
-/// peak correlation, as [`peak`] does over all lags.
-fn refine(
-    run: &GridProfile,
-    reference: &GridProfile,
+/// Sums of products of two slices, `(a.b, b.b)`, on the processor's widest
+/// vectors (the same bytes on every instruction set).
+struct Dots<'a> {
+    a: &'a [f64],
+    b: &'a [f64],
+}
+
+impl Kernel for Dots<'_> {
+    type Output = (f64, f64);
+
+    // inlined into the instruction set's entry point, which enables its features
+    #[inline(always)]
+    fn run<V: F64x4>(self) -> (f64, f64) {
+        let n = self.a.len().min(self.b.len());
+        let (mut ab, mut bb) = (V::zero(), V::zero());
+        let mut i = 0;
+        while i + 4 <= n {
+            let (x, y) = (V::load(&self.a[i..]), V::load(&self.b[i..]));
+            ab = x.mul_add(y, ab);
+            bb = y.mul_add(y, bb);
+            i += 4;
+        }
+        let total = |v: V| {
+            let t = v.to_array();
+            (t[0] + t[1]) + (t[2] + t[3])
+        };
+        let (mut ab, mut bb) = (total(ab), total(bb));
+        for (x, y) in self.a[i..n].iter().zip(&self.b[i..n]) {
+            ab = x.mul_add(*y, ab);
+            bb = y.mul_add(*y, bb);
+        }
+        (ab, bb)
+    }
+}
+
+/// The normalised correlation of one window of `run` against `reference`
+/// lag by lag on the full grid. Where the window and the reference's whole
+/// search span have every value (the common case) the sums are plain dot
+/// products and the run's energy is computed once; elsewhere
+/// [`correlation_at`] counts only the points both have.
+struct FineCorrelation<'a> {
+    run: &'a GridProfile,
+    reference: &'a GridProfile,
     lo: i64,
     hi: i64,
-    guess: i64,
-    step: i64,
-    max_lag: i64,
-) -> Option<(f64, f64)> {
-    let (mut a, mut b) = ((guess - step).max(-max_lag), (guess + step).min(max_lag));
-    let mut corr: Vec<f64> = (a..=b).map(|l| correlation_at(run, reference, lo, hi, l)).collect();
+    /// The run's energy over the window when both stretches are dense.
+    dense_energy: Option<f64>,
+    isa: Isa,
+}
+
+impl<'a> FineCorrelation<'a> {
+    fn new(run: &'a GridProfile, reference: &'a GridProfile, lo: i64, hi: i64, max_lag: i64, isa: Isa) -> Self {
+        let width = (hi - lo).max(0) as usize;
+        let dense_energy = (width > 0
+            && dense(run, lo, width)
+            && dense(reference, lo - max_lag, width + 2 * max_lag as usize))
+        .then(|| {
+            let i = (lo - run.k0) as usize;
+            run.values
+                .iter()
+                .map(|c| {
+                    isa.run(Dots {
+                        a: &c[i..i + width],
+                        b: &c[i..i + width],
+                    })
+                    .1
+                })
+                .sum()
+        });
+        FineCorrelation {
+            run,
+            reference,
+            lo,
+            hi,
+            dense_energy,
+            isa,
+        }
+    }
+
+    fn at(&self, lag: i64) -> f64 {
+        let Some(ea) = self.dense_energy else {
+            return correlation_at(self.run, self.reference, self.lo, self.hi, lag);
+        };
+        let width = (self.hi - self.lo) as usize;
+        let (i, j) = (
+            (self.lo - self.run.k0) as usize,
+            (self.lo + lag - self.reference.k0) as usize,
+        );
+        let (mut num, mut eb) = (0.0, 0.0);
+        for (x, y) in self.run.values.iter().zip(&self.reference.values) {
+            let (ab, bb) = self.isa.run(Dots {
+                a: &x[i..i + width],
+                b: &y[j..j + width],
+            });
+            num += ab;
+            eb += bb;
+        }
+        if ea > 0.0 && eb > 0.0 {
+            num / (ea * eb).sqrt()
+        } else {
+            f64::NAN
+        }
+    }
+}
+
+/// The best lag of window `lo..hi` on the full grid, starting from `guess`
+/// (samples): the normalised correlation is computed at the lags within
+/// `half` of the guess, and the search walks uphill a lag at a time until
+/// the best lag has a lower one on either side or sits on the bound.
+/// Returns the sub-sample lag and its peak correlation, as [`peak`] does
+/// over all lags.
+fn refine(fine: &FineCorrelation, guess: i64, half: i64, max_lag: i64) -> Option<(f64, f64)> {
+    let (mut a, mut b) = ((guess - half).max(-max_lag), (guess + half).min(max_lag));
+    let mut corr: Vec<f64> = (a..=b).map(|l| fine.at(l)).collect();
     loop {
         let i = best_index(&corr)? as i64;
         if i == 0 && a > -max_lag {
-            let na = (a - step).max(-max_lag);
-            let mut head: Vec<f64> = (na..a).map(|l| correlation_at(run, reference, lo, hi, l)).collect();
-            head.extend_from_slice(&corr);
-            corr = head;
-            a = na;
+            a -= 1;
+            corr.insert(0, fine.at(a));
         } else if i == b - a && b < max_lag {
-            let nb = (b + step).min(max_lag);
-            corr.extend((b + 1..=nb).map(|l| correlation_at(run, reference, lo, hi, l)));
-            b = nb;
+            b += 1;
+            corr.push(fine.at(b));
         } else {
             // corr[j] is the lag a + j
             return peak(&corr, -a);
@@ -509,6 +605,7 @@ pub fn align(
     // (centre m, lag m, weight)
     let mut pts: Vec<(f64, f64, f64)> = Vec::new();
     let mut correlator = Correlator::new();
+    let isa = Isa::best();
     for w in 0..windows {
         let lo = run.k0 + w * win;
         let hi = if w + 1 == windows { run.k0 + n } else { lo + win };
@@ -517,7 +614,8 @@ pub fn align(
             let corr = correlator.correlation(&coarse_run, &coarse_ref, clo, chi, coarse_lag);
             peak(&corr, coarse_lag).and_then(|(lag, _)| {
                 let guess = (lag.round() as i64 * q).clamp(-max_lag, max_lag);
-                refine(run, reference, lo, hi, guess, q, max_lag)
+                let fine = FineCorrelation::new(run, reference, lo, hi, max_lag, isa);
+                refine(&fine, guess, (q / 2).max(1), max_lag)
             })
         } else {
             peak(&correlator.correlation(run, reference, lo, hi, max_lag), max_lag)
@@ -677,6 +775,11 @@ mod tests {
         for (l, (f, s)) in fast.iter().zip(&slow).enumerate() {
             assert!((f - s).abs() < 1e-12, "lag {l}: {f} vs {s}");
             assert!((correlation_at(&run, &reference, lo, hi, l as i64 - max_lag) - s).abs() < 1e-12);
+            for isa in Isa::available() {
+                let fine = FineCorrelation::new(&run, &reference, lo, hi, max_lag, isa);
+                assert!(fine.dense_energy.is_some());
+                assert!((fine.at(l as i64 - max_lag) - s).abs() < 1e-12, "{isa:?} lag {l}");
+            }
         }
         // a gap anywhere in the reference's span takes the masked path, same sums
         let mut gappy = reference.clone();
@@ -684,8 +787,11 @@ mod tests {
         assert!(!dense(&gappy, lo - max_lag, 1200 + 120));
         let fast = cor.correlation(&run, &gappy, lo, hi, max_lag);
         let slow = direct_correlation(&run, &gappy, lo, hi, max_lag);
+        let fine = FineCorrelation::new(&run, &gappy, lo, hi, max_lag, Isa::best());
+        assert!(fine.dense_energy.is_none());
         for (l, (f, s)) in fast.iter().zip(&slow).enumerate() {
             assert!((f - s).abs() < 1e-12, "lag {l}: {f} vs {s}");
+            assert!((fine.at(l as i64 - max_lag) - s).abs() < 1e-12, "lag {l}");
         }
     }
 
@@ -713,7 +819,9 @@ mod tests {
                 let full = peak(&cor.correlation(&run, &reference, lo, hi, max_lag), max_lag).unwrap();
                 let (clo, chi) = (lo.div_euclid(4) + i64::from(lo.rem_euclid(4) != 0), hi.div_euclid(4));
                 let (cl, _) = peak(&cor.correlation(&coarse.0, &coarse.1, clo, chi, 30), 30).unwrap();
-                let fast = refine(&run, &reference, lo, hi, cl.round() as i64 * 4, 4, max_lag).unwrap();
+                let isa = Isa::best();
+                let fine = FineCorrelation::new(&run, &reference, lo, hi, max_lag, isa);
+                let fast = refine(&fine, cl.round() as i64 * 4, 2, max_lag).unwrap();
                 assert!(
                     (full.0 - fast.0).abs() < 1e-6,
                     "shift {shift}, window {lo}: {full:?} vs {fast:?}"
@@ -737,7 +845,9 @@ mod tests {
         let run = to_grid(&pos, &v, &Correction::none(0.0), dx, 5.0);
         let (lo, hi) = (run.k0 + 400, run.k0 + 1600);
         // the run's feature at k sits at k + 24 in the reference
-        let (lag, q) = refine(&run, &reference, lo, hi, 12, 4, 120).unwrap();
+        let fine = FineCorrelation::new(&run, &reference, lo, hi, 120, Isa::best());
+        assert!(fine.dense_energy.is_some());
+        let (lag, q) = refine(&fine, 12, 2, 120).unwrap();
         assert!((lag - 24.0).abs() < 1e-3 && q > 0.999, "{lag} {q}");
     }
 
