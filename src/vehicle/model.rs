@@ -95,8 +95,6 @@ pub(crate) struct Model {
     pub mass: [f64; NQ],
     pub free: [bool; NQ],
     elements: Vec<Element>,
-    /// Each element's [`Axis`], in the order of `elements`.
-    axes: Vec<Axis>,
     rigid: bool,
     r0: f64,
     b: f64,
@@ -124,56 +122,72 @@ struct CreepSpeed {
     kin: f64,
 }
 
-/// The coordinates an element along `axis` touches on each body, resolved
-/// once when the model is built so the element loop indexes instead of
-/// branching three ways at every end: the translation `t`, the two
-/// rotations `r1`, `r2` that move the attachment point along the axis, and
-/// for each the arm components in the order the rotated arm needs them.
-#[derive(Debug, Clone, Copy)]
-struct Axis {
-    t: usize,
-    r1: usize,
-    r2: usize,
-    /// `[k, k + 1, k + 2]` (mod 3): arm component `k` pairs with rotation `r1`.
-    c1: [usize; 3],
-    /// The same for rotation `r2`.
-    c2: [usize; 3],
-}
-
-impl Axis {
-    fn new(axis: usize) -> Axis {
-        let cycle = |k: usize| [k, (k + 1) % 3, (k + 2) % 3];
-        Axis {
-            t: axis,
-            r1: 3 + (axis + 1) % 3,
-            r2: 3 + (axis + 2) % 3,
-            c1: cycle((axis + 2) % 3),
-            c2: cycle((axis + 1) % 3),
-        }
-    }
-}
-
-// Both run a few hundred times per derivative, once per suspension element
-// end: inlined and indexed through `Axis`, the element loop is straight-line
-// arithmetic. The operations and their order are those of the per-axis
-// formulas (x: q0 + q4 pz - q5 py; y: q1 + q5 px - q3 pz; z: q2 + q3 py - q4 px),
-// so the results are the same to the bit.
-/// Displacement along the element's axis of the point at arm `p` of the body
-/// whose coordinates start at `o`.
+// The element loop runs a few hundred times per derivative. Each
+// translational element is evaluated by `translational::<AXIS>` with its
+// axis a constant, on its two bodies' coordinates taken as six-element
+// arrays: every index is then known when compiling, and the loop is
+// straight-line arithmetic without bounds checks. The operations and their
+// order are those of the per-axis formulas (x: q0 + q4 pz - q5 py;
+// y: q1 + q5 px - q3 pz; z: q2 + q3 py - q4 px), so the results are the
+// same to the bit.
+/// Displacement along axis `A` of the point at arm `p` of a body with
+/// coordinates `q`.
 #[inline(always)]
-fn disp(q: &[f64], o: usize, p: &[f64; 3], ax: &Axis) -> f64 {
-    q[o + ax.t] + q[o + ax.r1] * p[ax.c1[0]] - q[o + ax.r2] * p[ax.c2[0]]
+fn disp<const A: usize>(q: &[f64; 6], p: &[f64; 3]) -> f64 {
+    q[A] + q[3 + (A + 1) % 3] * p[(A + 2) % 3] - q[3 + (A + 2) % 3] * p[(A + 1) % 3]
 }
 
-/// Adds a force along the element's axis at arm `p` of the body whose
-/// coordinates start at `o`, with the arm rotated (component k of the
+/// Adds a force along axis `A` at arm `p` of a body with coordinates `q`
+/// and generalised forces `f`, with the arm rotated (component k of the
 /// rotated arm is p[k] + rot[k+1] p[k+2] - rot[k+2] p[k+1]).
 #[inline(always)]
-fn apply(f: &mut [f64; NQ], q: &[f64], o: usize, p: &[f64; 3], ax: &Axis, force: f64) {
-    let arm = |[k, k1, k2]: [usize; 3]| p[k] + q[o + 3 + k1] * p[k2] - q[o + 3 + k2] * p[k1];
-    f[o + ax.t] += force;
-    f[o + ax.r1] += arm(ax.c1) * force;
-    f[o + ax.r2] -= arm(ax.c2) * force;
+fn apply<const A: usize>(f: &mut [f64], q: &[f64; 6], p: &[f64; 3], force: f64) {
+    let arm = |k: usize| p[k] + q[3 + (k + 1) % 3] * p[(k + 2) % 3] - q[3 + (k + 2) % 3] * p[(k + 1) % 3];
+    f[A] += force;
+    f[3 + (A + 1) % 3] += arm((A + 2) % 3) * force;
+    f[3 + (A + 2) % 3] -= arm((A + 1) % 3) * force;
+}
+
+/// The six coordinates of the body whose first one is at `o`.
+#[inline(always)]
+fn body(x: &[f64], o: usize) -> &[f64; 6] {
+    x[o..o + 6].try_into().expect("six coordinates per body")
+}
+
+impl Element {
+    /// The force of the element's law at stretch `d` and rate `dd`; a
+    /// series damper's stroke rate goes to `ds`.
+    #[inline(always)]
+    fn force(&self, d: f64, dd: f64, s: &State, ds: &mut State) -> f64 {
+        match &self.law {
+            Law::Spring { k, damper, gap, k_gap } => {
+                let over = d.abs() - gap;
+                let bump = if *k_gap > 0.0 && over > 0.0 {
+                    k_gap * over.copysign(d)
+                } else {
+                    0.0
+                };
+                k * d + damper.force(dd) + bump
+            }
+            Law::Maxwell { k, damper, slot } => {
+                let fm = k * (d - s[*slot]);
+                ds[*slot] = damper.velocity(fm);
+                fm
+            }
+        }
+    }
+
+    /// A translational element along axis `A`: its force on both bodies.
+    #[inline(always)]
+    fn translational<const A: usize>(&self, q: &[f64], v: &[f64], s: &State, f: &mut [f64; NQ], ds: &mut State) {
+        let (oa, ob) = (self.a * 6, self.b * 6);
+        let (qa, qb) = (body(q, oa), body(q, ob));
+        let d = disp::<A>(qa, &self.pa) - disp::<A>(qb, &self.pb);
+        let dd = disp::<A>(body(v, oa), &self.pa) - disp::<A>(body(v, ob), &self.pb);
+        let force = self.force(d, dd, s, ds);
+        apply::<A>(&mut f[oa..oa + 6], qa, &self.pa, -force);
+        apply::<A>(&mut f[ob..ob + 6], qb, &self.pb, force);
+    }
 }
 
 impl Model {
@@ -347,7 +361,6 @@ impl Model {
         Ok(Model {
             mass,
             free,
-            axes: el.iter().map(|e| Axis::new(e.axis)).collect(),
             elements: el,
             rigid,
             r0,
@@ -402,39 +415,17 @@ impl Model {
             f[o] -= self.mass[o] * inp.accel;
         }
         ds[MAXW0..].iter_mut().for_each(|d| *d = 0.0);
-        for (e, ax) in self.elements.iter().zip(&self.axes) {
-            let (oa, ob) = (e.a * 6, e.b * 6);
-            let (d, dd) = if e.rot {
-                let (ia, ib) = (oa + 3 + e.axis, ob + 3 + e.axis);
-                (q[ia] - q[ib], v[ia] - v[ib])
-            } else {
-                (
-                    disp(q, oa, &e.pa, ax) - disp(q, ob, &e.pb, ax),
-                    disp(v, oa, &e.pa, ax) - disp(v, ob, &e.pb, ax),
-                )
-            };
-            let force = match &e.law {
-                Law::Spring { k, damper, gap, k_gap } => {
-                    let over = d.abs() - gap;
-                    let bump = if *k_gap > 0.0 && over > 0.0 {
-                        k_gap * over.copysign(d)
-                    } else {
-                        0.0
-                    };
-                    k * d + damper.force(dd) + bump
+        for e in &self.elements {
+            match (e.rot, e.axis) {
+                (true, axis) => {
+                    let (ia, ib) = (e.a * 6 + 3 + axis, e.b * 6 + 3 + axis);
+                    let force = e.force(q[ia] - q[ib], v[ia] - v[ib], s, ds);
+                    f[ia] -= force;
+                    f[ib] += force;
                 }
-                Law::Maxwell { k, damper, slot } => {
-                    let fm = k * (d - s[*slot]);
-                    ds[*slot] = damper.velocity(fm);
-                    fm
-                }
-            };
-            if e.rot {
-                f[e.a * 6 + 3 + e.axis] -= force;
-                f[e.b * 6 + 3 + e.axis] += force;
-            } else {
-                apply(&mut f, q, oa, &e.pa, ax, -force);
-                apply(&mut f, q, ob, &e.pb, ax, force);
+                (false, 0) => e.translational::<0>(q, v, s, &mut f, ds),
+                (false, 1) => e.translational::<1>(q, v, s, &mut f, ds),
+                _ => e.translational::<2>(q, v, s, &mut f, ds),
             }
         }
         if self.rigid {
