@@ -62,11 +62,14 @@ pub(crate) fn integrate(
     let mut s = model.equilibrium(&inputs(track, model, motion.x, motion.v, 0.0))?;
     let (mut k1, mut k2, mut k3, mut k4) = ([0.0; _], [0.0; _], [0.0; _], [0.0; _]);
     let mut tmp: State = [0.0; _];
-    let act = model.active_states();
+    // The stages update every state, active or not: an inactive one starts
+    // at zero with a zero derivative and stays zero, so looping over all of
+    // them gives the same numbers as over the active ones, and vectorises.
+    debug_assert!((0..s.len()).all(|i| s[i] == 0.0 || model.active_states().contains(&i)));
     let mut t = 0.0;
-    // The rails at the end of a step are those at the start of the next
-    // (they depend on chainage and speed only): read the track once for both.
-    let mut rails_next = None;
+    // The rails and creep speeds at the end of a step are those at the start
+    // of the next (they depend on chainage and speed only): find them once.
+    let mut next = None;
     loop {
         if t > MAX_DURATION_S {
             return Err(SimError::TooLong);
@@ -77,18 +80,21 @@ pub(crate) fn integrate(
         let accel = (v1 - v0) / dt;
         let xm = 0.5 * (x0 + x1) - 0.125 * accel * dt * dt;
         let vm = 0.5 * (v0 + v1);
-        let in0 = match rails_next {
-            Some(rails) => Inputs {
-                speed: v0,
-                accel,
-                rails,
-            },
-            None => inputs(track, model, x0, v0, accel),
+        let (in0, c0) = match next {
+            Some((rails, c)) => (
+                Inputs {
+                    speed: v0,
+                    accel,
+                    rails,
+                },
+                c,
+            ),
+            None => (inputs(track, model, x0, v0, accel), model.creep_speed(v0)),
         };
-        let inm = inputs(track, model, xm, vm, accel);
-        let in1 = inputs(track, model, x1, v1, accel);
-        rails_next = Some(in1.rails);
-        model.deriv(&s, &in0, &mut k1);
+        let (inm, cm) = (inputs(track, model, xm, vm, accel), model.creep_speed(vm));
+        let (in1, c1) = (inputs(track, model, x1, v1, accel), model.creep_speed(v1));
+        next = Some((in1.rails, c1));
+        model.deriv_at(&s, &in0, c0, &mut k1);
         let view = StepView {
             t,
             x: x0,
@@ -101,19 +107,19 @@ pub(crate) fn integrate(
         if !obs(&view) {
             return Ok(());
         }
-        for &i in &act {
+        for i in 0..s.len() {
             tmp[i] = s[i] + 0.5 * dt * k1[i];
         }
-        model.deriv(&tmp, &inm, &mut k2);
-        for &i in &act {
+        model.deriv_at(&tmp, &inm, cm, &mut k2);
+        for i in 0..s.len() {
             tmp[i] = s[i] + 0.5 * dt * k2[i];
         }
-        model.deriv(&tmp, &inm, &mut k3);
-        for &i in &act {
+        model.deriv_at(&tmp, &inm, cm, &mut k3);
+        for i in 0..s.len() {
             tmp[i] = s[i] + dt * k3[i];
         }
-        model.deriv(&tmp, &in1, &mut k4);
-        for &i in &act {
+        model.deriv_at(&tmp, &in1, c1, &mut k4);
+        for i in 0..s.len() {
             s[i] += dt / 6.0 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]);
         }
         t += dt;

@@ -66,10 +66,11 @@ pub(crate) struct Inputs {
 
 #[derive(Debug, Clone)]
 enum Law {
-    /// Spring, bilinear damper and a bump stop beyond `gap`.
+    /// Spring, bilinear damper (none where both its rates are zero) and a
+    /// bump stop beyond `gap`.
     Spring {
         k: f64,
-        damper: Damper,
+        damper: Option<Damper>,
         gap: f64,
         k_gap: f64,
     },
@@ -117,7 +118,7 @@ pub(crate) struct Model {
 
 /// The regularised creep speeds of [`Model::creep_speed`].
 #[derive(Clone, Copy)]
-struct CreepSpeed {
+pub(crate) struct CreepSpeed {
     ve: f64,
     kin: f64,
 }
@@ -148,6 +149,11 @@ fn apply<const A: usize>(f: &mut [f64], q: &[f64; 6], p: &[f64; 3], force: f64) 
     f[3 + (A + 2) % 3] -= arm((A + 1) % 3) * force;
 }
 
+/// The damper, unless both its rates are zero (then it exerts no force).
+fn damper_if_any(d: &Damper) -> Option<Damper> {
+    (d.c != 0.0 || d.c_after != 0.0).then(|| d.clone())
+}
+
 /// The six coordinates of the body whose first one is at `o`.
 #[inline(always)]
 fn body(x: &[f64], o: usize) -> &[f64; 6] {
@@ -155,10 +161,11 @@ fn body(x: &[f64], o: usize) -> &[f64; 6] {
 }
 
 impl Element {
-    /// The force of the element's law at stretch `d` and rate `dd`; a
-    /// series damper's stroke rate goes to `ds`.
+    /// The force of the element's law at stretch `d` and rate `dd()` (found
+    /// only where a damper needs it); a series damper's stroke rate goes to
+    /// `ds`.
     #[inline(always)]
-    fn force(&self, d: f64, dd: f64, s: &State, ds: &mut State) -> f64 {
+    fn force(&self, d: f64, dd: impl FnOnce() -> f64, s: &State, ds: &mut State) -> f64 {
         match &self.law {
             Law::Spring { k, damper, gap, k_gap } => {
                 let over = d.abs() - gap;
@@ -167,7 +174,13 @@ impl Element {
                 } else {
                     0.0
                 };
-                k * d + damper.force(dd) + bump
+                // A damper with both rates zero adds a signed zero at any
+                // finite rate; `bump` (+0.0 or not zero) follows, so the sum
+                // is the same to the bit without it.
+                match damper {
+                    Some(damper) => k * d + damper.force(dd()) + bump,
+                    None => k * d + bump,
+                }
             }
             Law::Maxwell { k, damper, slot } => {
                 let fm = k * (d - s[*slot]);
@@ -183,7 +196,7 @@ impl Element {
         let (oa, ob) = (self.a * 6, self.b * 6);
         let (qa, qb) = (body(q, oa), body(q, ob));
         let d = disp::<A>(qa, &self.pa) - disp::<A>(qb, &self.pb);
-        let dd = disp::<A>(body(v, oa), &self.pa) - disp::<A>(body(v, ob), &self.pb);
+        let dd = || disp::<A>(body(v, oa), &self.pa) - disp::<A>(body(v, ob), &self.pb);
         let force = self.force(d, dd, s, ds);
         apply::<A>(&mut f[oa..oa + 6], qa, &self.pa, -force);
         apply::<A>(&mut f[ob..ob + 6], qb, &self.pb, force);
@@ -241,7 +254,7 @@ impl Model {
         };
         let spring = |k: f64, damper: &Damper| Law::Spring {
             k,
-            damper: damper.clone(),
+            damper: damper_if_any(damper),
             gap: 0.0,
             k_gap: 0.0,
         };
@@ -316,7 +329,7 @@ impl Model {
                 rot: false,
                 law: Law::Spring {
                     k: 0.0,
-                    damper: s.lateral_damper.clone(),
+                    damper: damper_if_any(&s.lateral_damper),
                     gap: s.bump_stop_clearance,
                     k_gap: s.bump_stop_stiffness,
                 },
@@ -395,9 +408,17 @@ impl Model {
 
     /// Time derivative of the state.
     pub fn deriv(&self, s: &State, inp: &Inputs, ds: &mut State) {
-        let mut qv = [0.0; 2 * NQ];
-        qv.copy_from_slice(&s[..2 * NQ]);
-        if self.rigid {
+        self.deriv_at(s, inp, self.creep_speed(inp.speed), ds);
+    }
+
+    /// [`Model::deriv`] with the creep speeds of `inp.speed` given: the
+    /// integrator finds them once per speed, not once per evaluation.
+    pub(crate) fn deriv_at(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
+        // Only the rigid contact overrides coordinates (the wheelsets follow
+        // the rails); otherwise the state is read in place.
+        let rigid_qv: [f64; 2 * NQ];
+        let qv: &[f64] = if self.rigid {
+            let mut qv: [f64; 2 * NQ] = s[..2 * NQ].try_into().expect("positions and velocities");
             for (j, r) in inp.rails.iter().enumerate() {
                 let o = wheelset(j) * 6;
                 for (off, src) in [(0, &r.pos), (NQ, &r.rate)] {
@@ -406,7 +427,11 @@ impl Model {
                     qv[off + o + 3] = (src[2] - src[3]) / (2.0 * self.b);
                 }
             }
-        }
+            rigid_qv = qv;
+            &rigid_qv
+        } else {
+            &s[..2 * NQ]
+        };
         let (q, v) = qv.split_at(NQ);
         let mut f = [0.0; NQ];
         for body in 0..NB {
@@ -419,7 +444,7 @@ impl Model {
             match (e.rot, e.axis) {
                 (true, axis) => {
                     let (ia, ib) = (e.a * 6 + 3 + axis, e.b * 6 + 3 + axis);
-                    let force = e.force(q[ia] - q[ib], v[ia] - v[ib], s, ds);
+                    let force = e.force(q[ia] - q[ib], || v[ia] - v[ib], s, ds);
                     f[ia] -= force;
                     f[ib] += force;
                 }
@@ -431,7 +456,6 @@ impl Model {
         if self.rigid {
             ds[RAIL0..MAXW0].iter_mut().for_each(|d| *d = 0.0);
         } else {
-            let speed = self.creep_speed(inp.speed);
             for j in 0..NW {
                 self.contact(j, s, q, v, inp, speed, &mut f, ds);
             }
@@ -451,7 +475,7 @@ impl Model {
     /// the regularised speed v_eff that the damping terms divide by, and
     /// v / v_eff, which scales the kinematic (rolling) terms so they vanish
     /// at a stop. Found once per derivative: `powf` is costly.
-    fn creep_speed(&self, speed: f64) -> CreepSpeed {
+    pub(crate) fn creep_speed(&self, speed: f64) -> CreepSpeed {
         let vs = speed.abs();
         let ve = (vs.powi(4) + self.v_reg.powi(4)).powf(0.25);
         CreepSpeed { ve, kin: vs / ve }
