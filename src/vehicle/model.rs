@@ -131,33 +131,73 @@ pub(crate) struct CreepSpeed {
 // order are those of the per-axis formulas (x: q0 + q4 pz - q5 py;
 // y: q1 + q5 px - q3 pz; z: q2 + q3 py - q4 px), so the results are the
 // same to the bit.
+//
+// The second body of every element (a bogie or a wheelset) holds it on its
+// centre plane, with no arm along x: its end is evaluated with `CENTRE`
+// set, which leaves out the products with that zero component. Each adds
+// only a signed zero, so every sum keeps its value, zeros aside: no result
+// can then differ except in the sign of a zero, and no later step divides
+// by such a zero or reads its sign.
+/// `(a + b) - c` without the terms that are left out (`None`).
+#[inline(always)]
+fn sum(a: Option<f64>, b: Option<f64>, c: Option<f64>) -> f64 {
+    let ab = match (a, b) {
+        (Some(a), Some(b)) => a + b,
+        (Some(x), None) | (None, Some(x)) => x,
+        (None, None) => 0.0,
+    };
+    c.map_or(ab, |c| ab - c)
+}
+
+/// Arm component `k`, unless it is the x component of a `CENTRE` arm.
+#[inline(always)]
+fn comp<const CENTRE: bool>(p: &[f64; 3], k: usize) -> Option<f64> {
+    (!(CENTRE && k == 0)).then(|| p[k])
+}
+
+/// `x` times arm component `k`, unless that component is left out.
+#[inline(always)]
+fn times<const CENTRE: bool>(x: f64, p: &[f64; 3], k: usize) -> Option<f64> {
+    comp::<CENTRE>(p, k).map(|pk| x * pk)
+}
+
 /// Displacement along axis `A` of the point at arm `p` of a body with
 /// coordinates `q`.
 #[inline(always)]
-fn disp<const A: usize>(q: &[f64; 6], p: &[f64; 3]) -> f64 {
-    q[A] + q[3 + (A + 1) % 3] * p[(A + 2) % 3] - q[3 + (A + 2) % 3] * p[(A + 1) % 3]
+fn disp<const A: usize, const CENTRE: bool>(q: &[f64; 6], p: &[f64; 3]) -> f64 {
+    sum(
+        Some(q[A]),
+        times::<CENTRE>(q[3 + (A + 1) % 3], p, (A + 2) % 3),
+        times::<CENTRE>(q[3 + (A + 2) % 3], p, (A + 1) % 3),
+    )
 }
 
 /// Adds a force along axis `A` at arm `p` of a body with coordinates `q`
 /// and generalised forces `f`, with the arm rotated (component k of the
 /// rotated arm is p[k] + rot[k+1] p[k+2] - rot[k+2] p[k+1]).
 #[inline(always)]
-fn apply<const A: usize>(f: &mut [f64], q: &[f64; 6], p: &[f64; 3], force: f64) {
-    let arm = |k: usize| p[k] + q[3 + (k + 1) % 3] * p[(k + 2) % 3] - q[3 + (k + 2) % 3] * p[(k + 1) % 3];
+fn apply<const A: usize, const CENTRE: bool>(f: &mut [f64], q: &[f64; 6], p: &[f64; 3], force: f64) {
+    let arm = |k: usize| {
+        sum(
+            comp::<CENTRE>(p, k),
+            times::<CENTRE>(q[3 + (k + 1) % 3], p, (k + 2) % 3),
+            times::<CENTRE>(q[3 + (k + 2) % 3], p, (k + 1) % 3),
+        )
+    };
     f[A] += force;
     f[3 + (A + 1) % 3] += arm((A + 2) % 3) * force;
     f[3 + (A + 2) % 3] -= arm((A + 1) % 3) * force;
-}
-
-/// The damper, unless both its rates are zero (then it exerts no force).
-fn damper_if_any(d: &Damper) -> Option<Damper> {
-    (d.c != 0.0 || d.c_after != 0.0).then(|| d.clone())
 }
 
 /// The six coordinates of the body whose first one is at `o`.
 #[inline(always)]
 fn body(x: &[f64], o: usize) -> &[f64; 6] {
     x[o..o + 6].try_into().expect("six coordinates per body")
+}
+
+/// The damper, unless both its rates are zero (then it exerts no force).
+fn damper_if_any(d: &Damper) -> Option<Damper> {
+    (d.c != 0.0 || d.c_after != 0.0).then(|| d.clone())
 }
 
 impl Element {
@@ -195,11 +235,11 @@ impl Element {
     fn translational<const A: usize>(&self, q: &[f64], v: &[f64], s: &State, f: &mut [f64; NQ], ds: &mut State) {
         let (oa, ob) = (self.a * 6, self.b * 6);
         let (qa, qb) = (body(q, oa), body(q, ob));
-        let d = disp::<A>(qa, &self.pa) - disp::<A>(qb, &self.pb);
-        let dd = || disp::<A>(body(v, oa), &self.pa) - disp::<A>(body(v, ob), &self.pb);
+        let d = disp::<A, false>(qa, &self.pa) - disp::<A, true>(qb, &self.pb);
+        let dd = || disp::<A, false>(body(v, oa), &self.pa) - disp::<A, true>(body(v, ob), &self.pb);
         let force = self.force(d, dd, s, ds);
-        apply::<A>(&mut f[oa..oa + 6], qa, &self.pa, -force);
-        apply::<A>(&mut f[ob..ob + 6], qb, &self.pb, force);
+        apply::<A, false>(&mut f[oa..oa + 6], qa, &self.pa, -force);
+        apply::<A, true>(&mut f[ob..ob + 6], qb, &self.pb, force);
     }
 }
 
@@ -371,6 +411,8 @@ impl Model {
         let v_stable = dt * lat_rate.max(yaw_rate) / 2.0;
         let a_w = g.semi_wheelbase;
         let a_b = g.semi_bogie_spacing;
+        // The second body's end is on its centre plane (see `disp`).
+        debug_assert!(el.iter().all(|e| e.rot || e.pb[0] == 0.0));
         Ok(Model {
             mass,
             free,
@@ -414,6 +456,26 @@ impl Model {
     /// [`Model::deriv`] with the creep speeds of `inp.speed` given: the
     /// integrator finds them once per speed, not once per evaluation.
     pub(crate) fn deriv_at(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { self.deriv_avx2(s, inp, speed, ds) };
+            return;
+        }
+        self.deriv_body(s, inp, speed, ds);
+    }
+
+    /// [`Model::deriv_body`] compiled for AVX2: the same IEEE operations
+    /// in the same order (Rust never fuses a multiply and an add on its
+    /// own), so the same bits, in three-operand instructions.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn deriv_avx2(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
+        self.deriv_body(s, inp, speed, ds);
+    }
+
+    #[inline(always)]
+    fn deriv_body(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
         // Only the rigid contact overrides coordinates (the wheelsets follow
         // the rails); otherwise the state is read in place.
         let rigid_qv: [f64; 2 * NQ];
@@ -433,6 +495,7 @@ impl Model {
             &s[..2 * NQ]
         };
         let (q, v) = qv.split_at(NQ);
+        let (q, v): (&[f64; NQ], &[f64; NQ]) = (q.try_into().expect("positions"), v.try_into().expect("velocities"));
         let mut f = [0.0; NQ];
         for body in 0..NB {
             let o = body * 6;
@@ -460,14 +523,17 @@ impl Model {
                 self.contact(j, s, q, v, inp, speed, &mut f, ds);
             }
         }
+        // Every mass is non-zero: all the divisions go first, in a loop
+        // without branches that runs them several at a time.
+        let mut acc = [0.0; NQ];
+        for ((a, fi), m) in acc.iter_mut().zip(&f).zip(&self.mass) {
+            *a = fi / m;
+        }
+        let (dq, dv) = ds[..2 * NQ].split_at_mut(NQ);
         for i in 0..NQ {
-            if self.free[i] {
-                ds[i] = v[i];
-                ds[NQ + i] = f[i] / self.mass[i];
-            } else {
-                ds[i] = 0.0;
-                ds[NQ + i] = 0.0;
-            }
+            let free = self.free[i];
+            dq[i] = if free { v[i] } else { 0.0 };
+            dv[i] = if free { acc[i] } else { 0.0 };
         }
     }
 
@@ -483,6 +549,7 @@ impl Model {
 
     /// Wheel-rail forces on wheelset `j` and the rail deflection rates.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn contact(
         &self,
         j: usize,
@@ -822,6 +889,47 @@ mod tests {
                 * G
                 * (1.0 / (4.0 * p.secondary.kz) + 1.0 / (8.0 * p.primary.kz) + 1.0 / (8.0 * p.rail.vertical_stiffness));
             assert!(close(sp[2] - s[2], -extra), "{name} passengers");
+        }
+    }
+
+    #[test]
+    fn avx2_derivative_has_the_same_bits_as_the_plain_one() {
+        // Both builds of the body must give the same bits (the simulator's
+        // outputs do not depend on the CPU), from equilibrium and from
+        // states displaced far enough to reach bump stops, the knees of the
+        // dampers, flange contact and saturated creep.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            let mut rng = crate::rng::Rng::new(7);
+            for name in crate::vehicle::PRESETS {
+                let p = preset(name).expect("preset");
+                let m = Model::new(&p, 4000.0, 1e-3).expect("model");
+                let base = m.equilibrium(&Inputs::default()).expect("equilibrium");
+                for k in 0..50 {
+                    let mut s = base;
+                    let scale = 1e-4 * k as f64;
+                    for &i in &m.active_states() {
+                        s[i] += scale * rng.normal();
+                    }
+                    let mut inp = Inputs {
+                        speed: 40.0 * rng.uniform(),
+                        accel: rng.normal(),
+                        ..Inputs::default()
+                    };
+                    for r in inp.rails.iter_mut() {
+                        r.pos.iter_mut().for_each(|v| *v = 2e-3 * rng.normal());
+                        r.rate.iter_mut().for_each(|v| *v = 5e-2 * rng.normal());
+                    }
+                    let c = m.creep_speed(inp.speed);
+                    let (mut plain, mut wide) = ([0.0; NS], [0.0; NS]);
+                    m.deriv_body(&s, &inp, c, &mut plain);
+                    // SAFETY: AVX2 was detected above.
+                    unsafe { m.deriv_avx2(&s, &inp, c, &mut wide) };
+                    for i in 0..NS {
+                        assert_eq!(plain[i].to_bits(), wide[i].to_bits(), "{name} case {k} state {i}");
+                    }
+                }
+            }
         }
     }
 
