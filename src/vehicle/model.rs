@@ -66,10 +66,11 @@ pub(crate) struct Inputs {
 
 #[derive(Debug, Clone)]
 enum Law {
-    /// Spring, bilinear damper and a bump stop beyond `gap`.
+    /// Spring, bilinear damper (none where both its rates are zero) and a
+    /// bump stop beyond `gap`.
     Spring {
         k: f64,
-        damper: Damper,
+        damper: Option<Damper>,
         gap: f64,
         k_gap: f64,
     },
@@ -95,8 +96,6 @@ pub(crate) struct Model {
     pub mass: [f64; NQ],
     pub free: [bool; NQ],
     elements: Vec<Element>,
-    /// Each element's [`Axis`], in the order of `elements`.
-    axes: Vec<Axis>,
     rigid: bool,
     r0: f64,
     b: f64,
@@ -119,61 +118,129 @@ pub(crate) struct Model {
 
 /// The regularised creep speeds of [`Model::creep_speed`].
 #[derive(Clone, Copy)]
-struct CreepSpeed {
+pub(crate) struct CreepSpeed {
     ve: f64,
     kin: f64,
 }
 
-/// The coordinates an element along `axis` touches on each body, resolved
-/// once when the model is built so the element loop indexes instead of
-/// branching three ways at every end: the translation `t`, the two
-/// rotations `r1`, `r2` that move the attachment point along the axis, and
-/// for each the arm components in the order the rotated arm needs them.
-#[derive(Debug, Clone, Copy)]
-struct Axis {
-    t: usize,
-    r1: usize,
-    r2: usize,
-    /// `[k, k + 1, k + 2]` (mod 3): arm component `k` pairs with rotation `r1`.
-    c1: [usize; 3],
-    /// The same for rotation `r2`.
-    c2: [usize; 3],
-}
-
-impl Axis {
-    fn new(axis: usize) -> Axis {
-        let cycle = |k: usize| [k, (k + 1) % 3, (k + 2) % 3];
-        Axis {
-            t: axis,
-            r1: 3 + (axis + 1) % 3,
-            r2: 3 + (axis + 2) % 3,
-            c1: cycle((axis + 2) % 3),
-            c2: cycle((axis + 1) % 3),
-        }
-    }
-}
-
-// Both run a few hundred times per derivative, once per suspension element
-// end: inlined and indexed through `Axis`, the element loop is straight-line
-// arithmetic. The operations and their order are those of the per-axis
-// formulas (x: q0 + q4 pz - q5 py; y: q1 + q5 px - q3 pz; z: q2 + q3 py - q4 px),
-// so the results are the same to the bit.
-/// Displacement along the element's axis of the point at arm `p` of the body
-/// whose coordinates start at `o`.
+// The element loop runs a few hundred times per derivative. Each
+// translational element is evaluated by `translational::<AXIS>` with its
+// axis a constant, on its two bodies' coordinates taken as six-element
+// arrays: every index is then known when compiling, and the loop is
+// straight-line arithmetic without bounds checks. The operations and their
+// order are those of the per-axis formulas (x: q0 + q4 pz - q5 py;
+// y: q1 + q5 px - q3 pz; z: q2 + q3 py - q4 px), so the results are the
+// same to the bit.
+//
+// The second body of every element (a bogie or a wheelset) holds it on its
+// centre plane, with no arm along x: its end is evaluated with `CENTRE`
+// set, which leaves out the products with that zero component. Each adds
+// only a signed zero, so every sum keeps its value, zeros aside: no result
+// can then differ except in the sign of a zero, and no later step divides
+// by such a zero or reads its sign.
+/// `(a + b) - c` without the terms that are left out (`None`).
 #[inline(always)]
-fn disp(q: &[f64], o: usize, p: &[f64; 3], ax: &Axis) -> f64 {
-    q[o + ax.t] + q[o + ax.r1] * p[ax.c1[0]] - q[o + ax.r2] * p[ax.c2[0]]
+fn sum(a: Option<f64>, b: Option<f64>, c: Option<f64>) -> f64 {
+    let ab = match (a, b) {
+        (Some(a), Some(b)) => a + b,
+        (Some(x), None) | (None, Some(x)) => x,
+        (None, None) => 0.0,
+    };
+    c.map_or(ab, |c| ab - c)
 }
 
-/// Adds a force along the element's axis at arm `p` of the body whose
-/// coordinates start at `o`, with the arm rotated (component k of the
+/// Arm component `k`, unless it is the x component of a `CENTRE` arm.
+#[inline(always)]
+fn comp<const CENTRE: bool>(p: &[f64; 3], k: usize) -> Option<f64> {
+    (!(CENTRE && k == 0)).then(|| p[k])
+}
+
+/// `x` times arm component `k`, unless that component is left out.
+#[inline(always)]
+fn times<const CENTRE: bool>(x: f64, p: &[f64; 3], k: usize) -> Option<f64> {
+    comp::<CENTRE>(p, k).map(|pk| x * pk)
+}
+
+/// Displacement along axis `A` of the point at arm `p` of a body with
+/// coordinates `q`.
+#[inline(always)]
+fn disp<const A: usize, const CENTRE: bool>(q: &[f64; 6], p: &[f64; 3]) -> f64 {
+    sum(
+        Some(q[A]),
+        times::<CENTRE>(q[3 + (A + 1) % 3], p, (A + 2) % 3),
+        times::<CENTRE>(q[3 + (A + 2) % 3], p, (A + 1) % 3),
+    )
+}
+
+/// Adds a force along axis `A` at arm `p` of a body with coordinates `q`
+/// and generalised forces `f`, with the arm rotated (component k of the
 /// rotated arm is p[k] + rot[k+1] p[k+2] - rot[k+2] p[k+1]).
 #[inline(always)]
-fn apply(f: &mut [f64; NQ], q: &[f64], o: usize, p: &[f64; 3], ax: &Axis, force: f64) {
-    let arm = |[k, k1, k2]: [usize; 3]| p[k] + q[o + 3 + k1] * p[k2] - q[o + 3 + k2] * p[k1];
-    f[o + ax.t] += force;
-    f[o + ax.r1] += arm(ax.c1) * force;
-    f[o + ax.r2] -= arm(ax.c2) * force;
+fn apply<const A: usize, const CENTRE: bool>(f: &mut [f64], q: &[f64; 6], p: &[f64; 3], force: f64) {
+    let arm = |k: usize| {
+        sum(
+            comp::<CENTRE>(p, k),
+            times::<CENTRE>(q[3 + (k + 1) % 3], p, (k + 2) % 3),
+            times::<CENTRE>(q[3 + (k + 2) % 3], p, (k + 1) % 3),
+        )
+    };
+    f[A] += force;
+    f[3 + (A + 1) % 3] += arm((A + 2) % 3) * force;
+    f[3 + (A + 2) % 3] -= arm((A + 1) % 3) * force;
+}
+
+/// The six coordinates of the body whose first one is at `o`.
+#[inline(always)]
+fn body(x: &[f64], o: usize) -> &[f64; 6] {
+    x[o..o + 6].try_into().expect("six coordinates per body")
+}
+
+/// The damper, unless both its rates are zero (then it exerts no force).
+fn damper_if_any(d: &Damper) -> Option<Damper> {
+    (d.c != 0.0 || d.c_after != 0.0).then(|| d.clone())
+}
+
+impl Element {
+    /// The force of the element's law at stretch `d` and rate `dd()` (found
+    /// only where a damper needs it); a series damper's stroke rate goes to
+    /// `ds`.
+    #[inline(always)]
+    fn force(&self, d: f64, dd: impl FnOnce() -> f64, s: &State, ds: &mut State) -> f64 {
+        match &self.law {
+            Law::Spring { k, damper, gap, k_gap } => {
+                let over = d.abs() - gap;
+                let bump = if *k_gap > 0.0 && over > 0.0 {
+                    k_gap * over.copysign(d)
+                } else {
+                    0.0
+                };
+                // A damper with both rates zero adds a signed zero at any
+                // finite rate; `bump` (+0.0 or not zero) follows, so the sum
+                // is the same to the bit without it.
+                match damper {
+                    Some(damper) => k * d + damper.force(dd()) + bump,
+                    None => k * d + bump,
+                }
+            }
+            Law::Maxwell { k, damper, slot } => {
+                let fm = k * (d - s[*slot]);
+                ds[*slot] = damper.velocity(fm);
+                fm
+            }
+        }
+    }
+
+    /// A translational element along axis `A`: its force on both bodies.
+    #[inline(always)]
+    fn translational<const A: usize>(&self, q: &[f64], v: &[f64], s: &State, f: &mut [f64; NQ], ds: &mut State) {
+        let (oa, ob) = (self.a * 6, self.b * 6);
+        let (qa, qb) = (body(q, oa), body(q, ob));
+        let d = disp::<A, false>(qa, &self.pa) - disp::<A, true>(qb, &self.pb);
+        let dd = || disp::<A, false>(body(v, oa), &self.pa) - disp::<A, true>(body(v, ob), &self.pb);
+        let force = self.force(d, dd, s, ds);
+        apply::<A, false>(&mut f[oa..oa + 6], qa, &self.pa, -force);
+        apply::<A, true>(&mut f[ob..ob + 6], qb, &self.pb, force);
+    }
 }
 
 impl Model {
@@ -227,7 +294,7 @@ impl Model {
         };
         let spring = |k: f64, damper: &Damper| Law::Spring {
             k,
-            damper: damper.clone(),
+            damper: damper_if_any(damper),
             gap: 0.0,
             k_gap: 0.0,
         };
@@ -302,7 +369,7 @@ impl Model {
                 rot: false,
                 law: Law::Spring {
                     k: 0.0,
-                    damper: s.lateral_damper.clone(),
+                    damper: damper_if_any(&s.lateral_damper),
                     gap: s.bump_stop_clearance,
                     k_gap: s.bump_stop_stiffness,
                 },
@@ -344,10 +411,11 @@ impl Model {
         let v_stable = dt * lat_rate.max(yaw_rate) / 2.0;
         let a_w = g.semi_wheelbase;
         let a_b = g.semi_bogie_spacing;
+        // The second body's end is on its centre plane (see `disp`).
+        debug_assert!(el.iter().all(|e| e.rot || e.pb[0] == 0.0));
         Ok(Model {
             mass,
             free,
-            axes: el.iter().map(|e| Axis::new(e.axis)).collect(),
             elements: el,
             rigid,
             r0,
@@ -382,9 +450,37 @@ impl Model {
 
     /// Time derivative of the state.
     pub fn deriv(&self, s: &State, inp: &Inputs, ds: &mut State) {
-        let mut qv = [0.0; 2 * NQ];
-        qv.copy_from_slice(&s[..2 * NQ]);
-        if self.rigid {
+        self.deriv_at(s, inp, self.creep_speed(inp.speed), ds);
+    }
+
+    /// [`Model::deriv`] with the creep speeds of `inp.speed` given: the
+    /// integrator finds them once per speed, not once per evaluation.
+    pub(crate) fn deriv_at(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { self.deriv_avx2(s, inp, speed, ds) };
+            return;
+        }
+        self.deriv_body(s, inp, speed, ds);
+    }
+
+    /// [`Model::deriv_body`] compiled for AVX2: the same IEEE operations
+    /// in the same order (Rust never fuses a multiply and an add on its
+    /// own), so the same bits, in three-operand instructions.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn deriv_avx2(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
+        self.deriv_body(s, inp, speed, ds);
+    }
+
+    #[inline(always)]
+    fn deriv_body(&self, s: &State, inp: &Inputs, speed: CreepSpeed, ds: &mut State) {
+        // Only the rigid contact overrides coordinates (the wheelsets follow
+        // the rails); otherwise the state is read in place.
+        let rigid_qv: [f64; 2 * NQ];
+        let qv: &[f64] = if self.rigid {
+            let mut qv: [f64; 2 * NQ] = s[..2 * NQ].try_into().expect("positions and velocities");
             for (j, r) in inp.rails.iter().enumerate() {
                 let o = wheelset(j) * 6;
                 for (off, src) in [(0, &r.pos), (NQ, &r.rate)] {
@@ -393,8 +489,13 @@ impl Model {
                     qv[off + o + 3] = (src[2] - src[3]) / (2.0 * self.b);
                 }
             }
-        }
+            rigid_qv = qv;
+            &rigid_qv
+        } else {
+            &s[..2 * NQ]
+        };
         let (q, v) = qv.split_at(NQ);
+        let (q, v): (&[f64; NQ], &[f64; NQ]) = (q.try_into().expect("positions"), v.try_into().expect("velocities"));
         let mut f = [0.0; NQ];
         for body in 0..NB {
             let o = body * 6;
@@ -402,57 +503,37 @@ impl Model {
             f[o] -= self.mass[o] * inp.accel;
         }
         ds[MAXW0..].iter_mut().for_each(|d| *d = 0.0);
-        for (e, ax) in self.elements.iter().zip(&self.axes) {
-            let (oa, ob) = (e.a * 6, e.b * 6);
-            let (d, dd) = if e.rot {
-                let (ia, ib) = (oa + 3 + e.axis, ob + 3 + e.axis);
-                (q[ia] - q[ib], v[ia] - v[ib])
-            } else {
-                (
-                    disp(q, oa, &e.pa, ax) - disp(q, ob, &e.pb, ax),
-                    disp(v, oa, &e.pa, ax) - disp(v, ob, &e.pb, ax),
-                )
-            };
-            let force = match &e.law {
-                Law::Spring { k, damper, gap, k_gap } => {
-                    let over = d.abs() - gap;
-                    let bump = if *k_gap > 0.0 && over > 0.0 {
-                        k_gap * over.copysign(d)
-                    } else {
-                        0.0
-                    };
-                    k * d + damper.force(dd) + bump
+        for e in &self.elements {
+            match (e.rot, e.axis) {
+                (true, axis) => {
+                    let (ia, ib) = (e.a * 6 + 3 + axis, e.b * 6 + 3 + axis);
+                    let force = e.force(q[ia] - q[ib], || v[ia] - v[ib], s, ds);
+                    f[ia] -= force;
+                    f[ib] += force;
                 }
-                Law::Maxwell { k, damper, slot } => {
-                    let fm = k * (d - s[*slot]);
-                    ds[*slot] = damper.velocity(fm);
-                    fm
-                }
-            };
-            if e.rot {
-                f[e.a * 6 + 3 + e.axis] -= force;
-                f[e.b * 6 + 3 + e.axis] += force;
-            } else {
-                apply(&mut f, q, oa, &e.pa, ax, -force);
-                apply(&mut f, q, ob, &e.pb, ax, force);
+                (false, 0) => e.translational::<0>(q, v, s, &mut f, ds),
+                (false, 1) => e.translational::<1>(q, v, s, &mut f, ds),
+                _ => e.translational::<2>(q, v, s, &mut f, ds),
             }
         }
         if self.rigid {
             ds[RAIL0..MAXW0].iter_mut().for_each(|d| *d = 0.0);
         } else {
-            let speed = self.creep_speed(inp.speed);
             for j in 0..NW {
                 self.contact(j, s, q, v, inp, speed, &mut f, ds);
             }
         }
+        // Every mass is non-zero: all the divisions go first, in a loop
+        // without branches that runs them several at a time.
+        let mut acc = [0.0; NQ];
+        for ((a, fi), m) in acc.iter_mut().zip(&f).zip(&self.mass) {
+            *a = fi / m;
+        }
+        let (dq, dv) = ds[..2 * NQ].split_at_mut(NQ);
         for i in 0..NQ {
-            if self.free[i] {
-                ds[i] = v[i];
-                ds[NQ + i] = f[i] / self.mass[i];
-            } else {
-                ds[i] = 0.0;
-                ds[NQ + i] = 0.0;
-            }
+            let free = self.free[i];
+            dq[i] = if free { v[i] } else { 0.0 };
+            dv[i] = if free { acc[i] } else { 0.0 };
         }
     }
 
@@ -460,7 +541,7 @@ impl Model {
     /// the regularised speed v_eff that the damping terms divide by, and
     /// v / v_eff, which scales the kinematic (rolling) terms so they vanish
     /// at a stop. Found once per derivative: `powf` is costly.
-    fn creep_speed(&self, speed: f64) -> CreepSpeed {
+    pub(crate) fn creep_speed(&self, speed: f64) -> CreepSpeed {
         let vs = speed.abs();
         let ve = (vs.powi(4) + self.v_reg.powi(4)).powf(0.25);
         CreepSpeed { ve, kin: vs / ve }
@@ -468,6 +549,7 @@ impl Model {
 
     /// Wheel-rail forces on wheelset `j` and the rail deflection rates.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn contact(
         &self,
         j: usize,
@@ -807,6 +889,47 @@ mod tests {
                 * G
                 * (1.0 / (4.0 * p.secondary.kz) + 1.0 / (8.0 * p.primary.kz) + 1.0 / (8.0 * p.rail.vertical_stiffness));
             assert!(close(sp[2] - s[2], -extra), "{name} passengers");
+        }
+    }
+
+    #[test]
+    fn avx2_derivative_has_the_same_bits_as_the_plain_one() {
+        // Both builds of the body must give the same bits (the simulator's
+        // outputs do not depend on the CPU), from equilibrium and from
+        // states displaced far enough to reach bump stops, the knees of the
+        // dampers, flange contact and saturated creep.
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            let mut rng = crate::rng::Rng::new(7);
+            for name in crate::vehicle::PRESETS {
+                let p = preset(name).expect("preset");
+                let m = Model::new(&p, 4000.0, 1e-3).expect("model");
+                let base = m.equilibrium(&Inputs::default()).expect("equilibrium");
+                for k in 0..50 {
+                    let mut s = base;
+                    let scale = 1e-4 * k as f64;
+                    for &i in &m.active_states() {
+                        s[i] += scale * rng.normal();
+                    }
+                    let mut inp = Inputs {
+                        speed: 40.0 * rng.uniform(),
+                        accel: rng.normal(),
+                        ..Inputs::default()
+                    };
+                    for r in inp.rails.iter_mut() {
+                        r.pos.iter_mut().for_each(|v| *v = 2e-3 * rng.normal());
+                        r.rate.iter_mut().for_each(|v| *v = 5e-2 * rng.normal());
+                    }
+                    let c = m.creep_speed(inp.speed);
+                    let (mut plain, mut wide) = ([0.0; NS], [0.0; NS]);
+                    m.deriv_body(&s, &inp, c, &mut plain);
+                    // SAFETY: AVX2 was detected above.
+                    unsafe { m.deriv_avx2(&s, &inp, c, &mut wide) };
+                    for i in 0..NS {
+                        assert_eq!(plain[i].to_bits(), wide[i].to_bits(), "{name} case {k} state {i}");
+                    }
+                }
+            }
         }
     }
 
