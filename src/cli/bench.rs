@@ -300,7 +300,10 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
     let mut jobs = Vec::new();
     for rep in 0..reps {
         eprintln!("nightly job on the scale fleet, {} of {reps} ...", rep + 1);
+        // created here, so it is ours to remove: an existing folder of that
+        // name is an error, never emptied
         let out = std::env::temp_dir().join(format!("fleetgeom-bench-scale-{}-{rep}", std::process::id()));
+        std::fs::create_dir(&out).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
         let job = measured(
             Command::new(&exe)
                 .arg("--quiet")
@@ -312,7 +315,7 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
                 .arg("--out")
                 .arg(&out),
         );
-        let _ = std::fs::remove_dir_all(&out);
+        std::fs::remove_dir_all(&out).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
         jobs.push(job?);
     }
     let median = |f: fn(&JobCost) -> f64| {

@@ -390,10 +390,16 @@ fn peak(corr: &[f64], max_lag: i64) -> Option<(f64, f64)> {
 /// every q-th point keeps the band unaliased.
 const COARSE_DX_M: f64 = 1.0;
 
+/// `a / q` rounded up (`q` > 0): the first multiple of `q` at or above `a`,
+/// in units of `q`.
+fn ceil_div(a: i64, q: i64) -> i64 {
+    a.div_euclid(q) + i64::from(a.rem_euclid(q) != 0)
+}
+
 /// Every `q`-th grid point of `p` (those with `k` a multiple of `q`), as a
 /// profile on the grid of spacing `q dx`.
 fn decimate(p: &GridProfile, q: i64) -> GridProfile {
-    let k0 = p.k0.div_euclid(q) + i64::from(p.k0.rem_euclid(q) != 0);
+    let k0 = ceil_div(p.k0, q);
     let first = (k0 * q - p.k0) as usize;
     GridProfile {
         k0,
@@ -609,7 +615,7 @@ pub fn align(
     for w in 0..windows {
         let lo = run.k0 + w * win;
         let hi = if w + 1 == windows { run.k0 + n } else { lo + win };
-        let (clo, chi) = (lo.div_euclid(q) + i64::from(lo.rem_euclid(q) != 0), hi.div_euclid(q));
+        let (clo, chi) = (ceil_div(lo, q), hi.div_euclid(q));
         let found = if q > 1 && chi - clo >= 8 {
             let corr = correlator.correlation(&coarse_run, &coarse_ref, clo, chi, coarse_lag);
             peak(&corr, coarse_lag).and_then(|(lag, _)| {
@@ -817,7 +823,7 @@ mod tests {
             for lo in (run.k0 + 200..run.k0 + run.len() as i64 - 1400).step_by(1300) {
                 let hi = lo + 1200;
                 let full = peak(&cor.correlation(&run, &reference, lo, hi, max_lag), max_lag).unwrap();
-                let (clo, chi) = (lo.div_euclid(4) + i64::from(lo.rem_euclid(4) != 0), hi.div_euclid(4));
+                let (clo, chi) = (ceil_div(lo, 4), hi.div_euclid(4));
                 let (cl, _) = peak(&cor.correlation(&coarse.0, &coarse.1, clo, chi, 30), 30).unwrap();
                 let isa = Isa::best();
                 let fine = FineCorrelation::new(&run, &reference, lo, hi, max_lag, isa);
