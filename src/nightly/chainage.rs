@@ -78,8 +78,6 @@ impl Correction {
     }
 }
 
-// one index walks the grid and several channels at once
-#[allow(clippy::needless_range_loop)]
 /// Resamples channels known at positions `pos` (any order of arrival; only
 /// samples that advance beyond every earlier one are used) onto the grid,
 /// by linear interpolation between the neighbouring samples. A grid point is
@@ -95,38 +93,74 @@ pub fn to_grid(pos: &[f64], values: &[Vec<f64>], corr: &Correction, dx: f64, max
             keep.push(k);
         }
     }
-    let (Some(&first), Some(&last)) = (xs.first(), xs.last()) else {
-        return GridProfile {
+    let plan = interpolation(xs.len(), |j| xs[j], dx, max_gap_m);
+    GridProfile {
+        k0: plan.k0,
+        values: values.iter().map(|v| plan.channel(|j| v[keep[j]])).collect(),
+    }
+}
+
+/// Where each grid point falls among samples at increasing chainages
+/// `x_of(0) < x_of(1) < ...` (`len` of them).
+struct Interpolation {
+    /// First grid index.
+    k0: i64,
+    /// Samples known.
+    len: usize,
+    /// Per grid point, the sample `a` it lies after and the weight `f` of
+    /// the next one (`a + 1`, or `a` itself at the end); `f` NaN across a gap
+    /// wider than `max_gap_m`, so that the point comes out NaN.
+    at: Vec<(usize, f64)>,
+}
+
+/// The [`Interpolation`] of the grid among the samples: one walk for all
+/// channels, which are then filled each in a loop of its own.
+fn interpolation(len: usize, x_of: impl Fn(usize) -> f64, dx: f64, max_gap_m: f64) -> Interpolation {
+    if len == 0 {
+        return Interpolation {
             k0: 0,
-            values: values.iter().map(|_| Vec::new()).collect(),
+            len,
+            at: Vec::new(),
         };
-    };
-    let k0 = (first / dx).ceil() as i64;
-    let k1 = (last / dx).floor() as i64;
+    }
+    let k0 = (x_of(0) / dx).ceil() as i64;
+    let k1 = (x_of(len - 1) / dx).floor() as i64;
     let n = (k1 - k0 + 1).max(0) as usize;
-    let mut out: Vec<Vec<f64>> = values.iter().map(|_| vec![f64::NAN; n]).collect();
-    let mut j = 0usize;
+    let mut at = Vec::with_capacity(n);
+    let (mut j, mut xa, mut xb) = (0usize, x_of(0), x_of(1.min(len - 1)));
     for i in 0..n {
         let x = (k0 + i as i64) as f64 * dx;
-        while j + 1 < xs.len() && xs[j + 1] < x {
+        while j + 1 < len && xb < x {
             j += 1;
+            xa = xb;
+            if j + 1 < len {
+                xb = x_of(j + 1);
+            }
         }
-        let j1 = (j + 1).min(xs.len() - 1);
-        let (xa, xb) = (xs[j], xs[j1]);
-        if xb - xa > max_gap_m {
-            continue;
-        }
-        let f = if xb > xa {
+        let f = if xb - xa > max_gap_m {
+            f64::NAN
+        } else if xb > xa {
             ((x - xa) / (xb - xa)).clamp(0.0, 1.0)
         } else {
             0.0
         };
-        for (c, v) in values.iter().enumerate() {
-            let (a, b) = (v[keep[j]], v[keep[j1]]);
-            out[c][i] = a + f * (b - a);
-        }
+        at.push((j, f));
     }
-    GridProfile { k0, values: out }
+    Interpolation { k0, len, at }
+}
+
+impl Interpolation {
+    /// One channel on the grid, its samples read through `v`.
+    fn channel(&self, v: impl Fn(usize) -> f64) -> Vec<f64> {
+        let last = self.len.saturating_sub(1);
+        self.at
+            .iter()
+            .map(|&(j, f)| {
+                let (a, b) = (v(j), v((j + 1).min(last)));
+                a + f * (b - a)
+            })
+            .collect()
+    }
 }
 
 /// The D1 (3-25 m) part of each channel, NaN kept where the profile is NaN:
@@ -140,10 +174,22 @@ pub fn d1_profile(p: &GridProfile, dx: f64) -> GridProfile {
 
 /// A profile on the uncorrected grid moved by `corr`: its points are taken
 /// as samples at their grid chainage and resampled onto the grid as
-/// [`to_grid`] does.
+/// [`to_grid`] does (the same walk and arithmetic, so the same bits), their
+/// moved chainages computed as the walk needs them. A correction that could
+/// fold the grid (scale at or beyond -50 % or +100 %, or not finite) goes
+/// through [`to_grid`], which drops the points that do not advance.
 pub fn regrid(p: &GridProfile, corr: &Correction, dx: f64, max_gap_m: f64) -> GridProfile {
-    let pos: Vec<f64> = (0..p.len()).map(|i| (p.k0 + i as i64) as f64 * dx).collect();
-    to_grid(&pos, &p.values, corr, dx, max_gap_m)
+    let sane = corr.scale > -0.5 && corr.scale < 1.0 && corr.offset_m.is_finite() && corr.pivot_m.is_finite();
+    let x_of = |i: usize| (p.k0 + i as i64) as f64 * dx;
+    if !sane {
+        let pos: Vec<f64> = (0..p.len()).map(x_of).collect();
+        return to_grid(&pos, &p.values, corr, dx, max_gap_m);
+    }
+    let plan = interpolation(p.len(), |i| corr.apply(x_of(i)), dx, max_gap_m);
+    GridProfile {
+        k0: plan.k0,
+        values: p.values.iter().map(|v| plan.channel(|j| v[j])).collect(),
+    }
 }
 
 /// Alignment settings.

@@ -237,26 +237,39 @@ fn loo_sigmas(profiles: &[&GridProfile], sigma: &[Vec<f64>], cfg: &FusionConfig)
     profiles
         .par_iter()
         .zip(sigma)
-        .map(|(p, sg)| {
-            let others = sums.without(p, sg, cfg, p.k0, p.k0 + p.len() as i64);
-            (0..p.values.len())
-                .map(|c| {
-                    let (mut s, mut m) = (0.0, 0usize);
-                    for (a, b) in p.values[c].iter().zip(&others.values[c]) {
-                        if a.is_finite() && b.is_finite() {
-                            s += (a - b) * (a - b);
-                            m += 1;
-                        }
-                    }
-                    if m > 0 {
-                        (s / m as f64).sqrt()
-                    } else {
-                        f64::NAN
-                    }
-                })
-                .collect()
-        })
+        .map(|(p, sg)| sums.residual_rms(p, sg, cfg))
         .collect()
+}
+
+impl Sums {
+    /// Per channel, the RMS of `run` less the weighted mean of the others
+    /// over the points where both have a value ([`Sums::without`] on the
+    /// run's span, summed as it goes instead of kept).
+    fn residual_rms(&self, run: &GridProfile, sigma_run: &[f64], cfg: &FusionConfig) -> Vec<f64> {
+        (0..self.sy.len())
+            .map(|c| {
+                let w = weight(sigma_run[c], cfg);
+                // the run's points the sums cover (all of them: the sums span every run)
+                let a = run.k0.max(self.k0);
+                let b = (run.k0 + run.len() as i64).min(self.k0 + self.sy[c].len() as i64).max(a);
+                let (i, j) = ((a - self.k0) as usize, (b - self.k0) as usize);
+                let ys = &run.values[c][(a - run.k0) as usize..(b - run.k0) as usize];
+                let (mut s, mut m) = (0.0, 0usize);
+                for ((sy, sw), y) in self.sy[c][i..j].iter().zip(&self.sw[c][i..j]).zip(ys) {
+                    let o = left_out(*sy, *sw, *y, w);
+                    if y.is_finite() && o.is_finite() {
+                        s += (y - o) * (y - o);
+                        m += 1;
+                    }
+                }
+                if m > 0 {
+                    (s / m as f64).sqrt()
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect()
+    }
 }
 
 /// Robust fusion: start from equal weights, then estimate each run's sigma
