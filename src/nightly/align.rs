@@ -31,14 +31,23 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             .collect()
     };
     let mut corr = vec![Correction::none(pivot); runs.len()];
-    let mut profiles = grid(&corr);
     if runs.len() < 2 {
-        return (corr, profiles);
+        return (corr.clone(), grid(&corr));
     }
-    let d1: Vec<GridProfile> = profiles.par_iter().map(|g| d1_profile(g, dx)).collect();
+    // each run's D1 profile and coverage, its full profile dropped as soon
+    // as they are taken (the rounds need D1 only; the full profiles are
+    // made again once the corrections are final)
     let coverage = |g: &GridProfile| g.values[0].iter().filter(|v| v.is_finite()).count();
+    let (covered, d1): (Vec<usize>, Vec<GridProfile>) = runs
+        .par_iter()
+        .zip(&corr)
+        .map(|(r, c)| {
+            let g = to_grid(&r.pos, &r.values, c, dx, p.max_gap_m);
+            (coverage(&g), d1_profile(&g, dx))
+        })
+        .unzip();
     let anchor = (0..runs.len())
-        .max_by_key(|&i| (coverage(&profiles[i]), std::cmp::Reverse(i)))
+        .max_by_key(|&i| (covered[i], std::cmp::Reverse(i)))
         .unwrap_or(0);
     let steps: Vec<Option<(f64, f64)>> = (0..runs.len())
         .into_par_iter()
@@ -84,7 +93,8 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             break;
         }
     }
-    profiles = grid(&corr);
+    drop(d1);
+    let profiles = grid(&corr);
     (corr, profiles)
 }
 

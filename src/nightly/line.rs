@@ -1,13 +1,15 @@
-//! One line's assessment for the night: its runs aligned to each other
-//! (`align`), fused per grid point (`fusion`), the fused profile graded per
-//! segment (`assess::grading`) and searched for isolated defects
-//! (`assess::defects`), each defect with the passes that show it on their own.
+//! One line's assessment for the night, in two halves: its runs aligned to
+//! each other (`align`) and fused per grid point (`fusion`) by
+//! [`place_line`]; the fused profile graded per segment (`assess::grading`)
+//! and searched for isolated defects (`assess::defects`), each defect with
+//! the passes that show it on their own, by [`grade_line`]. The nightly job
+//! grades one line while it places the next.
 //!
 //! Layer: workflows (nightly). May import the analysis layer (`assess`), the
 //! track and data types; nothing above.
 
 use super::align::align_runs;
-use super::chainage::GridProfile;
+use super::chainage::{Correction, GridProfile};
 use super::estimate::median;
 use super::fusion::{fuse, Fused};
 use super::select::PerFused;
@@ -22,14 +24,26 @@ use crate::data::Track;
 use crate::track::bands::Band;
 use std::collections::BTreeMap;
 
-/// Aligns, fuses, grades and lists the defects of one line.
-pub fn assess_line(
+/// A line's runs placed on the grid and fused, waiting to be graded: all
+/// that grading needs, without the runs' samples.
+pub struct Placed {
+    pub corrections: Vec<Correction>,
+    /// Each run's profile on the grid, corrected.
+    pub profiles: Vec<GridProfile>,
+    pub fused: Fused,
+    pub sigmas: Vec<Vec<f64>>,
+    /// Median of the runs' median speeds, km/h.
+    pub speed_kmh: f64,
+}
+
+/// Aligns and fuses one line's runs (the parallel, memory-heavy half of a
+/// line's assessment; [`grade_line`] is the rest).
+pub fn place_line(
     line: &str,
     runs: &[&RunResult],
     p: &NightlyParams,
-    limits: &Limits,
     times: &mut StageTimes,
-) -> Result<LineResult, NightlyError> {
+) -> Result<Placed, NightlyError> {
     let dx = p.dx_m;
     let (lo, hi) = runs
         .iter()
@@ -45,13 +59,40 @@ pub fn assess_line(
     let (corrections, profiles) = times.time("align", || align_runs(runs, p, pivot));
     let refs: Vec<&GridProfile> = profiles.iter().collect();
     let (fused, sigmas) = times.time("fuse", || fuse(&refs, &p.fusion));
-    let t_grade = std::time::Instant::now();
     let mut speeds: Vec<f64> = runs
         .iter()
         .map(|r| r.median_speed_mps)
         .filter(|v| v.is_finite())
         .collect();
-    let speed_kmh = 3.6 * median(&mut speeds);
+    Ok(Placed {
+        corrections,
+        profiles,
+        fused,
+        sigmas,
+        speed_kmh: 3.6 * median(&mut speeds),
+    })
+}
+
+/// Grades a placed line and lists its defects, each with the passes that
+/// show it on their own; `runs` are the line's runs (their samples may be
+/// gone: only their counts are read).
+pub fn grade_line(
+    line: &str,
+    placed: Placed,
+    runs: &[RunResult],
+    p: &NightlyParams,
+    limits: &Limits,
+    times: &mut StageTimes,
+) -> Result<LineResult, NightlyError> {
+    let dx = p.dx_m;
+    let t_grade = std::time::Instant::now();
+    let Placed {
+        corrections,
+        profiles,
+        fused,
+        sigmas,
+        speed_kmh,
+    } = placed;
     let mut notes = Vec::new();
     let track = line_track(&fused, dx, limits.grading.segment_m);
     let grades = grade(&track, &limits.grading).map_err(|e| NightlyError::Assess {
@@ -119,7 +160,7 @@ pub fn assess_line(
             Vec::new()
         }
     };
-    let mut coverage = Coverage::of_runs(runs.iter().copied());
+    let mut coverage = Coverage::of_runs(runs);
     coverage.covered_m = fused.passes.iter().filter(|p| **p > 0).count() as f64 * dx;
     coverage.graded_m = grades.iter().map(|g| g.end_m - g.start_m).sum();
     coverage.segments_graded = grades.len();

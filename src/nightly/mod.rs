@@ -43,7 +43,7 @@ use crate::data::{scan_fleet, DataError, FleetEntry, FleetFilter};
 use chainage::{AlignConfig, Correction};
 use estimate::estimate_chunk;
 use fusion::{Fused, FusionConfig};
-pub use line::{assess_line, line_track};
+pub use line::{grade_line, line_track, place_line};
 use mask::MaskCounts;
 use select::LoadedBank;
 use serde::{Deserialize, Serialize};
@@ -589,11 +589,23 @@ pub(super) fn rel_path(root: &Path, p: &Path) -> String {
     p.strip_prefix(root).unwrap_or(p).display().to_string()
 }
 
-/// Estimates, fuses, grades and trends one night, a line at a time: the
-/// line's runs are estimated (in chunks of `batch_runs`), aligned, fused
-/// and graded, and then their samples are dropped, so that memory holds one
-/// line's recordings and profiles at a time (plus every line's fused
-/// profile, which the files and the report need).
+/// One line's runs estimated and placed ([`line::place_line`]), their
+/// samples dropped: what grading the line needs, and the files that failed.
+struct PlacedLine {
+    line: String,
+    runs: Vec<RunResult>,
+    failed: Vec<Failure>,
+    /// None when no run of the line could be used.
+    placed: Option<Result<line::Placed, NightlyError>>,
+}
+
+/// Estimates, fuses, grades and trends one night, a line at a time, with
+/// one line graded while the next is estimated and placed (grading is
+/// mostly serial; the other work keeps the second core busy): a line's runs
+/// are estimated (in chunks of `batch_runs`), aligned and fused, their
+/// samples dropped, and the line graded, so that memory holds one line's
+/// recordings and profiles and the previous line's profiles at a time
+/// (plus every line's fused profile, which the files and the report need).
 pub fn assess_night(
     cfg: &NightlyConfig,
     bank: &LoadedBank,
@@ -611,36 +623,64 @@ pub fn assess_night(
     }
     let (past, mut notes) = times.time("trend", || trend::past_nights(&cfg.out, date));
     let today = trend::days_from_civil(date).unwrap_or(0);
+    let place = |line: &str, line_entries: &[FleetEntry], times: &mut StageTimes| -> PlacedLine {
+        let (mut runs, mut failed) = (Vec::new(), Vec::new());
+        for chunk in line_entries.chunks(p.batch_runs.max(1)) {
+            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, times);
+            runs.extend(ok);
+            failed.extend(bad);
+        }
+        let mut placed = None;
+        if !runs.is_empty() {
+            runs.sort_by(|a, b| a.id.cmp(&b.id));
+            let members: Vec<&RunResult> = runs.iter().collect();
+            placed = Some(line::place_line(line, &members, p, times));
+            // the samples were needed by the line only; the rest of the run stays
+            for r in runs.iter_mut() {
+                r.pos = Vec::new();
+                r.values = Vec::new();
+            }
+        }
+        PlacedLine {
+            line: line.to_string(),
+            runs,
+            failed,
+            placed,
+        }
+    };
     let mut runs: Vec<RunResult> = Vec::new();
     let mut failed = Vec::new();
     let mut lines = Vec::new();
-    for (line, line_entries) in by_line {
-        let mut line_runs = Vec::new();
-        for chunk in line_entries.chunks(p.batch_runs.max(1)) {
-            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, &mut times);
-            line_runs.extend(ok);
-            failed.extend(bad);
+    let mut grade = |pl: PlacedLine, times: &mut StageTimes| {
+        failed.extend(pl.failed);
+        match pl.placed {
+            Some(Ok(placed)) => match line::grade_line(&pl.line, placed, &pl.runs, p, limits, times) {
+                Ok(mut lr) => {
+                    lr.runs = (runs.len()..runs.len() + pl.runs.len()).collect();
+                    times.time("trend", || trend::segment_trends(&mut lr.segments, &past, today));
+                    lines.push(lr);
+                }
+                Err(e) => notes.push(e.to_string()),
+            },
+            Some(Err(e)) => notes.push(e.to_string()),
+            None => {}
         }
-        if line_runs.is_empty() {
-            continue;
-        }
-        line_runs.sort_by(|a, b| a.id.cmp(&b.id));
-        let idx: Vec<usize> = (runs.len()..runs.len() + line_runs.len()).collect();
-        let members: Vec<&RunResult> = line_runs.iter().collect();
-        match assess_line(line, &members, p, limits, &mut times) {
-            Ok(mut lr) => {
-                lr.runs = idx;
-                times.time("trend", || trend::segment_trends(&mut lr.segments, &past, today));
-                lines.push(lr);
-            }
-            Err(e) => notes.push(e.to_string()),
-        }
-        // the samples were needed by the line only; the rest of the run stays
-        for r in line_runs.iter_mut() {
-            r.pos = Vec::new();
-            r.values = Vec::new();
-        }
-        runs.extend(line_runs);
+        runs.extend(pl.runs);
+    };
+    // line i is placed while line i - 1 is graded
+    let mut waiting: Option<PlacedLine> = None;
+    for (line, line_entries) in &by_line {
+        let (mut ta, mut tb) = (StageTimes::new(), StageTimes::new());
+        let (_, next) = rayon::join(
+            || waiting.take().map(|pl| grade(pl, &mut tb)),
+            || place(line, line_entries, &mut ta),
+        );
+        times.merge(&ta);
+        times.merge(&tb);
+        waiting = Some(next);
+    }
+    if let Some(pl) = waiting.take() {
+        grade(pl, &mut times);
     }
     let t_trend = std::time::Instant::now();
     let previous = past.last();
