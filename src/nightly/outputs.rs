@@ -33,6 +33,7 @@ use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
 use crate::data::table::{write_bytes_atomic, write_table, Column};
 use crate::sim::scenario::is_calendar_date;
+use rayon::prelude::*;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -142,6 +143,45 @@ fn leftover(name: &str) -> Option<(&str, &str)> {
     ok.then_some((kind, date))
 }
 
+/// `estimates/<line>.parquet`: the line's fused profile and its standard
+/// errors on the grid, with the passes per point.
+fn write_fused(dir: &Path, night: &Night, l: &super::LineResult, dx: f64) -> Result<(), NightlyError> {
+    let f = &l.fused;
+    let n = f.passes.len();
+    let x: Vec<f64> = (0..n).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
+    let passes: Vec<f64> = f.passes.iter().map(|p| *p as f64).collect();
+    let valid: Vec<Vec<bool>> = f
+        .values
+        .iter()
+        .chain(&f.se)
+        .map(|c| c.iter().map(|v| v.is_finite()).collect())
+        .collect();
+    // the values, then their standard errors, each in channel order
+    let names: Vec<String> = FUSED_OUTPUTS
+        .iter()
+        .map(|o| o.symbol().to_string())
+        .chain(FUSED_OUTPUTS.iter().map(|o| format!("{}_se", o.symbol())))
+        .collect();
+    let mut cols = vec![Column::new("x", &x)];
+    for (k, c) in f.values.iter().chain(&f.se).enumerate() {
+        cols.push(Column {
+            name: &names[k],
+            values: c,
+            valid: Some(&valid[k]),
+        });
+    }
+    cols.push(Column::new("passes", &passes));
+    let mut meta = BTreeMap::new();
+    meta.insert("fleetgeom.kind".to_string(), "fused_profile".to_string());
+    meta.insert("fleetgeom.schema".to_string(), "1".to_string());
+    meta.insert("line".to_string(), l.line.clone());
+    meta.insert("date".to_string(), night.date.clone());
+    meta.insert("dx_m".to_string(), format!("{dx}"));
+    meta.insert("note".to_string(), GAUGE_NOTE.to_string());
+    write_table(&dir.join("estimates").join(format!("{}.parquet", l.line)), &cols, &meta)?;
+    Ok(())
+}
+
 fn write_files(
     dir: &Path,
     night: &Night,
@@ -150,41 +190,6 @@ fn write_files(
 ) -> Result<(StageTimes, Option<f64>), NightlyError> {
     let t_write = Instant::now();
     let dx = limits_dx(night);
-    for l in &night.lines {
-        let f = &l.fused;
-        let n = f.passes.len();
-        let x: Vec<f64> = (0..n).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
-        let passes: Vec<f64> = f.passes.iter().map(|p| *p as f64).collect();
-        let valid: Vec<Vec<bool>> = f
-            .values
-            .iter()
-            .chain(&f.se)
-            .map(|c| c.iter().map(|v| v.is_finite()).collect())
-            .collect();
-        // the values, then their standard errors, each in channel order
-        let names: Vec<String> = FUSED_OUTPUTS
-            .iter()
-            .map(|o| o.symbol().to_string())
-            .chain(FUSED_OUTPUTS.iter().map(|o| format!("{}_se", o.symbol())))
-            .collect();
-        let mut cols = vec![Column::new("x", &x)];
-        for (k, c) in f.values.iter().chain(&f.se).enumerate() {
-            cols.push(Column {
-                name: &names[k],
-                values: c,
-                valid: Some(&valid[k]),
-            });
-        }
-        cols.push(Column::new("passes", &passes));
-        let mut meta = BTreeMap::new();
-        meta.insert("fleetgeom.kind".to_string(), "fused_profile".to_string());
-        meta.insert("fleetgeom.schema".to_string(), "1".to_string());
-        meta.insert("line".to_string(), l.line.clone());
-        meta.insert("date".to_string(), night.date.clone());
-        meta.insert("dx_m".to_string(), format!("{dx}"));
-        meta.insert("note".to_string(), GAUGE_NOTE.to_string());
-        write_table(&dir.join("estimates").join(format!("{}.parquet", l.line)), &cols, &meta)?;
-    }
     let segs: Vec<&super::SegmentRow> = night.lines.iter().flat_map(|l| &l.segments).collect();
     let mut cols: Vec<(String, Col)> = vec![
         ("line".into(), Col::Text(segs.iter().map(|s| s.line.clone()).collect())),
@@ -223,7 +228,12 @@ fn write_files(
         write_bytes_atomic(&dir.join("defects.geojson"), text.as_bytes())?;
         geo_notes = missing;
     }
-    let html = super::report::night_html(night, limits, dx, &geo_notes);
+    // the lines' profiles are written while the report is drawn
+    let (fused, html) = rayon::join(
+        || night.lines.par_iter().try_for_each(|l| write_fused(dir, night, l, dx)),
+        || super::report::night_html(night, limits, dx, &geo_notes),
+    );
+    fused?;
     write_bytes_atomic(&dir.join("report.html"), html.as_bytes())?;
     let mut timings = night.timings.clone();
     timings.add("write", t_write.elapsed().as_secs_f64());
