@@ -96,7 +96,8 @@ pub fn assess_line(
                             l.longitudinal_level.al_mm
                         }
                     });
-                    let (seen, covering) = passes_seeing(&mut d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
+                    let (seen, covering, at_peak) =
+                        passes_seeing(&mut d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
                     DefectRow {
                         line: line.into(),
                         parameter: d.parameter,
@@ -110,6 +111,9 @@ pub fn assess_line(
                         first_seen: String::new(),
                         status: DefectStatus::New,
                         previous_peak_mm: f64::NAN,
+                        peak_se_mm: super::trend::peak_se(&fused, dx, d.parameter, d.peak_m, &at_peak),
+                        growth_mm_per_day: f64::NAN,
+                        growth_threshold_mm: f64::NAN,
                     }
                 })
                 .collect()
@@ -217,7 +221,8 @@ impl<'a> PassSignals<'a> {
 }
 
 /// How many passes show the defect on their own (their D1 signal exceeds
-/// `limit` within the span, widened by 1 m), and how many cover its peak.
+/// `limit` within the span, widened by 1 m), how many cover its peak, and
+/// the D1 value of each covering pass at the peak.
 fn passes_seeing(
     passes: &mut PassSignals,
     param: DefectParameter,
@@ -226,8 +231,9 @@ fn passes_seeing(
     peak: f64,
     limit: f64,
     dx: f64,
-) -> (u32, u32) {
+) -> (u32, u32, Vec<f64>) {
     let (mut seen, mut covering) = (0u32, 0u32);
+    let mut at_peak = Vec::new();
     for r in 0..passes.profiles.len() {
         let pr = &passes.profiles[r];
         let k_peak = (peak / dx).round() as i64;
@@ -243,6 +249,9 @@ fn passes_seeing(
         if hit {
             seen += 1;
         }
+        if let Some(v) = usize::try_from(k_peak - k0).ok().and_then(|i| d1.get(i)) {
+            at_peak.push(*v);
+        }
     }
-    (seen, covering)
+    (seen, covering, at_peak)
 }

@@ -153,8 +153,8 @@ pub struct NightlyParams {
     pub iterations: usize,
     /// Defects of two nights match when their spans, widened by this, overlap, m.
     pub match_tolerance_m: f64,
-    /// A matched defect whose |peak| grew by more than this is growing, mm.
-    pub grow_tolerance_mm: f64,
+    /// When a matched defect counts as growing (`trend::GrowthRule`).
+    pub growth: trend::GrowthRule,
     /// Runs read and estimated together (bounds memory).
     pub batch_runs: usize,
 }
@@ -174,7 +174,7 @@ impl Default for NightlyParams {
             fusion: FusionConfig::default(),
             iterations: 4,
             match_tolerance_m: 5.0,
-            grow_tolerance_mm: 2.0,
+            growth: trend::GrowthRule::default(),
             batch_runs: 32,
         }
     }
@@ -257,6 +257,14 @@ pub struct DefectRow {
     /// New, growing, persisting (vanished ones are listed in the summary).
     pub status: DefectStatus,
     pub previous_peak_mm: f64,
+    /// Standard error of `peak_mm` (`trend::peak_se`), mm; NaN with one pass.
+    pub peak_se_mm: f64,
+    /// Change of |peak| since the previous night, per day between the two,
+    /// mm/day (NaN when new).
+    pub growth_mm_per_day: f64,
+    /// The change of |peak| beyond which the defect counts as growing
+    /// (`trend::GrowthRule`), mm (NaN when new).
+    pub growth_threshold_mm: f64,
 }
 
 /// A defect against the previous night (`trend::match_defects`).
@@ -265,7 +273,8 @@ pub struct DefectRow {
 pub enum DefectStatus {
     /// Not found the night before (also every defect before matching).
     New,
-    /// Found again, its |peak| grown by more than the tolerance.
+    /// Found again, its |peak| grown by more than its uncertainty allows
+    /// (`trend::GrowthRule`).
     Growing,
     /// Found again, not grown.
     Persisting,
@@ -657,14 +666,7 @@ pub fn assess_night(
             }
         })
     };
-    let vanished = trend::match_defects(
-        &mut all,
-        previous,
-        date,
-        p.match_tolerance_m,
-        p.grow_tolerance_mm,
-        covered,
-    );
+    let vanished = trend::match_defects(&mut all, previous, date, p.match_tolerance_m, &p.growth, covered);
     let mut it = all.into_iter();
     for l in lines.iter_mut() {
         for d in l.defects.iter_mut() {

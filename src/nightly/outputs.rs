@@ -9,7 +9,11 @@
 //!   night), `rate_P` (per day); `overall`, `nights`.
 //! - `defects.parquet` and `defects.csv`: `line`, `start_m`, `end_m`,
 //!   `parameter`, `peak_m`, `peak_mm`, `limit_class`, `passes_seen`,
-//!   `passes`, `first_seen`, `status`, `previous_peak_mm`.
+//!   `passes`, `first_seen`, `status`, `previous_peak_mm`, `peak_se_mm`
+//!   (standard error of the peak, `trend::peak_se`; null with one pass),
+//!   `growth_mm_per_day` (change of |peak| since the previous night, per
+//!   day), `growth_threshold_mm` (the change beyond which it is growing,
+//!   `trend::GrowthRule`); the last two null for a new defect.
 //! - `defects.geojson` when the fleet has a line geometry.
 //! - `summary.json` and `report.html`.
 //!
@@ -256,6 +260,9 @@ fn defect_columns(d: &[&DefectRow]) -> Vec<(&'static str, Col)> {
         ("first_seen", t(&|r| r.first_seen.clone())),
         ("status", t(&|r| r.status.to_string())),
         ("previous_peak_mm", n(&|r| r.previous_peak_mm)),
+        ("peak_se_mm", n(&|r| r.peak_se_mm)),
+        ("growth_mm_per_day", n(&|r| r.growth_mm_per_day)),
+        ("growth_threshold_mm", n(&|r| r.growth_threshold_mm)),
     ]
 }
 
@@ -277,12 +284,13 @@ pub fn defects_csv(d: &[&DefectRow]) -> String {
         }
     };
     let mut out = String::from(
-        "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,previous_peak_mm\n",
+        "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,previous_peak_mm,\
+         peak_se_mm,growth_mm_per_day,growth_threshold_mm\n",
     );
     for r in d {
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             q(&r.line),
             f(r.start_m),
             f(r.end_m),
@@ -294,7 +302,10 @@ pub fn defects_csv(d: &[&DefectRow]) -> String {
             r.passes,
             r.first_seen,
             r.status,
-            f(r.previous_peak_mm)
+            f(r.previous_peak_mm),
+            f(r.peak_se_mm),
+            f(r.growth_mm_per_day),
+            f(r.growth_threshold_mm)
         );
     }
     out
@@ -327,6 +338,7 @@ pub fn defects_geojson(d: &[&DefectRow], lines: &BTreeMap<String, Polyline>) -> 
                 "line": r.line, "parameter": r.parameter, "start_m": r.start_m, "end_m": r.end_m,
                 "peak_m": r.peak_m, "peak_mm": r.peak_mm, "limit_class": r.limit_class,
                 "passes_seen": r.passes_seen, "first_seen": r.first_seen, "status": r.status,
+                "growth_mm_per_day": r.growth_mm_per_day,
             }
         }));
     }
@@ -523,6 +535,53 @@ mod tests {
         for other in [".tmp-backup", ".tmp-2026-03-05-x", ".tmp-2026-02-30-1"] {
             assert!(out.join(other).exists(), "{other} removed");
         }
+    }
+
+    #[test]
+    fn defects_csv_keeps_its_columns_and_adds_the_growth_ones_at_the_end() {
+        use crate::assess::defects::DefectParameter;
+        let row = |status, previous: f64, se: f64, growth: f64, threshold: f64| DefectRow {
+            line: "north".into(),
+            parameter: DefectParameter::LongitudinalLevelLeft,
+            start_m: 1202.0,
+            end_m: 1203.5,
+            peak_m: 1202.75,
+            peak_mm: -16.444,
+            limit_class: LimitClass::Al,
+            passes_seen: 3,
+            passes: 3,
+            first_seen: "2026-12-01".into(),
+            status,
+            previous_peak_mm: previous,
+            peak_se_mm: se,
+            growth_mm_per_day: growth,
+            growth_threshold_mm: threshold,
+        };
+        let new = row(DefectStatus::New, f64::NAN, f64::NAN, f64::NAN, f64::NAN);
+        let grown = row(DefectStatus::Growing, -14.886, 0.4962, 1.558, 1.3211);
+        let csv = defects_csv(&[&new, &grown]);
+        let lines: Vec<&str> = csv.lines().collect();
+        // the columns written before growth was judged, unchanged and first
+        assert_eq!(
+            lines[0],
+            "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,\
+             previous_peak_mm,peak_se_mm,growth_mm_per_day,growth_threshold_mm"
+        );
+        // a new defect of a single pass: all four unknown, empty
+        assert_eq!(
+            lines[1],
+            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,new,,,,"
+        );
+        assert_eq!(
+            lines[2],
+            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,growing,-14.89,0.50,1.56,1.32"
+        );
+        let names: Vec<&str> = defect_columns(&[&grown]).iter().map(|c| c.0).collect();
+        assert_eq!(
+            names.join(","),
+            lines[0],
+            "the Parquet file has the CSV's columns, in its order"
+        );
     }
 
     fn empty_night(date: &str, why: &str) -> Night {

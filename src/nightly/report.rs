@@ -131,10 +131,17 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
             plot.markers.push(Marker {
                 x: d.peak_m,
                 y: f.values[c].get(i).copied().unwrap_or(d.peak_mm),
-                label: format!(
-                    "{} {} {:.1} mm at {:.1} m ({})",
-                    d.limit_class, d.parameter, d.peak_mm, d.peak_m, d.status
-                ),
+                label: if d.growth_mm_per_day.is_finite() {
+                    format!(
+                        "{} {} {:.1} mm at {:.1} m ({}, {:+.2} mm/day)",
+                        d.limit_class, d.parameter, d.peak_mm, d.peak_m, d.status, d.growth_mm_per_day
+                    )
+                } else {
+                    format!(
+                        "{} {} {:.1} mm at {:.1} m ({})",
+                        d.limit_class, d.parameter, d.peak_mm, d.peak_m, d.status
+                    )
+                },
             });
         }
         let _ = write!(h, "<figure>{}</figure>", plot.to_svg());
@@ -172,15 +179,21 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
         }
         h.push_str("</table>");
         if !l.defects.is_empty() {
-            h.push_str("<table><tr><th>parameter</th><th>from (m)</th><th>to (m)</th><th>peak (m)</th><th>peak (mm)</th><th>class</th><th>passes seen</th><th>status</th><th>first seen</th></tr>");
+            h.push_str("<table><tr><th>parameter</th><th>from (m)</th><th>to (m)</th><th>peak (m)</th><th>peak (mm)</th><th>standard error (mm)</th><th>class</th><th>passes seen</th><th>status</th><th>growth (mm/day)</th><th>growing beyond (mm)</th><th>first seen</th></tr>");
             for d in &l.defects {
                 let _ = write!(
                     h,
-                    "<tr><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{}</td><td>{}/{}</td><td>{}</td><td>{}</td></tr>",
-                    d.parameter, d.start_m, d.end_m, d.peak_m, d.peak_mm, d.limit_class, d.passes_seen, d.passes, d.status, escape(&d.first_seen)
+                    "<tr><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{}</td><td>{}</td><td>{}/{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                    d.parameter, d.start_m, d.end_m, d.peak_m, d.peak_mm, num(d.peak_se_mm, 2), d.limit_class, d.passes_seen, d.passes, d.status,
+                    num(d.growth_mm_per_day, 2), num(d.growth_threshold_mm, 2), escape(&d.first_seen)
                 );
             }
-            h.push_str("</table>");
+            h.push_str(
+                "</table><p>Growing: |peak| rose since the previous night by more than \"growing beyond\": the two \
+                 nights' combined standard error of the peak times a coverage factor (2 by default), never below a \
+                 floor for the errors all of a night's passes share (1 mm by default). A night without a standard \
+                 error (a single pass) takes a single pass's typical error.</p>",
+            );
         }
         h.push_str("<table><tr><th>run</th><th>masked</th><th>offset (m)</th><th>scale</th><th>sigma I_ll / I_vl / I_e (mm)</th></tr>");
         for (j, &ri) in l.runs.iter().enumerate() {

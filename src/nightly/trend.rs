@@ -2,15 +2,19 @@
 //! change of each segment's standard deviation since the previous night,
 //! a degradation rate (least-squares slope over every night up to this one,
 //! mm per day; twist mm/m per day), and defects matched to the previous
-//! night by parameter and overlapping chainage: new, growing, persisting;
-//! and those of the previous night not found again: vanished.
+//! night by parameter and overlapping chainage: new, growing (|peak| up by
+//! more than the two nights' uncertainty allows, [`GrowthRule`]),
+//! persisting; and those of the previous night not found again: vanished.
 //!
 //! Layer: workflows (nightly). May import the analysis layer's types and its siblings;
 //! nothing above.
 
+use super::fusion::Fused;
+use super::select::PerFused;
 use super::table::{num, read_mixed, text};
 use super::{DefectRow, DefectStatus, SegmentRow, SD_PARAMS};
 use crate::assess::defects::{DefectParameter, LimitClass};
+use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -114,6 +118,12 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
         g("passes_seen")?,
         g("passes")?,
     );
+    // written since growth is judged on it; a night from before has none,
+    // and its peaks take the rule's single-pass standard error
+    let peak_se = match t.get("peak_se_mm") {
+        None => vec![f64::NAN; line.len()],
+        Some(_) => g("peak_se_mm")?.to_vec(),
+    };
     let defects = (0..line.len())
         .map(|i| {
             Ok(DefectRow {
@@ -127,9 +137,13 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
                 passes_seen: seen[i] as u32,
                 passes: passes[i] as u32,
                 first_seen: first[i].clone(),
-                // that night's status is not read back: tonight's matching sets it
+                // that night's status and growth are not read back:
+                // tonight's matching sets them
                 status: DefectStatus::New,
                 previous_peak_mm: f64::NAN,
+                peak_se_mm: peak_se[i],
+                growth_mm_per_day: f64::NAN,
+                growth_threshold_mm: f64::NAN,
             })
         })
         .collect::<Result<_, String>>()?;
@@ -181,12 +195,119 @@ fn overlaps(a: (f64, f64), b: (f64, f64), tol_m: f64) -> bool {
     a.0 - tol_m <= b.1 && b.0 - tol_m <= a.1
 }
 
+/// When a defect found again counts as growing. Its peak is a D1 value of
+/// the night's fused profile, known to within an uncertainty `u`: the
+/// standard error of the peak ([`peak_se`]), or `single_pass_se_mm` per
+/// fused channel where the night has none. The defect is growing when its
+/// |peak| rose since the previous night by more than
+/// `max(floor_mm, k sqrt(u_prev^2 + u_now^2))`; with independent, normal
+/// errors an unchanged defect rises that much on a share 1 - Phi(k) of
+/// nights (2.3 % at k = 2).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GrowthRule {
+    /// Coverage factor on the two nights' combined standard error.
+    pub k: f64,
+    /// Smallest rise called growth, mm, however small the standard errors
+    /// get with many passes: errors that all of a night's passes share are
+    /// in neither estimate of [`peak_se`] (the mean of the bank's errors at
+    /// the defect's shape, which moves with the night's mix of speeds and
+    /// loads), and a rise of a
+    /// millimetre is a tenth of the smaller alert limits (longitudinal
+    /// level 10 to 18 mm by default).
+    pub floor_mm: f64,
+    /// Standard error per fused channel of a night's peak without one (a
+    /// single pass on the line, or a night written before `peak_se_mm`), mm:
+    /// about a single pass's D1 RMS error (0.65 to 0.74 mm for the demo's
+    /// bank on fresh runs). Two such nights then need a rise of 2 mm on a
+    /// one-channel parameter, the fixed tolerance this rule replaced.
+    pub single_pass_se_mm: f64,
+}
+
+impl Default for GrowthRule {
+    fn default() -> Self {
+        GrowthRule {
+            k: 2.0,
+            floor_mm: 1.0,
+            single_pass_se_mm: 0.7,
+        }
+    }
+}
+
+/// The fused channels a parameter's signal is made of (DESIGN.md
+/// definitions, as `line::line_track` grades them): the left rail's level
+/// is I_vl, the right rail's I_vl - I_e, alignment I_ll.
+fn signal_channels(param: DefectParameter) -> &'static [usize] {
+    const C: PerFused<usize> = PerFused::CHANNEL;
+    match param {
+        DefectParameter::LongitudinalLevelLeft => &[C.vert_left],
+        DefectParameter::LongitudinalLevelRight => &[C.vert_left, C.level],
+        DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => &[C.lat_left],
+    }
+}
+
+/// The standard error of a defect's peak, mm: the larger of two estimates.
+/// The fusion's standard error at the peak's grid point, of the
+/// parameter's signal (the right rail's level, I_vl - I_e, with the two
+/// taken as independent: the root sum of squares), comes from each pass's
+/// residual over the whole line; as the D1 filter's gain is at most 1 it
+/// bounds the D1 value's standard error for errors of that size. But
+/// errors that grow with the signal (each pass's sampling of a sharp dip,
+/// its model's gain at its speed) are larger at a defect than along the
+/// line, and show as the spread of the passes' own D1 values at the peak,
+/// `at_peak`: their standard deviation over sqrt(n) is the standard error
+/// of their mean, the fused peak. NaN when neither is known (a single pass).
+pub fn peak_se(fused: &Fused, dx: f64, param: DefectParameter, peak_m: f64, at_peak: &[f64]) -> f64 {
+    let i = (peak_m / dx).round() as i64 - fused.k0;
+    let at = |c: usize| {
+        usize::try_from(i)
+            .ok()
+            .and_then(|i| fused.se.get(c).and_then(|s| s.get(i)))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    let fusion = signal_channels(param)
+        .iter()
+        .map(|&c| at(c).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let v: Vec<f64> = at_peak.iter().copied().filter(|v| v.is_finite()).collect();
+    let spread = if v.len() >= 2 {
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0) / n).sqrt()
+    } else {
+        f64::NAN
+    };
+    // f64::max takes the known one where the other is NaN
+    fusion.max(spread)
+}
+
+impl GrowthRule {
+    /// The uncertainty of a night's peak: its standard error, or the
+    /// single-pass one of each of its signal's channels.
+    fn uncertainty(&self, d: &DefectRow) -> f64 {
+        if d.peak_se_mm.is_finite() {
+            d.peak_se_mm
+        } else {
+            self.single_pass_se_mm * (signal_channels(d.parameter).len() as f64).sqrt()
+        }
+    }
+
+    /// The rise of |peak| from `previous` to `now` beyond which the defect
+    /// is growing, mm.
+    pub fn threshold(&self, previous: &DefectRow, now: &DefectRow) -> f64 {
+        let combined = self.uncertainty(previous).hypot(self.uncertainty(now));
+        (self.k * combined).max(self.floor_mm)
+    }
+}
+
 /// Matches tonight's defects to the previous night's, one to one: a pair
 /// needs the same line and parameter, peaks of the same sign (a dip is not
 /// the overshoot beside it) and spans that overlap once widened by
 /// `tol_m`; pairs are taken greedily by peak distance. Sets status (`new`,
-/// `growing` when |peak| grew by more than `grow_mm`, `persisting`),
-/// first_seen and previous_peak_mm, and returns the previous night's
+/// `growing` when |peak| rose by more than `rule`'s threshold,
+/// `persisting`), first_seen, previous_peak_mm, the growth per day since
+/// the previous night and the threshold, and returns the previous night's
 /// defects on covered track not found again (`covered(line, start, end)`
 /// says whether tonight assessed that span).
 pub fn match_defects(
@@ -194,10 +315,15 @@ pub fn match_defects(
     previous: Option<&PastNight>,
     date: &str,
     tol_m: f64,
-    grow_mm: f64,
+    rule: &GrowthRule,
     covered: impl Fn(&str, f64, f64) -> bool,
 ) -> Vec<DefectRow> {
     let prev: &[DefectRow] = previous.map_or(&[], |p| p.defects.as_slice());
+    // past nights are dated before tonight: at least one day between
+    let days = match (previous, days_from_civil(date)) {
+        (Some(p), Some(today)) => (today - p.day) as f64,
+        _ => f64::NAN,
+    };
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (i, r) in rows.iter().enumerate() {
         for (j, p) in prev.iter().enumerate() {
@@ -225,7 +351,10 @@ pub fn match_defects(
                 let p = &prev[*j];
                 r.first_seen = p.first_seen.clone();
                 r.previous_peak_mm = p.peak_mm;
-                r.status = if r.peak_mm.abs() - p.peak_mm.abs() > grow_mm {
+                let rise = r.peak_mm.abs() - p.peak_mm.abs();
+                r.growth_mm_per_day = rise / days;
+                r.growth_threshold_mm = rule.threshold(p, r);
+                r.status = if rise > r.growth_threshold_mm {
                     DefectStatus::Growing
                 } else {
                     DefectStatus::Persisting
@@ -234,6 +363,8 @@ pub fn match_defects(
             None => {
                 r.first_seen = date.to_string();
                 r.status = DefectStatus::New;
+                r.growth_mm_per_day = f64::NAN;
+                r.growth_threshold_mm = f64::NAN;
             }
         }
     }
