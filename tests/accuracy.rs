@@ -332,7 +332,7 @@ fn validate_scores_at_the_recordings_own_samples() {
             c.d1.rms_mm
         );
         // 0.25 s slots of 5 samples, counted here directly
-        let thr = c.warning.threshold_mm;
+        let thr = c.warning.table.threshold_mm;
         let (mut tp, mut fp, mut fn_, mut tn) = (0, 0, 0, 0);
         for (sa, se) in a.chunks_exact(5).zip(e.chunks_exact(5)) {
             let abnormal = sa.iter().any(|v| v.abs() > thr);
@@ -344,7 +344,7 @@ fn validate_scores_at_the_recordings_own_samples() {
                 (false, false) => tn += 1,
             }
         }
-        let w = &c.warning;
+        let w = &c.warning.table;
         assert_eq!((w.tp, w.fp, w.fn_, w.tn), (tp, fp, fn_, tn), "{}", o.symbol());
         assert_eq!(w.slot_s, 0.25);
         assert_eq!(series[o].slots.len(), a.len() / 5);

@@ -176,6 +176,42 @@ fn thesis_scenario_end_to_end() {
         ] {
             assert!(val["channels"][ch]["warning"].get(k).is_some(), "{ch}.warning.{k}");
         }
+        // issue 20's grey zone and operating curve, beside the thesis's table
+        let w = &val["channels"][ch]["warning"];
+        let g = &w["grey_zone"];
+        assert_eq!(g["margin"].as_f64(), Some(0.2), "{ch}: default margin, a fraction");
+        for (n, rate) in [("slots_above", "recall_above"), ("slots_below", "false_rate_below")] {
+            let slots = g[n].as_u64().unwrap_or_else(|| panic!("{ch}.grey_zone.{n}: {g}"));
+            // a rate over no slots is null, else a fraction
+            match g[rate].as_f64() {
+                Some(r) => assert!(slots > 0 && (0.0..=1.0).contains(&r), "{ch}.{rate}: {g}"),
+                None => assert!(slots == 0 && g[rate].is_null(), "{ch}.{rate}: {g}"),
+            }
+        }
+        let slots = w["slots"].as_u64().unwrap();
+        assert!(g["slots_above"].as_u64().unwrap() + g["slots_below"].as_u64().unwrap() <= slots);
+        let threshold = w["threshold_mm"].as_f64().unwrap();
+        let curve = w["operating_curve"].as_array().expect("operating_curve rows");
+        assert_eq!(curve.len(), 16, "{ch}: 0.5 to 2 times the threshold in tenths");
+        let mut last = (f64::INFINITY, f64::INFINITY);
+        for (row, k) in curve.iter().zip(5..=20) {
+            assert_eq!(
+                row["threshold_mm"].as_f64(),
+                Some(k as f64 * threshold / 10.0),
+                "{ch}: {row}"
+            );
+            // abnormal and normal slots exist on this run: both rates defined
+            let (r, f) = (row["recall"].as_f64().unwrap(), row["false_rate"].as_f64().unwrap());
+            assert!(
+                r <= last.0 && f <= last.1,
+                "{ch}: rates fall as the warning threshold rises: {row}"
+            );
+            last = (r, f);
+        }
+        assert_eq!(
+            curve[5]["recall"], w["recall"],
+            "{ch}: the row at the threshold is the table's"
+        );
         let rms = val["channels"][ch]["broadband"]["rms_mm"].as_f64().unwrap();
         assert!(rms.is_finite() && rms > 0.0);
     }

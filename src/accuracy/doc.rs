@@ -7,6 +7,7 @@
 
 use super::{EvalResult, Scored};
 use crate::assess::report::{thesis_validation, ChannelReport};
+use crate::assess::warning::{GreyZone, GREY_FALSE_RATE_GOAL, GREY_RECALL_GOAL};
 use crate::ident::Output;
 use std::fmt::Write;
 
@@ -20,6 +21,10 @@ pub fn target_resolving_power(channel: Output) -> Option<f64> {
 pub const TARGET_RELIABILITY: f64 = 0.90;
 pub const TARGET_RECALL: f64 = 0.95;
 pub const TARGET_TYPE2: f64 = 0.02;
+/// Grey-zone targets (issue 20): recall of the slots clearly above the
+/// threshold, largest false-warning rate among those clearly below it.
+pub const TARGET_RECALL_ABOVE: f64 = GREY_RECALL_GOAL;
+pub const TARGET_FALSE_BELOW: f64 = GREY_FALSE_RATE_GOAL;
 /// The best method's D1 RMS may exceed the linear bound's by this factor.
 pub const TARGET_BOUND_RATIO: f64 = 1.2;
 
@@ -199,31 +204,53 @@ fn method_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
 }
 
 fn warning_cells(c: &ChannelReport) -> String {
-    let w = &c.warning;
-    format!("{} | {} | {}", pct(w.reliability), pct(w.recall), pct(w.type2_rate))
+    let (w, g) = (&c.warning.table, &c.warning.grey_zone);
+    format!(
+        "{} | {} | {} | {} | {}",
+        pct(w.reliability),
+        pct(w.recall),
+        pct(g.recall_above),
+        pct(w.type2_rate),
+        pct(g.false_rate_below)
+    )
 }
 
 fn warning_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let Some(first) = r.methods.first() else {
         return;
     };
-    let _ = writeln!(s, "### Warning test (reliability / recall / Type 2 rate)\n");
+    let _ = writeln!(
+        s,
+        "### Warning test (reliability / recall / recall above / Type 2 rate / false below)\n"
+    );
     let thresholds: Vec<String> = channels
         .iter()
         .map(|c| {
+            let w = &first.report.channels[c].warning;
             format!(
-                "{c} {} mm ({} of slots abnormal)",
-                f(first.report.channels[c].warning.threshold_mm, 1),
-                pct(first.report.channels[c].warning.abnormal_share())
+                "{c} {} mm ({} of slots abnormal; {})",
+                f(w.table.threshold_mm, 1),
+                pct(w.table.abnormal_share()),
+                grey_counts(&w.grey_zone, w.table.threshold_mm)
             )
         })
         .collect();
     let _ = writeln!(s, "Thresholds: {}.\n", thresholds.join(", "));
+    let _ = writeln!(
+        s,
+        "Recall above: the share of slots whose true peak exceeds the threshold by the margin that \
+         warn; false below: the share of slots whose true peak is under the threshold by the margin \
+         that warn. The slots between are the grey zone, a coin toss for any estimator, and count in \
+         neither; a rate over no slots reads –.\n"
+    );
     let _ = write!(s, "| Method |");
     for c in channels {
-        let _ = write!(s, " {c} rel. | {c} recall | {c} type 2 |");
+        let _ = write!(
+            s,
+            " {c} rel. | {c} recall | {c} recall above | {c} type 2 | {c} false below |"
+        );
     }
-    let _ = writeln!(s, "\n|---|{}", "---|---|---|".repeat(channels.len()));
+    let _ = writeln!(s, "\n|---|{}", "---|---|---|---|---|".repeat(channels.len()));
     for m in &r.methods {
         let _ = write!(s, "| {} |", m.name);
         for c in channels {
@@ -285,10 +312,12 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let _ = writeln!(s, "### Targets (best method per channel)\n");
     let _ = writeln!(
         s,
-        "| Channel | Best method | D1 RP (target) | Reliability (≥ {}) | Recall (≥ {}) | Type 2 (< {}) | RMS / bound (≤ {}) |\n|---|---|---|---|---|---|---|",
+        "| Channel | Best method | D1 RP (target) | Reliability (≥ {}) | Recall (≥ {}) | Type 2 (< {}) | Recall above (≥ {}) | False below (≤ {}) | RMS / bound (≤ {}) |\n|---|---|---|---|---|---|---|---|---|",
         pct(TARGET_RELIABILITY),
         pct(TARGET_RECALL),
         pct(TARGET_TYPE2),
+        pct(TARGET_RECALL_ABOVE),
+        pct(TARGET_FALSE_BELOW),
         f(TARGET_BOUND_RATIO, 2)
     );
     let mut notes: Vec<String> = Vec::new();
@@ -311,7 +340,7 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
         if let Some(b) = bound_of(r, m) {
             bound_rows.push(format!("| {c} | {} |", target_cells(c, &b.report.channels[&c])));
         }
-        let w = &ch.warning;
+        let w = &ch.warning.table;
         notes.push(format!(
             "{c}: {} of slots have a true peak within ±{} mm (the best method's RMS error) of the {} mm threshold; {} are abnormal.",
             pct(m.near_threshold_share[&c]),
@@ -324,7 +353,9 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
         s,
         "\nWhy recall stays short: a slot whose true peak lies within about one RMS error of the \
          threshold is a coin toss for any estimator that accurate, and missing more than one abnormal \
-         slot in twenty fails the recall target.\n"
+         slot in twenty fails the recall target. The grey-zone columns leave those slots out: \
+         recall above and false below are what a margin around the threshold makes of the same \
+         estimates.\n"
     );
     for n in notes {
         let _ = writeln!(s, "- {n}");
@@ -339,10 +370,12 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
         );
         let _ = writeln!(
             s,
-            "| Channel | D1 RP (target) | Reliability (≥ {}) | Recall (≥ {}) | Type 2 (< {}) |\n|---|---|---|---|---|",
+            "| Channel | D1 RP (target) | Reliability (≥ {}) | Recall (≥ {}) | Type 2 (< {}) | Recall above (≥ {}) | False below (≤ {}) |\n|---|---|---|---|---|---|---|",
             pct(TARGET_RELIABILITY),
             pct(TARGET_RECALL),
             pct(TARGET_TYPE2),
+            pct(TARGET_RECALL_ABOVE),
+            pct(TARGET_FALSE_BELOW),
         );
         for row in bound_rows {
             let _ = writeln!(s, "{row}");
@@ -359,10 +392,19 @@ fn mark(ok: bool) -> &'static str {
     }
 }
 
-/// Resolving power and the three warning rates of one channel, each marked
-/// against its target: four table cells.
+/// Resolving power, the three warning rates and the two grey-zone rates of
+/// one channel, each marked against its target: six table cells. A
+/// grey-zone rate over no slots is no evidence either way: "no slots", never
+/// "met".
 fn target_cells(c: Output, ch: &crate::assess::report::ChannelReport) -> String {
-    let w = &ch.warning;
+    let (w, g) = (&ch.warning.table, &ch.warning.grey_zone);
+    let grey = |v: f64, n: usize, ok: bool| {
+        if n == 0 {
+            "– (no slots)".to_string()
+        } else {
+            format!("{} ({})", pct(v), mark(ok))
+        }
+    };
     let rp = match target_resolving_power(c) {
         Some(t) => format!(
             "{} ({t:.0}, {})",
@@ -372,13 +414,31 @@ fn target_cells(c: Output, ch: &crate::assess::report::ChannelReport) -> String 
         None => f(ch.d1.resolving_power, 1),
     };
     format!(
-        "{rp} | {} ({}) | {} ({}) | {} ({})",
+        "{rp} | {} ({}) | {} ({}) | {} ({}) | {} | {}",
         pct(w.reliability),
         mark(w.reliability >= TARGET_RELIABILITY),
         pct(w.recall),
         mark(w.recall >= TARGET_RECALL),
         pct(w.type2_rate),
         mark(w.type2_rate < TARGET_TYPE2),
+        grey(g.recall_above, g.slots_above, g.recall_above >= TARGET_RECALL_ABOVE),
+        grey(
+            g.false_rate_below,
+            g.slots_below,
+            g.false_rate_below <= TARGET_FALSE_BELOW
+        ),
+    )
+}
+
+/// How many slots the grey zone's rates count, and where its edges lie.
+fn grey_counts(g: &GreyZone, threshold_mm: f64) -> String {
+    format!(
+        "margin {}: {} slots above {} mm, {} below {} mm",
+        pct(g.margin),
+        g.slots_above,
+        f((1.0 + g.margin) * threshold_mm, 2),
+        g.slots_below,
+        f((1.0 - g.margin) * threshold_mm, 2)
     )
 }
 
@@ -393,6 +453,36 @@ mod tests {
         assert_eq!(target_resolving_power(Output::VertLeft), Some(22.0));
         assert_eq!(target_resolving_power(Output::Level), Some(14.0));
         assert_eq!(target_resolving_power(Output::Alignment), None);
+    }
+
+    #[test]
+    fn grey_zone_cells_mark_their_goals_and_never_pass_an_empty_zone() {
+        use crate::assess::report::channel_report;
+        use crate::assess::warning::{Slot, DEFAULT_GREY_MARGIN};
+        // truth peaks 7 mm in every slot, the estimate 6 mm: at 5 mm all
+        // slots are above and warn, none is below
+        let a: Vec<f64> = (0..400).map(|i| if i % 4 == 0 { 7.0 } else { 0.5 }).collect();
+        let e: Vec<f64> = a.iter().map(|v| v - 1.0).collect();
+        let slot = Slot::from_time(0.2, 20.0).unwrap();
+        let mut ch = channel_report(&a, &e, 0.5, slot, 5.0, DEFAULT_GREY_MARGIN).unwrap();
+        let g = ch.warning.grey_zone;
+        assert_eq!((g.slots_above, g.recall_above, g.slots_below), (100, 1.0, 0));
+        let cells = target_cells(Output::VertLeft, &ch);
+        assert!(cells.ends_with("| 100.0 % (met) | – (no slots)"), "{cells}");
+        // on the goals' edges: 99 % recall meets, 2 % false warnings meets
+        ch.warning.grey_zone.recall_above = 0.99;
+        ch.warning.grey_zone.slots_below = 100;
+        ch.warning.grey_zone.false_rate_below = 0.02;
+        let cells = target_cells(Output::VertLeft, &ch);
+        assert!(cells.ends_with("| 99.0 % (met) | 2.0 % (met)"), "{cells}");
+        ch.warning.grey_zone.false_rate_below = 0.03;
+        ch.warning.grey_zone.slots_above = 0;
+        let cells = target_cells(Output::VertLeft, &ch);
+        assert!(cells.ends_with("| – (no slots) | 3.0 % (missed)"), "{cells}");
+        assert_eq!(
+            grey_counts(&ch.warning.grey_zone, 5.0),
+            "margin 20.0 %: 0 slots above 6.00 mm, 100 below 4.00 mm"
+        );
     }
 
     #[test]

@@ -275,7 +275,7 @@ fn run_method(
                 &s.actual,
                 &s.estimate,
                 &s.slots,
-                c.warning.threshold_mm,
+                c.warning.table.threshold_mm,
                 c.broadband.rms_mm,
             );
             (*k, share)

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::metrics::{en_band_masked, metrics, Metrics, MetricsError, DEFAULT_MAX_LAG_M};
-use super::warning::{warning_test, Slot, WarningError, WarningTable};
+use super::warning::{slot_peaks, Slot, WarningError, WarningReport, GREY_FALSE_RATE_GOAL, GREY_RECALL_GOAL};
 use crate::ident::Output;
 use crate::track::bands::Band;
 
@@ -36,12 +36,13 @@ pub struct ValidationReport {
 }
 
 /// Figures of one output channel.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChannelReport {
     pub broadband: Metrics,
     pub d1: Metrics,
     pub d2: Metrics,
-    pub warning: WarningTable,
+    /// The thesis's warning table, its grey zone and operating curve.
+    pub warning: WarningReport,
 }
 
 /// One run of one channel as scored: truth and estimate at the run's own
@@ -88,6 +89,7 @@ pub fn channel_report(
     dx_m: f64,
     slot: Slot,
     threshold_mm: f64,
+    grey_margin: f64,
 ) -> Result<ChannelReport, ReportError> {
     let run = RunPair {
         actual,
@@ -95,12 +97,14 @@ pub fn channel_report(
         step_m: dx_m,
         slot,
     };
-    channel_report_runs(&[run], threshold_mm)
+    channel_report_runs(&[run], threshold_mm, grey_margin)
 }
 
 /// Report of one channel over runs scored at their own samples: metrics on
 /// the signals as given and after the D1 and D2 band filters, and the
-/// warning test on the signals as given.
+/// warning test on the signals as given, with its grey zone of
+/// `grey_margin` (a fraction of the threshold, 0 < margin < 1; see
+/// [`crate::assess::warning::GreyZone`]) and its operating curve.
 ///
 /// The band filters are defined in distance, while a run's samples are
 /// uniform in time, `speed / rate` apart. Each run is filtered on its own
@@ -119,9 +123,14 @@ pub fn channel_report(
 /// sample shifts over the runs laid end to end and converted to metres at
 /// the mean spacing of all the runs: exact for runs at one speed, and for
 /// runs at different speeds a shift in samples, hence an average over the
-/// runs' spacings. Warning slots are counted per run, each of its own
-/// length in samples, and summed.
-pub fn channel_report_runs(runs: &[RunPair], threshold_mm: f64) -> Result<ChannelReport, ReportError> {
+/// runs' spacings. Warning slots are cut per run, each of its own length in
+/// samples, and their peaks pooled for the table, the grey zone and the
+/// curve.
+pub fn channel_report_runs(
+    runs: &[RunPair],
+    threshold_mm: f64,
+    grey_margin: f64,
+) -> Result<ChannelReport, ReportError> {
     // both signals masked where either is, so the gap bridging is the same
     // for both and the band-filtered error stays the error's own
     let both = |s: &[f64], t: &[f64]| -> Vec<f64> {
@@ -133,7 +142,7 @@ pub fn channel_report_runs(runs: &[RunPair], threshold_mm: f64) -> Result<Channe
     // per band (D1, D2): each run's filtered truth and estimate
     let mut band_a: [Vec<Vec<f64>>; 2] = Default::default();
     let mut band_e: [Vec<Vec<f64>>; 2] = Default::default();
-    let mut counts = [0usize; 4];
+    let mut peaks = Vec::new();
     let (mut span, mut steps) = (0.0, 0usize);
     for r in runs {
         if r.actual.len() != r.estimate.len() {
@@ -158,10 +167,7 @@ pub fn channel_report_runs(runs: &[RunPair], threshold_mm: f64) -> Result<Channe
             band_a[k].push(en_band_masked(&am, r.step_m, b));
             band_e[k].push(en_band_masked(&em, r.step_m, b));
         }
-        let w = warning_test(r.actual, r.estimate, r.slot, threshold_mm)?;
-        for (c, v) in counts.iter_mut().zip([w.tp, w.fp, w.fn_, w.tn]) {
-            *c += v;
-        }
+        peaks.extend(slot_peaks(r.actual, r.estimate, r.slot)?);
         let n = r.actual.len().saturating_sub(1);
         span += r.step_m * n as f64;
         steps += n;
@@ -183,13 +189,12 @@ pub fn channel_report_runs(runs: &[RunPair], threshold_mm: f64) -> Result<Channe
     )?;
     let d1 = m("d1", joined(&band_a[0]), joined(&band_e[0]))?;
     let d2 = m("d2", joined(&band_a[1]), joined(&band_e[1]))?;
-    let [tp, fp, fn_, tn] = counts;
     let slot_s = runs.first().map_or(f64::NAN, |r| r.slot.seconds);
     Ok(ChannelReport {
         broadband,
         d1,
         d2,
-        warning: WarningTable::from_counts(threshold_mm, slot_s, tp, fp, fn_, tn),
+        warning: WarningReport::from_peaks(&peaks, slot_s, threshold_mm, grey_margin)?,
     })
 }
 
@@ -275,7 +280,10 @@ fn pct(a: usize, b: usize) -> String {
 }
 
 /// Plain-text tables of our broadband figures beside the thesis's for
-/// I_ll, I_vl and I_e (channels missing from the report show "-").
+/// I_ll, I_vl and I_e (channels missing from the report show "-"). Each
+/// warning table is followed by its grey zone: the recall of the slots whose
+/// true peak ("truth") clears the threshold by the margin, and the false
+/// warnings among those under it by the margin (issue 20's goals beside).
 pub fn thesis_comparison(report: &ValidationReport) -> String {
     let mut s = String::new();
     let f = |v: Option<f64>, d: usize| match v {
@@ -320,7 +328,7 @@ pub fn thesis_comparison(report: &ValidationReport) -> String {
         let Some(c) = report.channels.get(&t.output) else {
             continue;
         };
-        let w = &c.warning;
+        let w = &c.warning.table;
         let [ttn, tfp, tfn, ttp] = t.counts;
         let p = t.printed;
         let _ = writeln!(
@@ -374,6 +382,22 @@ pub fn thesis_comparison(report: &ValidationReport) -> String {
             ttn + tfp + tfn + ttp,
             ttp as f64 / (ttp + tfn) as f64
         );
+        let g = &c.warning.grey_zone;
+        let _ = writeln!(
+            s,
+            "{:<9} | margin {}: recall {} of {} slots with truth >= {} mm (goal >= {}); \
+             false warnings {} of {} with truth < {} mm (goal <= {})",
+            "grey zone",
+            g.margin,
+            f(Some(g.recall_above), 3),
+            g.slots_above,
+            f(Some((1.0 + g.margin) * w.threshold_mm), 2),
+            GREY_RECALL_GOAL,
+            f(Some(g.false_rate_below), 3),
+            g.slots_below,
+            f(Some((1.0 - g.margin) * w.threshold_mm), 2),
+            GREY_FALSE_RATE_GOAL
+        );
     }
     s
 }
@@ -381,6 +405,7 @@ pub fn thesis_comparison(report: &ValidationReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::assess::warning::DEFAULT_GREY_MARGIN;
     use std::f64::consts::TAU;
 
     fn signals(n: usize, dx: f64) -> (Vec<f64>, Vec<f64>) {
@@ -411,7 +436,7 @@ mod tests {
         let (a, e) = signals(8000, dx);
         // 0.25 s at 20 m/s on a 0.25 m step
         let slot = Slot::from_time(0.25, 80.0).unwrap();
-        let r = channel_report(&a, &e, dx, slot, 5.0).unwrap();
+        let r = channel_report(&a, &e, dx, slot, 5.0, DEFAULT_GREY_MARGIN).unwrap();
         // broadband error is the 0.4 mm D1 sine: RMS 0.4/sqrt(2)
         let want = 0.4 / 2f64.sqrt();
         assert!((r.broadband.rms_mm - want).abs() < 2e-3, "{}", r.broadband.rms_mm);
@@ -420,7 +445,7 @@ mod tests {
         assert!(r.d2.rms_mm < 0.05, "d2 {}", r.d2.rms_mm);
         assert!((r.d1.fit_percent - 90.0).abs() < 1.0, "fit {}", r.d1.fit_percent);
         assert!(r.d1.lag_m.abs() < 0.05 && r.broadband.lag_m.abs() < 0.05);
-        assert_eq!(r.warning.slots, (8000 - 100) / 20);
+        assert_eq!(r.warning.table.slots, (8000 - 100) / 20);
     }
 
     #[test]
@@ -431,7 +456,7 @@ mod tests {
         let slot = Slot::from_time(0.25, 80.0).unwrap();
         let mut channels = BTreeMap::new();
         for o in [Output::VertLeft, Output::LatLeft] {
-            channels.insert(o, channel_report(&a, &e, dx, slot, 5.0).unwrap());
+            channels.insert(o, channel_report(&a, &e, dx, slot, 5.0, DEFAULT_GREY_MARGIN).unwrap());
         }
         let rep = ValidationReport {
             model: "m.json".into(),
@@ -450,6 +475,9 @@ mod tests {
         }
         assert!(ch["d1"]["resolving_power"].is_number());
         assert!(ch["warning"]["fn"].is_number());
+        assert!(ch["warning"]["grey_zone"]["recall_above"].is_number());
+        assert_eq!(ch["warning"]["grey_zone"]["margin"], DEFAULT_GREY_MARGIN);
+        assert_eq!(ch["warning"]["operating_curve"].as_array().unwrap().len(), 16);
         // extra keys are tolerated on reading
         let mut extended = v.clone();
         extended["note"] = serde_json::json!("extra");
@@ -462,6 +490,15 @@ mod tests {
         assert!(text.contains("Table 3.6") && text.contains("Table 3.7"));
         assert!(!text.contains("Table 3.8"), "I_e is absent from the report");
         assert!(text.contains("18.2%") && text.contains("85.7%"));
+        // the grey zone beside each of our tables, with the report's figures
+        let g = &rep.channels[&Output::VertLeft].warning.grey_zone;
+        let line = format!(
+            "grey zone | margin 0.2: recall {:.3} of {} slots with truth >= 6.00 mm (goal >= 0.99); \
+             false warnings {:.3} of {} with truth < 4.00 mm (goal <= 0.02)",
+            g.recall_above, g.slots_above, g.false_rate_below, g.slots_below
+        );
+        assert!(text.contains(&line), "{text}");
+        assert_eq!(text.matches("grey zone |").count(), 2);
     }
 
     #[test]
@@ -491,7 +528,7 @@ mod tests {
             samples: 2.0,
             seconds: 0.1,
         };
-        let err = channel_report(&[1.0, 2.0], &[1.0], 0.25, slot, 1.0).unwrap_err();
+        let err = channel_report(&[1.0, 2.0], &[1.0], 0.25, slot, 1.0, DEFAULT_GREY_MARGIN).unwrap_err();
         assert!(err.to_string().starts_with("broadband metrics"), "{err}");
     }
 }

@@ -7,7 +7,7 @@
 //! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use super::report::{channel_report_runs, join_runs, run_gap, ReportError, RunPair, ValidationReport};
-use super::warning::{ChannelKind, Slot, WarningError};
+use super::warning::{check_grey_margin, ChannelKind, Slot, WarningError, DEFAULT_GREY_MARGIN};
 use crate::compute::Backend;
 use crate::data::resample::interp;
 use crate::data::Recording;
@@ -79,7 +79,8 @@ impl Default for ValidateConfig {
     }
 }
 
-/// Scores `model` on the recordings (see [`score`]).
+/// Scores `model` on the recordings (see [`score`]), with the default
+/// grey-zone margin [`DEFAULT_GREY_MARGIN`].
 pub fn validate(
     model: &Model,
     model_name: &str,
@@ -87,9 +88,27 @@ pub fn validate(
     cfg: &ValidateConfig,
     backend: &dyn Backend,
 ) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    validate_with_grey_margin(model, model_name, recordings, cfg, DEFAULT_GREY_MARGIN, backend)
+}
+
+/// [`validate`] with the warning test's grey zone at `grey_margin`, a
+/// fraction of each threshold with 0 < margin < 1 (an error otherwise).
+///
+/// The margin is an argument rather than a field of [`ValidateConfig`] so
+/// that the configurations written out in full elsewhere keep compiling.
+pub fn validate_with_grey_margin(
+    model: &Model,
+    model_name: &str,
+    recordings: &[(String, Recording)],
+    cfg: &ValidateConfig,
+    grey_margin: f64,
+    backend: &dyn Backend,
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    // checked before the estimation, the long part
+    check_grey_margin(grey_margin)?;
     let items: Vec<(&str, &Recording)> = recordings.iter().map(|(n, r)| (n.as_str(), r)).collect();
     let estimates = model.estimate_batch(&items, backend);
-    score(model, model_name, recordings, estimates, cfg)
+    score_with_grey_margin(model, model_name, recordings, estimates, cfg, grey_margin)
 }
 
 /// The part of a recording's chainage inside the validation window, if any.
@@ -167,7 +186,8 @@ fn estimate_at(est: &Estimate, i: usize, rec: &Recording, range: std::ops::Range
 /// interpolated to those positions. No interpolation smooths the error, so
 /// the RMS is the plain RMS of estimate minus truth over those samples.
 /// How band filters, lags and slots treat runs whose samples are uniform in
-/// time rather than in distance: [`channel_report_runs`].
+/// time rather than in distance: [`channel_report_runs`]. The warning
+/// test's grey zone takes the default margin, [`DEFAULT_GREY_MARGIN`].
 pub fn score(
     model: &Model,
     model_name: &str,
@@ -175,6 +195,19 @@ pub fn score(
     estimates: Vec<Result<Estimate, IdentError>>,
     cfg: &ValidateConfig,
 ) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    score_with_grey_margin(model, model_name, recordings, estimates, cfg, DEFAULT_GREY_MARGIN)
+}
+
+/// [`score`] with the grey zone at `grey_margin` (0 < margin < 1).
+pub fn score_with_grey_margin(
+    model: &Model,
+    model_name: &str,
+    recordings: &[(String, Recording)],
+    estimates: Vec<Result<Estimate, IdentError>>,
+    cfg: &ValidateConfig,
+    grey_margin: f64,
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    check_grey_margin(grey_margin)?;
     let mut estimates = estimates.into_iter();
     let mut stretches: Vec<Stretch> = Vec::new();
     for (name, rec) in recordings {
@@ -254,7 +287,7 @@ pub fn score(
             .or_else(|| ChannelKind::of(o).map(|k| k.default_threshold_mm()))
             .unwrap_or(3.0);
         let runs = pairs(i);
-        channels.insert(o, channel_report_runs(&runs, threshold)?);
+        channels.insert(o, channel_report_runs(&runs, threshold, grey_margin)?);
         series.insert(
             o,
             ChannelSeries {

@@ -6,6 +6,15 @@
 //! type 1 = false warnings / all warnings, type 2 = missed / all non-warnings,
 //! reliability = correct warnings / all warnings, recall = tp / abnormal.
 //! A rate whose denominator is zero is NaN (`null` in JSON).
+//!
+//! Beside the thesis's table, issue 20's grey zone and operating curve
+//! (DESIGN.md, "Validation report"). A slot whose true peak lies within the
+//! estimator's error of the threshold is a coin toss for any estimator, and
+//! track engineers act on a threshold with a margin, so the report also
+//! states how the estimate does on the slots that are clearly over or
+//! clearly under the threshold ([`GreyZone`]), and how recall trades against
+//! false warnings when the warning threshold moves ([`operating_curve`]).
+//! Both are computed from the same slot peaks as the table ([`slot_peaks`]).
 
 use std::ops::Range;
 
@@ -25,7 +34,26 @@ pub enum WarningError {
     BadSlot(String),
     #[error("threshold must be finite and non-negative, got {0}")]
     BadThreshold(f64),
+    #[error("grey-zone margin must be a fraction of the threshold between 0 and 1 (exclusive), got {0}")]
+    BadMargin(f64),
 }
+
+/// Grey-zone margin, as a fraction of the threshold (issue 20): slots whose
+/// true peak is within 20 % of the threshold are left out of the grey-zone
+/// rates.
+pub const DEFAULT_GREY_MARGIN: f64 = 0.2;
+
+/// Issue 20's goals for the grey-zone rates: recall of the slots above the
+/// margin at least 99 %, false warnings among those below it at most 2 %.
+pub const GREY_RECALL_GOAL: f64 = 0.99;
+pub const GREY_FALSE_RATE_GOAL: f64 = 0.02;
+
+/// Warning thresholds of the operating curve, in tenths of the channel's
+/// threshold: 0.5 to 2 times it in steps of 0.1 (16 rows). Fixed, so that
+/// every report has the same rows and the curves of two models can be laid
+/// over each other. Tenths, not factors like 0.7, so that 7 x 3 mm / 10
+/// reads 2.1 mm and not 2.0999999999999996.
+pub const OPERATING_CURVE_TENTHS: std::ops::RangeInclusive<u32> = 5..=20;
 
 /// A slot: its length in samples (what the test uses) and its duration
 /// (what the report states).
@@ -132,13 +160,6 @@ impl WarningTable {
 
     /// The table and its rates from the four counts.
     pub fn from_counts(threshold_mm: f64, slot_s: f64, tp: usize, fp: usize, fn_: usize, tn: usize) -> WarningTable {
-        let ratio = |a: usize, b: usize| {
-            if b == 0 {
-                f64::NAN
-            } else {
-                a as f64 / b as f64
-            }
-        };
         WarningTable {
             threshold_mm,
             slot_s,
@@ -176,16 +197,51 @@ pub fn warning_test_split(
     abnormal_mm: f64,
     warn_mm: f64,
 ) -> Result<WarningTable, WarningError> {
+    let peaks = slot_peaks(actual, estimate, slot)?;
+    for t in [abnormal_mm, warn_mm] {
+        check_threshold(t)?;
+    }
+    Ok(table_of_peaks(&peaks, slot.seconds, abnormal_mm, warn_mm))
+}
+
+/// `a / b`, NaN when `b` is zero: a rate with nothing to count is undefined,
+/// never 0 or 1.
+fn ratio(a: usize, b: usize) -> f64 {
+    if b == 0 {
+        f64::NAN
+    } else {
+        a as f64 / b as f64
+    }
+}
+
+fn check_threshold(t: f64) -> Result<(), WarningError> {
+    if t >= 0.0 && t.is_finite() {
+        Ok(())
+    } else {
+        Err(WarningError::BadThreshold(t))
+    }
+}
+
+/// The peaks of one counted slot: the largest |truth| and the largest
+/// |estimate| over the slot's pairs with both values finite. A slot is
+/// abnormal at threshold `t` when `actual > t` and warns when
+/// `estimate > t`, which is the thesis's "any value exceeds".
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlotPeak {
+    pub actual: f64,
+    pub estimate: f64,
+}
+
+/// Peaks of the full slots of a run, in order. Only pairs with both values
+/// finite count, so a masked sample masks its pair; a slot without such a
+/// pair (masked, or no truth) is left out, here and in every rate built on
+/// the peaks. A trailing part slot is left out too.
+pub fn slot_peaks(actual: &[f64], estimate: &[f64], slot: Slot) -> Result<Vec<SlotPeak>, WarningError> {
     if actual.len() != estimate.len() {
         return Err(WarningError::LengthMismatch {
             actual: actual.len(),
             estimate: estimate.len(),
         });
-    }
-    for t in [abnormal_mm, warn_mm] {
-        if !(t >= 0.0 && t.is_finite()) {
-            return Err(WarningError::BadThreshold(t));
-        }
     }
     if !(slot.samples >= 1.0 && slot.samples.is_finite()) {
         return Err(WarningError::EmptySlot {
@@ -193,30 +249,171 @@ pub fn warning_test_split(
             samples: slot.samples,
         });
     }
-    let (mut tp, mut fp, mut fn_, mut tn) = (0, 0, 0, 0);
+    let mut peaks = Vec::new();
     for r in slot.ranges(actual.len()) {
-        let (a, e) = (&actual[r.clone()], &estimate[r]);
-        let mut valid = false;
-        let (mut abnormal, mut warns) = (false, false);
-        for (x, y) in a.iter().zip(e) {
+        let mut peak: Option<SlotPeak> = None;
+        for (x, y) in actual[r.clone()].iter().zip(&estimate[r]) {
             if x.is_finite() && y.is_finite() {
-                valid = true;
-                abnormal |= x.abs() > abnormal_mm;
-                warns |= y.abs() > warn_mm;
+                let p = peak.get_or_insert(SlotPeak {
+                    actual: 0.0,
+                    estimate: 0.0,
+                });
+                p.actual = p.actual.max(x.abs());
+                p.estimate = p.estimate.max(y.abs());
             }
         }
-        match (valid, abnormal, warns) {
-            (false, _, _) => {}
-            (true, true, true) => tp += 1,
-            (true, false, true) => fp += 1,
-            (true, true, false) => fn_ += 1,
-            (true, false, false) => tn += 1,
-        }
+        peaks.extend(peak);
     }
-    Ok(WarningTable::from_counts(warn_mm, slot.seconds, tp, fp, fn_, tn))
+    Ok(peaks)
 }
 
-/// Operating curve: the thesis's test at each threshold (in the order given).
+/// tp, fp, fn, tn of slot peaks, abnormal above `abnormal_mm`, warned
+/// above `warn_mm`.
+fn counts(peaks: &[SlotPeak], abnormal_mm: f64, warn_mm: f64) -> [usize; 4] {
+    let mut c = [0; 4];
+    for p in peaks {
+        let k = match (p.actual > abnormal_mm, p.estimate > warn_mm) {
+            (true, true) => 0,
+            (false, true) => 1,
+            (true, false) => 2,
+            (false, false) => 3,
+        };
+        c[k] += 1;
+    }
+    c
+}
+
+/// The table of slot peaks (thresholds already checked).
+fn table_of_peaks(peaks: &[SlotPeak], slot_s: f64, abnormal_mm: f64, warn_mm: f64) -> WarningTable {
+    let [tp, fp, fn_, tn] = counts(peaks, abnormal_mm, warn_mm);
+    WarningTable::from_counts(warn_mm, slot_s, tp, fp, fn_, tn)
+}
+
+/// Issue 20's grey-zone figures at one threshold (DESIGN.md validation
+/// contract: `warning.grey_zone`). With `t` the threshold and `m` the
+/// margin, a slot is *above* when its true peak is at least `(1 + m) t` and
+/// *below* when it is under `(1 - m) t`; the slots between are the grey zone
+/// and count in neither. A slot is warned when its estimated peak exceeds
+/// `t`, as in the thesis's test. Masked slots are not counted
+/// ([`slot_peaks`]). A rate over no slots is NaN (`null` in JSON): no
+/// above-slot is no evidence that abnormal track is caught.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GreyZone {
+    /// Fraction of the threshold (0.2: 20 %).
+    pub margin: f64,
+    pub slots_above: usize,
+    /// Warned above-slots / above-slots.
+    #[serde(deserialize_with = "nullable")]
+    pub recall_above: f64,
+    pub slots_below: usize,
+    /// Warned below-slots / below-slots.
+    #[serde(deserialize_with = "nullable")]
+    pub false_rate_below: f64,
+}
+
+/// A grey-zone margin must lie strictly between 0 (no grey zone: plain
+/// recall) and 1 (no slot below).
+pub fn check_grey_margin(margin: f64) -> Result<(), WarningError> {
+    if margin > 0.0 && margin < 1.0 {
+        Ok(())
+    } else {
+        Err(WarningError::BadMargin(margin))
+    }
+}
+
+/// The grey-zone figures of slot peaks at `threshold_mm` with `margin`
+/// (0 < margin < 1).
+pub fn grey_zone(peaks: &[SlotPeak], threshold_mm: f64, margin: f64) -> Result<GreyZone, WarningError> {
+    check_threshold(threshold_mm)?;
+    check_grey_margin(margin)?;
+    let (hi, lo) = ((1.0 + margin) * threshold_mm, (1.0 - margin) * threshold_mm);
+    let (mut above, mut caught, mut below, mut false_warned) = (0, 0, 0, 0);
+    for p in peaks {
+        let warned = p.estimate > threshold_mm;
+        if p.actual >= hi {
+            above += 1;
+            caught += usize::from(warned);
+        } else if p.actual < lo {
+            below += 1;
+            false_warned += usize::from(warned);
+        }
+    }
+    Ok(GreyZone {
+        margin,
+        slots_above: above,
+        recall_above: ratio(caught, above),
+        slots_below: below,
+        false_rate_below: ratio(false_warned, below),
+    })
+}
+
+/// One row of the operating curve (contract: `warning.operating_curve`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OperatingPoint {
+    /// Warning threshold applied to the estimate, mm.
+    pub threshold_mm: f64,
+    /// Warned abnormal slots / abnormal slots (NaN, `null`, when none).
+    #[serde(deserialize_with = "nullable")]
+    pub recall: f64,
+    /// Warned normal slots / normal slots (NaN, `null`, when none). Not the
+    /// thesis's type 1 rate, which divides by the warnings: this one reads
+    /// how often sound track raises a warning.
+    #[serde(deserialize_with = "nullable")]
+    pub false_rate: f64,
+}
+
+/// Operating curve: abnormality stays judged on the truth at
+/// `threshold_mm` (the truth's abnormal/normal split does not move), while
+/// the warning threshold on the estimate moves over
+/// [`OPERATING_CURVE_TENTHS`] of it, rising. Both rates can only fall as the
+/// warning threshold rises.
+pub fn operating_curve(peaks: &[SlotPeak], threshold_mm: f64) -> Result<Vec<OperatingPoint>, WarningError> {
+    check_threshold(threshold_mm)?;
+    Ok(OPERATING_CURVE_TENTHS
+        .map(|k| {
+            let warn_mm = f64::from(k) * threshold_mm / 10.0;
+            let [tp, fp, fn_, tn] = counts(peaks, threshold_mm, warn_mm);
+            OperatingPoint {
+                threshold_mm: warn_mm,
+                recall: ratio(tp, tp + fn_),
+                false_rate: ratio(fp, fp + tn),
+            }
+        })
+        .collect())
+}
+
+/// The `warning` object of a channel's report: the thesis's table with the
+/// grey zone and the operating curve beside it. The table's keys stay at
+/// the object's top level, as the contract has them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WarningReport {
+    #[serde(flatten)]
+    pub table: WarningTable,
+    pub grey_zone: GreyZone,
+    pub operating_curve: Vec<OperatingPoint>,
+}
+
+impl WarningReport {
+    /// All three from slot peaks (pooled over any number of runs) at
+    /// `threshold_mm`, with the grey zone's `margin`; `slot_s` is the slot
+    /// length the table states.
+    pub fn from_peaks(
+        peaks: &[SlotPeak],
+        slot_s: f64,
+        threshold_mm: f64,
+        margin: f64,
+    ) -> Result<WarningReport, WarningError> {
+        Ok(WarningReport {
+            grey_zone: grey_zone(peaks, threshold_mm, margin)?,
+            operating_curve: operating_curve(peaks, threshold_mm)?,
+            table: table_of_peaks(peaks, slot_s, threshold_mm, threshold_mm),
+        })
+    }
+}
+
+/// The thesis's test at each threshold (in the order given): abnormality
+/// and warning move together. [`operating_curve`] moves the warning
+/// threshold alone.
 pub fn sweep(
     actual: &[f64],
     estimate: &[f64],

@@ -1,6 +1,7 @@
 //! Self-contained HTML validation page (no external assets, no script):
 //! per channel, actual against estimate and the error with its acceptable
-//! band (as thesis Figures 3.15-3.20), the metrics and the warning table.
+//! band (as thesis Figures 3.15-3.20), the metrics, the warning table with
+//! its grey zone, and the warning test's operating curve.
 //!
 //! Layer: presentation of the analysis layer's results (beside `assess`,
 //! which it reads; nothing imports it but the command line). May import
@@ -12,7 +13,7 @@ use std::fmt::Write;
 use super::svg::{escape, LinePlot, Marker, Series, Shade};
 use crate::assess::metrics::Metrics;
 use crate::assess::report::ValidationReport;
-use crate::assess::warning::WarningTable;
+use crate::assess::warning::{WarningReport, OPERATING_CURVE_TENTHS};
 use crate::ident::Output;
 // The series and the acceptable bands are the analysis layer's: their old
 // paths here keep working.
@@ -56,6 +57,11 @@ pub fn validation_html(report: &ValidationReport, series: &BTreeMap<Output, Chan
             ("D2 (25-70 m)", &ch.d2),
         ]));
         h.push_str(&warning_table(&ch.warning));
+        let _ = write!(
+            h,
+            "<figure>{}</figure>",
+            operating_curve_plot(name, &ch.warning).to_svg()
+        );
     }
     h.push_str("</body></html>");
     h
@@ -161,7 +167,52 @@ fn metrics_table(rows: &[(&str, &Metrics)]) -> String {
     t
 }
 
-fn warning_table(w: &WarningTable) -> String {
+/// Recall against the false-warning rate as the warning threshold moves
+/// (abnormality stays judged at the channel's threshold), each point with
+/// its warning threshold as tooltip; the diagonal is what warning at random
+/// gives.
+fn operating_curve_plot(name: &str, w: &WarningReport) -> LinePlot {
+    let mut p = LinePlot::new(
+        &format!("{name}: operating curve (warning threshold moved)"),
+        "false-warning rate (warned / normal slots)",
+        "recall (warned / abnormal slots)",
+    );
+    p.width = 420.0;
+    p.height = 360.0;
+    p.series.push(Series {
+        label: "chance".into(),
+        x: vec![0.0, 1.0],
+        y: vec![0.0, 1.0],
+        color: Some("#bbb".into()),
+    });
+    let c = &w.operating_curve;
+    p.series.push(Series {
+        label: "estimate".into(),
+        x: c.iter().map(|o| o.false_rate).collect(),
+        y: c.iter().map(|o| o.recall).collect(),
+        color: Some("#d62728".into()),
+    });
+    // the rows follow OPERATING_CURVE_TENTHS; ten tenths is the threshold
+    p.markers = OPERATING_CURVE_TENTHS
+        .zip(c)
+        .map(|(k, o)| Marker {
+            x: o.false_rate,
+            y: o.recall,
+            label: format!(
+                "warning at {} mm{}: recall {}, false warnings {}",
+                o.threshold_mm,
+                if k == 10 { " (the threshold)" } else { "" },
+                cell(o.recall, 3),
+                cell(o.false_rate, 3)
+            ),
+        })
+        .collect();
+    p
+}
+
+fn warning_table(report: &WarningReport) -> String {
+    let w = &report.table;
+    let g = &report.grey_zone;
     let pct = |a: usize, b: usize| cell(100.0 * a as f64 / b as f64, 1);
     let (nw, wa) = (w.tn + w.fn_, w.tp + w.fp);
     format!(
@@ -169,7 +220,9 @@ fn warning_table(w: &WarningTable) -> String {
          <tr><td>normal</td><td>{} ({} %)</td><td>{} ({} %)</td></tr>\
          <tr><td>abnormal</td><td>{} ({} %)</td><td>{} ({} %)</td></tr>\
          <tr><td>subtotal</td><td>{} ({} %)</td><td>{} ({} %)</td></tr>\
-         <tr><td>type 1 / type 2 / reliability / recall</td><td colspan=\"2\">{} / {} / {} / {}</td></tr></table>",
+         <tr><td>type 1 / type 2 / reliability / recall</td><td colspan=\"2\">{} / {} / {} / {}</td></tr>\
+         <tr><td>grey zone, margin {} %: recall of slots with true peak &ge; {} mm</td><td colspan=\"2\">{} of {} slots</td></tr>\
+         <tr><td>grey zone: false warnings among slots with true peak &lt; {} mm</td><td colspan=\"2\">{} of {} slots</td></tr></table>",
         w.threshold_mm,
         w.slot_s,
         w.tn,
@@ -187,7 +240,14 @@ fn warning_table(w: &WarningTable) -> String {
         cell(w.type1_rate, 3),
         cell(w.type2_rate, 3),
         cell(w.reliability, 3),
-        cell(w.recall, 3)
+        cell(w.recall, 3),
+        cell(100.0 * g.margin, 0),
+        cell((1.0 + g.margin) * w.threshold_mm, 2),
+        cell(g.recall_above, 3),
+        g.slots_above,
+        cell((1.0 - g.margin) * w.threshold_mm, 2),
+        cell(g.false_rate_below, 3),
+        g.slots_below
     )
 }
 
@@ -195,7 +255,7 @@ fn warning_table(w: &WarningTable) -> String {
 mod tests {
     use super::*;
     use crate::assess::report::channel_report;
-    use crate::assess::warning::Slot;
+    use crate::assess::warning::{Slot, DEFAULT_GREY_MARGIN};
     use std::f64::consts::TAU;
 
     #[test]
@@ -216,7 +276,7 @@ mod tests {
         let mut channels = BTreeMap::new();
         let mut series = BTreeMap::new();
         for o in [Output::Level, Output::LatLeft] {
-            channels.insert(o, channel_report(&a, &e, dx, slot, 3.0).unwrap());
+            channels.insert(o, channel_report(&a, &e, dx, slot, 8.0, DEFAULT_GREY_MARGIN).unwrap());
         }
         series.insert(
             Output::LatLeft,
@@ -239,8 +299,9 @@ mod tests {
         assert!(html.starts_with("<!DOCTYPE html>") && html.ends_with("</html>"));
         assert!(html.contains("<h2>I_e</h2>") && html.contains("<h2>I_ll</h2>"));
         assert!(html.contains("model &lt;v1&gt;"));
-        // only I_ll has series: two plots
-        assert_eq!(html.matches("<svg").count(), 2);
+        // only I_ll has series: two plots; every channel has its operating curve
+        assert_eq!(html.matches("<svg").count(), 4);
+        assert_eq!(html.matches("operating curve (warning threshold moved)").count(), 2);
         assert!(html.contains("class=\"shade\"") && html.contains("class=\"marker\""));
         for bad in ["<script", "src=", "href=", "@import", "url("] {
             assert!(!html.contains(bad), "{bad}");
@@ -249,7 +310,46 @@ mod tests {
         assert!((ch.broadband.lag_m - 4.0).abs() < 0.02, "{}", ch.broadband.lag_m);
         assert!(html.contains(&format!("<td>{:.2}</td>", ch.broadband.lag_m)));
         assert!(html.contains(&format!("<td>{:.3}</td>", ch.broadband.rms_mm)));
-        assert!(html.contains(&format!("{} (", ch.warning.tp)));
+        assert!(html.contains(&format!("{} (", ch.warning.table.tp)));
+        // the grey zone beside the table, its counts as the report has them
+        // (5 m slots on these waves peak between about 5 and 11 mm: slots on
+        // both sides of the 8 mm threshold's grey zone)
+        let g = &ch.warning.grey_zone;
+        assert!(g.slots_above > 0 && g.slots_below > 0, "{g:?}");
+        assert!(html.contains(&format!(
+            "{:.3} of {} slots</td></tr><tr><td>grey zone: false warnings",
+            g.recall_above, g.slots_above
+        )));
+        assert!(html.contains(&format!(
+            "{:.3} of {} slots</td></tr></table>",
+            g.false_rate_below, g.slots_below
+        )));
+        assert!(html.contains("&ge; 9.60 mm") && html.contains("&lt; 6.40 mm"));
+        // one marker per row of the curve, the threshold's own named
+        assert!(html.contains("warning at 8 mm (the threshold): recall"));
+        assert!(html.contains("warning at 4 mm: recall") && html.contains("warning at 16 mm: recall"));
+        assert_eq!(html.matches("<title>warning at ").count(), 2 * 16);
+    }
+
+    #[test]
+    fn an_empty_grey_zone_reads_as_undefined() {
+        use crate::assess::warning::SlotPeak;
+        // true peaks 5.5 and 9 mm at a 5 mm threshold: one slot above,
+        // none below 4 mm
+        let peaks = [(5.5, 1.0), (9.0, 6.0)].map(|(actual, estimate)| SlotPeak { actual, estimate });
+        let w = WarningReport::from_peaks(&peaks, 0.25, 5.0, 0.2).unwrap();
+        let t = warning_table(&w);
+        assert!(
+            t.contains("margin 20 %") && t.contains("&ge; 6.00 mm") && t.contains("&lt; 4.00 mm"),
+            "{t}"
+        );
+        assert!(
+            t.contains("1.000 of 1 slots") && t.contains("&ndash; of 0 slots"),
+            "{t}"
+        );
+        // no normal slot: every false rate is undefined, so no point is drawn
+        let svg = operating_curve_plot("I_vl", &w).to_svg();
+        assert_eq!(svg.matches("class=\"marker\"").count(), 0);
     }
 
     #[test]
