@@ -30,6 +30,9 @@ pub struct ValidateArgs {
     /// Warning threshold for one output, e.g. --threshold I_e=1.5 (defaults: lateral 3, vertical 5, level 1 mm).
     #[arg(long = "threshold", value_name = "OUTPUT=MM")]
     thresholds: Vec<String>,
+    /// Grey-zone margin of the warning test, a fraction of each threshold (0 < F < 1): recall is also given for slots whose true peak is at least (1 + F) x threshold, false warnings for slots under (1 - F) x threshold.
+    #[arg(long, value_name = "F", default_value_t = fleetgeom::assess::warning::DEFAULT_GREY_MARGIN)]
+    grey_margin: f64,
     /// Report file (JSON, keys as in the README).
     #[arg(long)]
     json: PathBuf,
@@ -42,7 +45,7 @@ pub struct ValidateArgs {
 
 pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
     use fleetgeom::assess::report::thesis_comparison;
-    use fleetgeom::assess::validate::{validate, ValidateConfig};
+    use fleetgeom::assess::validate::{validate_with_grey_margin, ValidateConfig};
     let paths = expand_paths(&a.data);
     let inputs = Inputs::new(a.data.iter().chain(&paths).chain([&a.model]).map(PathBuf::as_path));
     inputs.check_file(&a.json)?;
@@ -64,6 +67,12 @@ pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
         }
     }
     check_range("--slot-s", a.slot_s, 0.01, 60.0, " s")?;
+    if !(a.grey_margin > 0.0 && a.grey_margin < 1.0) {
+        usage!(
+            "--grey-margin {}: must be a fraction between 0 and 1 (exclusive), e.g. 0.2",
+            a.grey_margin
+        );
+    }
     let model = Model::load(&a.model)?;
     let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
         read_recording(p, Projection::All)
@@ -95,7 +104,14 @@ pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
         thresholds_mm: thresholds,
     };
     let backend = a.device.open()?;
-    let (report, series) = validate(&model, &a.model.display().to_string(), &recs, &cfg, backend.as_ref())?;
+    let (report, series) = validate_with_grey_margin(
+        &model,
+        &a.model.display().to_string(),
+        &recs,
+        &cfg,
+        a.grey_margin,
+        backend.as_ref(),
+    )?;
     let json = serde_json::to_string_pretty(&report)?;
     fleetgeom::data::table::write_bytes_atomic(&a.json, json.as_bytes())?;
     print!("{}", thesis_comparison(&report));
