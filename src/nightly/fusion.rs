@@ -251,7 +251,9 @@ impl Sums {
                 let w = weight(sigma_run[c], cfg);
                 // the run's points the sums cover (all of them: the sums span every run)
                 let a = run.k0.max(self.k0);
-                let b = (run.k0 + run.len() as i64).min(self.k0 + self.sy[c].len() as i64).max(a);
+                let b = (run.k0 + run.len() as i64)
+                    .min(self.k0 + self.sy[c].len() as i64)
+                    .max(a);
                 let (i, j) = ((a - self.k0) as usize, (b - self.k0) as usize);
                 let ys = &run.values[c][(a - run.k0) as usize..(b - run.k0) as usize];
                 let (mut s, mut m) = (0.0, 0usize);
