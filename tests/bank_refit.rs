@@ -12,8 +12,9 @@ use fleetgeom::banks::refit::{cell_grams, load_bank, refit, RefitError, RefitOpt
 use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{write_to_fleet, Recording, Track};
-use fleetgeom::ident::fit::FitConfig;
+use fleetgeom::ident::fit::{prepare, FitConfig, MIN_SPEED_MPS};
 use fleetgeom::ident::{fit, Structure};
+use fleetgeom::kernel::gram::{naive_gram, LagGram};
 use fleetgeom::sim::{simulate, RunConfig};
 use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
 use fleetgeom::uncertainty::{Bank, BankCell, BankKind};
@@ -312,6 +313,101 @@ fn estimates_name_the_bank_and_cell_model(s: &Setup) {
     for r in runs {
         let models: BTreeMap<String, f64> = serde_json::from_value(r["models"].clone()).unwrap();
         assert_eq!(models.keys().collect::<Vec<_>>(), ["slow.json"], "{r}");
+    }
+}
+
+/// The per-cell Grams against the plain definition, built here the long
+/// way: each sample goes to the cell `Bank::select` names at its speed (none
+/// below the minimum speed), each maximal stretch of one cell is divided by
+/// that cell's scales, and its Gram is Phi' Phi (`naive_gram`), summed per
+/// cell. The run crosses the bank's 30 m/s border both ways and stops, so
+/// stretches begin and end inside it.
+#[test]
+fn cell_grams_are_the_plain_grams_of_each_cells_stretches() {
+    let dir = tempfile::tempdir().unwrap();
+    let car = preset("e2").unwrap();
+    let t = track(21);
+    write_bank(
+        &dir.path().join("bank"),
+        &fit_one(&run(&t, &car, 22.0, "2026-11-01", "fit", 1)),
+    );
+    let lb = load_bank(&dir.path().join("bank")).unwrap();
+    let varied = simulate(
+        &t,
+        &car,
+        &RunConfig {
+            speed_points: Some(vec![
+                [30.0, 24.0],
+                [500.0, 34.0],
+                [900.0, 26.0],
+                [1200.0, 0.0],
+                [1300.0, 32.0],
+                [2130.0, 27.0],
+            ]),
+            start_m: 30.0,
+            length_m: 2100.0,
+            sample_rate_hz: 20.0,
+            seed: 5,
+            date: "2026-12-02".into(),
+            run_id: "varied".into(),
+            vehicle_id: "v-varied".into(),
+            line: "cal".into(),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let recs = vec![
+        ("varied".to_string(), varied),
+        ("steady".to_string(), run(&t, &car, 23.0, "2026-12-02", "steady", 6)),
+    ];
+    let got = cell_grams(&lb, &recs).unwrap();
+    let m0 = &lb.models[0];
+    let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
+    let max_lag = m0.structure.max_lag(ny, nu);
+    let mut want: Vec<LagGram> = lb.models.iter().map(|_| LagGram::new(ny + nu, max_lag)).collect();
+    for (name, r) in &recs {
+        let p = prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, name).unwrap();
+        let y = p.y.as_ref().unwrap();
+        let cell: Vec<Option<usize>> = p
+            .speed
+            .iter()
+            .map(|&v| {
+                (v >= MIN_SPEED_MPS)
+                    .then(|| lb.bank.select(r.meta.mass_kg, v))
+                    .flatten()
+            })
+            .collect();
+        let mut start = 0;
+        for k in 1..=cell.len() {
+            if k < cell.len() && cell[k] == cell[start] {
+                continue;
+            }
+            if let Some(c) = cell[start] {
+                let sc = &lb.models[c].scales;
+                let cut = |ch: &[f64], s: f64| ch[start..k].iter().map(|v| v / s).collect::<Vec<f64>>();
+                let z: Vec<Vec<f64>> = y
+                    .iter()
+                    .zip(&sc.outputs)
+                    .map(|(ch, s)| cut(ch, *s))
+                    .chain(p.u.iter().zip(&sc.inputs).map(|(ch, s)| cut(ch, *s)))
+                    .collect();
+                want[c].merge(&naive_gram(&z.iter().map(Vec::as_slice).collect::<Vec<_>>(), max_lag));
+            }
+            start = k;
+        }
+    }
+    assert!(
+        want[0].segments >= 3 && want[1].segments >= 1,
+        "stretches in both cells, the stop splitting the slow ones: {} and {}",
+        want[0].segments,
+        want[1].segments
+    );
+    for (c, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_eq!((g.rows, g.segments), (w.rows, w.segments), "cell {c}");
+        let scale = w.g.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
+        for (k, (a, b)) in g.g.iter().zip(&w.g).enumerate() {
+            assert!((a - b).abs() <= 1e-12 * scale, "cell {c} entry {k}: {a} vs {b}");
+        }
     }
 }
 

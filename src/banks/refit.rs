@@ -242,74 +242,83 @@ impl RefitReport {
 }
 
 /// Per-cell Grams of the calibration recordings (standardised by each cell's
-/// model scales). Grams add, so refits split across machines merge by sum.
-/// Each run is prepared once and cut into stretches of constant cell; each
-/// cell sums its stretches' lagged correlations and edge terms
-/// ([`LagSums`]) and forms its Gram once, on the CPU in f64 whatever the
-/// device, instead of a pass over a full Gram per stretch.
+/// model scales), formed from [`cell_sums`] on the CPU in f64 whatever the
+/// device. Grams add, so refits split across machines merge by sum.
 pub fn cell_grams(lb: &LoadedBank, recs: &[(String, Recording)]) -> Result<Vec<LagGram>, RefitError> {
+    Ok(cell_sums(lb, recs)?.par_iter().map(LagSums::gram).collect())
+}
+
+/// What each cell's Gram is formed from, in one pass over the calibration
+/// recordings. Runs go in parallel, each read once: prepared, cut into
+/// stretches of constant cell, and each stretch added to its cell's
+/// [`LagSums`] for that run. Each cell then merges its runs' sums in run
+/// order, so the bytes do not depend on the thread count.
+pub fn cell_sums(lb: &LoadedBank, recs: &[(String, Recording)]) -> Result<Vec<LagSums>, RefitError> {
     let m0 = &lb.models[0];
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
-    let max_lag = m0.structure.max_lag(ny, nu);
-    let prepared = recs
+    let (channels, max_lag) = (ny + nu, m0.structure.max_lag(ny, nu));
+    let cells = lb.models.len();
+    let per_run = recs
         .par_iter()
-        .map(|(n, r)| {
-            prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, n).map(|mut p| {
-                if let Some(l) = &m0.lpv {
-                    p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+        .map(|(n, r)| -> Result<Vec<Option<LagSums>>, RefitError> {
+            let mut p = prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, n)?;
+            if let Some(l) = &m0.lpv {
+                p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+            }
+            let y = p.y.as_ref().expect("calibration data has truth");
+            // The run's mass is constant, so its mass row is found once;
+            // with no blending zone the row gives `Bank::select`'s cell.
+            let row = lb.bank.blender(r.meta.mass_kg, 0.0);
+            let cell_at = |k: usize| -> Option<usize> {
+                let row = row.as_ref()?;
+                (p.speed[k] >= MIN_SPEED_MPS).then(|| row.at(p.speed[k]).map(|b| b[0].0))?
+            };
+            let mut sums: Vec<Option<LagSums>> = vec![None; cells];
+            // One stretch at a time, standardised by its cell's scales.
+            let mut z: Vec<Vec<f64>> = vec![Vec::new(); channels];
+            let mut k = 0;
+            while k < p.t.len() {
+                let (start, here) = (k, cell_at(k));
+                k += 1;
+                while k < p.t.len() && cell_at(k) == here {
+                    k += 1;
                 }
-                (p, r.meta.mass_kg)
-            })
+                let Some(c) = here else {
+                    continue;
+                };
+                if k - start <= max_lag {
+                    // No scored row: it would add nothing.
+                    continue;
+                }
+                let sc = &lb.models[c].scales;
+                let sources = y
+                    .iter()
+                    .map(Vec::as_slice)
+                    .zip(&sc.outputs)
+                    .chain(p.u.iter().zip(&sc.inputs));
+                for (out, (ch, s)) in z.iter_mut().zip(sources) {
+                    out.clear();
+                    out.extend(ch[start..k].iter().map(|v| v / s));
+                    if m0.reverse {
+                        out.reverse();
+                    }
+                }
+                let zr: Vec<&[f64]> = z.iter().map(Vec::as_slice).collect();
+                sums[c]
+                    .get_or_insert_with(|| LagSums::new(channels, max_lag))
+                    .add_segment(&zr);
+            }
+            Ok(sums)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    // Stretches of constant cell, standardised by that cell's scales.
-    let mut stretches: Vec<(usize, Vec<Vec<f64>>)> = Vec::new();
-    for (p, mass) in &prepared {
-        let y = p.y.as_ref().expect("calibration data has truth");
-        let cell_at = |k: usize| {
-            if p.speed[k] >= MIN_SPEED_MPS {
-                lb.bank.select(*mass, p.speed[k])
-            } else {
-                None
-            }
-        };
-        let mut k = 0;
-        while k < p.t.len() {
-            let Some(c) = cell_at(k) else {
-                k += 1;
-                continue;
-            };
-            let start = k;
-            while k < p.t.len() && cell_at(k) == Some(c) {
-                k += 1;
-            }
-            let sc = &lb.models[c].scales;
-            let mut z: Vec<Vec<f64>> = y
-                .iter()
-                .zip(&sc.outputs)
-                .map(|(ch, s)| ch[start..k].iter().map(|v| v / s).collect())
-                .collect();
-            z.extend(
-                p.u.iter()
-                    .zip(&sc.inputs)
-                    .map(|(ch, s)| ch[start..k].iter().map(|v| v / s).collect()),
-            );
-            if m0.reverse {
-                z.iter_mut().for_each(|c| c.reverse());
-            }
-            stretches.push((c, z));
-        }
-    }
-    // Cells in parallel, each summing its stretches in run order, so the
-    // bytes do not depend on the thread count.
-    Ok((0..lb.models.len())
+    Ok((0..cells)
         .into_par_iter()
         .map(|c| {
-            let mut sums = LagSums::new(ny + nu, max_lag);
-            for (_, z) in stretches.iter().filter(|(sc, _)| *sc == c) {
-                sums.add_segment(&z.iter().map(Vec::as_slice).collect::<Vec<_>>());
+            let mut total = LagSums::new(channels, max_lag);
+            for s in per_run.iter().filter_map(|run| run[c].as_ref()) {
+                total.merge(s);
             }
-            sums.gram()
+            total
         })
         .collect())
 }
@@ -392,7 +401,7 @@ pub fn refit(
             fleet.display()
         )));
     }
-    let grams = cell_grams(&lb, &train)?;
+    let sums = cell_sums(&lb, &train)?;
     let m0 = &lb.models[0];
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let params: usize = m0
@@ -406,21 +415,23 @@ pub fn refit(
     let needed = 10 * params;
     let mut new_models = Vec::new();
     let mut cells = Vec::new();
-    for (c, (g, old)) in grams.iter().zip(&lb.models).enumerate() {
+    for (c, (sums, old)) in sums.iter().zip(&lb.models).enumerate() {
         let name = lb.bank.cells[c].model.clone();
-        if g.rows < needed {
+        if sums.rows() < needed {
             new_models.push(None);
             cells.push(CellOutcome::new(
                 name,
-                g.rows,
+                sums.rows(),
                 0,
                 Verdict::NotEnoughData { needed },
                 None,
             ));
             continue;
         }
+        // Formed only for the cells that are solved, one at a time.
+        let g = sums.gram();
         let core = solve_designs(
-            g,
+            &g,
             &old.structure,
             ny,
             nu,

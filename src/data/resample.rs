@@ -136,7 +136,17 @@ impl Interpolation {
                     from = 0;
                 }
                 last = x;
-                let j = from + xs[from..].partition_point(|v| *v <= x);
+                // Galloping from `from`: successive points of a grid lie a
+                // knot or a few apart, so the window that holds the answer
+                // is found in a few steps, and the binary search within it
+                // gives the same index as one over all of `xs[from..]`.
+                let rest = &xs[from..];
+                let mut hi = 1;
+                while hi < rest.len() && rest[hi - 1] <= x {
+                    hi *= 2;
+                }
+                let lo = hi / 2;
+                let j = from + lo + rest[lo..hi.min(rest.len())].partition_point(|v| *v <= x);
                 from = j.saturating_sub(1);
                 if j == 0 {
                     Step::Knot(0)
@@ -182,6 +192,17 @@ mod tests {
             assert_eq!(got.to_bits(), interp(&xs, &ys, *x).to_bits(), "at {x}");
         }
         assert!(Interpolation::new(&[], [0.0]).apply(&[])[0].is_nan());
+        // Many knots with repeats, points a fraction of a knot apart and
+        // then many knots apart, so the galloping search meets short and
+        // long windows.
+        let xs: Vec<f64> = (0..300).map(|k| (k / 3) as f64).collect();
+        let ys: Vec<f64> = (0..300).map(|k| (k as f64 * 0.7).sin()).collect();
+        let mut points: Vec<f64> = (0..140).map(|k| k as f64 * 0.77).collect();
+        points.extend((0..9).map(|k| k as f64 * 13.1));
+        let shared = Interpolation::new(&xs, points.iter().copied()).apply(&ys);
+        for (x, got) in points.iter().zip(&shared) {
+            assert_eq!(got.to_bits(), interp(&xs, &ys, *x).to_bits(), "at {x}");
+        }
     }
 
     #[test]

@@ -58,8 +58,9 @@ const SPECTRAL_NS_PER_MAC: f64 = 0.3;
 type Plans = (Arc<dyn RealToComplex<f64>>, Arc<dyn ComplexToReal<f64>>);
 static PLANS: Mutex<Vec<(usize, Plans)>> = Mutex::new(Vec::new());
 
-/// The forward and inverse plans of size `n_fft`, planned on first use.
-fn plans(n_fft: usize) -> Plans {
+/// The forward and inverse plans of size `n_fft`, planned on first use
+/// (also the refit's lagged sums, `gram::LagSums`).
+pub(super) fn plans(n_fft: usize) -> Plans {
     // The cache is consistent between statements, so a panic elsewhere while
     // it was held leaves nothing to repair.
     let mut cache = PLANS.lock().unwrap_or_else(|p| p.into_inner());

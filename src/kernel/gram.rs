@@ -3,10 +3,15 @@
 //! (l1-1, l2-1) plus two edge corrections, so only the first block row — the
 //! lagged correlations S_d = sum_t z(t) z(t-d)^T — is computed from the data.
 //!
-//! Layer: kernels (the bottom). May import `simd` (and `rng` in tests) only.
+//! Layer: kernels (the bottom). May import `simd`, the other kernels (the
+//! FFT plans of `fft_fir`) and `rng` in tests.
 
+use super::fft_fir::plans;
 use crate::simd::{F64x4, Isa, Kernel};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+use realfft::num_complex::Complex64;
 
 /// Samples per parallel work item when summing lagged correlations: the block
 /// of all channels stays in L2 cache while every lag is taken over it.
@@ -139,112 +144,306 @@ impl LagGram {
 }
 
 /// What a lagged Gram is assembled from, summed over many segments before
-/// the Gram is formed once ([`LagSums::gram`]): the lagged correlations S_d
-/// and the edge increments of [`LagGram::add_edges`]. Both are small beside
-/// the Gram (S_d has `(max_lag + 1) c^2` entries, the increments about half
-/// the Gram's upper triangle) and are written in order, so a segment costs
-/// its products only, not a pass over the whole Gram as `add_segment` does.
+/// the Gram is formed once ([`LagSums::gram`]): the refit's per-cell Grams.
+///
+/// The lagged correlations S_d (d = 0..=max_lag) are summed as spectra
+/// (overlap-save): each block of a segment's scored samples, zero-padded,
+/// and the window reaching `max_lag` samples before it are transformed, and
+/// the block adds conj(A_i) W_j to pair (i, j)'s cross-spectrum. The inverse
+/// transform is linear, so one inverse per pair, in [`LagSums::gram`], gives
+/// the sums over every block of every segment. At max_lag = 240 and six
+/// channels that is about 550 floating-point operations per sample (twelve
+/// transforms and 36 products per bin, per block of 1808 samples), against
+/// the direct form's 2 x 241 x 36 = 17,352. Transform rounding is relative
+/// to a block's energy, so entries agree with the direct sums to about
+/// 1e-15 of the Gram's largest one, not bit for bit; the bits are the same
+/// on any thread count, but follow the FFT's instruction set. A non-finite
+/// sample would spread over every entry; the readers refuse such files
+/// (`data::plausible`).
+///
+/// The edges (the first and last `max_lag` samples of each segment, the
+/// rows that block (l1, l2) of the Gram gains and loses against block
+/// (l1 - 1, l2 - 1)) are kept and multiplied out once, for all segments
+/// together, as one matrix product.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LagSums {
     channels: usize,
     max_lag: usize,
-    /// S_d, layout `[(d * c + i) * c + j]`.
-    s: Vec<f64>,
-    /// For step k in 1..=max_lag and lag d in 0..=max_lag-k, the sum over
-    /// segments of z_i(L-k) z_j(L-k-d) - z_i(n-k) z_j(n-k-d) (L = max_lag,
-    /// n the segment's length), at `edge_offset(k) + (d * c + i) * c + j`.
-    e: Vec<f64>,
+    n_fft: usize,
+    /// Sum over blocks of conj(A_i) W_j, pair (i, j) at `(i * c + j) * bins`.
+    cross: Vec<Complex64>,
+    /// Per segment, z(L - 1), z(L - 2), .., z(0), each sample's channels
+    /// together (L = max_lag): element `(l - 1) c + i` is z_i(L - l).
+    heads: Vec<f64>,
+    /// Per segment, z(n - 1), .., z(n - L) likewise (n its length).
+    tails: Vec<f64>,
     rows: usize,
     segments: usize,
 }
 
+/// FFT size for lags up to `max_lag`: eight times the lags' span, so each
+/// block scores seven eighths of its transform's length. The cost per
+/// sample is nearly flat from four to sixteen times.
+fn spectral_size(max_lag: usize) -> usize {
+    (8 * (max_lag + 1)).next_power_of_two().max(64)
+}
+
 impl LagSums {
     pub fn new(channels: usize, max_lag: usize) -> Self {
-        let c2 = channels * channels;
+        let n_fft = spectral_size(max_lag);
         LagSums {
             channels,
             max_lag,
-            s: vec![0.0; (max_lag + 1) * c2],
-            e: vec![0.0; max_lag * (max_lag + 1) / 2 * c2],
+            n_fft,
+            cross: vec![Complex64::new(0.0, 0.0); channels * channels * (n_fft / 2 + 1)],
+            heads: Vec::new(),
+            tails: Vec::new(),
             rows: 0,
             segments: 0,
         }
     }
 
-    /// Start of step k's increments in `e`: steps 1..k hold L, L-1, ... lags.
-    fn edge_offset(&self, k: usize) -> usize {
-        let l = self.max_lag;
-        ((k - 1) * l - (k - 1) * (k - 2) / 2) * self.channels * self.channels
+    /// Scored rows over all segments added (the Gram's `rows`).
+    pub fn rows(&self) -> usize {
+        self.rows
     }
 
     /// Adds one segment given channel-major (`z[channel][t]`, equal lengths);
     /// one no longer than `max_lag` has no scored row and adds nothing.
     pub fn add_segment(&mut self, z: &[&[f64]]) {
-        let (c, l) = (self.channels, self.max_lag);
+        let (c, l, n_fft) = (self.channels, self.max_lag, self.n_fft);
         assert_eq!(z.len(), c);
         let n = z.first().map_or(0, |ch| ch.len());
         if n <= l {
             return;
         }
-        for (a, b) in self.s.iter_mut().zip(lagged_correlations(z, l, l, n)) {
-            *a += b;
-        }
-        // The first and last max_lag samples, time-major: step k and lag d
-        // multiply rows L-k and L-k-d of both.
-        let time_major =
-            |from: usize| -> Vec<f64> { (from..from + l).flat_map(|t| z.iter().map(move |ch| ch[t])).collect() };
-        let (head, tail) = (time_major(0), time_major(n - l));
-        for k in 1..=l {
-            let off = self.edge_offset(k);
-            let a = l - k;
-            let (ha, ta) = (&head[a * c..(a + 1) * c], &tail[a * c..(a + 1) * c]);
-            for d in 0..=a {
-                let b = a - d;
-                let (hb, tb) = (&head[b * c..(b + 1) * c], &tail[b * c..(b + 1) * c]);
-                let out = &mut self.e[off + d * c * c..off + (d + 1) * c * c];
-                for i in 0..c {
-                    for j in 0..c {
-                        out[i * c + j] += ha[i] * hb[j] - ta[i] * tb[j];
+        let bins = n_fft / 2 + 1;
+        let (forward, _) = plans(n_fft);
+        let zero = Complex64::new(0.0, 0.0);
+        // Buffers for the whole segment: the transform overwrites its input.
+        let mut x = vec![0.0; n_fft];
+        let mut spectra = vec![zero; 2 * c * bins];
+        let mut scratch = vec![zero; forward.get_scratch_len()];
+        let block = n_fft - l;
+        for t0 in (l..n).step_by(block) {
+            let len = (t0 + block).min(n) - t0;
+            let (blocks, windows) = spectra.split_at_mut(c * bins);
+            for (ch, (a, w)) in z
+                .iter()
+                .zip(blocks.chunks_exact_mut(bins).zip(windows.chunks_exact_mut(bins)))
+            {
+                // The block, zero-padded, and the samples its lags reach:
+                // lag d of block sample k is window sample k + l - d, which
+                // stays below len + l <= n_fft, so nothing wraps around.
+                x[..len].copy_from_slice(&ch[t0..t0 + len]);
+                x[len..].fill(0.0);
+                forward
+                    .process_with_scratch(&mut x, a, &mut scratch)
+                    .expect("buffer sizes from the plan");
+                x[..len + l].copy_from_slice(&ch[t0 - l..t0 + len]);
+                x[len + l..].fill(0.0);
+                forward
+                    .process_with_scratch(&mut x, w, &mut scratch)
+                    .expect("buffer sizes from the plan");
+            }
+            for (i, a) in blocks.chunks_exact(bins).enumerate() {
+                for (j, w) in windows.chunks_exact(bins).enumerate() {
+                    let out = &mut self.cross[(i * c + j) * bins..(i * c + j + 1) * bins];
+                    for ((o, a), w) in out.iter_mut().zip(a).zip(w.iter()) {
+                        *o += a.conj() * w;
                     }
                 }
             }
+        }
+        for lag in 1..=l {
+            self.heads.extend(z.iter().map(|ch| ch[l - lag]));
+            self.tails.extend(z.iter().map(|ch| ch[n - lag]));
         }
         self.rows += n - l;
         self.segments += 1;
     }
 
-    /// The Gram of every segment added: block (l1, l1 + d) is S_d plus the
-    /// increments of steps 1..=l1, computed for the upper block triangle and
-    /// copied to the lower one (the Gram is symmetric).
+    /// Adds the sums of another set of segments of the same shape, as if
+    /// its segments had been added after this one's.
+    pub fn merge(&mut self, other: &LagSums) {
+        assert_eq!((self.channels, self.max_lag), (other.channels, other.max_lag));
+        for (a, b) in self.cross.iter_mut().zip(&other.cross) {
+            *a += b;
+        }
+        self.heads.extend_from_slice(&other.heads);
+        self.tails.extend_from_slice(&other.tails);
+        self.rows += other.rows;
+        self.segments += other.segments;
+    }
+
+    /// S_d from the cross-spectra, layout `[(d * c + i) * c + j]`: pair
+    /// (i, j)'s inverse transform at L - d, over n_fft (the inverse is
+    /// unnormalised; a power of two divides exactly).
+    fn correlations(&self) -> Vec<f64> {
+        let (c, l, n_fft) = (self.channels, self.max_lag, self.n_fft);
+        let bins = n_fft / 2 + 1;
+        let (_, inverse) = plans(n_fft);
+        let mut s = vec![0.0; (l + 1) * c * c];
+        let mut spectrum = vec![Complex64::new(0.0, 0.0); bins];
+        let mut r = vec![0.0; n_fft];
+        let mut scratch = vec![Complex64::new(0.0, 0.0); inverse.get_scratch_len()];
+        for (pair, sums) in self.cross.chunks_exact(bins).enumerate() {
+            spectrum.copy_from_slice(sums);
+            // Products of real signals' spectra are real at 0 and Nyquist;
+            // the transform asks for exact zeros there.
+            spectrum[0].im = 0.0;
+            spectrum[bins - 1].im = 0.0;
+            inverse
+                .process_with_scratch(&mut spectrum, &mut r, &mut scratch)
+                .expect("buffer sizes from the plan");
+            for d in 0..=l {
+                s[d * c * c + pair] = r[l - d] / n_fft as f64;
+            }
+        }
+        s
+    }
+
+    /// The Gram of every segment added. Block (0, l2) is S_l2; every other
+    /// block (l1, l2) is block (l1 - 1, l2 - 1) plus the edge term
+    /// E(l1, l2) = sum over segments of z(L - l1) z(L - l2)' - z(n - l1)
+    /// z(n - l2)', a matrix product of the stacked edge rows. The Gram is
+    /// built in panels of rows, top to bottom, each panel's edge terms,
+    /// diagonal sums and mirrored lower triangle made while it is in cache
+    /// and then appended: the whole Gram is written once and never zeroed.
+    /// The upper triangle is computed; the lower one is its copy.
     pub fn gram(&self) -> LagGram {
+        /// Rows per panel: a panel of a 1446-wide Gram is 370 kB, within L2.
+        const PANEL: usize = 32;
         let (c, l) = (self.channels, self.max_lag);
-        let c2 = c * c;
-        let mut out = LagGram::new(c, l);
-        let dim = out.dim();
-        let mut acc = self.s.clone();
-        for l1 in 0..=l {
-            if l1 > 0 {
-                let inc = &self.e[self.edge_offset(l1)..];
-                for (a, b) in acc[..(l - l1 + 1) * c2].iter_mut().zip(inc) {
-                    *a += b;
+        let dim = (l + 1) * c;
+        if self.segments == 0 {
+            return LagGram::new(c, l);
+        }
+        let s = self.correlations();
+        // Row m of `a` times row m of `b`, summed over m, is E: heads with
+        // heads, tails with negated tails.
+        let k = l * c;
+        let a: Vec<f64> = self.heads.iter().chain(&self.tails).copied().collect();
+        let b: Vec<f64> = self
+            .heads
+            .iter()
+            .copied()
+            .chain(self.tails.iter().map(|v| -v))
+            .collect();
+        let a = MatRef::from_row_major_slice(&a, 2 * self.segments, k);
+        let b = MatRef::from_row_major_slice(&b, 2 * self.segments, k);
+        let mut g: Vec<f64> = Vec::with_capacity(dim * dim);
+        let mut panel = vec![0.0; PANEL.min(dim) * dim];
+        for r0 in (0..dim).step_by(PANEL) {
+            let r1 = (r0 + PANEL).min(dim);
+            let rows = &mut panel[..(r1 - r0) * dim];
+            // E for the panel's rows past the first block row, from their
+            // diagonal block's first column on (the part left of the
+            // diagonal is overwritten by the mirror below).
+            let p0 = r0.max(c);
+            if p0 < r1 {
+                // The row-major view, made as the transpose of a
+                // column-major one: faer 0.24's
+                // `from_row_major_slice_with_stride_mut` swaps the strides.
+                let dst = MatMut::from_column_major_slice_with_stride_mut(
+                    &mut rows[(p0 - r0) * dim + p0..],
+                    dim - p0,
+                    r1 - p0,
+                    dim,
+                )
+                .transpose_mut();
+                matmul(
+                    dst,
+                    Accum::Replace,
+                    a.transpose().subrows(p0 - c, r1 - p0),
+                    b.subcols(p0 - c, dim - p0),
+                    1.0,
+                    Par::Seq,
+                );
+            }
+            for r in r0..r1 {
+                let (before, this) = rows.split_at_mut((r - r0) * dim);
+                let row = &mut this[..dim];
+                if r < c {
+                    for (q, v) in row.iter_mut().enumerate().skip(r) {
+                        *v = s[((q / c) * c + r) * c + q % c];
+                    }
+                } else {
+                    // The finished row one block up, one block to the left.
+                    let up = r - c;
+                    let prev = if up >= r0 {
+                        &before[(up - r0) * dim..(up - r0 + 1) * dim]
+                    } else {
+                        &g[up * dim..(up + 1) * dim]
+                    };
+                    for (v, p) in row[r..].iter_mut().zip(&prev[up..dim - c]) {
+                        *v += p;
+                    }
+                }
+                // Left of the panel's diagonal block: the mirror, below.
+                for (q, v) in row[r0..r].iter_mut().enumerate() {
+                    *v = before[q * dim + r];
                 }
             }
-            for i in 0..c {
-                let row = &mut out.g[(l1 * c + i) * dim..(l1 * c + i + 1) * dim];
-                for d in 0..=l - l1 {
-                    let l2 = l1 + d;
-                    row[l2 * c..(l2 + 1) * c].copy_from_slice(&acc[(d * c + i) * c..(d * c + i + 1) * c]);
+            // Left of the panel: the transpose of the finished rows' column
+            // strip r0..r1.
+            Isa::best().run(Transpose {
+                src: &g[r0.min(g.len())..],
+                dst: rows,
+                stride: dim,
+                rows: r0,
+                cols: r1 - r0,
+            });
+            g.extend_from_slice(rows);
+        }
+        LagGram {
+            channels: c,
+            max_lag: l,
+            g,
+            rows: self.rows,
+            segments: self.segments,
+        }
+    }
+}
+
+/// `dst[r * stride + q] = src[q * stride + r]` for q < `rows`, r < `cols`:
+/// four by four in registers, so that every load and store moves four
+/// neighbours instead of one value a row apart.
+struct Transpose<'a> {
+    src: &'a [f64],
+    dst: &'a mut [f64],
+    stride: usize,
+    rows: usize,
+    cols: usize,
+}
+
+impl Kernel for Transpose<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<V: F64x4>(self) {
+        let Transpose {
+            src,
+            dst,
+            stride,
+            rows,
+            cols,
+        } = self;
+        let (rows4, cols4) = (rows - rows % 4, cols - cols % 4);
+        for q in (0..rows4).step_by(4) {
+            for r in (0..cols4).step_by(4) {
+                let block = V::transpose(std::array::from_fn(|k| V::load(&src[(q + k) * stride + r..])));
+                for (k, v) in block.into_iter().enumerate() {
+                    v.store(&mut dst[(r + k) * stride + q..]);
                 }
             }
         }
-        for r in 0..dim {
-            for q in 0..r {
-                out.g[r * dim + q] = out.g[q * dim + r];
+        for q in 0..rows {
+            let from = if q < rows4 { cols4 } else { 0 };
+            for r in from..cols {
+                dst[r * stride + q] = src[q * stride + r];
             }
         }
-        out.rows = self.rows;
-        out.segments = self.segments;
-        out
     }
 }
 
@@ -483,16 +682,19 @@ mod tests {
         }
     }
 
-    /// Several segments (short ones included, ragged time blocks) summed
-    /// by `LagSums` against the plain definition per segment, and against
-    /// the per-segment structured build to rounding.
+    /// Several segments (short ones included, FFT blocks with ragged ends,
+    /// Grams wider than one panel) summed by `LagSums` against the plain
+    /// definition per segment: added one by one, and as two halves merged.
+    /// The Gram is symmetric to the bit.
     #[test]
-    fn lag_sums_equal_naive_and_per_segment_grams() {
+    fn lag_sums_equal_naive_grams() {
         for (c, lag, lens) in [
             (3, 4, vec![50, 3, 4, 5, 61]),
             (2, 13, vec![2 * BLOCK + 7, 14, 9, 300]),
             (1, 0, vec![7, 1, 30]),
             (4, 1, vec![2, 2, 3]),
+            // 246 wide (eight panels, the last one ragged), 472-sample blocks.
+            (6, 40, vec![700, 41, 42, 2000]),
         ] {
             let data: Vec<Vec<Vec<f64>>> = lens
                 .iter()
@@ -500,35 +702,67 @@ mod tests {
                 .map(|(k, &n)| random_signal(c, n, 40 + k as u64))
                 .collect();
             let mut sums = LagSums::new(c, lag);
+            let (mut first, mut second) = (LagSums::new(c, lag), LagSums::new(c, lag));
             let mut naive = LagGram::new(c, lag);
-            let mut each = LagGram::new(c, lag);
-            for z in &data {
+            for (k, z) in data.iter().enumerate() {
                 let zr: Vec<&[f64]> = z.iter().map(|v| v.as_slice()).collect();
                 sums.add_segment(&zr);
+                if k < data.len() / 2 {
+                    first.add_segment(&zr);
+                } else {
+                    second.add_segment(&zr);
+                }
                 naive.merge(&naive_gram(&zr, lag));
-                each.add_segment(&zr);
             }
-            let got = sums.gram();
-            assert_eq!(
-                (got.rows, got.segments),
-                (naive.rows, naive.segments),
-                "c={c} lag={lag}"
-            );
+            first.merge(&second);
+            assert_eq!(sums.rows(), naive.rows);
             let scale = naive.g.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
-            for (k, ((a, b), e)) in got.g.iter().zip(&naive.g).zip(&each.g).enumerate() {
-                assert!(
-                    (a - b).abs() <= 1e-12 * scale,
-                    "c={c} lag={lag} entry {k}: {a} vs naive {b}"
+            for (how, got) in [("one by one", sums.gram()), ("merged", first.gram())] {
+                assert_eq!(
+                    (got.channels, got.max_lag, got.rows, got.segments),
+                    (c, lag, naive.rows, naive.segments),
+                    "c={c} lag={lag} {how}"
                 );
-                assert!(
-                    (a - e).abs() <= 1e-13 * scale,
-                    "c={c} lag={lag} entry {k}: {a} vs add_segment {e}"
-                );
+                for (k, (a, b)) in got.g.iter().zip(&naive.g).enumerate() {
+                    assert!(
+                        (a - b).abs() <= 1e-12 * scale,
+                        "c={c} lag={lag} {how} entry {k}: {a} vs naive {b}"
+                    );
+                }
+                let dim = got.dim();
+                for r in 0..dim {
+                    for q in 0..dim {
+                        assert_eq!(got.g[r * dim + q].to_bits(), got.g[q * dim + r].to_bits());
+                    }
+                }
             }
-            let dim = got.dim();
-            for r in 0..dim {
-                for q in 0..dim {
-                    assert_eq!(got.g[r * dim + q].to_bits(), got.g[q * dim + r].to_bits());
+        }
+        // No segment with a scored row: the zero Gram.
+        let mut empty = LagSums::new(2, 3);
+        let z = random_signal(2, 3, 9);
+        empty.add_segment(&[z[0].as_slice(), z[1].as_slice()]);
+        assert_eq!(empty.gram(), LagGram::new(2, 3));
+    }
+
+    /// The register transpose on every instruction set moves every value
+    /// and nothing else, with sizes that leave ragged edges.
+    #[test]
+    fn transpose_moves_every_value_on_every_isa() {
+        let (stride, rows, cols) = (13, 11, 7);
+        let src: Vec<f64> = (0..rows * stride).map(|k| k as f64 + 0.5).collect();
+        for isa in Isa::available() {
+            let mut dst = vec![-1.0; cols * stride];
+            isa.run(Transpose {
+                src: &src,
+                dst: &mut dst,
+                stride,
+                rows,
+                cols,
+            });
+            for r in 0..cols {
+                for q in 0..stride {
+                    let want = if q < rows { src[q * stride + r] } else { -1.0 };
+                    assert_eq!(dst[r * stride + q], want, "{isa:?} row {r} column {q}");
                 }
             }
         }
