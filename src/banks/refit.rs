@@ -270,8 +270,12 @@ pub fn cell_sums(lb: &LoadedBank, recs: &[(String, Recording)]) -> Result<Vec<La
             // with no blending zone the row gives `Bank::select`'s cell.
             let row = lb.bank.blender(r.meta.mass_kg, 0.0);
             let cell_at = |k: usize| -> Option<usize> {
-                let row = row.as_ref()?;
-                (p.speed[k] >= MIN_SPEED_MPS).then(|| row.at(p.speed[k]).map(|b| b[0].0))?
+                let v = p.speed[k];
+                if v >= MIN_SPEED_MPS {
+                    row.as_ref()?.at(v).map(|b| b[0].0)
+                } else {
+                    None
+                }
             };
             let mut sums: Vec<Option<LagSums>> = vec![None; cells];
             // One stretch at a time, standardised by its cell's scales.

@@ -380,7 +380,8 @@ impl LagSums {
                         *v += p;
                     }
                 }
-                // Left of the panel's diagonal block: the mirror, below.
+                // Left of the diagonal within the panel: the panel's rows
+                // above, mirrored.
                 for (q, v) in row[r0..r].iter_mut().enumerate() {
                     *v = before[q * dim + r];
                 }
@@ -388,7 +389,7 @@ impl LagSums {
             // Left of the panel: the transpose of the finished rows' column
             // strip r0..r1.
             Isa::best().run(Transpose {
-                src: &g[r0.min(g.len())..],
+                src: &g[r0..],
                 dst: rows,
                 stride: dim,
                 rows: r0,
