@@ -23,6 +23,7 @@ use super::grading::check_track;
 use super::metrics::en_band_masked;
 use crate::data::Track;
 use crate::track::bands::Band;
+use rayon::prelude::*;
 
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum DefectError {
@@ -275,11 +276,19 @@ pub fn detect_defects(track: &Track, speed_kmh: f64, config: &DefectConfig) -> R
         (DefectParameter::AlignmentLeft, &track.lat_left, limits.alignment),
         (DefectParameter::AlignmentRight, &track.lat_right, limits.alignment),
     ];
+    // a signal equal to an earlier one (the nightly job's two lateral rails
+    // are one profile) shares its band-pass; the others run in parallel
+    let same_as: Vec<usize> = (0..signals.len())
+        .map(|i| (0..i).find(|&j| same_bits(signals[j].1, signals[i].1)).unwrap_or(i))
+        .collect();
+    let d1: Vec<Option<Vec<f64>>> = (0..signals.len())
+        .into_par_iter()
+        .map(|i| (same_as[i] == i).then(|| en_band_masked(signals[i].1, track.dx, Band::D1)))
+        .collect();
     let mut out = Vec::new();
-    for (parameter, raw, tiers) in signals {
-        let d1 = en_band_masked(raw, track.dx, Band::D1);
+    for (i, (parameter, _, tiers)) in signals.into_iter().enumerate() {
         out.extend(merge_exceedances(
-            &d1,
+            d1[same_as[i]].as_deref().unwrap_or_default(),
             track.x0,
             track.dx,
             tiers,
@@ -289,6 +298,11 @@ pub fn detect_defects(track: &Track, speed_kmh: f64, config: &DefectConfig) -> R
     }
     out.sort_by(|a, b| a.start_m.total_cmp(&b.start_m).then(a.parameter.cmp(&b.parameter)));
     Ok(out)
+}
+
+/// Whether two signals hold the same values, NaN included.
+fn same_bits(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
 /// Runs of samples above AL (NaN never exceeds), merged across gaps of at

@@ -254,14 +254,25 @@ pub struct SegmentGrade {
 pub fn d1_parameters(track: &Track, twist_base_m: f64) -> Result<PerParameter<Vec<f64>>, GradingError> {
     check_track(track)?;
     let dx = track.dx;
-    let combine = |f: &dyn Fn(usize) -> f64| -> Vec<f64> {
+    let combine = |f: &(dyn Fn(usize) -> f64 + Sync)| -> Vec<f64> {
         let raw: Vec<f64> = (0..track.len()).map(f).collect();
         en_band_masked(&raw, dx, Band::D1)
     };
-    let ll = combine(&|i| 0.5 * (track.vert_left[i] + track.vert_right[i]));
-    let al = combine(&|i| 0.5 * (track.lat_left[i] + track.lat_right[i]));
-    let cl = combine(&|i| track.vert_left[i] - track.vert_right[i]);
-    let ga = combine(&|i| track.lat_left[i] - track.lat_right[i]);
+    // the four band-passes are independent: run them side by side
+    let ((ll, al), (cl, ga)) = rayon::join(
+        || {
+            rayon::join(
+                || combine(&|i| 0.5 * (track.vert_left[i] + track.vert_right[i])),
+                || combine(&|i| 0.5 * (track.lat_left[i] + track.lat_right[i])),
+            )
+        },
+        || {
+            rayon::join(
+                || combine(&|i| track.vert_left[i] - track.vert_right[i]),
+                || combine(&|i| track.lat_left[i] - track.lat_right[i]),
+            )
+        },
+    );
     // base rounded to whole steps; divide by the base actually used
     let k = ((twist_base_m / dx).round() as usize).max(1);
     let base = k as f64 * dx;

@@ -127,6 +127,14 @@ pub fn en_band_masked(signal: &[f64], dx_m: f64, band: Band) -> Vec<f64> {
     let (Some(&first), Some(&last)) = (finite.first(), finite.last()) else {
         return vec![f64::NAN; signal.len()];
     };
+    // a band-pass of zeros is zeros (the gauge of a track whose two lateral
+    // rails are one profile, as the nightly job's are): skip the transform
+    if finite.iter().all(|&i| signal[i] == 0.0) {
+        return signal
+            .iter()
+            .map(|s| if s.is_finite() { 0.0 } else { f64::NAN })
+            .collect();
+    }
     let mut filled = signal.to_vec();
     filled[..first].fill(signal[first]);
     filled[last..].fill(signal[last]);
@@ -203,6 +211,26 @@ mod tests {
     use super::*;
     use crate::rng::Rng;
     use std::f64::consts::TAU;
+
+    #[test]
+    fn masked_band_pass_of_zeros_is_what_the_transform_gives() {
+        let mut zeros = vec![0.0; 3000];
+        zeros[100..140].fill(f64::NAN);
+        let skipped = en_band_masked(&zeros, 0.25, Band::D1);
+        let transformed = en_band(&vec![0.0; 3000], 0.25, Band::D1);
+        for (i, (s, t)) in skipped.iter().zip(&transformed).enumerate() {
+            if (100..140).contains(&i) {
+                assert!(s.is_nan());
+            } else {
+                assert_eq!(s, t, "sample {i}");
+            }
+        }
+        // one non-zero value takes the transform
+        zeros[2000] = 1e-3;
+        assert!(en_band_masked(&zeros, 0.25, Band::D1)[1990..2010]
+            .iter()
+            .any(|v| *v != 0.0));
+    }
 
     #[test]
     fn rms_of_known_errors() {

@@ -10,6 +10,7 @@ use parquet::arrow::arrow_reader::{ArrowReaderMetadata, ArrowReaderOptions, Parq
 use parquet::arrow::{ArrowWriter, ProjectionMask};
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
+use parquet::schema::types::ColumnPath;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -73,12 +74,19 @@ pub fn write_arrays(
         .iter()
         .map(|(k, v)| parquet::file::metadata::KeyValue::new(k.clone(), v.clone()))
         .collect();
-    let props = WriterProperties::builder()
+    let mut props = WriterProperties::builder()
         .set_compression(Compression::SNAPPY)
         .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
         .set_key_value_metadata(Some(kv))
-        .set_created_by("fleetgeom".to_string())
-        .build();
+        .set_created_by("fleetgeom".to_string());
+    // measured values seldom repeat: a float column's dictionary would hold
+    // nearly every value once more beside its indices, at a hash per value
+    for f in schema.fields() {
+        if f.data_type() == &DataType::Float64 {
+            props = props.set_column_dictionary_enabled(ColumnPath::from(f.name().as_str()), false);
+        }
+    }
+    let props = props.build();
     atomic_write(path, |file| {
         let mut w = ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| DataError::parquet(path, e))?;
         w.write(&batch).map_err(|e| DataError::parquet(path, e))?;

@@ -5,7 +5,7 @@
 //! Layer: workflows (nightly). May import the analysis layer and the data
 //! types; nothing above.
 
-use super::chainage::{align, d1_profile, regrid, to_grid, Correction, GridProfile};
+use super::chainage::{align, d1_profile, regrid, to_grid, Correction, GridProfile, Search};
 use super::fusion::{run_sigmas, Sums};
 use super::{NightlyParams, RunResult};
 use rayon::prelude::*;
@@ -13,7 +13,9 @@ use rayon::prelude::*;
 /// Positioning corrections of every run of a line and their profiles on the
 /// grid. First each run is aligned to the run covering most of the line;
 /// then, `iterations` times, each run is aligned to the weighted mean of the
-/// others. Corrections are kept centred (mean offset and scale zero): the
+/// others, a run the first round placed searched near where it is
+/// (`chainage::Search::Near`: its windows' lags are small by then, and the
+/// whole range's coarse search was most of a round's time). Corrections are kept centred (mean offset and scale zero): the
 /// fleet's positioning is taken as right on average.
 ///
 /// Each run's D1 profile is band-passed once, on the uncorrected grid; a
@@ -55,11 +57,16 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             if i == anchor {
                 Some((0.0, 0.0))
             } else {
-                align(&d1[i], &d1[anchor], dx, pivot, &p.align)
+                align(&d1[i], &d1[anchor], dx, pivot, &p.align, Search::Whole)
             }
         })
         .collect();
     apply_steps(&mut corr, &steps, p.align.search_m);
+    // a run the first round placed is searched near where it is from then on
+    let search: Vec<Search> = steps
+        .iter()
+        .map(|s| if s.is_some() { Search::Near } else { Search::Whole })
+        .collect();
     // each run's weight: its sigma once it is roughly in place (the sigmas
     // barely move in the later, finer rounds)
     let placed = grid(&corr);
@@ -79,7 +86,7 @@ pub(super) fn align_runs(runs: &[&RunResult], p: &NightlyParams, pivot: f64) -> 
             .map(|i| {
                 let r = &moved_d1[i];
                 let others = sums.without(r, &sigma[i], &p.fusion, r.k0 - margin, r.k0 + r.len() as i64 + margin);
-                align(r, &others, dx, pivot, &p.align)
+                align(r, &others, dx, pivot, &p.align, search[i])
             })
             .collect();
         let before = corr.clone();

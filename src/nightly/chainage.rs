@@ -632,17 +632,36 @@ fn refine(fine: &FineCorrelation, guess: i64, half: i64, max_lag: i64) -> Option
     }
 }
 
+/// Where [`align`] looks for each window's lag.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Search {
+    /// Over the whole range: a coarse search by FFT, then refined.
+    Whole,
+    /// Uphill from lag zero on the full grid, for a run already roughly in
+    /// place; a window whose peak found so is below the correlation floor
+    /// or further than [`NEAR_M`] from zero is searched over the whole
+    /// range after all (a walk that went far may have stopped on a side
+    /// peak).
+    Near,
+}
+
+/// How far from zero a [`Search::Near`] peak may lie, m: a run placed by a
+/// first round is left with offsets of well under a metre.
+const NEAR_M: f64 = 2.0;
+
 /// The correction that moves `run` (D1, already on the grid) onto
 /// `reference` (D1): `(offset_m, scale)` about `pivot_m`, or `None` when no
-/// window correlates well enough. Each window's lag is searched over the
-/// whole range on a coarse grid (every q-th point, by FFT) and then refined
-/// on the full grid around the coarse peak ([`refine`]).
+/// window correlates well enough. With [`Search::Whole`] each window's lag
+/// is searched over the whole range on a coarse grid (every q-th point, by
+/// FFT) and then refined on the full grid around the coarse peak
+/// ([`refine`]); with [`Search::Near`] it is refined from lag zero.
 pub fn align(
     run: &GridProfile,
     reference: &GridProfile,
     dx: f64,
     pivot_m: f64,
     cfg: &AlignConfig,
+    search: Search,
 ) -> Option<(f64, f64)> {
     let n = run.len() as i64;
     if n == 0 {
@@ -652,7 +671,8 @@ pub fn align(
     let win = ((cfg.window_m / dx).round() as i64).clamp(1, n);
     let windows = (n / win).max(1);
     let q = ((COARSE_DX_M / dx).floor() as i64).max(1);
-    let (coarse_run, coarse_ref) = (decimate(run, q), decimate(reference, q));
+    // the coarse grids, made when a window first needs them
+    let mut coarse_pair: Option<(GridProfile, GridProfile)> = None;
     let coarse_lag = (max_lag + q - 1) / q;
     // (centre m, lag m, weight)
     let mut pts: Vec<(f64, f64, f64)> = Vec::new();
@@ -662,8 +682,20 @@ pub fn align(
         let lo = run.k0 + w * win;
         let hi = if w + 1 == windows { run.k0 + n } else { lo + win };
         let (clo, chi) = (ceil_div(lo, q), hi.div_euclid(q));
-        let found = if q > 1 && chi - clo >= 8 {
-            let corr = correlator.correlation(&coarse_run, &coarse_ref, clo, chi, coarse_lag);
+        let coarse = q > 1 && chi - clo >= 8;
+        let near = (search == Search::Near && coarse)
+            .then(|| {
+                let fine = FineCorrelation::new(run, reference, lo, hi, max_lag, isa);
+                refine(&fine, 0, (q / 2).max(1), max_lag)
+            })
+            .flatten()
+            .filter(|(lag, qual)| *qual >= cfg.min_correlation && lag.abs() * dx <= NEAR_M);
+        let found = if near.is_some() {
+            near
+        } else if coarse {
+            let (coarse_run, coarse_ref) =
+                coarse_pair.get_or_insert_with(|| (decimate(run, q), decimate(reference, q)));
+            let corr = correlator.correlation(coarse_run, coarse_ref, clo, chi, coarse_lag);
             peak(&corr, coarse_lag).and_then(|(lag, _)| {
                 let guess = (lag.round() as i64 * q).clamp(-max_lag, max_lag);
                 let fine = FineCorrelation::new(run, reference, lo, hi, max_lag, isa);
@@ -743,7 +775,7 @@ mod tests {
         let pos: Vec<f64> = sub.iter().map(|&i| pivot + (1.0 + sc) * (x[i] - pivot) + off).collect();
         let vals: Vec<Vec<f64>> = v.iter().map(|c| sub.iter().map(|&i| c[i]).collect()).collect();
         let raw = to_grid(&pos, &vals, &Correction::none(pivot), dx, 5.0);
-        let (o, s) = align(&raw, &reference, dx, pivot, &AlignConfig::default()).unwrap();
+        let (o, s) = align(&raw, &reference, dx, pivot, &AlignConfig::default(), Search::Whole).unwrap();
         let c = Correction::none(pivot).then(o, s);
         // the fitted map sends reported positions back to the truth
         for &i in &[500usize, 3000, 5500] {
@@ -754,6 +786,33 @@ mod tests {
         let fixed = to_grid(&pos, &vals, &c, dx, 5.0);
         let k = 2000i64;
         assert!((fixed.at(1, k) - reference.at(1, k)).abs() < 0.1);
+    }
+
+    #[test]
+    fn search_near_zero_agrees_with_the_whole_search_for_a_run_roughly_in_place() {
+        let dx = 0.25;
+        let (x, v) = profile(1500.0, dx, 5);
+        let reference = to_grid(&x, &v, &Correction::none(0.0), dx, 5.0);
+        // offsets a first round leaves (under a metre) and the scale it found
+        for (off, sc) in [(0.4, 0.0), (-0.9, 0.0005), (0.15, -0.001)] {
+            let pivot = 750.0;
+            let pos: Vec<f64> = x.iter().map(|x| pivot + (1.0 + sc) * (x - pivot) + off).collect();
+            let raw = to_grid(&pos, &v, &Correction::none(pivot), dx, 5.0);
+            let cfg = AlignConfig::default();
+            let whole = align(&raw, &reference, dx, pivot, &cfg, Search::Whole).unwrap();
+            let near = align(&raw, &reference, dx, pivot, &cfg, Search::Near).unwrap();
+            assert_eq!(whole, near, "offset {off}, scale {sc}");
+            assert!((whole.0 + off).abs() < 0.1, "offset {off}: found {}", whole.0);
+        }
+        // a window that does not correlate near zero is searched over the
+        // whole range: a profile with no value in common near lag zero
+        let far: Vec<f64> = x.iter().map(|x| x + 20.0).collect();
+        let raw = to_grid(&far, &v, &Correction::none(750.0), dx, 5.0);
+        let cfg = AlignConfig::default();
+        assert_eq!(
+            align(&raw, &reference, dx, 750.0, &cfg, Search::Near),
+            align(&raw, &reference, dx, 750.0, &cfg, Search::Whole)
+        );
     }
 
     /// The normalised correlation lag by lag, as defined: three sums over
@@ -923,7 +982,7 @@ mod tests {
         let pos: Vec<f64> = x.iter().map(|x| x + 45.0).collect();
         let raw = to_grid(&pos, &v, &Correction::none(600.0), dx, 5.0);
         let cfg = AlignConfig::default();
-        if let Some((o, _)) = align(&raw, &reference, dx, 600.0, &cfg) {
+        if let Some((o, _)) = align(&raw, &reference, dx, 600.0, &cfg, Search::Whole) {
             assert!(o.abs() <= cfg.search_m + 1e-9, "offset {o} beyond the search bound");
         }
     }

@@ -95,7 +95,11 @@ pub fn grade_line(
     } = placed;
     let mut notes = Vec::new();
     let track = line_track(&fused, dx, limits.grading.segment_m);
-    let grades = grade(&track, &limits.grading).map_err(|e| NightlyError::Assess {
+    let (grades, detected) = rayon::join(
+        || grade(&track, &limits.grading),
+        || detect_defects(&track, speed_kmh, &limits.defects),
+    );
+    let grades = grades.map_err(|e| NightlyError::Assess {
         line: line.into(),
         what: e.to_string(),
     })?;
@@ -123,7 +127,7 @@ pub fn grade_line(
             }
         })
         .collect();
-    let defects = match detect_defects(&track, speed_kmh, &limits.defects) {
+    let defects = match detected {
         Ok(d) => {
             let al = limits.defects.limits_for(speed_kmh).ok();
             let mut d1 = PassSignals::new(&profiles, dx);
