@@ -1039,6 +1039,40 @@ fn cases() -> Vec<Case> {
         ),
         prep(
             case(
+                "scenario sensor with an unknown mount",
+                &["simulate", "--scenario", "mount.toml", "--out", "fm"],
+                1,
+                &["mount.toml", "roof", "axle_front"],
+            ),
+            |d| {
+                write(
+                    d,
+                    "mount.toml",
+                    &format!(
+                        "{LINES}sensors = [{{ place = \"axle_left\", direction = \"vert\", mount = \"roof\", x = 10.0, y = 1.0 }}]\n{SCHEDULE}"
+                    ),
+                )
+            },
+        ),
+        prep(
+            case(
+                "scenario sensor placed off its mount",
+                &["simulate", "--scenario", "off.toml", "--out", "fo"],
+                1,
+                &["acc_vert_axle_left", "axle_front", "x = -10"],
+            ),
+            |d| {
+                write(
+                    d,
+                    "off.toml",
+                    &format!(
+                        "{LINES}sensors = [{{ place = \"axle_left\", direction = \"vert\", mount = \"axle_front\", x = -10.0, y = 1.0 }}]\n{SCHEDULE}"
+                    ),
+                )
+            },
+        ),
+        prep(
+            case(
                 "TOML syntax error on one line",
                 &["simulate", "--scenario", "bad.toml", "--out", "f2"],
                 1,

@@ -28,6 +28,20 @@ pub const TARGET_FALSE_BELOW: f64 = GREY_FALSE_RATE_GOAL;
 /// The best method's D1 RMS may exceed the linear bound's by this factor.
 pub const TARGET_BOUND_RATIO: f64 = 1.2;
 
+/// A channel's resolving-power target in this file: its `[eval.goals]`
+/// where the file sets goals, else the accuracy issue's.
+fn rp_target(r: &EvalResult, c: Output) -> Option<f64> {
+    match &r.goals {
+        Some(g) => g.resolving_power.get(&c).copied(),
+        None => target_resolving_power(c),
+    }
+}
+
+/// The largest ratio of a D1 RMS to its bound's in this file.
+fn bound_ratio_target(r: &EvalResult) -> f64 {
+    r.goals.as_ref().map_or(TARGET_BOUND_RATIO, |g| g.bound_ratio)
+}
+
 fn f(v: f64, digits: usize) -> String {
     if v.is_finite() {
         format!("{v:.digits$}")
@@ -116,6 +130,7 @@ fn scenario_section(s: &mut String, r: &EvalResult) {
     method_table(s, r, channels);
     warning_table(s, r, channels);
     layout_table(s, r, channels);
+    layout_goal_table(s, r, channels);
     target_table(s, r, channels);
 }
 
@@ -298,6 +313,68 @@ fn layout_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
     let _ = writeln!(s);
 }
 
+/// Each layout against the file's goals (`[eval.goals]`): its resolving
+/// power and its RMS over its own bound's, per channel, and the bound's
+/// resolving power, so that a goal out of reach even of the bound reads as
+/// such with the bound's figure.
+fn layout_goal_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
+    let Some(goals) = &r.goals else {
+        return;
+    };
+    if r.layouts.is_empty() {
+        return;
+    }
+    let ratio = goals.bound_ratio;
+    let _ = writeln!(
+        s,
+        "### Layout goals
+
+Each layout against the goals of this file: D1 resolving power (goal), \
+         D1 RMS over its own linear bound's (goal ≤ {}), and the bound's resolving power, which no \
+         linear estimator from that layout's sensors exceeds on this data.\n",
+        f(ratio, 2)
+    );
+    let _ = write!(s, "| Layout |");
+    for c in channels {
+        let _ = write!(s, " {c} RP (goal) | {c} RMS / bound | {c} bound RP |");
+    }
+    let _ = writeln!(s, "\n|---|{}", "---|---|---|".repeat(channels.len()));
+    let mut out_of_reach: Vec<String> = Vec::new();
+    for (m, b) in &r.layouts {
+        let _ = write!(s, "| {} |", m.name);
+        for &c in channels {
+            let (d, db) = (&m.report.channels[&c].d1, &b.report.channels[&c].d1);
+            let q = d.rms_mm / db.rms_mm;
+            let (rp, brp) = match goals.resolving_power.get(&c) {
+                Some(&t) => {
+                    if db.resolving_power < t {
+                        out_of_reach.push(format!("{c} on {} (bound {} < {t:.0})", m.name, f(db.resolving_power, 1)));
+                    }
+                    (
+                        format!("{} ({t:.0}, {})", f(d.resolving_power, 1), mark(d.resolving_power >= t)),
+                        format!(
+                            "{} ({})",
+                            f(db.resolving_power, 1),
+                            if db.resolving_power >= t { "within reach" } else { "out of reach" }
+                        ),
+                    )
+                }
+                None => (f(d.resolving_power, 1), f(db.resolving_power, 1)),
+            };
+            let _ = write!(s, " {rp} | {} ({}) | {brp} |", f(q, 2), mark(q <= ratio));
+        }
+        let _ = writeln!(s);
+    }
+    let _ = writeln!(s);
+    if !out_of_reach.is_empty() {
+        let _ = writeln!(
+            s,
+            "Resolving-power goals out of reach even of the layout's own bound: {}.\n",
+            out_of_reach.join("; ")
+        );
+    }
+}
+
 /// The method with the lowest D1 RMS on a channel.
 fn best(r: &EvalResult, c: Output) -> Option<&Scored> {
     r.methods.iter().chain(r.layouts.iter().map(|(m, _)| m)).min_by(|a, b| {
@@ -318,7 +395,7 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
         pct(TARGET_TYPE2),
         pct(TARGET_RECALL_ABOVE),
         pct(TARGET_FALSE_BELOW),
-        f(TARGET_BOUND_RATIO, 2)
+        f(bound_ratio_target(r), 2)
     );
     let mut notes: Vec<String> = Vec::new();
     let mut bound_rows: Vec<String> = Vec::new();
@@ -330,15 +407,18 @@ fn target_table(s: &mut String, r: &EvalResult, channels: &[Output]) {
             s,
             "| {c} | {} | {} | {} |",
             m.name,
-            target_cells(c, ch),
+            target_cells(rp_target(r, c), ch),
             ratio.map_or("–".into(), |q| format!(
                 "{} ({})",
                 f(q, 2),
-                mark(q <= TARGET_BOUND_RATIO)
+                mark(q <= bound_ratio_target(r))
             )),
         );
         if let Some(b) = bound_of(r, m) {
-            bound_rows.push(format!("| {c} | {} |", target_cells(c, &b.report.channels[&c])));
+            bound_rows.push(format!(
+                "| {c} | {} |",
+                target_cells(rp_target(r, c), &b.report.channels[&c])
+            ));
         }
         let w = &ch.warning.table;
         notes.push(format!(
@@ -396,7 +476,7 @@ fn mark(ok: bool) -> &'static str {
 /// one channel, each marked against its target: six table cells. A
 /// grey-zone rate over no slots is no evidence either way: "no slots", never
 /// "met".
-fn target_cells(c: Output, ch: &crate::assess::report::ChannelReport) -> String {
+fn target_cells(rp_target: Option<f64>, ch: &crate::assess::report::ChannelReport) -> String {
     let (w, g) = (&ch.warning.table, &ch.warning.grey_zone);
     let grey = |v: f64, n: usize, ok: bool| {
         if n == 0 {
@@ -405,7 +485,7 @@ fn target_cells(c: Output, ch: &crate::assess::report::ChannelReport) -> String 
             format!("{} ({})", pct(v), mark(ok))
         }
     };
-    let rp = match target_resolving_power(c) {
+    let rp = match rp_target {
         Some(t) => format!(
             "{} ({t:.0}, {})",
             f(ch.d1.resolving_power, 1),
@@ -467,17 +547,17 @@ mod tests {
         let mut ch = channel_report(&a, &e, 0.5, slot, 5.0, DEFAULT_GREY_MARGIN).unwrap();
         let g = ch.warning.grey_zone;
         assert_eq!((g.slots_above, g.recall_above, g.slots_below), (100, 1.0, 0));
-        let cells = target_cells(Output::VertLeft, &ch);
+        let cells = target_cells(target_resolving_power(Output::VertLeft), &ch);
         assert!(cells.ends_with("| 100.0 % (met) | – (no slots)"), "{cells}");
         // on the goals' edges: 99 % recall meets, 2 % false warnings meets
         ch.warning.grey_zone.recall_above = 0.99;
         ch.warning.grey_zone.slots_below = 100;
         ch.warning.grey_zone.false_rate_below = 0.02;
-        let cells = target_cells(Output::VertLeft, &ch);
+        let cells = target_cells(target_resolving_power(Output::VertLeft), &ch);
         assert!(cells.ends_with("| 99.0 % (met) | 2.0 % (met)"), "{cells}");
         ch.warning.grey_zone.false_rate_below = 0.03;
         ch.warning.grey_zone.slots_above = 0;
-        let cells = target_cells(Output::VertLeft, &ch);
+        let cells = target_cells(target_resolving_power(Output::VertLeft), &ch);
         assert!(cells.ends_with("| – (no slots) | 3.0 % (missed)"), "{cells}");
         assert_eq!(
             grey_counts(&ch.warning.grey_zone, 5.0),

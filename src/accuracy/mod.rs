@@ -14,7 +14,7 @@
 pub mod doc;
 mod spec;
 
-pub use spec::{EvalSpec, LayoutSpec, MethodSpec};
+pub use spec::{EvalSpec, Goals, GoalsSpec, LayoutSpec, MethodSpec};
 
 use crate::assess::report::ValidationReport;
 use crate::assess::validate::{score, validate, ValidateConfig};
@@ -86,6 +86,8 @@ pub struct EvalResult {
     pub bounds: BTreeMap<String, Scored>,
     /// Layout study: the layout method with each layout's inputs, and its bound.
     pub layouts: Vec<(Scored, Scored)>,
+    /// The file's own goals (`[eval.goals]`), if it sets them.
+    pub goals: Option<Goals>,
 }
 
 /// Runs every `.toml` evaluation file in `dir` (or the one file `dir` names),
@@ -201,6 +203,7 @@ pub fn run_file(path: &Path, backend: &dyn Backend, progress: &dyn Progress) -> 
         skipped,
         bounds,
         layouts,
+        goals: spec.goals().map_err(|w| spec_err(path, w))?,
     })
 }
 

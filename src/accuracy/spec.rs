@@ -34,6 +34,27 @@ pub struct EvalSpec {
     pub layout_method: Option<String>,
     #[serde(default, rename = "layout")]
     pub layouts: Vec<LayoutSpec>,
+    /// Goals every layout is held to (issue 20); without them the targets
+    /// are the accuracy issue's own ([`super::doc::target_resolving_power`]).
+    #[serde(default)]
+    pub goals: Option<GoalsSpec>,
+}
+
+/// The `[eval.goals]` table: a D1 resolving power per output, and how far
+/// each channel's D1 RMS may lie above its layout's linear bound.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GoalsSpec {
+    #[serde(default)]
+    pub resolving_power: BTreeMap<String, f64>,
+    pub bound_ratio: f64,
+}
+
+/// Checked goals, by output.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Goals {
+    pub resolving_power: BTreeMap<Output, f64>,
+    pub bound_ratio: f64,
 }
 
 /// One estimator: a structure, its grid and regularisation, its inputs.
@@ -112,7 +133,38 @@ impl EvalSpec {
         for l in &spec.layouts {
             l.input_exprs().map_err(|e| format!("layout `{}`: {e}", l.name))?;
         }
+        spec.goals()?;
         Ok(spec)
+    }
+
+    /// The goals, if the file sets any: outputs it evaluates, positive
+    /// figures, a bound ratio of at least 1 (the bound is the floor).
+    pub(crate) fn goals(&self) -> Result<Option<Goals>, String> {
+        let Some(g) = &self.goals else {
+            return Ok(None);
+        };
+        if !(g.bound_ratio.is_finite() && g.bound_ratio >= 1.0) {
+            return Err(format!(
+                "[eval.goals] bound_ratio = {}: must be at least 1 (no method beats its bound)",
+                g.bound_ratio
+            ));
+        }
+        let outputs = self.outputs()?;
+        let mut resolving_power = BTreeMap::new();
+        for (k, v) in &g.resolving_power {
+            let o = Output::parse(k).map_err(|e| format!("[eval.goals] resolving_power: {e}"))?;
+            if !outputs.contains(&o) {
+                return Err(format!("[eval.goals] resolving_power: `{k}` is not one of the outputs"));
+            }
+            if !(v.is_finite() && *v > 0.0) {
+                return Err(format!("[eval.goals] resolving_power {k} = {v}: must be above 0"));
+            }
+            resolving_power.insert(o, *v);
+        }
+        Ok(Some(Goals {
+            resolving_power,
+            bound_ratio: g.bound_ratio,
+        }))
     }
 
     pub(crate) fn outputs(&self) -> Result<Vec<Output>, String> {

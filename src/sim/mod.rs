@@ -1,5 +1,6 @@
 //! Scenarios and the integrator driver: runs a vehicle over a track and
-//! writes what its floor accelerometers would have recorded.
+//! writes what its accelerometers (on the car-body floor, the bogie frames
+//! or the axle boxes) would have recorded.
 //!
 //! Integration is classical RK4 at a fixed step of at most 1 ms (an integer
 //! fraction of the output period), from the static equilibrium on the rails
@@ -185,6 +186,7 @@ pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Resu
     let mut motion = Motion::new(run.speed_profile()?, run.stop_dwell_s, run.start_m)?;
     let sensors = run::run_sensors(run, vehicle)?;
     let pos: Vec<[f64; 3]> = sensors.iter().map(|s| s.position(vehicle)).collect();
-    let readings = sensors::read_sensors(track, &model, &mut motion, run, &plan, cutoff, &sensors, &pos)?;
+    let mounts: Vec<(usize, [f64; 3])> = sensors.iter().map(|s| s.mounted(vehicle)).collect();
+    let readings = sensors::read_sensors(track, &model, &mut motion, run, &plan, cutoff, &sensors, &mounts)?;
     output::recording(track, vehicle, run, &sensors, &pos, readings)
 }

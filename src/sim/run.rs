@@ -190,7 +190,8 @@ pub(super) fn check_on_track(track: &Track, run: &RunConfig) -> Result<(Plan, f6
 }
 
 /// The run's accelerometers: its own list, else its named layout on this
-/// vehicle, else the vehicle's default; at least one, no channel twice.
+/// vehicle, else the vehicle's default; at least one, no channel twice,
+/// each on its mounting body ([`SensorSpec::mount_problem`]).
 pub(super) fn run_sensors(run: &RunConfig, vehicle: &VehicleParams) -> Result<Vec<SensorSpec>, SimError> {
     let sensors = match (&run.sensors, &run.layout) {
         (Some(s), _) => s.clone(),
@@ -216,6 +217,9 @@ pub(super) fn run_sensors(run: &RunConfig, vehicle: &VehicleParams) -> Result<Ve
     for (i, sp) in sensors.iter().enumerate() {
         if names.insert(sp.channel(), i).is_some() {
             return Err(cfg("sensors", &format!("channel {} appears twice", sp.channel())));
+        }
+        if let Some(why) = sp.mount_problem(vehicle) {
+            return Err(cfg(&format!("sensor {}", sp.channel()), &why));
         }
     }
     Ok(sensors)

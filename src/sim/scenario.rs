@@ -127,7 +127,7 @@ pub struct VehicleSpec {
     pub passengers: u32,
     #[serde(default)]
     pub sensors: Option<Vec<SensorSpec>>,
-    /// A named sensor layout (`thesis`, `both-bogies`) instead of `sensors`.
+    /// A named sensor layout (`vehicle::LAYOUTS`) instead of `sensors`.
     #[serde(default)]
     pub layout: Option<String>,
 }
@@ -309,6 +309,13 @@ impl Scenario {
         for v in &self.vehicles {
             if v.sensors.is_some() && v.layout.is_some() {
                 return Err(format!("vehicle `{}`: give `sensors` or `layout`, not both", v.id));
+            }
+            // Checked before any run; an unknown preset is reported where
+            // the vehicle is built.
+            if let (Some(sensors), Ok(p)) = (&v.sensors, preset(&v.preset)) {
+                if let Some((sp, why)) = sensors.iter().find_map(|sp| sp.mount_problem(&p).map(|w| (sp, w))) {
+                    return Err(format!("vehicle `{}`: sensor {}: {why}", v.id, sp.channel()));
+                }
             }
             if let Some(l) = v
                 .layout

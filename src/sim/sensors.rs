@@ -1,5 +1,6 @@
 //! What the accelerometers read: the specific force at each sensor's place
-//! on the car body, through its anti-alias filter at the integrator rate,
+//! on its body (car body, bogie frame or axle box), through its anti-alias
+//! filter at the integrator rate,
 //! taken every `decim`-th step; then each channel's bias and white noise.
 //!
 //! Layer: simulation (a test-data generator beside the analysis layer). May
@@ -11,7 +12,7 @@ use super::run::Plan;
 use super::{RunConfig, SimError};
 use crate::data::Track;
 use crate::rng::Rng;
-use crate::vehicle::{specific_force, AntiAlias, Model, SensorSpec, CAR, NQ};
+use crate::vehicle::{read_mounted, AntiAlias, Model, SensorSpec};
 use std::collections::BTreeMap;
 
 /// Output samples of a run up to its end: time, chainage and speed of the
@@ -24,7 +25,8 @@ pub(super) struct Readings {
 }
 
 /// Runs the integrator to the run's end (or a final stop) and reads the
-/// sensors at `pos` (their places on the car body) at the output rate,
+/// sensors at `mounts` (each one's body index and its place relative to
+/// that body's centre, [`SensorSpec::mounted`]) at the output rate,
 /// through anti-alias filters cutting at `cutoff_hz`, with bias and noise.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn read_sensors(
@@ -35,7 +37,7 @@ pub(super) fn read_sensors(
     plan: &Plan,
     cutoff_hz: f64,
     sensors: &[SensorSpec],
-    pos: &[[f64; 3]],
+    mounts: &[(usize, [f64; 3])],
 ) -> Result<Readings, SimError> {
     let x_end = run.start_m + run.length_m;
     let Plan { dt, decim } = *plan;
@@ -48,10 +50,8 @@ pub(super) fn read_sensors(
         // Every `decim`-th integrator step is an output sample.
         let out_step = until_out == 0;
         until_out = if out_step { decim - 1 } else { until_out - 1 };
-        let q = &sv.state[CAR * 6..CAR * 6 + 6];
-        let acc = &sv.deriv[NQ + CAR * 6..NQ + CAR * 6 + 6];
         for (i, sp) in sensors.iter().enumerate() {
-            let a = specific_force(sp.direction, &pos[i], q, acc, sv.accel);
+            let a = read_mounted(sp.direction, &mounts[i], sv.state, sv.deriv, sv.accel);
             if n == 0 {
                 filters[i].settle(a);
             }

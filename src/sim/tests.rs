@@ -204,6 +204,7 @@ fn rigid_contact_matches_two_mass_transmissibility() {
         run.sensors = Some(vec![SensorSpec {
             place: "centre".into(),
             direction: crate::vehicle::Direction::Vert,
+            mount: Default::default(),
             x: 0.0,
             y: 0.0,
             z: None,
@@ -447,4 +448,107 @@ fn report_modes_and_speed() {
         start.elapsed().as_secs_f64(),
         rec.len()
     );
+}
+
+/// One sensor of `mount` at `(x, y)` (relative to the car-body centre).
+fn on(mount: crate::vehicle::Mount, place: &str, direction: crate::vehicle::Direction, x: f64, y: f64) -> SensorSpec {
+    SensorSpec {
+        place: place.into(),
+        direction,
+        mount,
+        x,
+        y,
+        z: None,
+        noise_ug_rthz: None,
+        bias_mps2: None,
+    }
+}
+
+#[test]
+fn axle_boxes_read_the_rails_second_derivative() {
+    // A vertical sine of both rails at constant speed: the leading
+    // wheelset rides its rail supports (about 70 Hz) far below their
+    // resonance, so an axle box reads the rail's acceleration,
+    // (2 pi v / lambda)^2 A, through the anti-alias filter's gain; in
+    // anti-phase the wheelset rolls by A / b, and a box at y reads y / b
+    // of it. The car body, above two suspension stages, reads less.
+    use crate::vehicle::{Direction, Mount};
+    let p = preset("e2").expect("e2");
+    let g = &p.geometry;
+    let (axle_x, b) = (g.semi_bogie_spacing + g.semi_wheelbase, g.contact_semi_span);
+    let (v, lam, amp_mm, fs) = (24.0, 6.0, 1.0, 500.0);
+    let f = v / lam;
+    let w = TAU * f;
+    // The anti-alias filter (0.4 fs, at the integrator's 1 kHz) at f.
+    let (dt, _) = step_for(fs);
+    let warp = |f: f64| (std::f64::consts::PI * f * dt).tan();
+    let gain = 1.0 / (1.0 + (warp(f) / warp(0.4 * fs)).powi(8)).sqrt();
+    for (sign, y_box) in [(1.0, 1.0), (-1.0, 1.0), (-1.0, 0.6)] {
+        let t = track(300.0, 0.05, |c, x| match c {
+            2 => amp_mm * (TAU * x / lam).sin(),
+            3 => sign * amp_mm * (TAU * x / lam).sin(),
+            _ => 0.0,
+        });
+        let mut run = short_run(v, 240.0);
+        run.sample_rate_hz = fs;
+        run.sensors = Some(vec![
+            on(Mount::AxleFront, "axle_left", Direction::Vert, axle_x, y_box),
+            on(Mount::AxleFront, "axle_right", Direction::Vert, axle_x, -y_box),
+            on(Mount::Car, "left", Direction::Vert, g.semi_bogie_spacing, y_box),
+        ]);
+        let rec = simulate(&t, &p, &run).expect("sim");
+        assert_eq!(rec.meta.sample_rate_hz, 500.0);
+        let skip = 500; // one second of start-up
+        let rail = w * w * amp_mm * 1e-3 * gain;
+        let want = if sign > 0.0 { rail } else { rail * y_box / b };
+        for ch in ["acc_vert_axle_left", "acc_vert_axle_right"] {
+            let got = amplitude(&rec.acc[ch], fs, f, skip);
+            assert!(((got - want) / want).abs() < 0.02, "{sign} {y_box} {ch}: {got} vs {want}");
+        }
+        // Left and right move together in phase, oppositely in anti-phase.
+        let (l, r) = (&rec.acc["acc_vert_axle_left"], &rec.acc["acc_vert_axle_right"]);
+        let dot: f64 = l.iter().zip(r).skip(skip).map(|(a, b)| a * b).sum();
+        assert_eq!(dot > 0.0, sign > 0.0);
+        let car = amplitude(&rec.acc["acc_vert_left"], fs, f, skip);
+        assert!(car < 0.7 * want, "car body {car} vs {want}");
+    }
+}
+
+#[test]
+fn sensor_mount_problems_are_refused_naming_the_sensor() {
+    use crate::vehicle::{Direction, Mount};
+    let p = preset("e2").expect("e2");
+    let t = track(400.0, 0.25, |_, _| 0.0);
+    let mut run = short_run(20.0, 300.0);
+    run.sensors = Some(vec![on(Mount::BogieRear, "bogie_left", Direction::Vert, 8.75, 1.0)]);
+    let e = simulate(&t, &p, &run).expect_err("front position on the rear bogie").to_string();
+    assert!(e.contains("acc_vert_bogie_left") && e.contains("bogie_rear"), "{e}");
+    let mut rigid = p.clone();
+    rigid.wheel_rail.contact = ContactModel::Rigid;
+    run.sensors = None;
+    run.layout = Some("axle-box".into());
+    let e = simulate(&t, &rigid, &run).expect_err("rigid wheelsets").to_string();
+    assert!(e.contains("acc_lat_axle") && e.contains("rigid"), "{e}");
+    run.layout = Some("roof".into());
+    let e = simulate(&t, &p, &run).expect_err("unknown layout").to_string();
+    assert!(e.contains("roof") && e.contains("axle-box") && e.contains("bogie-frame"), "{e}");
+}
+
+#[test]
+fn rates_up_to_1000_hz_run_every_layout() {
+    let p = preset("e2").expect("e2");
+    let t = track(400.0, 0.25, |c, x| rough(0.5, c as f64, x));
+    for (fs, layout) in [(500.0, "axle-box"), (1000.0, "bogie-frame"), (500.0, "both-bogies")] {
+        let mut run = short_run(25.0, 100.0);
+        run.sample_rate_hz = fs;
+        run.noise_ug_rthz = 100.0;
+        run.layout = Some(layout.into());
+        let rec = simulate(&t, &p, &run).expect("sim");
+        let want = crate::vehicle::layout(layout, &p).expect("layout");
+        assert_eq!(rec.acc.len(), want.sensors.len(), "{layout}");
+        assert!(rec.len() as f64 >= 100.0 / 25.0 * fs, "{layout}: {} samples", rec.len());
+        for (name, ch) in &rec.acc {
+            assert!(ch.iter().all(|a| a.is_finite() && a.abs() < 50.0), "{layout} {name}");
+        }
+    }
 }

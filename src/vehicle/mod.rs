@@ -9,14 +9,14 @@ mod modes;
 mod params;
 mod sensors;
 
-pub(crate) use model::{Inputs, Model, RailInput, State, CAR, NQ};
+pub(crate) use model::{Inputs, Model, RailInput, State};
 pub use modes::{critical_speed, modes, Mode, CRITICAL_SPEED_SEARCH_MPS};
 pub use params::{
     preset, BodyParams, ContactModel, Damper, Geometry, Kalker, Primary, RailSupport, Secondary, VehicleParams,
     WheelRail, YawDamper, PRESETS,
 };
-pub use sensors::{default_sensors, layout, layout_inputs, Direction, Layout, SensorSpec, LAYOUTS};
-pub(crate) use sensors::{specific_force, AntiAlias};
+pub use sensors::{default_sensors, layout, layout_inputs, Direction, Layout, Mount, SensorSpec, LAYOUTS};
+pub(crate) use sensors::{read_mounted, AntiAlias};
 
 /// Errors from building or analysing a vehicle.
 #[derive(Debug, thiserror::Error)]
