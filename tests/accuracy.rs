@@ -167,6 +167,60 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
         assert!(line.contains(&format!("{:.2}", d.rms_mm)), "{line}");
     }
     assert!(md.contains("### Targets"));
+    assert!(!md.contains("### Layout goals"), "no goals, no goal table");
+
+    // With goals, each layout is held to them against its own bound, and a
+    // goal beyond even the bound says so with the bound's figure.
+    let b_vl = |l: &(fleetgeom::accuracy::Scored, fleetgeom::accuracy::Scored)| {
+        l.1.report.channels[&Output::VertLeft].d1.resolving_power
+    };
+    let beyond = (b_vl(thesis).max(b_vl(both)) + 5.0).round();
+    let mut g = r.clone();
+    g.goals = Some(fleetgeom::accuracy::Goals {
+        resolving_power: [(Output::LatLeft, 1.0), (Output::VertLeft, beyond)]
+            .into_iter()
+            .collect(),
+        bound_ratio: 1.15,
+    });
+    let md = markdown(std::slice::from_ref(&g), "fleetgeom accuracy --eval tiny.toml");
+    assert!(
+        md.contains("### Layout goals") && md.contains("RMS / bound (≤ 1.15)"),
+        "{md}"
+    );
+    for (m, b) in &r.layouts {
+        let line = md
+            .lines()
+            .skip_while(|l| !l.starts_with("### Layout goals"))
+            .find(|l| l.starts_with(&format!("| {} |", m.name)))
+            .expect("goal row");
+        let (ll, vl) = (
+            &m.report.channels[&Output::LatLeft].d1,
+            &m.report.channels[&Output::VertLeft].d1,
+        );
+        assert!(
+            line.contains(&format!("| {:.1} (1, met) |", ll.resolving_power)),
+            "{line}"
+        );
+        assert!(
+            line.contains(&format!("| {:.1} ({beyond:.0}, missed) |", vl.resolving_power)),
+            "{line}"
+        );
+        let q = vl.rms_mm / b.report.channels[&Output::VertLeft].d1.rms_mm;
+        let mark = if q <= 1.15 { "met" } else { "missed" };
+        assert!(line.contains(&format!("| {q:.2} ({mark}) |")), "{line}");
+        assert!(
+            line.contains(&format!("| {:.1} (out of reach) |", b_vl(&(m.clone(), b.clone())))),
+            "{line}"
+        );
+        assert!(
+            md.contains(&format!(
+                "I_vl on {} (bound {:.1} < {beyond:.0})",
+                m.name,
+                b_vl(&(m.clone(), b.clone()))
+            )),
+            "{md}"
+        );
+    }
 
     // Same inputs, same bytes.
     let again = run_file(&path, &CpuBackend, &NoProgress).expect("second run");
@@ -203,6 +257,26 @@ fn bad_evaluation_files_are_named_and_explained() {
     );
     let err = run_file(&plain, &CpuBackend, &NoProgress).expect_err("no eval table");
     assert!(err.to_string().contains("[eval]"), "{err}");
+    let ratio = write(
+        dir.path(),
+        "ratio.toml",
+        &format!("{EVAL}\n[eval.goals]\nbound_ratio = 0.9\n"),
+    );
+    let err = run_file(&ratio, &CpuBackend, &NoProgress).expect_err("ratio below 1");
+    assert!(
+        err.to_string().contains("ratio.toml") && err.to_string().contains("bound_ratio = 0.9"),
+        "{err}"
+    );
+    let other = write(
+        dir.path(),
+        "other.toml",
+        &format!("{EVAL}\n[eval.goals]\nbound_ratio = 1.1\nresolving_power = {{ I_a = 10.0 }}\n"),
+    );
+    let err = run_file(&other, &CpuBackend, &NoProgress).expect_err("goal on no output");
+    assert!(
+        err.to_string().contains("I_a") && err.to_string().contains("outputs"),
+        "{err}"
+    );
 }
 
 /// Two constant-speed runs at 20 Hz over one line: 20 m/s (samples 1 m

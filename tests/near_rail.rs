@@ -104,8 +104,19 @@ fn car_body_channels_keep_their_bits() {
 fn near_rail_layouts_simulate_fit_and_estimate_at_500_hz() {
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
-    let synth = ["track", "synth", "--spectrum", "fra6", "--length", "1200", "--seed", "4"];
-    assert!(run(&[&synth[..], &["--out", &d("t.parquet")]].concat()).status.success());
+    let synth = [
+        "track",
+        "synth",
+        "--spectrum",
+        "fra6",
+        "--length",
+        "1200",
+        "--seed",
+        "4",
+    ];
+    assert!(run(&[&synth[..], &["--out", &d("t.parquet")]].concat())
+        .status
+        .success());
     let sim = [
         "simulate",
         "--track",
@@ -160,9 +171,22 @@ fn near_rail_layouts_simulate_fit_and_estimate_at_500_hz() {
     ]);
     assert!(fit.status.success());
     let model: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("m.json")).unwrap()).unwrap();
-    let inputs: Vec<&str> = model["inputs"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    let inputs: Vec<&str> = model["inputs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
     assert_eq!(inputs, fleetgeom::vehicle::layout_inputs("axle-box").unwrap());
-    let est = run(&["estimate", "--model", &d("m.json"), "--data", &d("r.parquet"), "--out", &d("est")]);
+    let est = run(&[
+        "estimate",
+        "--model",
+        &d("m.json"),
+        "--data",
+        &d("r.parquet"),
+        "--out",
+        &d("est"),
+    ]);
     assert!(est.status.success());
     let mut e = fleetgeom::data::table::Table::read(&dir.path().join("est/r.parquet"), None, &[]).unwrap();
     let x = e.take("x").unwrap();
@@ -190,7 +214,9 @@ speed_mps = 20.0
 sample_rate_hz = 500.0
 "#;
     std::fs::write(dir.path().join("s.toml"), scen).unwrap();
-    assert!(run(&["simulate", "--scenario", &d("s.toml"), "--out", &d("fleet")]).status.success());
+    assert!(run(&["simulate", "--scenario", &d("s.toml"), "--out", &d("fleet")])
+        .status
+        .success());
     let path = dir.path().join("fleet/line=a/date=2026-01-01/vehicle=v/b.parquet");
     let rec = fleetgeom::data::read_recording(&path, fleetgeom::data::Projection::All).unwrap();
     let names: Vec<&str> = rec.acc.keys().map(String::as_str).collect();
@@ -207,8 +233,25 @@ sample_rate_hz = 500.0
     );
     let path = path.display().to_string();
     let fit = run(&[
-        "fit", "--data", &path, "--structure", "fir", "--lead", "20", "--lag", "20", "--step-m", "0.5", "--layout",
-        "bogie-frame", "--out", &d("mb.json"),
+        "fit",
+        "--data",
+        &path,
+        "--structure",
+        "fir",
+        "--lead",
+        "20",
+        "--lag",
+        "20",
+        "--rate",
+        "50",
+        "--layout",
+        "bogie-frame",
+        "--out",
+        &d("mb.json"),
     ]);
     assert!(fit.status.success());
+    let model: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("mb.json")).unwrap()).unwrap();
+    // A time grid: the 500 Hz recording resampled to 50 Hz.
+    assert_eq!(model["sample_rate_hz"], 50.0);
+    assert_eq!(model["inputs"].as_array().unwrap().len(), 6);
 }

@@ -348,14 +348,22 @@ Each layout against the goals of this file: D1 resolving power (goal), \
             let (rp, brp) = match goals.resolving_power.get(&c) {
                 Some(&t) => {
                     if db.resolving_power < t {
-                        out_of_reach.push(format!("{c} on {} (bound {} < {t:.0})", m.name, f(db.resolving_power, 1)));
+                        out_of_reach.push(format!(
+                            "{c} on {} (bound {} < {t:.0})",
+                            m.name,
+                            f(db.resolving_power, 1)
+                        ));
                     }
                     (
                         format!("{} ({t:.0}, {})", f(d.resolving_power, 1), mark(d.resolving_power >= t)),
                         format!(
                             "{} ({})",
                             f(db.resolving_power, 1),
-                            if db.resolving_power >= t { "within reach" } else { "out of reach" }
+                            if db.resolving_power >= t {
+                                "within reach"
+                            } else {
+                                "out of reach"
+                            }
                         ),
                     )
                 }

@@ -24,7 +24,9 @@ pub struct Plausible {
 
 /// Accelerations `acc_*`, m/s^2: +-500 (about 50 g). Car-body floor
 /// accelerations in service stay within a few m/s^2 (ride comfort limits
-/// are near 1 to 3 m/s^2) and bogie frames within a few tens; the
+/// are near 1 to 3 m/s^2), bogie frames within a few tens, and axle boxes
+/// within some tens away from impacts (simulated at 500 Hz on the rough
+/// held-out track of docs/accuracy.md at 28.5 m/s: peaks of 23 m/s^2); the
 /// accelerometers fitted there have full scales of 2 to 50 g. A file in
 /// mm/s^2 instead of m/s^2 lands outside, as it should.
 pub const ACCELERATION: Plausible = Plausible {

@@ -469,9 +469,12 @@ fn axle_boxes_read_the_rails_second_derivative() {
     // A vertical sine of both rails at constant speed: the leading
     // wheelset rides its rail supports (about 70 Hz) far below their
     // resonance, so an axle box reads the rail's acceleration,
-    // (2 pi v / lambda)^2 A, through the anti-alias filter's gain; in
-    // anti-phase the wheelset rolls by A / b, and a box at y reads y / b
-    // of it. The car body, above two suspension stages, reads less.
+    // (2 pi v / lambda)^2 A, through the anti-alias filter's gain. In
+    // anti-phase the wheelset rolls by about A / b (the roll also shifts it
+    // sideways through creep, and the conicity turns that shift into a
+    // little more roll: a few per cent), and a box at y reads y times the
+    // roll: two boxes at different y on the same run read in the ratio of
+    // their y exactly. The car body, above two suspension stages, reads less.
     use crate::vehicle::{Direction, Mount};
     let p = preset("e2").expect("e2");
     let g = &p.geometry;
@@ -483,7 +486,7 @@ fn axle_boxes_read_the_rails_second_derivative() {
     let (dt, _) = step_for(fs);
     let warp = |f: f64| (std::f64::consts::PI * f * dt).tan();
     let gain = 1.0 / (1.0 + (warp(f) / warp(0.4 * fs)).powi(8)).sqrt();
-    for (sign, y_box) in [(1.0, 1.0), (-1.0, 1.0), (-1.0, 0.6)] {
+    for (sign, y_box) in [(1.0, 1.0), (-1.0, 1.0)] {
         let t = track(300.0, 0.05, |c, x| match c {
             2 => amp_mm * (TAU * x / lam).sin(),
             3 => sign * amp_mm * (TAU * x / lam).sin(),
@@ -494,16 +497,31 @@ fn axle_boxes_read_the_rails_second_derivative() {
         run.sensors = Some(vec![
             on(Mount::AxleFront, "axle_left", Direction::Vert, axle_x, y_box),
             on(Mount::AxleFront, "axle_right", Direction::Vert, axle_x, -y_box),
+            on(Mount::AxleFront, "axle_inner", Direction::Vert, axle_x, 0.6),
             on(Mount::Car, "left", Direction::Vert, g.semi_bogie_spacing, y_box),
         ]);
         let rec = simulate(&t, &p, &run).expect("sim");
         assert_eq!(rec.meta.sample_rate_hz, 500.0);
         let skip = 500; // one second of start-up
         let rail = w * w * amp_mm * 1e-3 * gain;
-        let want = if sign > 0.0 { rail } else { rail * y_box / b };
+        let (want, tol) = if sign > 0.0 {
+            (rail, 0.02)
+        } else {
+            (rail * y_box / b, 0.08)
+        };
         for ch in ["acc_vert_axle_left", "acc_vert_axle_right"] {
             let got = amplitude(&rec.acc[ch], fs, f, skip);
-            assert!(((got - want) / want).abs() < 0.02, "{sign} {y_box} {ch}: {got} vs {want}");
+            assert!(((got - want) / want).abs() < tol, "{sign} {ch}: {got} vs {want}");
+        }
+        if sign < 0.0 {
+            let (outer, inner) = (
+                amplitude(&rec.acc["acc_vert_axle_left"], fs, f, skip),
+                amplitude(&rec.acc["acc_vert_axle_inner"], fs, f, skip),
+            );
+            assert!((outer / inner - y_box / 0.6).abs() < 0.01, "{outer} / {inner}");
+        } else {
+            let inner = amplitude(&rec.acc["acc_vert_axle_inner"], fs, f, skip);
+            assert!(((inner - want) / want).abs() < 0.02, "inner {inner} vs {want}");
         }
         // Left and right move together in phase, oppositely in anti-phase.
         let (l, r) = (&rec.acc["acc_vert_axle_left"], &rec.acc["acc_vert_axle_right"]);
@@ -521,7 +539,9 @@ fn sensor_mount_problems_are_refused_naming_the_sensor() {
     let t = track(400.0, 0.25, |_, _| 0.0);
     let mut run = short_run(20.0, 300.0);
     run.sensors = Some(vec![on(Mount::BogieRear, "bogie_left", Direction::Vert, 8.75, 1.0)]);
-    let e = simulate(&t, &p, &run).expect_err("front position on the rear bogie").to_string();
+    let e = simulate(&t, &p, &run)
+        .expect_err("front position on the rear bogie")
+        .to_string();
     assert!(e.contains("acc_vert_bogie_left") && e.contains("bogie_rear"), "{e}");
     let mut rigid = p.clone();
     rigid.wheel_rail.contact = ContactModel::Rigid;
@@ -531,7 +551,10 @@ fn sensor_mount_problems_are_refused_naming_the_sensor() {
     assert!(e.contains("acc_lat_axle") && e.contains("rigid"), "{e}");
     run.layout = Some("roof".into());
     let e = simulate(&t, &p, &run).expect_err("unknown layout").to_string();
-    assert!(e.contains("roof") && e.contains("axle-box") && e.contains("bogie-frame"), "{e}");
+    assert!(
+        e.contains("roof") && e.contains("axle-box") && e.contains("bogie-frame"),
+        "{e}"
+    );
 }
 
 #[test]

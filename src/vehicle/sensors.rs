@@ -222,15 +222,23 @@ pub fn layout_inputs(name: &str) -> Option<Vec<&'static str>> {
             "acc_vert_rear_left",
             "acc_vert_rear_right - acc_vert_rear_left",
         ]),
+        // The near-rail sensors first, then the thesis's car-body three,
+        // which see the long wavelengths with less noise.
         "bogie-frame" => Some(vec![
             "acc_lat_bogie_left",
             "acc_vert_bogie_left",
             "acc_vert_bogie_right - acc_vert_bogie_left",
+            "acc_lat_left",
+            "acc_vert_left",
+            "acc_vert_right - acc_vert_left",
         ]),
         "axle-box" => Some(vec![
             "acc_lat_axle",
             "acc_vert_axle_left",
             "acc_vert_axle_right - acc_vert_axle_left",
+            "acc_lat_left",
+            "acc_vert_left",
+            "acc_vert_right - acc_vert_left",
         ]),
         _ => None,
     }
@@ -463,9 +471,24 @@ mod tests {
             (s, d)
         };
         let cases = [
-            (Mount::BogieFront, bogie(0), [a_b, 0.0, params.bogie.cg_height - hc], [a_b + 1.1, -0.9]),
-            (Mount::BogieRear, bogie(1), [-a_b, 0.0, params.bogie.cg_height - hc], [-a_b - 0.8, 1.0]),
-            (Mount::AxleFront, wheelset(0), [a_b + a_w, 0.0, params.wheelset.cg_height - hc], [a_b + a_w, 1.0]),
+            (
+                Mount::BogieFront,
+                bogie(0),
+                [a_b, 0.0, params.bogie.cg_height - hc],
+                [a_b + 1.1, -0.9],
+            ),
+            (
+                Mount::BogieRear,
+                bogie(1),
+                [-a_b, 0.0, params.bogie.cg_height - hc],
+                [-a_b - 0.8, 1.0],
+            ),
+            (
+                Mount::AxleFront,
+                wheelset(0),
+                [a_b + a_w, 0.0, params.wheelset.cg_height - hc],
+                [a_b + a_w, 1.0],
+            ),
         ];
         for (mount, body, centre, [x, y]) in cases {
             for dir in [Direction::Lat, Direction::Vert] {
@@ -501,7 +524,10 @@ mod tests {
                     // body, or at the car-relative arm, would not match.
                     let wrong = read_mounted(dir, &(CAR, sp.position(&params)), &s, &d, 0.0);
                     let arm = read_mounted(dir, &(body, sp.position(&params)), &s, &d, 0.0);
-                    assert!((wrong - want).abs() > 1e-3 && (arm - want).abs() > 1e-3, "{mount:?} {dir:?}");
+                    assert!(
+                        (wrong - want).abs() > 1e-3 && (arm - want).abs() > 1e-3,
+                        "{mount:?} {dir:?}"
+                    );
                 }
             }
         }
@@ -526,8 +552,17 @@ mod tests {
         assert!(why.contains("bogie_front") && why.contains("x = -8.75"), "{why}");
         let off = mounted(Mount::AxleFront, "p", Direction::Vert, g.semi_bogie_spacing, 1.0);
         assert!(off.mount_problem(&params).is_some());
-        let wide = mounted(Mount::AxleFront, "p", Direction::Vert, g.semi_bogie_spacing + g.semi_wheelbase, 2.0);
-        assert!(wide.mount_problem(&params).expect("beyond the axle").contains("along y"));
+        let wide = mounted(
+            Mount::AxleFront,
+            "p",
+            Direction::Vert,
+            g.semi_bogie_spacing + g.semi_wheelbase,
+            2.0,
+        );
+        assert!(wide
+            .mount_problem(&params)
+            .expect("beyond the axle")
+            .contains("along y"));
         // Rigid wheelsets have no motion of their own to read.
         let mut rigid = params.clone();
         rigid.wheel_rail.contact = ContactModel::Rigid;
@@ -542,11 +577,13 @@ mod tests {
             toml::from_str("place = \"axle_left\"\ndirection = \"vert\"\nmount = \"axle_front\"\nx = 10.0\ny = 1.0\n")
                 .expect("toml");
         assert_eq!(s.mount, Mount::AxleFront);
-        let s: SensorSpec = toml::from_str("place = \"left\"\ndirection = \"vert\"\nx = 8.75\ny = 1.0\n").expect("toml");
+        let s: SensorSpec =
+            toml::from_str("place = \"left\"\ndirection = \"vert\"\nx = 8.75\ny = 1.0\n").expect("toml");
         assert_eq!(s.mount, Mount::Car);
-        let e = toml::from_str::<SensorSpec>("place = \"l\"\ndirection = \"vert\"\nmount = \"roof\"\nx = 0.0\ny = 0.0\n")
-            .expect_err("unknown mount")
-            .to_string();
+        let e =
+            toml::from_str::<SensorSpec>("place = \"l\"\ndirection = \"vert\"\nmount = \"roof\"\nx = 0.0\ny = 0.0\n")
+                .expect_err("unknown mount")
+                .to_string();
         assert!(e.contains("roof") && Mount::NAMES.iter().all(|n| e.contains(n)), "{e}");
         // A car-body sensor serialises as it did before mounts existed.
         assert!(!serde_json::to_string(&car).expect("json").contains("mount"));
