@@ -162,7 +162,7 @@ impl SensorSpec {
         }
         let (_, rel) = self.mounted(params);
         for (k, axis) in ["x", "y"].into_iter().enumerate() {
-            if !(rel[k].abs() <= reach[k]) {
+            if rel[k].is_nan() || rel[k].abs() > reach[k] {
                 return Some(format!(
                     "{axis} = {} m is {:.2} m from the centre of its mount {} along {axis} (at most {:.2} m): \
                      positions are relative to the car-body centre",
