@@ -84,7 +84,8 @@ pub struct FitArgs {
     /// Input channel expressions (default: the thesis's three).
     #[arg(long = "input", value_name = "EXPR")]
     inputs: Vec<String>,
-    /// Take the inputs of a named sensor layout: thesis, both-bogies.
+    /// Take the inputs of a named sensor layout: thesis, both-bogies,
+    /// bogie-frame, axle-box.
     #[arg(long, conflicts_with = "inputs")]
     layout: Option<String>,
     /// Output irregularities (default: I_ll I_vl I_e).

@@ -30,7 +30,9 @@ pub struct SimulateArgs {
     /// Accelerometer noise density, micro-g per root hertz.
     #[arg(long, default_value_t = 0.0)]
     noise_ug_rthz: f64,
-    /// Named sensor layout: thesis (default), both-bogies.
+    /// Named sensor layout: thesis (default), both-bogies, bogie-frame
+    /// (on the leading bogie frame), axle-box (on the leading axle boxes);
+    /// the last two also carry the thesis's car-body sensors.
     #[arg(long, requires = "vehicle")]
     layout: Option<String>,
     #[arg(long, default_value_t = 1)]
