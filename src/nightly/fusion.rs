@@ -180,11 +180,14 @@ impl Sums {
                 for (p, sg) in profiles.iter().zip(sigma) {
                     let off = (p.k0 - k0) as usize;
                     let w = weight(sg[c], cfg);
-                    for (i, y) in p.values[c].iter().enumerate() {
-                        if y.is_finite() {
-                            sy[off + i] += w * y;
-                            sw[off + i] += w;
-                        }
+                    // without a branch, so that the loop vectorises: a
+                    // missing value adds zeros (the sums never hold -0.0,
+                    // so adding +0.0 leaves their bits as they are)
+                    let n = p.values[c].len();
+                    for ((y, sy), sw) in p.values[c].iter().zip(&mut sy[off..off + n]).zip(&mut sw[off..off + n]) {
+                        let f = y.is_finite();
+                        *sy += if f { w * y } else { 0.0 };
+                        *sw += if f { w } else { 0.0 };
                     }
                 }
                 (sy, sw)
@@ -256,11 +259,22 @@ impl Sums {
                     .max(a);
                 let (i, j) = ((a - self.k0) as usize, (b - self.k0) as usize);
                 let ys = &run.values[c][(a - run.k0) as usize..(b - run.k0) as usize];
+                // the squared residuals first, in a loop without branches
+                // that vectorises (NaN where not both have a value), then
+                // their sum in order
+                let sq: Vec<f64> = self.sy[c][i..j]
+                    .iter()
+                    .zip(&self.sw[c][i..j])
+                    .zip(ys)
+                    .map(|((sy, sw), y)| {
+                        let d = y - left_out(*sy, *sw, *y, w);
+                        d * d
+                    })
+                    .collect();
                 let (mut s, mut m) = (0.0, 0usize);
-                for ((sy, sw), y) in self.sy[c][i..j].iter().zip(&self.sw[c][i..j]).zip(ys) {
-                    let o = left_out(*sy, *sw, *y, w);
-                    if y.is_finite() && o.is_finite() {
-                        s += (y - o) * (y - o);
+                for v in &sq {
+                    if v.is_finite() {
+                        s += v;
                         m += 1;
                     }
                 }
