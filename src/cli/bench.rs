@@ -194,7 +194,28 @@ struct ScaleNight {
     nightly_cpu_s: f64,
     nightly_cpu_utilisation: f64,
     nightly_peak_rss_mb: f64,
+    /// pyarrow reading the columns the job reads, one read after each job
+    /// (median), s; `None` with the reason when python3 or pyarrow failed.
+    pyarrow_read_s: Option<f64>,
+    pyarrow_error: Option<String>,
 }
+
+/// The peer of the scale night: pyarrow reads every recording's columns
+/// but the truth (`irr_*`, which the nightly job does not read either), one
+/// file after another on one thread, with the page cache as warm as the
+/// job found it.
+const PYARROW_READ: &str = r#"
+import sys, time, json, glob
+import pyarrow, pyarrow.parquet as pq
+files = sorted(glob.glob(sys.argv[1] + '/line=*/date=*/vehicle=*/*.parquet'))
+s = time.perf_counter()
+rows = 0
+for f in files:
+    cols = [c for c in pq.read_schema(f).names if not c.startswith('irr_')]
+    rows += pq.read_table(f, columns=cols, use_threads=False).num_rows
+t = time.perf_counter() - s
+print(json.dumps({"pyarrow": pyarrow.__version__, "files": len(files), "rows": rows, "s": t}))
+"#;
 
 impl ScaleNight {
     fn cases(&self) -> Vec<super::peers::Case> {
@@ -230,10 +251,19 @@ impl ScaleNight {
                 self.nightly_peak_rss_mb
             ),
             ours_median_s: self.nightly_wall_s,
-            peer: None,
-            peer_median_s: None,
-            speedup: None,
-            note: format!("median of {}; the fleet is {}", self.reps, self.fleet.display()),
+            peer: Some(match (&self.pyarrow_read_s, &self.pyarrow_error) {
+                (Some(_), _) => "pyarrow reading the columns the job reads (all but irr_*), one thread".into(),
+                (None, e) => format!("pyarrow read not measured: {}", e.as_deref().unwrap_or("")),
+            }),
+            peer_median_s: self.pyarrow_read_s,
+            speedup: self.pyarrow_read_s.map(|p| p / self.nightly_wall_s),
+            note: format!(
+                "median of {}; the fleet is {}; the job takes {} the time of reading its columns (goal: 10x or less)",
+                self.reps,
+                self.fleet.display(),
+                self.pyarrow_read_s
+                    .map_or("-".into(), |p| format!("{:.1}x", self.nightly_wall_s / p))
+            ),
         });
         cases
     }
@@ -298,6 +328,7 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
     });
     let exe = std::env::current_exe()?;
     let mut jobs = Vec::new();
+    let (mut reads, mut read_error) = (Vec::new(), None);
     for rep in 0..reps {
         eprintln!("nightly job on the scale fleet, {} of {reps} ...", rep + 1);
         // created here, so it is ours to remove: an existing folder of that
@@ -317,6 +348,13 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
         );
         std::fs::remove_dir_all(&out).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
         jobs.push(job?);
+        // the peer right after, on the same warm files
+        let read = super::peers::python_json(PYARROW_READ, &[dir.as_os_str().to_owned()])
+            .and_then(|v| v["s"].as_f64().ok_or_else(|| "no time in the pyarrow peer's output".to_string()));
+        match read {
+            Ok(s) => reads.push(s),
+            Err(e) => read_error = Some(e),
+        }
     }
     let median = |f: fn(&JobCost) -> f64| {
         let mut v: Vec<f64> = jobs.iter().map(f).collect();
@@ -337,5 +375,10 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
         nightly_cpu_s: cpu,
         nightly_cpu_utilisation: cpu / wall / threads as f64,
         nightly_peak_rss_mb: median(|j| j.peak_rss_mb),
+        pyarrow_read_s: (read_error.is_none() && !reads.is_empty()).then(|| {
+            reads.sort_by(f64::total_cmp);
+            reads[reads.len() / 2]
+        }),
+        pyarrow_error: read_error,
     })
 }

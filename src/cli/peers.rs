@@ -135,13 +135,21 @@ fn run_python(
     std::fs::create_dir_all(scratch)
         .and_then(|_| std::fs::write(&path, bytes))
         .map_err(|e| e.to_string())?;
+    let mut argv: Vec<std::ffi::OsString> = args.iter().map(|v| v.to_string().into()).collect();
+    argv.push(path.clone().into());
+    let out = python_json(script, &argv);
+    let _ = std::fs::remove_file(&path);
+    out
+}
+
+/// Runs a peer script under python3 with this binary's allocator policy and
+/// `args`; returns the JSON it prints.
+pub fn python_json(script: &str, args: &[std::ffi::OsString]) -> Result<serde_json::Value, String> {
     let out = Command::new("python3")
         .envs(crate::cli::alloc::env())
         .args(["-c", script])
-        .args(args.iter().map(|v| v.to_string()))
-        .arg(&path)
+        .args(args)
         .output();
-    let _ = std::fs::remove_file(&path);
     let out = out.map_err(|e| format!("python3 not available ({e})"))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
