@@ -80,6 +80,7 @@ fn write_bank(dir: &Path, old: &fleetgeom::ident::Model) {
         speed_mps: [lo, hi],
         nominal_mass_kg: 52_000.0,
         nominal_speed_mps: nom,
+        band_accuracy: None,
     };
     let bank = Bank {
         kind: BankKind::Grid,

@@ -751,6 +751,7 @@ fn bank_readers_survive_damage() {
         speed_mps: speed,
         nominal_mass_kg: 52_000.0,
         nominal_speed_mps: nominal,
+        band_accuracy: None,
     };
     let bank = Bank {
         kind: BankKind::Grid,

@@ -16,7 +16,7 @@ use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
 use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, Output, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
-use crate::uncertainty::bank::{select_cells, AxisCell, Bank};
+use crate::uncertainty::bank::{band_rms, d1_bands, select_cells, AxisCell, Bank, BandAccuracy};
 use crate::uncertainty::report::{analyse, UncertaintyReport};
 use crate::uncertainty::thesis_standards_mm;
 use crate::vehicle::preset;
@@ -415,6 +415,87 @@ fn fit_field(e: &IdentError) -> &'static str {
     }
 }
 
+/// Grid step the validation errors are resampled to before their spectrum
+/// is taken, m: the nightly job's grid, whose profiles the accuracy weights.
+const BAND_GRID_M: f64 = 0.25;
+
+/// The fewest metres of validation needed to score bands: 20 periods of the
+/// longest D1 wavelength, so each band holds several spectral bins.
+const BAND_MIN_M: f64 = 500.0;
+
+/// `model`'s RMS error in each D1 band (`uncertainty::bank::d1_bands`) on
+/// recordings with truth, scored from `from_m` on: per recording, the
+/// longest stretch with a finite estimate, its error resampled to a
+/// uniform grid; the bands' variances averaged over the recordings,
+/// weighted by their lengths. Shared by `bank build` and `bank refit`.
+pub(crate) fn band_accuracy(
+    model: &Model,
+    recordings: &[(String, crate::data::Recording)],
+    from_m: Option<f64>,
+    backend: &dyn Backend,
+) -> Result<BandAccuracy, String> {
+    let bands = d1_bands();
+    let mut var: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    let mut total_m = 0.0;
+    for rec in recordings {
+        let cfg = ValidateConfig {
+            from_m,
+            ..Default::default()
+        };
+        let (_, series) = validate(model, "", std::slice::from_ref(rec), &cfg, backend).map_err(|e| e.to_string())?;
+        let mut scored = None;
+        for (out, s) in &series {
+            let finite = |i: usize| s.estimate[i].is_finite() && s.actual[i].is_finite();
+            // the longest run of finite samples (the warm-up and the ends are NaN)
+            let (mut best, mut start) = ((0, 0), None);
+            for i in 0..=s.x_m.len() {
+                match (i < s.x_m.len() && finite(i), start) {
+                    (true, None) => start = Some(i),
+                    (false, Some(a)) => {
+                        if i - a > best.1 - best.0 {
+                            best = (a, i);
+                        }
+                        start = None;
+                    }
+                    _ => {}
+                }
+            }
+            let (a, b) = best;
+            let length = if b > a + 1 { s.x_m[b - 1] - s.x_m[a] } else { 0.0 };
+            if !(length >= BAND_MIN_M) {
+                return Err(format!(
+                    "{}: {length:.0} m with a finite estimate, need {BAND_MIN_M} m to score bands",
+                    rec.0
+                ));
+            }
+            let x = &s.x_m[a..b];
+            let e: Vec<f64> = (a..b).map(|i| s.estimate[i] - s.actual[i]).collect();
+            let n = (length / BAND_GRID_M).floor() as usize;
+            let grid: Vec<f64> = (0..n)
+                .map(|k| crate::data::resample::interp(x, &e, x[0] + k as f64 * BAND_GRID_M))
+                .collect();
+            let rms = band_rms(&grid, BAND_GRID_M, &bands);
+            let acc = var.entry(out.symbol().to_string()).or_insert_with(|| vec![0.0; bands.len()]);
+            for (v, r) in acc.iter_mut().zip(&rms) {
+                *v += r * r * length;
+            }
+            scored = Some(length);
+        }
+        total_m += scored.unwrap_or(0.0);
+    }
+    if total_m <= 0.0 {
+        return Err("no validation run to score bands on".into());
+    }
+    Ok(BandAccuracy {
+        wavelength_m: bands,
+        rms_mm: var
+            .into_iter()
+            .map(|(o, v)| (o, v.iter().map(|v| (v / total_m).sqrt()).collect()))
+            .collect(),
+        validated_m: total_m,
+    })
+}
+
 /// One cell per grid point, bordered at the midpoints.
 fn point_cells(grid: &[f64]) -> Vec<AxisCell> {
     (0..grid.len())
@@ -592,9 +673,32 @@ pub fn build_bank(
     let mut models = models;
     models.extend(extra);
     let name = |i: usize, j: usize| format!("model_m{i}_s{j}.json");
-    let bank = Bank::from_axes(&mass_cells, &speed_cells, |a, b| {
+    let mut bank = Bank::from_axes(&mass_cells, &speed_cells, |a, b| {
         name(mass_cells[a].nominal_index, speed_cells[b].nominal_index)
     });
+    // Fresh runs over another stretch of track: for the cells' band
+    // accuracies and for the LPV comparison.
+    let mut other = line.clone();
+    other.seed = line.seed.wrapping_add(1000);
+    let vtrack = scenario.track(&other, 0)?;
+    // Each cell's model scored per D1 band at its own nominal condition,
+    // for the nightly job's fusion of mixed fleets.
+    let keys: Vec<(usize, usize)> = mass_cells
+        .iter()
+        .flat_map(|m| speed_cells.iter().map(move |s| (m.nominal_index, s.nominal_index)))
+        .collect();
+    let accuracies: Vec<BandAccuracy> = keys
+        .par_iter()
+        .map(|&(i, j)| -> Result<BandAccuracy, BuildError> {
+            let rec = simulate_at(&vtrack, spec.masses_kg[i], spec.speeds_mps[j])?;
+            band_accuracy(&models[&(i, j)], &[(rec.meta.run_id.clone(), rec)], Some(FIT_FROM_M), backend)
+                .map_err(|why| BuildError::Invalid(format!("band accuracy of {}: {why}", name(i, j))))
+        })
+        .collect::<Result<_, _>>()?;
+    // `from_axes` lists the cells mass-major, as `keys`
+    for (cell, acc) in bank.cells.iter_mut().zip(accuracies) {
+        cell.band_accuracy = Some(acc);
+    }
     bank.validate()?;
     // Beyond the thesis: one LPV model over every axis condition, scored
     // against the bank on fresh runs over another stretch of track.
@@ -608,9 +712,6 @@ pub fn build_bank(
                 })
                 .collect::<Result<_, _>>()?;
             let lpv_model = fit_recs(&recs, Some((ps, pm)))?;
-            let mut other = line.clone();
-            other.seed = line.seed.wrapping_add(1000);
-            let vtrack = scenario.track(&other, 0)?;
             let rows: Vec<LpvRow> = points
                 .par_iter()
                 .map(|&(i, j)| -> Result<LpvRow, BuildError> {

@@ -12,9 +12,12 @@ pub struct NightlyArgs {
     /// Fleet dataset (line=/date=/vehicle=/run.parquet); may hold _lines.json or _lines.toml (line geometry).
     #[arg(long)]
     fleet: PathBuf,
-    /// Model bank folder with bank.json, or a single model .json (a one-cell bank).
-    #[arg(long)]
-    bank: PathBuf,
+    /// Model bank folder with bank.json, or a single model .json (a one-cell bank). Give it once per
+    /// vehicle type for a mixed fleet: each run then goes to the bank whose models are of its recording's
+    /// vehicle_type, and a run of a type without a bank is listed as not used. Given once, the bank serves
+    /// every run.
+    #[arg(long, required = true, value_name = "BANK")]
+    bank: Vec<PathBuf>,
     /// Output folder: one subfolder per night (OUT/<date>/), kept across nights for trends.
     #[arg(long)]
     out: PathBuf,
@@ -35,17 +38,21 @@ pub struct NightlyArgs {
 }
 
 pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
-    use fleetgeom::nightly::{run_nightly, NightlyConfig, NightlyError, NightlyParams};
-    let mut inputs = Inputs::new([a.fleet.as_path(), a.bank.as_path()]);
+    use fleetgeom::nightly::{run_nightly_banks, NightlyConfig, NightlyError, NightlyParams};
+    let mut inputs = Inputs::new(std::iter::once(a.fleet.as_path()).chain(a.bank.iter().map(PathBuf::as_path)));
     if let Some(l) = &a.limits {
         inputs.add(l);
     }
     inputs.check_folder_merge(&a.out)?;
     inputs.check_holds_none(&a.out)?;
     let backend = a.device.open()?;
+    // clap requires one --bank at least
+    let mut banks = a.bank.into_iter();
+    let first = banks.next().unwrap_or_default();
+    let other_banks: Vec<PathBuf> = banks.collect();
     let cfg = NightlyConfig {
         fleet: a.fleet,
-        bank: a.bank,
+        bank: first,
         out: a.out,
         filter: fleetgeom::data::FleetFilter {
             line: a.line,
@@ -57,7 +64,7 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     };
     // A night that graded nothing still wrote its folder: print every
     // night's line first, then fail with the reason.
-    let outcome = run_nightly(&cfg, backend.as_ref(), &Bars::new(g.quiet));
+    let outcome = run_nightly_banks(&cfg, &other_banks, backend.as_ref(), &Bars::new(g.quiet));
     let nights = match &outcome {
         Ok(nights) | Err(NightlyError::NothingGraded { nights }) => nights,
         Err(_) => return outcome.map(|_| ()).map_err(Into::into),

@@ -8,13 +8,14 @@
 //! (`ident`), the compute backends and the data readers; nothing above.
 
 use super::mask::{self, MaskCounts, Reason};
-use super::select::{estimate_per_model, LoadedBank, PerFused, Weights};
+use super::select::{estimate_per_model, Banks, LoadedBank, PerFused, Weights};
 use super::timing::StageTimes;
 use super::{rel_path, NightlyParams, RunResult};
 use crate::batch::{run_each, Failure, Progress};
 use crate::compute::Backend;
 use crate::data::{read_recording, FleetEntry, Projection, Recording};
 use crate::ident::{Estimate, IdentError};
+use crate::uncertainty::bank::BandAccuracy;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -22,6 +23,8 @@ use std::path::{Path, PathBuf};
 /// What is known of a run before estimation.
 struct Prep {
     entry: FleetEntry,
+    /// The bank serving the run's vehicle type (`Banks::for_type`).
+    bank: usize,
     rec: Recording,
     /// Per recording sample: input faults (dilated).
     fault: Vec<Option<Reason>>,
@@ -30,11 +33,13 @@ struct Prep {
 }
 
 /// Reads a chunk of runs in parallel, masks input faults, estimates with
-/// every model any run needs (one batch per model), blends.
+/// every model any run needs (one batch per model and bank), blends. Each
+/// run goes to the bank of its vehicle type; a run of a type without a
+/// bank is not used.
 pub(super) fn estimate_chunk(
     root: &Path,
     chunk: &[FleetEntry],
-    bank: &LoadedBank,
+    banks: &Banks,
     p: &NightlyParams,
     backend: &dyn Backend,
     progress: &dyn Progress,
@@ -64,7 +69,11 @@ pub(super) fn estimate_chunk(
                         path: rel_path(root, &path).into(),
                         reason: "not in the scan".into(),
                     })?;
-                prepare_run(entry, rec, bank, p).map_err(|reason| Failure {
+                let bank = banks.for_type(&rec.meta.vehicle_type).map_err(|reason| Failure {
+                    path: rel_path(root, &path).into(),
+                    reason,
+                })?;
+                prepare_run(entry, rec, bank, banks.get(bank), p).map_err(|reason| Failure {
                     path: rel_path(root, &path).into(),
                     reason,
                 })
@@ -79,19 +88,34 @@ pub(super) fn estimate_chunk(
         }
     }
     let items: Vec<(&str, &Recording)> = good.iter().map(|g| (g.entry.run_id.as_str(), &g.rec)).collect();
-    let by_model = times.time("estimate", || {
-        estimate_per_model(
-            bank.models.iter().map(|(_, m, _)| m),
-            &items,
-            |i, m| good[i].needed.contains(&m),
-            backend,
-        )
+    // one bank at a time, each over the runs it serves
+    let mut by_model: Vec<BTreeMap<usize, Result<Estimate, IdentError>>> = good.iter().map(|_| BTreeMap::new()).collect();
+    times.time("estimate", || {
+        for b in 0..banks.banks.len() {
+            let mine: Vec<usize> = (0..good.len()).filter(|&i| good[i].bank == b).collect();
+            if mine.is_empty() {
+                continue;
+            }
+            let their: Vec<(&str, &Recording)> = mine.iter().map(|&i| items[i]).collect();
+            let results = estimate_per_model(
+                banks.get(b).models.iter().map(|(_, m, _)| m),
+                &their,
+                |i, m| good[mine[i]].needed.contains(&m),
+                backend,
+            );
+            for (&i, r) in mine.iter().zip(results) {
+                by_model[i] = r;
+            }
+        }
     });
     // runs are blended in parallel; their results keep the input order
     let blended: Vec<Result<RunResult, Failure>> = times.time("blend", || {
         good.into_par_iter()
             .zip(by_model)
-            .map(|(pr, results)| blend_run(root, pr, results, bank, p))
+            .map(|(pr, results)| {
+                let bank = banks.get(pr.bank);
+                blend_run(root, pr, results, bank, p)
+            })
             .collect()
     });
     let mut runs = Vec::new();
@@ -137,7 +161,13 @@ fn blend_run(
     })
 }
 
-fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &NightlyParams) -> Result<Prep, String> {
+fn prepare_run(
+    entry: FleetEntry,
+    rec: Recording,
+    bank_index: usize,
+    bank: &LoadedBank,
+    p: &NightlyParams,
+) -> Result<Prep, String> {
     let mass = rec.meta.mass_kg;
     if !bank.serves_mass(mass) {
         return Err(format!("mass {mass} kg is outside every cell of the bank"));
@@ -194,6 +224,7 @@ fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &Nightly
     }
     Ok(Prep {
         entry,
+        bank: bank_index,
         rec,
         fault,
         needed,
@@ -318,6 +349,14 @@ fn combine(
     }
     let e = &pr.entry;
     let name = |c: usize| bank.models[c].0.clone();
+    // the run's models' band accuracies with their shares; none unless every model used has one
+    let accuracy: Option<Vec<(f64, BandAccuracy)>> = share
+        .iter()
+        .map(|(c, s)| {
+            let acc = bank.bank.cells[*c].band_accuracy.clone()?;
+            Some((s / used.max(1) as f64, acc))
+        })
+        .collect();
     Ok(RunResult {
         id: format!("{}/{}/{}/{}", e.line, e.date, e.vehicle, e.run_id),
         path,
@@ -333,6 +372,8 @@ fn combine(
             .map(|(c, s)| (name(c), s / used.max(1) as f64))
             .collect(),
         not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
+        vehicle_type: pr.rec.meta.vehicle_type.clone(),
+        band_accuracy: accuracy.filter(|a| !a.is_empty()),
         pos,
         values: values.into_array().into(),
     })

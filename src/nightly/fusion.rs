@@ -6,10 +6,25 @@
 //! uncertainty per point is the standard error of a weighted mean,
 //! `1 / sqrt(sum of weights)`, which falls as passes are added.
 //!
-//! Layer: workflows (nightly). May import its siblings' grid types only; nothing above.
+//!
+//! A line whose passes come from more than one vehicle type is then fused
+//! again per wavelength band ([`fuse_line`], [`fuse_bands`]): a vehicle's
+//! geometric filter (bogie spacing, wheelbase) has blind spots at fixed
+//! wavelengths, so its passes share their errors there and a per-pass
+//! weight cannot help; a type with other spacings sees into those
+//! wavelengths, and each pass is weighted in each band by how well its
+//! model did there on validation runs (the bank's `band_accuracy`).
+//!
+//! Layer: workflows (nightly). May import its siblings' grid types and the
+//! bank's accuracy record (`uncertainty::bank`) only; nothing above.
 
 use super::chainage::GridProfile;
+use super::select::FUSED_OUTPUTS;
+use crate::uncertainty::bank::BandAccuracy;
 use rayon::prelude::*;
+use realfft::num_complex::Complex;
+use realfft::RealFftPlanner;
+use std::collections::BTreeMap;
 
 /// Fused profile of a line on the grid.
 #[derive(Debug, Clone, PartialEq)]
@@ -312,6 +327,198 @@ pub fn run_sigmas(profiles: &[&GridProfile], cfg: &FusionConfig) -> Vec<Vec<f64>
         }
     }
     sigma
+}
+
+/// What per-band fusion knows of a pass: its vehicle type and its models'
+/// band accuracies, each with its share of the pass (`RunResult`).
+#[derive(Debug, Clone, Copy)]
+pub struct PassBands<'a> {
+    pub vehicle_type: &'a str,
+    /// None when a model of the pass has no band accuracy.
+    pub accuracy: Option<&'a [(f64, BandAccuracy)]>,
+}
+
+impl PassBands<'_> {
+    /// The pass's expected error variance per unit wavenumber in output
+    /// `symbol` at wavenumber `k` (1/m): its models' densities mixed by
+    /// their shares. None outside the bands measured.
+    fn density(&self, symbol: &str, k: f64) -> Option<f64> {
+        let mut sum = 0.0;
+        for (share, acc) in self.accuracy? {
+            sum += share * acc.density(symbol, k)?;
+        }
+        Some(sum)
+    }
+}
+
+/// Grid points of zero padding after a line before its spectrum is taken
+/// (256 m at 0.25 m): the band weights' impulse responses are about
+/// 1 / (band width) = 110 m long, and padding keeps them from wrapping
+/// around from one end of the line to the other.
+const BAND_PAD: usize = 1024;
+
+/// The fusion of a line ([`fuse`]), then, when its passes come from more
+/// than one vehicle type and every pass has band accuracies, per wavelength
+/// band ([`fuse_bands`]). Returns the fused profile, the per-run sigmas and,
+/// for a line fused per band or one that could not be, a note saying so.
+/// A line of one vehicle type is fused by [`fuse`] alone, as before band
+/// accuracies existed: its passes share their blind spots, so weighting
+/// them per band has nothing to gain.
+pub fn fuse_line(
+    profiles: &[&GridProfile],
+    passes: &[PassBands],
+    dx: f64,
+    cfg: &FusionConfig,
+) -> (Fused, Vec<Vec<f64>>, Option<String>) {
+    let (fused, sigma) = fuse(profiles, cfg);
+    let types: std::collections::BTreeSet<&str> = passes.iter().map(|p| p.vehicle_type).collect();
+    if types.len() < 2 || profiles.len() != passes.len() {
+        return (fused, sigma, None);
+    }
+    let names: Vec<&str> = types.into_iter().collect();
+    if passes.iter().any(|p| p.accuracy.is_none()) {
+        let note = format!(
+            "passes of {} vehicle types ({}) fused with per-pass weights: a bank has no band accuracy \
+             (built before it was measured)",
+            names.len(),
+            names.join(", ")
+        );
+        return (fused, sigma, Some(note));
+    }
+    let banded = fuse_bands(profiles, passes, &fused, &sigma, dx, cfg);
+    let note = format!(
+        "passes of {} vehicle types ({}) fused per wavelength band by their models' validation accuracy",
+        names.len(),
+        names.join(", ")
+    );
+    (banded, sigma, Some(note))
+}
+
+/// Per-band fusion of passes about the robust fused profile `fused` (with
+/// the per-run sigmas `sigma` of [`fuse`]), on a grid of step `dx` m.
+///
+/// Per channel, each pass's difference from `fused` is clipped at
+/// `huber_k` sigma (Huber's psi, so an outlier is down-weighted here as in
+/// [`fuse`]), zero where the pass has no value (it adds nothing there),
+/// and transformed. In every frequency bin inside the passes' bands the
+/// differences are averaged with weights
+///
+/// `w[p][bin] = 1 / (density_p(bin) (sigma_p / sigma_type(p))^2)`,
+///
+/// `density_p` being the pass's validation error per unit wavenumber there
+/// (its models' band accuracies) and `sigma_type` the median sigma of the
+/// line's passes of its vehicle type: validation says how good each type is
+/// in each band, the run's leave-one-out sigma how this run compares with
+/// the others of its type. Bins outside the bands keep `fused` as it is.
+/// Because the mean is linear, adding the averaged differences back to
+/// `fused` gives, where every pass covers the point, exactly the per-bin
+/// weighted mean of the passes themselves.
+///
+/// The standard error is `fused`'s scaled by the ratio this weighting
+/// predicts between the two means' error over the bands (the same
+/// densities and sigmas, passes independent): the passes' coverage of each
+/// point is still told by `fused`'s error, the gain by the band weights.
+pub fn fuse_bands(
+    profiles: &[&GridProfile],
+    passes: &[PassBands],
+    fused: &Fused,
+    sigma: &[Vec<f64>],
+    dx: f64,
+    cfg: &FusionConfig,
+) -> Fused {
+    let n = fused.passes.len();
+    let len = (n + BAND_PAD).next_power_of_two();
+    let mut planner = RealFftPlanner::<f64>::new();
+    let (forward, inverse) = (planner.plan_fft_forward(len), planner.plan_fft_inverse(len));
+    let nc = fused.values.len();
+    let mut out = fused.clone();
+    let sig = |p: usize, c: usize| sigma[p][c].max(cfg.sigma_floor_mm);
+    for c in 0..nc {
+        let symbol = FUSED_OUTPUTS.get(c).map_or("", |o| o.symbol());
+        // each pass's sigma against the median of its vehicle type's
+        let mut by_type: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+        for (p, pb) in passes.iter().enumerate() {
+            by_type.entry(pb.vehicle_type).or_default().push(sig(p, c));
+        }
+        let median: BTreeMap<&str, f64> = by_type
+            .into_iter()
+            .map(|(t, mut v)| {
+                v.sort_by(f64::total_cmp);
+                (t, v[v.len() / 2])
+            })
+            .collect();
+        let rel: Vec<f64> = passes
+            .iter()
+            .enumerate()
+            .map(|(p, pb)| (sig(p, c) / median[pb.vehicle_type]).powi(2))
+            .collect();
+        let bins = len / 2 + 1;
+        let (mut num, mut den) = (vec![Complex::new(0.0, 0.0); bins], vec![0.0; bins]);
+        let mut inside = vec![true; bins];
+        // the two means' predicted error over the bands (for the standard error)
+        let (mut var_band, mut var_time) = (0.0, 0.0);
+        let mut buf = forward.make_input_vec();
+        let mut spec = forward.make_output_vec();
+        let w_time: Vec<f64> = (0..passes.len()).map(|p| 1.0 / (sig(p, c) * sig(p, c))).collect();
+        let sum_time: f64 = w_time.iter().sum();
+        let mut weights: Vec<Vec<f64>> = vec![Vec::new(); passes.len()];
+        for (p, pb) in passes.iter().enumerate() {
+            weights[p] = (0..bins)
+                .map(|j| {
+                    let k = j as f64 / (len as f64 * dx);
+                    pb.density(symbol, k).map_or(f64::NAN, |d| 1.0 / (d * rel[p]))
+                })
+                .collect();
+        }
+        for j in 0..bins {
+            inside[j] = j > 0 && weights.iter().all(|w| w[j].is_finite() && w[j] > 0.0);
+            if inside[j] {
+                let total: f64 = weights.iter().map(|w| w[j]).sum();
+                var_band += 1.0 / total;
+                var_time += weights
+                    .iter()
+                    .zip(&w_time)
+                    .map(|(w, v)| v * v / w[j])
+                    .sum::<f64>()
+                    / (sum_time * sum_time);
+            }
+        }
+        for (p, prof) in profiles.iter().enumerate() {
+            let limit = cfg.huber_k * sig(p, c);
+            buf.iter_mut().for_each(|v| *v = 0.0);
+            for (i, b) in buf.iter_mut().enumerate().take(n) {
+                let (y, f) = (prof.at(c, fused.k0 + i as i64), fused.values[c][i]);
+                if y.is_finite() && f.is_finite() {
+                    *b = (y - f).clamp(-limit, limit);
+                }
+            }
+            if forward.process(&mut buf, &mut spec).is_err() {
+                return fused.clone();
+            }
+            for j in (0..bins).filter(|&j| inside[j]) {
+                num[j] += spec[j] * weights[p][j];
+                den[j] += weights[p][j];
+            }
+        }
+        for j in 0..bins {
+            spec[j] = if inside[j] { num[j] / den[j] } else { Complex::new(0.0, 0.0) };
+        }
+        // a real signal's first and (even length) last bins are real
+        spec[0].im = 0.0;
+        spec[bins - 1].im = 0.0;
+        if inverse.process(&mut spec, &mut buf).is_err() {
+            return fused.clone();
+        }
+        let ratio = if var_time > 0.0 { (var_band / var_time).sqrt() } else { 1.0 };
+        for i in 0..n {
+            let f = fused.values[c][i];
+            if f.is_finite() {
+                out.values[c][i] = f + buf[i] / len as f64;
+                out.se[c][i] = fused.se[c][i] * ratio;
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]

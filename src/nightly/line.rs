@@ -11,7 +11,7 @@
 use super::align::align_runs;
 use super::chainage::{Correction, GridProfile};
 use super::estimate::median;
-use super::fusion::{fuse, Fused};
+use super::fusion::{fuse_line, Fused, PassBands};
 use super::select::PerFused;
 use super::timing::StageTimes;
 use super::{
@@ -34,6 +34,8 @@ pub struct Placed {
     pub sigmas: Vec<Vec<f64>>,
     /// Median of the runs' median speeds, km/h.
     pub speed_kmh: f64,
+    /// How a line of several vehicle types was fused (`fusion::fuse_line`).
+    pub fusion_note: Option<String>,
 }
 
 /// Aligns and fuses one line's runs (the parallel, memory-heavy half of a
@@ -58,7 +60,14 @@ pub fn place_line(
     let pivot = (0.5 * (lo + hi) / dx).round() * dx;
     let (corrections, profiles) = times.time("align", || align_runs(runs, p, pivot));
     let refs: Vec<&GridProfile> = profiles.iter().collect();
-    let (fused, sigmas) = times.time("fuse", || fuse(&refs, &p.fusion));
+    let bands: Vec<PassBands> = runs
+        .iter()
+        .map(|r| PassBands {
+            vehicle_type: &r.vehicle_type,
+            accuracy: r.band_accuracy.as_deref(),
+        })
+        .collect();
+    let (fused, sigmas, fusion_note) = times.time("fuse", || fuse_line(&refs, &bands, dx, &p.fusion));
     let mut speeds: Vec<f64> = runs
         .iter()
         .map(|r| r.median_speed_mps)
@@ -70,6 +79,7 @@ pub fn place_line(
         fused,
         sigmas,
         speed_kmh: 3.6 * median(&mut speeds),
+        fusion_note,
     })
 }
 
@@ -92,8 +102,9 @@ pub fn grade_line(
         fused,
         sigmas,
         speed_kmh,
+        fusion_note,
     } = placed;
-    let mut notes = Vec::new();
+    let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("line {line}: {n}")).collect();
     let track = line_track(&fused, dx, limits.grading.segment_m);
     let grades = grade(&track, &limits.grading).map_err(|e| NightlyError::Assess {
         line: line.into(),

@@ -45,7 +45,7 @@ use estimate::estimate_chunk;
 use fusion::{Fused, FusionConfig};
 pub use line::{grade_line, line_track, place_line};
 use mask::MaskCounts;
-use select::LoadedBank;
+use select::Banks;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -213,6 +213,11 @@ pub struct RunResult {
     /// Model file -> samples masked because that model's estimate was not
     /// finite there (warm-up, or a model that diverges).
     pub not_finite: BTreeMap<String, usize>,
+    /// The recording's vehicle type (its bank's, with several banks).
+    pub vehicle_type: String,
+    /// The band accuracies of the run's models, each with its mean weight
+    /// over the run; None when one of them has none (`fusion::fuse_bands`).
+    pub band_accuracy: Option<Vec<(f64, crate::uncertainty::bank::BandAccuracy)>>,
     /// Reported chainage (`x_reported`, else `x`) of each sample, m (emptied
     /// once the run's line is assessed: `Night::runs` keeps no samples).
     pub pos: Vec<f64>,
@@ -429,7 +434,23 @@ pub fn run_nightly(
     backend: &dyn Backend,
     progress: &dyn Progress,
 ) -> Result<Vec<NightBrief>, NightlyError> {
-    let bank = LoadedBank::load(&cfg.bank)?;
+    run_nightly_banks(cfg, &[], backend, progress)
+}
+
+/// [`run_nightly`] with a bank per vehicle type: `cfg.bank` and
+/// `other_banks` (`nightly --bank` given more than once); each run goes to
+/// the bank of its recording's vehicle type (`select::Banks`), and a run of
+/// a type without one is listed as not used.
+pub fn run_nightly_banks(
+    cfg: &NightlyConfig,
+    other_banks: &[PathBuf],
+    backend: &dyn Backend,
+    progress: &dyn Progress,
+) -> Result<Vec<NightBrief>, NightlyError> {
+    let paths: Vec<&Path> = std::iter::once(cfg.bank.as_path())
+        .chain(other_banks.iter().map(PathBuf::as_path))
+        .collect();
+    let bank = Banks::load(&paths)?;
     let limits = Limits::load(cfg.limits.as_deref())?;
     let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
     let mut notes = Vec::new();
@@ -617,7 +638,7 @@ struct PlacedLine {
 /// (plus every line's fused profile, which the files and the report need).
 pub fn assess_night(
     cfg: &NightlyConfig,
-    bank: &LoadedBank,
+    bank: &Banks,
     limits: &Limits,
     date: &str,
     entries: &[FleetEntry],

@@ -134,6 +134,82 @@ pub struct LoadedBank {
     pub grid: crate::ident::fit::Grid,
 }
 
+/// The banks of a night (`nightly --bank` given once per vehicle type):
+/// each run is estimated by the bank of its recording's `vehicle_type`.
+/// With a single bank every run goes to it whatever its type, as before
+/// several banks could be given.
+#[derive(Debug, Clone)]
+pub struct Banks {
+    /// `(path as given, vehicle type of its models, bank)`, in the order given.
+    pub banks: Vec<(std::path::PathBuf, Option<String>, LoadedBank)>,
+}
+
+impl Banks {
+    /// Loads every bank ([`LoadedBank::load`]). With more than one, each
+    /// bank's models must all name one vehicle type, and no two banks the
+    /// same type: otherwise a run's bank would be ambiguous.
+    pub fn load(paths: &[&Path]) -> Result<Banks, NightlyError> {
+        let mut banks: Vec<(std::path::PathBuf, Option<String>, LoadedBank)> = Vec::with_capacity(paths.len());
+        for path in paths {
+            let lb = LoadedBank::load(path)?;
+            let types: std::collections::BTreeSet<Option<&str>> =
+                lb.models.iter().map(|(_, m, _)| m.vehicle_type.as_deref()).collect();
+            let vtype = match types.iter().next() {
+                Some(t) if types.len() == 1 => t.map(str::to_string),
+                _ => None,
+            };
+            if paths.len() > 1 && vtype.is_none() {
+                let why = if types.len() > 1 {
+                    let names: Vec<&str> = types.iter().map(|t| t.unwrap_or("none")).collect();
+                    format!("its models are of several vehicle types ({})", names.join(", "))
+                } else {
+                    "its models name no vehicle type".to_string()
+                };
+                return Err(NightlyError::Bank {
+                    path: path.to_path_buf(),
+                    what: format!("{why}: with several --bank, each bank serves one vehicle type"),
+                });
+            }
+            let taken = banks.iter().find(|(_, t, _)| paths.len() > 1 && *t == vtype);
+            if let Some((other, _, _)) = taken {
+                return Err(NightlyError::Bank {
+                    path: path.to_path_buf(),
+                    what: format!(
+                        "vehicle type `{}` already has a bank ({}): give one --bank per vehicle type",
+                        vtype.as_deref().unwrap_or(""),
+                        other.display()
+                    ),
+                });
+            }
+            banks.push((path.to_path_buf(), vtype, lb));
+        }
+        Ok(Banks { banks })
+    }
+
+    /// Index of the bank serving a run of vehicle type `vehicle_type`, or
+    /// why there is none.
+    pub fn for_type(&self, vehicle_type: &str) -> Result<usize, String> {
+        if self.banks.len() == 1 {
+            return Ok(0);
+        }
+        self.banks
+            .iter()
+            .position(|(_, t, _)| t.as_deref() == Some(vehicle_type))
+            .ok_or_else(|| {
+                let have: Vec<&str> = self.banks.iter().filter_map(|(_, t, _)| t.as_deref()).collect();
+                format!(
+                    "vehicle type `{vehicle_type}` has no bank (the banks serve {})",
+                    have.join(", ")
+                )
+            })
+    }
+
+    /// The `i`-th bank.
+    pub fn get(&self, i: usize) -> &LoadedBank {
+        &self.banks[i].2
+    }
+}
+
 /// Per-sample blend: cells and weights summing to 1; `None` outside the bank.
 pub type Weights = Option<crate::uncertainty::bank::Blend>;
 
@@ -159,6 +235,7 @@ impl LoadedBank {
                     speed_mps: [0.0, 1.0e3],
                     nominal_mass_kg: 0.0,
                     nominal_speed_mps: 0.0,
+                    band_accuracy: None,
                 }],
             };
             (bank, path.parent().unwrap_or(Path::new(".")).to_path_buf())
@@ -285,6 +362,7 @@ mod tests {
             speed_mps: [lo, hi],
             nominal_mass_kg: 55_000.0,
             nominal_speed_mps: 0.5 * (lo + hi),
+            band_accuracy: None,
         };
         LoadedBank {
             bank: Bank {

@@ -16,6 +16,7 @@
 //! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Why a bank could not be designed or used.
 #[derive(Debug, thiserror::Error)]
@@ -175,6 +176,128 @@ pub struct BankCell {
     pub nominal_mass_kg: f64,
     /// Speed the model was fitted at.
     pub nominal_speed_mps: f64,
+    /// The model's error per wavelength band on held-out validation runs
+    /// (`bank build`, `bank refit`); absent in banks built before it was
+    /// measured, which then fuse with per-pass weights only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub band_accuracy: Option<BandAccuracy>,
+}
+
+/// Bands across D1 (3-25 m) that a model's validation error is measured in:
+/// equal widths in wavenumber, because a vehicle's geometric filter (bogie
+/// spacing, wheelbase) has its nulls at evenly spaced wavenumbers, 1/17.5 m
+/// apart for 17.5 m bogie centres (bounce and pitch nulls alternate, half
+/// that apart); 32 bands of 0.009 1/m resolve them.
+pub const D1_BANDS: usize = 32;
+
+/// The [`D1_BANDS`] bands as `[long, short]` wavelengths, m, from the
+/// longest to the shortest, each starting where the last one ends.
+pub fn d1_bands() -> Vec<[f64; 2]> {
+    let (k_lo, k_hi) = (1.0 / 25.0, 1.0 / 3.0);
+    let k = |i: usize| k_lo + (k_hi - k_lo) * i as f64 / D1_BANDS as f64;
+    (0..D1_BANDS).map(|i| [1.0 / k(i), 1.0 / k(i + 1)]).collect()
+}
+
+/// A model's RMS error in each of a set of wavelength bands, per output,
+/// measured against the truth on validation runs it was not fitted to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BandAccuracy {
+    /// `[long, short]` wavelength of each band, m, by increasing wavenumber.
+    pub wavelength_m: Vec<[f64; 2]>,
+    /// Per output symbol (`I_ll`, ...): RMS error in each band, mm.
+    pub rms_mm: BTreeMap<String, Vec<f64>>,
+    /// Length of validation run scored, m.
+    pub validated_m: f64,
+}
+
+impl BandAccuracy {
+    /// Error variance per unit wavenumber of output `symbol` at wavenumber
+    /// `k` (1/m), mm^2 m: what weights a pass in that band (bands may differ
+    /// in width, so the variance is spread over each band's width). `None`
+    /// outside the bands or for an output not measured.
+    pub fn density(&self, symbol: &str, k: f64) -> Option<f64> {
+        let rms = self.rms_mm.get(symbol)?;
+        let b = self
+            .wavelength_m
+            .iter()
+            .position(|[long, short]| 1.0 / long <= k && k < 1.0 / short)?;
+        let width = 1.0 / self.wavelength_m[b][1] - 1.0 / self.wavelength_m[b][0];
+        Some(rms[b] * rms[b] / width)
+    }
+
+    /// Why the record cannot weight a fusion, if it cannot.
+    fn check(&self) -> Result<(), String> {
+        if self.wavelength_m.is_empty() {
+            return Err("band_accuracy has no bands".into());
+        }
+        let mut last_k = 0.0;
+        for (i, [long, short]) in self.wavelength_m.iter().enumerate() {
+            if !(long.is_finite() && short.is_finite() && *short > 0.0 && long > short) {
+                return Err(format!(
+                    "band_accuracy band {i}: [{long}, {short}] m is not a [long, short] wavelength range"
+                ));
+            }
+            if 1.0 / long < last_k * (1.0 - 1e-9) {
+                return Err(format!("band_accuracy band {i} overlaps the band before it"));
+            }
+            last_k = 1.0 / short;
+        }
+        for (out, rms) in &self.rms_mm {
+            if rms.len() != self.wavelength_m.len() {
+                return Err(format!(
+                    "band_accuracy {out}: {} values for {} bands",
+                    rms.len(),
+                    self.wavelength_m.len()
+                ));
+            }
+            if let Some(v) = rms.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+                return Err(format!(
+                    "band_accuracy {out}: {v} mm: an error must be a positive number"
+                ));
+            }
+        }
+        if !(self.validated_m.is_finite() && self.validated_m > 0.0) {
+            return Err(format!("band_accuracy validated_m {}: must be positive", self.validated_m));
+        }
+        Ok(())
+    }
+}
+
+/// RMS of `err` (a signal on a uniform grid of step `dx_m`, m) in each band
+/// (`[long, short]` wavelengths, m): the periodogram of the Hann-windowed
+/// signal, its mean removed, summed over each band's bins (Parseval), the
+/// window's power (3/8) divided out. The window keeps the long-wave error,
+/// much larger than the D1 bands', from leaking into them.
+pub fn band_rms(err: &[f64], dx_m: f64, bands: &[[f64; 2]]) -> Vec<f64> {
+    let n = err.len();
+    if n < 2 {
+        return vec![f64::NAN; bands.len()];
+    }
+    let mean = err.iter().sum::<f64>() / n as f64;
+    let mut x: Vec<f64> = err
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let w = 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / n as f64).cos();
+            (e - mean) * w
+        })
+        .collect();
+    let fft = realfft::RealFftPlanner::<f64>::new().plan_fft_forward(n);
+    let mut spec = fft.make_output_vec();
+    if fft.process(&mut x, &mut spec).is_err() {
+        return vec![f64::NAN; bands.len()];
+    }
+    let mut var = vec![0.0; bands.len()];
+    for (j, c) in spec.iter().enumerate().skip(1) {
+        let k = j as f64 / (n as f64 * dx_m);
+        // the bins above zero stand for their negative twins too, but Nyquist's has none
+        let twin = if 2 * j == n { 1.0 } else { 2.0 };
+        if let Some(b) = bands.iter().position(|[long, short]| 1.0 / long <= k && k < 1.0 / short) {
+            var[b] += twin * c.norm_sqr() / (n as f64 * n as f64);
+        }
+    }
+    var.iter().map(|v| (v / 0.375).sqrt()).collect()
 }
 
 /// `bank.json`.
@@ -211,6 +334,7 @@ impl Bank {
                     speed_mps: [s.lo, s.hi],
                     nominal_mass_kg: m.nominal,
                     nominal_speed_mps: s.nominal,
+                    band_accuracy: None,
                 });
             }
         }
@@ -287,6 +411,9 @@ impl Bank {
                 || !(c.speed_mps[0]..=c.speed_mps[1]).contains(&c.nominal_speed_mps)
             {
                 return bad("nominal condition outside its range");
+            }
+            if let Some(Err(why)) = c.band_accuracy.as_ref().map(BandAccuracy::check) {
+                return bad(&why);
             }
         }
         let rows = self.rows();
