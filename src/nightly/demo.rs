@@ -259,7 +259,7 @@ fn read_defects(path: &Path) -> Vec<(String, f64, f64, String)> {
 
 /// D1 RMS error of a fused profile against the truth track, per fused
 /// output, and the most passes at any point.
-fn d1_errors(path: &Path, track: &crate::data::Track) -> (Option<PerFused<f64>>, usize) {
+pub fn d1_errors(path: &Path, track: &crate::data::Track) -> (Option<PerFused<f64>>, usize) {
     let Ok(mut t) = Table::read(path, None, &[]) else {
         return (None, 0);
     };
