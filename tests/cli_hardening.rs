@@ -477,6 +477,33 @@ fn cases() -> Vec<Case> {
             1,
             &["fleet", "input"],
         ),
+        // --bank given more than once: one bank per vehicle type
+        case(
+            "nightly --bank twice for one vehicle type",
+            &["nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "model.json", "--out", "nights"],
+            1,
+            &["model.json", "vehicle type `e2` already has a bank"],
+        ),
+        case(
+            "nightly --bank twice, the second missing",
+            &["nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "nobank", "--out", "nights"],
+            1,
+            &["nobank"],
+        ),
+        prep(
+            case(
+                "nightly --bank twice, one model naming no vehicle type",
+                &["nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "notype.json", "--out", "nights"],
+                1,
+                &["notype.json", "no vehicle type"],
+            ),
+            |d| {
+                let mut m: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(d.join("model.json")).unwrap()).unwrap();
+                m.as_object_mut().unwrap().remove("vehicle_type");
+                std::fs::write(d.join("notype.json"), m.to_string()).unwrap();
+            },
+        ),
         prep(
             case(
                 "scenario run id with a path",

@@ -114,7 +114,8 @@ pub(super) fn estimate_chunk(
             .zip(by_model)
             .map(|(pr, results)| {
                 let bank = banks.get(pr.bank);
-                blend_run(root, pr, results, bank, p)
+                let prefix = banks.model_prefix(pr.bank);
+                blend_run(root, pr, results, bank, &prefix, p)
             })
             .collect()
     });
@@ -130,12 +131,14 @@ pub(super) fn estimate_chunk(
 }
 
 /// One run's model results blended into its [`RunResult`]; a run any of
-/// whose models failed is not used (the last failure is told).
+/// whose models failed is not used (the last failure is told). Model names
+/// are told with `prefix` (`Banks::model_prefix`).
 fn blend_run(
     root: &Path,
     pr: Prep,
     results: BTreeMap<usize, Result<Estimate, IdentError>>,
     bank: &LoadedBank,
+    prefix: &str,
     p: &NightlyParams,
 ) -> Result<RunResult, Failure> {
     let mut e: BTreeMap<usize, Estimate> = BTreeMap::new();
@@ -145,7 +148,7 @@ fn blend_run(
             Ok(x) => {
                 e.insert(m, x);
             }
-            Err(x) => why = Some(format!("model {}: {x}", bank.models[m].0)),
+            Err(x) => why = Some(format!("model {prefix}{}: {x}", bank.models[m].0)),
         }
     }
     let path = rel_path(root, &pr.entry.path);
@@ -155,7 +158,7 @@ fn blend_run(
             reason,
         });
     }
-    combine(pr, &e, bank, p, path.clone()).map_err(|reason| Failure {
+    combine(pr, &e, bank, prefix, p, path.clone()).map_err(|reason| Failure {
         path: path.into(),
         reason,
     })
@@ -251,6 +254,7 @@ fn combine(
     pr: Prep,
     est: &BTreeMap<usize, Estimate>,
     bank: &LoadedBank,
+    prefix: &str,
     p: &NightlyParams,
     path: String,
 ) -> Result<RunResult, String> {
@@ -348,7 +352,7 @@ fn combine(
         }
     }
     let e = &pr.entry;
-    let name = |c: usize| bank.models[c].0.clone();
+    let name = |c: usize| format!("{prefix}{}", bank.models[c].0);
     // the run's models' band accuracies with their shares; none unless every model used has one
     let accuracy: Option<Vec<(f64, BandAccuracy)>> = share
         .iter()

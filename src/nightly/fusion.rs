@@ -614,4 +614,186 @@ mod tests {
             last = err;
         }
     }
+
+    /// Band accuracies of two types: `a` poor in the long half of the D1
+    /// bands and good in the short half, `b` the other way round.
+    fn two_accuracies() -> (BandAccuracy, BandAccuracy) {
+        let bands = crate::uncertainty::bank::d1_bands();
+        let half = bands.len() / 2;
+        let acc = |poor_long: bool| BandAccuracy {
+            wavelength_m: bands.clone(),
+            rms_mm: [(
+                "I_ll".to_string(),
+                (0..bands.len())
+                    .map(|b| if (b < half) == poor_long { 1.0 } else { 0.01 })
+                    .collect(),
+            )]
+            .into(),
+            validated_m: 1000.0,
+        };
+        (acc(true), acc(false))
+    }
+
+    /// The naive DFT of `x` (bins 0..=n/2).
+    fn dft(x: &[f64]) -> Vec<Complex<f64>> {
+        let n = x.len();
+        (0..=n / 2)
+            .map(|j| {
+                x.iter()
+                    .enumerate()
+                    .map(|(i, v)| {
+                        let a = -2.0 * std::f64::consts::PI * (j * i % n) as f64 / n as f64;
+                        Complex::new(v * a.cos(), v * a.sin())
+                    })
+                    .sum()
+            })
+            .collect()
+    }
+
+    /// The real signal of length `n` with the spectrum `s` (bins 0..=n/2).
+    fn idft(s: &[Complex<f64>], n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|i| {
+                let mut v = s[0].re;
+                for (j, c) in s.iter().enumerate().skip(1) {
+                    let a = 2.0 * std::f64::consts::PI * (j * i % n) as f64 / n as f64;
+                    let twin = if 2 * j == n { 1.0 } else { 2.0 };
+                    v += twin * (c.re * a.cos() - c.im * a.sin());
+                }
+                v / n as f64
+            })
+            .collect()
+    }
+
+    #[test]
+    fn band_fusion_recovers_errors_in_disjoint_bands() {
+        let (n, dx) = (2048usize, 0.25);
+        let (acc_a, acc_b) = two_accuracies();
+        let bands = crate::uncertainty::bank::d1_bands();
+        let band_of = |j: usize| {
+            let k = j as f64 / (n as f64 * dx);
+            bands.iter().position(|[l, s]| 1.0 / l <= k && k < 1.0 / s)
+        };
+        // periodic signals on the span: the truth at every bin up to 1/1.5 m,
+        // pass a's error in the long half of D1 (where its model is poor),
+        // pass b's in the short half
+        let mut rng = Rng::new(5);
+        let mut truth = vec![0.0; n];
+        let (mut ea, mut eb) = (vec![0.0; n], vec![0.0; n]);
+        for j in 1..(n as f64 * dx / 1.5) as usize {
+            let wave = |amp: f64, phase: f64| -> Vec<f64> {
+                (0..n)
+                    .map(|i| amp * (2.0 * std::f64::consts::PI * (j * i) as f64 / n as f64 + phase).cos())
+                    .collect()
+            };
+            let t = wave(1.0 / j as f64, 6.28 * rng.uniform());
+            truth.iter_mut().zip(&t).for_each(|(a, b)| *a += b);
+            if let Some(b) = band_of(j) {
+                let e = wave(0.3, 6.28 * rng.uniform());
+                let err = if b < bands.len() / 2 { &mut ea } else { &mut eb };
+                err.iter_mut().zip(&e).for_each(|(a, b)| *a += b);
+            }
+        }
+        let pa = GridProfile {
+            k0: 0,
+            values: vec![truth.iter().zip(&ea).map(|(t, e)| t + e).collect()],
+        };
+        let pb = GridProfile {
+            k0: 0,
+            values: vec![truth.iter().zip(&eb).map(|(t, e)| t + e).collect()],
+        };
+        let refs = [&pa, &pb];
+        let cfg = FusionConfig::default();
+        let (fused, sigma) = fuse(&refs, &cfg);
+        let (sa, sb) = ([(1.0, acc_a.clone())], [(1.0, acc_b.clone())]);
+        let passes = [
+            PassBands {
+                vehicle_type: "a",
+                accuracy: Some(&sa),
+            },
+            PassBands {
+                vehicle_type: "b",
+                accuracy: Some(&sb),
+            },
+        ];
+        let banded = fuse_bands(&refs, &passes, &fused, &sigma, dx, &cfg);
+        // the reference: per bin, the passes' DFTs weighted by 1 / density
+        // inside the bands (one pass per type: no relative sigma), the plain
+        // fused profile's outside
+        let (ya, yb, yf) = (dft(&pa.values[0]), dft(&pb.values[0]), dft(&fused.values[0]));
+        let spec: Vec<Complex<f64>> = (0..=n / 2)
+            .map(|j| {
+                let k = j as f64 / (n as f64 * dx);
+                match (acc_a.density("I_ll", k), acc_b.density("I_ll", k)) {
+                    (Some(da), Some(db)) if j > 0 => (ya[j] / da + yb[j] / db) / (1.0 / da + 1.0 / db),
+                    _ => yf[j],
+                }
+            })
+            .collect();
+        let reference = idft(&spec, n);
+        let inner = 256..n - 256;
+        let rms = |v: &[f64], w: &[f64]| {
+            (inner.clone().map(|i| (v[i] - w[i]).powi(2)).sum::<f64>() / inner.len() as f64).sqrt()
+        };
+        let (err_a, err_b) = (rms(&pa.values[0], &truth), rms(&pb.values[0], &truth));
+        let err_fused = rms(&fused.values[0], &truth);
+        let err_banded = rms(&banded.values[0], &truth);
+        let err_ref = rms(&reference, &truth);
+        // each pass errs by about 1.8 mm, their mean by 1.3 mm; the naive
+        // per-bin mean, on these periodic signals, recovers the truth all but
+        // exactly, and the band fusion within a few percent of a pass's error
+        // (it pads the line instead of taking it as periodic, so each pass's
+        // error leaks a little into the neighbouring bands)
+        assert!(err_a > 1.5 && err_b > 1.5, "passes {err_a} {err_b}");
+        assert!(err_fused > 1.0, "per-pass weights {err_fused}");
+        assert!(err_ref < 0.01, "reference {err_ref}");
+        let scale = err_a.min(err_b);
+        assert!(err_banded < 0.06 * scale, "per band {err_banded}");
+        let agree = rms(&banded.values[0], &reference);
+        assert!(agree < 0.06 * scale, "band fusion against the naive per-bin mean: {agree}");
+        // the standard error falls by what the weights predict, here far below the plain mean's
+        assert!(banded.se[0][1000] < 0.2 * fused.se[0][1000], "se {} {}", banded.se[0][1000], fused.se[0][1000]);
+        assert_eq!(banded.passes, fused.passes);
+    }
+
+    fn same_bits(a: &Fused, b: &Fused) -> bool {
+        let bits = |v: &Vec<Vec<f64>>| -> Vec<Vec<u64>> { v.iter().map(|c| c.iter().map(|x| x.to_bits()).collect()).collect() };
+        a.k0 == b.k0 && a.passes == b.passes && bits(&a.values) == bits(&b.values) && bits(&a.se) == bits(&b.se)
+    }
+
+    #[test]
+    fn one_type_lines_fuse_as_before() {
+        let t = truth(3000);
+        let runs: Vec<GridProfile> = (0..4).map(|s| pass(&t, 0.4, 0.0, 70 + s)).collect();
+        let refs: Vec<&GridProfile> = runs.iter().collect();
+        let cfg = FusionConfig::default();
+        let (plain, plain_sigma) = fuse(&refs, &cfg);
+        let (acc_a, acc_b) = two_accuracies();
+        let (sa, sb) = ([(1.0, acc_a)], [(1.0, acc_b)]);
+        let with = |types: [&'static str; 4], accs: [Option<&'static [(f64, BandAccuracy)]>; 4]| -> Vec<PassBands<'static>> {
+            types
+                .iter()
+                .zip(accs)
+                .map(|(t, a)| PassBands {
+                    vehicle_type: t,
+                    accuracy: a,
+                })
+                .collect()
+        };
+        let (sa, sb): (&'static [(f64, BandAccuracy)], &'static [(f64, BandAccuracy)]) =
+            (Box::leak(Box::new(sa)), Box::leak(Box::new(sb)));
+        // one type, every pass with band accuracies: the plain fusion, bit for bit
+        let (f, sigma, note) = fuse_line(&refs, &with(["e2"; 4], [Some(sa), Some(sb), Some(sa), Some(sb)]), 0.25, &cfg);
+        assert!(same_bits(&f, &plain));
+        assert_eq!(format!("{sigma:?}"), format!("{plain_sigma:?}"));
+        assert_eq!(note, None);
+        // two types, one bank without band accuracies: the plain fusion, said so
+        let (f, _, note) = fuse_line(&refs, &with(["e2", "e2", "m1", "m1"], [Some(sa), Some(sa), None, None]), 0.25, &cfg);
+        assert!(same_bits(&f, &plain));
+        assert!(note.unwrap().contains("per-pass weights"));
+        // two types with band accuracies: fused per band
+        let (f, _, note) = fuse_line(&refs, &with(["e2", "e2", "m1", "m1"], [Some(sa), Some(sa), Some(sb), Some(sb)]), 0.25, &cfg);
+        assert!(!same_bits(&f, &plain));
+        assert!(note.unwrap().contains("per wavelength band"));
+    }
 }

@@ -204,6 +204,17 @@ impl Banks {
             })
     }
 
+    /// What the `i`-th bank's model file names are prefixed with in a
+    /// night's files: nothing with one bank (as before several could be
+    /// given), else `<vehicle type>:`, since banks built alike name their
+    /// model files alike.
+    pub fn model_prefix(&self, i: usize) -> String {
+        match &self.banks[i].1 {
+            Some(t) if self.banks.len() > 1 => format!("{t}:"),
+            _ => String::new(),
+        }
+    }
+
     /// The `i`-th bank.
     pub fn get(&self, i: usize) -> &LoadedBank {
         &self.banks[i].2
