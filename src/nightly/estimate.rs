@@ -115,7 +115,8 @@ pub(super) fn estimate_chunk(
             .map(|(pr, results)| {
                 let bank = banks.get(pr.bank);
                 let prefix = banks.model_prefix(pr.bank);
-                blend_run(root, pr, results, bank, &prefix, p)
+                let vehicle_type = banks.banks[pr.bank].1.clone().unwrap_or_default();
+                blend_run(root, pr, results, (bank, &prefix, vehicle_type), p)
             })
             .collect()
     });
@@ -130,17 +131,21 @@ pub(super) fn estimate_chunk(
     (runs, failed)
 }
 
+/// The bank serving a run: the bank, what its model names are told with
+/// (`Banks::model_prefix`) and the vehicle type of its models (empty when
+/// they name none).
+type RunBank<'a> = (&'a LoadedBank, &'a str, String);
+
 /// One run's model results blended into its [`RunResult`]; a run any of
-/// whose models failed is not used (the last failure is told). Model names
-/// are told with `prefix` (`Banks::model_prefix`).
+/// whose models failed is not used (the last failure is told).
 fn blend_run(
     root: &Path,
     pr: Prep,
     results: BTreeMap<usize, Result<Estimate, IdentError>>,
-    bank: &LoadedBank,
-    prefix: &str,
+    run_bank: RunBank,
     p: &NightlyParams,
 ) -> Result<RunResult, Failure> {
+    let (bank, prefix, _) = run_bank;
     let mut e: BTreeMap<usize, Estimate> = BTreeMap::new();
     let mut why = None;
     for (m, r) in results {
@@ -158,7 +163,7 @@ fn blend_run(
             reason,
         });
     }
-    combine(pr, &e, bank, prefix, p, path.clone()).map_err(|reason| Failure {
+    combine(pr, &e, run_bank, p, path.clone()).map_err(|reason| Failure {
         path: path.into(),
         reason,
     })
@@ -253,11 +258,11 @@ pub(super) fn median(v: &mut [f64]) -> f64 {
 fn combine(
     pr: Prep,
     est: &BTreeMap<usize, Estimate>,
-    bank: &LoadedBank,
-    prefix: &str,
+    run_bank: RunBank,
     p: &NightlyParams,
     path: String,
 ) -> Result<RunResult, String> {
+    let (bank, prefix, vehicle_type) = run_bank;
     let first = est.values().next().ok_or("no estimate")?;
     let n = first.t.len();
     if est.values().any(|e| e.t.len() != n) {
@@ -376,7 +381,7 @@ fn combine(
             .map(|(c, s)| (name(c), s / used.max(1) as f64))
             .collect(),
         not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
-        vehicle_type: pr.rec.meta.vehicle_type.clone(),
+        vehicle_type,
         band_accuracy: accuracy.filter(|a| !a.is_empty()),
         pos,
         values: values.into_array().into(),

@@ -213,7 +213,9 @@ pub struct RunResult {
     /// Model file -> samples masked because that model's estimate was not
     /// finite there (warm-up, or a model that diverges).
     pub not_finite: BTreeMap<String, usize>,
-    /// The recording's vehicle type (its bank's, with several banks).
+    /// The vehicle type of the bank that estimated the run (empty when its
+    /// models name none). With one bank every run has the same, whatever
+    /// its recording says, so a night with one bank is fused as before.
     pub vehicle_type: String,
     /// The band accuracies of the run's models, each with its mean weight
     /// over the run; None when one of them has none (`fusion::fuse_bands`).

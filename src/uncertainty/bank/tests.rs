@@ -202,3 +202,90 @@ fn bank_json_round_trips_and_is_validated() {
     }
     assert!(matches!(Bank::from_json_str("{"), Err(BankError::Json(_))));
 }
+
+/// A band accuracy of `rms` mm in every D1 band, for I_ll.
+fn flat_accuracy(rms: f64) -> BandAccuracy {
+    let bands = d1_bands();
+    BandAccuracy {
+        rms_mm: [("I_ll".to_string(), vec![rms; bands.len()])].into(),
+        wavelength_m: bands,
+        validated_m: 2000.0,
+    }
+}
+
+#[test]
+fn banks_load_with_and_without_band_accuracy() {
+    // a bank.json written before band accuracies existed
+    let old = r#"{"kind": "grid", "cells": [{"model": "a.json", "mass_kg": [0, 1e6], "speed_mps": [0, 100],
+        "nominal_mass_kg": 52000, "nominal_speed_mps": 20}]}"#;
+    let bank = Bank::from_json_str(old).unwrap();
+    assert_eq!(bank.cells[0].band_accuracy, None);
+    // and written again without the key, as older readers expect
+    assert!(!serde_json::to_string(&bank).unwrap().contains("band_accuracy"));
+    let mut with = bank.clone();
+    with.cells[0].band_accuracy = Some(flat_accuracy(0.2));
+    let text = serde_json::to_string(&with).unwrap();
+    assert!(text.contains("band_accuracy"));
+    assert_eq!(Bank::from_json_str(&text).unwrap(), with);
+    // refused: values that could not weight a fusion, each naming the cell
+    let bad = |edit: fn(&mut BandAccuracy), says: &str| {
+        let mut b = with.clone();
+        edit(b.cells[0].band_accuracy.as_mut().unwrap());
+        let e = Bank::from_json_str(&serde_json::to_string(&b).unwrap()).unwrap_err();
+        assert!(
+            matches!(&e, BankError::InvalidCell { model, why } if model == "a.json" && why.contains(says)),
+            "{says}: {e}"
+        );
+    };
+    bad(|a| a.rms_mm.get_mut("I_ll").unwrap()[3] = 0.0, "positive");
+    bad(|a| a.rms_mm.get_mut("I_ll").unwrap()[3] = -0.1, "positive");
+    bad(|a| a.rms_mm.get_mut("I_ll").unwrap().truncate(31), "31 values for 32 bands");
+    bad(|a| a.wavelength_m[2] = [3.0, 25.0], "not a [long, short]");
+    bad(|a| a.wavelength_m.swap(1, 2), "overlaps");
+    bad(|a| a.wavelength_m.clear(), "no bands");
+    bad(|a| a.validated_m = 0.0, "validated_m");
+}
+
+#[test]
+fn d1_bands_tile_d1_evenly_in_wavenumber() {
+    let b = d1_bands();
+    assert_eq!(b.len(), D1_BANDS);
+    assert!((b[0][0] - 25.0).abs() < 1e-9 && (b[D1_BANDS - 1][1] - 3.0).abs() < 1e-9);
+    let width = 1.0 / b[0][1] - 1.0 / b[0][0];
+    for w in b.windows(2) {
+        assert!((w[0][1] - w[1][0]).abs() < 1e-12, "contiguous");
+        assert!((1.0 / w[1][1] - 1.0 / w[1][0] - width).abs() < 1e-12, "equal widths");
+    }
+    // density: the band's variance over its width, none outside
+    let a = flat_accuracy(0.3);
+    assert!((a.density("I_ll", 0.1).unwrap() - 0.09 / width).abs() < 1e-12);
+    assert_eq!(a.density("I_ll", 1.0 / 30.0), None);
+    assert_eq!(a.density("I_e", 0.1), None);
+}
+
+#[test]
+fn band_rms_finds_a_sinusoid_in_its_band() {
+    // amplitude 2 mm at 10 m plus 0.5 mm at 4 m (RMS 1.414 and 0.354 mm),
+    // and a long wave at 60 m (outside D1) that must not leak in
+    let dx = 0.25;
+    let n = 8000;
+    let x: Vec<f64> = (0..n)
+        .map(|i| {
+            let s = i as f64 * dx;
+            let w = |l: f64, a: f64| a * (2.0 * std::f64::consts::PI * s / l).sin();
+            w(10.0, 2.0) + w(4.0, 0.5) + w(60.0, 5.0)
+        })
+        .collect();
+    let bands = d1_bands();
+    let rms = band_rms(&x, dx, &bands);
+    let of = |l: f64| bands.iter().position(|[a, b]| 1.0 / a <= 1.0 / l && 1.0 / l < 1.0 / b).unwrap();
+    let (b10, b4) = (of(10.0), of(4.0));
+    // a Hann window spreads a line over three bins, all inside the band here
+    assert!((rms[b10] - 2.0 / 2f64.sqrt()).abs() < 0.03, "10 m: {}", rms[b10]);
+    assert!((rms[b4] - 0.5 / 2f64.sqrt()).abs() < 0.01, "4 m: {}", rms[b4]);
+    for (b, r) in rms.iter().enumerate() {
+        if b != b10 && b != b4 {
+            assert!(*r < 0.02, "band {b}: {r}");
+        }
+    }
+}
