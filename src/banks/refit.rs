@@ -418,6 +418,7 @@ pub fn refit(
     // Too little excitation: fewer than ten rows per parameter.
     let needed = 10 * params;
     let mut new_models = Vec::new();
+    let mut band_accuracies: Vec<(usize, Option<crate::uncertainty::bank::BandAccuracy>)> = Vec::new();
     let mut cells = Vec::new();
     for (c, (sums, old)) in sums.iter().zip(&lb.models).enumerate() {
         let name = lb.bank.cells[c].model.clone();
@@ -487,6 +488,13 @@ pub fn refit(
                 (_, Err(why)) => (Verdict::NotScored(format!("refitted model: {why}")), None),
             }
         };
+        // A replaced model's band accuracy is measured again on its held-out
+        // runs (the old one described the old model); without them, or
+        // where they are too short to score bands, the cell has none.
+        if verdict.replaces() {
+            let acc = super::build::band_accuracy(&m, &mine, None, backend).ok();
+            band_accuracies.push((c, acc));
+        }
         new_models.push(verdict.replaces().then_some(m));
         cells.push(CellOutcome::new(name, g.rows, mine.len(), verdict, scores));
     }
@@ -511,7 +519,11 @@ pub fn refit(
                     }
                 }
             }
-            let mut json = serde_json::to_value(&lb.bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
+            let mut bank = lb.bank.clone();
+            for (c, acc) in &band_accuracies {
+                bank.cells[*c].band_accuracy = acc.clone();
+            }
+            let mut json = serde_json::to_value(&bank).map_err(|e| RefitError::Invalid(e.to_string()))?;
             json["provenance"] = serde_json::json!({
                 "refit_from": bank_dir.display().to_string(),
                 "fleet": fleet.display().to_string(),
