@@ -102,7 +102,10 @@ fn main() -> Result<()> {
     for (t, prefix) in TYPES {
         let mut singles = Vec::new();
         for f in of(prefix, 10) {
-            let name = format!("single-{}", f.parent().and_then(Path::file_name).unwrap().to_string_lossy());
+            let name = format!(
+                "single-{}",
+                f.parent().and_then(Path::file_name).unwrap().to_string_lossy()
+            );
             singles.push(night(&name, &[f], &banks)?);
         }
         let mut type_best = singles[0];
@@ -123,7 +126,10 @@ fn main() -> Result<()> {
     }
     row("best single pass (any type, per channel)", &best);
     for (t, prefix) in TYPES {
-        row(&format!("10 {t} passes fused"), &night(&format!("ten-{t}"), &of(prefix, 10), &banks)?);
+        row(
+            &format!("10 {t} passes fused"),
+            &night(&format!("ten-{t}"), &of(prefix, 10), &banks)?,
+        );
     }
     // ten passes of three types: 4 + 3 + 3
     let mut mixed10 = of("E2", 4);
@@ -131,10 +137,19 @@ fn main() -> Result<()> {
     mixed10.extend(of("M1", 3));
     let mixed30: Vec<PathBuf> = passes.iter().map(|(_, p)| p.clone()).collect();
     let m10 = night("mixed10", &mixed10, &banks)?;
-    row("10 mixed passes (4+3+3), per-pass weights", &night("mixed10-plain", &mixed10, &plain)?);
+    row(
+        "10 mixed passes (4+3+3), per-pass weights",
+        &night("mixed10-plain", &mixed10, &plain)?,
+    );
     row("10 mixed passes (4+3+3), per-band weights", &m10);
-    row("30 mixed passes (10+10+10), per-pass weights", &night("mixed30-plain", &mixed30, &plain)?);
-    row("30 mixed passes (10+10+10), per-band weights", &night("mixed30", &mixed30, &banks)?);
+    row(
+        "30 mixed passes (10+10+10), per-pass weights",
+        &night("mixed30-plain", &mixed30, &plain)?,
+    );
+    row(
+        "30 mixed passes (10+10+10), per-band weights",
+        &night("mixed30", &mixed30, &banks)?,
+    );
     // The lateral channel is the left rail's: half the gauge variation is in
     // it, and a car body, riding on the track's centre line, does not see it.
     let half_gauge: Vec<f64> = truth
@@ -163,7 +178,11 @@ fn list_passes(fleet: &Path) -> Result<Vec<(String, PathBuf)>> {
     let mut out = Vec::new();
     for v in std::fs::read_dir(&night)? {
         let v = v?.path();
-        let Some(id) = v.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("vehicle=")) else {
+        let Some(id) = v
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_prefix("vehicle="))
+        else {
             continue;
         };
         for f in std::fs::read_dir(&v)? {

@@ -480,20 +480,42 @@ fn cases() -> Vec<Case> {
         // --bank given more than once: one bank per vehicle type
         case(
             "nightly --bank twice for one vehicle type",
-            &["nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "model.json", "--out", "nights"],
+            &[
+                "nightly",
+                "--fleet",
+                "fleet",
+                "--bank",
+                "bank",
+                "--bank",
+                "model.json",
+                "--out",
+                "nights",
+            ],
             1,
             &["model.json", "vehicle type `e2` already has a bank"],
         ),
         case(
             "nightly --bank twice, the second missing",
-            &["nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "nobank", "--out", "nights"],
+            &[
+                "nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "nobank", "--out", "nights",
+            ],
             1,
             &["nobank"],
         ),
         prep(
             case(
                 "nightly --bank twice, one model naming no vehicle type",
-                &["nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "notype.json", "--out", "nights"],
+                &[
+                    "nightly",
+                    "--fleet",
+                    "fleet",
+                    "--bank",
+                    "bank",
+                    "--bank",
+                    "notype.json",
+                    "--out",
+                    "nights",
+                ],
                 1,
                 &["notype.json", "no vehicle type"],
             ),

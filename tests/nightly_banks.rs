@@ -63,7 +63,11 @@ fn bank(dir: &Path, preset: &str, rms_mm: Vec<f64>) {
         ..FitConfig::default()
     };
     let model = fit(&[("cal".into(), cal)], &cfg, &CpuBackend).unwrap();
-    assert_eq!(model.vehicle_type.as_deref(), Some(preset), "a model knows its vehicle type");
+    assert_eq!(
+        model.vehicle_type.as_deref(),
+        Some(preset),
+        "a model knows its vehicle type"
+    );
     std::fs::create_dir_all(dir).unwrap();
     model.save(&dir.join("model.json")).unwrap();
     let text = r#"{"kind": "grid", "cells": [{"model": "model.json", "mass_kg": [20000, 80000],
@@ -71,7 +75,10 @@ fn bank(dir: &Path, preset: &str, rms_mm: Vec<f64>) {
     let mut b = Bank::from_json_str(text).unwrap();
     b.cells[0].band_accuracy = Some(BandAccuracy {
         wavelength_m: d1_bands(),
-        rms_mm: ["I_ll", "I_vl", "I_e"].iter().map(|o| (o.to_string(), rms_mm.clone())).collect(),
+        rms_mm: ["I_ll", "I_vl", "I_e"]
+            .iter()
+            .map(|o| (o.to_string(), rms_mm.clone()))
+            .collect(),
         validated_m: 1300.0,
     });
     std::fs::write(dir.join("bank.json"), serde_json::to_string_pretty(&b).unwrap()).unwrap();
@@ -101,9 +108,17 @@ fn build() -> Fleet {
     // e2 poor in the long half of D1, manchester1 in the short half
     let half = d1_bands().len() / 2;
     let e2 = root.join("bank-e2");
-    bank(&e2, "e2", (0..2 * half).map(|b| if b < half { 1.0 } else { 0.1 }).collect());
+    bank(
+        &e2,
+        "e2",
+        (0..2 * half).map(|b| if b < half { 1.0 } else { 0.1 }).collect(),
+    );
     let m1 = root.join("bank-m1");
-    bank(&m1, "manchester1", (0..2 * half).map(|b| if b < half { 0.1 } else { 1.0 }).collect());
+    bank(
+        &m1,
+        "manchester1",
+        (0..2 * half).map(|b| if b < half { 0.1 } else { 1.0 }).collect(),
+    );
     Fleet {
         _dir: dir,
         root,
@@ -179,7 +194,16 @@ fn runs_go_to_the_bank_of_their_vehicle_type() {
 
     // the banks in the other order: the same night, the same bytes
     run_nightly_banks(&config(&f, &f.m1, "swapped"), &[f.e2.clone()], &CpuBackend, &NoProgress).unwrap();
-    let est = |out: &str| std::fs::read(f.root.join(out).join(NIGHT).join("estimates").join(format!("{LINE}.parquet"))).unwrap();
+    let est = |out: &str| {
+        std::fs::read(
+            f.root
+                .join(out)
+                .join(NIGHT)
+                .join("estimates")
+                .join(format!("{LINE}.parquet")),
+        )
+        .unwrap()
+    };
     assert_eq!(est("two"), est("swapped"));
 
     // one bank serves every run, whatever its type, and is fused per pass as before
@@ -193,9 +217,17 @@ fn runs_go_to_the_bank_of_their_vehicle_type() {
     assert_eq!(est("one"), est("one-b"));
 
     // the same type twice is refused before any work, naming the second bank
-    let e = run_nightly_banks(&config(&f, &f.e2, "dup"), &[f.e2.join("model.json")], &CpuBackend, &NoProgress)
-        .unwrap_err();
-    assert!(matches!(&e, NightlyError::Bank { path, .. } if path.ends_with("model.json")), "{e}");
+    let e = run_nightly_banks(
+        &config(&f, &f.e2, "dup"),
+        &[f.e2.join("model.json")],
+        &CpuBackend,
+        &NoProgress,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&e, NightlyError::Bank { path, .. } if path.ends_with("model.json")),
+        "{e}"
+    );
     assert!(e.to_string().contains("vehicle type `e2` already has a bank"), "{e}");
     assert!(!f.root.join("dup").exists());
 }

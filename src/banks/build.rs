@@ -16,7 +16,7 @@ use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
 use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, Output, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
-use crate::uncertainty::bank::{band_rms, d1_bands, select_cells, AxisCell, Bank, BandAccuracy};
+use crate::uncertainty::bank::{band_rms, d1_bands, select_cells, AxisCell, BandAccuracy, Bank};
 use crate::uncertainty::report::{analyse, UncertaintyReport};
 use crate::uncertainty::thesis_standards_mm;
 use crate::vehicle::preset;
@@ -475,7 +475,9 @@ pub(crate) fn band_accuracy(
                 .map(|k| crate::data::resample::interp(x, &e, x[0] + k as f64 * BAND_GRID_M))
                 .collect();
             let rms = band_rms(&grid, BAND_GRID_M, &bands);
-            let acc = var.entry(out.symbol().to_string()).or_insert_with(|| vec![0.0; bands.len()]);
+            let acc = var
+                .entry(out.symbol().to_string())
+                .or_insert_with(|| vec![0.0; bands.len()]);
             for (v, r) in acc.iter_mut().zip(&rms) {
                 *v += r * r * length;
             }
@@ -691,8 +693,13 @@ pub fn build_bank(
         .par_iter()
         .map(|&(i, j)| -> Result<BandAccuracy, BuildError> {
             let rec = simulate_at(&vtrack, spec.masses_kg[i], spec.speeds_mps[j])?;
-            band_accuracy(&models[&(i, j)], &[(rec.meta.run_id.clone(), rec)], Some(FIT_FROM_M), backend)
-                .map_err(|why| BuildError::Invalid(format!("band accuracy of {}: {why}", name(i, j))))
+            band_accuracy(
+                &models[&(i, j)],
+                &[(rec.meta.run_id.clone(), rec)],
+                Some(FIT_FROM_M),
+                backend,
+            )
+            .map_err(|why| BuildError::Invalid(format!("band accuracy of {}: {why}", name(i, j))))
         })
         .collect::<Result<_, _>>()?;
     // `from_axes` lists the cells mass-major, as `keys`

@@ -89,7 +89,8 @@ pub(super) fn estimate_chunk(
     }
     let items: Vec<(&str, &Recording)> = good.iter().map(|g| (g.entry.run_id.as_str(), &g.rec)).collect();
     // one bank at a time, each over the runs it serves
-    let mut by_model: Vec<BTreeMap<usize, Result<Estimate, IdentError>>> = good.iter().map(|_| BTreeMap::new()).collect();
+    let mut by_model: Vec<BTreeMap<usize, Result<Estimate, IdentError>>> =
+        good.iter().map(|_| BTreeMap::new()).collect();
     times.time("estimate", || {
         for b in 0..banks.banks.len() {
             let mine: Vec<usize> = (0..good.len()).filter(|&i| good[i].bank == b).collect();

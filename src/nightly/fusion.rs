@@ -475,12 +475,7 @@ pub fn fuse_bands(
             if inside[j] {
                 let total: f64 = weights.iter().map(|w| w[j]).sum();
                 var_band += 1.0 / total;
-                var_time += weights
-                    .iter()
-                    .zip(&w_time)
-                    .map(|(w, v)| v * v / w[j])
-                    .sum::<f64>()
-                    / (sum_time * sum_time);
+                var_time += weights.iter().zip(&w_time).map(|(w, v)| v * v / w[j]).sum::<f64>() / (sum_time * sum_time);
             }
         }
         for (p, prof) in profiles.iter().enumerate() {
@@ -501,7 +496,11 @@ pub fn fuse_bands(
             }
         }
         for j in 0..bins {
-            spec[j] = if inside[j] { num[j] / den[j] } else { Complex::new(0.0, 0.0) };
+            spec[j] = if inside[j] {
+                num[j] / den[j]
+            } else {
+                Complex::new(0.0, 0.0)
+            };
         }
         // a real signal's first and (even length) last bins are real
         spec[0].im = 0.0;
@@ -509,7 +508,11 @@ pub fn fuse_bands(
         if inverse.process(&mut spec, &mut buf).is_err() {
             return fused.clone();
         }
-        let ratio = if var_time > 0.0 { (var_band / var_time).sqrt() } else { 1.0 };
+        let ratio = if var_time > 0.0 {
+            (var_band / var_time).sqrt()
+        } else {
+            1.0
+        };
         for i in 0..n {
             let f = fused.values[c][i];
             if f.is_finite() {
@@ -750,14 +753,24 @@ mod tests {
         let scale = err_a.min(err_b);
         assert!(err_banded < 0.06 * scale, "per band {err_banded}");
         let agree = rms(&banded.values[0], &reference);
-        assert!(agree < 0.06 * scale, "band fusion against the naive per-bin mean: {agree}");
+        assert!(
+            agree < 0.06 * scale,
+            "band fusion against the naive per-bin mean: {agree}"
+        );
         // the standard error falls by what the weights predict, here far below the plain mean's
-        assert!(banded.se[0][1000] < 0.2 * fused.se[0][1000], "se {} {}", banded.se[0][1000], fused.se[0][1000]);
+        assert!(
+            banded.se[0][1000] < 0.2 * fused.se[0][1000],
+            "se {} {}",
+            banded.se[0][1000],
+            fused.se[0][1000]
+        );
         assert_eq!(banded.passes, fused.passes);
     }
 
     fn same_bits(a: &Fused, b: &Fused) -> bool {
-        let bits = |v: &Vec<Vec<f64>>| -> Vec<Vec<u64>> { v.iter().map(|c| c.iter().map(|x| x.to_bits()).collect()).collect() };
+        let bits = |v: &Vec<Vec<f64>>| -> Vec<Vec<u64>> {
+            v.iter().map(|c| c.iter().map(|x| x.to_bits()).collect()).collect()
+        };
         a.k0 == b.k0 && a.passes == b.passes && bits(&a.values) == bits(&b.values) && bits(&a.se) == bits(&b.se)
     }
 
@@ -770,29 +783,45 @@ mod tests {
         let (plain, plain_sigma) = fuse(&refs, &cfg);
         let (acc_a, acc_b) = two_accuracies();
         let (sa, sb) = ([(1.0, acc_a)], [(1.0, acc_b)]);
-        let with = |types: [&'static str; 4], accs: [Option<&'static [(f64, BandAccuracy)]>; 4]| -> Vec<PassBands<'static>> {
-            types
-                .iter()
-                .zip(accs)
-                .map(|(t, a)| PassBands {
-                    vehicle_type: t,
-                    accuracy: a,
-                })
-                .collect()
-        };
+        let with =
+            |types: [&'static str; 4], accs: [Option<&'static [(f64, BandAccuracy)]>; 4]| -> Vec<PassBands<'static>> {
+                types
+                    .iter()
+                    .zip(accs)
+                    .map(|(t, a)| PassBands {
+                        vehicle_type: t,
+                        accuracy: a,
+                    })
+                    .collect()
+            };
         let (sa, sb): (&'static [(f64, BandAccuracy)], &'static [(f64, BandAccuracy)]) =
             (Box::leak(Box::new(sa)), Box::leak(Box::new(sb)));
         // one type, every pass with band accuracies: the plain fusion, bit for bit
-        let (f, sigma, note) = fuse_line(&refs, &with(["e2"; 4], [Some(sa), Some(sb), Some(sa), Some(sb)]), 0.25, &cfg);
+        let (f, sigma, note) = fuse_line(
+            &refs,
+            &with(["e2"; 4], [Some(sa), Some(sb), Some(sa), Some(sb)]),
+            0.25,
+            &cfg,
+        );
         assert!(same_bits(&f, &plain));
         assert_eq!(format!("{sigma:?}"), format!("{plain_sigma:?}"));
         assert_eq!(note, None);
         // two types, one bank without band accuracies: the plain fusion, said so
-        let (f, _, note) = fuse_line(&refs, &with(["e2", "e2", "m1", "m1"], [Some(sa), Some(sa), None, None]), 0.25, &cfg);
+        let (f, _, note) = fuse_line(
+            &refs,
+            &with(["e2", "e2", "m1", "m1"], [Some(sa), Some(sa), None, None]),
+            0.25,
+            &cfg,
+        );
         assert!(same_bits(&f, &plain));
         assert!(note.unwrap().contains("per-pass weights"));
         // two types with band accuracies: fused per band
-        let (f, _, note) = fuse_line(&refs, &with(["e2", "e2", "m1", "m1"], [Some(sa), Some(sa), Some(sb), Some(sb)]), 0.25, &cfg);
+        let (f, _, note) = fuse_line(
+            &refs,
+            &with(["e2", "e2", "m1", "m1"], [Some(sa), Some(sa), Some(sb), Some(sb)]),
+            0.25,
+            &cfg,
+        );
         assert!(!same_bits(&f, &plain));
         assert!(note.unwrap().contains("per wavelength band"));
     }

@@ -258,7 +258,10 @@ impl BandAccuracy {
             }
         }
         if !(self.validated_m.is_finite() && self.validated_m > 0.0) {
-            return Err(format!("band_accuracy validated_m {}: must be positive", self.validated_m));
+            return Err(format!(
+                "band_accuracy validated_m {}: must be positive",
+                self.validated_m
+            ));
         }
         Ok(())
     }
@@ -293,7 +296,10 @@ pub fn band_rms(err: &[f64], dx_m: f64, bands: &[[f64; 2]]) -> Vec<f64> {
         let k = j as f64 / (n as f64 * dx_m);
         // the bins above zero stand for their negative twins too, but Nyquist's has none
         let twin = if 2 * j == n { 1.0 } else { 2.0 };
-        if let Some(b) = bands.iter().position(|[long, short]| 1.0 / long <= k && k < 1.0 / short) {
+        if let Some(b) = bands
+            .iter()
+            .position(|[long, short]| 1.0 / long <= k && k < 1.0 / short)
+        {
             var[b] += twin * c.norm_sqr() / (n as f64 * n as f64);
         }
     }

@@ -239,7 +239,10 @@ fn banks_load_with_and_without_band_accuracy() {
     };
     bad(|a| a.rms_mm.get_mut("I_ll").unwrap()[3] = 0.0, "positive");
     bad(|a| a.rms_mm.get_mut("I_ll").unwrap()[3] = -0.1, "positive");
-    bad(|a| a.rms_mm.get_mut("I_ll").unwrap().truncate(31), "31 values for 32 bands");
+    bad(
+        |a| a.rms_mm.get_mut("I_ll").unwrap().truncate(31),
+        "31 values for 32 bands",
+    );
     bad(|a| a.wavelength_m[2] = [3.0, 25.0], "not a [long, short]");
     bad(|a| a.wavelength_m.swap(1, 2), "overlaps");
     bad(|a| a.wavelength_m.clear(), "no bands");
@@ -278,7 +281,12 @@ fn band_rms_finds_a_sinusoid_in_its_band() {
         .collect();
     let bands = d1_bands();
     let rms = band_rms(&x, dx, &bands);
-    let of = |l: f64| bands.iter().position(|[a, b]| 1.0 / a <= 1.0 / l && 1.0 / l < 1.0 / b).unwrap();
+    let of = |l: f64| {
+        bands
+            .iter()
+            .position(|[a, b]| 1.0 / a <= 1.0 / l && 1.0 / l < 1.0 / b)
+            .unwrap()
+    };
     let (b10, b4) = (of(10.0), of(4.0));
     // a Hann window spreads a line over three bins, all inside the band here
     assert!((rms[b10] - 2.0 / 2f64.sqrt()).abs() < 0.03, "10 m: {}", rms[b10]);
