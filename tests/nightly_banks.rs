@@ -159,6 +159,7 @@ fn runs_used(s: &serde_json::Value) -> Vec<(String, Vec<String>)> {
     v
 }
 
+/// The summary as text: the lines' notes are in it.
 fn notes(s: &serde_json::Value) -> String {
     s.to_string()
 }
@@ -167,7 +168,13 @@ fn notes(s: &serde_json::Value) -> String {
 fn runs_go_to_the_bank_of_their_vehicle_type() {
     let f = build();
     // two banks: e2 and manchester1; the crh380a run has none
-    let briefs = run_nightly_banks(&config(&f, &f.e2, "two"), &[f.m1.clone()], &CpuBackend, &NoProgress).unwrap();
+    let briefs = run_nightly_banks(
+        &config(&f, &f.e2, "two"),
+        std::slice::from_ref(&f.m1),
+        &CpuBackend,
+        &NoProgress,
+    )
+    .unwrap();
     assert_eq!(briefs[0].runs_used, 3);
     assert_eq!(briefs[0].failures.len(), 1, "{:?}", briefs[0].failures);
     let fail = &briefs[0].failures[0];
@@ -193,7 +200,13 @@ fn runs_go_to_the_bank_of_their_vehicle_type() {
     );
 
     // the banks in the other order: the same night, the same bytes
-    run_nightly_banks(&config(&f, &f.m1, "swapped"), &[f.e2.clone()], &CpuBackend, &NoProgress).unwrap();
+    run_nightly_banks(
+        &config(&f, &f.m1, "swapped"),
+        std::slice::from_ref(&f.e2),
+        &CpuBackend,
+        &NoProgress,
+    )
+    .unwrap();
     let est = |out: &str| {
         std::fs::read(
             f.root

@@ -462,7 +462,7 @@ pub(crate) fn band_accuracy(
             }
             let (a, b) = best;
             let length = if b > a + 1 { s.x_m[b - 1] - s.x_m[a] } else { 0.0 };
-            if !(length >= BAND_MIN_M) {
+            if length < BAND_MIN_M {
                 return Err(format!(
                     "{}: {length:.0} m with a finite estimate, need {BAND_MIN_M} m to score bands",
                     rec.0

@@ -513,10 +513,10 @@ pub fn fuse_bands(
         } else {
             1.0
         };
-        for i in 0..n {
+        for (i, b) in buf.iter().enumerate().take(n) {
             let f = fused.values[c][i];
             if f.is_finite() {
-                out.values[c][i] = f + buf[i] / len as f64;
+                out.values[c][i] = f + b / len as f64;
                 out.se[c][i] = fused.se[c][i] * ratio;
             }
         }
@@ -689,10 +689,10 @@ mod tests {
                     .map(|i| amp * (2.0 * std::f64::consts::PI * (j * i) as f64 / n as f64 + phase).cos())
                     .collect()
             };
-            let t = wave(1.0 / j as f64, 6.28 * rng.uniform());
+            let t = wave(1.0 / j as f64, std::f64::consts::TAU * rng.uniform());
             truth.iter_mut().zip(&t).for_each(|(a, b)| *a += b);
             if let Some(b) = band_of(j) {
-                let e = wave(0.3, 6.28 * rng.uniform());
+                let e = wave(0.3, std::f64::consts::TAU * rng.uniform());
                 let err = if b < bands.len() / 2 { &mut ea } else { &mut eb };
                 err.iter_mut().zip(&e).for_each(|(a, b)| *a += b);
             }
@@ -767,6 +767,20 @@ mod tests {
         assert_eq!(banded.passes, fused.passes);
     }
 
+    /// A pass's models' band accuracies with their shares.
+    type Shares = [(f64, BandAccuracy)];
+
+    fn with<'a>(types: [&'a str; 4], accs: [Option<&'a Shares>; 4]) -> Vec<PassBands<'a>> {
+        types
+            .iter()
+            .zip(accs)
+            .map(|(t, a)| PassBands {
+                vehicle_type: t,
+                accuracy: a,
+            })
+            .collect()
+    }
+
     fn same_bits(a: &Fused, b: &Fused) -> bool {
         let bits = |v: &Vec<Vec<f64>>| -> Vec<Vec<u64>> {
             v.iter().map(|c| c.iter().map(|x| x.to_bits()).collect()).collect()
@@ -783,19 +797,7 @@ mod tests {
         let (plain, plain_sigma) = fuse(&refs, &cfg);
         let (acc_a, acc_b) = two_accuracies();
         let (sa, sb) = ([(1.0, acc_a)], [(1.0, acc_b)]);
-        let with =
-            |types: [&'static str; 4], accs: [Option<&'static [(f64, BandAccuracy)]>; 4]| -> Vec<PassBands<'static>> {
-                types
-                    .iter()
-                    .zip(accs)
-                    .map(|(t, a)| PassBands {
-                        vehicle_type: t,
-                        accuracy: a,
-                    })
-                    .collect()
-            };
-        let (sa, sb): (&'static [(f64, BandAccuracy)], &'static [(f64, BandAccuracy)]) =
-            (Box::leak(Box::new(sa)), Box::leak(Box::new(sb)));
+        let (sa, sb): (&Shares, &Shares) = (&sa, &sb);
         // one type, every pass with band accuracies: the plain fusion, bit for bit
         let (f, sigma, note) = fuse_line(
             &refs,
