@@ -349,8 +349,11 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
         std::fs::remove_dir_all(&out).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
         jobs.push(job?);
         // the peer right after, on the same warm files
-        let read = super::peers::python_json(PYARROW_READ, &[dir.as_os_str().to_owned()])
-            .and_then(|v| v["s"].as_f64().ok_or_else(|| "no time in the pyarrow peer's output".to_string()));
+        let read = super::peers::python_json(PYARROW_READ, &[dir.as_os_str().to_owned()]).and_then(|v| {
+            v["s"]
+                .as_f64()
+                .ok_or_else(|| "no time in the pyarrow peer's output".to_string())
+        });
         match read {
             Ok(s) => reads.push(s),
             Err(e) => read_error = Some(e),
