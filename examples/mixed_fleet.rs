@@ -31,7 +31,7 @@ fn main() -> Result<()> {
     let work = PathBuf::from(std::env::args().nth(1).unwrap_or_else(|| "target/mixed-fleet".into()));
     let scenarios = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios");
     let backend = open(DeviceRequest::Cpu)?;
-    std::fs::create_dir_all(&work)?;
+    claim_work_folder(&work)?;
     let fleet = work.join("fleet");
     if !fleet.join("_complete").exists() {
         eprintln!("simulating {}", scenarios.join("mixed.toml").display());
@@ -194,6 +194,28 @@ fn list_passes(fleet: &Path) -> Result<Vec<(String, PathBuf)>> {
     }
     out.sort();
     Ok(out)
+}
+
+/// Marks `work` as this example's own folder, or refuses it: the example
+/// removes and remakes folders inside it, so a folder that is not empty and
+/// was not made by it (no marker file) is left untouched.
+fn claim_work_folder(work: &Path) -> Result<()> {
+    let marker = work.join("_mixed_fleet_work");
+    let empty = std::fs::read_dir(work).map_or(true, |mut d| d.next().is_none());
+    if work.exists() && !empty && !marker.is_file() {
+        return Err(format!(
+            "{}: not empty and not a folder this example made (no {}); give a new or empty folder",
+            work.display(),
+            marker.display()
+        )
+        .into());
+    }
+    std::fs::create_dir_all(work)?;
+    std::fs::write(
+        &marker,
+        "made by examples/mixed_fleet.rs, which removes and remakes folders inside it\n",
+    )?;
+    Ok(())
 }
 
 /// A fleet folder at `to` holding hard links to `files` (recordings of
