@@ -468,29 +468,32 @@ pub fn fuse_bands(
             .collect();
         let bins = len / 2 + 1;
         let (mut num, mut den) = (vec![Complex::new(0.0, 0.0); bins], vec![0.0; bins]);
-        let mut inside = vec![true; bins];
-        // the two means' predicted error over the bands (for the standard error)
-        let (mut var_band, mut var_time) = (0.0, 0.0);
         let mut buf = forward.make_input_vec();
         let mut spec = forward.make_output_vec();
         let w_time: Vec<f64> = (0..passes.len()).map(|p| 1.0 / (sig(p, c) * sig(p, c))).collect();
         let sum_time: f64 = w_time.iter().sum();
-        let mut weights: Vec<Vec<f64>> = vec![Vec::new(); passes.len()];
-        for (p, pb) in passes.iter().enumerate() {
-            weights[p] = (0..bins)
-                .map(|j| {
-                    let k = j as f64 / (len as f64 * dx);
-                    pb.density(symbol, k).map_or(f64::NAN, |d| 1.0 / (d * rel[p]))
-                })
-                .collect();
-        }
-        for j in 0..bins {
-            inside[j] = j > 0 && weights.iter().all(|w| w[j].is_finite() && w[j] > 0.0);
-            if inside[j] {
-                let total: f64 = weights.iter().map(|w| w[j]).sum();
-                var_band += 1.0 / total;
-                var_time += weights.iter().zip(&w_time).map(|(w, v)| v * v / w[j]).sum::<f64>() / (sum_time * sum_time);
-            }
+        let weights: Vec<Vec<f64>> = passes
+            .iter()
+            .enumerate()
+            .map(|(p, pb)| {
+                (0..bins)
+                    .map(|j| {
+                        let k = j as f64 / (len as f64 * dx);
+                        pb.density(symbol, k).map_or(f64::NAN, |d| 1.0 / (d * rel[p]))
+                    })
+                    .collect()
+            })
+            .collect();
+        // the bins every pass has a band accuracy for
+        let inside: Vec<bool> = (0..bins)
+            .map(|j| j > 0 && weights.iter().all(|w| w[j].is_finite() && w[j] > 0.0))
+            .collect();
+        // the two means' predicted error over the bands (for the standard error)
+        let (mut var_band, mut var_time) = (0.0, 0.0);
+        for j in (0..bins).filter(|&j| inside[j]) {
+            let total: f64 = weights.iter().map(|w| w[j]).sum();
+            var_band += 1.0 / total;
+            var_time += weights.iter().zip(&w_time).map(|(w, v)| v * v / w[j]).sum::<f64>() / (sum_time * sum_time);
         }
         for (p, prof) in profiles.iter().enumerate() {
             let limit = cfg.huber_k * sig(p, c);
