@@ -3,7 +3,9 @@
 //! deterministic, and the document shows the measured figures.
 
 use fleetgeom::accuracy::{doc::markdown, run_file};
+use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
+use fleetgeom::ident::Output;
 use std::path::Path;
 
 const EVAL: &str = r#"
@@ -117,7 +119,7 @@ fn write(dir: &Path, name: &str, text: &str) -> std::path::PathBuf {
 fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = write(dir.path(), "tiny.toml", EVAL);
-    let r = run_file(&path, &CpuBackend, &|_| {}).expect("evaluation runs");
+    let r = run_file(&path, &CpuBackend, &NoProgress).expect("evaluation runs");
     let names: Vec<&str> = r.methods.iter().map(|m| m.name.as_str()).collect();
     assert_eq!(
         names,
@@ -130,7 +132,7 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     assert!(r.skipped.is_empty(), "{:?}", r.skipped);
     assert_eq!(r.train.runs, 2);
     assert_eq!(r.validate.runs, 1);
-    assert_eq!(r.outputs, ["I_ll", "I_vl", "I_e"]);
+    assert_eq!(r.outputs, [Output::LatLeft, Output::VertLeft, Output::Level]);
 
     // The bound (a longer FIR of the same inputs fitted on the validation
     // run itself) is no worse than the FIR fitted on other track.
@@ -159,15 +161,69 @@ fn bound_bounds_the_fir_and_the_document_shows_the_figures() {
     let md = markdown(std::slice::from_ref(&r), "fleetgeom accuracy --eval tiny.toml");
     assert!(md.contains("fleetgeom accuracy --eval tiny.toml"));
     for m in &r.methods {
-        let d = &m.report.channels["I_vl"].d1;
+        let d = &m.report.channels[&Output::VertLeft].d1;
         let row = format!("| {} | {} | ", m.name, m.inputs.len());
         let line = md.lines().find(|l| l.starts_with(&row)).expect("method row");
         assert!(line.contains(&format!("{:.2}", d.rms_mm)), "{line}");
     }
     assert!(md.contains("### Targets"));
+    assert!(!md.contains("### Layout goals"), "no goals, no goal table");
+
+    // With goals, each layout is held to them against its own bound, and a
+    // goal beyond even the bound says so with the bound's figure.
+    let b_vl = |l: &(fleetgeom::accuracy::Scored, fleetgeom::accuracy::Scored)| {
+        l.1.report.channels[&Output::VertLeft].d1.resolving_power
+    };
+    let beyond = (b_vl(thesis).max(b_vl(both)) + 5.0).round();
+    let mut g = r.clone();
+    g.goals = Some(fleetgeom::accuracy::Goals {
+        resolving_power: [(Output::LatLeft, 1.0), (Output::VertLeft, beyond)]
+            .into_iter()
+            .collect(),
+        bound_ratio: 1.15,
+    });
+    let md = markdown(std::slice::from_ref(&g), "fleetgeom accuracy --eval tiny.toml");
+    assert!(
+        md.contains("### Layout goals") && md.contains("RMS / bound (≤ 1.15)"),
+        "{md}"
+    );
+    for (m, b) in &r.layouts {
+        let line = md
+            .lines()
+            .skip_while(|l| !l.starts_with("### Layout goals"))
+            .find(|l| l.starts_with(&format!("| {} |", m.name)))
+            .expect("goal row");
+        let (ll, vl) = (
+            &m.report.channels[&Output::LatLeft].d1,
+            &m.report.channels[&Output::VertLeft].d1,
+        );
+        assert!(
+            line.contains(&format!("| {:.1} (1, met) |", ll.resolving_power)),
+            "{line}"
+        );
+        assert!(
+            line.contains(&format!("| {:.1} ({beyond:.0}, missed) |", vl.resolving_power)),
+            "{line}"
+        );
+        let q = vl.rms_mm / b.report.channels[&Output::VertLeft].d1.rms_mm;
+        let mark = if q <= 1.15 { "met" } else { "missed" };
+        assert!(line.contains(&format!("| {q:.2} ({mark}) |")), "{line}");
+        assert!(
+            line.contains(&format!("| {:.1} (out of reach) |", b_vl(&(m.clone(), b.clone())))),
+            "{line}"
+        );
+        assert!(
+            md.contains(&format!(
+                "I_vl on {} (bound {:.1} < {beyond:.0})",
+                m.name,
+                b_vl(&(m.clone(), b.clone()))
+            )),
+            "{md}"
+        );
+    }
 
     // Same inputs, same bytes.
-    let again = run_file(&path, &CpuBackend, &|_| {}).expect("second run");
+    let again = run_file(&path, &CpuBackend, &NoProgress).expect("second run");
     assert_eq!(
         serde_json::to_string(&again).expect("json"),
         serde_json::to_string(&r).expect("json")
@@ -182,7 +238,7 @@ fn bad_evaluation_files_are_named_and_explained() {
         "same.toml",
         &EVAL.replace(r#"validate_lines = ["heldout"]"#, r#"validate_lines = ["train"]"#),
     );
-    let err = run_file(&same, &CpuBackend, &|_| {}).expect_err("same line");
+    let err = run_file(&same, &CpuBackend, &NoProgress).expect_err("same line");
     assert!(
         err.to_string().contains("same.toml") && err.to_string().contains("held-out"),
         "{err}"
@@ -192,15 +248,35 @@ fn bad_evaluation_files_are_named_and_explained() {
         "bad.toml",
         &EVAL.replace(r#"structure = "arx""#, r#"structure = "ssm""#),
     );
-    let err = run_file(&bad, &CpuBackend, &|_| {}).expect_err("unknown structure");
+    let err = run_file(&bad, &CpuBackend, &NoProgress).expect_err("unknown structure");
     assert!(err.to_string().contains("ssm"), "{err}");
     let plain = write(
         dir.path(),
         "plain.toml",
         &EVAL[..EVAL.find("[eval]").expect("eval table")],
     );
-    let err = run_file(&plain, &CpuBackend, &|_| {}).expect_err("no eval table");
+    let err = run_file(&plain, &CpuBackend, &NoProgress).expect_err("no eval table");
     assert!(err.to_string().contains("[eval]"), "{err}");
+    let ratio = write(
+        dir.path(),
+        "ratio.toml",
+        &format!("{EVAL}\n[eval.goals]\nbound_ratio = 0.9\n"),
+    );
+    let err = run_file(&ratio, &CpuBackend, &NoProgress).expect_err("ratio below 1");
+    assert!(
+        err.to_string().contains("ratio.toml") && err.to_string().contains("bound_ratio = 0.9"),
+        "{err}"
+    );
+    let other = write(
+        dir.path(),
+        "other.toml",
+        &format!("{EVAL}\n[eval.goals]\nbound_ratio = 1.1\nresolving_power = {{ I_a = 10.0 }}\n"),
+    );
+    let err = run_file(&other, &CpuBackend, &NoProgress).expect_err("goal on no output");
+    assert!(
+        err.to_string().contains("I_a") && err.to_string().contains("outputs"),
+        "{err}"
+    );
 }
 
 /// Two constant-speed runs at 20 Hz over one line: 20 m/s (samples 1 m
@@ -240,7 +316,7 @@ sample_rate_hz = 20.0
 
 fn runs() -> Vec<(String, fleetgeom::data::Recording)> {
     let s = fleetgeom::sim::scenario::Scenario::from_toml(RUNS).expect("scenario");
-    fleetgeom::sim::scenario::simulate_runs(&s, &|_| true, &|| {}).expect("simulation")
+    fleetgeom::sim::scenario::simulate_runs(&s, &|_| true, &NoProgress).expect("simulation")
 }
 
 fn fir(step_m: Option<f64>) -> fleetgeom::ident::FitConfig {
@@ -310,7 +386,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         .collect();
     let (rep, series) = score(&model, "m", &fast, vec![Ok(est)], &cfg).expect("score");
     for (o, t) in model.outputs.iter().zip(&targets) {
-        let c = &rep.channels[o.symbol()];
+        let c = &rep.channels[o];
         let a: Vec<f64> = inside.iter().map(|&k| t[k]).collect();
         let e: Vec<f64> = inside.iter().map(|&k| t[k] + err[k]).collect();
         let want = naive_rms(&a, &e);
@@ -330,7 +406,7 @@ fn validate_scores_at_the_recordings_own_samples() {
             c.d1.rms_mm
         );
         // 0.25 s slots of 5 samples, counted here directly
-        let thr = c.warning.threshold_mm;
+        let thr = c.warning.table.threshold_mm;
         let (mut tp, mut fp, mut fn_, mut tn) = (0, 0, 0, 0);
         for (sa, se) in a.chunks_exact(5).zip(e.chunks_exact(5)) {
             let abnormal = sa.iter().any(|v| v.abs() > thr);
@@ -342,10 +418,10 @@ fn validate_scores_at_the_recordings_own_samples() {
                 (false, false) => tn += 1,
             }
         }
-        let w = &c.warning;
+        let w = &c.warning.table;
         assert_eq!((w.tp, w.fp, w.fn_, w.tn), (tp, fp, fn_, tn), "{}", o.symbol());
         assert_eq!(w.slot_s, 0.25);
-        assert_eq!(series[o.symbol()].slots.len(), a.len() / 5);
+        assert_eq!(series[o].slots.len(), a.len() / 5);
     }
 
     // The model's real estimate, on the recording's samples
@@ -355,7 +431,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         let a: Vec<f64> = inside.iter().map(|&k| targets[i][k]).collect();
         let e: Vec<f64> = inside.iter().map(|&k| est.values[i][k]).collect();
         let want = naive_rms(&a, &e);
-        let got = rep.channels[o.symbol()].broadband.rms_mm;
+        let got = rep.channels[o].broadband.rms_mm;
         assert!((got - want).abs() < 1e-12, "{}: {got} vs {want}", o.symbol());
     }
 
@@ -369,7 +445,7 @@ fn validate_scores_at_the_recordings_own_samples() {
         let a: Vec<f64> = inside.iter().map(|&k| targets[i][k]).collect();
         let e: Vec<f64> = inside.iter().map(|&k| lerp(&est.x, &est.values[i], rec.x[k])).collect();
         let want = naive_rms(&a, &e);
-        let got = rep.channels[o.symbol()].broadband.rms_mm;
+        let got = rep.channels[o].broadband.rms_mm;
         assert!((got - want).abs() < 1e-12, "{}: {got} vs {want}", o.symbol());
     }
 }
@@ -419,7 +495,7 @@ fn runs_at_different_speeds_are_band_filtered_at_their_own_spacing() {
         }
     }
     let (rep, _) = score(&model, "m", &all, estimates, &cfg).expect("score");
-    let c = &rep.channels[model.outputs[0].symbol()];
+    let c = &rep.channels[&model.outputs[0]];
     for (got, (a, e), what) in [
         (c.broadband.rms_mm, &pooled[0], "broadband"),
         (c.d1.rms_mm, &pooled[1], "d1"),

@@ -7,6 +7,7 @@
 mod common;
 use common::snapshot;
 use fleetgeom::banks::build::{build_bank, BuildError};
+use fleetgeom::batch::{NoProgress, Progress};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::uncertainty::Bank;
 use std::path::Path;
@@ -45,7 +46,7 @@ fn deviation_grows_with_mass_difference_and_bank_covers_range() {
     let sc = dir.path().join("s.toml");
     std::fs::write(&sc, SCENARIO).unwrap();
     let out = dir.path().join("bank");
-    let rep = build_bank(&sc, &out, &CpuBackend, &|_| {}).unwrap();
+    let rep = build_bank(&sc, &out, &CpuBackend, &NoProgress).unwrap();
     let m = &rep.mass_axis;
     assert_eq!(m.nominal_index, 2);
     let dev = |k: usize| -> f64 {
@@ -109,14 +110,23 @@ fn with_bank(changes: &[(&str, &str)]) -> String {
     format!("{head}[bank]{}\n", lines.join("\n"))
 }
 
+/// Counts the runs `build_bank` simulates: it notes each one's id.
+struct Simulated(AtomicUsize);
+
+impl Progress for Simulated {
+    fn start(&self, _: &str, _: Option<u64>) {}
+    fn advance(&self, _: u64) {}
+    fn note(&self, _: &str) {
+        self.0.fetch_add(1, Ordering::Relaxed);
+    }
+    fn finish(&self) {}
+}
+
 /// Runs `build_bank` and returns its error and how many runs it simulated.
 fn refused(scenario: &Path, out: &Path) -> (BuildError, usize) {
-    let simulated = AtomicUsize::new(0);
-    let e = build_bank(scenario, out, &CpuBackend, &|_| {
-        simulated.fetch_add(1, Ordering::Relaxed);
-    })
-    .expect_err("refused");
-    (e, simulated.load(Ordering::Relaxed))
+    let simulated = Simulated(AtomicUsize::new(0));
+    let e = build_bank(scenario, out, &CpuBackend, &simulated).expect_err("refused");
+    (e, simulated.0.load(Ordering::Relaxed))
 }
 
 /// `[bank]` keys changed, the field the error must name, and text it must hold.
@@ -135,8 +145,16 @@ fn bad_bank_tables_are_refused_before_any_simulation_naming_file_and_field() {
         (&[("speeds_mps", "[25.0, inf]")], "speeds_mps", "inf m/s"),
         (&[("lead", "100000")], "lead", "100000 is above"),
         (&[("lag", "100000")], "lag", "100000 is above"),
-        (&[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("na", "100000")], "na", "100000 is above"),
-        (&[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("nb", "0")], "nb", "at least one"),
+        (
+            &[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("na", "100000")],
+            "na",
+            "100000 is above",
+        ),
+        (
+            &[("structure", "\"arx\""), ("lead", ""), ("lag", ""), ("nb", "0")],
+            "nb",
+            "at least one",
+        ),
         (&[("lead", "400"), ("lag", "400")], "lead/lag", "parameters per output"),
         (
             &[("lead", "500"), ("lag", "500"), ("lpv", "[1, 4]")],
@@ -217,8 +235,14 @@ fn structure_keys_of_the_wrong_kind_are_refused_on_reading() {
     let dir = tempfile::tempdir().unwrap();
     let cases: &[(&[(&str, &str)], &str)] = &[
         (&[("structure", "\"ssm\"")], "structure `ssm`: expected arx or fir"),
-        (&[("structure", "\"arx\"")], "`lead` is an order of structure = \"fir\", not of \"arx\""),
-        (&[("na", "4")], "`na` is an order of structure = \"arx\", not of \"fir\""),
+        (
+            &[("structure", "\"arx\"")],
+            "`lead` is an order of structure = \"fir\", not of \"arx\"",
+        ),
+        (
+            &[("na", "4")],
+            "`na` is an order of structure = \"arx\", not of \"fir\"",
+        ),
     ];
     for (k, (changes, why)) in cases.iter().enumerate() {
         let sc = dir.path().join(format!("case{k}.toml"));

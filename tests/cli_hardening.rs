@@ -477,6 +477,55 @@ fn cases() -> Vec<Case> {
             1,
             &["fleet", "input"],
         ),
+        // --bank given more than once: one bank per vehicle type
+        case(
+            "nightly --bank twice for one vehicle type",
+            &[
+                "nightly",
+                "--fleet",
+                "fleet",
+                "--bank",
+                "bank",
+                "--bank",
+                "model.json",
+                "--out",
+                "nights",
+            ],
+            1,
+            &["model.json", "vehicle type `e2` already has a bank"],
+        ),
+        case(
+            "nightly --bank twice, the second missing",
+            &[
+                "nightly", "--fleet", "fleet", "--bank", "bank", "--bank", "nobank", "--out", "nights",
+            ],
+            1,
+            &["nobank"],
+        ),
+        prep(
+            case(
+                "nightly --bank twice, one model naming no vehicle type",
+                &[
+                    "nightly",
+                    "--fleet",
+                    "fleet",
+                    "--bank",
+                    "bank",
+                    "--bank",
+                    "notype.json",
+                    "--out",
+                    "nights",
+                ],
+                1,
+                &["notype.json", "no vehicle type"],
+            ),
+            |d| {
+                let mut m: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(d.join("model.json")).unwrap()).unwrap();
+                m.as_object_mut().unwrap().remove("vehicle_type");
+                std::fs::write(d.join("notype.json"), m.to_string()).unwrap();
+            },
+        ),
         prep(
             case(
                 "scenario run id with a path",
@@ -811,6 +860,54 @@ fn cases() -> Vec<Case> {
             2,
             &["--from"],
         ),
+        case(
+            "validate --grey-margin 0",
+            &[
+                "validate",
+                "--model",
+                "model.json",
+                "--data",
+                "rec.parquet",
+                "--grey-margin",
+                "0",
+                "--json",
+                "v.json",
+            ],
+            2,
+            &["--grey-margin"],
+        ),
+        case(
+            "validate --grey-margin 1",
+            &[
+                "validate",
+                "--model",
+                "model.json",
+                "--data",
+                "rec.parquet",
+                "--grey-margin",
+                "1",
+                "--json",
+                "v.json",
+            ],
+            2,
+            &["--grey-margin"],
+        ),
+        case(
+            "validate --grey-margin nan",
+            &[
+                "validate",
+                "--model",
+                "model.json",
+                "--data",
+                "rec.parquet",
+                "--grey-margin",
+                "nan",
+                "--json",
+                "v.json",
+            ],
+            2,
+            &["--grey-margin"],
+        ),
         prep(
             case(
                 "fit on 50 rows",
@@ -988,6 +1085,40 @@ fn cases() -> Vec<Case> {
             ],
             2,
             &["--rate", "-20"],
+        ),
+        prep(
+            case(
+                "scenario sensor with an unknown mount",
+                &["simulate", "--scenario", "mount.toml", "--out", "fm"],
+                1,
+                &["mount.toml", "roof", "axle_front"],
+            ),
+            |d| {
+                write(
+                    d,
+                    "mount.toml",
+                    &format!(
+                        "{LINES}sensors = [{{ place = \"axle_left\", direction = \"vert\", mount = \"roof\", x = 10.0, y = 1.0 }}]\n{SCHEDULE}"
+                    ),
+                )
+            },
+        ),
+        prep(
+            case(
+                "scenario sensor placed off its mount",
+                &["simulate", "--scenario", "off.toml", "--out", "fo"],
+                1,
+                &["acc_vert_axle_left", "axle_front", "x = -10"],
+            ),
+            |d| {
+                write(
+                    d,
+                    "off.toml",
+                    &format!(
+                        "{LINES}sensors = [{{ place = \"axle_left\", direction = \"vert\", mount = \"axle_front\", x = -10.0, y = 1.0 }}]\n{SCHEDULE}"
+                    ),
+                )
+            },
         ),
         prep(
             case(

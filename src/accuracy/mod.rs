@@ -14,14 +14,15 @@
 pub mod doc;
 mod spec;
 
-pub use spec::{EvalSpec, LayoutSpec, MethodSpec};
+pub use spec::{EvalSpec, Goals, GoalsSpec, LayoutSpec, MethodSpec};
 
 use crate::assess::report::ValidationReport;
 use crate::assess::validate::{score, validate, ValidateConfig};
+use crate::batch::{NoProgress, Progress};
 use crate::compute::Backend;
 use crate::data::Recording;
 use crate::ident::fit::MIN_SPEED_MPS;
-use crate::ident::{fit, InputExpr, Model};
+use crate::ident::{fit, InputExpr, Model, Output};
 use crate::sim::scenario::{simulate_runs, Scenario};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -62,7 +63,7 @@ pub struct Scored {
     pub report: ValidationReport,
     /// Share of warning slots whose true peak lies within one RMS error of
     /// the threshold: slots an estimate this accurate cannot classify surely.
-    pub near_threshold_share: BTreeMap<String, f64>,
+    pub near_threshold_share: BTreeMap<Output, f64>,
     /// Fitted coefficients per output, and the samples they were fitted on.
     pub coefficients: usize,
     pub samples: usize,
@@ -74,8 +75,8 @@ pub struct EvalResult {
     pub file: String,
     pub name: String,
     pub description: String,
-    /// Output symbols in the evaluation's order.
-    pub outputs: Vec<String>,
+    /// Outputs in the evaluation's order.
+    pub outputs: Vec<Output>,
     pub train: DataSummary,
     pub validate: DataSummary,
     pub methods: Vec<Scored>,
@@ -85,15 +86,13 @@ pub struct EvalResult {
     pub bounds: BTreeMap<String, Scored>,
     /// Layout study: the layout method with each layout's inputs, and its bound.
     pub layouts: Vec<(Scored, Scored)>,
+    /// The file's own goals (`[eval.goals]`), if it sets them.
+    pub goals: Option<Goals>,
 }
 
 /// Runs every `.toml` evaluation file in `dir` (or the one file `dir` names),
 /// in name order.
-pub fn run_all(
-    dir: &Path,
-    backend: &dyn Backend,
-    progress: &(dyn Fn(&str) + Sync),
-) -> Result<Vec<EvalResult>, AccuracyError> {
+pub fn run_all(dir: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<Vec<EvalResult>, AccuracyError> {
     let mut files: Vec<std::path::PathBuf> = if dir.is_dir() {
         std::fs::read_dir(dir)
             .map_err(|e| spec_err(dir, e.to_string()))?
@@ -118,17 +117,13 @@ fn spec_err(p: &Path, what: String) -> AccuracyError {
 }
 
 /// Simulates, fits and scores one evaluation file.
-pub fn run_file(
-    path: &Path,
-    backend: &dyn Backend,
-    progress: &(dyn Fn(&str) + Sync),
-) -> Result<EvalResult, AccuracyError> {
+pub fn run_file(path: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<EvalResult, AccuracyError> {
     let file = path.display().to_string();
     let scenario = Scenario::load(path).map_err(|e| spec_err(path, e.to_string()))?;
     let spec = EvalSpec::of(&scenario).map_err(|what| spec_err(path, what))?;
     let sim = |lines: &[String], what: &str| {
-        progress(&format!("{}: simulating {what} runs", scenario.name));
-        simulate_runs(&scenario, &|r| lines.contains(&r.line), &|| {}).map_err(|source| AccuracyError::Scenario {
+        progress.note(&format!("{}: simulating {what} runs", scenario.name));
+        simulate_runs(&scenario, &|r| lines.contains(&r.line), &NoProgress).map_err(|source| AccuracyError::Scenario {
             file: file.clone(),
             source,
         })
@@ -139,7 +134,7 @@ pub fn run_file(
         return Err(spec_err(path, "no runs on the training or the validation lines".into()));
     }
     let vcfg = ValidateConfig {
-        thresholds_mm: spec.thresholds_mm.clone(),
+        thresholds_mm: spec.thresholds_mm().map_err(|w| spec_err(path, w))?,
         ..ValidateConfig::default()
     };
     let method_err = |m: &MethodSpec, what: String| AccuracyError::Method {
@@ -151,7 +146,7 @@ pub fn run_file(
     let mut bound_for = |inputs: &[InputExpr]| -> Result<String, AccuracyError> {
         let key = inputs_key(inputs);
         if !bounds.contains_key(&key) {
-            progress(&format!("{}: linear bound on [{key}]", scenario.name));
+            progress.note(&format!("{}: linear bound on [{key}]", scenario.name));
             let m = spec.bound.with_inputs(inputs);
             let s = run_method(&m, &spec, &valid, &valid, &vcfg, backend).map_err(|w| method_err(&m, w))?;
             bounds.insert(key.clone(), s);
@@ -161,7 +156,7 @@ pub fn run_file(
     let mut methods = Vec::new();
     let mut skipped = Vec::new();
     for m in &spec.methods {
-        progress(&format!("{}: {}", scenario.name, m.name));
+        progress.note(&format!("{}: {}", scenario.name, m.name));
         match run_method(m, &spec, &train, &valid, &vcfg, backend) {
             Ok(s) => {
                 bound_for(&m.input_exprs().map_err(|w| method_err(m, w))?)?;
@@ -179,7 +174,7 @@ pub fn run_file(
             .find(|m| &m.name == name)
             .ok_or_else(|| spec_err(path, format!("layout_method `{name}` is not one of the methods")))?;
         for l in &spec.layouts {
-            progress(&format!("{}: layout {}", scenario.name, l.name));
+            progress.note(&format!("{}: layout {}", scenario.name, l.name));
             let exprs = l.input_exprs().map_err(|w| spec_err(path, w))?;
             let texts: Vec<String> = exprs.iter().map(|e| e.text().to_string()).collect();
             // A layout with the layout method's own inputs is that method's result.
@@ -201,18 +196,14 @@ pub fn run_file(
         file,
         name: scenario.name.clone(),
         description: scenario.description.clone(),
-        outputs: spec
-            .outputs()
-            .map_err(|w| spec_err(path, w))?
-            .iter()
-            .map(|o| o.symbol().to_string())
-            .collect(),
+        outputs: spec.outputs().map_err(|w| spec_err(path, w))?,
         train: summary(&scenario, &spec.train_lines, &train),
         validate: summary(&scenario, &spec.validate_lines, &valid),
         methods,
         skipped,
         bounds,
         layouts,
+        goals: spec.goals().map_err(|w| spec_err(path, w))?,
     })
 }
 
@@ -287,10 +278,10 @@ fn run_method(
                 &s.actual,
                 &s.estimate,
                 &s.slots,
-                c.warning.threshold_mm,
+                c.warning.table.threshold_mm,
                 c.broadband.rms_mm,
             );
-            (k.clone(), share)
+            (*k, share)
         })
         .collect();
     Ok(Scored {

@@ -7,12 +7,12 @@
 //! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use super::report::{channel_report_runs, join_runs, run_gap, ReportError, RunPair, ValidationReport};
-use super::warning::{ChannelKind, Slot, WarningError};
+use super::warning::{check_grey_margin, ChannelKind, Slot, WarningError, DEFAULT_GREY_MARGIN};
 use crate::compute::Backend;
 use crate::data::resample::interp;
 use crate::data::Recording;
 use crate::ident::fit::{band_in_distance, MIN_SPEED_MPS};
-use crate::ident::{Estimate, IdentError, Model};
+use crate::ident::{Estimate, IdentError, Model, Output};
 use std::collections::BTreeMap;
 
 /// Signals of one channel for the plots.
@@ -31,12 +31,12 @@ pub struct ChannelSeries {
 
 /// The thesis's acceptable ranges (Table 4.1, the standards its error
 /// figures are drawn against): lateral +/-4, vertical +/-7, level +/-5 mm.
-pub fn thesis_acceptable_mm(channel: &str) -> Option<f64> {
+pub fn thesis_acceptable_mm(channel: Output) -> Option<f64> {
     match channel {
-        "I_ll" | "I_lr" => Some(4.0),
-        "I_vl" | "I_vr" => Some(7.0),
-        "I_e" => Some(5.0),
-        _ => None,
+        Output::LatLeft | Output::LatRight => Some(4.0),
+        Output::VertLeft | Output::VertRight => Some(7.0),
+        Output::Level => Some(5.0),
+        Output::Gauge | Output::Alignment | Output::LongitudinalLevel => None,
     }
 }
 
@@ -64,8 +64,8 @@ pub struct ValidateConfig {
     pub to_m: Option<f64>,
     /// Warning slot length in seconds at the data's mean speed (thesis: 0.25 s).
     pub slot_s: f64,
-    /// Thresholds per output symbol; missing ones take the thesis's defaults.
-    pub thresholds_mm: BTreeMap<String, f64>,
+    /// Thresholds per output; missing ones take the thesis's defaults.
+    pub thresholds_mm: BTreeMap<Output, f64>,
 }
 
 impl Default for ValidateConfig {
@@ -79,17 +79,36 @@ impl Default for ValidateConfig {
     }
 }
 
-/// Scores `model` on the recordings (see [`score`]).
+/// Scores `model` on the recordings (see [`score`]), with the default
+/// grey-zone margin [`DEFAULT_GREY_MARGIN`].
 pub fn validate(
     model: &Model,
     model_name: &str,
     recordings: &[(String, Recording)],
     cfg: &ValidateConfig,
     backend: &dyn Backend,
-) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    validate_with_grey_margin(model, model_name, recordings, cfg, DEFAULT_GREY_MARGIN, backend)
+}
+
+/// [`validate`] with the warning test's grey zone at `grey_margin`, a
+/// fraction of each threshold with 0 < margin < 1 (an error otherwise).
+///
+/// The margin is an argument rather than a field of [`ValidateConfig`] so
+/// that the configurations written out in full elsewhere keep compiling.
+pub fn validate_with_grey_margin(
+    model: &Model,
+    model_name: &str,
+    recordings: &[(String, Recording)],
+    cfg: &ValidateConfig,
+    grey_margin: f64,
+    backend: &dyn Backend,
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    // checked before the estimation, the long part
+    check_grey_margin(grey_margin)?;
     let items: Vec<(&str, &Recording)> = recordings.iter().map(|(n, r)| (n.as_str(), r)).collect();
     let estimates = model.estimate_batch(&items, backend);
-    score(model, model_name, recordings, estimates, cfg)
+    score_with_grey_margin(model, model_name, recordings, estimates, cfg, grey_margin)
 }
 
 /// The part of a recording's chainage inside the validation window, if any.
@@ -167,14 +186,28 @@ fn estimate_at(est: &Estimate, i: usize, rec: &Recording, range: std::ops::Range
 /// interpolated to those positions. No interpolation smooths the error, so
 /// the RMS is the plain RMS of estimate minus truth over those samples.
 /// How band filters, lags and slots treat runs whose samples are uniform in
-/// time rather than in distance: [`channel_report_runs`].
+/// time rather than in distance: [`channel_report_runs`]. The warning
+/// test's grey zone takes the default margin, [`DEFAULT_GREY_MARGIN`].
 pub fn score(
     model: &Model,
     model_name: &str,
     recordings: &[(String, Recording)],
     estimates: Vec<Result<Estimate, IdentError>>,
     cfg: &ValidateConfig,
-) -> Result<(ValidationReport, BTreeMap<String, ChannelSeries>), ValidateError> {
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    score_with_grey_margin(model, model_name, recordings, estimates, cfg, DEFAULT_GREY_MARGIN)
+}
+
+/// [`score`] with the grey zone at `grey_margin` (0 < margin < 1).
+pub fn score_with_grey_margin(
+    model: &Model,
+    model_name: &str,
+    recordings: &[(String, Recording)],
+    estimates: Vec<Result<Estimate, IdentError>>,
+    cfg: &ValidateConfig,
+    grey_margin: f64,
+) -> Result<(ValidationReport, BTreeMap<Output, ChannelSeries>), ValidateError> {
+    check_grey_margin(grey_margin)?;
     let mut estimates = estimates.into_iter();
     let mut stretches: Vec<Stretch> = Vec::new();
     for (name, rec) in recordings {
@@ -246,24 +279,23 @@ pub fn score(
     }
     let mut channels = BTreeMap::new();
     let mut series = BTreeMap::new();
-    for (i, o) in model.outputs.iter().enumerate() {
-        let sym = o.symbol();
+    for (i, &o) in model.outputs.iter().enumerate() {
         let threshold = cfg
             .thresholds_mm
-            .get(sym)
+            .get(&o)
             .copied()
-            .or_else(|| ChannelKind::of(sym).map(|k| k.default_threshold_mm()))
+            .or_else(|| ChannelKind::of(o).map(|k| k.default_threshold_mm()))
             .unwrap_or(3.0);
         let runs = pairs(i);
-        channels.insert(sym.to_string(), channel_report_runs(&runs, threshold)?);
+        channels.insert(o, channel_report_runs(&runs, threshold, grey_margin)?);
         series.insert(
-            sym.to_string(),
+            o,
             ChannelSeries {
                 x_m: x_m.clone(),
                 actual: join_runs(runs.iter().map(|r| r.actual), gap),
                 estimate: join_runs(runs.iter().map(|r| r.estimate), gap),
                 slots: slots.clone(),
-                acceptable_mm: thesis_acceptable_mm(sym),
+                acceptable_mm: thesis_acceptable_mm(o),
             },
         );
     }

@@ -6,6 +6,15 @@
 //! type 1 = false warnings / all warnings, type 2 = missed / all non-warnings,
 //! reliability = correct warnings / all warnings, recall = tp / abnormal.
 //! A rate whose denominator is zero is NaN (`null` in JSON).
+//!
+//! Beside the thesis's table, issue 20's grey zone and operating curve
+//! (DESIGN.md, "Validation report"). A slot whose true peak lies within the
+//! estimator's error of the threshold is a coin toss for any estimator, and
+//! track engineers act on a threshold with a margin, so the report also
+//! states how the estimate does on the slots that are clearly over or
+//! clearly under the threshold ([`GreyZone`]), and how recall trades against
+//! false warnings when the warning threshold moves ([`operating_curve`]).
+//! Both are computed from the same slot peaks as the table ([`slot_peaks`]).
 
 use std::ops::Range;
 
@@ -13,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::metrics::nullable;
+use crate::ident::Output;
 
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum WarningError {
@@ -24,7 +34,26 @@ pub enum WarningError {
     BadSlot(String),
     #[error("threshold must be finite and non-negative, got {0}")]
     BadThreshold(f64),
+    #[error("grey-zone margin must be a fraction of the threshold between 0 and 1 (exclusive), got {0}")]
+    BadMargin(f64),
 }
+
+/// Grey-zone margin, as a fraction of the threshold (issue 20): slots whose
+/// true peak is within 20 % of the threshold are left out of the grey-zone
+/// rates.
+pub const DEFAULT_GREY_MARGIN: f64 = 0.2;
+
+/// Issue 20's goals for the grey-zone rates: recall of the slots above the
+/// margin at least 99 %, false warnings among those below it at most 2 %.
+pub const GREY_RECALL_GOAL: f64 = 0.99;
+pub const GREY_FALSE_RATE_GOAL: f64 = 0.02;
+
+/// Warning thresholds of the operating curve, in tenths of the channel's
+/// threshold: 0.5 to 2 times it in steps of 0.1 (16 rows). Fixed, so that
+/// every report has the same rows and the curves of two models can be laid
+/// over each other. Tenths, not factors like 0.7, so that 7 x 3 mm / 10
+/// reads 2.1 mm and not 2.0999999999999996.
+pub const OPERATING_CURVE_TENTHS: std::ops::RangeInclusive<u32> = 5..=20;
 
 /// A slot: its length in samples (what the test uses) and its duration
 /// (what the report states).
@@ -75,13 +104,13 @@ pub enum ChannelKind {
 }
 
 impl ChannelKind {
-    /// Kind of a DESIGN.md output name (`I_ll`, `I_lr`, `I_vl`, `I_vr`, `I_e`).
-    pub fn of(name: &str) -> Option<ChannelKind> {
-        match name {
-            "I_ll" | "I_lr" => Some(ChannelKind::Lateral),
-            "I_vl" | "I_vr" => Some(ChannelKind::Vertical),
-            "I_e" => Some(ChannelKind::Level),
-            _ => None,
+    /// Kind of an output; the thesis sets no threshold for the others.
+    pub fn of(output: Output) -> Option<ChannelKind> {
+        match output {
+            Output::LatLeft | Output::LatRight => Some(ChannelKind::Lateral),
+            Output::VertLeft | Output::VertRight => Some(ChannelKind::Vertical),
+            Output::Level => Some(ChannelKind::Level),
+            Output::Gauge | Output::Alignment | Output::LongitudinalLevel => None,
         }
     }
 
@@ -131,13 +160,6 @@ impl WarningTable {
 
     /// The table and its rates from the four counts.
     pub fn from_counts(threshold_mm: f64, slot_s: f64, tp: usize, fp: usize, fn_: usize, tn: usize) -> WarningTable {
-        let ratio = |a: usize, b: usize| {
-            if b == 0 {
-                f64::NAN
-            } else {
-                a as f64 / b as f64
-            }
-        };
         WarningTable {
             threshold_mm,
             slot_s,
@@ -175,16 +197,51 @@ pub fn warning_test_split(
     abnormal_mm: f64,
     warn_mm: f64,
 ) -> Result<WarningTable, WarningError> {
+    let peaks = slot_peaks(actual, estimate, slot)?;
+    for t in [abnormal_mm, warn_mm] {
+        check_threshold(t)?;
+    }
+    Ok(table_of_peaks(&peaks, slot.seconds, abnormal_mm, warn_mm))
+}
+
+/// `a / b`, NaN when `b` is zero: a rate with nothing to count is undefined,
+/// never 0 or 1.
+fn ratio(a: usize, b: usize) -> f64 {
+    if b == 0 {
+        f64::NAN
+    } else {
+        a as f64 / b as f64
+    }
+}
+
+fn check_threshold(t: f64) -> Result<(), WarningError> {
+    if t >= 0.0 && t.is_finite() {
+        Ok(())
+    } else {
+        Err(WarningError::BadThreshold(t))
+    }
+}
+
+/// The peaks of one counted slot: the largest |truth| and the largest
+/// |estimate| over the slot's pairs with both values finite. A slot is
+/// abnormal at threshold `t` when `actual > t` and warns when
+/// `estimate > t`, which is the thesis's "any value exceeds".
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SlotPeak {
+    pub actual: f64,
+    pub estimate: f64,
+}
+
+/// Peaks of the full slots of a run, in order. Only pairs with both values
+/// finite count, so a masked sample masks its pair; a slot without such a
+/// pair (masked, or no truth) is left out, here and in every rate built on
+/// the peaks. A trailing part slot is left out too.
+pub fn slot_peaks(actual: &[f64], estimate: &[f64], slot: Slot) -> Result<Vec<SlotPeak>, WarningError> {
     if actual.len() != estimate.len() {
         return Err(WarningError::LengthMismatch {
             actual: actual.len(),
             estimate: estimate.len(),
         });
-    }
-    for t in [abnormal_mm, warn_mm] {
-        if !(t >= 0.0 && t.is_finite()) {
-            return Err(WarningError::BadThreshold(t));
-        }
     }
     if !(slot.samples >= 1.0 && slot.samples.is_finite()) {
         return Err(WarningError::EmptySlot {
@@ -192,30 +249,171 @@ pub fn warning_test_split(
             samples: slot.samples,
         });
     }
-    let (mut tp, mut fp, mut fn_, mut tn) = (0, 0, 0, 0);
+    let mut peaks = Vec::new();
     for r in slot.ranges(actual.len()) {
-        let (a, e) = (&actual[r.clone()], &estimate[r]);
-        let mut valid = false;
-        let (mut abnormal, mut warns) = (false, false);
-        for (x, y) in a.iter().zip(e) {
+        let mut peak: Option<SlotPeak> = None;
+        for (x, y) in actual[r.clone()].iter().zip(&estimate[r]) {
             if x.is_finite() && y.is_finite() {
-                valid = true;
-                abnormal |= x.abs() > abnormal_mm;
-                warns |= y.abs() > warn_mm;
+                let p = peak.get_or_insert(SlotPeak {
+                    actual: 0.0,
+                    estimate: 0.0,
+                });
+                p.actual = p.actual.max(x.abs());
+                p.estimate = p.estimate.max(y.abs());
             }
         }
-        match (valid, abnormal, warns) {
-            (false, _, _) => {}
-            (true, true, true) => tp += 1,
-            (true, false, true) => fp += 1,
-            (true, true, false) => fn_ += 1,
-            (true, false, false) => tn += 1,
-        }
+        peaks.extend(peak);
     }
-    Ok(WarningTable::from_counts(warn_mm, slot.seconds, tp, fp, fn_, tn))
+    Ok(peaks)
 }
 
-/// Operating curve: the thesis's test at each threshold (in the order given).
+/// tp, fp, fn, tn of slot peaks, abnormal above `abnormal_mm`, warned
+/// above `warn_mm`.
+fn counts(peaks: &[SlotPeak], abnormal_mm: f64, warn_mm: f64) -> [usize; 4] {
+    let mut c = [0; 4];
+    for p in peaks {
+        let k = match (p.actual > abnormal_mm, p.estimate > warn_mm) {
+            (true, true) => 0,
+            (false, true) => 1,
+            (true, false) => 2,
+            (false, false) => 3,
+        };
+        c[k] += 1;
+    }
+    c
+}
+
+/// The table of slot peaks (thresholds already checked).
+fn table_of_peaks(peaks: &[SlotPeak], slot_s: f64, abnormal_mm: f64, warn_mm: f64) -> WarningTable {
+    let [tp, fp, fn_, tn] = counts(peaks, abnormal_mm, warn_mm);
+    WarningTable::from_counts(warn_mm, slot_s, tp, fp, fn_, tn)
+}
+
+/// Issue 20's grey-zone figures at one threshold (DESIGN.md validation
+/// contract: `warning.grey_zone`). With `t` the threshold and `m` the
+/// margin, a slot is *above* when its true peak is at least `(1 + m) t` and
+/// *below* when it is under `(1 - m) t`; the slots between are the grey zone
+/// and count in neither. A slot is warned when its estimated peak exceeds
+/// `t`, as in the thesis's test. Masked slots are not counted
+/// ([`slot_peaks`]). A rate over no slots is NaN (`null` in JSON): no
+/// above-slot is no evidence that abnormal track is caught.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GreyZone {
+    /// Fraction of the threshold (0.2: 20 %).
+    pub margin: f64,
+    pub slots_above: usize,
+    /// Warned above-slots / above-slots.
+    #[serde(deserialize_with = "nullable")]
+    pub recall_above: f64,
+    pub slots_below: usize,
+    /// Warned below-slots / below-slots.
+    #[serde(deserialize_with = "nullable")]
+    pub false_rate_below: f64,
+}
+
+/// A grey-zone margin must lie strictly between 0 (no grey zone: plain
+/// recall) and 1 (no slot below).
+pub fn check_grey_margin(margin: f64) -> Result<(), WarningError> {
+    if margin > 0.0 && margin < 1.0 {
+        Ok(())
+    } else {
+        Err(WarningError::BadMargin(margin))
+    }
+}
+
+/// The grey-zone figures of slot peaks at `threshold_mm` with `margin`
+/// (0 < margin < 1).
+pub fn grey_zone(peaks: &[SlotPeak], threshold_mm: f64, margin: f64) -> Result<GreyZone, WarningError> {
+    check_threshold(threshold_mm)?;
+    check_grey_margin(margin)?;
+    let (hi, lo) = ((1.0 + margin) * threshold_mm, (1.0 - margin) * threshold_mm);
+    let (mut above, mut caught, mut below, mut false_warned) = (0, 0, 0, 0);
+    for p in peaks {
+        let warned = p.estimate > threshold_mm;
+        if p.actual >= hi {
+            above += 1;
+            caught += usize::from(warned);
+        } else if p.actual < lo {
+            below += 1;
+            false_warned += usize::from(warned);
+        }
+    }
+    Ok(GreyZone {
+        margin,
+        slots_above: above,
+        recall_above: ratio(caught, above),
+        slots_below: below,
+        false_rate_below: ratio(false_warned, below),
+    })
+}
+
+/// One row of the operating curve (contract: `warning.operating_curve`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct OperatingPoint {
+    /// Warning threshold applied to the estimate, mm.
+    pub threshold_mm: f64,
+    /// Warned abnormal slots / abnormal slots (NaN, `null`, when none).
+    #[serde(deserialize_with = "nullable")]
+    pub recall: f64,
+    /// Warned normal slots / normal slots (NaN, `null`, when none). Not the
+    /// thesis's type 1 rate, which divides by the warnings: this one reads
+    /// how often sound track raises a warning.
+    #[serde(deserialize_with = "nullable")]
+    pub false_rate: f64,
+}
+
+/// Operating curve: abnormality stays judged on the truth at
+/// `threshold_mm` (the truth's abnormal/normal split does not move), while
+/// the warning threshold on the estimate moves over
+/// [`OPERATING_CURVE_TENTHS`] of it, rising. Both rates can only fall as the
+/// warning threshold rises.
+pub fn operating_curve(peaks: &[SlotPeak], threshold_mm: f64) -> Result<Vec<OperatingPoint>, WarningError> {
+    check_threshold(threshold_mm)?;
+    Ok(OPERATING_CURVE_TENTHS
+        .map(|k| {
+            let warn_mm = f64::from(k) * threshold_mm / 10.0;
+            let [tp, fp, fn_, tn] = counts(peaks, threshold_mm, warn_mm);
+            OperatingPoint {
+                threshold_mm: warn_mm,
+                recall: ratio(tp, tp + fn_),
+                false_rate: ratio(fp, fp + tn),
+            }
+        })
+        .collect())
+}
+
+/// The `warning` object of a channel's report: the thesis's table with the
+/// grey zone and the operating curve beside it. The table's keys stay at
+/// the object's top level, as the contract has them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WarningReport {
+    #[serde(flatten)]
+    pub table: WarningTable,
+    pub grey_zone: GreyZone,
+    pub operating_curve: Vec<OperatingPoint>,
+}
+
+impl WarningReport {
+    /// All three from slot peaks (pooled over any number of runs) at
+    /// `threshold_mm`, with the grey zone's `margin`; `slot_s` is the slot
+    /// length the table states.
+    pub fn from_peaks(
+        peaks: &[SlotPeak],
+        slot_s: f64,
+        threshold_mm: f64,
+        margin: f64,
+    ) -> Result<WarningReport, WarningError> {
+        Ok(WarningReport {
+            grey_zone: grey_zone(peaks, threshold_mm, margin)?,
+            operating_curve: operating_curve(peaks, threshold_mm)?,
+            table: table_of_peaks(peaks, slot_s, threshold_mm, threshold_mm),
+        })
+    }
+}
+
+/// The thesis's test at each threshold (in the order given): abnormality
+/// and warning move together. [`operating_curve`] moves the warning
+/// threshold alone.
 pub fn sweep(
     actual: &[f64],
     estimate: &[f64],
@@ -246,189 +444,4 @@ pub fn lowest_threshold_under_type2(curve: &[WarningTable], target: f64) -> Opti
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Signals whose slots (of `k` samples) reproduce the given counts, in
-    /// the thesis's table order: normal/no warning, normal/warning,
-    /// abnormal/no warning, abnormal/warning.
-    fn slots_from_counts(tn: usize, fp: usize, fn_: usize, tp: usize, k: usize, t: f64) -> (Vec<f64>, Vec<f64>) {
-        let (lo, hi) = (0.5 * t, 1.5 * t);
-        let mut a = Vec::new();
-        let mut e = Vec::new();
-        // interleave the kinds so no ordering artefact helps
-        let mut left = [tn, fp, fn_, tp];
-        let kinds = [(lo, lo), (lo, hi), (hi, lo), (hi, hi)];
-        let mut turn = 0;
-        while left.iter().any(|&c| c > 0) {
-            if left[turn % 4] > 0 {
-                left[turn % 4] -= 1;
-                let (av, ev) = kinds[turn % 4];
-                // one excursion in the slot's middle, sign alternating
-                let sign = if turn % 2 == 0 { 1.0 } else { -1.0 };
-                for j in 0..k {
-                    let mid = j == k / 2;
-                    a.push(if mid { sign * av } else { 0.1 * sign });
-                    e.push(if mid { sign * ev } else { -0.1 * sign });
-                }
-            }
-            turn += 1;
-        }
-        (a, e)
-    }
-
-    /// Thesis Tables 3.6-3.8 (counts; printed column percentages).
-    #[test]
-    fn thesis_counts_give_printed_percentages() {
-        // (tn, fp, fn, tp, threshold, type1 %, type2 %, reliability %)
-        let tables = [
-            (371, 4, 7, 18, 3.0, 18.2, 1.9, 81.8),
-            (369, 4, 3, 24, 5.0, 14.2, 0.8, 85.7),
-            (358, 21, 5, 16, 1.0, 56.7, 1.4, 43.2),
-        ];
-        for (tn, fp, fn_, tp, t, t1, t2, rel) in tables {
-            let (a, e) = slots_from_counts(tn, fp, fn_, tp, 25, t);
-            let slot = Slot::from_time(0.25, 100.0).unwrap();
-            let w = warning_test(&a, &e, slot, t).unwrap();
-            assert_eq!((w.tn, w.fp, w.fn_, w.tp, w.slots), (tn, fp, fn_, tp, 400));
-            // the thesis truncates 14.29 -> 14.2 and 56.76 -> 56.7; one printed
-            // digit (0.1 %) covers both truncation and rounding
-            assert!((100.0 * w.type1_rate - t1).abs() < 0.1, "type1 {}", w.type1_rate);
-            assert!((100.0 * w.type2_rate - t2).abs() < 0.05, "type2 {}", w.type2_rate);
-            assert!((100.0 * w.reliability - rel).abs() < 0.05, "rel {}", w.reliability);
-            assert!((w.recall - tp as f64 / (tp + fn_) as f64).abs() < 1e-15);
-            assert_eq!(w.slot_s, 0.25);
-        }
-    }
-
-    #[test]
-    fn json_keys_match_contract() {
-        let w = WarningTable::from_counts(3.0, 0.25, 18, 4, 7, 371);
-        let v: serde_json::Value = serde_json::to_value(w).unwrap();
-        let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-        keys.sort_unstable();
-        assert_eq!(
-            keys,
-            [
-                "fn",
-                "fp",
-                "recall",
-                "reliability",
-                "slot_s",
-                "slots",
-                "threshold_mm",
-                "tn",
-                "tp",
-                "type1_rate",
-                "type2_rate"
-            ]
-        );
-        assert!((v["type1_rate"].as_f64().unwrap() - 0.1818).abs() < 1e-4);
-        let none = WarningTable::from_counts(3.0, 0.25, 0, 0, 2, 5);
-        let back: WarningTable = serde_json::from_str(&serde_json::to_string(&none).unwrap()).unwrap();
-        assert!(back.type1_rate.is_nan() && back.recall == 0.0);
-    }
-
-    #[test]
-    fn masked_and_partial_slots_are_not_counted() {
-        let a = vec![4.0, 0.0, 0.0, 0.0, 0.0, 0.0, 4.0];
-        let e = vec![f64::NAN, 0.0, f64::NAN, f64::NAN, 4.0, 0.0, 4.0];
-        let slot = Slot {
-            samples: 2.0,
-            seconds: 0.02,
-        };
-        // slots: [4,0]/[NaN,0] -> valid pair (0,0) only: tn; [0,0]/[NaN,NaN]
-        // skipped; [0,0]/[4,0] -> fp; trailing [4]/[4] is partial: dropped
-        let w = warning_test(&a, &e, slot, 3.0).unwrap();
-        assert_eq!((w.tp, w.fp, w.fn_, w.tn, w.slots), (0, 1, 0, 1, 2));
-    }
-
-    #[test]
-    fn split_thresholds_and_sweep() {
-        // truth peaks 6 mm, estimate peaks 4 mm in every other slot
-        let mut a = Vec::new();
-        let mut e = Vec::new();
-        for s in 0..100 {
-            let (pa, pe) = if s % 2 == 0 { (6.0, 4.0) } else { (1.0, 2.0) };
-            a.extend([0.0, pa, 0.0]);
-            e.extend([0.0, pe, 0.0]);
-        }
-        let slot = Slot {
-            samples: 3.0,
-            seconds: 0.03,
-        };
-        let w = warning_test_split(&a, &e, slot, 5.0, 3.0).unwrap();
-        assert_eq!((w.tp, w.fp, w.fn_, w.tn), (50, 0, 0, 50));
-        let w = warning_test_split(&a, &e, slot, 5.0, 1.5).unwrap();
-        assert_eq!((w.tp, w.fp, w.fn_, w.tn), (50, 50, 0, 0));
-        assert!(w.type2_rate.is_nan());
-        // joint thresholds: 0.5 all warn & abnormal (type 2 undefined),
-        // 1.5: est 2 & 4 warn, truth 6 abnormal, 1 normal -> fp 50, tp 50
-        // 3.0: tp 50 (6 & 4), tn 50; 4.5: truth 6 abnormal, est 4 silent -> fn 50
-        // 6.5: all normal and silent
-        let curve = sweep(&a, &e, slot, &[0.5, 1.5, 3.0, 4.5, 6.5]).unwrap();
-        let counts: Vec<_> = curve.iter().map(|w| (w.tp, w.fp, w.fn_, w.tn)).collect();
-        assert_eq!(
-            counts,
-            [
-                (100, 0, 0, 0),
-                (50, 50, 0, 0),
-                (50, 0, 0, 50),
-                (0, 0, 50, 50),
-                (0, 0, 0, 100)
-            ]
-        );
-        assert_eq!(lowest_threshold_under_type2(&curve, 0.02), Some(6.5));
-        assert_eq!(lowest_threshold_under_type2(&curve[..3], 0.02), Some(3.0));
-        assert_eq!(lowest_threshold_under_type2(&curve[..1], 0.02), None);
-    }
-
-    #[test]
-    fn fractional_slots_follow_the_clock() {
-        // 0.25 s at 50 Hz: slot j holds the samples whose time 0.02 i lies
-        // in [0.25 j, 0.25 (j + 1)), counted here directly
-        let slot = Slot::from_time(0.25, 50.0).unwrap();
-        let n = 103;
-        let got: Vec<std::ops::Range<usize>> = slot.ranges(n).collect();
-        let mut want = Vec::new();
-        let mut j = 0;
-        loop {
-            let inside: Vec<usize> = (0..n)
-                .filter(|&i| (4 * i) as f64 / 50.0 >= j as f64 && ((4 * i) as f64 / 50.0) < (j + 1) as f64)
-                .collect();
-            // only full slots: the slot's end must lie inside the run
-            if (j + 1) as f64 * 12.5 > n as f64 {
-                break;
-            }
-            want.push(inside[0]..inside[inside.len() - 1] + 1);
-            j += 1;
-        }
-        assert_eq!(got, want);
-        assert_eq!(
-            got.iter().map(|r| r.len()).collect::<Vec<_>>(),
-            [13, 12, 13, 12, 13, 12, 13, 12]
-        );
-        // whole lengths are exact: 0.25 s at 20 Hz is chunks of 5
-        let five: Vec<_> = Slot::from_time(0.25, 20.0).unwrap().ranges(17).collect();
-        assert_eq!(five, [0..5, 5..10, 10..15]);
-        // a warning test counts one slot per range
-        let a = vec![0.0; n];
-        let w = warning_test(&a, &a, slot, 1.0).unwrap();
-        assert_eq!(w.slots, 8);
-    }
-
-    #[test]
-    fn slot_constructors_and_defaults() {
-        assert_eq!(Slot::from_time(0.25, 200.0).unwrap().samples, 50.0);
-        let s = Slot::from_time(0.25, 20.0).unwrap();
-        assert_eq!((s.samples, s.seconds), (5.0, 0.25));
-        assert!(Slot::from_time(0.001, 100.0).is_err());
-        assert!(Slot::from_time(0.5, 1.5).is_err(), "0.75 samples");
-        assert!(Slot::from_time(-1.0, 100.0).is_err());
-        assert!(warning_test(&[0.0], &[0.0], s, f64::NAN).is_err());
-        assert_eq!(ChannelKind::of("I_e").map(|k| k.default_threshold_mm()), Some(1.0));
-        assert_eq!(ChannelKind::of("I_ll").map(|k| k.default_threshold_mm()), Some(3.0));
-        assert_eq!(ChannelKind::of("I_vl").map(|k| k.default_threshold_mm()), Some(5.0));
-        assert_eq!(ChannelKind::of("x"), None);
-    }
-}
+mod tests;

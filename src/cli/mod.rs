@@ -15,6 +15,7 @@ pub mod estimate;
 pub mod fit;
 pub mod nightly;
 pub mod peers;
+pub mod progress;
 pub mod setup;
 pub mod simulate;
 #[cfg(feature = "cluster")]
@@ -185,7 +186,7 @@ mod tests {
     fn device_names_parse() {
         let parsed: Vec<DeviceRequest> = DeviceRequest::NAMES.iter().map(|n| n.parse().unwrap()).collect();
         assert_eq!(parsed, [DeviceRequest::Auto, DeviceRequest::Cpu, DeviceRequest::Gpu]);
-        let e = "tpu".parse::<DeviceRequest>().unwrap_err();
-        assert!(e.contains("auto, cpu, gpu"), "{e}");
+        let e = "tpu".parse::<DeviceRequest>().unwrap_err().to_string();
+        assert_eq!(e, "unknown device `tpu` (known: auto, cpu, gpu)");
     }
 }

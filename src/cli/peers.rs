@@ -135,13 +135,21 @@ fn run_python(
     std::fs::create_dir_all(scratch)
         .and_then(|_| std::fs::write(&path, bytes))
         .map_err(|e| e.to_string())?;
+    let mut argv: Vec<std::ffi::OsString> = args.iter().map(|v| v.to_string().into()).collect();
+    argv.push(path.clone().into());
+    let out = python_json(script, &argv);
+    let _ = std::fs::remove_file(&path);
+    out
+}
+
+/// Runs a peer script under python3 with this binary's allocator policy and
+/// `args`; returns the JSON it prints.
+pub fn python_json(script: &str, args: &[std::ffi::OsString]) -> Result<serde_json::Value, String> {
     let out = Command::new("python3")
         .envs(crate::cli::alloc::env())
         .args(["-c", script])
-        .args(args.iter().map(|v| v.to_string()))
-        .arg(&path)
+        .args(args)
         .output();
-    let _ = std::fs::remove_file(&path);
     let out = out.map_err(|e| format!("python3 not available ({e})"))?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
@@ -174,18 +182,18 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 /// written into the buffers of the previous call, as chunked callers do
 /// (`lfilter` has no output argument, so its time is the same in both).
 pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scratch: &Path) -> Vec<Case> {
-    use fleetgeom::ident::bank::{siso_bank, siso_bank_into};
+    use fleetgeom::kernel::siso_filters::{filter_pairs, filter_pairs_into};
     let mut r = Rng::new(5);
     let filters: Vec<_> = (0..channels).map(|_| stable_siso(order, &mut r)).collect();
     let data: Vec<Vec<f64>> = (0..channels).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
     let inputs: Vec<&[f64]> = data.iter().map(|d| d.as_slice()).collect();
     let pairs: Vec<(usize, usize)> = (0..channels).map(|k| (k, k)).collect();
     let fresh = median_time(reps, || {
-        std::hint::black_box(siso_bank(&filters, &inputs, &pairs));
+        std::hint::black_box(filter_pairs(&filters, &inputs, &pairs));
     });
-    let mut out = siso_bank(&filters, &inputs, &pairs);
+    let mut out = filter_pairs(&filters, &inputs, &pairs);
     let reused = median_time(reps, || {
-        siso_bank_into(&filters, &inputs, &pairs, &mut out);
+        filter_pairs_into(&filters, &inputs, &pairs, &mut out);
         std::hint::black_box(&out);
     });
     drop(out);
@@ -215,15 +223,15 @@ pub fn filter_vs_scipy(channels: usize, n: usize, order: usize, reps: usize, scr
         }
     };
     vec![
-        case("fresh outputs", "siso_bank", fresh),
-        case("reused outputs", "siso_bank_into", reused),
+        case("fresh outputs", "filter_pairs", fresh),
+        case("reused outputs", "filter_pairs_into", reused),
     ]
 }
 
 /// scipy's median time over the same data and coefficients, as JSON.
 fn run_scipy(
     data: &[Vec<f64>],
-    filters: &[fleetgeom::ident::bank::Siso],
+    filters: &[fleetgeom::kernel::siso_filters::Siso],
     order: usize,
     reps: usize,
     scratch: &Path,
@@ -265,6 +273,7 @@ print(json.dumps({"scipy": scipy.__version__, "median_s": sorted(t)[len(t) // 2]
 /// (`oaconvolve`, the fast way to apply a long FIR there) summed over inputs.
 pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
     use fleetgeom::compute::{Backend, CpuBackend, Filter};
+    use fleetgeom::kernel::Signals;
     let (ny, nu, taps, lead) = (3usize, 6usize, 241usize, 120usize);
     let mut r = Rng::new(9);
     let poly = Poly {
@@ -274,13 +283,12 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
         b: (0..taps).map(|_| (0..ny * nu).map(|_| r.normal()).collect()).collect(),
         b_first_lag: -(lead as i64),
     };
-    let u: Vec<Vec<f64>> = (0..nu).map(|_| (0..n).map(|_| r.normal()).collect()).collect();
+    let u = Signals::from_channels((0..nu).map(|_| (0..n).map(|_| r.normal()).collect())).expect("equal lengths");
     let bank = [Filter { poly, reverse: false }];
-    let runs = [u];
     let ours = median_time(reps, || {
-        std::hint::black_box(CpuBackend.run_filters(&bank, &runs).expect("cpu filter"));
+        std::hint::black_box(CpuBackend.run_filters(&bank, &[&u]).expect("cpu filter"));
     });
-    let mut bytes: Vec<u8> = runs[0].iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    let mut bytes: Vec<u8> = u.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
     for i in 0..ny {
         for j in 0..nu {
             bytes.extend(bank[0].poly.b.iter().flat_map(|bk| bk[i * nu + j].to_le_bytes()));
@@ -298,7 +306,7 @@ pub fn model_vs_scipy(n: usize, reps: usize, scratch: &Path) -> Case {
         name: "model run vs scipy oaconvolve".into(),
         size: format!("{n} samples, two-sided FIR, {ny} outputs x {nu} inputs x {taps} taps"),
         ours: format!(
-            "fleetgeom CpuBackend::run_filters (time-blocked input terms): {:.1} M samples/s",
+            "fleetgeom CpuBackend::run_filters (overlap-save FFT, kernel::fft_fir): {:.1} M samples/s",
             n as f64 / ours / 1e6
         ),
         ours_median_s: ours,
@@ -326,6 +334,7 @@ pub fn backend_cases(
     copy_bytes_per_s: Option<f64>,
 ) -> Vec<Case> {
     use fleetgeom::compute::{Backend, CellSegment, CpuBackend, Filter};
+    use fleetgeom::kernel::Signals;
     let rate = |bytes: f64, s: f64| {
         let r = bytes / s;
         match copy_bytes_per_s {
@@ -373,12 +382,12 @@ pub fn backend_cases(
                     reverse: i % 2 == 1,
                 })
                 .collect();
-            let runs = vec![seg.u.clone()];
+            let u = Signals::from_channels(seg.u.clone()).expect("equal lengths");
             let cpu = median_time(reps, || {
-                std::hint::black_box(CpuBackend.run_filters(&bank, &runs).expect("cpu filter"));
+                std::hint::black_box(CpuBackend.run_filters(&bank, &[&u]).expect("cpu filter"));
             });
             let gpu = median_time(reps, || {
-                std::hint::black_box(other.run_filters(&bank, &runs).expect("filter"));
+                std::hint::black_box(other.run_filters(&bank, &[&u]).expect("filter"));
             });
             let samples = (n * k) as f64;
             cases.push(Case {
@@ -438,7 +447,6 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
             filter: FleetFilter::default(),
             limits: None,
             params: NightlyParams::default(),
-            quiet: true,
         };
         if let Ok(t) = nightly_throughput(&cfg, *b) {
             cases.push(Case {
@@ -458,28 +466,27 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
             });
         }
         let _ = std::fs::remove_dir_all(&scratch);
-        if let Some(lb) = &lb {
-            let with_truth: Vec<(String, fleetgeom::data::Recording)> =
-                recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
-            let s = median_time(3, || {
-                std::hint::black_box(cell_grams(lb, &with_truth, *b).ok());
-            });
-            let m0 = &lb.models[0];
-            cases.push(Case {
-                name: "bank refit: per-cell Grams, one pass".into(),
-                size: format!("{} cells, {}, {samples} samples", lb.models.len(), m0.describe()),
-                ours: format!(
-                    "{}: {:.2} M samples/s (channel transforms and resampling included)",
-                    b.describe(),
-                    samples as f64 / s / 1e6
-                ),
-                ours_median_s: s,
-                peer: None,
-                peer_median_s: None,
-                speedup: None,
-                note: String::new(),
-            });
-        }
+    }
+    if let Some(lb) = &lb {
+        let with_truth: Vec<(String, fleetgeom::data::Recording)> =
+            recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
+        let s = median_time(3, || {
+            std::hint::black_box(cell_grams(lb, &with_truth).ok());
+        });
+        let m0 = &lb.models[0];
+        cases.push(Case {
+            name: "bank refit: per-cell Grams, one pass".into(),
+            size: format!("{} cells, {}, {samples} samples", lb.models.len(), m0.describe()),
+            ours: format!(
+                "CPU f64 on any device: {:.2} M samples/s (channel transforms and resampling included)",
+                samples as f64 / s / 1e6
+            ),
+            ours_median_s: s,
+            peer: None,
+            peer_median_s: None,
+            speedup: None,
+            note: String::new(),
+        });
     }
     cases
 }

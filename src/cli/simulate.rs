@@ -1,5 +1,6 @@
 //! `fleetgeom simulate`: one run over a track file, or a scenario into a Fleet dataset.
 
+use super::progress::Bars;
 use super::{check_range, usage, Globals};
 use anyhow::{bail, Result};
 use clap::Args;
@@ -29,7 +30,9 @@ pub struct SimulateArgs {
     /// Accelerometer noise density, micro-g per root hertz.
     #[arg(long, default_value_t = 0.0)]
     noise_ug_rthz: f64,
-    /// Named sensor layout: thesis (default), both-bogies.
+    /// Named sensor layout: thesis (default), both-bogies, bogie-frame
+    /// (on the leading bogie frame), axle-box (on the leading axle boxes);
+    /// the last two also carry the thesis's car-body sensors.
     #[arg(long, requires = "vehicle")]
     layout: Option<String>,
     #[arg(long, default_value_t = 1)]
@@ -52,11 +55,8 @@ pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
         inputs.check_folder_merge(&a.out)?;
         inputs.check_holds_none(&a.out)?;
         let s = Scenario::load(path)?;
-        let runs = s.all_runs().len();
-        let pb = fleetgeom::batch::progress(runs, "simulating", g.quiet);
         let started = std::time::Instant::now();
-        let gen = generate(&s, &a.out, &|| pb.inc(1))?;
-        pb.finish_and_clear();
+        let gen = generate(&s, &a.out, &Bars::new(g.quiet))?;
         println!(
             "scenario `{}`: {} recordings, {} tracks under {} in {:.1} s",
             s.name,

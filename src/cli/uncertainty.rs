@@ -1,5 +1,6 @@
 //! `fleetgeom uncertainty`: singular-value uncertainty of variant models (thesis 4.2).
 
+use super::progress::Bars;
 use super::{check_range, parse_pair, report_failures, usage, Globals};
 use anyhow::{Context, Result};
 use clap::Args;
@@ -74,7 +75,9 @@ pub fn run(a: UncertaintyArgs, g: &Globals) -> Result<()> {
         (Some(b), _) => parse_band(b)?,
         (None, false) => {
             let paths = expand_paths(&a.data);
-            let (ok, failed) = run_each(&paths, "reading", g.quiet, |p| read_recording(p, Projection::NoTruth));
+            let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+                read_recording(p, Projection::NoTruth)
+            });
             report_failures(&failed, ok.len())?;
             let mut signals = Vec::new();
             for (p, r) in &ok {
@@ -96,8 +99,7 @@ pub fn run(a: UncertaintyArgs, g: &Globals) -> Result<()> {
     let standards = thesis_standards_mm();
     let report = analyse((&nominal_name, &np), &pairs, band, &standards, a.grid)?;
     fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&report)?.as_bytes())?;
-    let outputs: Vec<String> = nominal.outputs.iter().map(|o| o.symbol().to_string()).collect();
-    print!("{}", format_table(&report, &outputs, &standards));
+    print!("{}", format_table(&report, &nominal.outputs, &standards));
     println!("wrote {}", a.json.display());
     if let Some(p) = &a.plot {
         let nyq = nominal.sample_rate_hz / 2.0;

@@ -9,13 +9,15 @@
 //! simulator, the bank builder (`banks::build`), the data layer and
 //! the nightly job; nothing above (the CLI calls it).
 
+use super::select::PerFused;
 use super::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use crate::banks::build::build_bank;
+use crate::batch::{Nested, NoProgress, Progress};
 use crate::compute::Backend;
 use crate::data::outputs::{check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::resample::interp;
 use crate::data::table::Table;
-use crate::data::{read_track, FleetFilter};
+use crate::data::{read_track, FleetFilter, Truth};
 use crate::sim::scenario::{check_fleet_folder, generate, Scenario};
 use crate::track::{en_band, Band, Defect as Planted};
 use std::path::{Path, PathBuf};
@@ -55,8 +57,8 @@ pub struct PlantedCheck {
 #[derive(Debug, Clone)]
 pub struct ErrorCheck {
     pub line: String,
-    pub single_pass: [f64; 3],
-    pub fused: [f64; 3],
+    pub single_pass: PerFused<f64>,
+    pub fused: PerFused<f64>,
     pub passes: usize,
 }
 
@@ -105,12 +107,7 @@ pub fn check_demo_folder(out: &Path) -> Result<(), OutputError> {
 /// Runs the demo into `out` (fleet, bank and nights beneath it). `out` must
 /// be new, empty or the demo's ([`check_demo_folder`]); it is locked for
 /// the run and marked with `demo.json`.
-pub fn run_demo(
-    out: &Path,
-    backend: &dyn Backend,
-    quiet: bool,
-    progress: &(dyn Fn(&str) + Sync),
-) -> Result<DemoReport, DemoError> {
+pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<DemoReport, DemoError> {
     let sc_path = demo_scenario();
     let scenario = Scenario::load(&sc_path)?;
     check_demo_folder(out)?;
@@ -122,7 +119,7 @@ pub fn run_demo(
     let fleet = out.join("fleet");
     let marker = fleet.join("_complete");
     if !marker.exists() {
-        progress("simulating the demo fleet");
+        progress.note("simulating the demo fleet");
         // an interrupted simulation's leftovers go, but only from a fleet of ours
         check_fleet_folder(&fleet)?;
         if fleet.exists() {
@@ -131,15 +128,16 @@ pub fn run_demo(
                 source,
             })?;
         }
-        generate(&scenario, &fleet, &|| progress("simulated a run"))?;
+        generate(&scenario, &fleet, &Nested(progress))?;
         crate::data::table::write_bytes_atomic(&marker, b"demo fleet complete\n")?;
     }
     let bank = out.join("bank");
     if !bank.join("bank.json").exists() {
-        progress("building the model bank");
-        build_bank(&sc_path, &bank, backend, &|run| progress(run))?;
+        progress.note("building the model bank");
+        build_bank(&sc_path, &bank, backend, &Nested(progress))?;
     }
-    progress("running the nights");
+    progress.note("running the nights");
+    // the nights' own bars (one per chunk of files) would hide the demo's line
     let nights_dir = out.join("nights");
     let cfg = |fleet_filter: FleetFilter, dir: PathBuf| NightlyConfig {
         fleet: fleet.clone(),
@@ -148,9 +146,8 @@ pub fn run_demo(
         filter: fleet_filter,
         limits: None,
         params: NightlyParams::default(),
-        quiet,
     };
-    let nights = run_nightly(&cfg(FleetFilter::default(), nights_dir.clone()), backend)?;
+    let nights = run_nightly(&cfg(FleetFilter::default(), nights_dir.clone()), backend, &NoProgress)?;
     let last = scenario.nights().last().cloned().unwrap_or_default();
     // One car alone on the last night: the single-pass baseline.
     let single_dir = out.join("single-pass");
@@ -165,6 +162,7 @@ pub fn run_demo(
             single_dir.clone(),
         ),
         backend,
+        &NoProgress,
     )?;
     let night = nights_dir.join(&last);
     let reported = read_defects(&night.join("defects.csv"));
@@ -259,47 +257,52 @@ fn read_defects(path: &Path) -> Vec<(String, f64, f64, String)> {
         .collect()
 }
 
-/// D1 RMS error of a fused profile against the truth track (I_ll, I_vl,
-/// I_e), and the most passes at any point.
-fn d1_errors(path: &Path, truth: &crate::data::Track) -> (Option<[f64; 3]>, usize) {
+/// D1 RMS error of a fused profile against the truth track, per fused
+/// output, and the most passes at any point.
+pub fn d1_errors(path: &Path, track: &crate::data::Track) -> (Option<PerFused<f64>>, usize) {
     let Ok(mut t) = Table::read(path, None, &[]) else {
         return (None, 0);
     };
-    let (Ok(x), Ok(ll), Ok(vl), Ok(e)) = (t.take("x"), t.take("I_ll"), t.take("I_vl"), t.take("I_e")) else {
+    let Ok(x) = t.take("x") else {
+        return (None, 0);
+    };
+    let Ok(est) = PerFused::try_from_fn(|o| t.take(o.symbol())) else {
         return (None, 0);
     };
     let passes = t
         .take("passes")
         .map(|p| p.iter().fold(0.0f64, |m, v| m.max(*v)) as usize)
         .unwrap_or(0);
-    let tx: Vec<f64> = (0..truth.len()).map(|i| truth.x(i)).collect();
-    let level: Vec<f64> = truth
-        .vert_left
+    let tx: Vec<f64> = (0..track.len()).map(|i| track.x(i)).collect();
+    let truth = Truth {
+        lat_left: track.lat_left.clone(),
+        lat_right: track.lat_right.clone(),
+        vert_left: track.vert_left.clone(),
+        vert_right: track.vert_right.clone(),
+    };
+    let errors = est
+        .zip(PerFused::from_fn(|o| o.truth(&truth)))
+        .map(|(est, tr)| d1_error(&x, &est, &tx, &tr));
+    (errors.transpose(), passes)
+}
+
+/// D1 RMS error of one estimated channel at chainages `x` against the
+/// truth `tr` at `tx`; `None` where the profile is too short to judge.
+fn d1_error(x: &[f64], est: &[f64], tx: &[f64], tr: &[f64]) -> Option<f64> {
+    // Compare where the fused profile exists, away from its ends.
+    let on: Vec<(f64, f64)> = x
         .iter()
-        .zip(&truth.vert_right)
-        .map(|(a, b)| a - b)
+        .zip(est.iter())
+        .filter(|(_, v)| v.is_finite())
+        .map(|(xi, v)| (interp(tx, tr, *xi), *v))
         .collect();
-    let mut out = [0.0; 3];
-    for (k, (est, tr)) in [(&ll, &truth.lat_left), (&vl, &truth.vert_left), (&e, &level)]
-        .into_iter()
-        .enumerate()
-    {
-        // Compare where the fused profile exists, away from its ends.
-        let on: Vec<(f64, f64)> = x
-            .iter()
-            .zip(est.iter())
-            .filter(|(_, v)| v.is_finite())
-            .map(|(xi, v)| (interp(&tx, tr, *xi), *v))
-            .collect();
-        if on.len() < 400 {
-            return (None, passes);
-        }
-        let a: Vec<f64> = on.iter().map(|p| p.0).collect();
-        let b: Vec<f64> = on.iter().map(|p| p.1).collect();
-        let (a1, b1) = (en_band(&a, 0.25, Band::D1), en_band(&b, 0.25, Band::D1));
-        out[k] = windowed_rms(&a1, &b1);
+    if on.len() < 400 {
+        return None;
     }
-    (Some(out), passes)
+    let a: Vec<f64> = on.iter().map(|p| p.0).collect();
+    let b: Vec<f64> = on.iter().map(|p| p.1).collect();
+    let (a1, b1) = (en_band(&a, 0.25, Band::D1), en_band(&b, 0.25, Band::D1));
+    Some(windowed_rms(&a1, &b1))
 }
 
 /// RMS difference after aligning each 500 m window by its best shift within

@@ -8,13 +8,14 @@
 //! (`ident`), the compute backends and the data readers; nothing above.
 
 use super::mask::{self, MaskCounts, Reason};
-use super::select::{estimate_per_model, LoadedBank, Weights};
+use super::select::{estimate_per_model, Banks, LoadedBank, PerFused, Weights};
 use super::timing::StageTimes;
 use super::{rel_path, NightlyParams, RunResult};
-use crate::batch::{run_each, Failure};
+use crate::batch::{run_each, Failure, Progress};
 use crate::compute::Backend;
 use crate::data::{read_recording, FleetEntry, Projection, Recording};
 use crate::ident::{Estimate, IdentError};
+use crate::uncertainty::bank::BandAccuracy;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -22,6 +23,8 @@ use std::path::{Path, PathBuf};
 /// What is known of a run before estimation.
 struct Prep {
     entry: FleetEntry,
+    /// The bank serving the run's vehicle type (`Banks::for_type`).
+    bank: usize,
     rec: Recording,
     /// Per recording sample: input faults (dilated).
     fault: Vec<Option<Reason>>,
@@ -30,19 +33,21 @@ struct Prep {
 }
 
 /// Reads a chunk of runs in parallel, masks input faults, estimates with
-/// every model any run needs (one batch per model), blends.
+/// every model any run needs (one batch per model and bank), blends. Each
+/// run goes to the bank of its vehicle type; a run of a type without a
+/// bank is not used.
 pub(super) fn estimate_chunk(
     root: &Path,
     chunk: &[FleetEntry],
-    bank: &LoadedBank,
+    banks: &Banks,
     p: &NightlyParams,
     backend: &dyn Backend,
-    quiet: bool,
+    progress: &dyn Progress,
     times: &mut StageTimes,
 ) -> (Vec<RunResult>, Vec<Failure>) {
     let paths: Vec<PathBuf> = chunk.iter().map(|e| e.path.clone()).collect();
     let (ok, bad) = times.time("read", || {
-        run_each(&paths, "reading", quiet, |path| {
+        run_each(&paths, "reading", progress, |path| {
             read_recording(path, Projection::NoTruth)
         })
     });
@@ -64,7 +69,11 @@ pub(super) fn estimate_chunk(
                         path: rel_path(root, &path).into(),
                         reason: "not in the scan".into(),
                     })?;
-                prepare_run(entry, rec, bank, p).map_err(|reason| Failure {
+                let bank = banks.for_type(&rec.meta.vehicle_type).map_err(|reason| Failure {
+                    path: rel_path(root, &path).into(),
+                    reason,
+                })?;
+                prepare_run(entry, rec, bank, banks.get(bank), p).map_err(|reason| Failure {
                     path: rel_path(root, &path).into(),
                     reason,
                 })
@@ -79,19 +88,37 @@ pub(super) fn estimate_chunk(
         }
     }
     let items: Vec<(&str, &Recording)> = good.iter().map(|g| (g.entry.run_id.as_str(), &g.rec)).collect();
-    let by_model = times.time("estimate", || {
-        estimate_per_model(
-            bank.models.iter().map(|(_, m, _)| m),
-            &items,
-            |i, m| good[i].needed.contains(&m),
-            backend,
-        )
+    // one bank at a time, each over the runs it serves
+    let mut by_model: Vec<BTreeMap<usize, Result<Estimate, IdentError>>> =
+        good.iter().map(|_| BTreeMap::new()).collect();
+    times.time("estimate", || {
+        for b in 0..banks.banks.len() {
+            let mine: Vec<usize> = (0..good.len()).filter(|&i| good[i].bank == b).collect();
+            if mine.is_empty() {
+                continue;
+            }
+            let their: Vec<(&str, &Recording)> = mine.iter().map(|&i| items[i]).collect();
+            let results = estimate_per_model(
+                banks.get(b).models.iter().map(|(_, m, _)| m),
+                &their,
+                |i, m| good[mine[i]].needed.contains(&m),
+                backend,
+            );
+            for (&i, r) in mine.iter().zip(results) {
+                by_model[i] = r;
+            }
+        }
     });
     // runs are blended in parallel; their results keep the input order
     let blended: Vec<Result<RunResult, Failure>> = times.time("blend", || {
         good.into_par_iter()
             .zip(by_model)
-            .map(|(pr, results)| blend_run(root, pr, results, bank, p))
+            .map(|(pr, results)| {
+                let bank = banks.get(pr.bank);
+                let prefix = banks.model_prefix(pr.bank);
+                let vehicle_type = banks.banks[pr.bank].1.clone().unwrap_or_default();
+                blend_run(root, pr, results, (bank, &prefix, vehicle_type), p)
+            })
             .collect()
     });
     let mut runs = Vec::new();
@@ -105,15 +132,21 @@ pub(super) fn estimate_chunk(
     (runs, failed)
 }
 
+/// The bank serving a run: the bank, what its model names are told with
+/// (`Banks::model_prefix`) and the vehicle type of its models (empty when
+/// they name none).
+type RunBank<'a> = (&'a LoadedBank, &'a str, String);
+
 /// One run's model results blended into its [`RunResult`]; a run any of
 /// whose models failed is not used (the last failure is told).
 fn blend_run(
     root: &Path,
     pr: Prep,
     results: BTreeMap<usize, Result<Estimate, IdentError>>,
-    bank: &LoadedBank,
+    run_bank: RunBank,
     p: &NightlyParams,
 ) -> Result<RunResult, Failure> {
+    let (bank, prefix, _) = run_bank;
     let mut e: BTreeMap<usize, Estimate> = BTreeMap::new();
     let mut why = None;
     for (m, r) in results {
@@ -121,7 +154,7 @@ fn blend_run(
             Ok(x) => {
                 e.insert(m, x);
             }
-            Err(x) => why = Some(format!("model {}: {x}", bank.models[m].0)),
+            Err(x) => why = Some(format!("model {prefix}{}: {x}", bank.models[m].0)),
         }
     }
     let path = rel_path(root, &pr.entry.path);
@@ -131,13 +164,19 @@ fn blend_run(
             reason,
         });
     }
-    combine(pr, &e, bank, p, path.clone()).map_err(|reason| Failure {
+    combine(pr, &e, run_bank, p, path.clone()).map_err(|reason| Failure {
         path: path.into(),
         reason,
     })
 }
 
-fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &NightlyParams) -> Result<Prep, String> {
+fn prepare_run(
+    entry: FleetEntry,
+    rec: Recording,
+    bank_index: usize,
+    bank: &LoadedBank,
+    p: &NightlyParams,
+) -> Result<Prep, String> {
     let mass = rec.meta.mass_kg;
     if !bank.serves_mass(mass) {
         return Err(format!("mass {mass} kg is outside every cell of the bank"));
@@ -183,7 +222,7 @@ fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &Nightly
         .collect();
     let mut needed = BTreeSet::new();
     for w in bank.weights(mass, &rec.speed, p.zone_mps).into_iter().flatten() {
-        needed.extend(w.into_iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| c));
+        needed.extend(w.iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| *c));
     }
     if needed.is_empty() {
         return Err(format!(
@@ -194,6 +233,7 @@ fn prepare_run(entry: FleetEntry, rec: Recording, bank: &LoadedBank, p: &Nightly
     }
     Ok(Prep {
         entry,
+        bank: bank_index,
         rec,
         fault,
         needed,
@@ -219,10 +259,11 @@ pub(super) fn median(v: &mut [f64]) -> f64 {
 fn combine(
     pr: Prep,
     est: &BTreeMap<usize, Estimate>,
-    bank: &LoadedBank,
+    run_bank: RunBank,
     p: &NightlyParams,
     path: String,
 ) -> Result<RunResult, String> {
+    let (bank, prefix, vehicle_type) = run_bank;
     let first = est.values().next().ok_or("no estimate")?;
     let n = first.t.len();
     if est.values().any(|e| e.t.len() != n) {
@@ -236,14 +277,15 @@ fn combine(
         samples: n,
         ..Default::default()
     };
-    let mut values = vec![vec![f64::NAN; n]; 3];
+    let mut values: PerFused<Vec<f64>> = PerFused::from_fn(|_| vec![f64::NAN; n]);
     let mut share: BTreeMap<usize, f64> = BTreeMap::new();
     let mut not_finite: BTreeMap<usize, usize> = BTreeMap::new();
     let mut used = 0usize;
+    let blender = bank.bank.blender(mass, p.zone_mps);
     for k in 0..n {
         let i = (((first.t[k] - t0) * fs).round().max(0.0) as usize).min(pr.rec.len() - 1);
         let v = first.speed[k];
-        let w: Weights = bank.bank.blend(mass, v, p.zone_mps);
+        let w: Weights = blender.as_ref().and_then(|b| b.at(v));
         let reason = match (pr.fault[i], &w) {
             (Some(r), _) => Some(r),
             _ if v < floor => Some(Reason::LowSpeed),
@@ -262,10 +304,10 @@ fn combine(
             continue;
         }
         let w = w.unwrap_or_default();
-        let mut acc = [0.0f64; 3];
+        let mut acc = PerFused::<f64>::default();
         let mut ok = true;
         let mut finite = true;
-        for (cell, wt) in &w {
+        for (cell, wt) in w.iter() {
             if *wt <= 0.0 {
                 continue;
             }
@@ -273,29 +315,27 @@ fn combine(
                 ok = false;
                 break;
             };
-            let v = [0, 1, 2].map(|c| e.values[idx[c]][k]);
-            if v.iter().any(|x| !x.is_finite()) {
+            let v = idx.map(|i| e.values[i][k]);
+            if v.iter().any(|(_, x)| !x.is_finite()) {
                 *not_finite.entry(*cell).or_default() += 1;
                 finite = false;
             }
-            for c in 0..3 {
-                acc[c] += wt * v[c];
-            }
+            acc = acc.zip(v).map(|(a, x)| a + wt * x);
         }
         if !ok {
             counts.outside_bank += 1;
             counts.masked += 1;
             continue;
         }
-        if !finite || acc.iter().any(|a| !a.is_finite()) {
+        if !finite || acc.iter().any(|(_, a)| !a.is_finite()) {
             counts.warm_up += 1;
             counts.masked += 1;
             continue;
         }
-        for c in 0..3 {
-            values[c][k] = acc[c];
+        for (column, a) in values.as_mut().zip(acc).into_array() {
+            column[k] = a;
         }
-        for (cell, wt) in &w {
+        for (cell, wt) in w.iter() {
             *share.entry(*cell).or_default() += wt;
         }
         used += 1;
@@ -310,14 +350,23 @@ fn combine(
         if !d.is_finite() {
             continue;
         }
-        if values[0][k].is_finite() {
+        // the three outputs are masked together
+        if values.lat_left[k].is_finite() {
             estimated_m += d;
         } else {
             masked_m += d;
         }
     }
     let e = &pr.entry;
-    let name = |c: usize| bank.models[c].0.clone();
+    let name = |c: usize| format!("{prefix}{}", bank.models[c].0);
+    // the run's models' band accuracies with their shares; none unless every model used has one
+    let accuracy: Option<Vec<(f64, BandAccuracy)>> = share
+        .iter()
+        .map(|(c, s)| {
+            let acc = bank.bank.cells[*c].band_accuracy.clone()?;
+            Some((s / used.max(1) as f64, acc))
+        })
+        .collect();
     Ok(RunResult {
         id: format!("{}/{}/{}/{}", e.line, e.date, e.vehicle, e.run_id),
         path,
@@ -333,7 +382,9 @@ fn combine(
             .map(|(c, s)| (name(c), s / used.max(1) as f64))
             .collect(),
         not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
+        vehicle_type,
+        band_accuracy: accuracy.filter(|a| !a.is_empty()),
         pos,
-        values,
+        values: values.into_array().into(),
     })
 }

@@ -1,15 +1,18 @@
-//! One line's assessment for the night: its runs aligned to each other
-//! (`align`), fused per grid point (`fusion`), the fused profile graded per
-//! segment (`assess::grading`) and searched for isolated defects
-//! (`assess::defects`), each defect with the passes that show it on their own.
+//! One line's assessment for the night, in two halves: its runs aligned to
+//! each other (`align`) and fused per grid point (`fusion`) by
+//! [`place_line`]; the fused profile graded per segment (`assess::grading`)
+//! and searched for isolated defects (`assess::defects`), each defect with
+//! the passes that show it on their own, by [`grade_line`]. The nightly job
+//! grades one line while it places the next.
 //!
 //! Layer: workflows (nightly). May import the analysis layer (`assess`), the
 //! track and data types; nothing above.
 
 use super::align::align_runs;
-use super::chainage::GridProfile;
+use super::chainage::{Correction, GridProfile};
 use super::estimate::median;
-use super::fusion::{fuse, Fused};
+use super::fusion::{fuse_line, Fused, PassBands};
+use super::select::PerFused;
 use super::timing::StageTimes;
 use super::{
     Coverage, DefectRow, DefectStatus, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow,
@@ -21,14 +24,28 @@ use crate::data::Track;
 use crate::track::bands::Band;
 use std::collections::BTreeMap;
 
-/// Aligns, fuses, grades and lists the defects of one line.
-pub fn assess_line(
+/// A line's runs placed on the grid and fused, waiting to be graded: all
+/// that grading needs, without the runs' samples.
+pub struct Placed {
+    pub corrections: Vec<Correction>,
+    /// Each run's profile on the grid, corrected.
+    pub profiles: Vec<GridProfile>,
+    pub fused: Fused,
+    pub sigmas: Vec<Vec<f64>>,
+    /// Median of the runs' median speeds, km/h.
+    pub speed_kmh: f64,
+    /// How a line of several vehicle types was fused (`fusion::fuse_line`).
+    pub fusion_note: Option<String>,
+}
+
+/// Aligns and fuses one line's runs (the parallel, memory-heavy half of a
+/// line's assessment; [`grade_line`] is the rest).
+pub fn place_line(
     line: &str,
     runs: &[&RunResult],
     p: &NightlyParams,
-    limits: &Limits,
     times: &mut StageTimes,
-) -> Result<LineResult, NightlyError> {
+) -> Result<Placed, NightlyError> {
     let dx = p.dx_m;
     let (lo, hi) = runs
         .iter()
@@ -43,17 +60,57 @@ pub fn assess_line(
     let pivot = (0.5 * (lo + hi) / dx).round() * dx;
     let (corrections, profiles) = times.time("align", || align_runs(runs, p, pivot));
     let refs: Vec<&GridProfile> = profiles.iter().collect();
-    let (fused, sigmas) = times.time("fuse", || fuse(&refs, &p.fusion));
-    let t_grade = std::time::Instant::now();
+    let bands: Vec<PassBands> = runs
+        .iter()
+        .map(|r| PassBands {
+            vehicle_type: &r.vehicle_type,
+            accuracy: r.band_accuracy.as_deref(),
+        })
+        .collect();
+    let (fused, sigmas, fusion_note) = times.time("fuse", || fuse_line(&refs, &bands, dx, &p.fusion));
     let mut speeds: Vec<f64> = runs
         .iter()
         .map(|r| r.median_speed_mps)
         .filter(|v| v.is_finite())
         .collect();
-    let speed_kmh = 3.6 * median(&mut speeds);
-    let mut notes = Vec::new();
+    Ok(Placed {
+        corrections,
+        profiles,
+        fused,
+        sigmas,
+        speed_kmh: 3.6 * median(&mut speeds),
+        fusion_note,
+    })
+}
+
+/// Grades a placed line and lists its defects, each with the passes that
+/// show it on their own; `runs` are the line's runs (their samples may be
+/// gone: only their counts are read).
+pub fn grade_line(
+    line: &str,
+    placed: Placed,
+    runs: &[RunResult],
+    p: &NightlyParams,
+    limits: &Limits,
+    times: &mut StageTimes,
+) -> Result<LineResult, NightlyError> {
+    let dx = p.dx_m;
+    let t_grade = std::time::Instant::now();
+    let Placed {
+        corrections,
+        profiles,
+        fused,
+        sigmas,
+        speed_kmh,
+        fusion_note,
+    } = placed;
+    let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("line {line}: {n}")).collect();
     let track = line_track(&fused, dx, limits.grading.segment_m);
-    let grades = grade(&track, &limits.grading).map_err(|e| NightlyError::Assess {
+    let (grades, detected) = rayon::join(
+        || grade(&track, &limits.grading),
+        || detect_defects(&track, speed_kmh, &limits.defects),
+    );
+    let grades = grades.map_err(|e| NightlyError::Assess {
         line: line.into(),
         what: e.to_string(),
     })?;
@@ -81,7 +138,7 @@ pub fn assess_line(
             }
         })
         .collect();
-    let defects = match detect_defects(&track, speed_kmh, &limits.defects) {
+    let defects = match detected {
         Ok(d) => {
             let al = limits.defects.limits_for(speed_kmh).ok();
             let mut d1 = PassSignals::new(&profiles, dx);
@@ -95,7 +152,8 @@ pub fn assess_line(
                             l.longitudinal_level.al_mm
                         }
                     });
-                    let (seen, covering) = passes_seeing(&mut d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
+                    let (seen, covering, at_peak) =
+                        passes_seeing(&mut d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
                     DefectRow {
                         line: line.into(),
                         parameter: d.parameter,
@@ -109,6 +167,9 @@ pub fn assess_line(
                         first_seen: String::new(),
                         status: DefectStatus::New,
                         previous_peak_mm: f64::NAN,
+                        peak_se_mm: super::trend::peak_se(&fused, dx, d.parameter, d.peak_m, &at_peak),
+                        growth_mm_per_day: f64::NAN,
+                        growth_threshold_mm: f64::NAN,
                     }
                 })
                 .collect()
@@ -118,7 +179,7 @@ pub fn assess_line(
             Vec::new()
         }
     };
-    let mut coverage = Coverage::of_runs(runs.iter().copied());
+    let mut coverage = Coverage::of_runs(runs);
     coverage.covered_m = fused.passes.iter().filter(|p| **p > 0).count() as f64 * dx;
     coverage.graded_m = grades.iter().map(|g| g.end_m - g.start_m).sum();
     coverage.segments_graded = grades.len();
@@ -167,8 +228,19 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
 struct PassSignals<'a> {
     profiles: &'a [GridProfile],
     dx: f64,
-    /// Per pass, per signal kind (see `kind`).
-    d1: Vec<[Option<Vec<f64>>; 3]>,
+    /// Per pass, each signal once computed.
+    d1: Vec<D1Signals>,
+}
+
+/// The D1 signals of one pass that defects are judged by.
+#[derive(Default)]
+struct D1Signals {
+    /// Longitudinal level of the left rail: I_vl.
+    level_left: Option<Vec<f64>>,
+    /// Longitudinal level of the right rail: I_vl - I_e.
+    level_right: Option<Vec<f64>>,
+    /// Alignment, for both rails: I_ll (the fused lateral output).
+    alignment: Option<Vec<f64>>,
 }
 
 impl<'a> PassSignals<'a> {
@@ -176,27 +248,28 @@ impl<'a> PassSignals<'a> {
         PassSignals {
             profiles,
             dx,
-            d1: profiles.iter().map(|_| [None, None, None]).collect(),
-        }
-    }
-
-    fn kind(param: DefectParameter) -> usize {
-        match param {
-            DefectParameter::LongitudinalLevelLeft => 0,
-            DefectParameter::LongitudinalLevelRight => 1,
-            _ => 2,
+            d1: profiles.iter().map(|_| D1Signals::default()).collect(),
         }
     }
 
     /// D1 of pass `r`'s signal for `param`.
     fn get(&mut self, r: usize, param: DefectParameter) -> &[f64] {
-        let k = Self::kind(param);
         let (pr, dx) = (&self.profiles[r], self.dx);
-        self.d1[r][k].get_or_insert_with(|| {
-            let signal: Vec<f64> = match k {
-                0 => pr.values[1].clone(),
-                1 => pr.values[1].iter().zip(&pr.values[2]).map(|(v, e)| v - e).collect(),
-                _ => pr.values[0].clone(),
+        let ch = PerFused::CHANNEL;
+        let signals = &mut self.d1[r];
+        let slot = match param {
+            DefectParameter::LongitudinalLevelLeft => &mut signals.level_left,
+            DefectParameter::LongitudinalLevelRight => &mut signals.level_right,
+            DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => &mut signals.alignment,
+        };
+        slot.get_or_insert_with(|| {
+            let signal: Vec<f64> = match param {
+                DefectParameter::LongitudinalLevelLeft => pr.values[ch.vert_left].clone(),
+                DefectParameter::LongitudinalLevelRight => {
+                    let (vl, e) = (&pr.values[ch.vert_left], &pr.values[ch.level]);
+                    vl.iter().zip(e).map(|(v, e)| v - e).collect()
+                }
+                DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => pr.values[ch.lat_left].clone(),
             };
             en_band_masked(&signal, dx, Band::D1)
         })
@@ -204,7 +277,8 @@ impl<'a> PassSignals<'a> {
 }
 
 /// How many passes show the defect on their own (their D1 signal exceeds
-/// `limit` within the span, widened by 1 m), and how many cover its peak.
+/// `limit` within the span, widened by 1 m), how many cover its peak, and
+/// the D1 value of each covering pass at the peak.
 fn passes_seeing(
     passes: &mut PassSignals,
     param: DefectParameter,
@@ -213,8 +287,9 @@ fn passes_seeing(
     peak: f64,
     limit: f64,
     dx: f64,
-) -> (u32, u32) {
+) -> (u32, u32, Vec<f64>) {
     let (mut seen, mut covering) = (0u32, 0u32);
+    let mut at_peak = Vec::new();
     for r in 0..passes.profiles.len() {
         let pr = &passes.profiles[r];
         let k_peak = (peak / dx).round() as i64;
@@ -230,6 +305,9 @@ fn passes_seeing(
         if hit {
             seen += 1;
         }
+        if let Some(v) = usize::try_from(k_peak - k0).ok().and_then(|i| d1.get(i)) {
+            at_peak.push(*v);
+        }
     }
-    (seen, covering)
+    (seen, covering, at_peak)
 }

@@ -36,16 +36,16 @@ pub mod trend;
 
 use crate::assess::defects::{DefectConfig, DefectParameter, LimitClass};
 use crate::assess::grading::{GradingConfig, QualityClass};
-use crate::batch::Failure;
+use crate::batch::{Failure, NoProgress, Progress};
 use crate::compute::Backend;
 use crate::data::outputs::{check_component, check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::{scan_fleet, DataError, FleetEntry, FleetFilter};
 use chainage::{AlignConfig, Correction};
 use estimate::estimate_chunk;
 use fusion::{Fused, FusionConfig};
-pub use line::{assess_line, line_track};
+pub use line::{grade_line, line_track, place_line};
 use mask::MaskCounts;
-use select::LoadedBank;
+use select::Banks;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -153,8 +153,8 @@ pub struct NightlyParams {
     pub iterations: usize,
     /// Defects of two nights match when their spans, widened by this, overlap, m.
     pub match_tolerance_m: f64,
-    /// A matched defect whose |peak| grew by more than this is growing, mm.
-    pub grow_tolerance_mm: f64,
+    /// When a matched defect counts as growing (`trend::GrowthRule`).
+    pub growth: trend::GrowthRule,
     /// Runs read and estimated together (bounds memory).
     pub batch_runs: usize,
 }
@@ -174,7 +174,7 @@ impl Default for NightlyParams {
             fusion: FusionConfig::default(),
             iterations: 4,
             match_tolerance_m: 5.0,
-            grow_tolerance_mm: 2.0,
+            growth: trend::GrowthRule::default(),
             batch_runs: 32,
         }
     }
@@ -189,7 +189,6 @@ pub struct NightlyConfig {
     pub filter: FleetFilter,
     pub limits: Option<PathBuf>,
     pub params: NightlyParams,
-    pub quiet: bool,
 }
 
 /// One run as estimated: positions and the three channels at the model rate.
@@ -214,6 +213,13 @@ pub struct RunResult {
     /// Model file -> samples masked because that model's estimate was not
     /// finite there (warm-up, or a model that diverges).
     pub not_finite: BTreeMap<String, usize>,
+    /// The vehicle type of the bank that estimated the run (empty when its
+    /// models name none). With one bank every run has the same, whatever
+    /// its recording says, so a night with one bank is fused as before.
+    pub vehicle_type: String,
+    /// The band accuracies of the run's models, each with its mean weight
+    /// over the run; None when one of them has none (`fusion::fuse_bands`).
+    pub band_accuracy: Option<Vec<(f64, crate::uncertainty::bank::BandAccuracy)>>,
     /// Reported chainage (`x_reported`, else `x`) of each sample, m (emptied
     /// once the run's line is assessed: `Night::runs` keeps no samples).
     pub pos: Vec<f64>,
@@ -258,6 +264,14 @@ pub struct DefectRow {
     /// New, growing, persisting (vanished ones are listed in the summary).
     pub status: DefectStatus,
     pub previous_peak_mm: f64,
+    /// Standard error of `peak_mm` (`trend::peak_se`), mm; NaN with one pass.
+    pub peak_se_mm: f64,
+    /// Change of |peak| since the previous night, per day between the two,
+    /// mm/day (NaN when new).
+    pub growth_mm_per_day: f64,
+    /// The change of |peak| beyond which the defect counts as growing
+    /// (`trend::GrowthRule`), mm (NaN when new).
+    pub growth_threshold_mm: f64,
 }
 
 /// A defect against the previous night (`trend::match_defects`).
@@ -266,7 +280,8 @@ pub struct DefectRow {
 pub enum DefectStatus {
     /// Not found the night before (also every defect before matching).
     New,
-    /// Found again, its |peak| grown by more than the tolerance.
+    /// Found again, its |peak| grown by more than its uncertainty allows
+    /// (`trend::GrowthRule`).
     Growing,
     /// Found again, not grown.
     Persisting,
@@ -416,8 +431,28 @@ pub struct NightBrief {
 /// summary, and then the whole call returns [`NightlyError::NothingGraded`]
 /// carrying every night's brief: such a night must never read as an
 /// all-clear.
-pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<NightBrief>, NightlyError> {
-    let bank = LoadedBank::load(&cfg.bank)?;
+pub fn run_nightly(
+    cfg: &NightlyConfig,
+    backend: &dyn Backend,
+    progress: &dyn Progress,
+) -> Result<Vec<NightBrief>, NightlyError> {
+    run_nightly_banks(cfg, &[], backend, progress)
+}
+
+/// [`run_nightly`] with a bank per vehicle type: `cfg.bank` and
+/// `other_banks` (`nightly --bank` given more than once); each run goes to
+/// the bank of its recording's vehicle type (`select::Banks`), and a run of
+/// a type without one is listed as not used.
+pub fn run_nightly_banks(
+    cfg: &NightlyConfig,
+    other_banks: &[PathBuf],
+    backend: &dyn Backend,
+    progress: &dyn Progress,
+) -> Result<Vec<NightBrief>, NightlyError> {
+    let paths: Vec<&Path> = std::iter::once(cfg.bank.as_path())
+        .chain(other_banks.iter().map(PathBuf::as_path))
+        .collect();
+    let bank = Banks::load(&paths)?;
     let limits = Limits::load(cfg.limits.as_deref())?;
     let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
     let mut notes = Vec::new();
@@ -463,7 +498,7 @@ pub fn run_nightly(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Vec<Nig
     }
     let mut briefs = Vec::new();
     for (date, entries) in by_date {
-        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, backend);
+        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, backend, progress);
         night.failed.extend(layout_failures.iter().cloned());
         night.failed.extend(id_failures.remove(&date).unwrap_or_default());
         night.failed.sort_by(|a, b| a.path.cmp(&b.path));
@@ -571,7 +606,7 @@ pub struct Throughput {
 /// Runs the nightly job once and measures it.
 pub fn nightly_throughput(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<Throughput, NightlyError> {
     let t0 = std::time::Instant::now();
-    let briefs = run_nightly(cfg, backend)?;
+    let briefs = run_nightly(cfg, backend, &NoProgress)?;
     let seconds = t0.elapsed().as_secs_f64();
     let runs: usize = briefs.iter().map(|b| b.runs_used).sum();
     Ok(Throughput {
@@ -601,18 +636,31 @@ pub(super) fn rel_path(root: &Path, p: &Path) -> String {
     p.strip_prefix(root).unwrap_or(p).display().to_string()
 }
 
-/// Estimates, fuses, grades and trends one night, a line at a time: the
-/// line's runs are estimated (in chunks of `batch_runs`), aligned, fused
-/// and graded, and then their samples are dropped, so that memory holds one
-/// line's recordings and profiles at a time (plus every line's fused
-/// profile, which the files and the report need).
+/// One line's runs estimated and placed ([`line::place_line`]), their
+/// samples dropped: what grading the line needs, and the files that failed.
+struct PlacedLine {
+    line: String,
+    runs: Vec<RunResult>,
+    failed: Vec<Failure>,
+    /// None when no run of the line could be used.
+    placed: Option<Result<line::Placed, NightlyError>>,
+}
+
+/// Estimates, fuses, grades and trends one night, a line at a time, with
+/// one line graded while the next is estimated and placed (grading is
+/// mostly serial; the other work keeps the second core busy): a line's runs
+/// are estimated (in chunks of `batch_runs`), aligned and fused, their
+/// samples dropped, and the line graded, so that memory holds one line's
+/// recordings and profiles and the previous line's profiles at a time
+/// (plus every line's fused profile, which the files and the report need).
 pub fn assess_night(
     cfg: &NightlyConfig,
-    bank: &LoadedBank,
+    bank: &Banks,
     limits: &Limits,
     date: &str,
     entries: &[FleetEntry],
     backend: &dyn Backend,
+    progress: &dyn Progress,
 ) -> Night {
     let p = &cfg.params;
     let mut times = StageTimes::new();
@@ -622,36 +670,64 @@ pub fn assess_night(
     }
     let (past, mut notes) = times.time("trend", || trend::past_nights(&cfg.out, date));
     let today = trend::days_from_civil(date).unwrap_or(0);
+    let place = |line: &str, line_entries: &[FleetEntry], times: &mut StageTimes| -> PlacedLine {
+        let (mut runs, mut failed) = (Vec::new(), Vec::new());
+        for chunk in line_entries.chunks(p.batch_runs.max(1)) {
+            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, times);
+            runs.extend(ok);
+            failed.extend(bad);
+        }
+        let mut placed = None;
+        if !runs.is_empty() {
+            runs.sort_by(|a, b| a.id.cmp(&b.id));
+            let members: Vec<&RunResult> = runs.iter().collect();
+            placed = Some(line::place_line(line, &members, p, times));
+            // the samples were needed by the line only; the rest of the run stays
+            for r in runs.iter_mut() {
+                r.pos = Vec::new();
+                r.values = Vec::new();
+            }
+        }
+        PlacedLine {
+            line: line.to_string(),
+            runs,
+            failed,
+            placed,
+        }
+    };
     let mut runs: Vec<RunResult> = Vec::new();
     let mut failed = Vec::new();
     let mut lines = Vec::new();
-    for (line, line_entries) in by_line {
-        let mut line_runs = Vec::new();
-        for chunk in line_entries.chunks(p.batch_runs.max(1)) {
-            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, cfg.quiet, &mut times);
-            line_runs.extend(ok);
-            failed.extend(bad);
+    let mut grade = |pl: PlacedLine, times: &mut StageTimes| {
+        failed.extend(pl.failed);
+        match pl.placed {
+            Some(Ok(placed)) => match line::grade_line(&pl.line, placed, &pl.runs, p, limits, times) {
+                Ok(mut lr) => {
+                    lr.runs = (runs.len()..runs.len() + pl.runs.len()).collect();
+                    times.time("trend", || trend::segment_trends(&mut lr.segments, &past, today));
+                    lines.push(lr);
+                }
+                Err(e) => notes.push(e.to_string()),
+            },
+            Some(Err(e)) => notes.push(e.to_string()),
+            None => {}
         }
-        if line_runs.is_empty() {
-            continue;
-        }
-        line_runs.sort_by(|a, b| a.id.cmp(&b.id));
-        let idx: Vec<usize> = (runs.len()..runs.len() + line_runs.len()).collect();
-        let members: Vec<&RunResult> = line_runs.iter().collect();
-        match assess_line(line, &members, p, limits, &mut times) {
-            Ok(mut lr) => {
-                lr.runs = idx;
-                times.time("trend", || trend::segment_trends(&mut lr.segments, &past, today));
-                lines.push(lr);
-            }
-            Err(e) => notes.push(e.to_string()),
-        }
-        // the samples were needed by the line only; the rest of the run stays
-        for r in line_runs.iter_mut() {
-            r.pos = Vec::new();
-            r.values = Vec::new();
-        }
-        runs.extend(line_runs);
+        runs.extend(pl.runs);
+    };
+    // line i is placed while line i - 1 is graded
+    let mut waiting: Option<PlacedLine> = None;
+    for (line, line_entries) in &by_line {
+        let (mut ta, mut tb) = (StageTimes::new(), StageTimes::new());
+        let (_, next) = rayon::join(
+            || waiting.take().map(|pl| grade(pl, &mut tb)),
+            || place(line, line_entries, &mut ta),
+        );
+        times.merge(&ta);
+        times.merge(&tb);
+        waiting = Some(next);
+    }
+    if let Some(pl) = waiting.take() {
+        grade(pl, &mut times);
     }
     let t_trend = std::time::Instant::now();
     let previous = past.last();
@@ -668,14 +744,7 @@ pub fn assess_night(
             }
         })
     };
-    let vanished = trend::match_defects(
-        &mut all,
-        previous,
-        date,
-        p.match_tolerance_m,
-        p.grow_tolerance_mm,
-        covered,
-    );
+    let vanished = trend::match_defects(&mut all, previous, date, p.match_tolerance_m, &p.growth, covered);
     let mut it = all.into_iter();
     for l in lines.iter_mut() {
         for d in l.defects.iter_mut() {

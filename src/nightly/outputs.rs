@@ -9,7 +9,11 @@
 //!   night), `rate_P` (per day); `overall`, `nights`.
 //! - `defects.parquet` and `defects.csv`: `line`, `start_m`, `end_m`,
 //!   `parameter`, `peak_m`, `peak_mm`, `limit_class`, `passes_seen`,
-//!   `passes`, `first_seen`, `status`, `previous_peak_mm`.
+//!   `passes`, `first_seen`, `status`, `previous_peak_mm`, `peak_se_mm`
+//!   (standard error of the peak, `trend::peak_se`; null with one pass),
+//!   `growth_mm_per_day` (change of |peak| since the previous night, per
+//!   day), `growth_threshold_mm` (the change beyond which it is growing,
+//!   `trend::GrowthRule`); the last two null for a new defect.
 //! - `defects.geojson` when the fleet has a line geometry.
 //! - `summary.json` and `report.html`.
 //!
@@ -25,6 +29,7 @@
 //! from the simulator for the date check of a night's folder name.)
 
 use super::geo::Polyline;
+use super::select::{PerFused, FUSED_OUTPUTS};
 use super::table::{write_mixed, Col};
 use super::timing::{peak_rss_mb, StageTimes};
 use super::{io_err, DefectRow, DefectStatus, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
@@ -32,7 +37,7 @@ use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
 use crate::data::table::{write_bytes_atomic, write_table, Column};
 use crate::sim::scenario::is_calendar_date;
-use serde::Serialize;
+use rayon::prelude::*;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -142,6 +147,45 @@ fn leftover(name: &str) -> Option<(&str, &str)> {
     ok.then_some((kind, date))
 }
 
+/// `estimates/<line>.parquet`: the line's fused profile and its standard
+/// errors on the grid, with the passes per point.
+fn write_fused(dir: &Path, night: &Night, l: &super::LineResult, dx: f64) -> Result<(), NightlyError> {
+    let f = &l.fused;
+    let n = f.passes.len();
+    let x: Vec<f64> = (0..n).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
+    let passes: Vec<f64> = f.passes.iter().map(|p| *p as f64).collect();
+    let valid: Vec<Vec<bool>> = f
+        .values
+        .iter()
+        .chain(&f.se)
+        .map(|c| c.iter().map(|v| v.is_finite()).collect())
+        .collect();
+    // the values, then their standard errors, each in channel order
+    let names: Vec<String> = FUSED_OUTPUTS
+        .iter()
+        .map(|o| o.symbol().to_string())
+        .chain(FUSED_OUTPUTS.iter().map(|o| format!("{}_se", o.symbol())))
+        .collect();
+    let mut cols = vec![Column::new("x", &x)];
+    for (k, c) in f.values.iter().chain(&f.se).enumerate() {
+        cols.push(Column {
+            name: &names[k],
+            values: c,
+            valid: Some(&valid[k]),
+        });
+    }
+    cols.push(Column::new("passes", &passes));
+    let mut meta = BTreeMap::new();
+    meta.insert("fleetgeom.kind".to_string(), "fused_profile".to_string());
+    meta.insert("fleetgeom.schema".to_string(), "1".to_string());
+    meta.insert("line".to_string(), l.line.clone());
+    meta.insert("date".to_string(), night.date.clone());
+    meta.insert("dx_m".to_string(), format!("{dx}"));
+    meta.insert("note".to_string(), GAUGE_NOTE.to_string());
+    write_table(&dir.join("estimates").join(format!("{}.parquet", l.line)), &cols, &meta)?;
+    Ok(())
+}
+
 fn write_files(
     dir: &Path,
     night: &Night,
@@ -150,36 +194,6 @@ fn write_files(
 ) -> Result<(StageTimes, Option<f64>), NightlyError> {
     let t_write = Instant::now();
     let dx = limits_dx(night);
-    for l in &night.lines {
-        let f = &l.fused;
-        let n = f.passes.len();
-        let x: Vec<f64> = (0..n).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
-        let passes: Vec<f64> = f.passes.iter().map(|p| *p as f64).collect();
-        let valid: Vec<Vec<bool>> = f
-            .values
-            .iter()
-            .chain(&f.se)
-            .map(|c| c.iter().map(|v| v.is_finite()).collect())
-            .collect();
-        let names = ["I_ll", "I_vl", "I_e", "I_ll_se", "I_vl_se", "I_e_se"];
-        let mut cols = vec![Column::new("x", &x)];
-        for (k, c) in f.values.iter().chain(&f.se).enumerate() {
-            cols.push(Column {
-                name: names[k],
-                values: c,
-                valid: Some(&valid[k]),
-            });
-        }
-        cols.push(Column::new("passes", &passes));
-        let mut meta = BTreeMap::new();
-        meta.insert("fleetgeom.kind".to_string(), "fused_profile".to_string());
-        meta.insert("fleetgeom.schema".to_string(), "1".to_string());
-        meta.insert("line".to_string(), l.line.clone());
-        meta.insert("date".to_string(), night.date.clone());
-        meta.insert("dx_m".to_string(), format!("{dx}"));
-        meta.insert("note".to_string(), GAUGE_NOTE.to_string());
-        write_table(&dir.join("estimates").join(format!("{}.parquet", l.line)), &cols, &meta)?;
-    }
     let segs: Vec<&super::SegmentRow> = night.lines.iter().flat_map(|l| &l.segments).collect();
     let mut cols: Vec<(String, Col)> = vec![
         ("line".into(), Col::Text(segs.iter().map(|s| s.line.clone()).collect())),
@@ -218,7 +232,12 @@ fn write_files(
         write_bytes_atomic(&dir.join("defects.geojson"), text.as_bytes())?;
         geo_notes = missing;
     }
-    let html = super::report::night_html(night, limits, dx, &geo_notes);
+    // the lines' profiles are written while the report is drawn
+    let (fused, html) = rayon::join(
+        || night.lines.par_iter().try_for_each(|l| write_fused(dir, night, l, dx)),
+        || super::report::night_html(night, limits, dx, &geo_notes),
+    );
+    fused?;
     write_bytes_atomic(&dir.join("report.html"), html.as_bytes())?;
     let mut timings = night.timings.clone();
     timings.add("write", t_write.elapsed().as_secs_f64());
@@ -251,6 +270,9 @@ fn defect_columns(d: &[&DefectRow]) -> Vec<(&'static str, Col)> {
         ("first_seen", t(&|r| r.first_seen.clone())),
         ("status", t(&|r| r.status.to_string())),
         ("previous_peak_mm", n(&|r| r.previous_peak_mm)),
+        ("peak_se_mm", n(&|r| r.peak_se_mm)),
+        ("growth_mm_per_day", n(&|r| r.growth_mm_per_day)),
+        ("growth_threshold_mm", n(&|r| r.growth_threshold_mm)),
     ]
 }
 
@@ -272,12 +294,13 @@ pub fn defects_csv(d: &[&DefectRow]) -> String {
         }
     };
     let mut out = String::from(
-        "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,previous_peak_mm\n",
+        "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,previous_peak_mm,\
+         peak_se_mm,growth_mm_per_day,growth_threshold_mm\n",
     );
     for r in d {
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             q(&r.line),
             f(r.start_m),
             f(r.end_m),
@@ -289,7 +312,10 @@ pub fn defects_csv(d: &[&DefectRow]) -> String {
             r.passes,
             r.first_seen,
             r.status,
-            f(r.previous_peak_mm)
+            f(r.previous_peak_mm),
+            f(r.peak_se_mm),
+            f(r.growth_mm_per_day),
+            f(r.growth_threshold_mm)
         );
     }
     out
@@ -322,6 +348,7 @@ pub fn defects_geojson(d: &[&DefectRow], lines: &BTreeMap<String, Polyline>) -> 
                 "line": r.line, "parameter": r.parameter, "start_m": r.start_m, "end_m": r.end_m,
                 "peak_m": r.peak_m, "peak_mm": r.peak_mm, "limit_class": r.limit_class,
                 "passes_seen": r.passes_seen, "first_seen": r.first_seen, "status": r.status,
+                "growth_mm_per_day": r.growth_mm_per_day,
             }
         }));
     }
@@ -331,23 +358,9 @@ pub fn defects_geojson(d: &[&DefectRow], lines: &BTreeMap<String, Polyline>) -> 
     (s, notes)
 }
 
-#[derive(Serialize)]
-struct ChannelTriple {
-    #[serde(rename = "I_ll")]
-    ll: f64,
-    #[serde(rename = "I_vl")]
-    vl: f64,
-    #[serde(rename = "I_e")]
-    e: f64,
-}
-
-fn triple(v: &[f64]) -> ChannelTriple {
-    let g = |k: usize| v.get(k).copied().unwrap_or(f64::NAN);
-    ChannelTriple {
-        ll: g(0),
-        vl: g(1),
-        e: g(2),
-    }
+/// One figure per fused output from a value per channel (NaN where missing).
+fn triple(v: &[f64]) -> PerFused<f64> {
+    PerFused::CHANNEL.map(|c| v.get(c).copied().unwrap_or(f64::NAN))
 }
 
 fn median_finite(v: &[f64]) -> f64 {
@@ -532,6 +545,53 @@ mod tests {
         for other in [".tmp-backup", ".tmp-2026-03-05-x", ".tmp-2026-02-30-1"] {
             assert!(out.join(other).exists(), "{other} removed");
         }
+    }
+
+    #[test]
+    fn defects_csv_keeps_its_columns_and_adds_the_growth_ones_at_the_end() {
+        use crate::assess::defects::DefectParameter;
+        let row = |status, previous: f64, se: f64, growth: f64, threshold: f64| DefectRow {
+            line: "north".into(),
+            parameter: DefectParameter::LongitudinalLevelLeft,
+            start_m: 1202.0,
+            end_m: 1203.5,
+            peak_m: 1202.75,
+            peak_mm: -16.444,
+            limit_class: LimitClass::Al,
+            passes_seen: 3,
+            passes: 3,
+            first_seen: "2026-12-01".into(),
+            status,
+            previous_peak_mm: previous,
+            peak_se_mm: se,
+            growth_mm_per_day: growth,
+            growth_threshold_mm: threshold,
+        };
+        let new = row(DefectStatus::New, f64::NAN, f64::NAN, f64::NAN, f64::NAN);
+        let grown = row(DefectStatus::Growing, -14.886, 0.4962, 1.558, 1.3211);
+        let csv = defects_csv(&[&new, &grown]);
+        let lines: Vec<&str> = csv.lines().collect();
+        // the columns written before growth was judged, unchanged and first
+        assert_eq!(
+            lines[0],
+            "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,\
+             previous_peak_mm,peak_se_mm,growth_mm_per_day,growth_threshold_mm"
+        );
+        // a new defect of a single pass: all four unknown, empty
+        assert_eq!(
+            lines[1],
+            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,new,,,,"
+        );
+        assert_eq!(
+            lines[2],
+            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,growing,-14.89,0.50,1.56,1.32"
+        );
+        let names: Vec<&str> = defect_columns(&[&grown]).iter().map(|c| c.0).collect();
+        assert_eq!(
+            names.join(","),
+            lines[0],
+            "the Parquet file has the CSV's columns, in its order"
+        );
     }
 
     fn empty_night(date: &str, why: &str) -> Night {

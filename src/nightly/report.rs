@@ -6,6 +6,7 @@
 //! Layer: workflows (nightly). May import `report::svg` (plots) and its siblings; nothing
 //! above.
 
+use super::select::PerFused;
 use super::{Coverage, Limits, Night, GAUGE_NOTE, SD_PARAMS};
 use crate::report::svg::{escape, LinePlot, Marker, Series};
 use std::fmt::Write;
@@ -105,27 +106,42 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
         let f = &l.fused;
         let x: Vec<f64> = (0..f.passes.len()).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
         let mut plot = LinePlot::new("Fused profile", "chainage (m)", "mm");
-        for (c, name) in ["I_ll (lateral left)", "I_vl (vertical left)", "I_e (cross level)"]
-            .iter()
-            .enumerate()
-        {
+        let what = PerFused {
+            lat_left: "lateral left",
+            vert_left: "vertical left",
+            level: "cross level",
+        };
+        for (o, (c, what)) in PerFused::CHANNEL.zip(what).iter() {
             plot.series.push(Series {
-                label: name.to_string(),
+                label: format!("{} ({what})", o.symbol()),
                 x: x.clone(),
-                y: f.values[c].clone(),
+                y: f.values[*c].clone(),
                 color: None,
             });
         }
         for d in &l.defects {
-            let c = if d.parameter.is_alignment() { 0 } else { 1 };
+            // the alignment defects are drawn on I_ll, the level ones on I_vl
+            let ch = PerFused::CHANNEL;
+            let c = if d.parameter.is_alignment() {
+                ch.lat_left
+            } else {
+                ch.vert_left
+            };
             let i = ((d.peak_m / dx).round() as i64 - f.k0).clamp(0, f.passes.len().saturating_sub(1) as i64) as usize;
             plot.markers.push(Marker {
                 x: d.peak_m,
                 y: f.values[c].get(i).copied().unwrap_or(d.peak_mm),
-                label: format!(
-                    "{} {} {:.1} mm at {:.1} m ({})",
-                    d.limit_class, d.parameter, d.peak_mm, d.peak_m, d.status
-                ),
+                label: if d.growth_mm_per_day.is_finite() {
+                    format!(
+                        "{} {} {:.1} mm at {:.1} m ({}, {:+.2} mm/day)",
+                        d.limit_class, d.parameter, d.peak_mm, d.peak_m, d.status, d.growth_mm_per_day
+                    )
+                } else {
+                    format!(
+                        "{} {} {:.1} mm at {:.1} m ({})",
+                        d.limit_class, d.parameter, d.peak_mm, d.peak_m, d.status
+                    )
+                },
             });
         }
         let _ = write!(h, "<figure>{}</figure>", plot.to_svg());
@@ -163,15 +179,21 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
         }
         h.push_str("</table>");
         if !l.defects.is_empty() {
-            h.push_str("<table><tr><th>parameter</th><th>from (m)</th><th>to (m)</th><th>peak (m)</th><th>peak (mm)</th><th>class</th><th>passes seen</th><th>status</th><th>first seen</th></tr>");
+            h.push_str("<table><tr><th>parameter</th><th>from (m)</th><th>to (m)</th><th>peak (m)</th><th>peak (mm)</th><th>standard error (mm)</th><th>class</th><th>passes seen</th><th>status</th><th>growth (mm/day)</th><th>growing beyond (mm)</th><th>first seen</th></tr>");
             for d in &l.defects {
                 let _ = write!(
                     h,
-                    "<tr><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{}</td><td>{}/{}</td><td>{}</td><td>{}</td></tr>",
-                    d.parameter, d.start_m, d.end_m, d.peak_m, d.peak_mm, d.limit_class, d.passes_seen, d.passes, d.status, escape(&d.first_seen)
+                    "<tr><td>{}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{:.1}</td><td>{}</td><td>{}</td><td>{}/{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+                    d.parameter, d.start_m, d.end_m, d.peak_m, d.peak_mm, num(d.peak_se_mm, 2), d.limit_class, d.passes_seen, d.passes, d.status,
+                    num(d.growth_mm_per_day, 2), num(d.growth_threshold_mm, 2), escape(&d.first_seen)
                 );
             }
-            h.push_str("</table>");
+            h.push_str(
+                "</table><p>Growing: |peak| rose since the previous night by more than \"growing beyond\": the two \
+                 nights' combined standard error of the peak times a coverage factor (2 by default), never below a \
+                 floor for the errors all of a night's passes share (1 mm by default). A night without a standard \
+                 error (a single pass) takes a single pass's typical error.</p>",
+            );
         }
         h.push_str("<table><tr><th>run</th><th>masked</th><th>offset (m)</th><th>scale</th><th>sigma I_ll / I_vl / I_e (mm)</th></tr>");
         for (j, &ri) in l.runs.iter().enumerate() {

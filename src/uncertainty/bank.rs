@@ -16,6 +16,7 @@
 //! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Why a bank could not be designed or used.
 #[derive(Debug, thiserror::Error)]
@@ -175,6 +176,134 @@ pub struct BankCell {
     pub nominal_mass_kg: f64,
     /// Speed the model was fitted at.
     pub nominal_speed_mps: f64,
+    /// The model's error per wavelength band on held-out validation runs
+    /// (`bank build`, `bank refit`); absent in banks built before it was
+    /// measured, which then fuse with per-pass weights only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub band_accuracy: Option<BandAccuracy>,
+}
+
+/// Bands across D1 (3-25 m) that a model's validation error is measured in:
+/// equal widths in wavenumber, because a vehicle's geometric filter (bogie
+/// spacing, wheelbase) has its nulls at evenly spaced wavenumbers, 1/17.5 m
+/// apart for 17.5 m bogie centres (bounce and pitch nulls alternate, half
+/// that apart); 32 bands of 0.009 1/m resolve them.
+pub const D1_BANDS: usize = 32;
+
+/// The [`D1_BANDS`] bands as `[long, short]` wavelengths, m, from the
+/// longest to the shortest, each starting where the last one ends.
+pub fn d1_bands() -> Vec<[f64; 2]> {
+    let (k_lo, k_hi) = (1.0 / 25.0, 1.0 / 3.0);
+    let k = |i: usize| k_lo + (k_hi - k_lo) * i as f64 / D1_BANDS as f64;
+    (0..D1_BANDS).map(|i| [1.0 / k(i), 1.0 / k(i + 1)]).collect()
+}
+
+/// A model's RMS error in each of a set of wavelength bands, per output,
+/// measured against the truth on validation runs it was not fitted to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BandAccuracy {
+    /// `[long, short]` wavelength of each band, m, by increasing wavenumber.
+    pub wavelength_m: Vec<[f64; 2]>,
+    /// Per output symbol (`I_ll`, ...): RMS error in each band, mm.
+    pub rms_mm: BTreeMap<String, Vec<f64>>,
+    /// Length of validation run scored, m.
+    pub validated_m: f64,
+}
+
+impl BandAccuracy {
+    /// Error variance per unit wavenumber of output `symbol` at wavenumber
+    /// `k` (1/m), mm^2 m: what weights a pass in that band (bands may differ
+    /// in width, so the variance is spread over each band's width). `None`
+    /// outside the bands or for an output not measured.
+    pub fn density(&self, symbol: &str, k: f64) -> Option<f64> {
+        let rms = self.rms_mm.get(symbol)?;
+        let b = self
+            .wavelength_m
+            .iter()
+            .position(|[long, short]| 1.0 / long <= k && k < 1.0 / short)?;
+        let width = 1.0 / self.wavelength_m[b][1] - 1.0 / self.wavelength_m[b][0];
+        Some(rms[b] * rms[b] / width)
+    }
+
+    /// Why the record cannot weight a fusion, if it cannot.
+    fn check(&self) -> Result<(), String> {
+        if self.wavelength_m.is_empty() {
+            return Err("band_accuracy has no bands".into());
+        }
+        let mut last_k = 0.0;
+        for (i, [long, short]) in self.wavelength_m.iter().enumerate() {
+            if !(long.is_finite() && short.is_finite() && *short > 0.0 && long > short) {
+                return Err(format!(
+                    "band_accuracy band {i}: [{long}, {short}] m is not a [long, short] wavelength range"
+                ));
+            }
+            if 1.0 / long < last_k * (1.0 - 1e-9) {
+                return Err(format!("band_accuracy band {i} overlaps the band before it"));
+            }
+            last_k = 1.0 / short;
+        }
+        for (out, rms) in &self.rms_mm {
+            if rms.len() != self.wavelength_m.len() {
+                return Err(format!(
+                    "band_accuracy {out}: {} values for {} bands",
+                    rms.len(),
+                    self.wavelength_m.len()
+                ));
+            }
+            if let Some(v) = rms.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+                return Err(format!(
+                    "band_accuracy {out}: {v} mm: an error must be a positive number"
+                ));
+            }
+        }
+        if !(self.validated_m.is_finite() && self.validated_m > 0.0) {
+            return Err(format!(
+                "band_accuracy validated_m {}: must be positive",
+                self.validated_m
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// RMS of `err` (a signal on a uniform grid of step `dx_m`, m) in each band
+/// (`[long, short]` wavelengths, m): the periodogram of the Hann-windowed
+/// signal, its mean removed, summed over each band's bins (Parseval), the
+/// window's power (3/8) divided out. The window keeps the long-wave error,
+/// much larger than the D1 bands', from leaking into them.
+pub fn band_rms(err: &[f64], dx_m: f64, bands: &[[f64; 2]]) -> Vec<f64> {
+    let n = err.len();
+    if n < 2 {
+        return vec![f64::NAN; bands.len()];
+    }
+    let mean = err.iter().sum::<f64>() / n as f64;
+    let mut x: Vec<f64> = err
+        .iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let w = 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / n as f64).cos();
+            (e - mean) * w
+        })
+        .collect();
+    let fft = realfft::RealFftPlanner::<f64>::new().plan_fft_forward(n);
+    let mut spec = fft.make_output_vec();
+    if fft.process(&mut x, &mut spec).is_err() {
+        return vec![f64::NAN; bands.len()];
+    }
+    let mut var = vec![0.0; bands.len()];
+    for (j, c) in spec.iter().enumerate().skip(1) {
+        let k = j as f64 / (n as f64 * dx_m);
+        // the bins above zero stand for their negative twins too, but Nyquist's has none
+        let twin = if 2 * j == n { 1.0 } else { 2.0 };
+        if let Some(b) = bands
+            .iter()
+            .position(|[long, short]| 1.0 / long <= k && k < 1.0 / short)
+        {
+            var[b] += twin * c.norm_sqr() / (n as f64 * n as f64);
+        }
+    }
+    var.iter().map(|v| (v / 0.375).sqrt()).collect()
 }
 
 /// `bank.json`.
@@ -211,6 +340,7 @@ impl Bank {
                     speed_mps: [s.lo, s.hi],
                     nominal_mass_kg: m.nominal,
                     nominal_speed_mps: s.nominal,
+                    band_accuracy: None,
                 });
             }
         }
@@ -288,6 +418,9 @@ impl Bank {
             {
                 return bad("nominal condition outside its range");
             }
+            if let Some(Err(why)) = c.band_accuracy.as_ref().map(BandAccuracy::check) {
+                return bad(&why);
+            }
         }
         let rows = self.rows();
         for w in rows.windows(2) {
@@ -352,17 +485,50 @@ impl Bank {
     /// narrowed where a neighbouring cell is shorter than it, so zones never
     /// overlap. Mass is not blended: it is constant during a run. `None`
     /// outside the bank; `zone_mps <= 0` gives hard switching.
-    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64) -> Option<Vec<(usize, f64)>> {
+    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64) -> Option<Blend> {
+        self.blender(mass_kg, zone_mps)?.at(speed_mps)
+    }
+
+    /// [`Bank::blend`] for one mass, its row of cells found once: a run has
+    /// one mass and a weight per sample.
+    pub fn blender(&self, mass_kg: f64, zone_mps: f64) -> Option<Blender<'_>> {
         let rows = self.rows();
         let row = Self::row_of(&rows, mass_kg)?;
-        let p = self.pos_in_row(row, speed_mps)?;
-        let cell = |q: usize| &self.cells[row.cells[q]];
+        Some(Blender {
+            bank: self,
+            row: Row {
+                lo: row.lo,
+                hi: row.hi,
+                cells: row.cells.clone(),
+            },
+            zone_mps,
+        })
+    }
+}
+
+/// The blending weights of one mass row of a [`Bank`] ([`Bank::blender`]).
+pub struct Blender<'a> {
+    bank: &'a Bank,
+    row: Row,
+    zone_mps: f64,
+}
+
+impl Blender<'_> {
+    /// The weights at `speed_mps` ([`Bank::blend`]); `None` outside the row.
+    pub fn at(&self, speed_mps: f64) -> Option<Blend> {
+        let (row, cells) = (&self.row, &self.bank.cells);
+        let p = self.bank.pos_in_row(row, speed_mps)?;
+        let cell = |q: usize| &cells[row.cells[q]];
         let width = |q: usize| cell(q).speed_mps[1] - cell(q).speed_mps[0];
-        let half = |lower: usize| (0.5 * zone_mps).min(0.5 * width(lower)).min(0.5 * width(lower + 1));
+        let half = |lower: usize| {
+            (0.5 * self.zone_mps)
+                .min(0.5 * width(lower))
+                .min(0.5 * width(lower + 1))
+        };
         // Mix of the pair (lower, lower + 1) around their border b.
         let mix = |lower: usize, b: f64, h: f64| {
             let up = (speed_mps - (b - h)) / (2.0 * h);
-            vec![(row.cells[lower], 1.0 - up), (row.cells[lower + 1], up)]
+            Blend::two((row.cells[lower], 1.0 - up), (row.cells[lower + 1], up))
         };
         if p > 0 {
             let b = cell(p).speed_mps[0];
@@ -378,214 +544,38 @@ impl Bank {
                 return Some(mix(p, b, h));
             }
         }
-        Some(vec![(row.cells[p], 1.0)])
+        Some(Blend::one(row.cells[p]))
+    }
+}
+
+/// One or two `(cell, weight)` pairs, weights summing to 1, held inline:
+/// the nightly job asks for them at every sample. Reads as a slice.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Blend {
+    pairs: [(usize, f64); 2],
+    len: usize,
+}
+
+impl Blend {
+    fn one(cell: usize) -> Blend {
+        Blend {
+            pairs: [(cell, 1.0), (0, 0.0)],
+            len: 1,
+        }
+    }
+
+    fn two(a: (usize, f64), b: (usize, f64)) -> Blend {
+        Blend { pairs: [a, b], len: 2 }
+    }
+}
+
+impl std::ops::Deref for Blend {
+    type Target = [(usize, f64)];
+
+    fn deref(&self) -> &[(usize, f64)] {
+        &self.pairs[..self.len]
     }
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::rng::Rng;
-
-    fn mass_grid() -> Vec<f64> {
-        (0..=160).map(|i| 52_000.0 + 100.0 * i as f64).collect()
-    }
-
-    #[test]
-    fn thesis_mass_range_needs_three_models() {
-        // +-5 % of the nominal mass over 52-68 t (thesis section 4.3, Table 4.4).
-        let g = mass_grid();
-        let cells = select_cells(&g, |a, b| (g[b] - g[a]).abs() <= 0.05 * g[a]).unwrap();
-        assert_eq!(cells.len(), 3, "{cells:?}");
-        assert_eq!(cells[0].lo, 52_000.0);
-        assert_eq!(cells[2].hi, 68_000.0);
-        // The thesis's Table 4.4 borders and first nominal, 57,300 / 62,600 kg
-        // and 54,600 kg, come out of the even-cell tie-break.
-        assert_eq!((cells[0].hi, cells[1].hi), (57_300.0, 62_600.0));
-        assert_eq!(cells[0].nominal, 54_600.0);
-        for w in cells.windows(2) {
-            assert_eq!(w[0].hi_index, w[1].lo_index, "gap or overlap: {cells:?}");
-        }
-        for c in &cells {
-            assert!(c.lo <= c.nominal && c.nominal <= c.hi);
-            for x in &g[c.lo_index..=c.hi_index] {
-                assert!((x - c.nominal).abs() <= 0.05 * c.nominal);
-            }
-        }
-    }
-
-    /// Exhaustive search: every choice of shared borders, each cell checked
-    /// against the definition directly.
-    fn brute_force(n: usize, ok: &[Vec<bool>]) -> Option<usize> {
-        let feasible = |s: usize, e: usize| (s..=e).any(|a| (s..=e).all(|k| ok[a][k]));
-        if n == 1 {
-            return feasible(0, 0).then_some(1);
-        }
-        let inner = n - 2;
-        let mut best: Option<usize> = None;
-        for mask in 0u32..(1 << inner) {
-            let mut borders = vec![0];
-            borders.extend((0..inner).filter(|i| mask & (1 << i) != 0).map(|i| i + 1));
-            borders.push(n - 1);
-            if borders.windows(2).all(|w| feasible(w[0], w[1])) {
-                let c = borders.len() - 1;
-                best = Some(best.map_or(c, |b: usize| b.min(c)));
-            }
-        }
-        best
-    }
-
-    #[test]
-    fn selection_is_minimal_against_brute_force() {
-        let mut rng = Rng::new(11);
-        for trial in 0..300 {
-            let n = 1 + trial % 9;
-            let g: Vec<f64> = (0..n).map(|i| i as f64).collect();
-            // Random validity intervals around each nominal, sometimes with holes.
-            let ok: Vec<Vec<bool>> = (0..n)
-                .map(|a: usize| {
-                    let l = a.saturating_sub((rng.uniform() * 3.0) as usize);
-                    let r = (a + (rng.uniform() * 3.0) as usize).min(n - 1);
-                    (0..n).map(|b| b >= l && b <= r && rng.uniform() > 0.05).collect()
-                })
-                .collect();
-            let got = select_cells(&g, |a, b| ok[a][b]);
-            match (brute_force(n, &ok), got) {
-                (Some(want), Ok(cells)) => {
-                    assert_eq!(cells.len(), want, "trial {trial}");
-                    assert_eq!(cells[0].lo_index, 0);
-                    assert_eq!(cells.last().map(|c| c.hi_index), Some(n - 1));
-                    for w in cells.windows(2) {
-                        assert_eq!(w[0].hi_index, w[1].lo_index);
-                    }
-                    for c in &cells {
-                        assert!((c.lo_index..=c.hi_index).all(|k| ok[c.nominal_index][k]));
-                        assert!(c.lo_index <= c.nominal_index && c.nominal_index <= c.hi_index);
-                    }
-                }
-                (None, Err(BankError::Uncovered { .. })) => {}
-                (want, got) => panic!("trial {trial}: brute force {want:?}, got {got:?}"),
-            }
-        }
-    }
-
-    #[test]
-    fn bad_grids_are_refused() {
-        assert!(matches!(select_cells(&[], |_, _| true), Err(BankError::InvalidGrid(_))));
-        assert!(matches!(
-            select_cells(&[1.0, 1.0], |_, _| true),
-            Err(BankError::InvalidGrid(_))
-        ));
-        let r = select_cells(&[0.0, 1.0, 2.0], |a, b| a == b);
-        assert!(matches!(r, Err(BankError::Uncovered { lo, hi }) if lo == 0.0 && hi == 1.0));
-    }
-
-    fn thesis_bank() -> Bank {
-        let g = mass_grid();
-        let mass = select_cells(&g, |a, b| (g[b] - g[a]).abs() <= 0.05 * g[a]).unwrap();
-        // 0-75 m/s (0-270 km/h) in 2.5 m/s steps, each model good for +-5 m/s.
-        let sg: Vec<f64> = (0..=30).map(|i| 2.5 * i as f64).collect();
-        let speed = select_cells(&sg, |a, b| (sg[b] - sg[a]).abs() <= 5.0).unwrap();
-        Bank::from_axes(&mass, &speed, |i, j| format!("m{i}_s{j}.json"))
-    }
-
-    #[test]
-    fn bank_covers_its_range_without_gaps_or_overlaps() {
-        let bank = thesis_bank();
-        bank.validate().unwrap();
-        let (m0, m1) = (52_000.0, 68_000.0);
-        let (v0, v1) = (0.0, 75.0);
-        let borders_m: Vec<f64> = bank.cells.iter().flat_map(|c| c.mass_kg).collect();
-        let borders_v: Vec<f64> = bank.cells.iter().flat_map(|c| c.speed_mps).collect();
-        for i in 0..=200 {
-            for j in 0..=150 {
-                let m = m0 + (m1 - m0) * i as f64 / 200.0;
-                let v = v0 + (v1 - v0) * j as f64 / 150.0;
-                let k = bank.select(m, v).unwrap_or_else(|| panic!("gap at {m} kg, {v} m/s"));
-                let c = &bank.cells[k];
-                assert!(c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1]);
-                let on_border = borders_m.contains(&m) || borders_v.contains(&v);
-                let holders = bank
-                    .cells
-                    .iter()
-                    .filter(|c| c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1])
-                    .count();
-                assert!(on_border || holders == 1, "overlap at {m} kg, {v} m/s");
-            }
-        }
-        assert_eq!(bank.select(51_999.0, 10.0), None);
-        assert_eq!(bank.select(60_000.0, 75.1), None);
-        assert_eq!(bank.select(f64::NAN, 10.0), None);
-    }
-
-    #[test]
-    fn blend_weights_sum_to_one_and_are_continuous() {
-        let bank = thesis_bank();
-        let value = |w: &[(usize, f64)]| w.iter().map(|&(i, x)| x * (1.0 + (i * i) as f64)).sum::<f64>();
-        let zone = 2.0;
-        let step = 1e-3;
-        let max_jump = |i: usize| 1.0 + (i * i) as f64;
-        let bound = max_jump(bank.cells.len()) * step / zone * 1.01 + 1e-12;
-        for m in [52_000.0, 57_000.0, 60_000.0, 68_000.0] {
-            let mut prev: Option<f64> = None;
-            let mut v = 0.0;
-            while v <= 75.0 {
-                let w = bank.blend(m, v, zone).unwrap();
-                let sum: f64 = w.iter().map(|p| p.1).sum();
-                assert!((sum - 1.0).abs() < 1e-12, "sum {sum} at {v}");
-                assert!(w.iter().all(|p| (0.0..=1.0).contains(&p.1)));
-                let x = value(&w);
-                if let Some(p) = prev {
-                    assert!((x - p).abs() <= bound, "jump {} at {m} kg {v} m/s", x - p);
-                }
-                prev = Some(x);
-                v += step;
-            }
-        }
-        // Hard switching away from borders, half-half on a border.
-        let k = bank.select(60_000.0, 30.0).unwrap();
-        let mid = 0.5 * (bank.cells[k].speed_mps[0] + bank.cells[k].speed_mps[1]);
-        assert_eq!(
-            bank.blend(60_000.0, mid, zone).unwrap(),
-            vec![(bank.select(60_000.0, mid).unwrap(), 1.0)]
-        );
-        let b = bank.cells[k].speed_mps[0];
-        if b > 0.0 {
-            let w = bank.blend(60_000.0, b, zone).unwrap();
-            assert_eq!(w.len(), 2);
-            assert!((w[0].1 - 0.5).abs() < 1e-12 && (w[1].1 - 0.5).abs() < 1e-12);
-        }
-        assert_eq!(bank.blend(60_000.0, 80.0, zone), None);
-    }
-
-    #[test]
-    fn bank_json_round_trips_and_is_validated() {
-        let bank = thesis_bank();
-        let text = serde_json::to_string(&bank).unwrap();
-        assert!(text.contains(r#""kind":"grid""#));
-        for key in ["model", "mass_kg", "speed_mps", "nominal_mass_kg", "nominal_speed_mps"] {
-            assert!(text.contains(&format!("\"{key}\"")), "{key}");
-        }
-        assert_eq!(Bank::from_json_str(&text).unwrap(), bank);
-        let mut gap = bank.clone();
-        gap.cells[1].speed_mps[0] += 1.0;
-        let gap_text = serde_json::to_string(&gap).unwrap();
-        assert!(matches!(
-            Bank::from_json_str(&gap_text),
-            Err(BankError::NotContiguous { axis: "speed", .. })
-        ));
-        let mut outside = bank;
-        outside.cells[0].nominal_mass_kg = 1.0;
-        assert!(matches!(outside.validate(), Err(BankError::InvalidCell { .. })));
-        for bad in ["../model.json", "sub/model.json", "", ".hidden.json"] {
-            let mut escape = thesis_bank();
-            escape.cells[0].model = bad.into();
-            let e = Bank::from_json_str(&serde_json::to_string(&escape).unwrap()).unwrap_err();
-            assert!(
-                matches!(&e, BankError::InvalidCell { why, .. } if why.starts_with("model file name")),
-                "{bad:?}: {e}"
-            );
-        }
-        assert!(matches!(Bank::from_json_str("{"), Err(BankError::Json(_))));
-    }
-}
+mod tests;
