@@ -35,6 +35,24 @@ pub struct NightlyArgs {
     limits: Option<PathBuf>,
     #[command(flatten)]
     device: DeviceArg,
+    /// Run the map (read, mask, estimate, blend: nearly all the work) on a Ballista cluster of
+    /// `fleetgeom cluster` processes, one task per recording; alignment, fusion, grading and the files
+    /// stay here. Executors estimate on their CPUs and need the recordings at the same absolute paths;
+    /// the banks travel with the job. The files are those of a local `--device cpu` night.
+    #[cfg(feature = "cluster")]
+    #[arg(long, value_name = "df://HOST:PORT")]
+    cluster: Option<String>,
+}
+
+/// The cluster named by `--cluster`, in builds that have one.
+fn cluster(a: &NightlyArgs) -> Option<&str> {
+    #[cfg(feature = "cluster")]
+    return a.cluster.as_deref();
+    #[cfg(not(feature = "cluster"))]
+    {
+        let _ = a;
+        None
+    }
 }
 
 pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
@@ -45,7 +63,16 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     }
     inputs.check_folder_merge(&a.out)?;
     inputs.check_holds_none(&a.out)?;
-    let backend = a.device.open()?;
+    #[cfg(feature = "cluster")]
+    if let Some(c) = &a.cluster {
+        if let Err(why) = fleetgeom::engine::cluster::parse_url(c) {
+            super::usage!("--{why}");
+        }
+        if a.device.device == fleetgeom::compute::DeviceRequest::Gpu {
+            super::usage!("--device gpu with --cluster: the cluster's executors estimate on their CPUs");
+        }
+    }
+    let remote = cluster(&a).map(str::to_string);
     // clap requires one --bank at least
     let mut banks = a.bank.into_iter();
     let first = banks.next().unwrap_or_default();
@@ -64,7 +91,12 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     };
     // A night that graded nothing still wrote its folder: print every
     // night's line first, then fail with the reason.
-    let outcome = run_nightly_banks(&cfg, &other_banks, backend.as_ref(), &Bars::new(g.quiet));
+    let bars = Bars::new(g.quiet);
+    let outcome = match remote.as_deref() {
+        #[cfg(feature = "cluster")]
+        Some(url) => fleetgeom::engine::nightly::run_nightly_cluster(&cfg, &other_banks, url, &bars),
+        _ => run_nightly_banks(&cfg, &other_banks, a.device.open()?.as_ref(), &bars),
+    };
     let nights = match &outcome {
         Ok(nights) | Err(NightlyError::NothingGraded { nights }) => nights,
         Err(_) => return outcome.map(|_| ()).map_err(Into::into),

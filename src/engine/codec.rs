@@ -115,7 +115,13 @@ impl PhysicalExtensionCodec for FleetPhysicalCodec {
         match buf.strip_prefix(EXEC_TAG) {
             Some(json) => {
                 let p: ExecPayload = serde_json::from_slice(json).map_err(decode_err)?;
-                Ok(Arc::new(EstimatesExec::new(Arc::new(p.spec), p.projection)?))
+                let [input] = inputs else {
+                    return Err(DataFusionError::Plan(format!(
+                        "the estimates plan has one input, not {}",
+                        inputs.len()
+                    )));
+                };
+                Ok(Arc::new(EstimatesExec::over(Arc::new(p.spec), p.projection, Arc::clone(input))?))
             }
             None => self.inner.try_decode(buf, inputs, ctx, proto_converter),
         }

@@ -1,7 +1,14 @@
-//! The table function `estimates('BANK')`: the nightly job's map (each
-//! recording read, its input faults masked, estimated by the bank's models
-//! and blended, `nightly::estimate_runs`) as a table, one partition per
-//! recording file, so that a cluster spreads the files over its executors.
+//! The table function `estimates('BANK' [, 'BANK' ...])`: the nightly
+//! job's map (each recording read, its input faults masked, estimated by
+//! the bank's models and blended, `nightly::estimate_runs`) as a table, one
+//! partition per recording file, so that a cluster spreads the files over
+//! its executors. With several banks, one per vehicle type, each run goes
+//! to the bank of its type (as `nightly --bank` given more than once).
+//!
+//! The same plan in its [`Form::Runs`] form is how `nightly --cluster` runs
+//! its map: one row per recording holding the whole estimated run (or why
+//! it could not be used), which [`decode_runs`] turns back into the
+//! nightly job's own values, bit for bit.
 //!
 //! One row per estimate sample: the run's keys (`line`, `date`, `vehicle`,
 //! `run`), the sample's index `k` in the run and its reported chainage `x`
@@ -24,23 +31,29 @@ use super::EngineError;
 use crate::compute::CpuBackend;
 use crate::data::outputs::check_component;
 use crate::data::FleetEntry;
-use crate::nightly::select::LoadedBank;
+use crate::batch::Failure;
+use crate::nightly::mask::MaskCounts;
+use crate::nightly::select::{Banks, LoadedBank};
 use crate::nightly::{estimate_runs, NightlyParams, RunResult};
 use crate::uncertainty::bank::Bank;
-use datafusion::arrow::array::{ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray};
+use datafusion::arrow::array::{
+    Array, ArrayRef, BinaryArray, Float64Array, Int64Array, RecordBatch, StringArray,
+};
 use datafusion::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use datafusion::catalog::{Session, TableFunctionArgs, TableFunctionImpl, TableProvider};
 use datafusion::common::tree_node::TreeNodeRecursion;
 use datafusion::common::{DataFusionError, Result as DfResult, ScalarValue};
+use datafusion::datasource::memory::MemorySourceConfig;
 use datafusion::datasource::TableType;
 use datafusion::execution::TaskContext;
 use datafusion::logical_expr::{BinaryExpr, Expr, Operator, TableProviderFilterPushDown};
 use datafusion::physical_expr::{EquivalenceProperties, PhysicalExpr};
 use datafusion::physical_plan::empty::EmptyExec;
+use futures::StreamExt;
 use datafusion::physical_plan::execution_plan::{Boundedness, EmissionType};
 use datafusion::physical_plan::stream::RecordBatchStreamAdapter;
 use datafusion::physical_plan::{
-    DisplayAs, DisplayFormatType, ExecutionPlan, Partitioning, PlanProperties, ReplaceChildrenOptions,
+    ChildrenPropertiesMode, DisplayAs, DisplayFormatType, ExecutionPlan, Partitioning, PlanProperties, ReplaceChildrenOptions,
     SendableRecordBatchStream,
 };
 use serde::{Deserialize, Serialize};
@@ -70,6 +83,37 @@ pub fn estimates_schema() -> SchemaRef {
         num("estimated_m", false),
         num("masked_m", false),
     ]))
+}
+
+/// The columns of the [`Form::Runs`] table: the run's file (relative to
+/// the fleet), why it could not be used (null when it could), the run's
+/// figures as JSON, and its samples (positions, then I_ll, I_vl, I_e, each
+/// as little-endian f64, so NaN where masked travels as it is).
+pub fn runs_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("path", DataType::Utf8, false),
+        Field::new("failure", DataType::Utf8, true),
+        Field::new("meta", DataType::Utf8, true),
+        Field::new("samples", DataType::Binary, true),
+    ]))
+}
+
+/// What the rows of an estimates table are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Form {
+    /// One row per estimate sample ([`estimates_schema`]): SQL's `estimates(...)`.
+    Samples,
+    /// One row per recording ([`runs_schema`]): `nightly --cluster`.
+    Runs,
+}
+
+impl Form {
+    fn schema(self) -> SchemaRef {
+        match self {
+            Form::Samples => estimates_schema(),
+            Form::Runs => runs_schema(),
+        }
+    }
 }
 
 /// A bank as the files it is made of, so that it can travel inside a plan.
@@ -123,10 +167,38 @@ impl BankFiles {
         })
     }
 
-    /// Loads the bank from its files, through a private temporary folder
-    /// (removed again), so that every check of `LoadedBank::load` and
-    /// `Model::load` runs on the executor too.
-    pub fn load(&self) -> Result<LoadedBank, EngineError> {
+    /// Loads banks from their files ([`Banks::load`], one bank per vehicle
+    /// type when there are several), through private temporary folders
+    /// (removed again), so that every check of the bank and its models runs
+    /// on the executor too.
+    pub fn unpack(all: &[BankFiles]) -> Result<Banks, EngineError> {
+        let mut dirs = Vec::with_capacity(all.len());
+        let loaded = (|| {
+            for files in all {
+                dirs.push(files.write_out()?);
+            }
+            let at: Vec<PathBuf> = all
+                .iter()
+                .zip(&dirs)
+                .map(|(f, dir)| match (f.single_model, f.files.first()) {
+                    (true, Some((name, _))) => dir.join(name),
+                    _ => dir.clone(),
+                })
+                .collect();
+            let at: Vec<&Path> = at.iter().map(PathBuf::as_path).collect();
+            Banks::load(&at).map_err(|e| EngineError::Bank {
+                path: all.first().map(|f| f.origin.clone()).unwrap_or_default(),
+                what: e.to_string(),
+            })
+        })();
+        for dir in dirs {
+            let _ = std::fs::remove_dir_all(dir);
+        }
+        loaded
+    }
+
+    /// Writes the files into a new private folder and returns it.
+    fn write_out(&self) -> Result<PathBuf, EngineError> {
         let bad = |what: String| EngineError::Bank {
             path: self.origin.clone(),
             what,
@@ -137,18 +209,13 @@ impl BankFiles {
         let n = UNPACKED.fetch_add(1, Ordering::Relaxed);
         let dir = std::env::temp_dir().join(format!("fleetgeom-bank-{}-{n}", std::process::id()));
         std::fs::create_dir(&dir).map_err(|e| bad(format!("cannot unpack into {}: {e}", dir.display())))?;
-        let loaded = (|| {
-            for (name, text) in &self.files {
-                std::fs::write(dir.join(name), text).map_err(|e| bad(format!("cannot unpack {name}: {e}")))?;
+        for (name, text) in &self.files {
+            if let Err(e) = std::fs::write(dir.join(name), text) {
+                let _ = std::fs::remove_dir_all(&dir);
+                return Err(bad(format!("cannot unpack {name}: {e}")));
             }
-            let at = match (self.single_model, self.files.first()) {
-                (true, Some((name, _))) => dir.join(name),
-                _ => dir.clone(),
-            };
-            LoadedBank::load(&at).map_err(|e| bad(e.to_string()))
-        })();
-        let _ = std::fs::remove_dir_all(&dir);
-        loaded
+        }
+        Ok(dir)
     }
 }
 
@@ -163,7 +230,7 @@ pub struct RunKey {
 }
 
 impl RunKey {
-    fn of(e: &FleetEntry) -> RunKey {
+    pub fn of(e: &FleetEntry) -> RunKey {
         RunKey {
             line: e.line.clone(),
             date: e.date.clone(),
@@ -235,8 +302,10 @@ pub struct EstimatesSpec {
     pub fleet: PathBuf,
     /// One partition each, in this order.
     pub runs: Vec<RunKey>,
-    pub bank: BankFiles,
+    /// One bank, or one per vehicle type.
+    pub banks: Vec<BankFiles>,
     pub params: MapParams,
+    pub form: Form,
 }
 
 /// `estimates('BANK')`, bound to one fleet; it remembers the banks the
@@ -265,27 +334,43 @@ impl EstimatesFunction {
 
 impl TableFunctionImpl for EstimatesFunction {
     fn call_with_args(&self, args: TableFunctionArgs) -> DfResult<Arc<dyn TableProvider>> {
-        let bank = match args.exprs() {
-            [Expr::Literal(
-                ScalarValue::Utf8(Some(s)) | ScalarValue::LargeUtf8(Some(s)) | ScalarValue::Utf8View(Some(s)),
-                _,
-            )] => PathBuf::from(s),
-            _ => {
-                return Err(DataFusionError::Plan(
-                    "estimates('BANK'): give one text argument, the bank folder or a model file".into(),
-                ))
-            }
+        let usage = || {
+            DataFusionError::Plan(
+                "estimates('BANK' [, 'BANK' ...]): give each bank folder or model file as a text argument".into(),
+            )
         };
-        let files = BankFiles::read(&bank).map_err(|e| DataFusionError::Plan(e.to_string()))?;
+        let paths = args
+            .exprs()
+            .iter()
+            .map(|e| match e {
+                Expr::Literal(
+                    ScalarValue::Utf8(Some(s)) | ScalarValue::LargeUtf8(Some(s)) | ScalarValue::Utf8View(Some(s)),
+                    _,
+                ) => Ok(PathBuf::from(s)),
+                _ => Err(usage()),
+            })
+            .collect::<DfResult<Vec<PathBuf>>>()?;
+        if paths.is_empty() {
+            return Err(usage());
+        }
+        let plan_err = |e: &dyn std::fmt::Display| DataFusionError::Plan(e.to_string());
+        // the banks' own checks and the one-bank-per-type rule, on the client
+        let given: Vec<&Path> = paths.iter().map(PathBuf::as_path).collect();
+        Banks::load(&given).map_err(|e| plan_err(&e))?;
+        let banks = paths
+            .iter()
+            .map(|p| BankFiles::read(p).map_err(|e| plan_err(&e)))
+            .collect::<DfResult<Vec<_>>>()?;
         if let Ok(mut b) = self.banks.lock() {
-            b.push(bank);
+            b.extend(paths);
         }
         Ok(Arc::new(EstimatesTable {
             spec: Arc::new(EstimatesSpec {
                 fleet: self.fleet.clone(),
                 runs: self.runs.clone(),
-                bank: files,
+                banks,
                 params: MapParams::of(&NightlyParams::default()),
+                form: Form::Samples,
             }),
         }))
     }
@@ -321,7 +406,7 @@ fn key_equality(e: &Expr) -> Option<(&'static str, String)> {
 #[async_trait::async_trait]
 impl TableProvider for EstimatesTable {
     fn schema(&self) -> SchemaRef {
-        estimates_schema()
+        self.spec.form.schema()
     }
 
     fn table_type(&self) -> TableType {
@@ -359,7 +444,7 @@ impl TableProvider for EstimatesTable {
             .cloned()
             .collect();
         if runs.is_empty() {
-            let schema = project_schema(projection.map(Vec::as_slice))?;
+            let schema = project_schema(self.spec.form, projection.map(Vec::as_slice))?;
             return Ok(Arc::new(EmptyExec::new(schema)));
         }
         let spec = EstimatesSpec {
@@ -370,34 +455,64 @@ impl TableProvider for EstimatesTable {
     }
 }
 
-fn project_schema(projection: Option<&[usize]>) -> DfResult<SchemaRef> {
-    let full = estimates_schema();
+fn project_schema(form: Form, projection: Option<&[usize]>) -> DfResult<SchemaRef> {
+    let full = form.schema();
     Ok(match projection {
         Some(p) => Arc::new(full.project(p)?),
         None => full,
     })
 }
 
-/// Estimates one recording per partition.
+/// The index of each run in the spec, one run per partition: the leaf below
+/// [`EstimatesExec`]. A Ballista task runs every partition of its plan, and
+/// its scheduler cuts a plan down to the task's partitions only at leaves
+/// it knows (a memory table is one), so the runs are chosen there: a leaf
+/// of our own would be run whole by every task, each run once per task.
+fn run_indices(n: usize) -> DfResult<Arc<dyn ExecutionPlan>> {
+    let schema = Arc::new(Schema::new(vec![Field::new("run_index", DataType::Int64, false)]));
+    let partitions = (0..n as i64)
+        .map(|i| {
+            let column: ArrayRef = Arc::new(Int64Array::from(vec![i]));
+            RecordBatch::try_new(Arc::clone(&schema), vec![column]).map(|b| vec![b])
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(MemorySourceConfig::try_new_exec(&partitions, schema, None)?)
+}
+
+/// Estimates the runs its input names ([`run_indices`]), each partition's
+/// in turn.
 #[derive(Debug)]
 pub struct EstimatesExec {
     spec: Arc<EstimatesSpec>,
     projection: Option<Vec<usize>>,
+    input: Arc<dyn ExecutionPlan>,
     props: Arc<PlanProperties>,
 }
 
 impl EstimatesExec {
+    /// Over every run of the spec, one partition each.
     pub fn new(spec: Arc<EstimatesSpec>, projection: Option<Vec<usize>>) -> DfResult<EstimatesExec> {
-        let schema = project_schema(projection.as_deref())?;
+        let input = run_indices(spec.runs.len())?;
+        EstimatesExec::over(spec, projection, input)
+    }
+
+    /// Over the runs that `input` (a restriction of [`run_indices`]) names.
+    pub fn over(
+        spec: Arc<EstimatesSpec>,
+        projection: Option<Vec<usize>>,
+        input: Arc<dyn ExecutionPlan>,
+    ) -> DfResult<EstimatesExec> {
+        let schema = project_schema(spec.form, projection.as_deref())?;
         let props = PlanProperties::new(
             EquivalenceProperties::new(schema),
-            Partitioning::UnknownPartitioning(spec.runs.len()),
+            Partitioning::UnknownPartitioning(input.properties().output_partitioning().partition_count()),
             EmissionType::Incremental,
             Boundedness::Bounded,
         );
         Ok(EstimatesExec {
             spec,
             projection,
+            input,
             props: Arc::new(props),
         })
     }
@@ -415,9 +530,10 @@ impl DisplayAs for EstimatesExec {
     fn fmt_as(&self, _t: DisplayFormatType, f: &mut std::fmt::Formatter) -> std::fmt::Result {
         write!(
             f,
-            "EstimatesExec: runs={}, bank={}",
+            "EstimatesExec: runs={}, banks={}, form={:?}",
             self.spec.runs.len(),
-            self.spec.bank.origin.display()
+            self.spec.banks.len(),
+            self.spec.form
         )
     }
 }
@@ -432,7 +548,12 @@ impl ExecutionPlan for EstimatesExec {
     }
 
     fn children(&self) -> Vec<&Arc<dyn ExecutionPlan>> {
-        Vec::new()
+        vec![&self.input]
+    }
+
+    // one run per partition already; a repartition would only add a shuffle
+    fn benefits_from_input_partitioning(&self) -> Vec<bool> {
+        vec![false]
     }
 
     fn apply_expressions(
@@ -442,61 +563,225 @@ impl ExecutionPlan for EstimatesExec {
         Ok(TreeNodeRecursion::Continue)
     }
 
-    // a leaf: there are no children to replace
     fn replace_children(
         self: Arc<Self>,
-        _children: Vec<Arc<dyn ExecutionPlan>>,
+        mut children: Vec<Arc<dyn ExecutionPlan>>,
         _options: ReplaceChildrenOptions,
     ) -> DfResult<Arc<dyn ExecutionPlan>> {
-        Ok(self)
+        if children.len() != 1 {
+            return Err(DataFusionError::Internal(format!(
+                "EstimatesExec has one input, not {}",
+                children.len()
+            )));
+        }
+        let input = children.swap_remove(0);
+        Ok(Arc::new(EstimatesExec::over(
+            Arc::clone(&self.spec),
+            self.projection.clone(),
+            input,
+        )?))
     }
 
-    fn with_new_children(self: Arc<Self>, _children: Vec<Arc<dyn ExecutionPlan>>) -> DfResult<Arc<dyn ExecutionPlan>> {
-        Ok(self)
+    fn with_new_children(self: Arc<Self>, children: Vec<Arc<dyn ExecutionPlan>>) -> DfResult<Arc<dyn ExecutionPlan>> {
+        self.replace_children(children, ReplaceChildrenOptions::new(ChildrenPropertiesMode::Recompute))
     }
 
-    fn execute(&self, partition: usize, _context: Arc<TaskContext>) -> DfResult<SendableRecordBatchStream> {
+    fn execute(&self, partition: usize, context: Arc<TaskContext>) -> DfResult<SendableRecordBatchStream> {
         let spec = Arc::clone(&self.spec);
         let projection = self.projection.clone();
+        let indices = self.input.execute(partition, context)?;
         // the map is CPU work on rayon: it runs off the async threads
-        let batch = async move {
-            tokio::task::spawn_blocking(move || estimate_partition(&spec, partition, projection.as_deref()))
-                .await
-                .map_err(|e| DataFusionError::Execution(format!("estimates: {e}")))?
-        };
-        Ok(Box::pin(RecordBatchStreamAdapter::new(
-            self.schema(),
-            futures::stream::once(batch),
-        )))
+        let rows = indices.flat_map(move |batch| {
+            let runs: DfResult<Vec<usize>> = batch.and_then(|b| {
+                let column = b
+                    .column(0)
+                    .as_any()
+                    .downcast_ref::<Int64Array>()
+                    .ok_or_else(|| DataFusionError::Internal("estimates: run indices are not Int64".into()))?;
+                Ok(column.values().iter().map(|&i| i as usize).collect())
+            });
+            let (spec, projection) = (Arc::clone(&spec), projection.clone());
+            let items: Vec<DfResult<usize>> = match runs {
+                Ok(r) => r.into_iter().map(Ok).collect(),
+                Err(e) => vec![Err(e)],
+            };
+            futures::stream::iter(items).then(move |i| {
+                let (spec, projection) = (Arc::clone(&spec), projection.clone());
+                async move {
+                    let i = i?;
+                    tokio::task::spawn_blocking(move || estimate_partition(&spec, i, projection.as_deref()))
+                        .await
+                        .map_err(|e| DataFusionError::Execution(format!("estimates: {e}")))?
+                }
+            })
+        });
+        Ok(Box::pin(RecordBatchStreamAdapter::new(self.schema(), rows)))
     }
 }
 
-/// The rows of one recording (partition `i`), projected.
+/// The rows of run `i` of the spec, projected.
 pub fn estimate_partition(spec: &EstimatesSpec, i: usize, projection: Option<&[usize]>) -> DfResult<RecordBatch> {
     let key = spec
         .runs
         .get(i)
         .ok_or_else(|| DataFusionError::Internal(format!("estimates: no partition {i}")))?;
-    let bank = spec
-        .bank
-        .load()
-        .map_err(|e| DataFusionError::Execution(e.to_string()))?;
-    let (runs, failed) = estimate_runs(&spec.fleet, &[key.entry()], &bank, &spec.params.params(), &CpuBackend);
-    if let Some(f) = failed.first() {
-        return Err(DataFusionError::Execution(format!(
-            "{}: {}",
-            spec.fleet.join(&f.path).display(),
-            f.reason
-        )));
-    }
-    let run = runs
-        .first()
-        .ok_or_else(|| DataFusionError::Execution(format!("{}: no estimate", key.path.display())))?;
-    let batch = run_batch(key, run)?;
+    let banks = BankFiles::unpack(&spec.banks).map_err(|e| DataFusionError::Execution(e.to_string()))?;
+    let (runs, failed) = estimate_runs(&spec.fleet, &[key.entry()], &banks, &spec.params.params(), &CpuBackend);
+    let batch = match (spec.form, runs.first(), failed.first()) {
+        (Form::Runs, run, failure) => run_row(key, &spec.fleet, run, failure)?,
+        (Form::Samples, _, Some(f)) => {
+            return Err(DataFusionError::Execution(format!(
+                "{}: {}",
+                spec.fleet.join(&f.path).display(),
+                f.reason
+            )))
+        }
+        (Form::Samples, Some(run), None) => run_batch(key, run)?,
+        (Form::Samples, None, None) => {
+            return Err(DataFusionError::Execution(format!(
+                "{}: no estimate",
+                key.path.display()
+            )))
+        }
+    };
     Ok(match projection {
         Some(p) => batch.project(p)?,
         None => batch,
     })
+}
+
+/// A run's figures besides its samples, as they travel (JSON has no NaN:
+/// a median speed that is not finite travels as null).
+#[derive(Serialize, Deserialize)]
+struct RunMeta {
+    id: String,
+    path: String,
+    line: String,
+    vehicle: String,
+    mass_kg: f64,
+    median_speed_mps: Option<f64>,
+    counts: MaskCounts,
+    estimated_m: f64,
+    masked_m: f64,
+    model_share: std::collections::BTreeMap<String, f64>,
+    not_finite: std::collections::BTreeMap<String, usize>,
+    vehicle_type: String,
+    band_accuracy: Option<Vec<(f64, crate::uncertainty::bank::BandAccuracy)>>,
+}
+
+/// One recording as a row of [`runs_schema`]: its run, or why it failed.
+fn run_row(key: &RunKey, fleet: &Path, run: Option<&RunResult>, failure: Option<&Failure>) -> DfResult<RecordBatch> {
+    let rel = key.path.strip_prefix(fleet).unwrap_or(&key.path).display().to_string();
+    let (failure, meta, samples) = match (run, failure) {
+        (_, Some(f)) => (Some(f.reason.clone()), None, None),
+        (Some(r), None) => {
+            let meta = RunMeta {
+                id: r.id.clone(),
+                path: r.path.clone(),
+                line: r.line.clone(),
+                vehicle: r.vehicle.clone(),
+                mass_kg: r.mass_kg,
+                median_speed_mps: r.median_speed_mps.is_finite().then_some(r.median_speed_mps),
+                counts: r.counts,
+                estimated_m: r.estimated_m,
+                masked_m: r.masked_m,
+                model_share: r.model_share.clone(),
+                not_finite: r.not_finite.clone(),
+                vehicle_type: r.vehicle_type.clone(),
+                band_accuracy: r.band_accuracy.clone(),
+            };
+            let json = serde_json::to_string(&meta)
+                .map_err(|e| DataFusionError::Execution(format!("{}: cannot encode the run: {e}", key.path.display())))?;
+            let n = r.pos.len();
+            if r.values.len() != 3 || r.values.iter().any(|v| v.len() != n) {
+                return Err(DataFusionError::Internal(format!(
+                    "{}: the estimate's channels and positions differ in length",
+                    key.path.display()
+                )));
+            }
+            let mut bytes = Vec::with_capacity(32 * n);
+            for v in std::iter::once(&r.pos).chain(&r.values).flatten() {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+            (None, Some(json), Some(bytes))
+        }
+        (None, None) => (Some("no estimate".to_string()), None, None),
+    };
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(vec![rel])),
+        Arc::new(StringArray::from(vec![failure])),
+        Arc::new(StringArray::from(vec![meta])),
+        Arc::new(BinaryArray::from(vec![samples.as_deref()])),
+    ];
+    Ok(RecordBatch::try_new(runs_schema(), columns)?)
+}
+
+/// The runs and failures in batches of [`runs_schema`], as the nightly
+/// job's map gives them (failure paths relative to the fleet).
+pub fn decode_runs(batches: &[RecordBatch]) -> Result<(Vec<RunResult>, Vec<Failure>), EngineError> {
+    let bad = |what: String| EngineError::Query(format!("the cluster's estimates: {what}"));
+    let (mut runs, mut failed) = (Vec::new(), Vec::new());
+    for b in batches {
+        let col = |i: usize| b.column(i);
+        let text = |i: usize| {
+            col(i)
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .ok_or_else(|| bad(format!("column {i} is not text")))
+        };
+        let (path, failure, meta) = (text(0)?, text(1)?, text(2)?);
+        let samples = col(3)
+            .as_any()
+            .downcast_ref::<BinaryArray>()
+            .ok_or_else(|| bad("column samples is not binary".into()))?;
+        for row in 0..b.num_rows() {
+            if !failure.is_null(row) {
+                failed.push(Failure {
+                    path: path.value(row).into(),
+                    reason: failure.value(row).to_string(),
+                });
+                continue;
+            }
+            if meta.is_null(row) || samples.is_null(row) {
+                return Err(bad(format!("{}: neither a run nor a failure", path.value(row))));
+            }
+            let m: RunMeta = serde_json::from_str(meta.value(row)).map_err(|e| bad(format!("{}: {e}", path.value(row))))?;
+            let bytes = samples.value(row);
+            if bytes.len() % 32 != 0 {
+                return Err(bad(format!("{}: {} sample bytes", path.value(row), bytes.len())));
+            }
+            let n = bytes.len() / 32;
+            let mut values: Vec<Vec<f64>> = bytes
+                .chunks_exact(8 * n.max(1))
+                .take(4)
+                .map(|c| {
+                    c.chunks_exact(8)
+                        .map(|v| f64::from_le_bytes(v.try_into().expect("8 bytes")))
+                        .collect()
+                })
+                .collect();
+            values.resize(4, Vec::new());
+            let pos = values.remove(0);
+            runs.push(RunResult {
+                id: m.id,
+                path: m.path,
+                line: m.line,
+                vehicle: m.vehicle,
+                mass_kg: m.mass_kg,
+                median_speed_mps: m.median_speed_mps.unwrap_or(f64::NAN),
+                counts: m.counts,
+                estimated_m: m.estimated_m,
+                masked_m: m.masked_m,
+                model_share: m.model_share,
+                not_finite: m.not_finite,
+                vehicle_type: m.vehicle_type,
+                band_accuracy: m.band_accuracy,
+                pos,
+                values,
+            });
+        }
+    }
+    Ok((runs, failed))
 }
 
 /// A run's samples as rows of [`estimates_schema`]; NaN (masked) is null.

@@ -18,6 +18,7 @@ pub mod cluster;
 pub mod codec;
 pub mod estimates;
 pub mod fleet_table;
+pub mod nightly;
 
 use crate::data::outputs::{canonical_target, Inputs, OutputError};
 use crate::data::table::atomic_write;

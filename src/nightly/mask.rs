@@ -7,10 +7,10 @@
 //! Layer: workflows (nightly). Plain arithmetic on a recording's samples; imports nothing
 //! of the crate.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Why a sample of a run's estimate is missing; counts per run.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct MaskCounts {
     /// Estimate samples of the run.
     pub samples: usize,

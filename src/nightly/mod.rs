@@ -79,6 +79,10 @@ pub enum NightlyError {
     /// order, those that graded nothing with `nothing_graded` set.
     #[error("{}", nothing_graded_line(.nights))]
     NothingGraded { nights: Vec<NightBrief> },
+    /// The map could not run where it was sent (a cluster that failed the
+    /// job): nothing of the night is written.
+    #[error("{0}")]
+    Map(String),
 }
 
 /// `<date>: nothing graded: <why>` for each night that graded nothing, on one line.
@@ -449,6 +453,41 @@ pub fn run_nightly_banks(
     backend: &dyn Backend,
     progress: &dyn Progress,
 ) -> Result<Vec<NightBrief>, NightlyError> {
+    run_nightly_on(cfg, other_banks, MapOn::Here(backend), progress)
+}
+
+/// Where the nightly job's map (read, mask, estimate, blend: the costly
+/// part) runs; the reduce (alignment, fusion, grading, defects, trend)
+/// always runs here.
+#[derive(Clone, Copy)]
+pub enum MapOn<'a> {
+    /// On this machine, on this backend.
+    Here(&'a dyn Backend),
+    /// Elsewhere (`engine::cluster`'s executors).
+    Remote(&'a dyn RunMap),
+}
+
+/// A map that runs elsewhere. It must give what [`estimate_runs`] gives on
+/// the CPU for the same runs, so that the night's files do not depend on
+/// where the map ran; a job it cannot finish is an error, never a night
+/// with runs missing.
+pub trait RunMap: Sync {
+    /// One line's runs, estimated with their samples, in any order, and the
+    /// files that could not be used (paths relative to the fleet).
+    fn estimate_line(
+        &self,
+        entries: &[FleetEntry],
+        times: &mut StageTimes,
+    ) -> Result<(Vec<RunResult>, Vec<Failure>), NightlyError>;
+}
+
+/// [`run_nightly_banks`] with the map run `on` this machine or elsewhere.
+pub fn run_nightly_on(
+    cfg: &NightlyConfig,
+    other_banks: &[PathBuf],
+    on: MapOn,
+    progress: &dyn Progress,
+) -> Result<Vec<NightBrief>, NightlyError> {
     let paths: Vec<&Path> = std::iter::once(cfg.bank.as_path())
         .chain(other_banks.iter().map(PathBuf::as_path))
         .collect();
@@ -498,7 +537,7 @@ pub fn run_nightly_banks(
     }
     let mut briefs = Vec::new();
     for (date, entries) in by_date {
-        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, backend, progress);
+        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, on, progress)?;
         night.failed.extend(layout_failures.iter().cloned());
         night.failed.extend(id_failures.remove(&date).unwrap_or_default());
         night.failed.sort_by(|a, b| a.path.cmp(&b.path));
@@ -624,12 +663,12 @@ pub fn nightly_throughput(cfg: &NightlyConfig, backend: &dyn Backend) -> Result<
 pub fn estimate_runs(
     fleet: &Path,
     entries: &[FleetEntry],
-    bank: &LoadedBank,
+    banks: &Banks,
     p: &NightlyParams,
     backend: &dyn Backend,
 ) -> (Vec<RunResult>, Vec<Failure>) {
     let mut times = StageTimes::new();
-    estimate_chunk(fleet, entries, bank, p, backend, true, &mut times)
+    estimate_chunk(fleet, entries, banks, p, backend, &NoProgress, &mut times)
 }
 
 pub(super) fn rel_path(root: &Path, p: &Path) -> String {
@@ -659,9 +698,9 @@ pub fn assess_night(
     limits: &Limits,
     date: &str,
     entries: &[FleetEntry],
-    backend: &dyn Backend,
+    on: MapOn,
     progress: &dyn Progress,
-) -> Night {
+) -> Result<Night, NightlyError> {
     let p = &cfg.params;
     let mut times = StageTimes::new();
     let mut by_line: BTreeMap<&str, Vec<FleetEntry>> = BTreeMap::new();
@@ -670,12 +709,20 @@ pub fn assess_night(
     }
     let (past, mut notes) = times.time("trend", || trend::past_nights(&cfg.out, date));
     let today = trend::days_from_civil(date).unwrap_or(0);
-    let place = |line: &str, line_entries: &[FleetEntry], times: &mut StageTimes| -> PlacedLine {
+    let place = |line: &str, line_entries: &[FleetEntry], times: &mut StageTimes| -> Result<PlacedLine, NightlyError> {
         let (mut runs, mut failed) = (Vec::new(), Vec::new());
-        for chunk in line_entries.chunks(p.batch_runs.max(1)) {
-            let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, times);
-            runs.extend(ok);
-            failed.extend(bad);
+        match on {
+            MapOn::Here(backend) => {
+                for chunk in line_entries.chunks(p.batch_runs.max(1)) {
+                    let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, times);
+                    runs.extend(ok);
+                    failed.extend(bad);
+                }
+            }
+            MapOn::Remote(map) => {
+                (runs, failed) = map.estimate_line(line_entries, times)?;
+                failed.sort_by(|a, b| a.path.cmp(&b.path));
+            }
         }
         let mut placed = None;
         if !runs.is_empty() {
@@ -688,12 +735,12 @@ pub fn assess_night(
                 r.values = Vec::new();
             }
         }
-        PlacedLine {
+        Ok(PlacedLine {
             line: line.to_string(),
             runs,
             failed,
             placed,
-        }
+        })
     };
     let mut runs: Vec<RunResult> = Vec::new();
     let mut failed = Vec::new();
@@ -724,7 +771,7 @@ pub fn assess_night(
         );
         times.merge(&ta);
         times.merge(&tb);
-        waiting = Some(next);
+        waiting = Some(next?);
     }
     if let Some(pl) = waiting.take() {
         grade(pl, &mut times);
@@ -760,7 +807,7 @@ pub fn assess_night(
         coverage.graded_m += l.coverage.graded_m;
         coverage.segments_graded += l.coverage.segments_graded;
     }
-    Night {
+    Ok(Night {
         date: date.to_string(),
         runs,
         failed,
@@ -771,5 +818,5 @@ pub fn assess_night(
         coverage,
         nothing_graded: None,
         timings: times,
-    }
+    })
 }
