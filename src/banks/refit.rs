@@ -96,6 +96,18 @@ pub struct RefitOptions {
     pub accept_unvalidated: bool,
 }
 
+impl Default for RefitOptions {
+    /// A fifth of the runs held out, seed 1 (`bank refit`'s defaults).
+    fn default() -> Self {
+        RefitOptions {
+            holdout: 0.2,
+            seed: 1,
+            dry_run: false,
+            accept_unvalidated: false,
+        }
+    }
+}
+
 /// What a cell's refit showed, and so whether its model changes.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Verdict {
@@ -249,88 +261,153 @@ pub fn cell_grams(lb: &LoadedBank, recs: &[(String, Recording)]) -> Result<Vec<L
 }
 
 /// What each cell's Gram is formed from, in one pass over the calibration
-/// recordings. Runs go in parallel, each read once: prepared, cut into
-/// stretches of constant cell, and each stretch added to its cell's
-/// [`LagSums`] for that run. Each cell then merges its runs' sums in run
-/// order, so the bytes do not depend on the thread count.
+/// recordings. Runs go in parallel, each read once ([`run_sums`]), and each
+/// cell then merges its runs' sums in run order ([`merge_sums`]), so the
+/// bytes do not depend on the thread count.
 pub fn cell_sums(lb: &LoadedBank, recs: &[(String, Recording)]) -> Result<Vec<LagSums>, RefitError> {
+    let per_run = recs
+        .par_iter()
+        .map(|(n, r)| run_sums(lb, n, r))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(merge_sums(lb, &per_run))
+}
+
+/// One calibration run's part of every cell's sums (None for a cell it
+/// never reached): the run prepared, cut into stretches of constant cell,
+/// and each stretch added to its cell's [`LagSums`]. Sums add, so runs can
+/// be done anywhere (a cluster's executors) and merged later.
+pub fn run_sums(lb: &LoadedBank, name: &str, r: &Recording) -> Result<Vec<Option<LagSums>>, RefitError> {
     let m0 = &lb.models[0];
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let (channels, max_lag) = (ny + nu, m0.structure.max_lag(ny, nu));
     let cells = lb.models.len();
-    let per_run = recs
-        .par_iter()
-        .map(|(n, r)| -> Result<Vec<Option<LagSums>>, RefitError> {
-            let mut p = prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, n)?;
-            if let Some(l) = &m0.lpv {
-                p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+    let mut p = prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, name)?;
+    if let Some(l) = &m0.lpv {
+        p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+    }
+    let y = p.y.as_ref().expect("calibration data has truth");
+    // The run's mass is constant, so its mass row is found once;
+    // with no blending zone the row gives `Bank::select`'s cell.
+    let row = lb.bank.blender(r.meta.mass_kg, 0.0);
+    let cell_at = |k: usize| -> Option<usize> {
+        let v = p.speed[k];
+        if v >= MIN_SPEED_MPS {
+            row.as_ref()?.at(v).map(|b| b[0].0)
+        } else {
+            None
+        }
+    };
+    let mut sums: Vec<Option<LagSums>> = vec![None; cells];
+    // One stretch at a time, standardised by its cell's scales.
+    let mut z: Vec<Vec<f64>> = vec![Vec::new(); channels];
+    let mut k = 0;
+    while k < p.t.len() {
+        let (start, here) = (k, cell_at(k));
+        k += 1;
+        while k < p.t.len() && cell_at(k) == here {
+            k += 1;
+        }
+        let Some(c) = here else {
+            continue;
+        };
+        if k - start <= max_lag {
+            // No scored row: it would add nothing.
+            continue;
+        }
+        let sc = &lb.models[c].scales;
+        let sources = y
+            .iter()
+            .map(Vec::as_slice)
+            .zip(&sc.outputs)
+            .chain(p.u.iter().zip(&sc.inputs));
+        for (out, (ch, s)) in z.iter_mut().zip(sources) {
+            out.clear();
+            out.extend(ch[start..k].iter().map(|v| v / s));
+            if m0.reverse {
+                out.reverse();
             }
-            let y = p.y.as_ref().expect("calibration data has truth");
-            // The run's mass is constant, so its mass row is found once;
-            // with no blending zone the row gives `Bank::select`'s cell.
-            let row = lb.bank.blender(r.meta.mass_kg, 0.0);
-            let cell_at = |k: usize| -> Option<usize> {
-                let v = p.speed[k];
-                if v >= MIN_SPEED_MPS {
-                    row.as_ref()?.at(v).map(|b| b[0].0)
-                } else {
-                    None
-                }
-            };
-            let mut sums: Vec<Option<LagSums>> = vec![None; cells];
-            // One stretch at a time, standardised by its cell's scales.
-            let mut z: Vec<Vec<f64>> = vec![Vec::new(); channels];
-            let mut k = 0;
-            while k < p.t.len() {
-                let (start, here) = (k, cell_at(k));
-                k += 1;
-                while k < p.t.len() && cell_at(k) == here {
-                    k += 1;
-                }
-                let Some(c) = here else {
-                    continue;
-                };
-                if k - start <= max_lag {
-                    // No scored row: it would add nothing.
-                    continue;
-                }
-                let sc = &lb.models[c].scales;
-                let sources = y
-                    .iter()
-                    .map(Vec::as_slice)
-                    .zip(&sc.outputs)
-                    .chain(p.u.iter().zip(&sc.inputs));
-                for (out, (ch, s)) in z.iter_mut().zip(sources) {
-                    out.clear();
-                    out.extend(ch[start..k].iter().map(|v| v / s));
-                    if m0.reverse {
-                        out.reverse();
-                    }
-                }
-                let zr: Vec<&[f64]> = z.iter().map(Vec::as_slice).collect();
-                sums[c]
-                    .get_or_insert_with(|| LagSums::new(channels, max_lag))
-                    .add_segment(&zr);
-            }
-            Ok(sums)
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok((0..cells)
+        }
+        let zr: Vec<&[f64]> = z.iter().map(Vec::as_slice).collect();
+        sums[c]
+            .get_or_insert_with(|| LagSums::new(channels, max_lag))
+            .add_segment(&zr);
+    }
+    Ok(sums)
+}
+
+/// Every cell's sums over `per_run` (each run's [`run_sums`]), merged in
+/// the order given.
+pub fn merge_sums(lb: &LoadedBank, per_run: &[Vec<Option<LagSums>>]) -> Vec<LagSums> {
+    (0..lb.models.len())
         .into_par_iter()
-        .map(|c| {
-            let mut total = LagSums::new(channels, max_lag);
-            for s in per_run.iter().filter_map(|run| run[c].as_ref()) {
-                total.merge(s);
-            }
-            total
-        })
-        .collect())
+        .map(|c| merge_cell(lb, per_run.iter().filter_map(|run| run[c].as_ref())))
+        .collect()
+}
+
+/// One cell's sums: `runs` added to empty sums of the bank's shape, in order.
+pub fn merge_cell<'a>(lb: &LoadedBank, runs: impl Iterator<Item = &'a LagSums>) -> LagSums {
+    let mut total = empty_sums(lb);
+    for s in runs {
+        total.merge(s);
+    }
+    total
+}
+
+/// Empty sums of the shape of the bank's models.
+pub fn empty_sums(lb: &LoadedBank) -> LagSums {
+    let m0 = &lb.models[0];
+    let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
+    LagSums::new(ny + nu, m0.structure.max_lag(ny, nu))
+}
+
+/// What a recording is to a refit.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunRole {
+    /// Its stretches feed the cells' Grams.
+    Train,
+    /// Kept back to score old against new models.
+    HeldOut,
+    /// Not used, and why.
+    Skipped(String),
+}
+
+/// The role of a recording as read (or the reason it could not be): a
+/// calibration run of the bank's vehicle type trains or, by a seeded draw
+/// on its identity, is held out.
+pub fn run_role(read: Result<&Recording, &str>, vehicle_type: Option<&str>, seed: u64, holdout: f64) -> RunRole {
+    match read {
+        Err(why) => RunRole::Skipped(why.to_string()),
+        Ok(r) if r.truth.is_none() => RunRole::Skipped("no truth columns (not a calibration run)".into()),
+        Ok(r) if vehicle_type.is_some_and(|v| v != r.meta.vehicle_type) => RunRole::Skipped(format!(
+            "vehicle type `{}` is not the bank's",
+            r.meta.vehicle_type
+        )),
+        Ok(r) if holdout > 0.0 && held_out(&run_key(r), seed, holdout) => RunRole::HeldOut,
+        Ok(_) => RunRole::Train,
+    }
+}
+
+/// Where a refit's Gram pass runs when not here (`engine::grams`, a
+/// cluster's executors): every recording's [`RunRole`] and, over the
+/// training runs, each cell's sums merged in the order of `entries`, as
+/// [`cell_sums`] gives them here, bit for bit.
+pub trait GramMap {
+    fn roles_and_sums(
+        &self,
+        entries: &[crate::data::FleetEntry],
+        seed: u64,
+        holdout: f64,
+    ) -> Result<(Vec<RunRole>, Vec<LagSums>), RefitError>;
 }
 
 /// A run's identity across the fleet (run ids repeat across nights).
 fn run_key(r: &Recording) -> String {
     let m = &r.meta;
     format!("{}/{}/{}/{}", m.line, m.date, m.vehicle_id, m.run_id)
+}
+
+fn no_training_runs(fleet: &Path) -> RefitError {
+    RefitError::Invalid(format!("no calibration runs with truth in {}", fleet.display()))
 }
 
 /// Seeded split of runs into training and held-out sets.
@@ -351,6 +428,20 @@ pub fn refit(
     out: &Path,
     opts: &RefitOptions,
     backend: &dyn Backend,
+) -> Result<RefitReport, RefitError> {
+    refit_on(fleet, bank_dir, out, opts, backend, None)
+}
+
+/// [`refit`] with its Gram pass on `map` (a cluster) when given: the
+/// recordings are read there, and only the held-out ones here (to score
+/// old against new models). The bank written is the same either way.
+pub fn refit_on(
+    fleet: &Path,
+    bank_dir: &Path,
+    out: &Path,
+    opts: &RefitOptions,
+    backend: &dyn Backend,
+    map: Option<&dyn GramMap>,
 ) -> Result<RefitReport, RefitError> {
     let holdout = opts.holdout;
     if !(0.0..=MAX_HOLDOUT).contains(&holdout) {
@@ -375,37 +466,52 @@ pub fn refit(
         .iter()
         .map(|(p, w)| (p.display().to_string(), w.clone()))
         .collect();
-    let read: Vec<(PathBuf, Result<Recording, String>)> = scan
-        .entries
-        .par_iter()
-        .map(|e| {
-            (
-                e.path.clone(),
-                read_recording(&e.path, Projection::All).map_err(|x| x.to_string()),
-            )
-        })
-        .collect();
+    let read = |e: &crate::data::FleetEntry| read_recording(&e.path, Projection::All).map_err(|x| x.to_string());
     let (mut train, mut hold) = (Vec::new(), Vec::new());
-    for (p, r) in read {
-        let name = p.display().to_string();
-        match r {
-            Err(why) => skipped.push((name, why)),
-            Ok(r) if r.truth.is_none() => skipped.push((name, "no truth columns (not a calibration run)".into())),
-            Ok(r) if vtype.as_ref().is_some_and(|v| *v != r.meta.vehicle_type) => skipped.push((
-                name,
-                format!("vehicle type `{}` is not the bank's", r.meta.vehicle_type),
-            )),
-            Ok(r) if holdout > 0.0 && held_out(&run_key(&r), opts.seed, holdout) => hold.push((name, r)),
-            Ok(r) => train.push((name, r)),
+    let sums = match map {
+        None => {
+            let read: Vec<(PathBuf, Result<Recording, String>)> =
+                scan.entries.par_iter().map(|e| (e.path.clone(), read(e))).collect();
+            let mut recs = Vec::new();
+            for (p, r) in read {
+                let name = p.display().to_string();
+                match (run_role(r.as_ref().map_err(String::as_str), vtype.as_deref(), opts.seed, holdout), r) {
+                    (RunRole::Skipped(why), _) => skipped.push((name, why)),
+                    (RunRole::HeldOut, Ok(r)) => hold.push((name, r)),
+                    (RunRole::Train, Ok(r)) => {
+                        train.push(name.clone());
+                        recs.push((name, r));
+                    }
+                    (_, Err(why)) => skipped.push((name, why)),
+                }
+            }
+            if train.is_empty() {
+                return Err(no_training_runs(fleet));
+            }
+            cell_sums(&lb, &recs)?
         }
-    }
-    if train.is_empty() {
-        return Err(RefitError::Invalid(format!(
-            "no calibration runs with truth in {}",
-            fleet.display()
-        )));
-    }
-    let sums = cell_sums(&lb, &train)?;
+        Some(map) => {
+            let (roles, sums) = map.roles_and_sums(&scan.entries, opts.seed, holdout)?;
+            let mut held = Vec::new();
+            for (e, role) in scan.entries.iter().zip(roles) {
+                let name = e.path.display().to_string();
+                match role {
+                    RunRole::Skipped(why) => skipped.push((name, why)),
+                    RunRole::HeldOut => held.push((name, e)),
+                    RunRole::Train => train.push(name),
+                }
+            }
+            if train.is_empty() {
+                return Err(no_training_runs(fleet));
+            }
+            // only the held-out runs are read here, to score the models
+            let got: Vec<Result<Recording, String>> = held.par_iter().map(|(_, e)| read(e)).collect();
+            for ((name, _), r) in held.into_iter().zip(got) {
+                hold.push((name, r.map_err(RefitError::Invalid)?));
+            }
+            sums
+        }
+    };
     let m0 = &lb.models[0];
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let params: usize = m0
@@ -452,7 +558,7 @@ pub fn refit(
         m.training.loss = core.loss.clone();
         m.training.condition_number = core.condition.clone();
         m.training.method = core.method.clone();
-        m.training.data = train.iter().map(|(n, _)| n.clone()).collect();
+        m.training.data = train.clone();
         let cell = &lb.bank.cells[c];
         let mine: Vec<(String, Recording)> = hold
             .iter()
@@ -499,7 +605,7 @@ pub fn refit(
         cells.push(CellOutcome::new(name, g.rows, mine.len(), verdict, scores));
     }
     let report = RefitReport {
-        used: train.iter().map(|(n, _)| n.clone()).collect(),
+        used: train,
         held_out: hold.iter().map(|(n, _)| n.clone()).collect(),
         skipped,
         cells,

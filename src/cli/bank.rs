@@ -3,6 +3,7 @@
 use super::progress::Bars;
 use super::{check_range, one_line, DeviceArg, Globals};
 use anyhow::Result;
+use fleetgeom::banks::refit::RefitOptions;
 use clap::Subcommand;
 use fleetgeom::data::outputs::{FolderKind, Inputs};
 use std::path::{Path, PathBuf};
@@ -31,9 +32,10 @@ pub enum BankCommand {
         #[arg(long)]
         out: PathBuf,
         /// Share of runs held out for validation (seeded, by line/date/vehicle/run).
-        #[arg(long, default_value_t = 0.2)]
+        #[arg(long, default_value_t = RefitOptions::default().holdout)]
         holdout: f64,
-        #[arg(long, default_value_t = 1)]
+        /// Seed of the held-out split.
+        #[arg(long, default_value_t = RefitOptions::default().seed)]
         seed: u64,
         /// Report what would change without writing.
         #[arg(long)]
@@ -44,6 +46,13 @@ pub enum BankCommand {
         accept_unvalidated: bool,
         #[command(flatten)]
         device: DeviceArg,
+        /// Run the Gram pass (reading every run and its lagged sums: nearly all the work) on a Ballista
+        /// cluster of `fleetgeom cluster` processes, one task per recording; the solve and the held-out
+        /// scoring stay here. Executors need the recordings at the same absolute paths. The bank written is
+        /// the local refit's.
+        #[cfg(feature = "cluster")]
+        #[arg(long, value_name = "df://HOST:PORT")]
+        cluster: Option<String>,
     },
 }
 
@@ -59,14 +68,18 @@ pub fn run(c: BankCommand, g: &Globals) -> Result<()> {
             dry_run,
             accept_unvalidated,
             device,
+            #[cfg(feature = "cluster")]
+            cluster,
         } => {
-            let opts = fleetgeom::banks::refit::RefitOptions {
+            let opts = RefitOptions {
                 holdout,
                 seed,
                 dry_run,
                 accept_unvalidated,
             };
-            refit(&fleet, &bank, &out, &opts, &device)
+            #[cfg(not(feature = "cluster"))]
+            let cluster: Option<String> = None;
+            refit(&fleet, &bank, &out, &opts, &device, cluster.as_deref())
         }
     }
 }
@@ -127,16 +140,27 @@ fn refit(
     fleet: &Path,
     bank: &Path,
     out: &Path,
-    opts: &fleetgeom::banks::refit::RefitOptions,
+    opts: &RefitOptions,
     device: &DeviceArg,
+    cluster: Option<&str>,
 ) -> Result<()> {
     let (holdout, dry_run) = (opts.holdout, opts.dry_run);
     check_range("--holdout", holdout, 0.0, 0.9, " (a share of the runs)")?;
+    #[cfg(feature = "cluster")]
+    if let Some(c) = cluster {
+        if let Err(why) = fleetgeom::engine::cluster::parse_url(c) {
+            super::usage!("--{why}");
+        }
+    }
     if !dry_run {
         Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
     }
     let backend = device.open()?;
-    let rep = fleetgeom::banks::refit::refit(fleet, bank, out, opts, backend.as_ref())?;
+    let rep = match cluster {
+        #[cfg(feature = "cluster")]
+        Some(url) => fleetgeom::engine::grams::refit_cluster(fleet, bank, out, opts, backend.as_ref(), url)?,
+        _ => fleetgeom::banks::refit::refit(fleet, bank, out, opts, backend.as_ref())?,
+    };
     for (file, why) in &rep.skipped {
         eprintln!("skipped {file}: {}", one_line(why));
     }

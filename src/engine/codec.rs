@@ -3,7 +3,8 @@
 //! plan) and its execution plan (scheduler to executors), each as a tag
 //! and the JSON of its [`EstimatesSpec`] (the bank's files inside). Every
 //! other node goes to Ballista's own codecs, which ours wrap, so the same
-//! codec serves every plan on every process.
+//! codec serves every plan on every process. Our aggregate
+//! (`merge_grams`) travels by name and is known to every process's codec.
 
 use super::estimates::{EstimatesExec, EstimatesSpec, EstimatesTable};
 use ballista_core::serde::{BallistaLogicalExtensionCodec, BallistaPhysicalExtensionCodec};
@@ -12,7 +13,8 @@ use datafusion::catalog::TableProvider;
 use datafusion::common::{DataFusionError, Result as DfResult, TableReference};
 use datafusion::datasource::file_format::FileFormatFactory;
 use datafusion::execution::TaskContext;
-use datafusion::logical_expr::{Extension, LogicalPlan};
+use super::grams::{MergeGrams, MERGE_GRAMS};
+use datafusion::logical_expr::{AggregateUDF, Extension, LogicalPlan};
 use datafusion::physical_plan::ExecutionPlan;
 use datafusion_proto::logical_plan::LogicalExtensionCodec;
 use datafusion_proto::physical_plan::{PhysicalExtensionCodec, PhysicalProtoConverterExtension};
@@ -82,6 +84,14 @@ impl LogicalExtensionCodec for FleetLogicalCodec {
         }
     }
 
+    fn try_decode_udaf(&self, name: &str, buf: &[u8]) -> DfResult<Arc<AggregateUDF>> {
+        our_udaf(name).map_or_else(|| self.inner.try_decode_udaf(name, buf), Ok)
+    }
+
+    fn try_encode_udaf(&self, node: &AggregateUDF, buf: &mut Vec<u8>) -> DfResult<()> {
+        self.inner.try_encode_udaf(node, buf)
+    }
+
     fn try_decode_file_format(&self, buf: &[u8], ctx: &TaskContext) -> DfResult<Arc<dyn FileFormatFactory>> {
         self.inner.try_decode_file_format(buf, ctx)
     }
@@ -89,6 +99,12 @@ impl LogicalExtensionCodec for FleetLogicalCodec {
     fn try_encode_file_format(&self, buf: &mut Vec<u8>, node: Arc<dyn FileFormatFactory>) -> DfResult<()> {
         self.inner.try_encode_file_format(buf, node)
     }
+}
+
+/// Our aggregates by name: a process that has not registered them (a
+/// scheduler, an executor) still decodes plans that use them.
+fn our_udaf(name: &str) -> Option<Arc<AggregateUDF>> {
+    (name == MERGE_GRAMS).then(|| Arc::new(AggregateUDF::from(MergeGrams::new())))
 }
 
 /// What the execution plan's encoding holds beside the spec.
@@ -144,5 +160,13 @@ impl PhysicalExtensionCodec for FleetPhysicalCodec {
             }
             None => self.inner.try_encode(node, buf, proto_converter),
         }
+    }
+
+    fn try_decode_udaf(&self, name: &str, buf: &[u8]) -> DfResult<Arc<AggregateUDF>> {
+        our_udaf(name).map_or_else(|| self.inner.try_decode_udaf(name, buf), Ok)
+    }
+
+    fn try_encode_udaf(&self, node: &AggregateUDF, buf: &mut Vec<u8>) -> DfResult<()> {
+        self.inner.try_encode_udaf(node, buf)
     }
 }

@@ -99,12 +99,17 @@ pub fn runs_schema() -> SchemaRef {
 }
 
 /// What the rows of an estimates table are.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Form {
     /// One row per estimate sample ([`estimates_schema`]): SQL's `estimates(...)`.
     Samples,
     /// One row per recording ([`runs_schema`]): `nightly --cluster`.
     Runs,
+    /// The refit's Gram pass ([`super::grams::grams_schema`]): a row per
+    /// cell a training run reaches, or one row for a run that reaches none
+    /// or does not train; the first bank is the one refitted. SQL's
+    /// `gram_states(...)`, and `bank refit --cluster`.
+    Grams { seed: u64, holdout: f64 },
 }
 
 impl Form {
@@ -112,6 +117,7 @@ impl Form {
         match self {
             Form::Samples => estimates_schema(),
             Form::Runs => runs_schema(),
+            Form::Grams { .. } => super::grams::grams_schema(),
         }
     }
 }
@@ -197,8 +203,9 @@ impl BankFiles {
         loaded
     }
 
-    /// Writes the files into a new private folder and returns it.
-    fn write_out(&self) -> Result<PathBuf, EngineError> {
+    /// Writes the files into a new private folder and returns it (the
+    /// caller removes it).
+    pub(super) fn write_out(&self) -> Result<PathBuf, EngineError> {
         let bad = |what: String| EngineError::Bank {
             path: self.origin.clone(),
             what,
@@ -308,21 +315,32 @@ pub struct EstimatesSpec {
     pub form: Form,
 }
 
-/// `estimates('BANK')`, bound to one fleet; it remembers the banks the
-/// session's queries named (outputs must not replace them).
+/// `estimates('BANK' [, 'BANK' ...])` or `gram_states('BANK' [, holdout
+/// [, seed]])`, bound to one fleet; it remembers the banks the session's
+/// queries named (outputs must not replace them).
 #[derive(Debug)]
 pub struct EstimatesFunction {
     fleet: PathBuf,
     runs: Vec<RunKey>,
     banks: Mutex<Vec<PathBuf>>,
+    grams: bool,
 }
 
 impl EstimatesFunction {
-    pub fn new(fleet: PathBuf, entries: Vec<FleetEntry>) -> EstimatesFunction {
+    pub fn new(fleet: PathBuf, entries: &[FleetEntry]) -> EstimatesFunction {
         EstimatesFunction {
             fleet,
             runs: entries.iter().map(RunKey::of).collect(),
             banks: Mutex::new(Vec::new()),
+            grams: false,
+        }
+    }
+
+    /// `gram_states(...)`: the refit's per-run Gram sums.
+    pub fn grams(fleet: PathBuf, entries: &[FleetEntry]) -> EstimatesFunction {
+        EstimatesFunction {
+            grams: true,
+            ..EstimatesFunction::new(fleet, entries)
         }
     }
 
@@ -334,6 +352,22 @@ impl EstimatesFunction {
 
 impl TableFunctionImpl for EstimatesFunction {
     fn call_with_args(&self, args: TableFunctionArgs) -> DfResult<Arc<dyn TableProvider>> {
+        if self.grams {
+            let (bank, form) = super::grams::gram_states_args(args.exprs())?;
+            let files = BankFiles::read(&bank).map_err(|e| DataFusionError::Plan(e.to_string()))?;
+            if let Ok(mut b) = self.banks.lock() {
+                b.push(bank);
+            }
+            return Ok(Arc::new(EstimatesTable {
+                spec: Arc::new(EstimatesSpec {
+                    fleet: self.fleet.clone(),
+                    runs: self.runs.clone(),
+                    banks: vec![files],
+                    params: MapParams::of(&NightlyParams::default()),
+                    form,
+                }),
+            }));
+        }
         let usage = || {
             DataFusionError::Plan(
                 "estimates('BANK' [, 'BANK' ...]): give each bank folder or model file as a text argument".into(),
@@ -625,10 +659,17 @@ pub fn estimate_partition(spec: &EstimatesSpec, i: usize, projection: Option<&[u
         .runs
         .get(i)
         .ok_or_else(|| DataFusionError::Internal(format!("estimates: no partition {i}")))?;
+    if let Form::Grams { seed, holdout } = spec.form {
+        let batch = super::grams::grams_partition(spec, key, i, seed, holdout)?;
+        return Ok(match projection {
+            Some(p) => batch.project(p)?,
+            None => batch,
+        });
+    }
     let banks = BankFiles::unpack(&spec.banks).map_err(|e| DataFusionError::Execution(e.to_string()))?;
     let (runs, failed) = estimate_runs(&spec.fleet, &[key.entry()], &banks, &spec.params.params(), &CpuBackend);
     let batch = match (spec.form, runs.first(), failed.first()) {
-        (Form::Runs, run, failure) => run_row(key, &spec.fleet, run, failure)?,
+        (Form::Runs | Form::Grams { .. }, run, failure) => run_row(key, &spec.fleet, run, failure)?,
         (Form::Samples, _, Some(f)) => {
             return Err(DataFusionError::Execution(format!(
                 "{}: {}",
@@ -714,6 +755,16 @@ fn run_row(key: &RunKey, fleet: &Path, run: Option<&RunResult>, failure: Option<
         Arc::new(BinaryArray::from(vec![samples.as_deref()])),
     ];
     Ok(RecordBatch::try_new(runs_schema(), columns)?)
+}
+
+/// `reason` with the fleet's absolute path, as the executors read it, put
+/// back as the user named it (a client's messages name files so).
+pub fn as_given(reason: &str, fleet: &Path, given: &Path) -> String {
+    let (from, to) = (fleet.display().to_string(), given.display().to_string());
+    if from.is_empty() {
+        return reason.to_string();
+    }
+    reason.replace(&format!("{from}/"), &format!("{}/", to.trim_end_matches('/')))
 }
 
 /// The runs and failures in batches of [`runs_schema`], as the nightly

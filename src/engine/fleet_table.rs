@@ -29,6 +29,8 @@ pub struct Registered {
     pub inputs: Vec<PathBuf>,
     /// The `estimates` function, which remembers the banks queries name.
     pub estimates: Arc<EstimatesFunction>,
+    /// The `gram_states` function, likewise.
+    pub grams: Arc<EstimatesFunction>,
 }
 
 /// Registers `fleet` and `estimates` on a session.
@@ -65,11 +67,18 @@ pub async fn register(ctx: &SessionContext, root: &Path) -> Result<Registered, E
         .with_listing_options(options)
         .with_schema(Arc::new(schema));
     ctx.register_table("fleet", Arc::new(ListingTable::try_new(config)?))?;
-    let estimates = Arc::new(EstimatesFunction::new(root.clone(), scan.entries));
+    let estimates = Arc::new(EstimatesFunction::new(root.clone(), &scan.entries));
     ctx.register_udtf("estimates", estimates.clone());
+    let grams = Arc::new(EstimatesFunction::grams(root.clone(), &scan.entries));
+    ctx.register_udtf("gram_states", grams.clone());
+    ctx.register_udaf(datafusion::logical_expr::AggregateUDF::from(super::grams::MergeGrams::new()));
     let mut inputs = vec![root];
     inputs.extend(paths);
-    Ok(Registered { inputs, estimates })
+    Ok(Registered {
+        inputs,
+        estimates,
+        grams,
+    })
 }
 
 /// The union of the files' columns (first seen first), without metadata; a

@@ -18,6 +18,7 @@ pub mod cluster;
 pub mod codec;
 pub mod estimates;
 pub mod fleet_table;
+pub mod grams;
 pub mod nightly;
 
 use crate::data::outputs::{canonical_target, Inputs, OutputError};
@@ -117,7 +118,7 @@ pub fn run_sql(job: &SqlJob) -> Result<SqlResult, EngineError> {
     let format = OutFormat::of(out)
         .ok_or_else(|| EngineError::Query(format!("{}: the output must end in .parquet or .csv", out.display())))?;
     let mut inputs = Inputs::new(fleet.inputs.iter().map(PathBuf::as_path));
-    for bank in fleet.estimates.banks_used() {
+    for bank in fleet.estimates.banks_used().into_iter().chain(fleet.grams.banks_used()) {
         inputs.add(&bank);
     }
     inputs.check_file(out)?;

@@ -11,7 +11,7 @@
 //! retries) fails the night before anything of it is written.
 
 use super::cluster::client;
-use super::estimates::{decode_runs, BankFiles, EstimatesSpec, EstimatesTable, Form, MapParams, RunKey};
+use super::estimates::{as_given, decode_runs, BankFiles, EstimatesSpec, EstimatesTable, Form, MapParams, RunKey};
 use super::{runtime, EngineError};
 use crate::batch::{Failure, Progress};
 use crate::data::FleetEntry;
@@ -97,7 +97,10 @@ impl ClusterMap {
         let batches = self
             .rt
             .block_on(async { self.ctx.read_table(table)?.collect().await })?;
-        let (runs, failed) = decode_runs(&batches)?;
+        let (runs, mut failed) = decode_runs(&batches)?;
+        for f in &mut failed {
+            f.reason = as_given(&f.reason, &self.fleet, &self.given);
+        }
         // every recording exactly once: a task answered twice or lost is a
         // wrong night, not a smaller one
         let mut seen: BTreeMap<PathBuf, usize> = BTreeMap::new();

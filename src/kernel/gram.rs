@@ -181,6 +181,9 @@ pub struct LagSums {
     segments: usize,
 }
 
+/// What [`LagSums::to_bytes`] starts with.
+const SUMS_TAG: &[u8] = b"fleetgeom.lagsums/1\n";
+
 /// FFT size for lags up to `max_lag`: eight times the lags' span, so each
 /// block scores seven eighths of its transform's length. The cost per
 /// sample is nearly flat from four to sixteen times.
@@ -206,6 +209,11 @@ impl LagSums {
     /// Scored rows over all segments added (the Gram's `rows`).
     pub fn rows(&self) -> usize {
         self.rows
+    }
+
+    /// Empty sums of this one's shape (channels and lags).
+    pub fn empty_like(&self) -> LagSums {
+        LagSums::new(self.channels, self.max_lag)
     }
 
     /// Adds one segment given channel-major (`z[channel][t]`, equal lengths);
@@ -274,6 +282,78 @@ impl LagSums {
         self.tails.extend_from_slice(&other.tails);
         self.rows += other.rows;
         self.segments += other.segments;
+    }
+
+    /// The sums as bytes, to travel between machines (a cluster's refit):
+    /// a tag, the shape, then every number as little-endian f64 or u64, so
+    /// [`LagSums::from_bytes`] gives the same bits back.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let floats = 2 * self.cross.len() + self.heads.len() + self.tails.len();
+        let mut b = Vec::with_capacity(SUMS_TAG.len() + 8 * (5 + floats));
+        b.extend_from_slice(SUMS_TAG);
+        for v in [self.channels, self.max_lag, self.rows, self.segments] {
+            b.extend_from_slice(&(v as u64).to_le_bytes());
+        }
+        for z in &self.cross {
+            b.extend_from_slice(&z.re.to_le_bytes());
+            b.extend_from_slice(&z.im.to_le_bytes());
+        }
+        for v in self.heads.iter().chain(&self.tails) {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+        b
+    }
+
+    /// The sums [`LagSums::to_bytes`] wrote, or why the bytes are not such
+    /// sums. Every size is checked against the shape before anything is
+    /// allocated.
+    pub fn from_bytes(b: &[u8]) -> Result<LagSums, String> {
+        let rest = b
+            .strip_prefix(SUMS_TAG)
+            .ok_or("not lagged sums (wrong tag: are both sides the same fleetgeom version?)")?;
+        if rest.len() < 32 {
+            return Err(format!("lagged sums cut short at {} bytes", b.len()));
+        }
+        let word = |i: usize| u64::from_le_bytes(rest[8 * i..8 * i + 8].try_into().expect("8 bytes"));
+        let [channels, max_lag, rows, segments] = [word(0), word(1), word(2), word(3)];
+        if channels == 0 || channels > 4096 || max_lag > 1 << 20 {
+            return Err(format!("lagged sums of {channels} channels and {max_lag} lags"));
+        }
+        let (c, l) = (channels as usize, max_lag as usize);
+        let n_fft = spectral_size(l);
+        let cross = c * c * (n_fft / 2 + 1);
+        // heads and tails: lags x channels per segment, each
+        let per_end = (segments as u128) * (l as u128) * (c as u128);
+        let floats = 2 * cross as u128 + 2 * per_end;
+        let body = &rest[32..];
+        if body.len() as u128 != 8 * floats {
+            return Err(format!(
+                "lagged sums of {c} channels, {l} lags and {segments} segments need {} bytes, not {}",
+                8 * floats,
+                body.len()
+            ));
+        }
+        let mut f = body
+            .chunks_exact(8)
+            .map(|v| f64::from_le_bytes(v.try_into().expect("8 bytes")));
+        let cross: Vec<Complex64> = (0..cross)
+            .map(|_| {
+                let re = f.next().unwrap_or(0.0);
+                Complex64::new(re, f.next().unwrap_or(0.0))
+            })
+            .collect();
+        let heads: Vec<f64> = f.by_ref().take(per_end as usize).collect();
+        let tails: Vec<f64> = f.collect();
+        Ok(LagSums {
+            channels: c,
+            max_lag: l,
+            n_fft,
+            cross,
+            heads,
+            tails,
+            rows: rows as usize,
+            segments: segments as usize,
+        })
     }
 
     /// S_d from the cross-spectra, layout `[(d * c + i) * c + j]`: pair
@@ -743,6 +823,37 @@ mod tests {
         let z = random_signal(2, 3, 9);
         empty.add_segment(&[z[0].as_slice(), z[1].as_slice()]);
         assert_eq!(empty.gram(), LagGram::new(2, 3));
+    }
+
+    /// Sums through bytes come back the same bits (NaN included); bytes cut
+    /// short, padded, of another shape or another tag are refused.
+    #[test]
+    fn lag_sums_travel_as_bytes_bit_for_bit() {
+        let mut sums = LagSums::new(3, 5);
+        for (n, seed) in [(80, 1), (9, 2), (40, 3)] {
+            let z = random_signal(3, n, seed);
+            sums.add_segment(&[z[0].as_slice(), z[1].as_slice(), z[2].as_slice()]);
+        }
+        sums.heads[0] = f64::NAN;
+        let bytes = sums.to_bytes();
+        let back = LagSums::from_bytes(&bytes).unwrap();
+        assert_eq!(back.to_bytes(), bytes);
+        assert_eq!((back.rows(), back.segments, back.heads.len()), (sums.rows(), 3, sums.heads.len()));
+        assert!(back.heads[0].is_nan());
+        assert_eq!(back.cross, sums.cross);
+        for bad in [
+            &bytes[..bytes.len() - 8],
+            &bytes[..20],
+            &[bytes.as_slice(), &[0u8; 8]].concat()[..],
+            b"not sums at all",
+        ] {
+            assert!(LagSums::from_bytes(bad).is_err(), "{} bytes", bad.len());
+        }
+        // a shape that would ask for more memory than the bytes hold
+        let mut huge = bytes.clone();
+        let at = SUMS_TAG.len() + 24;
+        huge[at..at + 8].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(LagSums::from_bytes(&huge).is_err());
     }
 
     /// The register transpose on every instruction set moves every value
