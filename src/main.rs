@@ -74,7 +74,11 @@ fn main() -> ExitCode {
     cli::alloc::keep_freed_memory();
     cli::setup::quiet_vulkan_loader();
     let args = parse_cli();
-    cli::setup::init_logs(args.verbose);
+    #[cfg(feature = "cluster")]
+    let cluster_process = matches!(args.command, Command::Cluster(_));
+    #[cfg(not(feature = "cluster"))]
+    let cluster_process = false;
+    cli::setup::init_logs(args.verbose, cluster_process);
     cli::setup::panic_hook();
     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run(args))) {
         Ok(Ok(code)) => code,

@@ -27,10 +27,15 @@ pub fn quiet_vulkan_loader() {
     }
 }
 
-pub fn init_logs(verbose: u8) {
-    let level = match verbose {
-        0 => "warn",
-        1 => "info",
+/// Logs at the level `-v` asks for. A client of a cluster (`--cluster`)
+/// hears of a failed job through its error line; Ballista's own log lines
+/// are for its processes (`cluster scheduler|executor`), so on a client
+/// they show from `-v` only.
+pub fn init_logs(verbose: u8, cluster_process: bool) {
+    let level = match (verbose, cluster_process) {
+        (0, true) => "warn",
+        (0, false) => "warn,ballista=off,ballista_core=off,ballista_scheduler=off,ballista_executor=off",
+        (1, _) => "info",
         _ => "debug",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_env("FLEETGEOM_LOG")

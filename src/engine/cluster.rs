@@ -26,6 +26,18 @@ use std::time::Duration;
 /// How long a client waits for the scheduler to accept a connection.
 pub const CONNECT_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// Seconds between an executor's heartbeats (Ballista's default is 60) ...
+pub const HEARTBEAT_S: u64 = 2;
+
+/// ... and without one before the scheduler counts it lost and gives its
+/// tasks to the others (Ballista's default is 180 s: a job would wait three
+/// minutes on a dead executor).
+pub const EXECUTOR_TIMEOUT_S: u64 = 10;
+
+/// The largest gRPC message between our processes: a plan carries its
+/// banks' files (a bank is a few MB of JSON), beyond Ballista's 16 MiB.
+pub const MAX_MESSAGE_BYTES: u32 = 1 << 28;
+
 /// `(host, port)` of `df://HOST:PORT`.
 pub fn parse_url(url: &str) -> Result<(String, u16), String> {
     let rest = url
@@ -86,6 +98,12 @@ pub async fn serve_scheduler(listener: tokio::net::TcpListener) -> Result<(), En
         .with_port(addr.port())
         .with_scheduler_policy(TaskSchedulingPolicy::PullStaged);
     config.bind_host = addr.ip().to_string();
+    config.executor_timeout_seconds = EXECUTOR_TIMEOUT_S;
+    config.expire_dead_executor_interval_seconds = 1;
+    config.no_executors_grace_period_seconds = EXECUTOR_TIMEOUT_S;
+    config.grpc_server_max_decoding_message_size = MAX_MESSAGE_BYTES;
+    config.grpc_server_max_encoding_message_size = MAX_MESSAGE_BYTES;
+    config.grpc_client_max_message_size = MAX_MESSAGE_BYTES;
     config.override_logical_codec = Some(Arc::new(FleetLogicalCodec::default()));
     config.override_physical_codec = Some(Arc::new(FleetPhysicalCodec::default()));
     let cluster = BallistaCluster::new_from_config(&config)
@@ -128,6 +146,9 @@ pub async fn serve_executor(o: &ExecutorOptions) -> Result<(), EngineError> {
         vcores: o.concurrency,
         task_scheduling_policy: TaskSchedulingPolicy::PullStaged,
         print_thread_info: false,
+        executor_heartbeat_interval_seconds: HEARTBEAT_S,
+        grpc_max_decoding_message_size: MAX_MESSAGE_BYTES,
+        grpc_max_encoding_message_size: MAX_MESSAGE_BYTES,
         override_logical_codec: Some(Arc::new(FleetLogicalCodec::default())),
         override_physical_codec: Some(Arc::new(FleetPhysicalCodec::default())),
         ..ExecutorProcessConfig::default()
