@@ -12,7 +12,7 @@ use engine_common::{build, RUNS};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
 use fleetgeom::engine::{context, runtime};
-use fleetgeom::nightly::select::LoadedBank;
+use fleetgeom::nightly::select::Banks;
 use fleetgeom::nightly::{estimate_runs, NightlyParams};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -100,7 +100,7 @@ fn counts_and_sums_match_the_files() {
 #[test]
 fn estimates_are_the_nightly_map() {
     let f = build();
-    let bank = LoadedBank::load(&f.bank).unwrap();
+    let bank = Banks::load(&[f.bank.as_path()]).unwrap();
     let scan = scan_fleet(&f.fleet, &FleetFilter::default()).unwrap();
     let (runs, failed) = estimate_runs(&f.fleet, &scan.entries, &bank, &NightlyParams::default(), &CpuBackend);
     assert!(failed.is_empty(), "{failed:?}");
@@ -177,11 +177,11 @@ fn the_command_prints_writes_and_refuses() {
     for e in scan_fleet(&f.fleet, &FleetFilter::default()).unwrap().entries {
         *want.entry(e.vehicle.clone()).or_default() += read_recording(&e.path, Projection::NoTruth).unwrap().len();
     }
-    let mut text = String::from("vehicle,n\n");
+    let mut expected = String::from("vehicle,n\n");
     for (v, n) in &want {
-        text.push_str(&format!("{v},{n}\n"));
+        expected.push_str(&format!("{v},{n}\n"));
     }
-    assert_eq!(std::fs::read_to_string(&csv).unwrap(), text);
+    assert_eq!(std::fs::read_to_string(&csv).unwrap(), expected);
     // to Parquet, read back by the parquet crate's reader
     let pq = f.root.join("n.parquet");
     let o = fleetgeom(&["sql", "--fleet", fleet, "--out", pq.to_str().unwrap(), sql]);

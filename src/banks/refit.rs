@@ -378,10 +378,9 @@ pub fn run_role(read: Result<&Recording, &str>, vehicle_type: Option<&str>, seed
     match read {
         Err(why) => RunRole::Skipped(why.to_string()),
         Ok(r) if r.truth.is_none() => RunRole::Skipped("no truth columns (not a calibration run)".into()),
-        Ok(r) if vehicle_type.is_some_and(|v| v != r.meta.vehicle_type) => RunRole::Skipped(format!(
-            "vehicle type `{}` is not the bank's",
-            r.meta.vehicle_type
-        )),
+        Ok(r) if vehicle_type.is_some_and(|v| v != r.meta.vehicle_type) => {
+            RunRole::Skipped(format!("vehicle type `{}` is not the bank's", r.meta.vehicle_type))
+        }
         Ok(r) if holdout > 0.0 && held_out(&run_key(r), seed, holdout) => RunRole::HeldOut,
         Ok(_) => RunRole::Train,
     }
@@ -475,7 +474,10 @@ pub fn refit_on(
             let mut recs = Vec::new();
             for (p, r) in read {
                 let name = p.display().to_string();
-                match (run_role(r.as_ref().map_err(String::as_str), vtype.as_deref(), opts.seed, holdout), r) {
+                match (
+                    run_role(r.as_ref().map_err(String::as_str), vtype.as_deref(), opts.seed, holdout),
+                    r,
+                ) {
                     (RunRole::Skipped(why), _) => skipped.push((name, why)),
                     (RunRole::HeldOut, Ok(r)) => hold.push((name, r)),
                     (RunRole::Train, Ok(r)) => {

@@ -3,8 +3,8 @@
 use super::progress::Bars;
 use super::{check_range, one_line, DeviceArg, Globals};
 use anyhow::Result;
-use fleetgeom::banks::refit::RefitOptions;
 use clap::Subcommand;
+use fleetgeom::banks::refit::RefitOptions;
 use fleetgeom::data::outputs::{FolderKind, Inputs};
 use std::path::{Path, PathBuf};
 

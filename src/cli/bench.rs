@@ -40,6 +40,12 @@ pub struct BenchArgs {
     /// then times the nightly job on it with --bank (wall, CPU, peak memory).
     #[arg(long, requires = "bank")]
     scale_fleet: Option<PathBuf>,
+    /// The nightly job on --fleet through a cluster against the same job here: `local` starts one in this
+    /// process (one executor running two tasks at once, then two running one each), or give the
+    /// df://HOST:PORT of a running cluster. Reports km/s and the cluster's overhead per run.
+    #[cfg(feature = "cluster")]
+    #[arg(long, requires = "fleet", value_name = "df://HOST:PORT|local")]
+    cluster: Option<String>,
     /// The bank for the nightly-job and refit throughput cases.
     #[arg(long)]
     bank: Option<PathBuf>,
@@ -57,6 +63,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
     check_range("--samples", a.samples as f64, 1000.0, 1e8, "")?;
     check_range("--max-samples", a.max_samples as f64, 1000.0, 1e8, "")?;
     check_range("--reps", a.reps as f64, 1.0, 1000.0, "")?;
+    #[cfg(feature = "cluster")]
+    if let Some(c) = a.cluster.as_deref().filter(|c| *c != "local") {
+        if let Err(why) = fleetgeom::engine::cluster::parse_url(c) {
+            super::usage!("--{why} (or `local`)");
+        }
+    }
     // Before the other cases: a folder it may not use is refused at once.
     let scale = match (&a.scale_fleet, &a.bank) {
         (Some(dir), Some(bank)) => Some(scale_night(dir, bank, a.reps)?),
@@ -118,6 +130,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     if let Some(sc) = &scale {
         cases.extend(sc.cases());
+    }
+    #[cfg(feature = "cluster")]
+    if let (Some(url), Some(fleet), Some(bank)) = (&a.cluster, &a.fleet, &a.bank) {
+        cases.extend(super::bench_cluster::cluster_cases(url, fleet, bank, a.reps)?);
     }
     println!(
         "{:<46} {:<34} {:>10} {:>10} {:>8}",

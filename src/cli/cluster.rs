@@ -34,6 +34,9 @@ pub struct ExecutorArgs {
     /// Tasks run at once (0: one per core).
     #[arg(long, default_value_t = 0)]
     concurrency: usize,
+    /// Make every task wait this long first, ms: a drill for losing an executor in the middle of a job.
+    #[arg(long, default_value_t = 0, hide = true)]
+    task_delay_ms: u64,
 }
 
 pub fn run(c: ClusterCommand) -> Result<()> {
@@ -55,6 +58,8 @@ pub fn run(c: ClusterCommand) -> Result<()> {
                 Err(_) => usage!("--scheduler `{}`: expected HOST:PORT", a.scheduler),
             };
             check_range("--concurrency", a.concurrency as f64, 0.0, 1024.0, "")?;
+            check_range("--task-delay-ms", a.task_delay_ms as f64, 0.0, 600_000.0, "")?;
+            fleetgeom::engine::estimates::set_task_delay_ms(a.task_delay_ms);
             let o = ExecutorOptions {
                 bind: a.bind,
                 scheduler_host,

@@ -9,6 +9,8 @@ pub mod alloc;
 pub mod bank;
 pub mod bench;
 #[cfg(feature = "cluster")]
+pub mod bench_cluster;
+#[cfg(feature = "cluster")]
 pub mod cluster;
 pub mod demo;
 pub mod estimate;

@@ -157,3 +157,41 @@ pub async fn serve_executor(o: &ExecutorOptions) -> Result<(), EngineError> {
         .await
         .map_err(cluster_err("executor"))
 }
+
+/// Starts a scheduler and `executors` executors (each running
+/// `concurrency` tasks at once) on `rt`, all on 127.0.0.1 at free ports,
+/// and returns the scheduler's `df://` address once the executors have had
+/// time to register. The cluster lives as long as `rt` (tests, `bench`).
+pub fn start_local(rt: &tokio::runtime::Runtime, executors: usize, concurrency: usize) -> Result<String, EngineError> {
+    let io = |e: std::io::Error| EngineError::Cluster(format!("local cluster: {e}"));
+    rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.map_err(io)?;
+        let port = listener.local_addr().map_err(io)?.port();
+        tokio::spawn(async move {
+            if let Err(e) = serve_scheduler(listener).await {
+                tracing::error!("local scheduler: {e}");
+            }
+        });
+        for _ in 0..executors {
+            // a port free now, taken by the executor a moment later
+            let bind = std::net::TcpListener::bind("127.0.0.1:0")
+                .and_then(|l| l.local_addr())
+                .map_err(io)?;
+            let o = ExecutorOptions {
+                bind,
+                scheduler_host: "127.0.0.1".into(),
+                scheduler_port: port,
+                concurrency,
+            };
+            // an executor registers at start: give the scheduler a moment to listen
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            tokio::spawn(async move {
+                if let Err(e) = serve_executor(&o).await {
+                    tracing::error!("local executor: {e}");
+                }
+            });
+        }
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        Ok(format!("df://127.0.0.1:{port}"))
+    })
+}

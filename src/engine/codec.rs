@@ -7,13 +7,13 @@
 //! (`merge_grams`) travels by name and is known to every process's codec.
 
 use super::estimates::{EstimatesExec, EstimatesSpec, EstimatesTable};
+use super::grams::{MergeGrams, MERGE_GRAMS};
 use ballista_core::serde::{BallistaLogicalExtensionCodec, BallistaPhysicalExtensionCodec};
 use datafusion::arrow::datatypes::SchemaRef;
 use datafusion::catalog::TableProvider;
 use datafusion::common::{DataFusionError, Result as DfResult, TableReference};
 use datafusion::datasource::file_format::FileFormatFactory;
 use datafusion::execution::TaskContext;
-use super::grams::{MergeGrams, MERGE_GRAMS};
 use datafusion::logical_expr::{AggregateUDF, Extension, LogicalPlan};
 use datafusion::physical_plan::ExecutionPlan;
 use datafusion_proto::logical_plan::LogicalExtensionCodec;
@@ -137,7 +137,11 @@ impl PhysicalExtensionCodec for FleetPhysicalCodec {
                         inputs.len()
                     )));
                 };
-                Ok(Arc::new(EstimatesExec::over(Arc::new(p.spec), p.projection, Arc::clone(input))?))
+                Ok(Arc::new(EstimatesExec::over(
+                    Arc::new(p.spec),
+                    p.projection,
+                    Arc::clone(input),
+                )?))
             }
             None => self.inner.try_decode(buf, inputs, ctx, proto_converter),
         }

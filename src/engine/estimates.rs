@@ -28,17 +28,15 @@
 //! with runs silently missing would read as complete.
 
 use super::EngineError;
+use crate::batch::Failure;
 use crate::compute::CpuBackend;
 use crate::data::outputs::check_component;
 use crate::data::FleetEntry;
-use crate::batch::Failure;
 use crate::nightly::mask::MaskCounts;
 use crate::nightly::select::{Banks, LoadedBank};
 use crate::nightly::{estimate_runs, NightlyParams, RunResult};
 use crate::uncertainty::bank::Bank;
-use datafusion::arrow::array::{
-    Array, ArrayRef, BinaryArray, Float64Array, Int64Array, RecordBatch, StringArray,
-};
+use datafusion::arrow::array::{Array, ArrayRef, BinaryArray, Float64Array, Int64Array, RecordBatch, StringArray};
 use datafusion::arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use datafusion::catalog::{Session, TableFunctionArgs, TableFunctionImpl, TableProvider};
 use datafusion::common::tree_node::TreeNodeRecursion;
@@ -49,13 +47,13 @@ use datafusion::execution::TaskContext;
 use datafusion::logical_expr::{BinaryExpr, Expr, Operator, TableProviderFilterPushDown};
 use datafusion::physical_expr::{EquivalenceProperties, PhysicalExpr};
 use datafusion::physical_plan::empty::EmptyExec;
-use futures::StreamExt;
 use datafusion::physical_plan::execution_plan::{Boundedness, EmissionType};
 use datafusion::physical_plan::stream::RecordBatchStreamAdapter;
 use datafusion::physical_plan::{
-    ChildrenPropertiesMode, DisplayAs, DisplayFormatType, ExecutionPlan, Partitioning, PlanProperties, ReplaceChildrenOptions,
-    SendableRecordBatchStream,
+    ChildrenPropertiesMode, DisplayAs, DisplayFormatType, ExecutionPlan, Partitioning, PlanProperties,
+    ReplaceChildrenOptions, SendableRecordBatchStream,
 };
+use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -131,6 +129,16 @@ pub struct BankFiles {
     pub single_model: bool,
     /// `(file name, contents)`: `bank.json` and every model it names, or the one model.
     pub files: Vec<(String, String)>,
+}
+
+/// Extra time each task of this process takes before its work, ms
+/// (`cluster executor --task-delay-ms`): a drill for losing an executor in
+/// the middle of a job, which tests need to be sure to catch one there.
+static TASK_DELAY_MS: AtomicU64 = AtomicU64::new(0);
+
+/// Makes every task of this process wait `ms` first (0: none, the default).
+pub fn set_task_delay_ms(ms: u64) {
+    TASK_DELAY_MS.store(ms, Ordering::Relaxed);
 }
 
 /// Gives each unpacked bank a folder of its own within the process.
@@ -655,6 +663,10 @@ impl ExecutionPlan for EstimatesExec {
 
 /// The rows of run `i` of the spec, projected.
 pub fn estimate_partition(spec: &EstimatesSpec, i: usize, projection: Option<&[usize]>) -> DfResult<RecordBatch> {
+    let delay = TASK_DELAY_MS.load(Ordering::Relaxed);
+    if delay > 0 {
+        std::thread::sleep(std::time::Duration::from_millis(delay));
+    }
     let key = spec
         .runs
         .get(i)
@@ -731,8 +743,9 @@ fn run_row(key: &RunKey, fleet: &Path, run: Option<&RunResult>, failure: Option<
                 vehicle_type: r.vehicle_type.clone(),
                 band_accuracy: r.band_accuracy.clone(),
             };
-            let json = serde_json::to_string(&meta)
-                .map_err(|e| DataFusionError::Execution(format!("{}: cannot encode the run: {e}", key.path.display())))?;
+            let json = serde_json::to_string(&meta).map_err(|e| {
+                DataFusionError::Execution(format!("{}: cannot encode the run: {e}", key.path.display()))
+            })?;
             let n = r.pos.len();
             if r.values.len() != 3 || r.values.iter().any(|v| v.len() != n) {
                 return Err(DataFusionError::Internal(format!(
@@ -796,7 +809,8 @@ pub fn decode_runs(batches: &[RecordBatch]) -> Result<(Vec<RunResult>, Vec<Failu
             if meta.is_null(row) || samples.is_null(row) {
                 return Err(bad(format!("{}: neither a run nor a failure", path.value(row))));
             }
-            let m: RunMeta = serde_json::from_str(meta.value(row)).map_err(|e| bad(format!("{}: {e}", path.value(row))))?;
+            let m: RunMeta =
+                serde_json::from_str(meta.value(row)).map_err(|e| bad(format!("{}: {e}", path.value(row))))?;
             let bytes = samples.value(row);
             if bytes.len() % 32 != 0 {
                 return Err(bad(format!("{}: {} sample bytes", path.value(row), bytes.len())));
@@ -875,4 +889,98 @@ fn run_batch(key: &RunKey, run: &RunResult) -> DfResult<RecordBatch> {
         same(run.masked_m),
     ];
     Ok(RecordBatch::try_new(estimates_schema(), columns)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A run through a row and back is the same run, bit for bit: NaN where
+    /// masked, a median speed that is not finite, the band accuracies.
+    #[test]
+    fn runs_travel_as_rows_bit_for_bit() {
+        let band = crate::uncertainty::bank::BandAccuracy {
+            wavelength_m: vec![[25.0, 10.0], [10.0, 3.0]],
+            rms_mm: [("I_vl".to_string(), vec![0.1, 0.2])].into_iter().collect(),
+            validated_m: 1234.5,
+        };
+        let run = RunResult {
+            id: "l1/2026-03-01/v1/r1".into(),
+            path: "line=l1/date=2026-03-01/vehicle=v1/r1.parquet".into(),
+            line: "l1".into(),
+            vehicle: "v1".into(),
+            mass_kg: 52_000.0,
+            median_speed_mps: f64::NAN,
+            counts: MaskCounts {
+                samples: 3,
+                warm_up: 1,
+                masked: 1,
+                ..MaskCounts::default()
+            },
+            estimated_m: 0.1 + 0.2,
+            masked_m: 1e-300,
+            model_share: [("m.json".to_string(), 1.0 / 3.0)].into_iter().collect(),
+            not_finite: [("m.json".to_string(), 1)].into_iter().collect(),
+            vehicle_type: "e2".into(),
+            band_accuracy: Some(vec![(0.75, band)]),
+            pos: vec![0.0, 0.25, f64::MIN_POSITIVE],
+            values: vec![vec![f64::NAN, 1.0, -0.0], vec![2.0, f64::NAN, 3.0], vec![4.0, 5.0, 6.0]],
+        };
+        let fleet = Path::new("/data/fleet");
+        let key = RunKey {
+            line: "l1".into(),
+            date: "2026-03-01".into(),
+            vehicle: "v1".into(),
+            run: "r1".into(),
+            path: fleet.join(&run.path),
+        };
+        let failure = Failure {
+            path: "line=l1/date=2026-03-01/vehicle=v1/bad.parquet".into(),
+            reason: "/data/fleet/line=l1/date=2026-03-01/vehicle=v1/bad.parquet: no column t".into(),
+        };
+        let bad_key = RunKey {
+            path: fleet.join(&failure.path),
+            ..key.clone()
+        };
+        let rows = [
+            run_row(&key, fleet, Some(&run), None).unwrap(),
+            run_row(&bad_key, fleet, None, Some(&failure)).unwrap(),
+        ];
+        let (runs, failed) = decode_runs(&rows).unwrap();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let back = &runs[0];
+        assert_eq!(runs.len(), 1);
+        assert_eq!(bits(&back.pos), bits(&run.pos));
+        for (a, b) in back.values.iter().zip(&run.values) {
+            assert_eq!(bits(a), bits(b));
+        }
+        assert!(back.median_speed_mps.is_nan());
+        assert_eq!(
+            (
+                &back.id,
+                &back.path,
+                back.counts,
+                back.estimated_m.to_bits(),
+                back.masked_m.to_bits()
+            ),
+            (
+                &run.id,
+                &run.path,
+                run.counts,
+                run.estimated_m.to_bits(),
+                run.masked_m.to_bits()
+            )
+        );
+        assert_eq!(
+            (&back.model_share, &back.not_finite),
+            (&run.model_share, &run.not_finite)
+        );
+        assert_eq!(back.band_accuracy, run.band_accuracy);
+        assert_eq!(failed, vec![failure.clone()]);
+        // reasons name files as the user named the fleet
+        assert_eq!(
+            as_given(&failure.reason, fleet, Path::new("fleet")),
+            "fleet/line=l1/date=2026-03-01/vehicle=v1/bad.parquet: no column t"
+        );
+    }
 }

@@ -71,7 +71,9 @@ pub async fn register(ctx: &SessionContext, root: &Path) -> Result<Registered, E
     ctx.register_udtf("estimates", estimates.clone());
     let grams = Arc::new(EstimatesFunction::grams(root.clone(), &scan.entries));
     ctx.register_udtf("gram_states", grams.clone());
-    ctx.register_udaf(datafusion::logical_expr::AggregateUDF::from(super::grams::MergeGrams::new()));
+    ctx.register_udaf(datafusion::logical_expr::AggregateUDF::from(
+        super::grams::MergeGrams::new(),
+    ));
     let mut inputs = vec![root];
     inputs.extend(paths);
     Ok(Registered {

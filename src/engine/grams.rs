@@ -96,7 +96,13 @@ pub fn gram_states_args(args: &[Expr]) -> DfResult<(PathBuf, Form)> {
 
 /// The rows of recording `ord` (an executor's task): read, its role
 /// decided, and a training run's sums per cell.
-pub fn grams_partition(spec: &EstimatesSpec, key: &RunKey, ord: usize, seed: u64, holdout: f64) -> DfResult<RecordBatch> {
+pub fn grams_partition(
+    spec: &EstimatesSpec,
+    key: &RunKey,
+    ord: usize,
+    seed: u64,
+    holdout: f64,
+) -> DfResult<RecordBatch> {
     let exec = |e: &dyn std::fmt::Display| DataFusionError::Execution(e.to_string());
     let files = spec
         .banks
@@ -139,7 +145,9 @@ pub fn grams_partition(spec: &EstimatesSpec, key: &RunKey, ord: usize, seed: u64
         Arc::new(StringArray::from(vec![reason; n])),
         Arc::new(rows.iter().map(|r| r.0).collect::<Int64Array>()),
         Arc::new(rows.iter().map(|r| r.1).collect::<Int64Array>()),
-        Arc::new(BinaryArray::from(rows.iter().map(|r| r.2.as_deref()).collect::<Vec<_>>())),
+        Arc::new(BinaryArray::from(
+            rows.iter().map(|r| r.2.as_deref()).collect::<Vec<_>>(),
+        )),
     ];
     Ok(RecordBatch::try_new(grams_schema(), columns)?)
 }
@@ -200,8 +208,16 @@ impl AggregateUDFImpl for MergeGrams {
     // the parts themselves, unmerged: only the final step knows their order
     fn state_fields(&self, args: StateFieldsArgs) -> DfResult<Vec<FieldRef>> {
         Ok(vec![
-            Arc::new(Field::new(format_state_name(args.name, "ords"), list_of(DataType::Int64), true)),
-            Arc::new(Field::new(format_state_name(args.name, "states"), list_of(DataType::Binary), true)),
+            Arc::new(Field::new(
+                format_state_name(args.name, "ords"),
+                list_of(DataType::Int64),
+                true,
+            )),
+            Arc::new(Field::new(
+                format_state_name(args.name, "states"),
+                list_of(DataType::Binary),
+                true,
+            )),
         ])
     }
 }
@@ -265,7 +281,9 @@ impl Accumulator for MergeAccumulator {
         let sums = self
             .parts
             .iter()
-            .map(|(o, b)| LagSums::from_bytes(b).map_err(|e| DataFusionError::Execution(format!("{MERGE_GRAMS}: part {o}: {e}"))))
+            .map(|(o, b)| {
+                LagSums::from_bytes(b).map_err(|e| DataFusionError::Execution(format!("{MERGE_GRAMS}: part {o}: {e}")))
+            })
             .collect::<DfResult<Vec<_>>>()?;
         let Some(first) = sums.first() else {
             return Ok(ScalarValue::Binary(None));
@@ -318,7 +336,12 @@ struct ClusterGrams {
 }
 
 impl ClusterGrams {
-    fn run(&self, entries: &[FleetEntry], seed: u64, holdout: f64) -> Result<(Vec<RunRole>, Vec<LagSums>), EngineError> {
+    fn run(
+        &self,
+        entries: &[FleetEntry],
+        seed: u64,
+        holdout: f64,
+    ) -> Result<(Vec<RunRole>, Vec<LagSums>), EngineError> {
         let lb = load_bank(&self.bank).map_err(|e| EngineError::Bank {
             path: self.bank.clone(),
             what: e.to_string(),
@@ -360,10 +383,18 @@ impl ClusterGrams {
         for b in &batches {
             let cells = b.column(0).as_primitive::<Int64Type>();
             let states = b.column(1).as_binary::<i32>();
-            let (ords, names, reasons) = (b.column(2).as_list::<i32>(), b.column(3).as_list::<i32>(), b.column(4).as_list::<i32>());
+            let (ords, names, reasons) = (
+                b.column(2).as_list::<i32>(),
+                b.column(3).as_list::<i32>(),
+                b.column(4).as_list::<i32>(),
+            );
             for row in 0..b.num_rows() {
                 let (o, n, r) = (ords.value(row), names.value(row), reasons.value(row));
-                let (o, n, r) = (o.as_primitive::<Int64Type>(), n.as_string::<i32>(), r.as_string::<i32>());
+                let (o, n, r) = (
+                    o.as_primitive::<Int64Type>(),
+                    n.as_string::<i32>(),
+                    r.as_string::<i32>(),
+                );
                 for k in 0..o.len() {
                     let role = match n.value(k) {
                         "train" => RunRole::Train,
@@ -377,7 +408,9 @@ impl ClusterGrams {
                     continue;
                 }
                 let c = cells.value(row) as usize;
-                let slot = sums.get_mut(c).ok_or_else(|| bad(format!("cell {c} is not in the bank")))?;
+                let slot = sums
+                    .get_mut(c)
+                    .ok_or_else(|| bad(format!("cell {c} is not in the bank")))?;
                 let s = LagSums::from_bytes(states.value(row)).map_err(|e| bad(format!("cell {c}: {e}")))?;
                 *slot = Some(s);
             }
@@ -407,5 +440,76 @@ impl GramMap for ClusterGrams {
     ) -> Result<(Vec<RunRole>, Vec<LagSums>), RefitError> {
         self.run(entries, seed, holdout)
             .map_err(|e| RefitError::Invalid(format!("cluster job failed: {e}")))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sums(seed: u64) -> LagSums {
+        let mut rng = crate::rng::Rng::new(seed);
+        let z: Vec<Vec<f64>> = (0..2).map(|_| (0..60).map(|_| rng.normal()).collect()).collect();
+        let mut s = LagSums::new(2, 3);
+        s.add_segment(&[z[0].as_slice(), z[1].as_slice()]);
+        s
+    }
+
+    fn batch(parts: &[(i64, &LagSums)]) -> Vec<ArrayRef> {
+        vec![
+            Arc::new(parts.iter().map(|(o, _)| Some(*o)).collect::<Int64Array>()),
+            Arc::new(BinaryArray::from(
+                parts
+                    .iter()
+                    .map(|(_, s)| Some(s.to_bytes()))
+                    .collect::<Vec<_>>()
+                    .iter()
+                    .map(|b| b.as_deref())
+                    .collect::<Vec<_>>(),
+            )),
+        ]
+    }
+
+    /// However the parts arrive (one batch, shuffled, through partial
+    /// states merged in any order), the result is the sums added in `ord`
+    /// order to empty sums: the bits of `banks::refit::merge_cell`.
+    #[test]
+    fn merge_grams_adds_in_ord_order_whatever_the_split() {
+        let s: Vec<LagSums> = (0..5).map(|k| sums(10 + k)).collect();
+        let mut want = s[0].empty_like();
+        for x in &s {
+            want.merge(x);
+        }
+        let want = ScalarValue::Binary(Some(want.to_bytes()));
+        let mut one = MergeAccumulator::default();
+        one.update_batch(&batch(&[(0, &s[0]), (1, &s[1]), (2, &s[2]), (3, &s[3]), (4, &s[4])]))
+            .unwrap();
+        assert_eq!(one.evaluate().unwrap(), want);
+        // two partial aggregates, their states merged in the other order
+        let (mut a, mut b) = (MergeAccumulator::default(), MergeAccumulator::default());
+        a.update_batch(&batch(&[(3, &s[3]), (0, &s[0])])).unwrap();
+        b.update_batch(&batch(&[(4, &s[4]), (2, &s[2]), (1, &s[1])])).unwrap();
+        let state = |acc: &mut MergeAccumulator| -> Vec<ArrayRef> {
+            acc.state().unwrap().iter().map(|v| v.to_array().unwrap()).collect()
+        };
+        let (sa, sb) = (state(&mut a), state(&mut b));
+        let mut fin = MergeAccumulator::default();
+        fin.merge_batch(&sb).unwrap();
+        fin.merge_batch(&sa).unwrap();
+        assert_eq!(fin.evaluate().unwrap(), want);
+        // a float sum in another order would differ in its last bits
+        let mut other = s[4].empty_like();
+        for x in s.iter().rev() {
+            other.merge(x);
+        }
+        assert_ne!(ScalarValue::Binary(Some(other.to_bytes())), want);
+        // a part counted twice is refused, none is null
+        let mut twice = MergeAccumulator::default();
+        twice.update_batch(&batch(&[(1, &s[1]), (1, &s[1])])).unwrap();
+        assert!(twice.evaluate().is_err());
+        assert_eq!(
+            MergeAccumulator::default().evaluate().unwrap(),
+            ScalarValue::Binary(None)
+        );
     }
 }

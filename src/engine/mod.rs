@@ -2,14 +2,16 @@
 //! or through a Ballista cluster whose scheduler and executors are this
 //! crate's own processes (stock Ballista binaries cannot load our plans).
 //!
-//! The session sees two things: the table `fleet`, every recording of the
-//! dataset as one listing table with the hive columns `line`, `date` and
-//! `vehicle` ([`fleet_table`]), and the table function
-//! `estimates('BANK')`, the nightly job's map (read, mask, estimate, blend)
-//! applied to every recording, one partition per file ([`estimates`]). The
-//! bank travels inside the plan ([`codec`]), so executors need the
-//! recordings but not the bank folder. [`cluster`] starts the scheduler and
-//! the executors and connects a client to them.
+//! The session sees the table `fleet`, every recording of the dataset as
+//! one listing table with the hive columns `line`, `date` and `vehicle`
+//! ([`fleet_table`]); the table function `estimates('BANK')`, the nightly
+//! job's map (read, mask, estimate, blend) applied to every recording, one
+//! partition per file ([`estimates`]); and the refit's Gram pass,
+//! `gram_states('BANK')` with the aggregate `merge_grams` ([`grams`]). The
+//! banks travel inside the plans ([`codec`]), so executors need the
+//! recordings but not the bank folders. [`cluster`] starts the scheduler
+//! and the executors and connects a client to them; [`nightly`] and
+//! [`grams`] run the nightly job's and the refit's maps on a cluster.
 //!
 //! Layer: workflows. May import the nightly job (its map, its bank) and the
 //! layers below; nothing above.

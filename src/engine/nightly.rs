@@ -104,7 +104,11 @@ impl ClusterMap {
         // every recording exactly once: a task answered twice or lost is a
         // wrong night, not a smaller one
         let mut seen: BTreeMap<PathBuf, usize> = BTreeMap::new();
-        for p in runs.iter().map(|r| PathBuf::from(&r.path)).chain(failed.iter().map(|f| f.path.clone())) {
+        for p in runs
+            .iter()
+            .map(|r| PathBuf::from(&r.path))
+            .chain(failed.iter().map(|f| f.path.clone()))
+        {
             *seen.entry(p).or_default() += 1;
         }
         for e in entries {
@@ -117,11 +121,19 @@ impl ClusterMap {
                         e.path.display()
                     )))
                 }
-                None => return Err(EngineError::Cluster(format!("the cluster returned nothing for {}", e.path.display()))),
+                None => {
+                    return Err(EngineError::Cluster(format!(
+                        "the cluster returned nothing for {}",
+                        e.path.display()
+                    )))
+                }
             }
         }
         if let Some(p) = seen.keys().next() {
-            return Err(EngineError::Cluster(format!("the cluster returned {}, which was not asked for", p.display())));
+            return Err(EngineError::Cluster(format!(
+                "the cluster returned {}, which was not asked for",
+                p.display()
+            )));
         }
         Ok((runs, failed))
     }

@@ -838,7 +838,10 @@ mod tests {
         let bytes = sums.to_bytes();
         let back = LagSums::from_bytes(&bytes).unwrap();
         assert_eq!(back.to_bytes(), bytes);
-        assert_eq!((back.rows(), back.segments, back.heads.len()), (sums.rows(), 3, sums.heads.len()));
+        assert_eq!(
+            (back.rows(), back.segments, back.heads.len()),
+            (sums.rows(), 3, sums.heads.len())
+        );
         assert!(back.heads[0].is_nan());
         assert_eq!(back.cross, sums.cross);
         for bad in [

@@ -70,11 +70,18 @@ pub fn read_mixed(path: &Path) -> Result<BTreeMap<String, Col>, DataError> {
         path: path.to_path_buf(),
         source: e,
     })?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| perr(e.to_string()))?
-        .build()
-        .map_err(|e| perr(e.to_string()))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| perr(e.to_string()))?;
+    // the columns come from the schema, so a table of no rows (a night
+    // without defects) still has them
     let mut out: BTreeMap<String, Col> = BTreeMap::new();
+    for f in builder.schema().fields() {
+        match f.data_type() {
+            DataType::Utf8 => out.insert(f.name().clone(), Col::Text(Vec::new())),
+            DataType::Float64 => out.insert(f.name().clone(), Col::Num(Vec::new())),
+            _ => None,
+        };
+    }
+    let reader = builder.build().map_err(|e| perr(e.to_string()))?;
     for batch in reader {
         let batch = batch.map_err(|e| perr(e.to_string()))?;
         for (f, a) in batch.schema().fields().iter().zip(batch.columns()) {
@@ -134,6 +141,20 @@ mod tests {
         let v = num(&t, &p, "v").unwrap();
         assert_eq!(v[0], 1.5);
         assert!(v[1].is_nan());
+        assert!(num(&t, &p, "w").is_err());
+    }
+
+    /// A table of no rows reads back with its columns, empty: a night
+    /// without defects is still an earlier night for the next one's trend.
+    #[test]
+    fn empty_tables_keep_their_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.parquet");
+        let cols = [("line", Col::Text(Vec::new())), ("v", Col::Num(Vec::new()))];
+        write_mixed(&p, &cols, &BTreeMap::new()).unwrap();
+        let t = read_mixed(&p).unwrap();
+        assert!(text(&t, &p, "line").unwrap().is_empty());
+        assert!(num(&t, &p, "v").unwrap().is_empty());
         assert!(num(&t, &p, "w").is_err());
     }
 }

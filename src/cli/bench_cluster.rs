@@ -1,0 +1,103 @@
+//! `fleetgeom bench --cluster`: the nightly job through a cluster against
+//! the same job run here, on the same fleet.
+
+use super::peers::{median_time, Case};
+use anyhow::Result;
+use fleetgeom::batch::NoProgress;
+use fleetgeom::compute::CpuBackend;
+use fleetgeom::engine::cluster::start_local;
+use fleetgeom::engine::nightly::run_nightly_cluster;
+use fleetgeom::engine::runtime;
+use fleetgeom::nightly::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
+use std::path::Path;
+
+/// The runs and km a night covered (a night that graded nothing still counts).
+fn covered(r: Result<Vec<NightBrief>, NightlyError>) -> Result<(usize, f64)> {
+    let nights = match r {
+        Ok(n) | Err(NightlyError::NothingGraded { nights: n }) => n,
+        Err(e) => return Err(e.into()),
+    };
+    Ok((
+        nights.iter().map(|n| n.runs_used).sum(),
+        nights
+            .iter()
+            .map(|n| n.coverage.estimated_pass_m + n.coverage.masked_pass_m)
+            .sum::<f64>()
+            / 1000.0,
+    ))
+}
+
+/// `cluster` is `local` (a scheduler and first one executor running two
+/// tasks at once, then two running one each, all in this process) or the
+/// `df://` address of a running cluster, measured as it is.
+pub fn cluster_cases(cluster: &str, fleet: &Path, bank: &Path, reps: usize) -> Result<Vec<Case>> {
+    let scratch = std::env::temp_dir().join(format!("fleetgeom-bench-cluster-{}", std::process::id()));
+    let cfg = |name: &str| NightlyConfig {
+        fleet: fleet.to_path_buf(),
+        bank: bank.to_path_buf(),
+        out: scratch.join(name),
+        filter: Default::default(),
+        limits: None,
+        params: NightlyParams::default(),
+    };
+    let mut failed = None;
+    let mut time = |name: &str, job: &dyn Fn(&NightlyConfig) -> Result<Vec<NightBrief>, NightlyError>| {
+        let mut size = (0, 0.0);
+        let s = median_time(reps, || {
+            let c = cfg(name);
+            let _ = std::fs::remove_dir_all(&c.out);
+            match covered(job(&c)) {
+                Ok(n) => size = n,
+                Err(e) => failed = Some(e),
+            }
+        });
+        (s, size)
+    };
+    eprintln!("nightly job here and through the cluster ({cluster}) ...");
+    let (local_s, (runs, km)) = time("local", &|c| run_nightly(c, &CpuBackend, &NoProgress));
+    let mut through: Vec<(String, f64)> = Vec::new();
+    if cluster == "local" {
+        let cores = rayon::current_num_threads().max(2);
+        for (executors, slots) in [(1, cores), (2, cores / 2)] {
+            let rt = runtime()?;
+            let url = start_local(&rt, executors, slots)?;
+            let (s, _) = time("cluster", &|c| run_nightly_cluster(c, &[], &url, &NoProgress));
+            through.push((format!("{executors} executor(s) x {slots} tasks, in this process"), s));
+            rt.shutdown_background();
+        }
+    } else {
+        let (s, _) = time("cluster", &|c| run_nightly_cluster(c, &[], cluster, &NoProgress));
+        through.push((format!("cluster {cluster}"), s));
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    let size = format!("{runs} runs, {km:.1} km");
+    let mut cases = vec![Case {
+        name: "nightly job here (CPU)".into(),
+        size: size.clone(),
+        ours: format!("{:.1} km/s", km / local_s),
+        ours_median_s: local_s,
+        peer: None,
+        peer_median_s: None,
+        speedup: None,
+        note: String::new(),
+    }];
+    for (how, s) in through {
+        cases.push(Case {
+            name: "nightly job through the cluster".into(),
+            size: size.clone(),
+            ours: format!("{how}: {:.1} km/s", km / s),
+            ours_median_s: s,
+            peer: Some("the same night here".into()),
+            peer_median_s: Some(local_s),
+            speedup: Some(local_s / s),
+            note: format!(
+                "cluster overhead {:+.3} s per run (wall time over the local night's, per run)",
+                (s - local_s) / runs.max(1) as f64
+            ),
+        });
+    }
+    Ok(cases)
+}
