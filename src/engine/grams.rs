@@ -94,6 +94,10 @@ pub fn gram_states_args(args: &[Expr]) -> DfResult<(PathBuf, Form)> {
     Ok((bank, Form::Grams { seed, holdout }))
 }
 
+/// One output row's cell columns: the cell, the rows its sums hold and the
+/// sums as bytes; all null on the one row of a run that reaches no cell.
+type CellRow = (Option<i64>, Option<i64>, Option<Vec<u8>>);
+
 /// The rows of recording `ord` (an executor's task): read, its role
 /// decided, and a training run's sums per cell.
 pub fn grams_partition(
@@ -112,7 +116,7 @@ pub fn grams_partition(
     let read = read_recording(&key.path, Projection::All).map_err(|e| e.to_string());
     let vtype = lb.models[0].vehicle_type.clone();
     let role = run_role(read.as_ref().map_err(String::as_str), vtype.as_deref(), seed, holdout);
-    let mut rows: Vec<(Option<i64>, Option<i64>, Option<Vec<u8>>)> = Vec::new();
+    let mut rows: Vec<CellRow> = Vec::new();
     let (role_name, reason) = match (&role, &read) {
         (RunRole::Train, Ok(rec)) => {
             let name = key.path.display().to_string();
