@@ -1,7 +1,7 @@
 //! `fleetgeom bench --cluster`: the nightly job through a cluster against
 //! the same job run here, on the same fleet.
 
-use super::peers::{median_time, Case};
+use super::peers::{fleet_km, median_time, Case};
 use anyhow::Result;
 use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
@@ -11,20 +11,12 @@ use fleetgeom::engine::runtime;
 use fleetgeom::nightly::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use std::path::Path;
 
-/// The runs and km a night covered (a night that graded nothing still counts).
-fn covered(r: Result<Vec<NightBrief>, NightlyError>) -> Result<(usize, f64)> {
-    let nights = match r {
-        Ok(n) | Err(NightlyError::NothingGraded { nights: n }) => n,
-        Err(e) => return Err(e.into()),
-    };
-    Ok((
-        nights.iter().map(|n| n.runs_used).sum(),
-        nights
-            .iter()
-            .map(|n| n.coverage.estimated_pass_m + n.coverage.masked_pass_m)
-            .sum::<f64>()
-            / 1000.0,
-    ))
+/// Whether a night ran to its end (a night that graded nothing still did).
+fn finished(r: Result<Vec<NightBrief>, NightlyError>) -> Result<()> {
+    match r {
+        Ok(_) | Err(NightlyError::NothingGraded { .. }) => Ok(()),
+        Err(e) => Err(e.into()),
+    }
 }
 
 /// `cluster` is `local` (a scheduler and first one executor running two
@@ -42,31 +34,29 @@ pub fn cluster_cases(cluster: &str, fleet: &Path, bank: &Path, reps: usize) -> R
     };
     let mut failed = None;
     let mut time = |name: &str, job: &dyn Fn(&NightlyConfig) -> Result<Vec<NightBrief>, NightlyError>| {
-        let mut size = (0, 0.0);
-        let s = median_time(reps, || {
+        median_time(reps, || {
             let c = cfg(name);
             let _ = std::fs::remove_dir_all(&c.out);
-            match covered(job(&c)) {
-                Ok(n) => size = n,
-                Err(e) => failed = Some(e),
+            if let Err(e) = finished(job(&c)) {
+                failed = Some(e);
             }
-        });
-        (s, size)
+        })
     };
     eprintln!("nightly job here and through the cluster ({cluster}) ...");
-    let (local_s, (runs, km)) = time("local", &|c| run_nightly(c, &CpuBackend, &NoProgress));
+    let (runs, km) = fleet_km(fleet);
+    let local_s = time("local", &|c| run_nightly(c, &CpuBackend, &NoProgress));
     let mut through: Vec<(String, f64)> = Vec::new();
     if cluster == "local" {
         let cores = rayon::current_num_threads().max(2);
         for (executors, slots) in [(1, cores), (2, cores / 2)] {
             let rt = runtime()?;
             let url = start_local(&rt, executors, slots)?;
-            let (s, _) = time("cluster", &|c| run_nightly_cluster(c, &[], &url, &NoProgress));
+            let s = time("cluster", &|c| run_nightly_cluster(c, &[], &url, &NoProgress));
             through.push((format!("{executors} executor(s) x {slots} tasks, in this process"), s));
             rt.shutdown_background();
         }
     } else {
-        let (s, _) = time("cluster", &|c| run_nightly_cluster(c, &[], cluster, &NoProgress));
+        let s = time("cluster", &|c| run_nightly_cluster(c, &[], cluster, &NoProgress));
         through.push((format!("cluster {cluster}"), s));
     }
     let _ = std::fs::remove_dir_all(&scratch);

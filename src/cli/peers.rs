@@ -415,6 +415,24 @@ pub fn backend_cases(
     cases
 }
 
+/// A recording's length in km of chainage, first sample to last: the km
+/// every throughput case of a fleet divides by.
+pub fn recording_km(r: &fleetgeom::data::Recording) -> f64 {
+    (r.x[r.x.len() - 1] - r.x[0]) / 1000.0
+}
+
+/// The recordings of `fleet` that read, and their km (`recording_km`).
+pub fn fleet_km(fleet: &Path) -> (usize, f64) {
+    use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
+    let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
+        return (0, 0.0);
+    };
+    scan.entries
+        .iter()
+        .filter_map(|e| read_recording(&e.path, Projection::NoTruth).ok())
+        .fold((0, 0.0), |(n, km), r| (n + 1, km + recording_km(&r)))
+}
+
 /// Nightly-job and refit throughput on a given fleet and bank, for each
 /// backend: km of recordings per second for the whole night, and samples
 /// per second for the refit's one-pass per-cell Grams.
@@ -435,7 +453,7 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
                 .map(|r| (e.run_id.clone(), r))
         })
         .collect();
-    let km: f64 = recs.iter().map(|(_, r)| (r.x[r.x.len() - 1] - r.x[0]) / 1000.0).sum();
+    let km: f64 = recs.iter().map(|(_, r)| recording_km(r)).sum();
     let samples: usize = recs.iter().map(|(_, r)| r.len()).sum();
     let lb = load_bank(bank).ok();
     for b in backends {
