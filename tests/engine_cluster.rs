@@ -3,7 +3,8 @@
 //! (a scheduler and two executors on the test's runtime) the nightly job,
 //! a refit and SQL queries give exactly what they give locally; as separate
 //! processes, an executor killed in the middle of a night leaves the night
-//! complete and the same, and a scheduler that is not there is one line.
+//! complete and the same, and a scheduler that is not there is one line;
+//! `bench --cluster local` times the night here and through the cluster.
 
 mod engine_common;
 
@@ -310,4 +311,58 @@ fn an_executor_killed_mid_night_leaves_the_night_complete() {
     assert!(err.contains("scheduler"), "{err}");
     assert!(t0.elapsed() < Duration::from_secs(10));
     assert!(!gone.exists());
+}
+
+#[test]
+fn bench_times_the_night_here_and_through_one_and_two_executors() {
+    let f = build();
+    let json = f.root.join("bench.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
+        .args([
+            "--quiet",
+            "bench",
+            "--device",
+            "cpu",
+            "--samples",
+            "1000",
+            "--reps",
+            "1",
+        ])
+        .arg("--fleet")
+        .arg(&f.fleet)
+        .arg("--bank")
+        .arg(&f.bank)
+        .args(["--cluster", "local", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let cases = doc["cases"].as_array().unwrap();
+    let named = |n: &str| cases.iter().filter(|c| c["name"] == n).collect::<Vec<_>>();
+    // the km the cases divide by, counted here from the recordings themselves
+    let scan = scan_fleet(&f.fleet, &FleetFilter::default()).unwrap();
+    let km: f64 = scan
+        .entries
+        .iter()
+        .map(|e| {
+            let x = read_recording(&e.path, Projection::All).unwrap().x;
+            (x[x.len() - 1] - x[0]) / 1000.0
+        })
+        .sum();
+    let size = format!("{} runs, {km:.1} km", scan.entries.len());
+    let here = named("nightly job here (CPU)");
+    assert_eq!(here.len(), 1);
+    assert_eq!(here[0]["size"], size.as_str());
+    let local_s = here[0]["ours_median_s"].as_f64().unwrap();
+    let through = named("nightly job through the cluster");
+    assert_eq!(through.len(), 2, "{cases:?}");
+    for (c, how) in through.iter().zip(["1 executor(s)", "2 executor(s)"]) {
+        assert_eq!(c["size"], size.as_str());
+        assert!(c["ours"].as_str().unwrap().starts_with(how), "{c}");
+        let s = c["ours_median_s"].as_f64().unwrap();
+        assert!(s > 0.0);
+        assert_eq!(c["peer_median_s"].as_f64().unwrap(), local_s);
+        assert!((c["speedup"].as_f64().unwrap() - local_s / s).abs() < 1e-12 * (local_s / s));
+    }
 }
