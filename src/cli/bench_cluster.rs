@@ -1,15 +1,28 @@
 //! `fleetgeom bench --cluster`: the nightly job through a cluster against
 //! the same job run here, on the same fleet.
 
-use super::peers::{fleet_km, median_time, Case};
+use super::peers::{median_time, recording_km, Case};
 use anyhow::Result;
 use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
+use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
 use fleetgeom::engine::cluster::start_local;
 use fleetgeom::engine::nightly::run_nightly_cluster;
 use fleetgeom::engine::runtime;
 use fleetgeom::nightly::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
 use std::path::Path;
+
+/// The recordings of `fleet` that read, and their km (`recording_km`, as
+/// the other throughput cases count them).
+fn fleet_km(fleet: &Path) -> (usize, f64) {
+    let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
+        return (0, 0.0);
+    };
+    scan.entries
+        .iter()
+        .filter_map(|e| read_recording(&e.path, Projection::NoTruth).ok())
+        .fold((0, 0.0), |(n, km), r| (n + 1, km + recording_km(&r)))
+}
 
 /// Whether a night ran to its end (a night that graded nothing still did).
 fn finished(r: Result<Vec<NightBrief>, NightlyError>) -> Result<()> {

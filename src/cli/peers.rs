@@ -421,18 +421,6 @@ pub fn recording_km(r: &fleetgeom::data::Recording) -> f64 {
     (r.x[r.x.len() - 1] - r.x[0]) / 1000.0
 }
 
-/// The recordings of `fleet` that read, and their km (`recording_km`).
-pub fn fleet_km(fleet: &Path) -> (usize, f64) {
-    use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
-    let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
-        return (0, 0.0);
-    };
-    scan.entries
-        .iter()
-        .filter_map(|e| read_recording(&e.path, Projection::NoTruth).ok())
-        .fold((0, 0.0), |(n, km), r| (n + 1, km + recording_km(&r)))
-}
-
 /// Nightly-job and refit throughput on a given fleet and bank, for each
 /// backend: km of recordings per second for the whole night, and samples
 /// per second for the refit's one-pass per-cell Grams.
