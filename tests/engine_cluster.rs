@@ -17,6 +17,7 @@ use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
 use fleetgeom::engine::cluster::start_local;
+use fleetgeom::engine::estimates::decoded_runs;
 use fleetgeom::engine::grams::refit_cluster;
 use fleetgeom::engine::nightly::run_nightly_cluster;
 use fleetgeom::engine::{context, runtime};
@@ -104,11 +105,22 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
 
     // the nightly job: the same files, and the same outcome (both written
     // to one folder in turn: a night's notes may name its folder)
+    // every recording mapped once on the executors (from a decoded plan),
+    // none there for the local night
+    let recordings = scan_fleet(&f.fleet, &FleetFilter::default()).unwrap().entries.len() as u64;
+    assert!(recordings > 0);
     let cfg = night(&f, "nights");
+    let mapped = decoded_runs();
     let a = run_nightly_banks(&cfg, &[], &CpuBackend, &NoProgress);
+    assert_eq!(decoded_runs(), mapped, "the local night went to the cluster");
     let local = f.root.join("nights-local");
     std::fs::rename(&cfg.out, &local).unwrap();
     let b = run_nightly_cluster(&cfg, &[], &url, &NoProgress);
+    assert_eq!(
+        decoded_runs() - mapped,
+        recordings,
+        "the cluster night's runs on the executors"
+    );
     let briefs = |r: &Result<Vec<fleetgeom::nightly::NightBrief>, fleetgeom::nightly::NightlyError>| match r {
         Ok(n) | Err(fleetgeom::nightly::NightlyError::NothingGraded { nights: n }) => n
             .iter()
@@ -128,7 +140,13 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
     };
     let (ra, rb) = (f.root.join("refit-local"), f.root.join("refit-remote"));
     let rep_a = refit(&f.fleet, &f.bank, &ra, &opts, &CpuBackend).unwrap();
+    let mapped = decoded_runs();
     let rep_b = refit_cluster(&f.fleet, &f.bank, &rb, &opts, &CpuBackend, &url).unwrap();
+    assert_eq!(
+        decoded_runs() - mapped,
+        recordings,
+        "the refit's Gram pass on the executors"
+    );
     assert_eq!(rep_a.table(), rep_b.table());
     assert_eq!(
         (rep_a.used.len(), rep_a.held_out.len()),
@@ -163,7 +181,10 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
     for cluster in [None, Some(url.as_str())] {
         assert_eq!(count(cluster, "SELECT count(*) FROM fleet"), samples as i64);
         let sql = format!("SELECT count(*) FROM estimates('{bank}')");
+        let mapped = decoded_runs();
         assert_eq!(count(cluster, &sql), estimated as i64, "{cluster:?}");
+        let remote = if cluster.is_some() { recordings } else { 0 };
+        assert_eq!(decoded_runs() - mapped, remote, "{cluster:?}");
     }
     // every recording trains (no held-out share): merge_grams is cell_sums
     let lb = load_bank(&f.bank).unwrap();

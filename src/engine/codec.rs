@@ -137,11 +137,9 @@ impl PhysicalExtensionCodec for FleetPhysicalCodec {
                         inputs.len()
                     )));
                 };
-                Ok(Arc::new(EstimatesExec::over(
-                    Arc::new(p.spec),
-                    p.projection,
-                    Arc::clone(input),
-                )?))
+                Ok(Arc::new(
+                    EstimatesExec::over(Arc::new(p.spec), p.projection, Arc::clone(input))?.decoded(),
+                ))
             }
             None => self.inner.try_decode(buf, inputs, ctx, proto_converter),
         }

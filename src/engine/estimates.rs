@@ -141,6 +141,16 @@ pub fn set_task_delay_ms(ms: u64) {
     TASK_DELAY_MS.store(ms, Ordering::Relaxed);
 }
 
+/// Runs this process has mapped from plans that came through our codec,
+/// that is on a cluster's executors: what shows a test that a job ran
+/// there and not here (a local plan is never decoded).
+static DECODED_RUNS: AtomicU64 = AtomicU64::new(0);
+
+/// How many runs this process has mapped from decoded plans so far.
+pub fn decoded_runs() -> u64 {
+    DECODED_RUNS.load(Ordering::Relaxed)
+}
+
 /// Gives each unpacked bank a folder of its own within the process.
 static UNPACKED: AtomicU64 = AtomicU64::new(0);
 
@@ -529,6 +539,8 @@ pub struct EstimatesExec {
     projection: Option<Vec<usize>>,
     input: Arc<dyn ExecutionPlan>,
     props: Arc<PlanProperties>,
+    /// Whether the plan arrived through our codec (it runs on a cluster).
+    decoded: bool,
 }
 
 impl EstimatesExec {
@@ -556,7 +568,14 @@ impl EstimatesExec {
             projection,
             input,
             props: Arc::new(props),
+            decoded: false,
         })
+    }
+
+    /// The same plan, marked as decoded by our codec: its runs count in
+    /// [`decoded_runs`].
+    pub fn decoded(self) -> EstimatesExec {
+        EstimatesExec { decoded: true, ..self }
     }
 
     pub fn spec(&self) -> &Arc<EstimatesSpec> {
@@ -617,11 +636,11 @@ impl ExecutionPlan for EstimatesExec {
             )));
         }
         let input = children.swap_remove(0);
-        Ok(Arc::new(EstimatesExec::over(
-            Arc::clone(&self.spec),
-            self.projection.clone(),
-            input,
-        )?))
+        let exec = EstimatesExec::over(Arc::clone(&self.spec), self.projection.clone(), input)?;
+        Ok(Arc::new(EstimatesExec {
+            decoded: self.decoded,
+            ..exec
+        }))
     }
 
     fn with_new_children(self: Arc<Self>, children: Vec<Arc<dyn ExecutionPlan>>) -> DfResult<Arc<dyn ExecutionPlan>> {
@@ -631,6 +650,7 @@ impl ExecutionPlan for EstimatesExec {
     fn execute(&self, partition: usize, context: Arc<TaskContext>) -> DfResult<SendableRecordBatchStream> {
         let spec = Arc::clone(&self.spec);
         let projection = self.projection.clone();
+        let decoded = self.decoded;
         let indices = self.input.execute(partition, context)?;
         // the map is CPU work on rayon: it runs off the async threads
         let rows = indices.flat_map(move |batch| {
@@ -651,6 +671,9 @@ impl ExecutionPlan for EstimatesExec {
                 let (spec, projection) = (Arc::clone(&spec), projection.clone());
                 async move {
                     let i = i?;
+                    if decoded {
+                        DECODED_RUNS.fetch_add(1, Ordering::Relaxed);
+                    }
                     tokio::task::spawn_blocking(move || estimate_partition(&spec, i, projection.as_deref()))
                         .await
                         .map_err(|e| DataFusionError::Execution(format!("estimates: {e}")))?
