@@ -164,14 +164,34 @@ impl Interpolation {
 
     /// The channel `ys` (one value per knot) at the points.
     pub fn apply(&self, ys: &[f64]) -> Vec<f64> {
-        self.steps
-            .iter()
-            .map(|s| match *s {
-                Step::Outside => f64::NAN,
-                Step::Knot(j) => ys[j],
-                Step::Between(j, f) => ys[j - 1] + f * (ys[j] - ys[j - 1]),
-            })
-            .collect()
+        self.steps.iter().map(|s| s.value(ys)).collect()
+    }
+
+    /// [`Interpolation::apply`] on each channel of `ys` (all sampled at the
+    /// same knots), a stretch of points at a time: the stretch's steps are
+    /// read from memory once and stay in cache for every channel. Each
+    /// channel gets the bits `apply` gives it.
+    pub fn apply_each(&self, ys: &[&[f64]]) -> Vec<Vec<f64>> {
+        /// Steps per stretch: 24 kB of them, within the first-level cache.
+        const STRETCH: usize = 1024;
+        let mut out: Vec<Vec<f64>> = ys.iter().map(|_| Vec::with_capacity(self.steps.len())).collect();
+        for stretch in self.steps.chunks(STRETCH) {
+            for (o, y) in out.iter_mut().zip(ys) {
+                o.extend(stretch.iter().map(|s| s.value(y)));
+            }
+        }
+        out
+    }
+}
+
+impl Step {
+    #[inline(always)]
+    fn value(self, ys: &[f64]) -> f64 {
+        match self {
+            Step::Outside => f64::NAN,
+            Step::Knot(j) => ys[j],
+            Step::Between(j, f) => ys[j - 1] + f * (ys[j] - ys[j - 1]),
+        }
     }
 }
 
@@ -203,6 +223,27 @@ mod tests {
         for (x, got) in points.iter().zip(&shared) {
             assert_eq!(got.to_bits(), interp(&xs, &ys, *x).to_bits(), "at {x}");
         }
+    }
+
+    /// Several channels at once give each channel's own `interp` bits, over
+    /// more points than one stretch holds.
+    #[test]
+    fn interpolating_channels_together_gives_each_ones_values() {
+        let xs: Vec<f64> = (0..5000).map(|k| (k / 2) as f64 * 0.9).collect();
+        let ys: Vec<Vec<f64>> = (0..3)
+            .map(|c| (0..5000).map(|k| (k as f64 * 0.01 * (c + 1) as f64).cos()).collect())
+            .collect();
+        let points: Vec<f64> = (0..3100).map(|k| -3.0 + k as f64 * 0.75).collect();
+        let steps = Interpolation::new(&xs, points.iter().copied());
+        let together = steps.apply_each(&ys.iter().map(Vec::as_slice).collect::<Vec<_>>());
+        assert_eq!(together.len(), 3);
+        for (y, got) in ys.iter().zip(&together) {
+            assert_eq!(got.len(), points.len());
+            for (x, v) in points.iter().zip(got) {
+                assert_eq!(v.to_bits(), interp(&xs, y, *x).to_bits(), "at {x}");
+            }
+        }
+        assert!(steps.apply_each(&[]).is_empty());
     }
 
     #[test]

@@ -178,14 +178,25 @@ fn on_distance_grid(
     // The last point may overshoot the end by rounding: it is the end.
     let grid: Vec<f64> = (0..n).map(|k| (k as f64 * step_m).min(end)).collect();
     let steps = Interpolation::new(&run, grid);
-    let at = |v: &[f64]| steps.apply(v);
+    // Every channel through the same steps together (one read of them).
+    let (nu, ny) = (u.len(), y.as_ref().map_or(0, Vec::len));
+    let mut channels: Vec<&[f64]> = vec![&rec.t, &rec.x, &rec.speed];
+    channels.extend(u.iter().map(Vec::as_slice));
+    channels.extend(y.iter().flatten().map(Vec::as_slice));
+    channels.extend(rec.x_reported.as_deref());
+    let mut on_grid = steps.apply_each(&channels).into_iter();
+    let mut next = || on_grid.next().expect("one result per channel");
+    let (t, x, speed) = (next(), next(), next());
+    let u = packed((0..nu).map(|_| next()))?;
+    let y = y.map(|_| (0..ny).map(|_| next()).collect());
+    let x_reported = rec.x_reported.as_ref().map(|_| next());
     Ok(Prepared {
-        t: at(&rec.t),
-        x: at(&rec.x),
-        x_reported: rec.x_reported.as_deref().map(at),
-        speed: at(&rec.speed),
-        u: packed(u.into_iter().map(|c| at(&c)))?,
-        y: y.map(|y| y.iter().map(|c| at(c)).collect()),
+        t,
+        x,
+        x_reported,
+        speed,
+        u,
+        y,
     })
 }
 

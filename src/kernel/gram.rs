@@ -154,10 +154,11 @@ impl LagGram {
 /// the sums over every block of every segment. At max_lag = 240 and six
 /// channels that is about 550 floating-point operations per sample (twelve
 /// transforms and 36 products per bin, per block of 1808 samples), against
-/// the direct form's 2 x 241 x 36 = 17,352. Transform rounding is relative
-/// to a block's energy, so entries agree with the direct sums to about
-/// 1e-15 of the Gram's largest one, not bit for bit; the bits are the same
-/// on any thread count, but follow the FFT's instruction set. A non-finite
+/// the direct form's 2 x 241 x 36 = 17,352. The products are a vector kernel
+/// over real and imaginary planes ([`CrossAdd`]). Transform rounding is
+/// relative to a block's energy, so entries agree with the direct sums to
+/// about 1e-15 of the Gram's largest one, not bit for bit; the bits are the
+/// same on any thread count, but follow the FFT's instruction set. A non-finite
 /// sample would spread over every entry; the readers refuse such files
 /// (`data::plausible`).
 ///
@@ -170,8 +171,11 @@ pub struct LagSums {
     channels: usize,
     max_lag: usize,
     n_fft: usize,
-    /// Sum over blocks of conj(A_i) W_j, pair (i, j) at `(i * c + j) * bins`.
-    cross: Vec<Complex64>,
+    /// Sum over blocks of conj(A_i) W_j: pair (i, j)'s real parts at
+    /// `(i * c + j) * 2 * width`, its imaginary parts `width` further on,
+    /// `width` being the bins rounded up to a whole vector (the lanes past
+    /// the last bin stay zero).
+    cross: Vec<f64>,
     /// Per segment, z(L - 1), z(L - 2), .., z(0), each sample's channels
     /// together (L = max_lag): element `(l - 1) c + i` is z_i(L - l).
     heads: Vec<f64>,
@@ -191,6 +195,11 @@ fn spectral_size(max_lag: usize) -> usize {
     (8 * (max_lag + 1)).next_power_of_two().max(64)
 }
 
+/// Bins of a transform of `n_fft` rounded up to whole four-wide vectors.
+fn plane_width(n_fft: usize) -> usize {
+    (n_fft / 2 + 1).next_multiple_of(4)
+}
+
 impl LagSums {
     pub fn new(channels: usize, max_lag: usize) -> Self {
         let n_fft = spectral_size(max_lag);
@@ -198,7 +207,7 @@ impl LagSums {
             channels,
             max_lag,
             n_fft,
-            cross: vec![Complex64::new(0.0, 0.0); channels * channels * (n_fft / 2 + 1)],
+            cross: vec![0.0; channels * channels * 2 * plane_width(n_fft)],
             heads: Vec::new(),
             tails: Vec::new(),
             rows: 0,
@@ -225,13 +234,15 @@ impl LagSums {
         if n <= l {
             return;
         }
-        let bins = n_fft / 2 + 1;
+        let (bins, width) = (n_fft / 2 + 1, plane_width(n_fft));
         let (forward, _) = plans(n_fft);
         let zero = Complex64::new(0.0, 0.0);
         // Buffers for the whole segment: the transform overwrites its input.
         let mut x = vec![0.0; n_fft];
         let mut spectra = vec![zero; 2 * c * bins];
+        let mut planes = vec![0.0; 4 * c * width];
         let mut scratch = vec![zero; forward.get_scratch_len()];
+        let isa = Isa::best();
         let block = n_fft - l;
         for t0 in (l..n).step_by(block) {
             let len = (t0 + block).min(n) - t0;
@@ -254,14 +265,18 @@ impl LagSums {
                     .process_with_scratch(&mut x, w, &mut scratch)
                     .expect("buffer sizes from the plan");
             }
-            for (i, a) in blocks.chunks_exact(bins).enumerate() {
-                for (j, w) in windows.chunks_exact(bins).enumerate() {
-                    let out = &mut self.cross[(i * c + j) * bins..(i * c + j + 1) * bins];
-                    for ((o, a), w) in out.iter_mut().zip(a).zip(w.iter()) {
-                        *o += a.conj() * w;
-                    }
+            for (spectrum, plane) in spectra.chunks_exact(bins).zip(planes.chunks_exact_mut(2 * width)) {
+                let (re, im) = plane.split_at_mut(width);
+                for ((r, i), v) in re.iter_mut().zip(im.iter_mut()).zip(spectrum) {
+                    (*r, *i) = (v.re, v.im);
                 }
             }
+            isa.run(CrossAdd {
+                planes: &planes,
+                channels: c,
+                width,
+                cross: &mut self.cross,
+            });
         }
         for lag in 1..=l {
             self.heads.extend(z.iter().map(|ch| ch[l - lag]));
@@ -288,15 +303,19 @@ impl LagSums {
     /// a tag, the shape, then every number as little-endian f64 or u64, so
     /// [`LagSums::from_bytes`] gives the same bits back.
     pub fn to_bytes(&self) -> Vec<u8> {
-        let floats = 2 * self.cross.len() + self.heads.len() + self.tails.len();
+        let floats = 2 * self.channels * self.channels * (self.n_fft / 2 + 1) + self.heads.len() + self.tails.len();
         let mut b = Vec::with_capacity(SUMS_TAG.len() + 8 * (5 + floats));
         b.extend_from_slice(SUMS_TAG);
         for v in [self.channels, self.max_lag, self.rows, self.segments] {
             b.extend_from_slice(&(v as u64).to_le_bytes());
         }
-        for z in &self.cross {
-            b.extend_from_slice(&z.re.to_le_bytes());
-            b.extend_from_slice(&z.im.to_le_bytes());
+        let (bins, width) = (self.n_fft / 2 + 1, plane_width(self.n_fft));
+        for pair in self.cross.chunks_exact(2 * width) {
+            let (re, im) = pair.split_at(width);
+            for (r, i) in re.iter().zip(im).take(bins) {
+                b.extend_from_slice(&r.to_le_bytes());
+                b.extend_from_slice(&i.to_le_bytes());
+            }
         }
         for v in self.heads.iter().chain(&self.tails) {
             b.extend_from_slice(&v.to_le_bytes());
@@ -336,19 +355,22 @@ impl LagSums {
         let mut f = body
             .chunks_exact(8)
             .map(|v| f64::from_le_bytes(v.try_into().expect("8 bytes")));
-        let cross: Vec<Complex64> = (0..cross)
-            .map(|_| {
-                let re = f.next().unwrap_or(0.0);
-                Complex64::new(re, f.next().unwrap_or(0.0))
-            })
-            .collect();
+        let (bins, width) = (n_fft / 2 + 1, plane_width(n_fft));
+        let mut planes = vec![0.0; c * c * 2 * width];
+        for pair in planes.chunks_exact_mut(2 * width) {
+            let (re, im) = pair.split_at_mut(width);
+            for (r, i) in re.iter_mut().zip(im.iter_mut()).take(bins) {
+                *r = f.next().unwrap_or(0.0);
+                *i = f.next().unwrap_or(0.0);
+            }
+        }
         let heads: Vec<f64> = f.by_ref().take(per_end as usize).collect();
         let tails: Vec<f64> = f.collect();
         Ok(LagSums {
             channels: c,
             max_lag: l,
             n_fft,
-            cross,
+            cross: planes,
             heads,
             tails,
             rows: rows as usize,
@@ -361,14 +383,17 @@ impl LagSums {
     /// unnormalised; a power of two divides exactly).
     fn correlations(&self) -> Vec<f64> {
         let (c, l, n_fft) = (self.channels, self.max_lag, self.n_fft);
-        let bins = n_fft / 2 + 1;
+        let (bins, width) = (n_fft / 2 + 1, plane_width(n_fft));
         let (_, inverse) = plans(n_fft);
         let mut s = vec![0.0; (l + 1) * c * c];
         let mut spectrum = vec![Complex64::new(0.0, 0.0); bins];
         let mut r = vec![0.0; n_fft];
         let mut scratch = vec![Complex64::new(0.0, 0.0); inverse.get_scratch_len()];
-        for (pair, sums) in self.cross.chunks_exact(bins).enumerate() {
-            spectrum.copy_from_slice(sums);
+        for (pair, sums) in self.cross.chunks_exact(2 * width).enumerate() {
+            let (re, im) = sums.split_at(width);
+            for ((v, r), i) in spectrum.iter_mut().zip(re).zip(im) {
+                *v = Complex64::new(*r, *i);
+            }
             // Products of real signals' spectra are real at 0 and Nyquist;
             // the transform asks for exact zeros there.
             spectrum[0].im = 0.0;
@@ -483,6 +508,47 @@ impl LagSums {
             g,
             rows: self.rows,
             segments: self.segments,
+        }
+    }
+}
+
+/// One block's products: `cross` (laid out as [`LagSums`]'s) gains
+/// conj(A_i) W_j for every pair, from `planes`, which holds each of the
+/// block's 2 c spectra (A_0 .. A_c-1, then W_0 .. W_c-1) as a real plane and
+/// an imaginary plane of `width` lanes. With the parts apart, four bins go
+/// through four fused multiply-adds, where interleaved complex numbers
+/// would need shuffles; this was half of the Gram pass before.
+struct CrossAdd<'a> {
+    planes: &'a [f64],
+    channels: usize,
+    width: usize,
+    cross: &'a mut [f64],
+}
+
+impl Kernel for CrossAdd<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn run<V: F64x4>(self) {
+        let CrossAdd {
+            planes,
+            channels: c,
+            width,
+            cross,
+        } = self;
+        let plane = |k: usize| planes[2 * k * width..(2 * k + 2) * width].split_at(width);
+        for (pair, out) in cross.chunks_exact_mut(2 * width).enumerate() {
+            let ((ar, ai), (wr, wi)) = (plane(pair / c), plane(c + pair % c));
+            let (or, oi) = out.split_at_mut(width);
+            for k in (0..width).step_by(4) {
+                let (a_r, a_i) = (V::load(&ar[k..]), V::load(&ai[k..]));
+                let (w_r, w_i) = (V::load(&wr[k..]), V::load(&wi[k..]));
+                // conj(a) w = (a_r w_r + a_i w_i) + i (a_r w_i - a_i w_r)
+                a_i.mul_add(w_i, a_r.mul_add(w_r, V::load(&or[k..])))
+                    .store(&mut or[k..]);
+                a_i.neg_mul_add(w_r, a_r.mul_add(w_i, V::load(&oi[k..])))
+                    .store(&mut oi[k..]);
+            }
         }
     }
 }

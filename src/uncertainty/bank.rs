@@ -491,35 +491,46 @@ impl Bank {
 
     /// [`Bank::blend`] for one mass, its row of cells found once: a run has
     /// one mass and a weight per sample.
-    pub fn blender(&self, mass_kg: f64, zone_mps: f64) -> Option<Blender<'_>> {
+    pub fn blender(&self, mass_kg: f64, zone_mps: f64) -> Option<Blender> {
         let rows = self.rows();
         let row = Self::row_of(&rows, mass_kg)?;
+        let speeds = |k: usize| row.cells.iter().map(|&i| self.cells[i].speed_mps[k]).collect();
         Some(Blender {
-            bank: self,
-            row: Row {
-                lo: row.lo,
-                hi: row.hi,
-                cells: row.cells.clone(),
-            },
+            cells: row.cells.clone(),
+            lo: speeds(0),
+            hi: speeds(1),
             zone_mps,
         })
     }
 }
 
 /// The blending weights of one mass row of a [`Bank`] ([`Bank::blender`]).
-pub struct Blender<'a> {
-    bank: &'a Bank,
-    row: Row,
+/// It holds the row's speed borders side by side: the nightly job and the
+/// refit ask it at every sample, and reading them from the bank's cells
+/// (one record each, far apart) took about a tenth of the refit's time.
+pub struct Blender {
+    /// Bank indices of the row's cells, in increasing speed.
+    cells: Vec<usize>,
+    /// Each of those cells' lower and upper speed, m/s.
+    lo: Vec<f64>,
+    hi: Vec<f64>,
     zone_mps: f64,
 }
 
-impl Blender<'_> {
+impl Blender {
     /// The weights at `speed_mps` ([`Bank::blend`]); `None` outside the row.
     pub fn at(&self, speed_mps: f64) -> Option<Blend> {
-        let (row, cells) = (&self.row, &self.bank.cells);
-        let p = self.bank.pos_in_row(row, speed_mps)?;
-        let cell = |q: usize| &cells[row.cells[q]];
-        let width = |q: usize| cell(q).speed_mps[1] - cell(q).speed_mps[0];
+        let (lo, hi) = (&self.lo, &self.hi);
+        // As `Bank::pos_in_row`: the upper cell on a shared border.
+        if !(speed_mps >= *lo.first()? && speed_mps <= *hi.last()?) {
+            return None;
+        }
+        let p = lo.iter().rposition(|&l| l <= speed_mps).unwrap_or(0);
+        if self.zone_mps <= 0.0 {
+            // No zone: one cell everywhere (the refit asks at every sample).
+            return Some(Blend::one(self.cells[p]));
+        }
+        let width = |q: usize| hi[q] - lo[q];
         let half = |lower: usize| {
             (0.5 * self.zone_mps)
                 .min(0.5 * width(lower))
@@ -528,23 +539,23 @@ impl Blender<'_> {
         // Mix of the pair (lower, lower + 1) around their border b.
         let mix = |lower: usize, b: f64, h: f64| {
             let up = (speed_mps - (b - h)) / (2.0 * h);
-            Blend::two((row.cells[lower], 1.0 - up), (row.cells[lower + 1], up))
+            Blend::two((self.cells[lower], 1.0 - up), (self.cells[lower + 1], up))
         };
         if p > 0 {
-            let b = cell(p).speed_mps[0];
+            let b = lo[p];
             let h = half(p - 1);
             if h > 0.0 && speed_mps < b + h {
                 return Some(mix(p - 1, b, h));
             }
         }
-        if p + 1 < row.cells.len() {
-            let b = cell(p + 1).speed_mps[0];
+        if p + 1 < self.cells.len() {
+            let b = lo[p + 1];
             let h = half(p);
             if h > 0.0 && speed_mps > b - h {
                 return Some(mix(p, b, h));
             }
         }
-        Some(Blend::one(row.cells[p]))
+        Some(Blend::one(self.cells[p]))
     }
 }
 

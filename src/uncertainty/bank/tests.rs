@@ -173,6 +173,22 @@ fn blend_weights_sum_to_one_and_are_continuous() {
 }
 
 #[test]
+fn without_a_zone_the_blender_gives_the_selected_cell() {
+    // The blender keeps its own copy of the row's borders; `select` reads
+    // the cells. They must agree everywhere, borders and outside included.
+    let bank = thesis_bank();
+    let mut speeds: Vec<f64> = bank.cells.iter().flat_map(|c| c.speed_mps).collect();
+    speeds.extend((0..=8000).map(|k| -1.0 + k as f64 * 0.01));
+    speeds.push(f64::NAN);
+    for m in [52_000.0, 57_000.0, 60_000.0, 68_000.0, 10.0] {
+        for &v in &speeds {
+            let picked = bank.blend(m, v, 0.0).map(|w| w.to_vec());
+            assert_eq!(picked, bank.select(m, v).map(|c| vec![(c, 1.0)]), "{m} kg, {v} m/s");
+        }
+    }
+}
+
+#[test]
 fn bank_json_round_trips_and_is_validated() {
     let bank = thesis_bank();
     let text = serde_json::to_string(&bank).unwrap();
