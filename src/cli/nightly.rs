@@ -56,7 +56,7 @@ fn cluster(a: &NightlyArgs) -> Option<&str> {
 }
 
 pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
-    use fleetgeom::nightly::{run_nightly_banks, NightlyConfig, NightlyError, NightlyParams};
+    use fleetgeom::nightly::{MapOn, NightPlan, NightlyConfig, NightlyError, NightlyParams};
     let mut inputs = Inputs::new(std::iter::once(a.fleet.as_path()).chain(a.bank.iter().map(PathBuf::as_path)));
     if let Some(l) = &a.limits {
         inputs.add(l);
@@ -95,7 +95,16 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     let outcome = match remote.as_deref() {
         #[cfg(feature = "cluster")]
         Some(url) => fleetgeom::engine::nightly::run_nightly_cluster(&cfg, &other_banks, url, &bars),
-        _ => run_nightly_banks(&cfg, &other_banks, a.device.open()?.as_ref(), &bars),
+        _ => {
+            // the device starts while the banks load and the fleet is scanned
+            let (device, plan) = std::thread::scope(|s| {
+                let plan = s.spawn(|| NightPlan::load(&cfg, &other_banks));
+                (a.device.open(), plan.join())
+            });
+            let device = device?;
+            let plan = plan.map_err(|_| anyhow::anyhow!("{}: reading the night's plan failed", cfg.fleet.display()))?;
+            plan.and_then(|plan| plan.run(&cfg, MapOn::Here(device.as_ref()), &bars))
+        }
     };
     let nights = match &outcome {
         Ok(nights) | Err(NightlyError::NothingGraded { nights }) => nights,

@@ -240,16 +240,25 @@ fn prepare_run(
     })
 }
 
+/// The median in IEEE total order (the mean of the two middle values when
+/// the count is even); `v` is reordered. A selection, not a sort: the
+/// night's summary takes it over every grid point of every line.
 pub(super) fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
-    v.sort_by(f64::total_cmp);
     let n = v.len();
+    let (below, mid, _) = v.select_nth_unstable_by(n / 2, f64::total_cmp);
     if n % 2 == 1 {
-        v[n / 2]
+        *mid
     } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
+        // the largest of the lower half is the other middle value
+        let lower = below
+            .iter()
+            .copied()
+            .max_by(f64::total_cmp)
+            .expect("n is even and positive");
+        0.5 * (lower + *mid)
     }
 }
 
@@ -387,4 +396,31 @@ fn combine(
         pos,
         values: values.into_array().into(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+    use crate::rng::Rng;
+
+    /// The selection gives the bits of the middle of a total-order sort,
+    /// for odd and even counts, repeats, signed zeros and infinities.
+    #[test]
+    fn median_is_the_middle_of_the_sorted_values() {
+        let mut rng = Rng::new(7);
+        for n in (1..40).chain([1000, 1001]) {
+            let mut v: Vec<f64> = (0..n).map(|_| (4.0 * rng.normal()).round() * 0.5).collect();
+            v.extend([0.0, -0.0, f64::INFINITY, f64::NEG_INFINITY].iter().take(n % 5));
+            let mut sorted = v.clone();
+            sorted.sort_by(f64::total_cmp);
+            let m = sorted.len();
+            let want = if m % 2 == 1 {
+                sorted[m / 2]
+            } else {
+                0.5 * (sorted[m / 2 - 1] + sorted[m / 2])
+            };
+            assert_eq!(median(&mut v).to_bits(), want.to_bits(), "n = {m}");
+        }
+        assert!(median(&mut []).is_nan());
+    }
 }

@@ -488,81 +488,126 @@ pub fn run_nightly_on(
     on: MapOn,
     progress: &dyn Progress,
 ) -> Result<Vec<NightBrief>, NightlyError> {
-    let paths: Vec<&Path> = std::iter::once(cfg.bank.as_path())
-        .chain(other_banks.iter().map(PathBuf::as_path))
-        .collect();
-    let bank = Banks::load(&paths)?;
-    let limits = Limits::load(cfg.limits.as_deref())?;
-    let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
-    let mut notes = Vec::new();
-    let geometry = match geo::load_lines(&cfg.fleet) {
-        Ok(g) => g,
-        Err(e) => {
-            notes.push(format!("line geometry not used: {e}"));
-            None
-        }
-    };
-    let mut layout_failures: Vec<Failure> = scan
-        .rejected
-        .iter()
-        .map(|(p, why)| Failure {
-            path: rel_path(&cfg.fleet, p).into(),
-            reason: why.clone(),
-        })
-        .collect();
-    let mut by_date: BTreeMap<String, Vec<FleetEntry>> = BTreeMap::new();
-    let mut id_failures: BTreeMap<String, Vec<Failure>> = BTreeMap::new();
-    for e in scan.entries {
-        let fail = |reason: String| Failure {
-            path: rel_path(&cfg.fleet, &e.path).into(),
-            reason,
+    NightPlan::load(cfg, other_banks)?.run(cfg, on, progress)
+}
+
+/// What the nightly job reads before its map starts: the banks, the
+/// limits, the fleet's recordings by night and what was refused on the
+/// way. Reading it writes nothing, so the command line opens the compute
+/// device while it is read (a GPU's driver takes a while to start).
+pub struct NightPlan {
+    bank: Banks,
+    limits: Limits,
+    geometry: Option<BTreeMap<String, geo::Polyline>>,
+    notes: Vec<String>,
+    layout_failures: Vec<Failure>,
+    by_date: BTreeMap<String, Vec<FleetEntry>>,
+    id_failures: BTreeMap<String, Vec<Failure>>,
+}
+
+impl NightPlan {
+    /// Loads the banks and the limits and scans the fleet, grouping its
+    /// recordings by night.
+    pub fn load(cfg: &NightlyConfig, other_banks: &[PathBuf]) -> Result<NightPlan, NightlyError> {
+        let paths: Vec<&Path> = std::iter::once(cfg.bank.as_path())
+            .chain(other_banks.iter().map(PathBuf::as_path))
+            .collect();
+        let bank = Banks::load(&paths)?;
+        let limits = Limits::load(cfg.limits.as_deref())?;
+        let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
+        let mut notes = Vec::new();
+        let geometry = match geo::load_lines(&cfg.fleet) {
+            Ok(g) => g,
+            Err(e) => {
+                notes.push(format!("line geometry not used: {e}"));
+                None
+            }
         };
-        // the date names the night's folder, the line its estimate file
-        if !crate::sim::scenario::is_calendar_date(&e.date) {
-            layout_failures.push(fail(format!("date `{}` is not a calendar date", e.date)));
-        } else if let Err(why) = check_component(&e.line) {
-            let f = fail(format!("line {why}: it cannot name an output file"));
-            id_failures.entry(e.date.clone()).or_default().push(f);
-        } else {
-            by_date.entry(e.date.clone()).or_default().push(e);
+        let mut layout_failures: Vec<Failure> = scan
+            .rejected
+            .iter()
+            .map(|(p, why)| Failure {
+                path: rel_path(&cfg.fleet, p).into(),
+                reason: why.clone(),
+            })
+            .collect();
+        let mut by_date: BTreeMap<String, Vec<FleetEntry>> = BTreeMap::new();
+        let mut id_failures: BTreeMap<String, Vec<Failure>> = BTreeMap::new();
+        for e in scan.entries {
+            let fail = |reason: String| Failure {
+                path: rel_path(&cfg.fleet, &e.path).into(),
+                reason,
+            };
+            // the date names the night's folder, the line its estimate file
+            if !crate::sim::scenario::is_calendar_date(&e.date) {
+                layout_failures.push(fail(format!("date `{}` is not a calendar date", e.date)));
+            } else if let Err(why) = check_component(&e.line) {
+                let f = fail(format!("line {why}: it cannot name an output file"));
+                id_failures.entry(e.date.clone()).or_default().push(f);
+            } else {
+                by_date.entry(e.date.clone()).or_default().push(e);
+            }
         }
+        for date in id_failures.keys() {
+            by_date.entry(date.clone()).or_default();
+        }
+        Ok(NightPlan {
+            bank,
+            limits,
+            geometry,
+            notes,
+            layout_failures,
+            by_date,
+            id_failures,
+        })
     }
-    for date in id_failures.keys() {
-        by_date.entry(date.clone()).or_default();
+
+    /// Assesses and writes every night of the plan, under the output
+    /// folder's lock, with the map run `on` this machine or elsewhere.
+    pub fn run(self, cfg: &NightlyConfig, on: MapOn, progress: &dyn Progress) -> Result<Vec<NightBrief>, NightlyError> {
+        let NightPlan {
+            bank,
+            limits,
+            geometry,
+            notes,
+            layout_failures,
+            by_date,
+            mut id_failures,
+        } = self;
+        let lock = lock_folder(&cfg.out)?;
+        outputs::recover_interrupted(&cfg.out, &lock)?;
+        for date in by_date.keys() {
+            check_ours(&cfg.out.join(date), FolderKind::Night)?;
+        }
+        let mut briefs = Vec::new();
+        for (date, entries) in by_date {
+            let mut night = assess_night(cfg, &bank, &limits, &date, &entries, on, progress)?;
+            night.failed.extend(layout_failures.iter().cloned());
+            night.failed.extend(id_failures.remove(&date).unwrap_or_default());
+            night.failed.sort_by(|a, b| a.path.cmp(&b.path));
+            night.notes.extend(notes.iter().cloned());
+            night.nothing_graded = nothing_graded(&night, &limits);
+            let written = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref(), &lock)?;
+            briefs.push(NightBrief {
+                date: date.clone(),
+                folder: written.folder,
+                runs_used: night.runs.len(),
+                runs_failed: night.failed.len(),
+                lines: night.lines.len(),
+                defects: night.lines.iter().map(|l| l.defects.len()).sum(),
+                failures: night.failed.clone(),
+                lines_graded: night.lines.iter().filter(|l| l.coverage.segments_graded > 0).count(),
+                coverage: night.coverage,
+                nothing_graded: night.nothing_graded.clone(),
+                timings_s: written.timings.ordered(),
+                peak_rss_mb: written.peak_rss_mb,
+            });
+        }
+        if briefs.iter().any(|b| b.nothing_graded.is_some()) {
+            return Err(NightlyError::NothingGraded { nights: briefs });
+        }
+        Ok(briefs)
     }
-    let lock = lock_folder(&cfg.out)?;
-    outputs::recover_interrupted(&cfg.out, &lock)?;
-    for date in by_date.keys() {
-        check_ours(&cfg.out.join(date), FolderKind::Night)?;
-    }
-    let mut briefs = Vec::new();
-    for (date, entries) in by_date {
-        let mut night = assess_night(cfg, &bank, &limits, &date, &entries, on, progress)?;
-        night.failed.extend(layout_failures.iter().cloned());
-        night.failed.extend(id_failures.remove(&date).unwrap_or_default());
-        night.failed.sort_by(|a, b| a.path.cmp(&b.path));
-        night.notes.extend(notes.iter().cloned());
-        night.nothing_graded = nothing_graded(&night, &limits);
-        let written = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref(), &lock)?;
-        briefs.push(NightBrief {
-            date: date.clone(),
-            folder: written.folder,
-            runs_used: night.runs.len(),
-            runs_failed: night.failed.len(),
-            lines: night.lines.len(),
-            defects: night.lines.iter().map(|l| l.defects.len()).sum(),
-            failures: night.failed.clone(),
-            lines_graded: night.lines.iter().filter(|l| l.coverage.segments_graded > 0).count(),
-            coverage: night.coverage,
-            nothing_graded: night.nothing_graded.clone(),
-            timings_s: written.timings.ordered(),
-            peak_rss_mb: written.peak_rss_mb,
-        });
-    }
-    if briefs.iter().any(|b| b.nothing_graded.is_some()) {
-        return Err(NightlyError::NothingGraded { nights: briefs });
-    }
-    Ok(briefs)
 }
 
 /// Why a night graded nothing, or None when some segment was graded. The

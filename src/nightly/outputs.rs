@@ -405,7 +405,13 @@ fn summary_json(
         .map(|s| (s.as_str(), 0))
         .collect();
     let (mut worse, mut better) = (0usize, 0usize);
-    for l in &night.lines {
+    // every grid point of every line: the one costly figure here
+    let median_se: Vec<Vec<f64>> = night
+        .lines
+        .par_iter()
+        .map(|l| l.fused.se.par_iter().map(|c| median_finite(c)).collect())
+        .collect();
+    for (l, median_se) in night.lines.iter().zip(&median_se) {
         let mut by_class = no_class();
         for d in &l.defects {
             *by_class.entry(d.limit_class.as_str()).or_default() += 1;
@@ -430,7 +436,7 @@ fn summary_json(
                 "passes": l.runs.len(),
                 "from_m": span(covered.first()), "to_m": span(covered.last()),
                 "speed_band_kmh": l.speed_kmh,
-                "median_se_mm": triple(&l.fused.se.iter().map(|c| median_finite(c)).collect::<Vec<_>>()),
+                "median_se_mm": triple(median_se),
                 "segments_graded": l.segments.len(),
                 "segments_by_overall_class": grades,
                 // no estimated metre: no search, and zero would read as none there
