@@ -11,6 +11,7 @@ mod engine_common;
 use datafusion::arrow::array::{AsArray, RecordBatch};
 use datafusion::arrow::datatypes::Int64Type;
 use datafusion::arrow::util::pretty::pretty_format_batches;
+use datafusion::parquet::file::reader::{FileReader, SerializedFileReader};
 use engine_common::build;
 use fleetgeom::banks::refit::{cell_sums, load_bank, refit, RefitOptions};
 use fleetgeom::batch::NoProgress;
@@ -386,4 +387,33 @@ fn bench_times_the_night_here_and_through_one_and_two_executors() {
         assert_eq!(c["peer_median_s"].as_f64().unwrap(), local_s);
         assert!((c["speedup"].as_f64().unwrap() - local_s / s).abs() < 1e-12 * (local_s / s));
     }
+    // the refit row counts the samples of the runs with truth, and reads
+    // beside it every column of theirs, as many as the files hold
+    let refit = named("bank refit: per-cell Grams, one pass");
+    assert_eq!(refit.len(), 1, "{cases:?}");
+    let samples: usize = scan
+        .entries
+        .iter()
+        .map(|e| read_recording(&e.path, Projection::All).unwrap())
+        .filter(|r| r.truth.is_some())
+        .map(|r| r.len())
+        .sum();
+    let r = refit[0];
+    assert!(
+        r["size"].as_str().unwrap().ends_with(&format!(", {samples} samples")),
+        "{r}"
+    );
+    let file = std::fs::File::open(&scan.entries[0].path).unwrap();
+    let reader = SerializedFileReader::new(file).unwrap();
+    let columns = reader.metadata().file_metadata().schema_descr().num_columns();
+    assert!(
+        r["peer"].as_str().unwrap().contains(&format!("({columns} f64 columns")),
+        "{r}"
+    );
+    let (ours, read) = (
+        r["ours_median_s"].as_f64().unwrap(),
+        r["peer_median_s"].as_f64().unwrap(),
+    );
+    assert!(ours > 0.0 && read > 0.0);
+    assert!((r["speedup"].as_f64().unwrap() - read / ours).abs() < 1e-12 * (read / ours));
 }

@@ -421,6 +421,34 @@ pub fn recording_km(r: &fleetgeom::data::Recording) -> f64 {
     (r.x[r.x.len() - 1] - r.x[0]) / 1000.0
 }
 
+/// Every f64 column of a recording (time, chainages, speed, accelerations,
+/// truth).
+fn columns(r: &fleetgeom::data::Recording) -> impl Iterator<Item = &Vec<f64>> {
+    let truth = r
+        .truth
+        .iter()
+        .flat_map(|t| [&t.lat_left, &t.lat_right, &t.vert_left, &t.vert_right]);
+    [&r.t, &r.x, &r.speed]
+        .into_iter()
+        .chain(r.x_reported.iter())
+        .chain(r.acc.values())
+        .chain(truth)
+}
+
+/// The sum of a column, eight running sums apart so that the loop is
+/// limited by memory, not by the latency of one chain of additions.
+fn column_sum(c: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let chunks = c.chunks_exact(8);
+    let rest: f64 = chunks.remainder().iter().sum();
+    for ch in chunks {
+        for (a, v) in acc.iter_mut().zip(ch) {
+            *a += v;
+        }
+    }
+    acc.iter().sum::<f64>() + rest
+}
+
 /// Nightly-job and refit throughput on a given fleet and bank, for each
 /// backend: km of recordings per second for the whole night, and samples
 /// per second for the refit's one-pass per-cell Grams.
@@ -428,6 +456,7 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
     use fleetgeom::banks::refit::{cell_grams, load_bank};
     use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
     use fleetgeom::nightly::{nightly_throughput, NightlyConfig, NightlyParams};
+    use rayon::prelude::*;
     let mut cases = Vec::new();
     let Ok(scan) = scan_fleet(fleet, &FleetFilter::default()) else {
         return cases;
@@ -442,7 +471,6 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
         })
         .collect();
     let km: f64 = recs.iter().map(|(_, r)| recording_km(r)).sum();
-    let samples: usize = recs.iter().map(|(_, r)| r.len()).sum();
     let lb = load_bank(bank).ok();
     for b in backends {
         let scratch = std::env::temp_dir().join(format!("fleetgeom-bench-nightly-{}", std::process::id()));
@@ -476,8 +504,20 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
     if let Some(lb) = &lb {
         let with_truth: Vec<(String, fleetgeom::data::Recording)> =
             recs.iter().filter(|(_, r)| r.truth.is_some()).cloned().collect();
+        // the refit reads the runs with truth only
+        let samples: usize = with_truth.iter().map(|(_, r)| r.len()).sum();
         let s = median_time(3, || {
             std::hint::black_box(cell_grams(lb, &with_truth).ok());
+        });
+        // What "at memory speed" means here, in the same run: every value
+        // of the same recordings read once, on every core.
+        let values: usize = with_truth.iter().flat_map(|(_, r)| columns(r)).map(Vec::len).sum();
+        let read_s = median_time(3, || {
+            let sum: f64 = with_truth
+                .par_iter()
+                .map(|(_, r)| columns(r).map(|c| column_sum(c)).sum::<f64>())
+                .sum();
+            std::hint::black_box(sum);
         });
         let m0 = &lb.models[0];
         cases.push(Case {
@@ -488,10 +528,14 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
                 samples as f64 / s / 1e6
             ),
             ours_median_s: s,
-            peer: None,
-            peer_median_s: None,
-            speedup: None,
-            note: String::new(),
+            peer: Some(format!(
+                "one read of the same recordings in memory ({} f64 columns summed, every core): {:.1} M samples/s",
+                values / samples.max(1),
+                samples as f64 / read_s / 1e6
+            )),
+            peer_median_s: Some(read_s),
+            speedup: Some(read_s / s),
+            note: "the ratio is the share of memory speed the pass reaches".into(),
         });
     }
     cases
