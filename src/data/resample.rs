@@ -130,23 +130,30 @@ impl Interpolation {
                 }
                 // `partition_point` over the whole of `xs`, started later
                 // when the points increase (the knots before `from` are all
-                // <= the last point, hence <= this one); a NaN point searches
-                // all of `xs`, as `interp` does.
-                if x.is_nan() || x < last {
-                    from = 0;
-                }
+                // <= the last point, hence <= this one); a NaN point, or one
+                // below the last, searches all of `xs`, as `interp` does.
+                let restart = x.is_nan() || x < last;
                 last = x;
-                // Galloping from `from`: successive points of a grid lie a
-                // knot or a few apart, so the window that holds the answer
-                // is found in a few steps, and the binary search within it
-                // gives the same index as one over all of `xs[from..]`.
-                let rest = &xs[from..];
-                let mut hi = 1;
-                while hi < rest.len() && rest[hi - 1] <= x {
-                    hi *= 2;
-                }
-                let lo = hi / 2;
-                let j = from + lo + rest[lo..hi.min(rest.len())].partition_point(|v| *v <= x);
+                let j = if restart {
+                    // from the first knot, galloping: a logarithmic number
+                    // of steps, and the index a search over all of `xs`
+                    // gives
+                    let mut hi = 1;
+                    while hi < n && xs[hi - 1] <= x {
+                        hi *= 2;
+                    }
+                    let lo = hi / 2;
+                    lo + xs[lo..hi.min(n)].partition_point(|v| *v <= x)
+                } else {
+                    // successive points of a grid lie a knot or a few
+                    // apart: a walk from the last point's knot finds the
+                    // first knot past this one
+                    let mut j = from;
+                    while j < n && xs[j] <= x {
+                        j += 1;
+                    }
+                    j
+                };
                 from = j.saturating_sub(1);
                 if j == 0 {
                     Step::Knot(0)
