@@ -102,7 +102,7 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
                 (a.device.open(), plan.join())
             });
             let device = device?;
-            let plan = plan.map_err(|_| anyhow::anyhow!("{}: reading the night's plan failed", cfg.fleet.display()))?;
+            let plan = plan.unwrap_or_else(|panic| std::panic::resume_unwind(panic));
             plan.and_then(|plan| plan.run(&cfg, MapOn::Here(device.as_ref()), &bars))
         }
     };

@@ -564,16 +564,13 @@ impl NightPlan {
 
     /// Assesses and writes every night of the plan, under the output
     /// folder's lock, with the map run `on` this machine or elsewhere.
-    pub fn run(self, cfg: &NightlyConfig, on: MapOn, progress: &dyn Progress) -> Result<Vec<NightBrief>, NightlyError> {
-        let NightPlan {
-            bank,
-            limits,
-            geometry,
-            notes,
-            layout_failures,
-            by_date,
-            mut id_failures,
-        } = self;
+    pub fn run(
+        mut self,
+        cfg: &NightlyConfig,
+        on: MapOn,
+        progress: &dyn Progress,
+    ) -> Result<Vec<NightBrief>, NightlyError> {
+        let by_date = std::mem::take(&mut self.by_date);
         let lock = lock_folder(&cfg.out)?;
         outputs::recover_interrupted(&cfg.out, &lock)?;
         for date in by_date.keys() {
@@ -581,13 +578,13 @@ impl NightPlan {
         }
         let mut briefs = Vec::new();
         for (date, entries) in by_date {
-            let mut night = assess_night(cfg, &bank, &limits, &date, &entries, on, progress)?;
-            night.failed.extend(layout_failures.iter().cloned());
-            night.failed.extend(id_failures.remove(&date).unwrap_or_default());
+            let mut night = assess_night(cfg, &self.bank, &self.limits, &date, &entries, on, progress)?;
+            night.failed.extend(self.layout_failures.iter().cloned());
+            night.failed.extend(self.id_failures.remove(&date).unwrap_or_default());
             night.failed.sort_by(|a, b| a.path.cmp(&b.path));
-            night.notes.extend(notes.iter().cloned());
-            night.nothing_graded = nothing_graded(&night, &limits);
-            let written = outputs::write_night(&cfg.out, &night, &limits, geometry.as_ref(), &lock)?;
+            night.notes.extend(self.notes.iter().cloned());
+            night.nothing_graded = nothing_graded(&night, &self.limits);
+            let written = outputs::write_night(&cfg.out, &night, &self.limits, self.geometry.as_ref(), &lock)?;
             briefs.push(NightBrief {
                 date: date.clone(),
                 folder: written.folder,
