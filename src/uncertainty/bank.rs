@@ -455,27 +455,10 @@ impl Bank {
         rows.iter().rev().find(|r| r.lo <= mass_kg).or(Some(first))
     }
 
-    /// Position in `row.cells` of the cell holding `speed` (upper on a border).
-    fn pos_in_row(&self, row: &Row, speed: f64) -> Option<usize> {
-        let first = &self.cells[*row.cells.first()?];
-        let last = &self.cells[*row.cells.last()?];
-        if !(speed >= first.speed_mps[0] && speed <= last.speed_mps[1]) {
-            return None;
-        }
-        Some(
-            row.cells
-                .iter()
-                .rposition(|&i| self.cells[i].speed_mps[0] <= speed)
-                .unwrap_or(0),
-        )
-    }
-
     /// Index of the cell serving `(mass_kg, speed_mps)`; `None` outside the bank.
     /// A condition on a shared border goes to the upper cell.
     pub fn select(&self, mass_kg: f64, speed_mps: f64) -> Option<usize> {
-        let rows = self.rows();
-        let row = Self::row_of(&rows, mass_kg)?;
-        Some(row.cells[self.pos_in_row(row, speed_mps)?])
+        Some(self.blend(mass_kg, speed_mps, 0.0)?[0].0)
     }
 
     /// Weights (summing to 1) of the cells to mix at `(mass_kg, speed_mps)`
@@ -507,7 +490,7 @@ impl Bank {
 /// The blending weights of one mass row of a [`Bank`] ([`Bank::blender`]).
 /// It holds the row's speed borders side by side: the nightly job and the
 /// refit ask it at every sample, and reading them from the bank's cells
-/// (one record each, far apart) took about a tenth of the refit's time.
+/// (one record each, far apart) took 6-8 % of the refit's time in a profile.
 pub struct Blender {
     /// Bank indices of the row's cells, in increasing speed.
     cells: Vec<usize>,
@@ -521,7 +504,7 @@ impl Blender {
     /// The weights at `speed_mps` ([`Bank::blend`]); `None` outside the row.
     pub fn at(&self, speed_mps: f64) -> Option<Blend> {
         let (lo, hi) = (&self.lo, &self.hi);
-        // As `Bank::pos_in_row`: the upper cell on a shared border.
+        // The cell holding the speed, the upper one on a shared border.
         if !(speed_mps >= *lo.first()? && speed_mps <= *hi.last()?) {
             return None;
         }

@@ -173,17 +173,29 @@ fn blend_weights_sum_to_one_and_are_continuous() {
 }
 
 #[test]
-fn without_a_zone_the_blender_gives_the_selected_cell() {
-    // The blender keeps its own copy of the row's borders; `select` reads
-    // the cells. They must agree everywhere, borders and outside included.
+fn without_a_zone_the_blender_gives_the_cell_holding_the_speed() {
+    // Against the definition: of the cells holding the condition, the one
+    // with the highest lower speed (the upper on a shared border); none
+    // outside the row, for a NaN speed or a mass outside the bank. Masses
+    // are cell centres, away from the mass borders.
     let bank = thesis_bank();
     let mut speeds: Vec<f64> = bank.cells.iter().flat_map(|c| c.speed_mps).collect();
     speeds.extend((0..=8000).map(|k| -1.0 + k as f64 * 0.01));
     speeds.push(f64::NAN);
-    for m in [52_000.0, 57_000.0, 60_000.0, 68_000.0, 10.0] {
+    let mut masses: Vec<f64> = bank.cells.iter().map(|c| 0.5 * (c.mass_kg[0] + c.mass_kg[1])).collect();
+    masses.dedup();
+    masses.push(10.0);
+    for m in masses {
         for &v in &speeds {
+            let holding = (0..bank.cells.len())
+                .filter(|&i| {
+                    let c = &bank.cells[i];
+                    c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1]
+                })
+                .max_by(|&a, &b| bank.cells[a].speed_mps[0].total_cmp(&bank.cells[b].speed_mps[0]));
             let picked = bank.blend(m, v, 0.0).map(|w| w.to_vec());
-            assert_eq!(picked, bank.select(m, v).map(|c| vec![(c, 1.0)]), "{m} kg, {v} m/s");
+            assert_eq!(picked, holding.map(|c| vec![(c, 1.0)]), "{m} kg, {v} m/s");
+            assert_eq!(bank.select(m, v), holding, "{m} kg, {v} m/s");
         }
     }
 }
