@@ -517,7 +517,8 @@ impl LagSums {
 /// block's 2 c spectra (A_0 .. A_c-1, then W_0 .. W_c-1) as a real plane and
 /// an imaginary plane of `width` lanes. With the parts apart, four bins go
 /// through four fused multiply-adds, where interleaved complex numbers
-/// would need shuffles; this was half of the Gram pass before.
+/// would need shuffles (the complex loop it replaces took half of
+/// `add_segment`'s time).
 struct CrossAdd<'a> {
     planes: &'a [f64],
     channels: usize,
@@ -760,6 +761,38 @@ mod tests {
     fn random_signal(c: usize, n: usize, seed: u64) -> Vec<Vec<f64>> {
         let mut r = Rng::new(seed);
         (0..c).map(|_| (0..n).map(|_| r.normal() + 0.3).collect()).collect()
+    }
+
+    /// The products' kernel gives, on every instruction set this processor
+    /// has, the bits of the scalar sum conj(a) w added to the old value
+    /// with two fused multiply-adds per part, pair by pair and bin by bin.
+    #[test]
+    fn cross_products_are_the_same_bits_on_every_instruction_set() {
+        let (c, width) = (3, plane_width(64));
+        let mut r = Rng::new(5);
+        let planes: Vec<f64> = (0..4 * c * width).map(|_| r.normal()).collect();
+        let start: Vec<f64> = (0..c * c * 2 * width).map(|_| r.normal()).collect();
+        let mut want = start.clone();
+        for (pair, out) in want.chunks_exact_mut(2 * width).enumerate() {
+            let (a, w) = (2 * (pair / c) * width, 2 * (c + pair % c) * width);
+            for k in 0..width {
+                let (ar, ai) = (planes[a + k], planes[a + width + k]);
+                let (wr, wi) = (planes[w + k], planes[w + width + k]);
+                out[k] = ai.mul_add(wi, ar.mul_add(wr, out[k]));
+                out[width + k] = (-ai).mul_add(wr, ar.mul_add(wi, out[width + k]));
+            }
+        }
+        for isa in Isa::available() {
+            let mut cross = start.clone();
+            isa.run(CrossAdd {
+                planes: &planes,
+                channels: c,
+                width,
+                cross: &mut cross,
+            });
+            let same = cross.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{isa:?}");
+        }
     }
 
     #[test]
