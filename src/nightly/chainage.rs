@@ -12,9 +12,11 @@
 use crate::assess::metrics::en_band_masked;
 use crate::simd::{F64x4, Isa, Kernel};
 use crate::track::bands::Band;
+use rayon::prelude::*;
 use realfft::num_complex::Complex;
 use realfft::RealFftPlanner;
 use serde::Serialize;
+use std::sync::OnceLock;
 
 /// A run's profile on the grid: sample `i` of each channel sits at
 /// chainage `(k0 + i) * dx`; NaN where the run has no estimate.
@@ -168,7 +170,7 @@ impl Interpolation {
 pub fn d1_profile(p: &GridProfile, dx: f64) -> GridProfile {
     GridProfile {
         k0: p.k0,
-        values: p.values.iter().map(|c| en_band_masked(c, dx, Band::D1)).collect(),
+        values: p.values.par_iter().map(|c| en_band_masked(c, dx, Band::D1)).collect(),
     }
 }
 
@@ -645,6 +647,11 @@ pub enum Search {
     Near,
 }
 
+/// Windows of one run that [`align`] gives one task: enough that a task's
+/// scratch and transform plans are made rarely, few enough that a line of
+/// ten runs still splits evenly over the cores.
+const WINDOWS_PER_TASK: usize = 4;
+
 /// How far from zero a [`Search::Near`] peak may lie, m: a run placed by a
 /// first round is left with offsets of well under a metre.
 const NEAR_M: f64 = 2.0;
@@ -672,13 +679,11 @@ pub fn align(
     let windows = (n / win).max(1);
     let q = ((COARSE_DX_M / dx).floor() as i64).max(1);
     // the coarse grids, made when a window first needs them
-    let mut coarse_pair: Option<(GridProfile, GridProfile)> = None;
+    let coarse_pair: OnceLock<(GridProfile, GridProfile)> = OnceLock::new();
     let coarse_lag = (max_lag + q - 1) / q;
-    // (centre m, lag m, weight)
-    let mut pts: Vec<(f64, f64, f64)> = Vec::new();
-    let mut correlator = Correlator::new();
     let isa = Isa::best();
-    for w in 0..windows {
+    // Window `w`'s (centre m, lag m, weight), when it correlates well enough.
+    let window = |correlator: &mut Correlator, w: i64| -> Option<(f64, f64, f64)> {
         let lo = run.k0 + w * win;
         let hi = if w + 1 == windows { run.k0 + n } else { lo + win };
         let (clo, chi) = (ceil_div(lo, q), hi.div_euclid(q));
@@ -693,8 +698,7 @@ pub fn align(
         let found = if near.is_some() {
             near
         } else if coarse {
-            let (coarse_run, coarse_ref) =
-                coarse_pair.get_or_insert_with(|| (decimate(run, q), decimate(reference, q)));
+            let (coarse_run, coarse_ref) = coarse_pair.get_or_init(|| (decimate(run, q), decimate(reference, q)));
             let corr = correlator.correlation(coarse_run, coarse_ref, clo, chi, coarse_lag);
             peak(&corr, coarse_lag).and_then(|(lag, _)| {
                 let guess = (lag.round() as i64 * q).clamp(-max_lag, max_lag);
@@ -704,12 +708,20 @@ pub fn align(
         } else {
             peak(&correlator.correlation(run, reference, lo, hi, max_lag), max_lag)
         };
-        if let Some((lag, qual)) = found {
-            if qual >= cfg.min_correlation {
-                pts.push((0.5 * (lo + hi) as f64 * dx, lag * dx, qual));
-            }
-        }
-    }
+        found
+            .filter(|(_, qual)| *qual >= cfg.min_correlation)
+            .map(|(lag, qual)| (0.5 * (lo + hi) as f64 * dx, lag * dx, qual))
+    };
+    // The windows over the threads, a few to a task (each task makes its
+    // own transforms' scratch); a line's runs are too few to keep both
+    // cores busy on their own. Collected in window order, so the fit below
+    // sums them in the same order on any thread count.
+    let pts: Vec<(f64, f64, f64)> = (0..windows as usize)
+        .into_par_iter()
+        .with_min_len(WINDOWS_PER_TASK)
+        .map_init(Correlator::new, |c, w| window(c, w as i64))
+        .flatten()
+        .collect();
     if pts.is_empty() {
         return None;
     }

@@ -22,6 +22,7 @@ use crate::assess::grading::{grade, QualityClass};
 use crate::assess::metrics::en_band_masked;
 use crate::data::Track;
 use crate::track::bands::Band;
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 
 /// A line's runs placed on the grid and fused, waiting to be graded: all
@@ -141,9 +142,20 @@ pub fn grade_line(
     let defects = match detected {
         Ok(d) => {
             let al = limits.defects.limits_for(speed_kmh).ok();
-            let mut d1 = PassSignals::new(&profiles, dx);
-            d.into_iter()
+            let d: Vec<_> = d
+                .into_iter()
                 .filter(|d| d.parameter != DefectParameter::AlignmentRight)
+                .collect();
+            let mut d1 = PassSignals::new(&profiles, dx);
+            d1.fill(d.iter().flat_map(|d| {
+                let peak = d.peak_m;
+                profiles
+                    .iter()
+                    .enumerate()
+                    .filter(move |(_, pr)| covers(pr, peak, dx))
+                    .map(move |(r, _)| (r, d.parameter))
+            }));
+            d.into_iter()
                 .map(|d| {
                     let limit = al.map_or(f64::INFINITY, |l| {
                         if d.parameter.is_alignment() {
@@ -224,23 +236,25 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
 
 /// The signals a defect is judged by, per pass: D1 of the left rail's
 /// level, of the right rail's level or of the alignment, each band-passed
-/// once per pass when first asked for (a line's defects share them).
+/// once per pass (a line's defects share them). [`PassSignals::fill`]
+/// makes the ones a line's defects need over the threads first: for the
+/// night's last line nothing else is left to run beside them.
 struct PassSignals<'a> {
     profiles: &'a [GridProfile],
     dx: f64,
-    /// Per pass, each signal once computed.
-    d1: Vec<D1Signals>,
+    /// Per pass, each signal once computed, in [`signal_slot`] order.
+    d1: Vec<[Option<Vec<f64>>; 3]>,
 }
 
-/// The D1 signals of one pass that defects are judged by.
-#[derive(Default)]
-struct D1Signals {
-    /// Longitudinal level of the left rail: I_vl.
-    level_left: Option<Vec<f64>>,
-    /// Longitudinal level of the right rail: I_vl - I_e.
-    level_right: Option<Vec<f64>>,
-    /// Alignment, for both rails: I_ll (the fused lateral output).
-    alignment: Option<Vec<f64>>,
+/// Where a parameter's D1 signal is kept: the left rail's level (I_vl),
+/// the right rail's level (I_vl - I_e), or the alignment of both rails
+/// (I_ll, the fused lateral output).
+fn signal_slot(param: DefectParameter) -> usize {
+    match param {
+        DefectParameter::LongitudinalLevelLeft => 0,
+        DefectParameter::LongitudinalLevelRight => 1,
+        DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => 2,
+    }
 }
 
 impl<'a> PassSignals<'a> {
@@ -248,32 +262,54 @@ impl<'a> PassSignals<'a> {
         PassSignals {
             profiles,
             dx,
-            d1: profiles.iter().map(|_| D1Signals::default()).collect(),
+            d1: profiles.iter().map(|_| Default::default()).collect(),
+        }
+    }
+
+    /// Makes, in parallel, pass `r`'s signal for `param` for every pair in
+    /// `wanted` not made yet.
+    fn fill(&mut self, wanted: impl IntoIterator<Item = (usize, DefectParameter)>) {
+        let mut todo: Vec<(usize, DefectParameter)> = Vec::new();
+        for (r, param) in wanted {
+            let s = signal_slot(param);
+            if self.d1[r][s].is_none() && !todo.iter().any(|&(q, p)| q == r && signal_slot(p) == s) {
+                todo.push((r, param));
+            }
+        }
+        let (profiles, dx) = (self.profiles, self.dx);
+        let made: Vec<Vec<f64>> = todo
+            .par_iter()
+            .map(|&(r, param)| d1_signal(&profiles[r], dx, param))
+            .collect();
+        for ((r, param), signal) in todo.into_iter().zip(made) {
+            self.d1[r][signal_slot(param)] = Some(signal);
         }
     }
 
     /// D1 of pass `r`'s signal for `param`.
     fn get(&mut self, r: usize, param: DefectParameter) -> &[f64] {
         let (pr, dx) = (&self.profiles[r], self.dx);
-        let ch = PerFused::CHANNEL;
-        let signals = &mut self.d1[r];
-        let slot = match param {
-            DefectParameter::LongitudinalLevelLeft => &mut signals.level_left,
-            DefectParameter::LongitudinalLevelRight => &mut signals.level_right,
-            DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => &mut signals.alignment,
-        };
-        slot.get_or_insert_with(|| {
-            let signal: Vec<f64> = match param {
-                DefectParameter::LongitudinalLevelLeft => pr.values[ch.vert_left].clone(),
-                DefectParameter::LongitudinalLevelRight => {
-                    let (vl, e) = (&pr.values[ch.vert_left], &pr.values[ch.level]);
-                    vl.iter().zip(e).map(|(v, e)| v - e).collect()
-                }
-                DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => pr.values[ch.lat_left].clone(),
-            };
-            en_band_masked(&signal, dx, Band::D1)
-        })
+        self.d1[r][signal_slot(param)].get_or_insert_with(|| d1_signal(pr, dx, param))
     }
+}
+
+/// D1 of a pass's signal for `param`.
+fn d1_signal(pr: &GridProfile, dx: f64, param: DefectParameter) -> Vec<f64> {
+    let ch = PerFused::CHANNEL;
+    let signal: Vec<f64> = match param {
+        DefectParameter::LongitudinalLevelLeft => pr.values[ch.vert_left].clone(),
+        DefectParameter::LongitudinalLevelRight => {
+            let (vl, e) = (&pr.values[ch.vert_left], &pr.values[ch.level]);
+            vl.iter().zip(e).map(|(v, e)| v - e).collect()
+        }
+        DefectParameter::AlignmentLeft | DefectParameter::AlignmentRight => pr.values[ch.lat_left].clone(),
+    };
+    en_band_masked(&signal, dx, Band::D1)
+}
+
+/// Whether a pass has a value at `peak` (m): whether it covers a defect.
+fn covers(pr: &GridProfile, peak: f64, dx: f64) -> bool {
+    pr.at(0, (peak / dx).round() as i64).is_finite()
 }
 
 /// How many passes show the defect on their own (their D1 signal exceeds
@@ -292,10 +328,10 @@ fn passes_seeing(
     let mut at_peak = Vec::new();
     for r in 0..passes.profiles.len() {
         let pr = &passes.profiles[r];
-        let k_peak = (peak / dx).round() as i64;
-        if !pr.at(0, k_peak).is_finite() {
+        if !covers(pr, peak, dx) {
             continue;
         }
+        let k_peak = (peak / dx).round() as i64;
         covering += 1;
         let k0 = pr.k0;
         let d1 = passes.get(r, param);
