@@ -827,6 +827,33 @@ mod tests {
         );
     }
 
+    /// The windows go over the threads, but their lags are fitted in window
+    /// order: the same bits on one thread and on three.
+    #[test]
+    fn alignment_gives_the_same_bits_on_any_thread_count() {
+        let dx = 0.25;
+        let (x, v) = profile(6000.0, dx, 11);
+        let reference = to_grid(&x, &v, &Correction::none(0.0), dx, 5.0);
+        let pivot = 3000.0;
+        let pos: Vec<f64> = x.iter().map(|x| pivot + 1.0007 * (x - pivot) + 3.1).collect();
+        let raw = to_grid(&pos, &v, &Correction::none(pivot), dx, 5.0);
+        let cfg = AlignConfig::default();
+        assert!(raw.len() as f64 * dx > 10.0 * cfg.window_m, "enough windows to split");
+        let on = |threads: usize, search: Search| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool");
+            let (o, s) = pool
+                .install(|| align(&raw, &reference, dx, pivot, &cfg, search))
+                .expect("aligned");
+            (o.to_bits(), s.to_bits())
+        };
+        for search in [Search::Whole, Search::Near] {
+            assert_eq!(on(1, search), on(3, search), "{search:?}");
+        }
+    }
+
     /// The normalised correlation lag by lag, as defined: three sums over
     /// the points where both profiles have a value.
     fn direct_correlation(run: &GridProfile, reference: &GridProfile, lo: i64, hi: i64, max_lag: i64) -> Vec<f64> {
