@@ -128,26 +128,17 @@ impl Interpolation {
                 if n == 0 || x < xs[0] || x > xs[n - 1] {
                     return Step::Outside;
                 }
-                // `partition_point` over the whole of `xs`, started later
-                // when the points increase (the knots before `from` are all
-                // <= the last point, hence <= this one); a NaN point, or one
-                // below the last, searches all of `xs`, as `interp` does.
+                // The first knot past the point, as `interp` finds it. A
+                // point below the last one (or NaN) searches all of `xs`;
+                // otherwise the knots before `from` are all <= the last
+                // point, hence <= this one, and successive points of a grid
+                // lie a knot or a few apart: a walk from the last point's
+                // knot finds it.
                 let restart = x.is_nan() || x < last;
                 last = x;
                 let j = if restart {
-                    // from the first knot, galloping: a logarithmic number
-                    // of steps, and the index a search over all of `xs`
-                    // gives
-                    let mut hi = 1;
-                    while hi < n && xs[hi - 1] <= x {
-                        hi *= 2;
-                    }
-                    let lo = hi / 2;
-                    lo + xs[lo..hi.min(n)].partition_point(|v| *v <= x)
+                    xs.partition_point(|v| *v <= x)
                 } else {
-                    // successive points of a grid lie a knot or a few
-                    // apart: a walk from the last point's knot finds the
-                    // first knot past this one
                     let mut j = from;
                     while j < n && xs[j] <= x {
                         j += 1;

@@ -17,7 +17,7 @@ use super::timing::StageTimes;
 use super::{
     Coverage, DefectRow, DefectStatus, Limits, LineResult, NightlyError, NightlyParams, RunResult, SegmentRow,
 };
-use crate::assess::defects::{detect_defects, DefectParameter};
+use crate::assess::defects::{detect_defects, Defect, DefectParameter};
 use crate::assess::grading::{grade, QualityClass};
 use crate::assess::metrics::en_band_masked;
 use crate::data::Track;
@@ -146,15 +146,7 @@ pub fn grade_line(
                 .into_iter()
                 .filter(|d| d.parameter != DefectParameter::AlignmentRight)
                 .collect();
-            let mut d1 = PassSignals::new(&profiles, dx);
-            d1.fill(d.iter().flat_map(|d| {
-                let peak = d.peak_m;
-                profiles
-                    .iter()
-                    .enumerate()
-                    .filter(move |(_, pr)| covers(pr, peak, dx))
-                    .map(move |(r, _)| (r, d.parameter))
-            }));
+            let d1 = PassSignals::for_defects(&profiles, dx, &d);
             d.into_iter()
                 .map(|d| {
                     let limit = al.map_or(f64::INFINITY, |l| {
@@ -165,7 +157,7 @@ pub fn grade_line(
                         }
                     });
                     let (seen, covering, at_peak) =
-                        passes_seeing(&mut d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
+                        passes_seeing(&d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
                     DefectRow {
                         line: line.into(),
                         parameter: d.parameter,
@@ -234,15 +226,15 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
     }
 }
 
-/// The signals a defect is judged by, per pass: D1 of the left rail's
-/// level, of the right rail's level or of the alignment, each band-passed
-/// once per pass (a line's defects share them). [`PassSignals::fill`]
-/// makes the ones a line's defects need over the threads first: for the
-/// night's last line nothing else is left to run beside them.
+/// The signals a line's defects are judged by, per pass: D1 of the left
+/// rail's level, of the right rail's level or of the alignment, each made
+/// once per pass (a line's defects share them), all of them up front and
+/// over the threads: for the night's last line nothing else is left to run
+/// beside them.
 struct PassSignals<'a> {
     profiles: &'a [GridProfile],
-    dx: f64,
-    /// Per pass, each signal once computed, in [`signal_slot`] order.
+    /// Per pass, in [`signal_slot`] order, the signals of the defects whose
+    /// peak the pass covers.
     d1: Vec<[Option<Vec<f64>>; 3]>,
 }
 
@@ -258,38 +250,38 @@ fn signal_slot(param: DefectParameter) -> usize {
 }
 
 impl<'a> PassSignals<'a> {
-    fn new(profiles: &'a [GridProfile], dx: f64) -> Self {
-        PassSignals {
-            profiles,
-            dx,
-            d1: profiles.iter().map(|_| Default::default()).collect(),
-        }
-    }
-
-    /// Makes, in parallel, pass `r`'s signal for `param` for every pair in
-    /// `wanted` not made yet.
-    fn fill(&mut self, wanted: impl IntoIterator<Item = (usize, DefectParameter)>) {
-        let mut todo: Vec<(usize, DefectParameter)> = Vec::new();
-        for (r, param) in wanted {
-            let s = signal_slot(param);
-            if self.d1[r][s].is_none() && !todo.iter().any(|&(q, p)| q == r && signal_slot(p) == s) {
-                todo.push((r, param));
+    /// The signals `defects` are judged by, in every pass that covers them.
+    fn for_defects(profiles: &'a [GridProfile], dx: f64, defects: &[Defect]) -> Self {
+        let mut wanted: Vec<[Option<DefectParameter>; 3]> = vec![[None; 3]; profiles.len()];
+        for d in defects {
+            for (w, pr) in wanted.iter_mut().zip(profiles) {
+                if covers(pr, d.peak_m, dx) {
+                    w[signal_slot(d.parameter)] = Some(d.parameter);
+                }
             }
         }
-        let (profiles, dx) = (self.profiles, self.dx);
+        let todo: Vec<(usize, DefectParameter)> = wanted
+            .iter()
+            .enumerate()
+            .flat_map(|(r, w)| w.iter().flatten().map(move |&param| (r, param)))
+            .collect();
         let made: Vec<Vec<f64>> = todo
             .par_iter()
             .map(|&(r, param)| d1_signal(&profiles[r], dx, param))
             .collect();
+        let mut d1: Vec<[Option<Vec<f64>>; 3]> = profiles.iter().map(|_| Default::default()).collect();
         for ((r, param), signal) in todo.into_iter().zip(made) {
-            self.d1[r][signal_slot(param)] = Some(signal);
+            d1[r][signal_slot(param)] = Some(signal);
         }
+        PassSignals { profiles, d1 }
     }
 
-    /// D1 of pass `r`'s signal for `param`.
-    fn get(&mut self, r: usize, param: DefectParameter) -> &[f64] {
-        let (pr, dx) = (&self.profiles[r], self.dx);
-        self.d1[r][signal_slot(param)].get_or_insert_with(|| d1_signal(pr, dx, param))
+    /// D1 of pass `r`'s signal for `param`, for a pass that covers a
+    /// defect of `param` ([`covers`]).
+    fn get(&self, r: usize, param: DefectParameter) -> &[f64] {
+        self.d1[r][signal_slot(param)]
+            .as_deref()
+            .expect("made for every pass covering a defect")
     }
 }
 
@@ -316,7 +308,7 @@ fn covers(pr: &GridProfile, peak: f64, dx: f64) -> bool {
 /// `limit` within the span, widened by 1 m), how many cover its peak, and
 /// the D1 value of each covering pass at the peak.
 fn passes_seeing(
-    passes: &mut PassSignals,
+    passes: &PassSignals,
     param: DefectParameter,
     start: f64,
     end: f64,
