@@ -322,9 +322,16 @@ fn estimates_name_the_bank_and_cell_model(s: &Setup) {
 /// below the minimum speed), each maximal stretch of one cell is divided by
 /// that cell's scales, and its Gram is Phi' Phi (`naive_gram`), summed per
 /// cell. The run crosses the bank's 30 m/s border both ways and stops, so
-/// stretches begin and end inside it.
+/// stretches begin and end inside it. Both ways in time: a model fitted on
+/// time-reversed data sums each stretch reversed.
 #[test]
 fn cell_grams_are_the_plain_grams_of_each_cells_stretches() {
+    for reverse in [false, true] {
+        plain_grams_of_each_cells_stretches(reverse);
+    }
+}
+
+fn plain_grams_of_each_cells_stretches(reverse: bool) {
     let dir = tempfile::tempdir().unwrap();
     let car = preset("e2").unwrap();
     let t = track(21);
@@ -332,7 +339,10 @@ fn cell_grams_are_the_plain_grams_of_each_cells_stretches() {
         &dir.path().join("bank"),
         &fit_one(&run(&t, &car, 22.0, "2026-11-01", "fit", 1)),
     );
-    let lb = load_bank(&dir.path().join("bank")).unwrap();
+    let mut lb = load_bank(&dir.path().join("bank")).unwrap();
+    for m in &mut lb.models {
+        m.reverse = reverse;
+    }
     let varied = simulate(
         &t,
         &car,
@@ -385,7 +395,13 @@ fn cell_grams_are_the_plain_grams_of_each_cells_stretches() {
             }
             if let Some(c) = cell[start] {
                 let sc = &lb.models[c].scales;
-                let cut = |ch: &[f64], s: f64| ch[start..k].iter().map(|v| v / s).collect::<Vec<f64>>();
+                let cut = |ch: &[f64], s: f64| {
+                    let mut v: Vec<f64> = ch[start..k].iter().map(|v| v / s).collect();
+                    if reverse {
+                        v.reverse();
+                    }
+                    v
+                };
                 let z: Vec<Vec<f64>> = y
                     .iter()
                     .zip(&sc.outputs)
@@ -407,7 +423,10 @@ fn cell_grams_are_the_plain_grams_of_each_cells_stretches() {
         assert_eq!((g.rows, g.segments), (w.rows, w.segments), "cell {c}");
         let scale = w.g.iter().fold(1e-300f64, |m, v| m.max(v.abs()));
         for (k, (a, b)) in g.g.iter().zip(&w.g).enumerate() {
-            assert!((a - b).abs() <= 1e-12 * scale, "cell {c} entry {k}: {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-12 * scale,
+                "cell {c} entry {k} (reverse {reverse}): {a} vs {b}"
+            );
         }
     }
 }

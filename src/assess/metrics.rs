@@ -8,6 +8,7 @@
 //! `track` and the rest of the analysis layer (`assess`, `uncertainty`);
 //! never the workflows (`accuracy`, `nightly`, `bank build`/`refit`) or the CLI.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Deserializer, Serialize};
 use thiserror::Error;
 
@@ -174,18 +175,110 @@ fn pearson(pairs: impl Iterator<Item = (f64, f64)> + Clone) -> f64 {
     sae / (saa * see).sqrt()
 }
 
+/// Lags [`pearson_at_lags`] takes in one sweep: four lags' three sums each
+/// stay in registers.
+const LAGS_AT_ONCE: usize = 4;
+
+/// [`pearson`] of the pairs (actual[i], estimate[i + k]) (both finite) for
+/// the `G` lags k = k0 .. k0 + G, in one sweep over the indices all of them
+/// share: each lag's sums run in index order, as `pearson` runs them, so each
+/// gets `pearson`'s bits, while the lags' independent chains of additions
+/// overlap in the processor (one lag alone waits on each addition).
+fn pearson_at_lags<const G: usize>(actual: &[f64], estimate: &[f64], k0: isize) -> [f64; G] {
+    let n = actual.len() as isize;
+    // Lag k pairs indices lo..hi of `actual` (empty when k is beyond n).
+    let range = |k: isize| {
+        let lo = 0.max(-k).min(n);
+        (lo, n.min(n - k).max(lo))
+    };
+    let ranges: [(isize, isize); G] = std::array::from_fn(|g| range(k0 + g as isize));
+    // The indices every lag pairs: lo_all..hi_all (possibly none).
+    let lo_all = ranges.iter().map(|r| r.0).max().unwrap_or(0);
+    let hi_all = ranges.iter().map(|r| r.1).min().unwrap_or(0).max(lo_all);
+    let ok = |a: f64, e: f64| a.is_finite() && e.is_finite();
+    let (data, shared) = ((actual, estimate, k0), (lo_all, hi_all));
+    let (mut count, mut sa, mut se) = ([0.0; G], [0.0; G], [0.0; G]);
+    sweep(data, &ranges, shared, |g, a, e| {
+        if ok(a, e) {
+            count[g] += 1.0;
+            sa[g] += a;
+            se[g] += e;
+        }
+    });
+    let ma: [f64; G] = std::array::from_fn(|g| sa[g] / count[g]);
+    let me: [f64; G] = std::array::from_fn(|g| se[g] / count[g]);
+    let (mut saa, mut see, mut sae) = ([0.0; G], [0.0; G], [0.0; G]);
+    sweep(data, &ranges, shared, |g, a, e| {
+        if ok(a, e) {
+            saa[g] += (a - ma[g]) * (a - ma[g]);
+            see[g] += (e - me[g]) * (e - me[g]);
+            sae[g] += (a - ma[g]) * (e - me[g]);
+        }
+    });
+    std::array::from_fn(|g| {
+        if count[g] < 2.0 {
+            f64::NAN
+        } else {
+            sae[g] / (saa[g] * see[g]).sqrt()
+        }
+    })
+}
+
+/// Calls `each(g, actual[i], estimate[i + k0 + g])` for every index i of
+/// every lag g's range `ranges[g]`, in increasing i for each g: first each
+/// lag's indices below `lo_all`, then `lo_all..hi_all` (which every range
+/// holds) for all lags at each index, then each lag's indices from `hi_all`.
+#[inline(always)]
+fn sweep<const G: usize>(
+    (actual, estimate, k0): (&[f64], &[f64], isize),
+    ranges: &[(isize, isize); G],
+    (lo_all, hi_all): (isize, isize),
+    mut each: impl FnMut(usize, f64, f64),
+) {
+    let alone = |each: &mut dyn FnMut(usize, f64, f64), g: usize, from: isize, to: isize| {
+        for i in from..to {
+            each(g, actual[i as usize], estimate[(i + k0 + g as isize) as usize]);
+        }
+    };
+    for (g, &(lo, hi)) in ranges.iter().enumerate() {
+        alone(&mut each, g, lo, lo_all.min(hi));
+    }
+    if hi_all > lo_all {
+        // Every lag reaches hi_all, so the last one's estimate index
+        // hi_all - 1 + k0 + G - 1 is in range.
+        let a = &actual[lo_all as usize..hi_all as usize];
+        let e = &estimate[(lo_all + k0) as usize..(hi_all + k0) as usize + G - 1];
+        for (j, &x) in a.iter().enumerate() {
+            let ys: &[f64; G] = e[j..j + G].try_into().expect("G values");
+            for (g, &y) in ys.iter().enumerate() {
+                each(g, x, y);
+            }
+        }
+    }
+    for (g, &(_, hi)) in ranges.iter().enumerate() {
+        alone(&mut each, g, hi_all, hi);
+    }
+}
+
 /// Lag in samples (fractional) maximising the correlation of `actual[i]`
 /// with `estimate[i + k]` over |k| <= `max_lag`, refined by a parabola
 /// through the peak and its neighbours; NaN when no lag correlates.
 fn lag_samples(actual: &[f64], estimate: &[f64], max_lag: usize) -> f64 {
-    let n = actual.len() as isize;
     let m = max_lag as isize;
-    let r: Vec<f64> = (-m..=m)
-        .map(|k| {
-            let pairs = (0.max(-k)..n.min(n - k))
-                .map(|i| (actual[i as usize], estimate[(i + k) as usize]))
-                .filter(|(a, e)| a.is_finite() && e.is_finite());
-            pearson(pairs)
+    // The lags are independent: four at a time, and those fours in parallel.
+    let quads = (2 * max_lag + 1).div_ceil(LAGS_AT_ONCE) as isize;
+    let r: Vec<f64> = (0..quads)
+        .into_par_iter()
+        .flat_map_iter(|q| {
+            let k0 = q * LAGS_AT_ONCE as isize - m;
+            let left = (m + 1 - k0).min(LAGS_AT_ONCE as isize) as usize;
+            if left == LAGS_AT_ONCE {
+                pearson_at_lags::<LAGS_AT_ONCE>(actual, estimate, k0).to_vec()
+            } else {
+                (0..left as isize)
+                    .map(|g| pearson_at_lags::<1>(actual, estimate, k0 + g)[0])
+                    .collect()
+            }
         })
         .collect();
     let best = r
@@ -211,6 +304,39 @@ mod tests {
     use super::*;
     use crate::rng::Rng;
     use std::f64::consts::TAU;
+
+    /// Lags taken four at a time give each lag's own `pearson` bits: on
+    /// signals with masked (NaN) stretches, lags reaching past either end,
+    /// signals shorter than the lags, and a lone lag.
+    #[test]
+    fn lags_swept_together_give_each_lags_own_correlation() {
+        let mut rng = Rng::new(5);
+        for n in [0usize, 1, 3, 7, 200, 1001] {
+            let mut a: Vec<f64> = (0..n).map(|_| rng.normal() + 3.0).collect();
+            let mut e: Vec<f64> = a.iter().map(|v| 0.7 * v + rng.normal()).collect();
+            if n > 100 {
+                a[40..55].fill(f64::NAN);
+                e[60..62].fill(f64::NAN);
+                e[n - 1] = f64::INFINITY;
+            }
+            let one = |k: isize| {
+                let ni = n as isize;
+                pearson(
+                    (0.max(-k)..ni.min(ni - k))
+                        .map(|i| (a[i as usize], e[(i + k) as usize]))
+                        .filter(|(x, y)| x.is_finite() && y.is_finite()),
+                )
+            };
+            for k0 in [-(n as isize) - 6, -30, -3, -1, 0, 2, n as isize - 2, n as isize + 1] {
+                let four = pearson_at_lags::<4>(&a, &e, k0);
+                for (g, got) in four.iter().enumerate() {
+                    let k = k0 + g as isize;
+                    assert_eq!(got.to_bits(), one(k).to_bits(), "n {n}, lag {k}: {got} vs {}", one(k));
+                }
+                assert_eq!(pearson_at_lags::<1>(&a, &e, k0)[0].to_bits(), one(k0).to_bits());
+            }
+        }
+    }
 
     #[test]
     fn masked_band_pass_of_zeros_is_what_the_transform_gives() {

@@ -14,9 +14,9 @@ use crate::compute::Backend;
 use crate::data::outputs::FolderKind;
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording};
-use crate::ident::fit::{prepare, solve_designs, MIN_SPEED_MPS};
+use crate::ident::fit::{prepare, solve_designs, GridChannels, MIN_SPEED_MPS};
 use crate::ident::Model;
-use crate::kernel::gram::LagSums;
+use crate::kernel::gram::{LagSums, SumsScratch};
 use crate::kernel::LagGram;
 use crate::uncertainty::bank::Bank;
 use rayon::prelude::*;
@@ -175,6 +175,15 @@ impl Serialize for Verdict {
     }
 }
 
+/// One cell solved and scored: its new model where it replaces the old one,
+/// that model's band accuracy (None when not replaced; Some(None) when its
+/// held-out runs cannot score bands), and the outcome.
+struct SolvedCell {
+    model: Option<Model>,
+    band_accuracy: Option<Option<crate::uncertainty::bank::BandAccuracy>>,
+    outcome: CellOutcome,
+}
+
 /// What happened to one cell, and on what evidence.
 #[derive(Debug, Clone, Serialize)]
 pub struct CellOutcome {
@@ -281,30 +290,38 @@ pub fn run_sums(lb: &LoadedBank, name: &str, r: &Recording) -> Result<Vec<Option
     let (ny, nu) = (m0.outputs.len(), m0.model_inputs());
     let (channels, max_lag) = (ny + nu, m0.structure.max_lag(ny, nu));
     let cells = lb.models.len();
-    let mut p = prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, name)?;
-    if let Some(l) = &m0.lpv {
-        p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
-    }
-    let y = p.y.as_ref().expect("calibration data has truth");
+    let g = match &m0.lpv {
+        // The LPV inputs are made from the inputs on the grid.
+        Some(l) => {
+            let mut p = prepare(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, true, name)?;
+            p.u = l.expand(&p.u, &p.speed, r.meta.mass_kg);
+            GridChannels::on_grid(p)
+        }
+        None => GridChannels::new(r, &m0.inputs, &m0.outputs, m0.grid(), m0.target_band, name)?,
+    };
     // The run's mass is constant, so its mass row is found once;
     // with no blending zone the row gives `Bank::select`'s cell.
     let row = lb.bank.blender(r.meta.mass_kg, 0.0);
-    let cell_at = |k: usize| -> Option<usize> {
-        let v = p.speed[k];
-        if v >= MIN_SPEED_MPS {
-            row.as_ref()?.at(v).map(|b| b[0].0)
-        } else {
-            None
-        }
-    };
+    let cell: Vec<Option<usize>> = g
+        .speed
+        .iter()
+        .map(|&v| {
+            if v >= MIN_SPEED_MPS {
+                row.as_ref()?.at(v).map(|b| b[0].0)
+            } else {
+                None
+            }
+        })
+        .collect();
     let mut sums: Vec<Option<LagSums>> = vec![None; cells];
-    // One stretch at a time, standardised by its cell's scales.
-    let mut z: Vec<Vec<f64>> = vec![Vec::new(); channels];
+    let mut scratch: Option<SumsScratch> = None;
+    // One stretch at a time, standardised by its cell's scales and read
+    // straight from the channels into the sums' transforms.
     let mut k = 0;
-    while k < p.t.len() {
-        let (start, here) = (k, cell_at(k));
+    while k < g.len() {
+        let (start, here) = (k, cell[k]);
         k += 1;
-        while k < p.t.len() && cell_at(k) == here {
+        while k < g.len() && cell[k] == here {
             k += 1;
         }
         let Some(c) = here else {
@@ -315,22 +332,21 @@ pub fn run_sums(lb: &LoadedBank, name: &str, r: &Recording) -> Result<Vec<Option
             continue;
         }
         let sc = &lb.models[c].scales;
-        let sources = y
-            .iter()
-            .map(Vec::as_slice)
-            .zip(&sc.outputs)
-            .chain(p.u.iter().zip(&sc.inputs));
-        for (out, (ch, s)) in z.iter_mut().zip(sources) {
-            out.clear();
-            out.extend(ch[start..k].iter().map(|v| v / s));
-            if m0.reverse {
-                out.reverse();
-            }
-        }
-        let zr: Vec<&[f64]> = z.iter().map(Vec::as_slice).collect();
-        sums[c]
-            .get_or_insert_with(|| LagSums::new(channels, max_lag))
-            .add_segment(&zr);
+        let scales: Vec<f64> = sc.outputs.iter().chain(&sc.inputs).copied().collect();
+        let sums = sums[c].get_or_insert_with(|| LagSums::new(channels, max_lag));
+        let scratch = scratch.get_or_insert_with(|| SumsScratch::new(sums));
+        let (end, reverse) = (k, m0.reverse);
+        // Sample t of the stretch is grid point start + t, or end - 1 - t
+        // on time-reversed data.
+        sums.add_filled(end - start, scratch, |ch, t0, out| {
+            let m = out.len();
+            let points = if reverse {
+                end - t0 - m..end - t0
+            } else {
+                start + t0..start + t0 + m
+            };
+            g.fill(ch, points, reverse, scales[ch], out);
+        });
     }
     Ok(sums)
 }
@@ -525,86 +541,99 @@ pub fn refit_on(
         .unwrap_or(1);
     // Too little excitation: fewer than ten rows per parameter.
     let needed = 10 * params;
-    let mut new_models = Vec::new();
-    let mut band_accuracies: Vec<(usize, Option<crate::uncertainty::bank::BandAccuracy>)> = Vec::new();
-    let mut cells = Vec::new();
-    for (c, (sums, old)) in sums.iter().zip(&lb.models).enumerate() {
-        let name = lb.bank.cells[c].model.clone();
-        if sums.rows() < needed {
-            new_models.push(None);
-            cells.push(CellOutcome::new(
-                name,
-                sums.rows(),
-                0,
-                Verdict::NotEnoughData { needed },
-                None,
-            ));
-            continue;
-        }
-        // Formed only for the cells that are solved, one at a time.
-        let g = sums.gram();
-        let core = solve_designs(
-            &g,
-            &old.structure,
-            ny,
-            nu,
-            old.training.ridge,
-            &old.scales.outputs,
-            &old.scales.inputs,
-        )?;
-        let mut m = old.clone();
-        m.set_poly(&core.poly);
-        m.spectral_radius = core.poly.spectral_radius();
-        m.training.samples = core.rows;
-        m.training.segments = core.segments;
-        m.training.loss = core.loss.clone();
-        m.training.condition_number = core.condition.clone();
-        m.training.method = core.method.clone();
-        m.training.data = train.clone();
-        let cell = &lb.bank.cells[c];
-        let mine: Vec<(String, Recording)> = hold
-            .iter()
-            .filter(|(_, r)| {
-                let v = r.speed.iter().sum::<f64>() / r.speed.len().max(1) as f64;
-                lb.bank.select(r.meta.mass_kg, v) == Some(c) && cell.mass_kg[0] <= r.meta.mass_kg
-            })
-            .cloned()
-            .collect();
-        let score = |model: &Model| -> Result<f64, String> {
-            let (rep, _) =
-                validate(model, "", &mine, &ValidateConfig::default(), backend).map_err(|e| e.to_string())?;
-            let d1 = rep.channels.values().map(|c| c.d1.rms_mm).sum::<f64>() / rep.channels.len() as f64;
-            if d1.is_finite() {
-                Ok(d1)
-            } else {
-                Err("the D1 RMS error is not finite".into())
+    // Cells are solved and scored apart, in parallel; each cell's outcome
+    // depends only on its own sums and held-out runs.
+    let solved: Vec<Result<SolvedCell, RefitError>> = sums
+        .par_iter()
+        .zip(&lb.models)
+        .enumerate()
+        .map(|(c, (sums, old))| {
+            let name = lb.bank.cells[c].model.clone();
+            if sums.rows() < needed {
+                return Ok(SolvedCell {
+                    model: None,
+                    band_accuracy: None,
+                    outcome: CellOutcome::new(name, sums.rows(), 0, Verdict::NotEnoughData { needed }, None),
+                });
             }
-        };
-        let (verdict, scores) = if mine.is_empty() {
-            let v = if opts.accept_unvalidated {
-                Verdict::AcceptedUnvalidated
-            } else {
-                Verdict::NoHeldOut
+            // Formed only for the cells that are solved.
+            let g = sums.gram();
+            let core = solve_designs(
+                &g,
+                &old.structure,
+                ny,
+                nu,
+                old.training.ridge,
+                &old.scales.outputs,
+                &old.scales.inputs,
+            )?;
+            let mut m = old.clone();
+            m.set_poly(&core.poly);
+            m.spectral_radius = core.poly.spectral_radius();
+            m.training.samples = core.rows;
+            m.training.segments = core.segments;
+            m.training.loss = core.loss.clone();
+            m.training.condition_number = core.condition.clone();
+            m.training.method = core.method.clone();
+            m.training.data = train.clone();
+            let cell = &lb.bank.cells[c];
+            let mine: Vec<(String, Recording)> = hold
+                .iter()
+                .filter(|(_, r)| {
+                    let v = r.speed.iter().sum::<f64>() / r.speed.len().max(1) as f64;
+                    lb.bank.select(r.meta.mass_kg, v) == Some(c) && cell.mass_kg[0] <= r.meta.mass_kg
+                })
+                .cloned()
+                .collect();
+            let score = |model: &Model| -> Result<f64, String> {
+                let (rep, _) =
+                    validate(model, "", &mine, &ValidateConfig::default(), backend).map_err(|e| e.to_string())?;
+                let d1 = rep.channels.values().map(|c| c.d1.rms_mm).sum::<f64>() / rep.channels.len() as f64;
+                if d1.is_finite() {
+                    Ok(d1)
+                } else {
+                    Err("the D1 RMS error is not finite".into())
+                }
             };
-            (v, None)
-        } else {
-            match (score(old), score(&m)) {
-                (Ok(o), Ok(n)) if n < (1.0 - SCORE_MARGIN) * o => (Verdict::Improved, Some((o, n))),
-                (Ok(o), Ok(n)) if n > (1.0 + SCORE_MARGIN) * o => (Verdict::Worse, Some((o, n))),
-                (Ok(o), Ok(n)) => (Verdict::Comparable, Some((o, n))),
-                (Err(why), _) => (Verdict::NotScored(format!("old model: {why}")), None),
-                (_, Err(why)) => (Verdict::NotScored(format!("refitted model: {why}")), None),
-            }
-        };
-        // A replaced model's band accuracy is measured again on its held-out
-        // runs (the old one described the old model); without them, or
-        // where they are too short to score bands, the cell has none.
-        if verdict.replaces() {
-            let acc = super::build::band_accuracy(&m, &mine, None, backend).ok();
+            let (verdict, scores) = if mine.is_empty() {
+                let v = if opts.accept_unvalidated {
+                    Verdict::AcceptedUnvalidated
+                } else {
+                    Verdict::NoHeldOut
+                };
+                (v, None)
+            } else {
+                match (score(old), score(&m)) {
+                    (Ok(o), Ok(n)) if n < (1.0 - SCORE_MARGIN) * o => (Verdict::Improved, Some((o, n))),
+                    (Ok(o), Ok(n)) if n > (1.0 + SCORE_MARGIN) * o => (Verdict::Worse, Some((o, n))),
+                    (Ok(o), Ok(n)) => (Verdict::Comparable, Some((o, n))),
+                    (Err(why), _) => (Verdict::NotScored(format!("old model: {why}")), None),
+                    (_, Err(why)) => (Verdict::NotScored(format!("refitted model: {why}")), None),
+                }
+            };
+            // A replaced model's band accuracy is measured again on its
+            // held-out runs (the old one described the old model); without
+            // them, or where they are too short to score bands, the cell
+            // has none.
+            let band_accuracy = verdict
+                .replaces()
+                .then(|| super::build::band_accuracy(&m, &mine, None, backend).ok());
+            Ok(SolvedCell {
+                model: verdict.replaces().then_some(m),
+                band_accuracy,
+                outcome: CellOutcome::new(name, g.rows, mine.len(), verdict, scores),
+            })
+        })
+        .collect();
+    let (mut new_models, mut band_accuracies, mut cells) = (Vec::new(), Vec::new(), Vec::new());
+    // The first cell's error in bank order, whatever order the threads met them in.
+    for (c, s) in solved.into_iter().enumerate() {
+        let s = s?;
+        new_models.push(s.model);
+        if let Some(acc) = s.band_accuracy {
             band_accuracies.push((c, acc));
         }
-        new_models.push(verdict.replaces().then_some(m));
-        cells.push(CellOutcome::new(name, g.rows, mine.len(), verdict, scores));
+        cells.push(s.outcome);
     }
     let report = RefitReport {
         used: train,

@@ -23,8 +23,8 @@ use rayon::prelude::*;
 pub use super::config::FitConfig;
 pub use super::grid::Grid;
 pub use super::prepare::{
-    band_in_distance, prepare, prepare_training, prepare_training_within, segments_of, window_text, Prepared, Segment,
-    MIN_SPEED_MPS,
+    band_in_distance, prepare, prepare_training, prepare_training_within, segments_of, window_text, GridChannels,
+    Prepared, Segment, MIN_SPEED_MPS,
 };
 
 /// The result of a least-squares fit on segments.

@@ -66,6 +66,27 @@ pub fn prepare(
     with_truth: bool,
     name: &str,
 ) -> Result<Prepared, IdentError> {
+    let (u, y) = model_signals(rec, inputs, outputs, band, with_truth, name)?;
+    match grid {
+        Grid::Time(rate_hz) => on_time_grid(rec, u, y, rate_hz),
+        Grid::Distance(step_m) => on_distance_grid(rec, u, y, step_m, name),
+    }
+}
+
+/// Inputs, and outputs when there is truth, channel by channel.
+type ModelSignals = (Vec<Vec<f64>>, Option<Vec<Vec<f64>>>);
+
+/// The model's inputs and (when `with_truth`) outputs on the recording's own
+/// samples: outputs from the truth, band-passed in the distance domain when
+/// a target band is set.
+fn model_signals(
+    rec: &Recording,
+    inputs: &[InputExpr],
+    outputs: &[Output],
+    band: TargetBand,
+    with_truth: bool,
+    name: &str,
+) -> Result<ModelSignals, IdentError> {
     let ch_err = |source: ChannelError| IdentError::Channel {
         file: name.to_string(),
         source,
@@ -92,9 +113,88 @@ pub fn prepare(
     } else {
         None
     };
-    match grid {
-        Grid::Time(rate_hz) => on_time_grid(rec, u, y, rate_hz),
-        Grid::Distance(step_m) => on_distance_grid(rec, u, y, step_m, name),
+    Ok((u, y))
+}
+
+/// A calibration recording's model channels as the refit reads them,
+/// outputs then inputs, and its speed on the model's grid. On a distance
+/// grid the channels stay on the recording's samples and are interpolated
+/// as they are read ([`GridChannels::fill`]): the refit puts only the
+/// stretches it uses on the grid, once, straight into its transforms.
+pub struct GridChannels {
+    pub speed: Vec<f64>,
+    channels: Vec<Vec<f64>>,
+    /// From the recording's samples to the grid; None when the channels
+    /// are on the grid already.
+    steps: Option<Interpolation>,
+}
+
+impl GridChannels {
+    /// The channels of [`prepare`] (with truth) on a distance grid, or
+    /// `prepare`'s own on a time grid.
+    pub fn new(
+        rec: &Recording,
+        inputs: &[InputExpr],
+        outputs: &[Output],
+        grid: Grid,
+        band: TargetBand,
+        name: &str,
+    ) -> Result<GridChannels, IdentError> {
+        let Grid::Distance(step_m) = grid else {
+            return Ok(GridChannels::on_grid(prepare(
+                rec, inputs, outputs, grid, band, true, name,
+            )?));
+        };
+        let (u, y) = model_signals(rec, inputs, outputs, band, true, name)?;
+        let steps = distance_steps(rec, step_m, name)?;
+        Ok(GridChannels {
+            speed: steps.apply(&rec.speed),
+            channels: y.into_iter().flatten().chain(u).collect(),
+            steps: Some(steps),
+        })
+    }
+
+    /// The outputs (the truth) and inputs of a recording already prepared.
+    pub fn on_grid(p: Prepared) -> GridChannels {
+        let mut channels = p.y.unwrap_or_default();
+        channels.extend(p.u.iter().map(<[f64]>::to_vec));
+        GridChannels {
+            speed: p.speed,
+            channels,
+            steps: None,
+        }
+    }
+
+    /// Points on the grid.
+    pub fn len(&self) -> usize {
+        self.speed.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.speed.is_empty()
+    }
+
+    /// Writes channel `ch` at the grid points `points` into `out` (as many),
+    /// each divided by `scale`; last point first when `reverse`.
+    pub fn fill(&self, ch: usize, points: std::ops::Range<usize>, reverse: bool, scale: f64, out: &mut [f64]) {
+        debug_assert_eq!(points.len(), out.len());
+        let ys = &self.channels[ch];
+        match &self.steps {
+            Some(steps) => put(steps.values(ys, points), reverse, scale, out),
+            None => put(ys[points].iter().copied(), reverse, scale, out),
+        }
+    }
+}
+
+fn put(values: impl DoubleEndedIterator<Item = f64>, reverse: bool, scale: f64, out: &mut [f64]) {
+    if reverse {
+        for (o, v) in out.iter_mut().zip(values.rev()) {
+            *o = v / scale;
+        }
+    } else {
+        for (o, v) in out.iter_mut().zip(values) {
+            *o = v / scale;
+        }
     }
 }
 
@@ -161,23 +261,7 @@ fn on_distance_grid(
     step_m: f64,
     name: &str,
 ) -> Result<Prepared, IdentError> {
-    if !(step_m.is_finite() && step_m > 0.0) {
-        return Err(IdentError::Invalid(format!("grid step {step_m} m must be positive")));
-    }
-    if rec.speed.iter().any(|v| v.is_nan() || *v < 0.0) {
-        return Err(IdentError::Invalid(format!(
-            "{name}: speed is negative or missing somewhere, so the run cannot go on a distance grid"
-        )));
-    }
-    let mut run = vec![0.0; rec.len()];
-    for k in 1..rec.len() {
-        run[k] = run[k - 1] + 0.5 * (rec.speed[k] + rec.speed[k - 1]) * (rec.t[k] - rec.t[k - 1]);
-    }
-    let end = run.last().copied().unwrap_or(0.0);
-    let n = (end / step_m + 1e-9).floor() as usize + 1;
-    // The last point may overshoot the end by rounding: it is the end.
-    let grid: Vec<f64> = (0..n).map(|k| (k as f64 * step_m).min(end)).collect();
-    let steps = Interpolation::new(&run, grid);
+    let steps = distance_steps(rec, step_m, name)?;
     // Every channel through the same steps together (one read of them).
     let (nu, ny) = (u.len(), y.as_ref().map_or(0, Vec::len));
     let mut channels: Vec<&[f64]> = vec![&rec.t, &rec.x, &rec.speed];
@@ -198,6 +282,28 @@ fn on_distance_grid(
         u,
         y,
     })
+}
+
+/// The steps from a recording's samples to distances `k step_m` run since
+/// the start (see [`on_distance_grid`]).
+fn distance_steps(rec: &Recording, step_m: f64, name: &str) -> Result<Interpolation, IdentError> {
+    if !(step_m.is_finite() && step_m > 0.0) {
+        return Err(IdentError::Invalid(format!("grid step {step_m} m must be positive")));
+    }
+    if rec.speed.iter().any(|v| v.is_nan() || *v < 0.0) {
+        return Err(IdentError::Invalid(format!(
+            "{name}: speed is negative or missing somewhere, so the run cannot go on a distance grid"
+        )));
+    }
+    let mut run = vec![0.0; rec.len()];
+    for k in 1..rec.len() {
+        run[k] = run[k - 1] + 0.5 * (rec.speed[k] + rec.speed[k - 1]) * (rec.t[k] - rec.t[k - 1]);
+    }
+    let end = run.last().copied().unwrap_or(0.0);
+    let n = (end / step_m + 1e-9).floor() as usize + 1;
+    // The last point may overshoot the end by rounding: it is the end.
+    let grid: Vec<f64> = (0..n).map(|k| (k as f64 * step_m).min(end)).collect();
+    Ok(Interpolation::new(&run, grid))
 }
 
 /// Band-passes a signal sampled at chainages `x` (non-decreasing, with

@@ -185,6 +185,32 @@ pub struct LagSums {
     segments: usize,
 }
 
+/// The buffers one thread's [`LagSums::add_filled`] works in, made once for
+/// many segments of sums of one shape: two transform inputs, a block's
+/// spectra and their planes, and the transform's own scratch.
+pub struct SumsScratch {
+    window: Vec<f64>,
+    block: Vec<f64>,
+    spectra: Vec<Complex64>,
+    planes: Vec<f64>,
+    fft: Vec<Complex64>,
+}
+
+impl SumsScratch {
+    /// Buffers for sums of the shape of `sums`.
+    pub fn new(sums: &LagSums) -> Self {
+        let (c, n_fft) = (sums.channels, sums.n_fft);
+        let zero = Complex64::new(0.0, 0.0);
+        SumsScratch {
+            window: vec![0.0; n_fft],
+            block: vec![0.0; n_fft],
+            spectra: vec![zero; 2 * c * (n_fft / 2 + 1)],
+            planes: vec![0.0; 4 * c * plane_width(n_fft)],
+            fft: vec![zero; plans(n_fft).0.get_scratch_len()],
+        }
+    }
+}
+
 /// What [`LagSums::to_bytes`] starts with.
 const SUMS_TAG: &[u8] = b"fleetgeom.lagsums/1\n";
 
@@ -228,41 +254,60 @@ impl LagSums {
     /// Adds one segment given channel-major (`z[channel][t]`, equal lengths);
     /// one no longer than `max_lag` has no scored row and adds nothing.
     pub fn add_segment(&mut self, z: &[&[f64]]) {
-        let (c, l, n_fft) = (self.channels, self.max_lag, self.n_fft);
-        assert_eq!(z.len(), c);
+        assert_eq!(z.len(), self.channels);
         let n = z.first().map_or(0, |ch| ch.len());
+        assert!(z.iter().all(|ch| ch.len() == n), "channels of one length");
+        let mut scratch = SumsScratch::new(self);
+        self.add_filled(n, &mut scratch, |ch, t0, out| {
+            out.copy_from_slice(&z[ch][t0..t0 + out.len()])
+        });
+    }
+
+    /// Adds one segment of `n` samples that `fill(channel, t0, out)` writes
+    /// into `out`, z_channel(t0 + k) at `out[k]`, a stretch at a time, so
+    /// the segment need not exist in memory: the refit fills the transforms'
+    /// inputs straight from a recording's channels, scaled and on its grid.
+    /// Gives the bits
+    /// [`LagSums::add_segment`] gives for the same values. A sample may be
+    /// asked for more than once: the samples a block's lags reach are asked
+    /// again with the next block, and the edges are asked at the end.
+    pub fn add_filled(&mut self, n: usize, scratch: &mut SumsScratch, mut fill: impl FnMut(usize, usize, &mut [f64])) {
+        let (c, l, n_fft) = (self.channels, self.max_lag, self.n_fft);
         if n <= l {
             return;
         }
         let (bins, width) = (n_fft / 2 + 1, plane_width(n_fft));
+        assert_eq!(scratch.window.len(), n_fft, "scratch made for these sums");
+        let SumsScratch {
+            window,
+            block: x,
+            spectra,
+            planes,
+            fft,
+        } = scratch;
         let (forward, _) = plans(n_fft);
-        let zero = Complex64::new(0.0, 0.0);
-        // Buffers for the whole segment: the transform overwrites its input.
-        let mut x = vec![0.0; n_fft];
-        let mut spectra = vec![zero; 2 * c * bins];
-        let mut planes = vec![0.0; 4 * c * width];
-        let mut scratch = vec![zero; forward.get_scratch_len()];
         let isa = Isa::best();
         let block = n_fft - l;
         for t0 in (l..n).step_by(block) {
             let len = (t0 + block).min(n) - t0;
             let (blocks, windows) = spectra.split_at_mut(c * bins);
-            for (ch, (a, w)) in z
-                .iter()
-                .zip(blocks.chunks_exact_mut(bins).zip(windows.chunks_exact_mut(bins)))
+            for (ch, (a, w)) in blocks
+                .chunks_exact_mut(bins)
+                .zip(windows.chunks_exact_mut(bins))
+                .enumerate()
             {
                 // The block, zero-padded, and the samples its lags reach:
                 // lag d of block sample k is window sample k + l - d, which
                 // stays below len + l <= n_fft, so nothing wraps around.
-                x[..len].copy_from_slice(&ch[t0..t0 + len]);
+                fill(ch, t0 - l, &mut window[..len + l]);
+                window[len + l..].fill(0.0);
+                x[..len].copy_from_slice(&window[l..l + len]);
                 x[len..].fill(0.0);
                 forward
-                    .process_with_scratch(&mut x, a, &mut scratch)
+                    .process_with_scratch(x, a, fft)
                     .expect("buffer sizes from the plan");
-                x[..len + l].copy_from_slice(&ch[t0 - l..t0 + len]);
-                x[len + l..].fill(0.0);
                 forward
-                    .process_with_scratch(&mut x, w, &mut scratch)
+                    .process_with_scratch(window, w, fft)
                     .expect("buffer sizes from the plan");
             }
             for (spectrum, plane) in spectra.chunks_exact(bins).zip(planes.chunks_exact_mut(2 * width)) {
@@ -272,15 +317,27 @@ impl LagSums {
                 }
             }
             isa.run(CrossAdd {
-                planes: &planes,
+                planes,
                 channels: c,
                 width,
                 cross: &mut self.cross,
             });
         }
-        for lag in 1..=l {
-            self.heads.extend(z.iter().map(|ch| ch[l - lag]));
-            self.tails.extend(z.iter().map(|ch| ch[n - lag]));
+        // The edges: element (lag - 1) c + ch of a segment's heads is
+        // z_ch(l - lag), of its tails z_ch(n - lag).
+        let (head_at, tail_at) = (self.heads.len(), self.tails.len());
+        self.heads.resize(head_at + l * c, 0.0);
+        self.tails.resize(tail_at + l * c, 0.0);
+        let edge = &mut window[..l];
+        for ch in 0..c {
+            fill(ch, 0, edge);
+            for (lag, v) in (1..=l).zip(edge.iter().rev()) {
+                self.heads[head_at + (lag - 1) * c + ch] = *v;
+            }
+            fill(ch, n - l, edge);
+            for (lag, v) in (1..=l).zip(edge.iter().rev()) {
+                self.tails[tail_at + (lag - 1) * c + ch] = *v;
+            }
         }
         self.rows += n - l;
         self.segments += 1;
