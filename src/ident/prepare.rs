@@ -188,14 +188,13 @@ impl GridChannels {
 
 fn put(values: impl DoubleEndedIterator<Item = f64>, reverse: bool, scale: f64, out: &mut [f64]) {
     if reverse {
-        for (o, v) in out.iter_mut().zip(values.rev()) {
-            *o = v / scale;
-        }
+        out.iter_mut().zip(values.rev()).for_each(|(o, v)| *o = v);
     } else {
-        for (o, v) in out.iter_mut().zip(values) {
-            *o = v / scale;
-        }
+        out.iter_mut().zip(values).for_each(|(o, v)| *o = v);
     }
+    // Apart from the interpolation, so that the divisions go four at a time
+    // (each is still the correctly rounded quotient).
+    out.iter_mut().for_each(|o| *o /= scale);
 }
 
 /// Packs channels made on the grid into the inputs' signal matrix. They all
