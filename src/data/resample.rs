@@ -175,16 +175,6 @@ impl Interpolation {
         self.steps[range].iter().map(|s| s.value(ys))
     }
 
-    /// How many points there are.
-    pub fn len(&self) -> usize {
-        self.steps.len()
-    }
-
-    /// Whether there are no points.
-    pub fn is_empty(&self) -> bool {
-        self.steps.is_empty()
-    }
-
     /// [`Interpolation::apply`] on each channel of `ys` (all sampled at the
     /// same knots), a stretch of points at a time: the stretch's steps are
     /// read from memory once and stay in cache for every channel. Each

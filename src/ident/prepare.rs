@@ -170,6 +170,7 @@ impl GridChannels {
         self.speed.len()
     }
 
+    /// Whether the grid has no point.
     pub fn is_empty(&self) -> bool {
         self.speed.is_empty()
     }
