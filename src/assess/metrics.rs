@@ -235,6 +235,9 @@ fn sweep<const G: usize>(
     (lo_all, hi_all): (isize, isize),
     mut each: impl FnMut(usize, f64, f64),
 ) {
+    // A lag's own indices (fewer than G at each end, unless the signal is
+    // shorter than the lags) go through a `dyn` call: inlined beside the
+    // shared loop, they made the whole refit about 15 % slower.
     let alone = |each: &mut dyn FnMut(usize, f64, f64), g: usize, from: isize, to: isize| {
         for i in from..to {
             each(g, actual[i as usize], estimate[(i + k0 + g as isize) as usize]);

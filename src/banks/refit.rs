@@ -175,12 +175,11 @@ impl Serialize for Verdict {
     }
 }
 
-/// One cell solved and scored: its new model where it replaces the old one,
-/// that model's band accuracy (None when not replaced; Some(None) when its
-/// held-out runs cannot score bands), and the outcome.
+/// One cell solved and scored: where the refit replaces the old model, the
+/// new one and its band accuracy (None when its held-out runs cannot score
+/// bands); and the outcome.
 struct SolvedCell {
-    model: Option<Model>,
-    band_accuracy: Option<Option<crate::uncertainty::bank::BandAccuracy>>,
+    replacement: Option<(Model, Option<crate::uncertainty::bank::BandAccuracy>)>,
     outcome: CellOutcome,
 }
 
@@ -541,18 +540,30 @@ pub fn refit_on(
         .unwrap_or(1);
     // Too little excitation: fewer than ten rows per parameter.
     let needed = 10 * params;
+    // Each held-out run scores the cell of its mass and mean speed, if the
+    // cell's masses start at or below the run's: moved there once.
+    let held_out: Vec<String> = hold.iter().map(|(n, _)| n.clone()).collect();
+    let mut held_by_cell: Vec<Vec<(String, Recording)>> = lb.models.iter().map(|_| Vec::new()).collect();
+    for (name, r) in hold {
+        let v = r.speed.iter().sum::<f64>() / r.speed.len().max(1) as f64;
+        if let Some(c) = lb.bank.select(r.meta.mass_kg, v) {
+            if lb.bank.cells[c].mass_kg[0] <= r.meta.mass_kg {
+                held_by_cell[c].push((name, r));
+            }
+        }
+    }
     // Cells are solved and scored apart, in parallel; each cell's outcome
     // depends only on its own sums and held-out runs.
     let solved: Vec<Result<SolvedCell, RefitError>> = sums
         .par_iter()
         .zip(&lb.models)
+        .zip(&held_by_cell)
         .enumerate()
-        .map(|(c, (sums, old))| {
+        .map(|(c, ((sums, old), mine))| {
             let name = lb.bank.cells[c].model.clone();
             if sums.rows() < needed {
                 return Ok(SolvedCell {
-                    model: None,
-                    band_accuracy: None,
+                    replacement: None,
                     outcome: CellOutcome::new(name, sums.rows(), 0, Verdict::NotEnoughData { needed }, None),
                 });
             }
@@ -576,18 +587,9 @@ pub fn refit_on(
             m.training.condition_number = core.condition.clone();
             m.training.method = core.method.clone();
             m.training.data = train.clone();
-            let cell = &lb.bank.cells[c];
-            let mine: Vec<(String, Recording)> = hold
-                .iter()
-                .filter(|(_, r)| {
-                    let v = r.speed.iter().sum::<f64>() / r.speed.len().max(1) as f64;
-                    lb.bank.select(r.meta.mass_kg, v) == Some(c) && cell.mass_kg[0] <= r.meta.mass_kg
-                })
-                .cloned()
-                .collect();
             let score = |model: &Model| -> Result<f64, String> {
                 let (rep, _) =
-                    validate(model, "", &mine, &ValidateConfig::default(), backend).map_err(|e| e.to_string())?;
+                    validate(model, "", mine, &ValidateConfig::default(), backend).map_err(|e| e.to_string())?;
                 let d1 = rep.channels.values().map(|c| c.d1.rms_mm).sum::<f64>() / rep.channels.len() as f64;
                 if d1.is_finite() {
                     Ok(d1)
@@ -615,12 +617,12 @@ pub fn refit_on(
             // held-out runs (the old one described the old model); without
             // them, or where they are too short to score bands, the cell
             // has none.
-            let band_accuracy = verdict
-                .replaces()
-                .then(|| super::build::band_accuracy(&m, &mine, None, backend).ok());
+            let replacement = verdict.replaces().then(|| {
+                let acc = super::build::band_accuracy(&m, mine, None, backend).ok();
+                (m, acc)
+            });
             Ok(SolvedCell {
-                model: verdict.replaces().then_some(m),
-                band_accuracy,
+                replacement,
                 outcome: CellOutcome::new(name, g.rows, mine.len(), verdict, scores),
             })
         })
@@ -629,15 +631,16 @@ pub fn refit_on(
     // The first cell's error in bank order, whatever order the threads met them in.
     for (c, s) in solved.into_iter().enumerate() {
         let s = s?;
-        new_models.push(s.model);
-        if let Some(acc) = s.band_accuracy {
+        let (model, acc) = s.replacement.unzip();
+        new_models.push(model);
+        if let Some(acc) = acc {
             band_accuracies.push((c, acc));
         }
         cells.push(s.outcome);
     }
     let report = RefitReport {
         used: train,
-        held_out: hold.iter().map(|(n, _)| n.clone()).collect(),
+        held_out,
         skipped,
         cells,
     };

@@ -162,7 +162,7 @@ impl Interpolation {
 
     /// The channel `ys` (one value per knot) at the points.
     pub fn apply(&self, ys: &[f64]) -> Vec<f64> {
-        self.steps.iter().map(|s| s.value(ys)).collect()
+        self.values(ys, 0..self.steps.len()).collect()
     }
 
     /// The points `range` of the channel `ys`, in order: the values
