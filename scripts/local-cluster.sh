@@ -34,13 +34,21 @@ for _ in $(seq 100); do
     (exec 3<>"/dev/tcp/127.0.0.1/$sched") 2>/dev/null && break
     sleep 0.1
 done
+url=df://127.0.0.1:$sched
+
+# no executor yet: a client gives up after its --executor-wait, one line, exit 1
+rc=0
+timeout 60 "$bin" sql --fleet "$fleet" --cluster "$url" --executor-wait 1 "SELECT 1" 2>"$work/wait.err" || rc=$?
+[ "$rc" = 1 ] && grep -q "no executor registered within 1 s" "$work/wait.err" ||
+    fail "a client with no executor did not give up (exit $rc): $(cat "$work/wait.err")"
+echo "no executor: exit 1, $(cat "$work/wait.err")"
+
 for n in 1 2; do
     "$bin" cluster executor --scheduler "127.0.0.1:$sched" --bind "127.0.0.1:$(free_port)" --concurrency 1 \
         2>"$work/executor$n.log" &
     pids+=($!)
 done
 sleep 2
-url=df://127.0.0.1:$sched
 
 # Every file of two output folders, summary.json without its timings.
 same_files() {
@@ -92,4 +100,14 @@ timeout 120 "$bin" sql --fleet "$fleet" "$query" >"$work/sql-local.txt"
 timeout 120 "$bin" sql --fleet "$fleet" --cluster "$url" "$query" >"$work/sql-cluster.txt"
 diff "$work/sql-local.txt" "$work/sql-cluster.txt" || fail "the cluster's query result differs from the local one"
 echo "sql: the same table"
+# the executors stop within 2 s of SIGTERM
+t0=$EPOCHREALTIME
+kill -TERM "${pids[1]}" "${pids[2]}"
+for p in "${pids[1]}" "${pids[2]}"; do
+    while kill -0 "$p" 2>/dev/null; do
+        python3 -c "import sys; sys.exit($EPOCHREALTIME - $t0 > 5)" || fail "an executor still runs 5 s after SIGTERM"
+        sleep 0.05
+    done
+done
+python3 -c "print(f'executors stopped {$EPOCHREALTIME - $t0:.2f} s after SIGTERM')"
 echo "local-cluster: the cluster (1 scheduler, 2 executors) gave the local results"

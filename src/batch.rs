@@ -2,6 +2,7 @@
 //! bad file is named with its reason and the rest go on. Long work reports
 //! how far it has got through [`Progress`]; the binary draws it.
 
+use crate::data::walk::walk_folder;
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
@@ -87,33 +88,46 @@ where
     (ok, failed)
 }
 
+/// The files a command's path arguments name, and what it passed over.
+#[derive(Debug, Default)]
+pub struct Expanded {
+    /// Each file once, in argument order (a folder's files sorted).
+    pub files: Vec<PathBuf>,
+    /// Links inside a folder that were not followed, duplicates of a file
+    /// already named, unreadable folders: each once, with its reason.
+    pub skipped: Vec<Failure>,
+}
+
 /// Expands arguments that name folders into the `.parquet` files beneath them
-/// (sorted, hidden files skipped); plain files pass through.
-pub fn expand_paths(args: &[PathBuf]) -> Vec<PathBuf> {
-    let mut out = Vec::new();
+/// (sorted, hidden files skipped, symbolic links listed and not followed:
+/// `data::walk`); plain files pass through. A file reached twice (named
+/// twice, or named and inside a named folder) is kept once, at its first
+/// place, compared as a canonical path.
+pub fn expand_paths(args: &[PathBuf]) -> Expanded {
+    let mut out = Expanded::default();
+    let mut seen = std::collections::HashSet::new();
+    let mut take = |p: PathBuf, out: &mut Expanded| {
+        let key = p.canonicalize().unwrap_or_else(|_| p.clone());
+        if seen.insert(key) {
+            out.files.push(p);
+        } else {
+            out.skipped.push(Failure {
+                reason: "named twice (the same file as an earlier argument or a file in a named folder); read once"
+                    .into(),
+                path: p,
+            });
+        }
+    };
     for a in args {
         if a.is_dir() {
-            let mut stack = vec![a.clone()];
-            let mut found = Vec::new();
-            while let Some(d) = stack.pop() {
-                if let Ok(rd) = std::fs::read_dir(&d) {
-                    for e in rd.flatten() {
-                        let p = e.path();
-                        if p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')) {
-                            continue;
-                        }
-                        if p.is_dir() {
-                            stack.push(p);
-                        } else if p.extension().is_some_and(|x| x == "parquet") {
-                            found.push(p);
-                        }
-                    }
-                }
+            let walk = walk_folder(a, |_, _| true, |p| p.extension().is_some_and(|x| x == "parquet"));
+            out.skipped
+                .extend(walk.skipped.into_iter().map(|(path, reason)| Failure { path, reason }));
+            for p in walk.files {
+                take(p, &mut out);
             }
-            found.sort();
-            out.extend(found);
         } else {
-            out.push(a.clone());
+            take(a.clone(), &mut out);
         }
     }
     out

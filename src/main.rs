@@ -23,8 +23,10 @@ struct Cli {
     /// Hide progress bars (they are also hidden when stderr is not a terminal).
     #[arg(long, global = true)]
     quiet: bool,
-    /// Memory limit for a job, bytes (default: half the physical memory); a
-    /// job whose estimated need exceeds it is refused before it starts.
+    /// Memory limit for a job, bytes (default: half the physical memory). estimate, validate, fit, nightly
+    /// and bank refit estimate their peak from the files' Parquet footers before reading any and are refused
+    /// (exit 1, naming the file and the estimate) above it (estimate reads in batches within it); fit also
+    /// checks its Gram on the data, sql keeps DataFusion's memory pool within it.
     #[arg(long, global = true, value_name = "BYTES")]
     max_memory: Option<u64>,
     /// More log output (-v info, -vv debug); FLEETGEOM_LOG overrides.

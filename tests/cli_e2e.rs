@@ -314,7 +314,7 @@ fn exit_codes_name_the_fault() {
             .args(["estimate", "--model"])
             .arg(m)
             .args(["--data", "x.parquet", "--out"])
-            .arg(dir.path())
+            .arg(dir.path().join("est"))
             .output()
             .unwrap()
     };
@@ -431,6 +431,6 @@ fn both_bogies_layout_fits_on_a_distance_grid() {
         ])
         .output()
         .unwrap();
-    assert_eq!(bad.status.code(), Some(1));
+    assert_eq!(bad.status.code(), Some(2), "an unknown layout is bad usage");
     assert!(String::from_utf8_lossy(&bad.stderr).contains("both-bogies"));
 }

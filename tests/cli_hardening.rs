@@ -585,6 +585,32 @@ fn cases() -> Vec<Case> {
             2,
             &["--lag", "1000000"],
         ),
+        // Silent success (issue 32): a bench whose fleet rows cannot run
+        // must not exit 0 without them.
+        case(
+            "bench --fleet a missing folder",
+            &["bench", "--fleet", "nowhere", "--bank", "bank", "--json", "b.json"],
+            1,
+            &["nowhere"],
+        ),
+        case(
+            "bench --fleet a file",
+            &["bench", "--fleet", "notes.txt", "--bank", "bank", "--json", "b.json"],
+            1,
+            &["notes.txt", "not a folder"],
+        ),
+        case(
+            "bench --fleet a folder without recordings",
+            &["bench", "--fleet", "precious", "--bank", "bank", "--json", "b.json"],
+            1,
+            &["precious", "no recordings"],
+        ),
+        case(
+            "bench --bank that does not load",
+            &["bench", "--fleet", "fleet", "--bank", "notes.txt", "--json", "b.json"],
+            1,
+            &["notes.txt"],
+        ),
         case(
             "fit --na 100000",
             &["fit", "--data", "rec.parquet", "--na", "100000", "--out", "m.json"],
@@ -1144,6 +1170,195 @@ fn cases() -> Vec<Case> {
             1,
             &["rec.parquet"],
         ),
+        // Issue 32's probe: outputs over inputs, into folders that are not
+        // ours, a lock left behind, a silently shortened line, exit codes.
+        prep(
+            case(
+                "estimate --out an unrelated folder holding a run.parquet",
+                &[
+                    "estimate",
+                    "--model",
+                    "model.json",
+                    "--data",
+                    "a/run.parquet",
+                    "--out",
+                    "mine",
+                ],
+                1,
+                &["mine", "_estimates.json"],
+            ),
+            |d| {
+                std::fs::create_dir(d.join("mine")).unwrap();
+                std::fs::copy(d.join("rec2.parquet"), d.join("mine/run.parquet")).unwrap();
+            },
+        ),
+        case(
+            "estimate --out a fleet folder",
+            &[
+                "estimate",
+                "--model",
+                "model.json",
+                "--data",
+                "rec.parquet",
+                "--out",
+                "fleet",
+            ],
+            1,
+            &["fleet", "_estimates.json"],
+        ),
+        case(
+            "estimate --out the bank it reads",
+            &["estimate", "--model", "bank", "--data", "rec.parquet", "--out", "bank"],
+            1,
+            &["bank", "input"],
+        ),
+        case(
+            "bench --json a bank's bank.json",
+            &[
+                "bench",
+                "--device",
+                "cpu",
+                "--fleet",
+                "fleet",
+                "--bank",
+                "bank",
+                "--json",
+                "bank/bank.json",
+            ],
+            1,
+            &["bank/bank.json", "input"],
+        ),
+        case(
+            "nightly --out an unrelated folder: refused, no lock left",
+            &["nightly", "--fleet", "fleet", "--bank", "bank", "--out", "precious"],
+            1,
+            &["precious", "thesis.txt"],
+        ),
+        prep(
+            case(
+                "nightly --out a bank that is not its input",
+                &["nightly", "--fleet", "fleet", "--bank", "bank", "--out", "bank2"],
+                1,
+                &["bank2", "not a night"],
+            ),
+            |d| copy_tree(&d.join("bank"), &d.join("bank2")),
+        ),
+        prep(
+            case(
+                "nightly --out holding a night-named folder of theirs: no lock left",
+                &["nightly", "--fleet", "fleet", "--bank", "bank", "--out", "nights"],
+                1,
+                &["nights", "2026-12-01"],
+            ),
+            |d| {
+                std::fs::create_dir_all(d.join("nights/2026-12-01")).unwrap();
+                write(d, "nights/2026-12-01/thesis.pdf", "precious");
+            },
+        ),
+        prep(
+            case(
+                "bank build with length_m = 1e9",
+                &["bank", "build", "--scenario", "b.toml", "--out", "nb"],
+                1,
+                &["b.toml", "length_m", "1000000000"],
+            ),
+            |d| {
+                write(
+                    d,
+                    "b.toml",
+                    &format!(
+                        "{LINES}{SCHEDULE}{}",
+                        BANK_TABLE.replace("length_m = 800.0", "length_m = 1e9")
+                    ),
+                )
+            },
+        ),
+        case(
+            "simulate --layout bogus",
+            &[
+                "simulate",
+                "--track",
+                "track.parquet",
+                "--vehicle",
+                "e2",
+                "--layout",
+                "bogus",
+                "--out",
+                "r.parquet",
+            ],
+            2,
+            &["--layout", "bogus"],
+        ),
+        case(
+            "simulate --vehicle bogus",
+            &[
+                "simulate",
+                "--track",
+                "track.parquet",
+                "--vehicle",
+                "bogus",
+                "--out",
+                "r.parquet",
+            ],
+            2,
+            &["--vehicle", "bogus"],
+        ),
+        case(
+            "simulate --mass-kg below the empty car body",
+            &[
+                "simulate",
+                "--track",
+                "track.parquet",
+                "--vehicle",
+                "e2",
+                "--mass-kg",
+                "10",
+                "--out",
+                "r.parquet",
+            ],
+            2,
+            &["--mass-kg", "10"],
+        ),
+        case(
+            "fit --output bogus",
+            &["fit", "--data", "rec.parquet", "--output", "bogus", "--out", "m.json"],
+            2,
+            &["--output", "bogus"],
+        ),
+        case(
+            "fit --input 'acc_lat_left +'",
+            &[
+                "fit",
+                "--data",
+                "rec.parquet",
+                "--input",
+                "acc_lat_left +",
+                "--out",
+                "m.json",
+            ],
+            2,
+            &["--input", "acc_lat_left +"],
+        ),
+        case(
+            "fit --layout roof",
+            &["fit", "--data", "rec.parquet", "--layout", "roof", "--out", "m.json"],
+            2,
+            &["--layout", "roof", "both-bogies"],
+        ),
+        case(
+            "nightly --date garbage",
+            &[
+                "nightly", "--fleet", "fleet", "--bank", "bank", "--date", "garbage", "--out", "nights",
+            ],
+            2,
+            &["--date", "garbage"],
+        ),
+        case(
+            "vehicle modes --vehicle bogus",
+            &["vehicle", "modes", "--vehicle", "bogus"],
+            2,
+            &["--vehicle", "bogus"],
+        ),
     ]
 }
 
@@ -1320,4 +1535,232 @@ fn the_device_node_is_still_a_device() {
         assert_eq!(out.status.code(), Some(1));
         assert!(std::fs::metadata("/dev/full").unwrap().file_type().is_char_device());
     }
+}
+
+/// What a writing command writes at `OUT`: a file, or a folder of one of our
+/// kinds (named as the target of that kind, which it may write into).
+#[derive(Clone, Copy, PartialEq)]
+enum Writes {
+    File,
+    Folder(&'static str),
+}
+
+/// A command that writes, with `OUT` where its output goes.
+struct Writer {
+    /// The command line, split at spaces.
+    args: &'static str,
+    writes: Writes,
+    /// One of its inputs (a file or a folder), and one of its input folders.
+    input: Option<&'static str>,
+    input_folder: Option<&'static str>,
+}
+
+/// Every command that writes (`sql --out` is `tests/engine_sql.rs`'s),
+/// with each of its outputs.
+fn writers() -> Vec<Writer> {
+    use Writes::{File, Folder};
+    let w = |args, writes, input, input_folder| Writer {
+        args,
+        writes,
+        input,
+        input_folder,
+    };
+    let data = (Some("a/run.parquet"), Some("a"));
+    vec![
+        w("demo --device cpu --out OUT", Folder("demo"), None, None),
+        w(
+            "track synth --spectrum fra6 --length 100 --defects defects.toml --out OUT",
+            File,
+            Some("defects.toml"),
+            None,
+        ),
+        w(
+            "simulate --track track.parquet --vehicle e2 --out OUT",
+            File,
+            Some("track.parquet"),
+            None,
+        ),
+        w(
+            "simulate --scenario scen.toml --out OUT",
+            Folder("fleet"),
+            Some("scen.toml"),
+            None,
+        ),
+        w("fit --data a --out OUT", File, data.0, data.1),
+        w(
+            "estimate --model model.json --data a --out OUT",
+            Folder("estimates"),
+            data.0,
+            data.1,
+        ),
+        w(
+            "validate --model model.json --data a --json OUT",
+            File,
+            Some("model.json"),
+            data.1,
+        ),
+        w(
+            "validate --model model.json --data a --json v.json --html OUT",
+            File,
+            data.0,
+            data.1,
+        ),
+        w(
+            "uncertainty --nominal model.json --variant m4.json --data a --json OUT",
+            File,
+            Some("m4.json"),
+            data.1,
+        ),
+        w(
+            "uncertainty --nominal model.json --variant m4.json --data a --json u.json --plot OUT",
+            File,
+            Some("model.json"),
+            data.1,
+        ),
+        w(
+            "bench --device cpu --fleet fleet --bank bank --json OUT",
+            File,
+            Some("bank/bank.json"),
+            Some("bank"),
+        ),
+        w(
+            "bank build --scenario bankscen.toml --out OUT",
+            Folder("bank"),
+            Some("bankscen.toml"),
+            None,
+        ),
+        w(
+            "bank refit --fleet fleet --bank bank --out OUT",
+            Folder("bank"),
+            Some("bank"),
+            Some("fleet"),
+        ),
+        w(
+            "nightly --fleet fleet --bank bank --out OUT",
+            Folder("nights"),
+            Some("bank/model.json"),
+            Some("fleet"),
+        ),
+        w("accuracy --device cpu --eval a --doc OUT", File, data.0, data.1),
+        w(
+            "accuracy --device cpu --eval a --doc d.md --json OUT",
+            File,
+            data.0,
+            data.1,
+        ),
+    ]
+}
+
+/// The forbidden targets for a writer: (what, the path given as `OUT`).
+/// A folder of the writer's own kind is left out: it may write there.
+fn forbidden_targets(w: &Writer) -> Vec<(&'static str, String)> {
+    let mut t = Vec::new();
+    if let Some(i) = w.input {
+        t.push(("an input", i.to_string()));
+        t.push(("a symbolic link to an input", "link".to_string()));
+    }
+    if let Some(f) = w.input_folder {
+        t.push(("a path inside an input folder", format!("{f}/new")));
+    }
+    t.push(("a non-empty unrelated folder", "precious".into()));
+    for (kind, path) in [
+        ("bank", "bank"),
+        ("fleet", "fleet"),
+        ("demo", "demo"),
+        ("nights", "nights"),
+        ("estimates", "est"),
+    ] {
+        if w.writes != Writes::Folder(kind) {
+            t.push((kind, path.into()));
+        }
+    }
+    t.push(("a device", "/dev/null".into()));
+    t.push(("a named pipe", "pipe".into()));
+    if w.writes != Writes::File {
+        t.push(("a file", "notes.txt".into()));
+    }
+    t
+}
+
+/// The extra things the writers and targets need beside the fixture: a
+/// defects file, a demo folder, a folder of nights, an estimates folder, a
+/// pipe, and a link to the writer's input.
+fn writer_case_folder(d: &Path, w: &Writer) {
+    write(
+        d,
+        "defects.toml",
+        "[[defect]]\nkind = \"dip\"\nchainage_m = 50.0\nlength_m = 5.0\ndepth_mm = 3.0\n",
+    );
+    std::fs::create_dir_all(d.join("demo/nights")).unwrap();
+    write(d, "demo/demo.json", "{\"format\": \"fleetgeom-demo/1\"}\n");
+    std::fs::create_dir_all(d.join("nights/2026-12-01")).unwrap();
+    write(d, "nights/2026-12-01/summary.json", "{}\n");
+    std::fs::create_dir_all(d.join("est")).unwrap();
+    write(d, "est/_estimates.json", "{\"format\": \"fleetgeom-estimates/1\"}\n");
+    std::fs::copy(d.join("rec.parquet"), d.join("est/rec.parquet")).unwrap();
+    let ok = Command::new("mkfifo").arg(d.join("pipe")).status().map(|s| s.success());
+    assert!(matches!(ok, Ok(true)), "mkfifo");
+    #[cfg(unix)]
+    if let Some(i) = w.input {
+        std::os::unix::fs::symlink(d.join(i), d.join("link")).unwrap();
+    }
+}
+
+/// Every writing command against every kind of forbidden target: exit 1,
+/// one error line naming the target, and the case folder unchanged (no
+/// file written, replaced, added or renamed aside, no lock left behind).
+#[test]
+fn every_writer_refuses_every_forbidden_target() {
+    let only = std::env::var("FLEETGEOM_CASE").ok();
+    let (mut failed, mut ran) = (Vec::new(), 0);
+    for w in writers() {
+        for (what, target) in forbidden_targets(&w) {
+            let args: Vec<&str> = w
+                .args
+                .split(' ')
+                .map(|a| if a == "OUT" { target.as_str() } else { a })
+                .collect();
+            let name = format!("{} -> {what} ({target})", w.args);
+            if only.as_ref().is_some_and(|o| !name.contains(o.as_str())) {
+                continue;
+            }
+            ran += 1;
+            let dir = tempfile::tempdir().unwrap();
+            copy_tree(fixture(), dir.path());
+            writer_case_folder(dir.path(), &w);
+            let before = listing(dir.path());
+            let result = run_bounded(bin().current_dir(dir.path()).args(&args)).and_then(|out| {
+                let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+                let why = |what: String| format!("{what}\n  stderr: {}", stderr.trim_end());
+                if out.status.code() != Some(1) {
+                    return Err(why(format!("exit {:?}, expected 1", out.status.code())));
+                }
+                let line = error_line(&stderr).map_err(why)?;
+                if !line.contains(target.as_str()) {
+                    return Err(why(format!("the error line does not name `{target}`")));
+                }
+                let after = listing(dir.path());
+                if after != before {
+                    let changed: Vec<String> = after
+                        .keys()
+                        .chain(before.keys())
+                        .filter(|k| before.get(*k) != after.get(*k))
+                        .map(|k| k.display().to_string())
+                        .collect();
+                    return Err(why(format!("the folder changed: {}", changed.join(" "))));
+                }
+                Ok(())
+            });
+            if let Err(e) = result {
+                failed.push(format!("{name}: {e}"));
+            }
+        }
+    }
+    assert!(ran > 0, "no writer case matches FLEETGEOM_CASE");
+    assert!(
+        failed.is_empty(),
+        "{} of {ran} writer cases failed:\n{}",
+        failed.len(),
+        failed.join("\n")
+    );
 }

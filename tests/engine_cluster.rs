@@ -17,7 +17,7 @@ use fleetgeom::banks::refit::{cell_sums, load_bank, refit, RefitOptions};
 use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
-use fleetgeom::engine::cluster::start_local;
+use fleetgeom::engine::cluster::{start_local, ClusterAddr, Remote};
 use fleetgeom::engine::estimates::decoded_runs;
 use fleetgeom::engine::grams::refit_cluster;
 use fleetgeom::engine::nightly::run_nightly_cluster;
@@ -38,7 +38,11 @@ fn free_port() -> u16 {
 }
 
 async fn collect(fleet: &Path, cluster: Option<&str>, sql: &str) -> Vec<RecordBatch> {
-    let (ctx, _) = context(fleet, cluster, 1 << 32).await.unwrap();
+    let remote = match cluster {
+        Some(url) => Some(Remote::connect(&ClusterAddr::new(url)).await.unwrap()),
+        None => None,
+    };
+    let (ctx, _) = context(fleet, remote.as_ref(), 1 << 32).await.unwrap();
     ctx.sql(sql).await.unwrap().collect().await.unwrap()
 }
 
@@ -103,6 +107,7 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
     let f = build();
     let rt = runtime().unwrap();
     let url = start_local(&rt, 2, 1).unwrap();
+    let addr = ClusterAddr::new(url.as_str());
 
     // the nightly job: the same files, and the same outcome (both written
     // to one folder in turn: a night's notes may name its folder)
@@ -116,7 +121,7 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
     assert_eq!(decoded_runs(), mapped, "the local night went to the cluster");
     let local = f.root.join("nights-local");
     std::fs::rename(&cfg.out, &local).unwrap();
-    let b = run_nightly_cluster(&cfg, &[], &url, &NoProgress);
+    let b = run_nightly_cluster(&cfg, &[], &addr, &NoProgress);
     assert_eq!(
         decoded_runs() - mapped,
         recordings,
@@ -142,7 +147,7 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
     let (ra, rb) = (f.root.join("refit-local"), f.root.join("refit-remote"));
     let rep_a = refit(&f.fleet, &f.bank, &ra, &opts, &CpuBackend).unwrap();
     let mapped = decoded_runs();
-    let rep_b = refit_cluster(&f.fleet, &f.bank, &rb, &opts, &CpuBackend, &url).unwrap();
+    let rep_b = refit_cluster(&f.fleet, &f.bank, &rb, &opts, &CpuBackend, &addr).unwrap();
     assert_eq!(
         decoded_runs() - mapped,
         recordings,

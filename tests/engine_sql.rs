@@ -2,7 +2,8 @@
 //! `fleetgeom sql` in-process: the table `fleet` against counts and sums
 //! taken by reading each recording with our own reader; `estimates(...)`
 //! against the nightly job's map run directly; the command's outputs and
-//! its refusals.
+//! its refusals: only queries run (a write is refused before anything is
+//! read, in-process and on a cluster, and the fleet is the same bytes).
 
 mod engine_common;
 
@@ -11,11 +12,12 @@ use datafusion::arrow::compute::concat_batches;
 use engine_common::{build, RUNS};
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
-use fleetgeom::engine::{context, runtime};
+use fleetgeom::engine::read_only::{parse_query, plan, NotAQuery};
+use fleetgeom::engine::{context, runtime, EngineError};
 use fleetgeom::nightly::select::Banks;
 use fleetgeom::nightly::{estimate_runs, NightlyParams};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 fn query(fleet: &Path, sql: &str) -> RecordBatch {
@@ -223,7 +225,7 @@ fn the_command_prints_writes_and_refuses() {
     fails(
         &["sql", "--fleet", fleet, "--out", inside.to_str().unwrap(), sql],
         1,
-        "fleet folder",
+        "inside the input folder",
     );
     assert!(!inside.exists());
     // a one-model bank is an input too, whatever its name
@@ -257,4 +259,196 @@ fn the_command_prints_writes_and_refuses() {
         "scheduler",
     );
     assert!(t0.elapsed().as_secs() < 10);
+}
+
+fn refused(sql: &str) -> String {
+    match parse_query(sql) {
+        Err(EngineError::NotAQuery(NotAQuery::Writes { kind })) => kind,
+        other => panic!("{sql}: {other:?}"),
+    }
+}
+
+#[test]
+fn only_queries_parse_and_every_write_is_named() {
+    for sql in [
+        "SELECT 1",
+        "WITH a AS (SELECT 1 AS x) SELECT x FROM a",
+        "EXPLAIN SELECT * FROM fleet",
+        "EXPLAIN ANALYZE SELECT count(*) FROM fleet",
+        "SHOW TABLES",
+        "SHOW COLUMNS FROM fleet",
+        "SHOW datafusion.execution.batch_size",
+        "DESCRIBE fleet",
+        "SELECT 1 UNION ALL SELECT 2",
+        "VALUES (1), (2)",
+    ] {
+        assert!(parse_query(sql).is_ok(), "{sql}: {:?}", parse_query(sql).err());
+    }
+    for (sql, kind) in [
+        ("COPY (SELECT 1) TO '/tmp/x.parquet'", "COPY"),
+        ("copy fleet to 'x.parquet'", "COPY"),
+        ("INSERT INTO fleet SELECT * FROM fleet LIMIT 5", "INSERT"),
+        ("EXPLAIN ANALYZE INSERT INTO fleet SELECT * FROM fleet", "INSERT"),
+        ("EXPLAIN COPY (SELECT 1) TO 'x.csv'", "COPY"),
+        ("CREATE TABLE t AS SELECT 1", "CREATE TABLE"),
+        ("CREATE VIEW v AS SELECT 1", "CREATE VIEW"),
+        (
+            "CREATE EXTERNAL TABLE t STORED AS CSV LOCATION 'x.csv'",
+            "CREATE EXTERNAL TABLE",
+        ),
+        ("DROP TABLE fleet", "DROP"),
+        ("DELETE FROM fleet", "DELETE"),
+        ("UPDATE fleet SET x = 1", "UPDATE"),
+        ("SET datafusion.execution.batch_size = 1", "SET"),
+        ("RESET datafusion.execution.batch_size", "RESET"),
+        ("SELECT 1 INTO t", "SELECT INTO"),
+        ("SELECT 1; INSERT INTO fleet SELECT * FROM fleet", "INSERT"),
+        ("SELECT 1; COPY (SELECT 1) TO 'x.csv'; SELECT 2", "COPY"),
+    ] {
+        assert_eq!(refused(sql), kind, "{sql}");
+    }
+    assert!(matches!(
+        parse_query("SELECT 1; SELECT 2"),
+        Err(EngineError::NotAQuery(NotAQuery::Several(2)))
+    ));
+    assert!(matches!(
+        parse_query(" ; "),
+        Err(EngineError::NotAQuery(NotAQuery::Empty))
+    ));
+    assert!(matches!(parse_query("SELEC nonsense"), Err(EngineError::Query(_))));
+}
+
+/// Every file under `dir` (links not followed), relative path -> bytes.
+fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let e = e.unwrap();
+            let p = e.path();
+            if e.file_type().unwrap().is_dir() {
+                todo.push(p);
+            } else {
+                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn writes_are_refused_before_anything_runs_and_change_nothing() {
+    let f = build();
+    let fleet = f.fleet.to_str().unwrap();
+    let rec = scan_fleet(&f.fleet, &FleetFilter::default()).unwrap().entries[0]
+        .path
+        .clone();
+    let (fleet_before, bank_before) = (snapshot(&f.fleet), snapshot(&f.bank));
+    let rec_s = rec.display().to_string();
+    let evil = f.fleet.join("line=l1/evil.parquet").display().to_string();
+    let writes = [
+        (format!("COPY (SELECT * FROM fleet LIMIT 3) TO '{rec_s}'"), "COPY"),
+        (format!("COPY (SELECT * FROM fleet LIMIT 3) TO '{evil}'"), "COPY"),
+        (format!("COPY fleet TO '{evil}' STORED AS PARQUET"), "COPY"),
+        ("INSERT INTO fleet SELECT * FROM fleet LIMIT 5".to_string(), "INSERT"),
+        (
+            "EXPLAIN ANALYZE INSERT INTO fleet SELECT * FROM fleet LIMIT 5".to_string(),
+            "INSERT",
+        ),
+        (
+            format!("CREATE EXTERNAL TABLE t STORED AS CSV LOCATION '{evil}'"),
+            "CREATE EXTERNAL TABLE",
+        ),
+        ("CREATE TABLE t AS SELECT * FROM fleet".to_string(), "CREATE TABLE"),
+        ("SET datafusion.execution.target_partitions = 1".to_string(), "SET"),
+        ("DELETE FROM fleet".to_string(), "DELETE"),
+        (format!("SELECT 1; COPY (SELECT 1) TO '{evil}'"), "COPY"),
+    ];
+    // the same refusal in-process and with --cluster: a cluster that is
+    // not there (port 1) is never asked, so a refusal cannot be its error
+    for cluster in [None, Some("df://127.0.0.1:1")] {
+        for (sql, kind) in &writes {
+            let mut args = vec!["sql", "--fleet", fleet];
+            if let Some(c) = cluster {
+                args.extend(["--cluster", c]);
+            }
+            args.push(sql);
+            let o = fleetgeom(&args);
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(2), "{sql} ({cluster:?}): {err}");
+            assert_eq!(err.trim_end().lines().count(), 1, "{sql}: {err}");
+            assert!(
+                err.contains("only queries run") && err.contains(&format!("; {kind} is refused")),
+                "{sql}: {err}"
+            );
+            assert!(o.stdout.is_empty(), "{sql}");
+        }
+    }
+    assert!(snapshot(&f.fleet) == fleet_before, "the fleet changed");
+    assert!(snapshot(&f.bank) == bank_before, "the bank changed");
+    // what only reads still runs, with --cluster too when there is one
+    let o = fleetgeom(&["sql", "--fleet", fleet, "EXPLAIN SELECT count(*) FROM fleet"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = fleetgeom(&["sql", "--fleet", fleet, "DESCRIBE fleet"]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("vehicle"), "{o:?}");
+
+    // the second check: a write that reached planning (here, past the
+    // parsed check) is refused by the plan's, and writes nothing
+    let rt = runtime().unwrap();
+    for sql in [
+        "INSERT INTO fleet SELECT * FROM fleet LIMIT 5".to_string(),
+        format!("COPY (SELECT * FROM fleet LIMIT 3) TO '{evil}'"),
+        "CREATE VIEW v AS SELECT * FROM fleet".to_string(),
+    ] {
+        let statement = datafusion::sql::parser::DFParser::parse_sql(&sql)
+            .unwrap()
+            .pop_front()
+            .unwrap();
+        let got = rt.block_on(async {
+            let (ctx, _) = context(&f.fleet, None, 1 << 32).await.unwrap();
+            plan(&ctx, statement).await.map(|_| ())
+        });
+        match got {
+            Err(EngineError::NotAQuery(NotAQuery::Writes { kind })) => {
+                assert!(kind.starts_with("a plan with D"), "{sql}: {kind}")
+            }
+            other => panic!("{sql}: {other:?}"),
+        }
+    }
+    assert!(snapshot(&f.fleet) == fleet_before, "the fleet changed");
+}
+
+#[test]
+fn the_out_file_is_never_an_input_a_special_file_or_in_the_fleet() {
+    let f = build();
+    let fleet = f.fleet.to_str().unwrap();
+    let sql = "SELECT vehicle, count(*) AS n FROM fleet GROUP BY vehicle";
+    let before = snapshot(&f.fleet);
+    let fails = |out: &Path, query: &str, needle: &str| {
+        let o = fleetgeom(&["sql", "--fleet", fleet, "--out", out.to_str().unwrap(), query]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{}: {err}", out.display());
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(err.contains(needle), "{}: {err}", out.display());
+    };
+    // a folder and a named pipe are never replaced (a pipe would block a reader)
+    let folder = f.root.join("rows.csv");
+    std::fs::create_dir(&folder).unwrap();
+    fails(&folder, sql, "not a regular file");
+    assert!(folder.is_dir());
+    let fifo = f.root.join("rows.parquet");
+    assert!(Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    fails(&fifo, sql, "not a regular file");
+    use std::os::unix::fs::FileTypeExt;
+    assert!(std::fs::symlink_metadata(&fifo).unwrap().file_type().is_fifo());
+    // the fleet folder's own files, by another spelling, and a new file in it
+    let rec = scan_fleet(&f.fleet, &FleetFilter::default()).unwrap().entries[0]
+        .path
+        .clone();
+    let rel = rec.strip_prefix(&f.root).unwrap();
+    let dotted = f.root.join("fleet/../").join(rel);
+    fails(&dotted, sql, "input");
+    fails(&f.fleet.join("line=l2/new.csv"), sql, "inside the input folder");
+    fails(&f.fleet.join("tracks/t.csv"), sql, "inside the input folder");
+    assert!(snapshot(&f.fleet) == before, "the fleet changed");
 }

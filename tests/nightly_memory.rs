@@ -12,65 +12,16 @@
 
 #![cfg(target_os = "linux")]
 
-use fleetgeom::compute::CpuBackend;
-use fleetgeom::data::{write_to_fleet, Recording, Track};
-use fleetgeom::ident::{fit, FitConfig};
-use fleetgeom::sim::{simulate, RunConfig};
-use fleetgeom::track::{synthesize, Spectrum, SynthConfig};
+mod memory_common;
+
+use fleetgeom::data::{write_to_fleet, Recording};
+use memory_common::{bank, binary, children_peak_mb, run, track, DATE};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 /// Length of each line, m, and runs per line.
 const LINE_M: f64 = 10000.0;
 const RUNS: usize = 10;
-const DATE: &str = "2026-05-04";
-
-fn track(seed: u64, length_m: f64) -> Track {
-    let mut cfg = SynthConfig::new(Spectrum::Fra6, length_m, seed);
-    cfg.wavelength_max_m = 100.0;
-    let mut t = synthesize(&cfg).unwrap();
-    // faded in: the simulator starts from equilibrium on level track
-    for c in [&mut t.lat_left, &mut t.lat_right, &mut t.vert_left, &mut t.vert_right] {
-        for (i, v) in c.iter_mut().enumerate() {
-            *v *= 0.5 * ((i as f64 * t.dx - 60.0) / 40.0).clamp(0.0, 1.0);
-        }
-    }
-    t
-}
-
-fn run(t: &Track, length_m: f64, rate_hz: f64, seed: u64) -> Recording {
-    let veh = fleetgeom::vehicle::preset("e2").unwrap();
-    let rc = RunConfig {
-        speed_mps: Some(25.0),
-        start_m: 50.0,
-        length_m,
-        sample_rate_hz: rate_hz,
-        noise_ug_rthz: 30.0,
-        seed,
-        vehicle_id: "v".into(),
-        line: "l".into(),
-        date: DATE.into(),
-        run_id: format!("run-{seed}"),
-        ..RunConfig::default()
-    };
-    simulate(t, &veh, &rc).unwrap()
-}
-
-/// A one-model bank fitted on its own calibration track.
-fn bank(dir: &Path) -> PathBuf {
-    let cal = run(&track(99, 1700.0), 1500.0, 20.0, 1);
-    // the thesis structure (ARX 10/10/1, reversed) at 20 Hz, stabilised
-    let cfg = FitConfig {
-        reverse: true,
-        rate_hz: Some(20.0),
-        stabilise: true,
-        ..FitConfig::default()
-    };
-    let model = fit(&[("cal".into(), cal)], &cfg, &CpuBackend).unwrap();
-    let path = dir.join("model.json");
-    model.save(&path).unwrap();
-    path
-}
 
 /// A fleet of `lines` lines, each with `RUNS` copies of `rec`.
 fn fleet(root: &Path, rec: &Recording, lines: usize) -> PathBuf {
@@ -90,15 +41,6 @@ fn fleet(root: &Path, rec: &Recording, lines: usize) -> PathBuf {
         }
     }
     fleet
-}
-
-/// Largest peak resident memory of the children waited for so far, MB.
-fn children_peak_mb() -> f64 {
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    // SAFETY: `u` is a valid rusage to fill; RUSAGE_CHILDREN is a valid who
-    let rc = unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
-    assert_eq!(rc, 0, "getrusage failed");
-    u.ru_maxrss as f64 * 1024.0 / 1e6
 }
 
 /// Runs the night on `fleet` and returns the child's peak (kernel) and the
@@ -130,9 +72,7 @@ fn four_lines_peak_at_most_one_and_a_half_times_one_line() {
     let one = fleet(root, &rec, 1);
     let four = fleet(root, &rec, 4);
     drop(rec);
-    let bin = std::env::var_os("FLEETGEOM_MEMORY_TEST_BIN")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_fleetgeom")));
+    let bin = binary();
     // the kernel keeps the largest child's peak: the smaller night goes first
     let (peak1, own1) = night(&bin, &one, &bank, &root.join("out1"));
     let (peak4, own4) = night(&bin, &four, &bank, &root.join("out4"));

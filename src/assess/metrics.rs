@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Deserializer, Serialize};
 use thiserror::Error;
 
-use crate::track::bands::{en_band, Band};
+use crate::track::bands::{en_band, Band, TRANSITION_OCTAVES};
 
 /// Lag search range of [`metrics`]: well beyond the thesis's 4 m phase gap
 /// (3.3.1) and short of a D1 wavelength pair.
@@ -120,37 +120,105 @@ pub fn metrics_with_max_lag(
     })
 }
 
+/// Longest transform [`en_band_masked`] runs, points: a signal whose one
+/// transform would be longer (beyond about 1,000 km on the nightly job's
+/// 0.25 m grid) is band-passed in overlapping pieces, each one transform of
+/// at most this length (64 MiB of samples and spectrum), so that memory
+/// stays bounded however long the recording. Shorter signals take one
+/// transform, as they always have.
+const WHOLE_MAX_POINTS: usize = 1 << 22;
+
+/// Each piece reaches this many of the band's longest wavelengths beyond
+/// the part of it that is kept. The filter's impulse response (raised
+/// cosine transitions half an octave wide) has decayed there far enough
+/// that the pieces agree with one long transform to 1e-6 of the signal's
+/// scale (a test checks it), far below the estimates' resolution.
+const PIECE_MARGIN_WAVELENGTHS: f64 = 256.0;
+
 /// `signal` band-filtered to `band` where it has NaN gaps: the gaps are
 /// bridged linearly (held at the ends) so the filter sees no NaN, and are
-/// NaN again in the result so that masked samples stay masked.
+/// NaN again in the result so that masked samples stay masked. A very long
+/// signal is filtered in pieces (see [`WHOLE_MAX_POINTS`]).
 pub fn en_band_masked(signal: &[f64], dx_m: f64, band: Band) -> Vec<f64> {
-    let finite: Vec<usize> = (0..signal.len()).filter(|&i| signal[i].is_finite()).collect();
-    let (Some(&first), Some(&last)) = (finite.first(), finite.last()) else {
+    en_band_masked_within(signal, dx_m, band, WHOLE_MAX_POINTS)
+}
+
+/// [`en_band_masked`] with transforms of at most `whole_max` points.
+fn en_band_masked_within(signal: &[f64], dx_m: f64, band: Band, whole_max: usize) -> Vec<f64> {
+    if !signal.iter().any(|v| v.is_finite()) {
         return vec![f64::NAN; signal.len()];
-    };
+    }
     // a band-pass of zeros is zeros (the gauge of a track whose two lateral
     // rails are one profile, as the nightly job's are): skip the transform
-    if finite.iter().all(|&i| signal[i] == 0.0) {
+    if signal.iter().all(|s| !s.is_finite() || *s == 0.0) {
         return signal
             .iter()
             .map(|s| if s.is_finite() { 0.0 } else { f64::NAN })
             .collect();
     }
-    let mut filled = signal.to_vec();
-    filled[..first].fill(signal[first]);
-    filled[last..].fill(signal[last]);
-    for w in finite.windows(2) {
-        let (a, b) = (w[0], w[1]);
-        for (k, v) in filled.iter_mut().enumerate().take(b).skip(a + 1) {
-            let t = (k - a) as f64 / (b - a) as f64;
-            *v = signal[a] + t * (signal[b] - signal[a]);
-        }
-    }
-    let mut out = en_band(&filled, dx_m, band);
+    let mut out = band_in_pieces(signal, dx_m, band, whole_max);
     for (o, s) in out.iter_mut().zip(signal) {
         if !s.is_finite() {
             *o = f64::NAN;
         }
+    }
+    out
+}
+
+/// Samples `lo..hi` of `signal` (which has a finite sample) with its NaN
+/// gaps bridged linearly between the finite samples either side, and held
+/// at the first and last finite values beyond them: the same values
+/// whichever stretch is asked for, so that pieces join.
+fn bridged(signal: &[f64], lo: usize, hi: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(hi - lo);
+    // the last finite sample before the one at hand
+    let mut a = signal[..lo].iter().rposition(|v| v.is_finite());
+    let mut k = lo;
+    while k < hi {
+        if signal[k].is_finite() {
+            out.push(signal[k]);
+            a = Some(k);
+            k += 1;
+            continue;
+        }
+        // a gap from k to the next finite sample b, which may lie beyond hi
+        let b = signal[k..].iter().position(|v| v.is_finite()).map(|i| k + i);
+        let end = b.map_or(hi, |b| b.min(hi));
+        out.extend((k..end).map(|j| match (a, b) {
+            (Some(a), Some(b)) => {
+                let t = (j - a) as f64 / (b - a) as f64;
+                signal[a] + t * (signal[b] - signal[a])
+            }
+            (None, Some(b)) => signal[b],
+            (Some(a), None) => signal[a],
+            (None, None) => f64::NAN,
+        }));
+        k = end;
+    }
+    out
+}
+
+/// [`en_band`] of `signal`, its gaps [`bridged`], in transforms of at most
+/// `whole_max` points: one when it fits, else consecutive pieces, each
+/// filtered with [`PIECE_MARGIN_WAVELENGTHS`] of the signal either side of
+/// the part kept (bridged piece by piece, so that no bridged copy of the
+/// whole signal is held).
+fn band_in_pieces(signal: &[f64], dx_m: f64, band: Band, whole_max: usize) -> Vec<f64> {
+    let n = signal.len();
+    let hi = band.wavelengths().1;
+    // the extension `band_pass` adds at each end
+    let pad = (8.0 * hi * 2f64.powf(TRANSITION_OCTAVES / 2.0) / dx_m).ceil() as usize;
+    let margin = (PIECE_MARGIN_WAVELENGTHS * hi / dx_m).ceil() as usize;
+    let piece = whole_max.saturating_sub(2 * pad);
+    if n <= piece || piece <= 2 * margin {
+        return en_band(&bridged(signal, 0, n), dx_m, band);
+    }
+    let core = piece - 2 * margin;
+    let mut out = Vec::with_capacity(n);
+    for s in (0..n).step_by(core) {
+        let e = (s + core).min(n);
+        let (a, b) = (s.saturating_sub(margin), (e + margin).min(n));
+        out.extend_from_slice(&en_band(&bridged(signal, a, b), dx_m, band)[s - a..e - a]);
     }
     out
 }
@@ -359,6 +427,88 @@ mod tests {
         assert!(en_band_masked(&zeros, 0.25, Band::D1)[1990..2010]
             .iter()
             .any(|v| *v != 0.0));
+    }
+
+    /// Gaps are bridged as by a walk over consecutive finite samples (the
+    /// reference below), whichever stretch is asked for: pieces join.
+    #[test]
+    fn bridging_a_stretch_gives_the_whole_signals_values() {
+        let mut rng = Rng::new(23);
+        let mut s: Vec<f64> = (0..500).map(|_| rng.normal()).collect();
+        for (a, b) in [(0, 7), (40, 41), (100, 180), (300, 301), (470, 500)] {
+            s[a..b].fill(f64::NAN);
+        }
+        let finite: Vec<usize> = (0..s.len()).filter(|&i| s[i].is_finite()).collect();
+        let (first, last) = (finite[0], *finite.last().unwrap());
+        let mut want = s.clone();
+        want[..first].fill(s[first]);
+        want[last..].fill(s[last]);
+        for w in finite.windows(2) {
+            for (k, v) in want.iter_mut().enumerate().take(w[1]).skip(w[0] + 1) {
+                let t = (k - w[0]) as f64 / (w[1] - w[0]) as f64;
+                *v = s[w[0]] + t * (s[w[1]] - s[w[0]]);
+            }
+        }
+        for (lo, hi) in [
+            (0, 500),
+            (0, 3),
+            (5, 120),
+            (120, 150),
+            (150, 480),
+            (490, 500),
+            (250, 250),
+        ] {
+            let got = bridged(&s, lo, hi);
+            assert_eq!(got.len(), hi - lo);
+            for (k, g) in (lo..hi).zip(&got) {
+                assert_eq!(g.to_bits(), want[k].to_bits(), "{lo}..{hi} sample {k}");
+            }
+        }
+    }
+
+    /// A signal too long for one transform is filtered in pieces that agree
+    /// with the one transform to 1e-6 of the signal's scale (a micrometre a
+    /// millimetre; short pieces here, so that the test is cheap), masked
+    /// samples kept NaN. Within 64 longest wavelengths of the signal's ends,
+    /// where every transform's end effects depend on its padding (one
+    /// transform pads by much more than a piece), to 1e-3.
+    #[test]
+    fn long_signals_are_band_passed_in_pieces_that_agree_with_one_transform() {
+        let mut rng = Rng::new(17);
+        let n = 300_000;
+        let mut s: Vec<f64> = Vec::with_capacity(n);
+        let mut walk = 0.0;
+        for _ in 0..n {
+            walk = 0.995 * walk + rng.normal();
+            s.push(walk);
+        }
+        s[123_000..123_400].fill(f64::NAN);
+        s[5] = f64::NAN;
+        // pieces of 2^16 points: 25 of them; 2^18 for D2's longer margin: 3
+        for (band, most) in [(Band::D1, 1 << 16), (Band::D2, 1 << 18)] {
+            let whole = en_band_masked_within(&s, 0.25, band, usize::MAX);
+            let pieces = en_band_masked_within(&s, 0.25, band, most);
+            let scale = whole
+                .iter()
+                .filter(|v| v.is_finite())
+                .fold(0.0f64, |m, v| m.max(v.abs()));
+            assert_eq!(whole.len(), pieces.len());
+            let ends = (64.0 * band.wavelengths().1 / 0.25) as usize;
+            for (i, (w, p)) in whole.iter().zip(&pieces).enumerate() {
+                assert_eq!(w.is_nan(), p.is_nan(), "{band:?} sample {i}");
+                let tolerance = if i < ends || i + ends >= n { 1e-3 } else { 1e-6 };
+                if w.is_finite() {
+                    assert!((w - p).abs() <= tolerance * scale, "{band:?} sample {i}: {w} vs {p}");
+                }
+            }
+        }
+        // a signal that fits takes the one transform: the same bits
+        let short = &s[..50_000];
+        let one = en_band(&bridged(short, 0, short.len()), 0.25, Band::D1);
+        assert!(en_band_masked(short, 0.25, Band::D1)
+            .iter()
+            .zip(&one)
+            .all(|(a, b)| a.to_bits() == b.to_bits() || a.is_nan()));
     }
 
     #[test]

@@ -225,8 +225,7 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
         ));
     }
     let room = ctx.line_length_m - RUN_START_M - RUN_END_MARGIN_M;
-    let run_m = spec.length_m.min(room);
-    if run_m <= FIT_FROM_M {
+    if room <= FIT_FROM_M {
         return Err((
             "line",
             format!(
@@ -235,6 +234,17 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
             ),
         ));
     }
+    // a longer run would be cut short without a word: refused instead
+    if spec.length_m > room {
+        return Err((
+            "length_m",
+            format!(
+                "{} m: line `{}` is {} m long and runs start at {RUN_START_M} m and end {RUN_END_MARGIN_M} m before its end, so at most {room} m",
+                spec.length_m, spec.line, ctx.line_length_m
+            ),
+        ));
+    }
+    let run_m = spec.length_m;
     if run_m / v_lo > limits::RUN_S {
         return Err((
             "length_m",
@@ -525,7 +535,7 @@ pub fn build_bank(
     backend: &dyn Backend,
     progress: &dyn Progress,
 ) -> Result<BuildReport, BuildError> {
-    Inputs::new([scenario_path]).check_folder_replace(out, FolderKind::Bank)?;
+    Inputs::new([scenario_path]).check_folder(out, FolderKind::Bank)?;
     let scenario = Scenario::load(scenario_path)?;
     let text = std::fs::read_to_string(scenario_path).map_err(|e| crate::data::DataError::Io {
         path: scenario_path.to_path_buf(),
@@ -577,7 +587,7 @@ pub fn build_bank(
                 speed_mps: Some(speed),
                 speed_points: None,
                 start_m: Some(RUN_START_M),
-                length_m: Some(spec.length_m.min(line.length_m - RUN_START_M - RUN_END_MARGIN_M)),
+                length_m: Some(spec.length_m),
                 sample_rate_hz: 200.0,
                 passengers: Some(0),
                 extra_mass_kg: mass - empty,
@@ -820,6 +830,21 @@ mod tests {
                 "{name}: sorted grids stay as given"
             );
         }
+    }
+
+    #[test]
+    fn a_run_longer_than_the_line_is_refused_not_shortened() {
+        let (mut spec, ctx) = shipped("demo.toml");
+        let room = ctx.line_length_m - RUN_START_M - RUN_END_MARGIN_M;
+        spec.length_m = room;
+        assert!(check_spec(&mut spec, &ctx).is_ok(), "a run filling the line");
+        spec.length_m = 1e9;
+        let (field, why) = check_spec(&mut spec, &ctx).unwrap_err();
+        assert_eq!(field, "length_m");
+        assert!(
+            why.starts_with("1000000000 m: ") && why.contains(&format!("at most {room} m")),
+            "{why}"
+        );
     }
 
     #[test]

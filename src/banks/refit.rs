@@ -11,6 +11,7 @@
 
 use crate::assess::validate::{validate, ValidateConfig};
 use crate::compute::Backend;
+use crate::data::footprint::check_held_together;
 use crate::data::outputs::FolderKind;
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::data::{read_recording, scan_fleet, FleetFilter, Projection, Recording};
@@ -37,6 +38,8 @@ pub enum RefitError {
     Ident(#[from] crate::ident::IdentError),
     #[error(transparent)]
     Bank(#[from] crate::uncertainty::bank::BankError),
+    #[error(transparent)]
+    Memory(#[from] crate::data::footprint::MemoryError),
 }
 
 /// A bank as loaded: its cells and their models.
@@ -433,6 +436,23 @@ fn held_out(run_id: &str, seed: u64, share: f64) -> bool {
     (crate::rng::Rng::new(h).uniform()) < share
 }
 
+/// Bytes per recording row a local refit holds beside the recordings'
+/// columns: the Gram pass's channels on the grid and the held-out runs'
+/// estimates. A generous allowance, not yet a measured figure.
+const REFIT_BYTES_PER_ROW: f64 = 100.0;
+
+/// Refuses a local refit of `fleet`, which reads every recording at once,
+/// when its estimated peak (from the recordings' footers: nothing is read)
+/// is over `limit` bytes.
+pub fn check_refit_memory(fleet: &Path, limit: u64) -> Result<(), RefitError> {
+    let scan = scan_fleet(fleet, &FleetFilter::default())?;
+    let paths: Vec<PathBuf> = scan.entries.into_iter().map(|e| e.path).collect();
+    check_held_together(&paths, "bank refit", limit, |s| {
+        s.read_bytes(Projection::All) + REFIT_BYTES_PER_ROW * s.rows as f64
+    })?;
+    Ok(())
+}
+
 /// Refits `bank_dir` from the calibration runs in `fleet`, writing the new
 /// bank to `out` (unless `opts.dry_run`). `out` must not be or hold an input
 /// and must be new, empty or a bank; this is checked before any work.
@@ -462,7 +482,7 @@ pub fn refit_on(
         return Err(RefitError::Holdout(holdout));
     }
     if !opts.dry_run {
-        crate::data::outputs::Inputs::new([fleet, bank_dir]).check_folder_replace(out, FolderKind::Bank)?;
+        crate::data::outputs::Inputs::new([fleet, bank_dir]).check_folder(out, FolderKind::Bank)?;
     }
     let lb = load_bank(bank_dir)?;
     let mut seen = std::collections::BTreeSet::new();

@@ -8,6 +8,12 @@ use fleetgeom::banks::refit::RefitOptions;
 use fleetgeom::data::outputs::{FolderKind, Inputs};
 use std::path::{Path, PathBuf};
 
+#[cfg(feature = "cluster")]
+use fleetgeom::engine::cluster::ClusterAddr;
+/// Builds without a cluster never name one.
+#[cfg(not(feature = "cluster"))]
+type ClusterAddr = std::convert::Infallible;
+
 #[derive(Subcommand)]
 pub enum BankCommand {
     /// Simulate calibration runs over the scenario's [bank] grid, fit, and choose cells by singular values.
@@ -53,6 +59,9 @@ pub enum BankCommand {
         #[cfg(feature = "cluster")]
         #[arg(long, value_name = "df://HOST:PORT")]
         cluster: Option<String>,
+        #[cfg(feature = "cluster")]
+        #[command(flatten)]
+        executor_wait: super::cluster::ExecutorWaitArg,
     },
 }
 
@@ -70,6 +79,8 @@ pub fn run(c: BankCommand, g: &Globals) -> Result<()> {
             device,
             #[cfg(feature = "cluster")]
             cluster,
+            #[cfg(feature = "cluster")]
+            executor_wait,
         } => {
             let opts = RefitOptions {
                 holdout,
@@ -77,15 +88,20 @@ pub fn run(c: BankCommand, g: &Globals) -> Result<()> {
                 dry_run,
                 accept_unvalidated,
             };
+            #[cfg(feature = "cluster")]
+            let cluster = match cluster {
+                Some(c) => Some(executor_wait.addr(&c)?),
+                None => None,
+            };
             #[cfg(not(feature = "cluster"))]
-            let cluster: Option<String> = None;
-            refit(&fleet, &bank, &out, &opts, &device, cluster.as_deref())
+            let cluster: Option<ClusterAddr> = None;
+            refit(&fleet, &bank, &out, &opts, &device, cluster.as_ref(), g.memory_limit)
         }
     }
 }
 
 fn build(scenario: &Path, out: &Path, device: &DeviceArg, quiet: bool) -> Result<()> {
-    Inputs::new([scenario]).check_folder_replace(out, FolderKind::Bank)?;
+    Inputs::new([scenario]).check_folder(out, FolderKind::Bank)?;
     let backend = device.open()?;
     let started = std::time::Instant::now();
     let rep = fleetgeom::banks::build::build_bank(scenario, out, backend.as_ref(), &Bars::new(quiet))?;
@@ -142,23 +158,22 @@ fn refit(
     out: &Path,
     opts: &RefitOptions,
     device: &DeviceArg,
-    cluster: Option<&str>,
+    cluster: Option<&ClusterAddr>,
+    memory_limit: u64,
 ) -> Result<()> {
     let (holdout, dry_run) = (opts.holdout, opts.dry_run);
     check_range("--holdout", holdout, 0.0, 0.9, " (a share of the runs)")?;
-    #[cfg(feature = "cluster")]
-    if let Some(c) = cluster {
-        if let Err(why) = fleetgeom::engine::cluster::parse_url(c) {
-            super::usage!("--{why}");
-        }
-    }
     if !dry_run {
-        Inputs::new([fleet, bank]).check_folder_replace(out, FolderKind::Bank)?;
+        Inputs::new([fleet, bank]).check_folder(out, FolderKind::Bank)?;
+    }
+    // a local refit reads every recording at once (a cluster's executors read them)
+    if cluster.is_none() {
+        fleetgeom::banks::refit::check_refit_memory(fleet, memory_limit)?;
     }
     let backend = device.open()?;
     let rep = match cluster {
         #[cfg(feature = "cluster")]
-        Some(url) => fleetgeom::engine::grams::refit_cluster(fleet, bank, out, opts, backend.as_ref(), url)?,
+        Some(addr) => fleetgeom::engine::grams::refit_cluster(fleet, bank, out, opts, backend.as_ref(), addr)?,
         _ => fleetgeom::banks::refit::refit(fleet, bank, out, opts, backend.as_ref())?,
     };
     for (file, why) in &rep.skipped {

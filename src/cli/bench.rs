@@ -59,7 +59,15 @@ pub fn run(a: BenchArgs) -> Result<()> {
     if a.bank.is_some() && a.fleet.is_none() && a.scale_fleet.is_none() {
         super::usage!("--bank needs --fleet or --scale-fleet");
     }
-    Inputs::new(a.fleet.iter().chain(&a.bank).map(PathBuf::as_path)).check_file(&a.json)?;
+    // the scale fleet is read too: the results may not go into it
+    let inputs = Inputs::new(
+        a.fleet
+            .iter()
+            .chain(&a.bank)
+            .chain(&a.scale_fleet)
+            .map(PathBuf::as_path),
+    );
+    inputs.check_file(&a.json)?;
     check_range("--samples", a.samples as f64, 1000.0, 1e8, "")?;
     check_range("--max-samples", a.max_samples as f64, 1000.0, 1e8, "")?;
     check_range("--reps", a.reps as f64, 1.0, 1000.0, "")?;
@@ -68,6 +76,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
         if let Err(why) = fleetgeom::engine::cluster::parse_url(c) {
             super::usage!("--{why} (or `local`)");
         }
+    }
+    if let (Some(fleet), Some(bank)) = (&a.fleet, &a.bank) {
+        check_fleet_and_bank(fleet, bank)?;
     }
     // Before the other cases: a folder it may not use is refused at once.
     let scale = match (&a.scale_fleet, &a.bank) {
@@ -170,6 +181,25 @@ pub fn run(a: BenchArgs) -> Result<()> {
     });
     fleetgeom::data::table::write_bytes_atomic(&a.json, serde_json::to_string_pretty(&out)?.as_bytes())?;
     println!("wrote {}", a.json.display());
+    Ok(())
+}
+
+/// Refuses a `--fleet` that is not a Fleet dataset with recordings, or a
+/// `--bank` that does not load, before any case runs: a benchmark that
+/// left out its fleet rows would otherwise exit 0 as if it had run them.
+fn check_fleet_and_bank(fleet: &Path, bank: &Path) -> Result<()> {
+    let scan = fleetgeom::data::scan_fleet(fleet, &fleetgeom::data::FleetFilter::default())?;
+    if scan.entries.is_empty() {
+        anyhow::bail!(
+            "{}: holds no recordings at line=<id>/date=<YYYY-MM-DD>/vehicle=<id>/<run_id>.parquet",
+            fleet.display()
+        );
+    }
+    if bank.is_dir() {
+        fleetgeom::banks::refit::load_bank(bank)?;
+    } else {
+        fleetgeom::ident::Model::load(bank)?;
+    }
     Ok(())
 }
 
@@ -327,6 +357,8 @@ fn measured(cmd: &mut Command) -> Result<JobCost> {
 /// Builds the scale fleet into `dir` when it does not hold it yet, then runs
 /// the nightly job on it `reps` times as a child process of this binary.
 fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
+    // ensure_fleet keeps to a new, empty or finished fleet; not in the bank either
+    Inputs::new([bank]).check_outside(dir)?;
     let scenario = Scenario::from_toml(SCALE_SCENARIO)?;
     let km = run_km(&scenario);
     let threads = rayon::current_num_threads();

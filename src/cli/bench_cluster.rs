@@ -6,7 +6,7 @@ use anyhow::Result;
 use fleetgeom::batch::NoProgress;
 use fleetgeom::compute::CpuBackend;
 use fleetgeom::data::{read_recording, scan_fleet, FleetFilter, Projection};
-use fleetgeom::engine::cluster::start_local;
+use fleetgeom::engine::cluster::{start_local, ClusterAddr};
 use fleetgeom::engine::nightly::run_nightly_cluster;
 use fleetgeom::engine::runtime;
 use fleetgeom::nightly::{run_nightly, NightBrief, NightlyConfig, NightlyError, NightlyParams};
@@ -64,12 +64,16 @@ pub fn cluster_cases(cluster: &str, fleet: &Path, bank: &Path, reps: usize) -> R
         for (executors, slots) in [(1, cores), (2, cores / 2)] {
             let rt = runtime()?;
             let url = start_local(&rt, executors, slots)?;
-            let s = time("cluster", &|c| run_nightly_cluster(c, &[], &url, &NoProgress));
+            let s = time("cluster", &|c| {
+                run_nightly_cluster(c, &[], &ClusterAddr::new(url.as_str()), &NoProgress)
+            });
             through.push((format!("{executors} executor(s) x {slots} tasks, in this process"), s));
             rt.shutdown_background();
         }
     } else {
-        let s = time("cluster", &|c| run_nightly_cluster(c, &[], cluster, &NoProgress));
+        let s = time("cluster", &|c| {
+            run_nightly_cluster(c, &[], &ClusterAddr::new(cluster), &NoProgress)
+        });
         through.push((format!("cluster {cluster}"), s));
     }
     let _ = std::fs::remove_dir_all(&scratch);

@@ -1,12 +1,39 @@
 //! `fleetgeom cluster scheduler|executor`: the processes of a Ballista
-//! cluster that runs fleetgeom's plans (`sql --cluster`).
+//! cluster that runs fleetgeom's plans (`sql --cluster`), and the flag every
+//! client command of a cluster takes.
 
 use super::{check_range, usage};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use fleetgeom::engine::cluster::{parse_url, serve_executor, serve_scheduler, ExecutorOptions};
+use fleetgeom::engine::cluster::{
+    parse_url, serve_executor, serve_scheduler, stop_signal, ClusterAddr, ExecutorOptions, EXECUTOR_WAIT,
+};
 use fleetgeom::engine::runtime;
 use std::net::SocketAddr;
+use std::time::Duration;
+
+/// `--executor-wait`, beside `--cluster` in `sql`, `nightly` and `bank refit`.
+#[derive(Args, Debug, Clone)]
+pub struct ExecutorWaitArg {
+    /// With --cluster: how long a job waits for the scheduler to have an executor, at its start and
+    /// whenever every executor is gone, before it fails (exit 1, nothing written).
+    #[arg(long, value_name = "SECONDS", default_value_t = EXECUTOR_WAIT.as_secs(), requires = "cluster")]
+    executor_wait: u64,
+}
+
+impl ExecutorWaitArg {
+    /// The cluster `--cluster URL` names; a bad address or wait is a usage error.
+    pub fn addr(&self, url: &str) -> Result<ClusterAddr> {
+        if let Err(why) = parse_url(url) {
+            usage!("--{why}");
+        }
+        check_range("--executor-wait", self.executor_wait as f64, 0.0, 86_400.0, " s")?;
+        Ok(ClusterAddr {
+            url: url.to_string(),
+            executor_wait: Duration::from_secs(self.executor_wait),
+        })
+    }
+}
 
 #[derive(Subcommand)]
 pub enum ClusterCommand {
@@ -67,7 +94,12 @@ pub fn run(c: ClusterCommand) -> Result<()> {
                 concurrency: a.concurrency,
             };
             eprintln!("executor on {} for scheduler {}", a.bind, a.scheduler);
-            runtime()?.block_on(serve_executor(&o))?;
+            let rt = runtime()?;
+            let served = rt.block_on(async { serve_executor(&o, stop_signal()?).await });
+            // tasks still running (past the stop's grace) are abandoned, not awaited
+            rt.shutdown_background();
+            served?;
+            eprintln!("executor stopped");
             Ok(())
         }
     }

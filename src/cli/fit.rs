@@ -2,9 +2,10 @@
 
 use super::progress::Bars;
 use super::{choice, parse_pair, report_failures, usage, DeviceArg, Globals};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::data::footprint::check_held_together;
 use fleetgeom::data::outputs::Inputs;
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::config::{self, FitConfig};
@@ -106,34 +107,49 @@ fn parse_range(s: &str) -> Result<(usize, usize)> {
     Ok((lo, hi))
 }
 
+/// Parses every value of a repeated flag: a value that does not parse is a
+/// usage error naming the flag and the value.
+fn parse_each<T, E: std::fmt::Display>(
+    flag: &str,
+    values: &[String],
+    parse: impl Fn(&str) -> Result<T, E>,
+) -> Result<Vec<T>> {
+    let mut parsed = Vec::with_capacity(values.len());
+    for s in values {
+        match parse(s) {
+            Ok(v) => parsed.push(v),
+            Err(e) => usage!("{flag} `{s}`: {e}"),
+        }
+    }
+    Ok(parsed)
+}
+
 pub fn run(a: FitArgs, g: &Globals) -> Result<()> {
     let memory_limit = g.memory_limit;
     let orders = a.orders.as_deref().map(parse_range).transpose()?;
     if orders.is_some() && a.structure != StructureKind::Arx {
         usage!("--orders selects ARX orders; use it with --structure arx");
     }
-    let paths = expand_paths(&a.data);
+    let found = expand_paths(&a.data);
+    let paths = found.files;
     Inputs::new(a.data.iter().chain(&paths).map(PathBuf::as_path)).check_file(&a.out)?;
     let inputs = if let Some(l) = &a.layout {
-        fleetgeom::vehicle::layout_inputs(l)
-            .with_context(|| {
-                format!(
-                    "unknown layout `{l}` (known: {})",
-                    fleetgeom::vehicle::LAYOUTS.join(", ")
-                )
-            })?
-            .iter()
-            .map(|s| InputExpr::parse(s))
-            .collect::<Result<_, _>>()?
+        let Some(names) = fleetgeom::vehicle::layout_inputs(l) else {
+            usage!(
+                "--layout {l}: unknown layout (known: {})",
+                fleetgeom::vehicle::LAYOUTS.join(", ")
+            );
+        };
+        names.iter().map(|s| InputExpr::parse(s)).collect::<Result<_, _>>()?
     } else if a.inputs.is_empty() {
         ident::thesis_inputs()
     } else {
-        a.inputs.iter().map(|s| InputExpr::parse(s)).collect::<Result<_, _>>()?
+        parse_each("--input", &a.inputs, InputExpr::parse)?
     };
     let outputs = if a.outputs.is_empty() {
         ident::thesis_outputs()
     } else {
-        a.outputs.iter().map(|s| Output::parse(s)).collect::<Result<_, _>>()?
+        parse_each("--output", &a.outputs, Output::parse)?
     };
     let (ny, nu) = (outputs.len(), inputs.len());
     let cfg = FitConfig {
@@ -162,10 +178,14 @@ pub fn run(a: FitArgs, g: &Globals) -> Result<()> {
     if let Some((lo, hi)) = orders {
         ident::order::check_order_range(lo, hi, a.nk, ny)?;
     }
+    // the recordings are read whole: checked on their footers first (the
+    // fit's own estimate, on the data, follows)
+    check_held_together(&paths, "fit", memory_limit, ident::limits::fit_read_bytes)?;
     let backend = a.device.open()?;
-    let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+    let (ok, mut failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
         read_recording(p, Projection::All)
     });
+    failed.splice(0..0, found.skipped);
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();

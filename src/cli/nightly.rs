@@ -4,7 +4,7 @@ use super::progress::Bars;
 use super::{skipped_line, DeviceArg, Globals};
 use anyhow::{bail, Result};
 use clap::Args;
-use fleetgeom::data::outputs::Inputs;
+use fleetgeom::data::outputs::{FolderKind, Inputs};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -18,7 +18,8 @@ pub struct NightlyArgs {
     /// every run.
     #[arg(long, required = true, value_name = "BANK")]
     bank: Vec<PathBuf>,
-    /// Output folder: one subfolder per night (OUT/<date>/), kept across nights for trends.
+    /// Output folder: one subfolder per night (OUT/<date>/), kept across nights for trends; new, empty,
+    /// or holding nothing but nights.
     #[arg(long)]
     out: PathBuf,
     /// Only this line.
@@ -42,17 +43,9 @@ pub struct NightlyArgs {
     #[cfg(feature = "cluster")]
     #[arg(long, value_name = "df://HOST:PORT")]
     cluster: Option<String>,
-}
-
-/// The cluster named by `--cluster`, in builds that have one.
-fn cluster(a: &NightlyArgs) -> Option<&str> {
     #[cfg(feature = "cluster")]
-    return a.cluster.as_deref();
-    #[cfg(not(feature = "cluster"))]
-    {
-        let _ = a;
-        None
-    }
+    #[command(flatten)]
+    executor_wait: super::cluster::ExecutorWaitArg,
 }
 
 pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
@@ -61,18 +54,27 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     if let Some(l) = &a.limits {
         inputs.add(l);
     }
-    inputs.check_folder_merge(&a.out)?;
-    inputs.check_holds_none(&a.out)?;
-    #[cfg(feature = "cluster")]
-    if let Some(c) = &a.cluster {
-        if let Err(why) = fleetgeom::engine::cluster::parse_url(c) {
-            super::usage!("--{why}");
-        }
-        if a.device.device == fleetgeom::compute::DeviceRequest::Gpu {
-            super::usage!("--device gpu with --cluster: the cluster's executors estimate on their CPUs");
-        }
+    inputs.check_folder(&a.out, FolderKind::Nights)?;
+    if let Some(d) = a
+        .date
+        .as_deref()
+        .filter(|d| !fleetgeom::sim::scenario::is_calendar_date(d))
+    {
+        super::usage!("--date {d}: not a calendar date YYYY-MM-DD");
     }
-    let remote = cluster(&a).map(str::to_string);
+    #[cfg(feature = "cluster")]
+    let remote = match &a.cluster {
+        Some(c) => {
+            let addr = a.executor_wait.addr(c)?;
+            if a.device.device == fleetgeom::compute::DeviceRequest::Gpu {
+                super::usage!("--device gpu with --cluster: the cluster's executors estimate on their CPUs");
+            }
+            Some(addr)
+        }
+        None => None,
+    };
+    #[cfg(not(feature = "cluster"))]
+    let remote: Option<()> = None;
     // clap requires one --bank at least
     let mut banks = a.bank.into_iter();
     let first = banks.next().unwrap_or_default();
@@ -92,9 +94,9 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     // A night that graded nothing still wrote its folder: print every
     // night's line first, then fail with the reason.
     let bars = Bars::new(g.quiet);
-    let outcome = match remote.as_deref() {
+    let outcome = match &remote {
         #[cfg(feature = "cluster")]
-        Some(url) => fleetgeom::engine::nightly::run_nightly_cluster(&cfg, &other_banks, url, &bars),
+        Some(addr) => fleetgeom::engine::nightly::run_nightly_cluster(&cfg, &other_banks, addr, &bars),
         _ => {
             // the device starts while the banks load and the fleet is scanned
             let (device, plan) = std::thread::scope(|s| {
@@ -103,7 +105,10 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
             });
             let device = device?;
             let plan = plan.unwrap_or_else(|panic| std::panic::resume_unwind(panic));
-            plan.and_then(|plan| plan.run(&cfg, MapOn::Here(device.as_ref()), &bars))
+            plan.and_then(|plan| {
+                plan.check_memory(&cfg.params, g.memory_limit)?;
+                plan.run(&cfg, MapOn::Here(device.as_ref()), &bars)
+            })
         }
     };
     let nights = match &outcome {

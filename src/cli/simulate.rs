@@ -2,9 +2,9 @@
 
 use super::progress::Bars;
 use super::{check_range, usage, Globals};
-use anyhow::{bail, Result};
+use anyhow::Result;
 use clap::Args;
-use fleetgeom::data::outputs::Inputs;
+use fleetgeom::data::outputs::{FolderKind, Inputs};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -51,9 +51,7 @@ pub struct SimulateArgs {
 pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
     use fleetgeom::sim::scenario::{generate, Scenario};
     if let Some(path) = &a.scenario {
-        let inputs = Inputs::new([path.as_path()]);
-        inputs.check_folder_merge(&a.out)?;
-        inputs.check_holds_none(&a.out)?;
+        Inputs::new([path.as_path()]).check_folder(&a.out, FolderKind::Fleet)?;
         let s = Scenario::load(path)?;
         let started = std::time::Instant::now();
         let gen = generate(&s, &a.out, &Bars::new(g.quiet))?;
@@ -71,6 +69,16 @@ pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
         usage!("simulate: give --scenario FILE, or --track FILE with --vehicle PRESET");
     };
     Inputs::new([track.as_path()]).check_file(&a.out)?;
+    if let Some(l) = a.layout.as_deref().filter(|l| !fleetgeom::vehicle::LAYOUTS.contains(l)) {
+        usage!(
+            "--layout {l}: unknown layout (known: {})",
+            fleetgeom::vehicle::LAYOUTS.join(", ")
+        );
+    }
+    let params = match fleetgeom::vehicle::preset(vehicle) {
+        Ok(p) => p,
+        Err(e) => usage!("--vehicle {vehicle}: {e}"),
+    };
     check_range("--speed", a.speed, 0.5, 150.0, " m/s")?;
     check_range("--rate", a.rate, 1.0, 5000.0, " Hz")?;
     check_range("--noise-ug-rthz", a.noise_ug_rthz, 0.0, 1e5, " micro-g per root hertz")?;
@@ -80,14 +88,13 @@ pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
         }
     }
     let mut t = fleetgeom::data::read_track(track)?;
-    let params = fleetgeom::vehicle::preset(vehicle)?;
     // A run that starts on rough track has no static state to start from;
     // fading the first 100 m in lets it start at rest, as scenarios do.
     fleetgeom::sim::scenario::fade_in(&mut t, 100.0);
     let start = a.start.unwrap_or(t.x0 + 30.0);
     let end = t.x(t.len().saturating_sub(1));
     let extra = match a.mass_kg {
-        Some(m) if m < params.car_body.mass => bail!(
+        Some(m) if m < params.car_body.mass => usage!(
             "--mass-kg {m}: below the {} preset's empty car body ({} kg)",
             vehicle,
             params.car_body.mass

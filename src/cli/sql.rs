@@ -1,11 +1,11 @@
 //! `fleetgeom sql`: SQL over a Fleet dataset on Apache DataFusion,
 //! in-process or on a cluster of `fleetgeom cluster` processes.
 
+use super::cluster::ExecutorWaitArg;
 use super::{usage, Globals};
 use anyhow::Result;
 use clap::Args;
-use fleetgeom::engine::cluster::parse_url;
-use fleetgeom::engine::{run_sql, OutFormat, SqlJob, SqlResult};
+use fleetgeom::engine::{run_sql, EngineError, OutFormat, SqlJob, SqlResult};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -16,11 +16,14 @@ pub struct SqlArgs {
     /// Run on a Ballista cluster of `fleetgeom cluster` processes (default: in this process).
     #[arg(long, value_name = "df://HOST:PORT")]
     cluster: Option<String>,
+    #[command(flatten)]
+    executor_wait: ExecutorWaitArg,
     /// Write the result to FILE.parquet or FILE.csv instead of printing it.
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
     /// The query, e.g. "SELECT vehicle, count(*) FROM fleet GROUP BY vehicle"; the table function
-    /// estimates('BANK') gives the nightly job's estimates of every recording.
+    /// estimates('BANK') gives the nightly job's estimates of every recording. Only queries run
+    /// (SELECT, WITH, EXPLAIN, SHOW, DESCRIBE): COPY, INSERT, CREATE, SET and the like are refused (exit 2).
     query: String,
 }
 
@@ -30,19 +33,22 @@ pub fn run(a: SqlArgs, g: &Globals) -> Result<()> {
             usage!("--out {}: the file must end in .parquet or .csv", out.display());
         }
     }
-    if let Some(c) = &a.cluster {
-        if let Err(why) = parse_url(c) {
-            usage!("--{why}");
-        }
-    }
+    let cluster = match &a.cluster {
+        Some(c) => Some(a.executor_wait.addr(c)?),
+        None => None,
+    };
     let job = SqlJob {
         fleet: a.fleet,
-        cluster: a.cluster,
+        cluster,
         sql: a.query,
         out: a.out,
         memory_limit: g.memory_limit,
     };
-    match run_sql(&job)? {
+    let result = match run_sql(&job) {
+        Err(EngineError::NotAQuery(e)) => usage!("{e}"),
+        other => other?,
+    };
+    match result {
         SqlResult::Table { text, .. } => println!("{text}"),
         SqlResult::Written { path, rows } => eprintln!("wrote {rows} rows to {}", path.display()),
     }

@@ -53,7 +53,7 @@ pub fn run(a: UncertaintyArgs, g: &Globals) -> Result<()> {
             .chain([&a.nominal])
             .map(PathBuf::as_path),
     );
-    for p in expand_paths(&a.data) {
+    for p in expand_paths(&a.data).files {
         inputs.add(&p);
     }
     inputs.check_file(&a.json)?;
@@ -74,10 +74,12 @@ pub fn run(a: UncertaintyArgs, g: &Globals) -> Result<()> {
     let band = match (&a.band, a.data.is_empty()) {
         (Some(b), _) => parse_band(b)?,
         (None, false) => {
-            let paths = expand_paths(&a.data);
-            let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+            let found = expand_paths(&a.data);
+            let paths = found.files;
+            let (ok, mut failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
                 read_recording(p, Projection::NoTruth)
             });
+            failed.splice(0..0, found.skipped);
             report_failures(&failed, ok.len())?;
             let mut signals = Vec::new();
             for (p, r) in &ok {

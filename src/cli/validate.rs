@@ -5,8 +5,10 @@ use super::{check_range, report_failures, usage, DeviceArg, Globals};
 use anyhow::Result;
 use clap::Args;
 use fleetgeom::batch::{expand_paths, run_each};
+use fleetgeom::data::footprint::check_held_together;
 use fleetgeom::data::outputs::{check_distinct, Inputs};
 use fleetgeom::data::{read_recording, Projection};
+use fleetgeom::ident::limits::validate_bytes;
 use fleetgeom::ident::{Model, Output};
 use std::path::PathBuf;
 
@@ -46,7 +48,8 @@ pub struct ValidateArgs {
 pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
     use fleetgeom::assess::report::thesis_comparison;
     use fleetgeom::assess::validate::{validate_with_grey_margin, ValidateConfig};
-    let paths = expand_paths(&a.data);
+    let found = expand_paths(&a.data);
+    let paths = found.files;
     let inputs = Inputs::new(a.data.iter().chain(&paths).chain([&a.model]).map(PathBuf::as_path));
     inputs.check_file(&a.json)?;
     if let Some(h) = &a.html {
@@ -74,9 +77,12 @@ pub fn run(a: ValidateArgs, g: &Globals) -> Result<()> {
         );
     }
     let model = Model::load(&a.model)?;
-    let (ok, failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
+    // every recording is held at once: checked on their footers first
+    check_held_together(&paths, "validate", g.memory_limit, validate_bytes)?;
+    let (ok, mut failed) = run_each(&paths, "reading", &Bars::new(g.quiet), |p| {
         read_recording(p, Projection::All)
     });
+    failed.splice(0..0, found.skipped);
     report_failures(&failed, ok.len())?;
     let recs: Vec<(String, fleetgeom::data::Recording)> =
         ok.into_iter().map(|(p, r)| (p.display().to_string(), r)).collect();

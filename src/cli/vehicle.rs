@@ -25,7 +25,10 @@ pub fn run(c: VehicleCommand) -> Result<()> {
 
 fn modes(vehicle: &str, speed: f64) -> Result<()> {
     check_range("--speed", speed, 0.0, 150.0, " m/s")?;
-    let p = fleetgeom::vehicle::preset(vehicle)?;
+    let p = match fleetgeom::vehicle::preset(vehicle) {
+        Ok(p) => p,
+        Err(e) => super::usage!("--vehicle {vehicle}: {e}"),
+    };
     let modes = fleetgeom::vehicle::modes(&p, speed)?;
     println!("{vehicle} at {speed} m/s: linearised modes");
     println!("{:<32} {:>9} {:>9}", "mode", "freq Hz", "damping");

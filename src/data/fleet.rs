@@ -1,6 +1,7 @@
 //! Fleet datasets: hive-partitioned folders of recordings,
 //! `line=<id>/date=<YYYY-MM-DD>/vehicle=<id>/<run_id>.parquet`.
 
+use super::walk::walk_folder;
 use super::{DataError, Recording, RecordingMeta};
 use std::path::{Path, PathBuf};
 
@@ -38,45 +39,25 @@ pub struct FleetScan {
     pub rejected: Vec<(PathBuf, String)>,
 }
 
-/// Walks a fleet folder. Only an unreadable root is an error.
+/// Walks a fleet folder. Only an unreadable root is an error. Symbolic
+/// links inside it are not followed (`data::walk`): each is listed once
+/// among the rejected paths.
 pub fn scan_fleet(root: &Path, filter: &FleetFilter) -> Result<FleetScan, DataError> {
-    let mut scan = FleetScan::default();
     if !root.is_dir() {
         return Err(DataError::io(
             root,
             std::io::Error::new(std::io::ErrorKind::NotFound, "not a folder"),
         ));
     }
-    let mut stack = vec![root.to_path_buf()];
-    let mut files = Vec::new();
-    while let Some(dir) = stack.pop() {
-        let rd = match std::fs::read_dir(&dir) {
-            Ok(rd) => rd,
-            Err(e) => {
-                scan.rejected.push((dir.clone(), e.to_string()));
-                continue;
-            }
-        };
-        for entry in rd.flatten() {
-            let p = entry.path();
-            let hidden = p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'));
-            if hidden {
-                continue;
-            }
-            // Only `line=` folders hold recordings; siblings such as `tracks/` are not scanned.
-            let top_level_other =
-                dir == root && !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("line="));
-            if p.is_dir() {
-                if !top_level_other {
-                    stack.push(p);
-                }
-            } else if p.extension().is_some_and(|e| e == "parquet") {
-                files.push(p);
-            }
-        }
-    }
-    files.sort();
-    for p in files {
+    // Only `line=` folders hold recordings; siblings such as `tracks/` are not scanned.
+    let enter =
+        |p: &Path, depth: usize| depth > 1 || p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("line="));
+    let walk = walk_folder(root, enter, |p| p.extension().is_some_and(|e| e == "parquet"));
+    let mut scan = FleetScan {
+        rejected: walk.skipped,
+        ..FleetScan::default()
+    };
+    for p in walk.files {
         match parse_entry(root, &p) {
             Ok(e) if filter.keeps(&e) => scan.entries.push(e),
             Ok(_) => {}

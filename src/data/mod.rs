@@ -3,6 +3,7 @@
 
 mod error;
 mod fleet;
+pub mod footprint;
 pub mod outputs;
 pub mod plausible;
 mod recording;
@@ -10,6 +11,7 @@ mod recording_file;
 pub mod resample;
 pub mod table;
 mod track_file;
+pub mod walk;
 
 pub use error::{parse_name, DataError, UnknownName};
 pub use fleet::{fleet_path, scan_fleet, write_to_fleet, FleetEntry, FleetFilter, FleetScan};

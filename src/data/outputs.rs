@@ -1,12 +1,15 @@
 //! Output safety: what a command may write, checked before any work starts.
+//! Every command that writes goes through [`Inputs`]: `check_file` for an
+//! output file, `check_folder` for an output folder of one of our kinds.
 //!
 //! The rules (DESIGN.md, Conventions): no command writes over one of its own
 //! inputs (compared as canonical paths, so `./a/../a/run.parquet` and a
-//! symbolic link count as the same file); a non-regular file (a folder, a
-//! device, a pipe) is never replaced by a file; an existing folder is
-//! replaced or merged into only when it is one of ours of the same kind,
-//! recognised by its marker file; two runs writing into one folder are kept
-//! apart by a lock.
+//! symbolic link count as the same file), nor inside an input folder (a file
+//! written there would be read as an input by the next run); a non-regular
+//! file (a folder, a device, a pipe) is never replaced by a file; an existing
+//! folder is written into only when it is empty or one of ours of the same
+//! kind ([`check_ours`]); two runs writing into one folder are kept apart by
+//! a lock, taken only once every check has passed.
 
 use std::fs::File;
 use std::path::{Path, PathBuf};
@@ -17,15 +20,19 @@ pub enum OutputError {
     IsInput { out: PathBuf, input: PathBuf },
     #[error("{out}: this folder holds the input {input}; choose an output folder that holds no input")]
     HoldsInput { out: PathBuf, input: PathBuf },
+    #[error("{out}: inside the input folder {input}, where it would be read as an input of the next run; choose an output outside it")]
+    InsideInput { out: PathBuf, input: PathBuf },
     #[error("{path}: exists and is not a regular file; it is never replaced")]
     NotRegular { path: PathBuf },
     #[error("{path}: exists and is not a folder")]
     NotAFolder { path: PathBuf },
-    #[error("{path}: an existing folder that is not {kind} (no {marker} in it); it is never replaced: choose a new or empty folder")]
+    #[error(
+        "{path}: an existing folder that is not {kind} ({why}); it is left as it is: choose a new or empty folder"
+    )]
     NotOurs {
         path: PathBuf,
         kind: &'static str,
-        marker: &'static str,
+        why: String,
     },
     #[error("{a} and {b} would both be written to {out}")]
     Collision { out: PathBuf, a: PathBuf, b: PathBuf },
@@ -35,7 +42,7 @@ pub enum OutputError {
     Io { path: PathBuf, source: std::io::Error },
 }
 
-/// A kind of output folder that we create and may later replace or merge
+/// A kind of output folder that we create and may later replace or write
 /// into, with the file that marks one of ours.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FolderKind {
@@ -45,18 +52,24 @@ pub enum FolderKind {
     Fleet,
     /// One night of `nightly` (`OUT/<date>/`).
     Night,
+    /// The nightly job's `--out`: a folder of nights, and nothing else.
+    Nights,
     /// The demo's folder (fleet, bank and nights).
     Demo,
+    /// The recordings' estimates written by `estimate --out`.
+    Estimates,
 }
 
 impl FolderKind {
-    /// The file whose presence marks a folder of this kind as ours.
+    /// The file whose presence marks a folder of this kind as ours; for
+    /// [`FolderKind::Nights`], which has none, the marker of each night in it.
     pub fn marker(self) -> &'static str {
         match self {
             FolderKind::Bank => "bank.json",
             FolderKind::Fleet => "_scenario.json",
-            FolderKind::Night => "summary.json",
+            FolderKind::Night | FolderKind::Nights => "summary.json",
             FolderKind::Demo => "demo.json",
+            FolderKind::Estimates => "_estimates.json",
         }
     }
 
@@ -65,16 +78,27 @@ impl FolderKind {
             FolderKind::Bank => "a fleetgeom model bank",
             FolderKind::Fleet => "a fleetgeom simulated fleet",
             FolderKind::Night => "a fleetgeom night",
+            FolderKind::Nights => "a fleetgeom folder of nights",
             FolderKind::Demo => "a fleetgeom demo folder",
+            FolderKind::Estimates => "a fleetgeom estimates folder",
         }
     }
+}
+
+/// One input as given and in canonical form.
+#[derive(Debug, Clone)]
+struct Input {
+    given: PathBuf,
+    canonical: PathBuf,
+    /// A folder: nothing may be written inside it.
+    folder: bool,
 }
 
 /// The canonical paths of a command's inputs (files and folders), against
 /// which every output is checked.
 #[derive(Debug, Default, Clone)]
 pub struct Inputs {
-    canonical: Vec<(PathBuf, PathBuf)>,
+    inputs: Vec<Input>,
 }
 
 impl Inputs {
@@ -90,59 +114,75 @@ impl Inputs {
 
     pub fn add(&mut self, p: &Path) {
         if let Ok(c) = p.canonicalize() {
-            self.canonical.push((p.to_path_buf(), c));
+            self.inputs.push(Input {
+                given: p.to_path_buf(),
+                folder: c.is_dir(),
+                canonical: c,
+            });
         }
     }
 
-    /// Checks an output file: not one of the inputs (an input folder is
-    /// fine to write into: its recordings are the inputs), and not an
-    /// existing non-regular file.
+    /// Checks an output file: not an existing non-regular file, not one of
+    /// the inputs and not inside an input folder.
     pub fn check_file(&self, out: &Path) -> Result<(), OutputError> {
-        if let Ok(meta) = std::fs::metadata(out) {
-            if !meta.is_file() {
-                return Err(OutputError::NotRegular {
-                    path: out.to_path_buf(),
-                });
-            }
+        self.check_outside(out)?;
+        // A symbolic link is not followed either: the atomic rename would
+        // replace the link itself, dangling or not, with a file.
+        match std::fs::symlink_metadata(out) {
+            Ok(meta) if !meta.is_file() => Err(OutputError::NotRegular {
+                path: out.to_path_buf(),
+            }),
+            _ => Ok(()),
         }
-        let c = canonical_target(out);
-        for (given, input) in &self.canonical {
-            if *input == c {
-                return Err(OutputError::IsInput {
-                    out: out.to_path_buf(),
-                    input: given.clone(),
-                });
-            }
-        }
-        Ok(())
     }
 
-    /// Checks an output folder that will be replaced as a whole: it must not
-    /// be, or hold, an input, and if it exists it must be an empty folder or
-    /// one of ours of `kind`.
-    pub fn check_folder_replace(&self, out: &Path, kind: FolderKind) -> Result<(), OutputError> {
+    /// Checks an output folder of `kind` that is written into or replaced:
+    /// if it exists it is a folder, it neither is nor holds an input, it is
+    /// not inside an input folder, and it is empty or one of ours of `kind`
+    /// ([`check_ours`]).
+    pub fn check_folder(&self, out: &Path, kind: FolderKind) -> Result<(), OutputError> {
         self.check_folder_merge(out)?;
         self.check_holds_none(out)?;
+        self.check_outside(out)?;
         check_ours(out, kind)
     }
 
     /// Checks that no input is `out` or lies inside it.
-    pub fn check_holds_none(&self, out: &Path) -> Result<(), OutputError> {
+    fn check_holds_none(&self, out: &Path) -> Result<(), OutputError> {
         let c = canonical_target(out);
-        for (given, input) in &self.canonical {
-            if input.starts_with(&c) {
+        for i in &self.inputs {
+            if i.canonical.starts_with(&c) {
                 return Err(OutputError::HoldsInput {
                     out: out.to_path_buf(),
-                    input: given.clone(),
+                    input: i.given.clone(),
                 });
             }
         }
         Ok(())
     }
 
-    /// Checks an output folder that files are written into: if it exists it
-    /// is a folder, and it is not itself an input file.
-    pub fn check_folder_merge(&self, out: &Path) -> Result<(), OutputError> {
+    /// Checks that `out` is no input and lies in no input folder.
+    pub fn check_outside(&self, out: &Path) -> Result<(), OutputError> {
+        let c = canonical_target(out);
+        for i in &self.inputs {
+            if i.canonical == c {
+                return Err(OutputError::IsInput {
+                    out: out.to_path_buf(),
+                    input: i.given.clone(),
+                });
+            }
+            if i.folder && c.starts_with(&i.canonical) {
+                return Err(OutputError::InsideInput {
+                    out: out.to_path_buf(),
+                    input: i.given.clone(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks that an output folder, if it exists, is a folder.
+    fn check_folder_merge(&self, out: &Path) -> Result<(), OutputError> {
         match std::fs::metadata(out) {
             Ok(m) if !m.is_dir() => Err(OutputError::NotAFolder {
                 path: out.to_path_buf(),
@@ -183,8 +223,27 @@ pub fn canonical_target(p: &Path) -> PathBuf {
     }
 }
 
-/// An existing folder may be replaced only when it is empty or holds the
-/// marker of `kind`; a missing folder is fine; anything else is refused.
+/// One entry of a folder: its name, and whether it is a folder itself (a
+/// symbolic link is not).
+struct Entry {
+    name: String,
+    dir: bool,
+}
+
+impl Entry {
+    fn hidden(&self) -> bool {
+        self.name.starts_with('.')
+    }
+}
+
+/// An existing folder may be written into or replaced only when it is empty
+/// or one of ours of `kind`; a missing folder is fine; anything else is
+/// refused. Ours is a folder holding the marker of `kind`, or:
+/// - for [`FolderKind::Nights`] (which has no marker): one whose every
+///   entry but hidden ones (the lock, temporary nights) is a night of ours,
+///   a `YYYY-MM-DD` folder holding `summary.json`;
+/// - for [`FolderKind::Fleet`]: a fleet made before the marker existed;
+/// - for [`FolderKind::Demo`]: a demo folder made before its marker.
 pub fn check_ours(out: &Path, kind: FolderKind) -> Result<(), OutputError> {
     let meta = match std::fs::symlink_metadata(out) {
         Err(_) => return Ok(()),
@@ -195,25 +254,83 @@ pub fn check_ours(out: &Path, kind: FolderKind) -> Result<(), OutputError> {
             path: out.to_path_buf(),
         });
     }
-    if out.join(kind.marker()).is_file() {
-        return Ok(());
+    let entries = entries(out)?;
+    let why = match kind {
+        _ if entries.is_empty() => return Ok(()),
+        FolderKind::Nights => match entries.iter().find(|e| !e.hidden() && !is_night(out, e)) {
+            None => return Ok(()),
+            Some(e) => format!("`{}` is not a night: a YYYY-MM-DD folder holding summary.json", e.name),
+        },
+        _ if out.join(kind.marker()).is_file() => return Ok(()),
+        FolderKind::Fleet if is_unmarked_fleet(&entries) => return Ok(()),
+        FolderKind::Demo if is_unmarked_demo(out, &entries) => return Ok(()),
+        _ => format!("no {} in it", kind.marker()),
+    };
+    Err(OutputError::NotOurs {
+        path: out.to_path_buf(),
+        kind: kind.describe(),
+        why,
+    })
+}
+
+/// The entries of a folder, sorted by name.
+fn entries(dir: &Path) -> Result<Vec<Entry>, OutputError> {
+    let io = |source| OutputError::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).map_err(io)? {
+        let e = e.map_err(io)?;
+        out.push(Entry {
+            name: e.file_name().to_string_lossy().into_owned(),
+            dir: e.file_type().map_err(io)?.is_dir(),
+        });
     }
-    let empty = std::fs::read_dir(out)
-        .map_err(|source| OutputError::Io {
-            path: out.to_path_buf(),
-            source,
-        })?
-        .next()
-        .is_none();
-    if empty {
-        Ok(())
-    } else {
-        Err(OutputError::NotOurs {
-            path: out.to_path_buf(),
-            kind: kind.describe(),
-            marker: kind.marker(),
+    out.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(out)
+}
+
+/// A night of ours: a folder named `YYYY-MM-DD` holding `summary.json`.
+fn is_night(out: &Path, e: &Entry) -> bool {
+    let shaped = e.name.len() == 10
+        && e.name.bytes().enumerate().all(|(i, b)| {
+            if i == 4 || i == 7 {
+                b == b'-'
+            } else {
+                b.is_ascii_digit()
+            }
+        });
+    e.dir && shaped && out.join(&e.name).join(FolderKind::Night.marker()).is_file()
+}
+
+/// A fleet written before the `_scenario.json` marker: at least one `line=`
+/// folder and nothing but `line=*` and `_tracks` folders, `_lines.json`,
+/// `_complete` (the demo's) and hidden files. Those names are all such a
+/// version wrote, and a folder of someone else's data is unlikely to hold
+/// only them; accepting it lets an old fleet be regenerated in place.
+fn is_unmarked_fleet(entries: &[Entry]) -> bool {
+    let partition = |e: &Entry| e.dir && e.name.starts_with("line=");
+    entries.iter().any(partition)
+        && entries.iter().all(|e| {
+            partition(e)
+                || (e.dir && e.name == "_tracks")
+                || (!e.dir && (e.name == "_lines.json" || e.name == "_complete" || e.hidden()))
         })
-    }
+}
+
+/// The folders the demo writes into its own.
+const DEMO_PARTS: [&str; 4] = ["fleet", "bank", "nights", "single-pass"];
+
+/// A demo folder made before the `demo.json` marker: nothing but the demo's
+/// four folders and hidden files, its `fleet` one of ours. Accepted so that
+/// an upgraded `fleetgeom demo` reuses it.
+fn is_unmarked_demo(out: &Path, entries: &[Entry]) -> bool {
+    let only_parts = entries
+        .iter()
+        .all(|e| (e.dir && DEMO_PARTS.contains(&e.name.as_str())) || (!e.dir && e.hidden()));
+    let fleet = out.join("fleet");
+    only_parts && fleet.is_dir() && check_ours(&fleet, FolderKind::Fleet).is_ok()
 }
 
 /// Refuses two outputs with one path: `pairs` are (input, output).
@@ -331,6 +448,26 @@ mod tests {
         }
     }
 
+    #[cfg(unix)]
+    #[test]
+    fn a_symbolic_link_is_never_replaced_by_a_file() {
+        let d = tempfile::tempdir().unwrap();
+        let target = d.path().join("notes.txt");
+        std::fs::write(&target, b"x").unwrap();
+        let link = d.path().join("out.json");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        let dangling = d.path().join("dangling.json");
+        std::os::unix::fs::symlink(d.path().join("missing"), &dangling).unwrap();
+        let inputs = Inputs::default();
+        for l in [&link, &dangling] {
+            assert!(
+                matches!(inputs.check_file(l), Err(OutputError::NotRegular { .. })),
+                "{l:?}"
+            );
+        }
+        assert!(inputs.check_file(&target).is_ok());
+    }
+
     #[test]
     fn non_regular_files_are_never_replaced() {
         let d = tempfile::tempdir().unwrap();
@@ -351,18 +488,18 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let inputs = Inputs::default();
         let out = d.path().join("bank");
-        assert!(inputs.check_folder_replace(&out, FolderKind::Bank).is_ok());
+        assert!(inputs.check_folder(&out, FolderKind::Bank).is_ok());
         std::fs::create_dir(&out).unwrap();
-        assert!(inputs.check_folder_replace(&out, FolderKind::Bank).is_ok());
+        assert!(inputs.check_folder(&out, FolderKind::Bank).is_ok());
         std::fs::write(out.join("thesis.pdf"), b"precious").unwrap();
-        let e = inputs.check_folder_replace(&out, FolderKind::Bank).unwrap_err();
+        let e = inputs.check_folder(&out, FolderKind::Bank).unwrap_err();
         assert!(e.to_string().contains("bank.json"), "{e}");
         std::fs::write(out.join("bank.json"), b"{}").unwrap();
-        assert!(inputs.check_folder_replace(&out, FolderKind::Bank).is_ok());
+        assert!(inputs.check_folder(&out, FolderKind::Bank).is_ok());
         let file = d.path().join("file");
         std::fs::write(&file, b"x").unwrap();
         assert!(matches!(
-            inputs.check_folder_replace(&file, FolderKind::Bank),
+            inputs.check_folder(&file, FolderKind::Bank),
             Err(OutputError::NotAFolder { .. })
         ));
     }
@@ -375,13 +512,104 @@ mod tests {
         std::fs::write(bank.join("bank.json"), b"{}").unwrap();
         let inputs = Inputs::new([bank.as_path()]);
         assert!(matches!(
-            inputs.check_folder_replace(&bank, FolderKind::Bank),
+            inputs.check_folder(&bank, FolderKind::Bank),
             Err(OutputError::HoldsInput { .. })
         ));
         assert!(matches!(
-            inputs.check_folder_replace(d.path(), FolderKind::Bank),
+            inputs.check_folder(d.path(), FolderKind::Bank),
             Err(OutputError::HoldsInput { .. })
         ));
+    }
+
+    #[test]
+    fn nothing_is_written_inside_an_input_folder() {
+        let d = tempfile::tempdir().unwrap();
+        let fleet = d.path().join("fleet");
+        std::fs::create_dir_all(fleet.join("line=a")).unwrap();
+        let inputs = Inputs::new([fleet.as_path()]);
+        for out in [fleet.join("x.parquet"), fleet.join("line=a/new/x.csv")] {
+            assert!(
+                matches!(inputs.check_file(&out), Err(OutputError::InsideInput { .. })),
+                "{}",
+                out.display()
+            );
+        }
+        assert!(matches!(
+            inputs.check_folder(&fleet.join("est"), FolderKind::Estimates),
+            Err(OutputError::InsideInput { .. })
+        ));
+        // beside the folder is fine, and so is a file that merely shares its prefix
+        assert!(inputs.check_file(&d.path().join("fleet.csv")).is_ok());
+        assert!(inputs
+            .check_folder(&d.path().join("est"), FolderKind::Estimates)
+            .is_ok());
+        // an input file is no folder: its siblings are free
+        let f = d.path().join("run.parquet");
+        std::fs::write(&f, b"x").unwrap();
+        assert!(Inputs::new([f.as_path()]).check_file(&d.path().join("m.json")).is_ok());
+    }
+
+    #[test]
+    fn a_folder_of_nights_holds_only_nights() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("nights");
+        assert!(check_ours(&out, FolderKind::Nights).is_ok(), "new");
+        std::fs::create_dir(&out).unwrap();
+        assert!(check_ours(&out, FolderKind::Nights).is_ok(), "empty");
+        std::fs::create_dir_all(out.join("2026-12-01")).unwrap();
+        std::fs::write(out.join("2026-12-01/summary.json"), b"{}").unwrap();
+        std::fs::write(out.join(".fleetgeom.lock"), b"").unwrap();
+        std::fs::create_dir_all(out.join(".tmp-2026-12-02-7")).unwrap();
+        assert!(
+            check_ours(&out, FolderKind::Nights).is_ok(),
+            "nights and hidden entries"
+        );
+        let refused = |name: &str, make: &dyn Fn(&Path)| {
+            let p = out.join(name);
+            make(&p);
+            let e = check_ours(&out, FolderKind::Nights).unwrap_err();
+            assert!(matches!(e, OutputError::NotOurs { .. }), "{name}: {e}");
+            assert!(e.to_string().contains(&format!("`{name}`")), "{e}");
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p).unwrap();
+            } else {
+                std::fs::remove_file(&p).unwrap();
+            }
+        };
+        refused("thesis.txt", &|p| std::fs::write(p, b"x").unwrap());
+        refused("2026-12-03", &|p| std::fs::create_dir(p).unwrap());
+        refused("bank", &|p| {
+            std::fs::create_dir(p).unwrap();
+            std::fs::write(p.join("summary.json"), b"{}").unwrap();
+        });
+        refused("2026-12-0x", &|p| {
+            std::fs::create_dir(p).unwrap();
+            std::fs::write(p.join("summary.json"), b"{}").unwrap();
+        });
+        assert!(check_ours(&out, FolderKind::Nights).is_ok());
+    }
+
+    #[test]
+    fn old_fleets_and_demo_folders_without_a_marker_are_ours() {
+        let d = tempfile::tempdir().unwrap();
+        let demo = d.path().join("demo");
+        let fleet = demo.join("fleet");
+        std::fs::create_dir_all(fleet.join("line=a/date=2026-12-01")).unwrap();
+        std::fs::create_dir_all(fleet.join("_tracks")).unwrap();
+        std::fs::write(fleet.join("_complete"), b"").unwrap();
+        std::fs::create_dir_all(demo.join("nights")).unwrap();
+        assert!(check_ours(&fleet, FolderKind::Fleet).is_ok());
+        assert!(check_ours(&demo, FolderKind::Demo).is_ok());
+        std::fs::write(fleet.join("notes.txt"), b"mine").unwrap();
+        assert!(check_ours(&fleet, FolderKind::Fleet).is_err());
+        assert!(check_ours(&demo, FolderKind::Demo).is_err(), "its fleet is not ours");
+        std::fs::remove_file(fleet.join("notes.txt")).unwrap();
+        std::fs::create_dir_all(demo.join("photos")).unwrap();
+        assert!(check_ours(&demo, FolderKind::Demo).is_err());
+        // a folder of underscored names only, no partition: not a fleet
+        let bare = d.path().join("bare");
+        std::fs::create_dir_all(bare.join("_tracks")).unwrap();
+        assert!(check_ours(&bare, FolderKind::Fleet).is_err());
     }
 
     #[test]

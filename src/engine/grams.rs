@@ -15,7 +15,7 @@
 //! A run that reaches no cell, or does not train, has one row with `cell`
 //! null.
 
-use super::cluster::client;
+use super::cluster::{client, ClusterAddr, Remote};
 use super::estimates::{as_given, BankFiles, EstimatesSpec, EstimatesTable, Form, MapParams, RunKey};
 use super::{runtime, EngineError};
 use crate::banks::refit::{
@@ -305,21 +305,24 @@ impl Accumulator for MergeAccumulator {
     }
 }
 
-/// Runs `bank refit` with its Gram pass on the cluster at `url`; writes the
-/// same bank as a local refit.
+/// Runs `bank refit` with its Gram pass on the cluster at `addr`; writes the
+/// same bank as a local refit. A cluster with no executor for the wait
+/// fails the refit before the bank is written ([`Remote::job`]).
 pub fn refit_cluster(
     fleet: &Path,
     bank_dir: &Path,
     out: &Path,
     opts: &RefitOptions,
     backend: &dyn Backend,
-    url: &str,
+    addr: &ClusterAddr,
 ) -> Result<RefitReport, RefitError> {
     let cluster = |e: EngineError| RefitError::Invalid(format!("cluster: {e}"));
     let rt = runtime().map_err(cluster)?;
-    let ctx = rt.block_on(client(url)).map_err(cluster)?;
+    let remote = rt.block_on(Remote::connect(addr)).map_err(cluster)?;
+    let ctx = rt.block_on(client(&remote)).map_err(cluster)?;
     let map = ClusterGrams {
         rt,
+        remote,
         ctx,
         given: fleet.to_path_buf(),
         fleet: fleet.canonicalize().map_err(|e| crate::data::DataError::Io {
@@ -333,6 +336,7 @@ pub fn refit_cluster(
 
 struct ClusterGrams {
     rt: tokio::runtime::Runtime,
+    remote: Remote,
     ctx: SessionContext,
     given: PathBuf,
     fleet: PathBuf,
@@ -366,8 +370,9 @@ impl ClusterGrams {
         };
         let table = Arc::new(EstimatesTable { spec: Arc::new(spec) });
         let merge = AggregateUDF::from(MergeGrams::new());
-        let batches = self.rt.block_on(async {
-            self.ctx
+        let batches = self.rt.block_on(self.remote.job(async {
+            Ok(self
+                .ctx
                 .read_table(table)?
                 .aggregate(
                     vec![col("cell")],
@@ -379,8 +384,8 @@ impl ClusterGrams {
                     ],
                 )?
                 .collect()
-                .await
-        })?;
+                .await?)
+        }))?;
         let bad = |what: String| EngineError::Query(format!("the cluster's Gram pass: {what}"));
         let mut roles: BTreeMap<usize, RunRole> = BTreeMap::new();
         let mut sums: Vec<Option<LagSums>> = vec![None; lb.models.len()];

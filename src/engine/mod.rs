@@ -22,10 +22,12 @@ pub mod estimates;
 pub mod fleet_table;
 pub mod grams;
 pub mod nightly;
+pub mod read_only;
 
-use crate::data::outputs::{canonical_target, Inputs, OutputError};
+use crate::data::outputs::{Inputs, OutputError};
 use crate::data::table::atomic_write;
 use crate::data::DataError;
+use cluster::{guarded, ClusterAddr, Remote};
 use datafusion::arrow::array::RecordBatch;
 use datafusion::error::DataFusionError;
 use datafusion::execution::runtime_env::RuntimeEnvBuilder;
@@ -51,9 +53,13 @@ pub enum EngineError {
     Bank { path: PathBuf, what: String },
     #[error(transparent)]
     Nightly(#[from] crate::nightly::NightlyError),
-    /// The cluster could not be reached or refused to start.
+    /// The cluster could not be reached or refused to start, or had no
+    /// executor to run a job.
     #[error("{0}")]
     Cluster(String),
+    /// `sql` was given something other than one query.
+    #[error(transparent)]
+    NotAQuery(#[from] read_only::NotAQuery),
 }
 
 impl From<DataFusionError> for EngineError {
@@ -84,8 +90,8 @@ impl OutFormat {
 #[derive(Debug, Clone)]
 pub struct SqlJob {
     pub fleet: PathBuf,
-    /// `df://HOST:PORT` of a Ballista scheduler; None runs in-process.
-    pub cluster: Option<String>,
+    /// A Ballista cluster; None runs in-process.
+    pub cluster: Option<ClusterAddr>,
     pub sql: String,
     /// Where the result goes; None returns it as a text table.
     pub out: Option<PathBuf>,
@@ -102,41 +108,58 @@ pub enum SqlResult {
     Written { path: PathBuf, rows: usize },
 }
 
-/// Runs one query, blocking: plans it (the table function reads its bank
-/// here, on the client), checks the output against every input before any
-/// row is computed, then runs it and prints or writes the result.
+/// Runs one query, blocking: refuses anything but one query before the
+/// fleet is read or a cluster asked ([`read_only`]), plans it (the table
+/// function reads its bank here, on the client), checks the output against
+/// every input before any row is computed, then runs it and prints or
+/// writes the result. On a cluster the query waits for an executor, and is
+/// given up when none is left ([`Remote::guard`]): no partial output.
 pub fn run_sql(job: &SqlJob) -> Result<SqlResult, EngineError> {
+    let statement = read_only::parse_query(&job.sql)?;
     let rt = runtime()?;
-    let (ctx, fleet) = rt.block_on(context(&job.fleet, job.cluster.as_deref(), job.memory_limit))?;
-    let df = rt.block_on(ctx.sql(&job.sql))?;
-    let Some(out) = &job.out else {
-        let batches = rt.block_on(df.collect())?;
+    let remote = match &job.cluster {
+        Some(addr) => Some(rt.block_on(Remote::connect(addr))?),
+        None => None,
+    };
+    let (ctx, fleet) = rt.block_on(context(&job.fleet, remote.as_ref(), job.memory_limit))?;
+    let df = rt.block_on(read_only::plan(&ctx, statement))?;
+    let out = match &job.out {
+        Some(path) => Some((path, check_out(path, &job.fleet, &fleet)?)),
+        None => None,
+    };
+    let remote = remote.as_ref();
+    if let Some(r) = remote {
+        rt.block_on(r.ready())?;
+    }
+    let Some((out, format)) = out else {
+        let batches = rt.block_on(guarded(remote, async { Ok(df.collect().await?) }))?;
         let rows = batches.iter().map(RecordBatch::num_rows).sum();
         let text = datafusion::arrow::util::pretty::pretty_format_batches(&batches)
             .map_err(DataFusionError::from)?
             .to_string();
         return Ok(SqlResult::Table { text, rows });
     };
-    let format = OutFormat::of(out)
-        .ok_or_else(|| EngineError::Query(format!("{}: the output must end in .parquet or .csv", out.display())))?;
-    let mut inputs = Inputs::new(fleet.inputs.iter().map(PathBuf::as_path));
-    for bank in fleet.estimates.banks_used().into_iter().chain(fleet.grams.banks_used()) {
-        inputs.add(&bank);
-    }
-    inputs.check_file(out)?;
-    if canonical_target(out).starts_with(canonical_target(&job.fleet)) {
-        return Err(EngineError::Query(format!(
-            "{}: inside the fleet folder {}, where it would become part of the dataset",
-            out.display(),
-            job.fleet.display()
-        )));
-    }
-    let stream = rt.block_on(df.execute_stream())?;
-    let rows = write_stream(&rt, stream, out, format)?;
+    let stream = rt.block_on(guarded(remote, async { Ok(df.execute_stream().await?) }))?;
+    let rows = write_stream(&rt, remote, stream, out, format)?;
     Ok(SqlResult::Written {
         path: out.clone(),
         rows,
     })
+}
+
+/// The format of the `--out` file, once it is checked against the query's
+/// inputs (the recordings, the banks its table functions read): never one
+/// of them, never a non-regular file, never inside the fleet folder.
+fn check_out(out: &Path, fleet_dir: &Path, fleet: &fleet_table::Registered) -> Result<OutFormat, EngineError> {
+    let format = OutFormat::of(out)
+        .ok_or_else(|| EngineError::Query(format!("{}: the output must end in .parquet or .csv", out.display())))?;
+    // the fleet folder itself: nothing is written inside it (it would become part of the dataset)
+    let mut inputs = Inputs::new(std::iter::once(fleet_dir).chain(fleet.inputs.iter().map(PathBuf::as_path)));
+    for bank in fleet.estimates.banks_used().into_iter().chain(fleet.grams.banks_used()) {
+        inputs.add(&bank);
+    }
+    inputs.check_file(out)?;
+    Ok(format)
 }
 
 /// The runtime the engine's futures run on (DataFusion and Ballista are async).
@@ -151,7 +174,7 @@ pub fn runtime() -> Result<tokio::runtime::Runtime, EngineError> {
 /// `estimates` registered.
 pub async fn context(
     fleet: &Path,
-    cluster: Option<&str>,
+    cluster: Option<&Remote>,
     memory_limit: u64,
 ) -> Result<(SessionContext, fleet_table::Registered), EngineError> {
     let ctx = match cluster {
@@ -161,7 +184,7 @@ pub async fn context(
                 .build_arc()?;
             SessionContext::new_with_config_rt(SessionConfig::new().with_information_schema(true), runtime)
         }
-        Some(url) => cluster::client(url).await?,
+        Some(remote) => cluster::client(remote).await?,
     };
     // Ballista's upgrade replaces a session's function lists, so ours are
     // registered on the finished context.
@@ -173,6 +196,7 @@ pub async fn context(
 /// place once every row is written: a failed query leaves nothing behind.
 fn write_stream(
     rt: &tokio::runtime::Runtime,
+    remote: Option<&Remote>,
     mut stream: datafusion::physical_plan::SendableRecordBatchStream,
     path: &Path,
     format: OutFormat,
@@ -180,7 +204,7 @@ fn write_stream(
     use datafusion::arrow::csv::WriterBuilder;
     use parquet::arrow::ArrowWriter;
     let schema = stream.schema();
-    let mut failed: Option<DataFusionError> = None;
+    let mut failed: Option<EngineError> = None;
     let mut rows = 0usize;
     let written = atomic_write(path, |file| {
         let bad = |e: &dyn std::fmt::Display| DataError::Io {
@@ -197,9 +221,10 @@ fn write_stream(
             }
             OutFormat::Csv => Sink::Csv(WriterBuilder::new().with_header(true).build(file)),
         };
-        while let Some(batch) = rt.block_on(stream.next()) {
-            let batch = match batch {
-                Ok(b) => b,
+        loop {
+            let batch = match rt.block_on(guarded(remote, async { Ok(stream.next().await.transpose()?) })) {
+                Ok(Some(b)) => b,
+                Ok(None) => break,
                 Err(e) => {
                     let line = e.to_string();
                     failed = Some(e);
@@ -223,7 +248,7 @@ fn write_stream(
         Ok(())
     });
     if let Some(e) = failed {
-        return Err(e.into());
+        return Err(e);
     }
     written?;
     Ok(rows)

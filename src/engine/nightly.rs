@@ -10,7 +10,7 @@
 //! the cluster cannot finish (every executor gone, a task failing past its
 //! retries) fails the night before anything of it is written.
 
-use super::cluster::client;
+use super::cluster::{client, ClusterAddr, Remote};
 use super::estimates::{as_given, decode_runs, BankFiles, EstimatesSpec, EstimatesTable, Form, MapParams, RunKey};
 use super::{runtime, EngineError};
 use crate::batch::{Failure, Progress};
@@ -22,16 +22,17 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// Runs the nightly job with its map on the cluster at `url`
-/// (`df://HOST:PORT`). Errors and results are the local job's; a cluster
-/// that is down is one line at once ([`super::cluster::CONNECT_TIMEOUT`]).
+/// Runs the nightly job with its map on the cluster at `addr`. Errors and
+/// results are the local job's; a cluster that is down is one line at once
+/// ([`super::cluster::CONNECT_TIMEOUT`]), and so is one with no executor
+/// for the wait ([`Remote::job`]), before anything of the night is written.
 pub fn run_nightly_cluster(
     cfg: &NightlyConfig,
     other_banks: &[PathBuf],
-    url: &str,
+    addr: &ClusterAddr,
     progress: &dyn Progress,
 ) -> Result<Vec<NightBrief>, NightlyError> {
-    let map = ClusterMap::connect(cfg, other_banks, url).map_err(|e| match e {
+    let map = ClusterMap::connect(cfg, other_banks, addr).map_err(|e| match e {
         EngineError::Nightly(n) => n,
         other => NightlyError::Map(other.to_string()),
     })?;
@@ -41,6 +42,7 @@ pub fn run_nightly_cluster(
 /// A connected client and what every plan of the night carries.
 struct ClusterMap {
     rt: tokio::runtime::Runtime,
+    remote: Remote,
     ctx: SessionContext,
     /// The fleet as the user named it (the scan's paths start with it) ...
     given: PathBuf,
@@ -51,9 +53,12 @@ struct ClusterMap {
 }
 
 impl ClusterMap {
-    fn connect(cfg: &NightlyConfig, other_banks: &[PathBuf], url: &str) -> Result<ClusterMap, EngineError> {
+    fn connect(cfg: &NightlyConfig, other_banks: &[PathBuf], addr: &ClusterAddr) -> Result<ClusterMap, EngineError> {
         let rt = runtime()?;
-        let ctx = rt.block_on(client(url))?;
+        let remote = rt.block_on(Remote::connect(addr))?;
+        // before the output folder is locked: no executor, no trace
+        rt.block_on(remote.ready())?;
+        let ctx = rt.block_on(client(&remote))?;
         let fleet = cfg.fleet.canonicalize().map_err(|e| {
             EngineError::Data(crate::data::DataError::Io {
                 path: cfg.fleet.clone(),
@@ -66,6 +71,7 @@ impl ClusterMap {
             .collect::<Result<Vec<_>, _>>()?;
         Ok(ClusterMap {
             rt,
+            remote,
             ctx,
             given: cfg.fleet.clone(),
             fleet,
@@ -94,9 +100,10 @@ impl ClusterMap {
             form: Form::Runs,
         };
         let table = Arc::new(EstimatesTable { spec: Arc::new(spec) });
-        let batches = self
-            .rt
-            .block_on(async { self.ctx.read_table(table)?.collect().await })?;
+        let batches = self.rt.block_on(
+            self.remote
+                .job(async { Ok(self.ctx.read_table(table)?.collect().await?) }),
+        )?;
         let (runs, mut failed) = decode_runs(&batches)?;
         for f in &mut failed {
             f.reason = as_given(&f.reason, &self.fleet, &self.given);

@@ -29,6 +29,8 @@
 
 use super::structure::Structure;
 use super::IdentError;
+use crate::data::footprint::FileShape;
+use crate::data::Projection;
 /// The stability check's size limit belongs to the kernel that runs it.
 pub use crate::kernel::poly::{companion_fits, MAX_COMPANION};
 
@@ -103,16 +105,7 @@ fn meminfo_total(text: &str) -> Option<u64> {
 }
 
 /// Bytes as a short human figure (GiB, MiB or KiB).
-pub fn human_bytes(b: f64) -> String {
-    const KIB: f64 = 1024.0;
-    if b >= KIB * KIB * KIB {
-        format!("{:.1} GiB", b / (KIB * KIB * KIB))
-    } else if b >= KIB * KIB {
-        format!("{:.1} MiB", b / (KIB * KIB))
-    } else {
-        format!("{:.1} KiB", b / KIB)
-    }
-}
+pub use crate::data::footprint::human_bytes;
 
 /// A number as a message shows it: plain where that is short, else in
 /// exponent form (Rust prints 1e300 with 301 digits).
@@ -210,6 +203,35 @@ pub fn order_flags(structure: &Structure) -> &'static str {
         Structure::Arx { .. } => "--na/--nb",
         Structure::Fir { .. } => "--lead/--lag",
     }
+}
+
+/// Bytes per recording row a model's estimate holds beside the
+/// recording's columns: the signals on the model's grid, the filters'
+/// outputs and the estimate's columns (measured peaks of `estimate`,
+/// rounded up).
+pub const ESTIMATE_BYTES_PER_ROW: f64 = 200.0;
+
+/// Bytes per recording row `validate` holds beside the recording's columns
+/// (truth included): the estimate, the truth and estimate on the 0.25 m
+/// grid, their bands and the series of the report (measured, rounded up).
+pub const VALIDATE_BYTES_PER_ROW: f64 = 400.0;
+
+/// Peak bytes of estimating the recording of `shape`: its columns read
+/// without truth, and the estimate ([`ESTIMATE_BYTES_PER_ROW`]).
+pub fn estimate_bytes(shape: &FileShape) -> f64 {
+    shape.read_bytes(Projection::NoTruth) + ESTIMATE_BYTES_PER_ROW * shape.rows as f64
+}
+
+/// Bytes `validate` holds for the recording of `shape` ([`VALIDATE_BYTES_PER_ROW`]).
+pub fn validate_bytes(shape: &FileShape) -> f64 {
+    shape.read_bytes(Projection::All) + VALIDATE_BYTES_PER_ROW * shape.rows as f64
+}
+
+/// Bytes a fit holds for the recording of `shape` once read (its columns,
+/// truth included); the rest of the fit's need is checked on the data
+/// ([`MemoryEstimate`]).
+pub fn fit_read_bytes(shape: &FileShape) -> f64 {
+    shape.read_bytes(Projection::All)
 }
 
 /// One part of a job's peak memory: what it is, bytes, and what lowers it.

@@ -18,7 +18,7 @@ use crate::data::outputs::{check_ours, lock_folder, FolderKind, OutputError};
 use crate::data::resample::interp;
 use crate::data::table::Table;
 use crate::data::{read_track, FleetFilter, Truth};
-use crate::sim::scenario::{check_fleet_folder, generate, Scenario};
+use crate::sim::scenario::{generate, Scenario};
 use crate::track::{en_band, Band, Defect as Planted};
 use std::path::{Path, PathBuf};
 
@@ -75,42 +75,14 @@ pub struct DemoReport {
 /// Format of the demo folder's `demo.json` marker.
 pub const DEMO_FORMAT: &str = "fleetgeom-demo/1";
 
-/// The folders the demo writes into its own.
-const DEMO_PARTS: [&str; 4] = ["fleet", "bank", "nights", "single-pass"];
-
-/// Checks that `out` may hold the demo: missing, empty, marked with
-/// `demo.json`, or a demo folder made before that marker existed: nothing
-/// but the demo's four folders and hidden files, its `fleet` one of ours
-/// (`sim::scenario::check_fleet_folder`). Such a folder is accepted so that
-/// an upgraded `fleetgeom demo` reuses it; any other folder is refused.
-pub fn check_demo_folder(out: &Path) -> Result<(), OutputError> {
-    match check_ours(out, FolderKind::Demo) {
-        Err(e @ OutputError::NotOurs { .. }) => {
-            let only_parts = std::fs::read_dir(out).is_ok_and(|rd| {
-                rd.flatten().all(|e| {
-                    let name = e.file_name().to_string_lossy().into_owned();
-                    let dir = e.file_type().is_ok_and(|t| t.is_dir());
-                    (dir && DEMO_PARTS.contains(&name.as_str())) || (!dir && name.starts_with('.'))
-                })
-            });
-            let fleet = out.join("fleet");
-            if only_parts && fleet.is_dir() && check_fleet_folder(&fleet).is_ok() {
-                Ok(())
-            } else {
-                Err(e)
-            }
-        }
-        r => r,
-    }
-}
-
 /// Runs the demo into `out` (fleet, bank and nights beneath it). `out` must
-/// be new, empty or the demo's ([`check_demo_folder`]); it is locked for
-/// the run and marked with `demo.json`.
+/// be new, empty or the demo's (`data::outputs::check_ours`, which also
+/// knows a demo folder made before the `demo.json` marker); it is locked
+/// for the run and marked with `demo.json`.
 pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> Result<DemoReport, DemoError> {
     let sc_path = demo_scenario();
     let scenario = Scenario::load(&sc_path)?;
-    check_demo_folder(out)?;
+    check_ours(out, FolderKind::Demo)?;
     let _lock = lock_folder(out)?;
     let mut text = serde_json::to_string_pretty(&serde_json::json!({"format": DEMO_FORMAT, "scenario": scenario.name}))
         .unwrap_or_default();
@@ -121,7 +93,7 @@ pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> R
     if !marker.exists() {
         progress.note("simulating the demo fleet");
         // an interrupted simulation's leftovers go, but only from a fleet of ours
-        check_fleet_folder(&fleet)?;
+        check_ours(&fleet, FolderKind::Fleet)?;
         if fleet.exists() {
             std::fs::remove_dir_all(&fleet).map_err(|source| DemoError::Io {
                 path: fleet.clone(),

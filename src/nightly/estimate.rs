@@ -221,7 +221,7 @@ fn prepare_run(
         })
         .collect();
     let mut needed = BTreeSet::new();
-    for w in bank.weights(mass, &rec.speed, p.zone_mps).into_iter().flatten() {
+    for w in bank.weights(mass, &rec.speed, p.zone_mps).flatten() {
         needed.extend(w.iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| *c));
     }
     if needed.is_empty() {

@@ -107,10 +107,15 @@ pub fn grade_line(
     } = placed;
     let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("line {line}: {n}")).collect();
     let track = line_track(&fused, dx, limits.grading.segment_m);
-    let (grades, detected) = rayon::join(
-        || grade(&track, &limits.grading),
-        || detect_defects(&track, speed_kmh, &limits.defects),
-    );
+    let grades = || grade(&track, &limits.grading);
+    let detected = || detect_defects(&track, speed_kmh, &limits.defects);
+    // side by side, unless the line is so long that their band-passes are
+    // better not held at once
+    let (grades, detected) = if track.len() > super::outputs::LONG_LINE_POINTS {
+        (grades(), detected())
+    } else {
+        rayon::join(grades, detected)
+    };
     let grades = grades.map_err(|e| NightlyError::Assess {
         line: line.into(),
         what: e.to_string(),
@@ -211,17 +216,18 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
     let x0 = f.k0 as f64 * dx;
     let start = (x0 / segment_m).floor() * segment_m;
     let pad = ((x0 - start) / dx).round().max(0.0) as usize;
-    let padded = |v: Vec<f64>| -> Vec<f64> { std::iter::repeat_n(f64::NAN, pad).chain(v).collect() };
-    let ll = f.values[0].clone();
-    let vl = f.values[1].clone();
-    let vr: Vec<f64> = f.values[1].iter().zip(&f.values[2]).map(|(v, e)| v - e).collect();
+    // made padded straight away: a long line's channels are not copied twice
+    fn padded(pad: usize, v: impl Iterator<Item = f64>) -> Vec<f64> {
+        std::iter::repeat_n(f64::NAN, pad).chain(v).collect()
+    }
+    let ll = padded(pad, f.values[0].iter().copied());
     Track {
         x0: start,
         dx,
-        lat_left: padded(ll.clone()),
-        lat_right: padded(ll),
-        vert_left: padded(vl),
-        vert_right: padded(vr),
+        lat_left: ll.clone(),
+        lat_right: ll,
+        vert_left: padded(pad, f.values[1].iter().copied()),
+        vert_right: padded(pad, f.values[1].iter().zip(&f.values[2]).map(|(v, e)| v - e)),
         meta: BTreeMap::new(),
     }
 }

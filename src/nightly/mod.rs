@@ -27,6 +27,7 @@ pub mod fusion;
 pub mod geo;
 mod line;
 pub mod mask;
+pub mod memory;
 pub mod outputs;
 pub mod report;
 pub mod select;
@@ -74,6 +75,10 @@ pub enum NightlyError {
     Assess { line: String, what: String },
     #[error(transparent)]
     Output(#[from] OutputError),
+    /// The nights' estimated peak memory is over the limit (`memory`):
+    /// nothing was read or written.
+    #[error(transparent)]
+    Memory(#[from] crate::data::footprint::MemoryError),
     /// At least one night graded nothing. Every night was still written
     /// (its summary says why); `nights` are all the night's briefs, in date
     /// order, those that graded nothing with `nothing_graded` set.
@@ -562,6 +567,13 @@ impl NightPlan {
         })
     }
 
+    /// Refuses the plan when its nights' estimated peak memory
+    /// ([`memory::night_need`], from the recordings' footers) is over
+    /// `limit` bytes; reads no data and writes nothing.
+    pub fn check_memory(&self, params: &NightlyParams, limit: u64) -> Result<(), NightlyError> {
+        Ok(memory::night_need(&self.by_date, params).check("nightly", limit)?)
+    }
+
     /// Assesses and writes every night of the plan, under the output
     /// folder's lock, with the map run `on` this machine or elsewhere.
     pub fn run(
@@ -571,11 +583,12 @@ impl NightPlan {
         progress: &dyn Progress,
     ) -> Result<Vec<NightBrief>, NightlyError> {
         let by_date = std::mem::take(&mut self.by_date);
+        // Checked before the lock, which creates the folder and its lock
+        // file: nothing is created in a folder that is refused. A folder of
+        // nights holds nothing but nights, so each night's folder is ours too.
+        check_ours(&cfg.out, FolderKind::Nights)?;
         let lock = lock_folder(&cfg.out)?;
         outputs::recover_interrupted(&cfg.out, &lock)?;
-        for date in by_date.keys() {
-            check_ours(&cfg.out.join(date), FolderKind::Night)?;
-        }
         let mut briefs = Vec::new();
         for (date, entries) in by_date {
             let mut night = assess_night(cfg, &self.bank, &self.limits, &date, &entries, on, progress)?;

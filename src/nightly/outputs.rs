@@ -35,13 +35,16 @@ use super::timing::{peak_rss_mb, StageTimes};
 use super::{io_err, DefectRow, DefectStatus, Limits, Night, NightlyError, GAUGE_NOTE, SD_PARAMS};
 use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
-use crate::data::table::{write_bytes_atomic, write_table, Column};
+use crate::data::table::{write_arrays, write_bytes_atomic};
 use crate::sim::scenario::is_calendar_date;
+use arrow::array::{ArrayRef, Float64Array};
+use arrow::datatypes::{DataType, Field};
 use rayon::prelude::*;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 pub const SUMMARY_FORMAT: &str = "fleetgeom-nightly/1";
@@ -56,6 +59,12 @@ pub struct Written {
     /// Peak resident memory of the process just before the summary, MB.
     pub peak_rss_mb: Option<f64>,
 }
+
+/// A line with more grid points than this (about 1,000 km at 0.25 m) has
+/// its profile written and its report drawn one after the other, and is
+/// graded before its defects are searched (`line::grade_line`), rather than
+/// both at once: each holds several copies of the line.
+pub(super) const LONG_LINE_POINTS: usize = 1 << 22;
 
 /// Writes the night and moves it into `out/<date>`.
 /// `_held` is the lock on `out` (taken by the caller for its whole run).
@@ -152,29 +161,28 @@ fn leftover(name: &str) -> Option<(&str, &str)> {
 fn write_fused(dir: &Path, night: &Night, l: &super::LineResult, dx: f64) -> Result<(), NightlyError> {
     let f = &l.fused;
     let n = f.passes.len();
-    let x: Vec<f64> = (0..n).map(|i| (f.k0 + i as i64) as f64 * dx).collect();
-    let passes: Vec<f64> = f.passes.iter().map(|p| *p as f64).collect();
-    let valid: Vec<Vec<bool>> = f
-        .values
-        .iter()
-        .chain(&f.se)
-        .map(|c| c.iter().map(|v| v.is_finite()).collect())
-        .collect();
-    // the values, then their standard errors, each in channel order
-    let names: Vec<String> = FUSED_OUTPUTS
+    // the columns go straight into their arrays: a long line's profile is
+    // held once more, not twice
+    let plain = |name: &str, values: Float64Array| (Field::new(name, DataType::Float64, false), values);
+    let mut cols = vec![plain(
+        "x",
+        Float64Array::from_iter_values((0..n).map(|i| (f.k0 + i as i64) as f64 * dx)),
+    )];
+    // the values, then their standard errors, each in channel order; NaN is null
+    let names = FUSED_OUTPUTS
         .iter()
         .map(|o| o.symbol().to_string())
-        .chain(FUSED_OUTPUTS.iter().map(|o| format!("{}_se", o.symbol())))
-        .collect();
-    let mut cols = vec![Column::new("x", &x)];
-    for (k, c) in f.values.iter().chain(&f.se).enumerate() {
-        cols.push(Column {
-            name: &names[k],
-            values: c,
-            valid: Some(&valid[k]),
-        });
+        .chain(FUSED_OUTPUTS.iter().map(|o| format!("{}_se", o.symbol())));
+    for (name, c) in names.zip(f.values.iter().chain(&f.se)) {
+        let a: Float64Array = c.iter().map(|v| v.is_finite().then_some(*v)).collect();
+        cols.push((Field::new(name, DataType::Float64, true), a));
     }
-    cols.push(Column::new("passes", &passes));
+    cols.push(plain(
+        "passes",
+        Float64Array::from_iter_values(f.passes.iter().map(|p| *p as f64)),
+    ));
+    let (fields, arrays): (Vec<Field>, Vec<ArrayRef>) =
+        cols.into_iter().map(|(f, a)| (f, Arc::new(a) as ArrayRef)).unzip();
     let mut meta = BTreeMap::new();
     meta.insert("fleetgeom.kind".to_string(), "fused_profile".to_string());
     meta.insert("fleetgeom.schema".to_string(), "1".to_string());
@@ -182,7 +190,12 @@ fn write_fused(dir: &Path, night: &Night, l: &super::LineResult, dx: f64) -> Res
     meta.insert("date".to_string(), night.date.clone());
     meta.insert("dx_m".to_string(), format!("{dx}"));
     meta.insert("note".to_string(), GAUGE_NOTE.to_string());
-    write_table(&dir.join("estimates").join(format!("{}.parquet", l.line)), &cols, &meta)?;
+    write_arrays(
+        &dir.join("estimates").join(format!("{}.parquet", l.line)),
+        fields,
+        arrays,
+        &meta,
+    )?;
     Ok(())
 }
 
@@ -232,11 +245,16 @@ fn write_files(
         write_bytes_atomic(&dir.join("defects.geojson"), text.as_bytes())?;
         geo_notes = missing;
     }
-    // the lines' profiles are written while the report is drawn
-    let (fused, html) = rayon::join(
-        || night.lines.par_iter().try_for_each(|l| write_fused(dir, night, l, dx)),
-        || super::report::night_html(night, limits, dx, &geo_notes),
-    );
+    // the lines' profiles are written while the report is drawn, unless a
+    // line is so long that their buffers are better not held at once
+    let long = night.lines.iter().any(|l| l.fused.passes.len() > LONG_LINE_POINTS);
+    let write = || night.lines.par_iter().try_for_each(|l| write_fused(dir, night, l, dx));
+    let draw = || super::report::night_html(night, limits, dx, &geo_notes);
+    let (fused, html) = if long {
+        (write(), draw())
+    } else {
+        rayon::join(write, draw)
+    };
     fused?;
     write_bytes_atomic(&dir.join("report.html"), html.as_bytes())?;
     let mut timings = night.timings.clone();

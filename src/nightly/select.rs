@@ -304,12 +304,11 @@ impl LoadedBank {
         self.lowest_speed(mass_kg).is_some()
     }
 
-    /// Blend weights at each speed sample (`zone_mps` wide blending zones).
-    pub fn weights(&self, mass_kg: f64, speed: &[f64], zone_mps: f64) -> Vec<Weights> {
-        match self.bank.blender(mass_kg, zone_mps) {
-            Some(b) => speed.iter().map(|v| b.at(*v)).collect(),
-            None => vec![None; speed.len()],
-        }
+    /// Blend weights at each speed sample (`zone_mps` wide blending zones),
+    /// one at a time: a long run's would take 48 bytes a sample.
+    pub fn weights<'a>(&self, mass_kg: f64, speed: &'a [f64], zone_mps: f64) -> impl Iterator<Item = Weights> + 'a {
+        let blender = self.bank.blender(mass_kg, zone_mps);
+        speed.iter().map(move |v| blender.as_ref().and_then(|b| b.at(*v)))
     }
 }
 
@@ -390,7 +389,7 @@ mod tests {
         let b = two_cell_bank();
         // speed ramps through the 20 m/s border; zone 2 m/s: 19..21 mixes
         let speed: Vec<f64> = (0..=100).map(|k| 15.0 + 0.1 * k as f64).collect();
-        let w = b.weights(55_000.0, &speed, 2.0);
+        let w: Vec<Weights> = b.weights(55_000.0, &speed, 2.0).collect();
         let share_b = |k: usize| {
             w[k].as_ref()
                 .map(|v| v.iter().filter(|(c, _)| *c == 1).map(|(_, x)| x).sum::<f64>())
@@ -403,7 +402,7 @@ mod tests {
             // 0.1 m/s steps over a 2 m/s zone: at most 0.05 per step
             assert!((share_b(k) - share_b(k - 1)).abs() <= 0.05 + 1e-9, "step at {v}");
         }
-        assert!(b.weights(55_000.0, &[5.0], 2.0)[0].is_none());
+        assert!(b.weights(55_000.0, &[5.0], 2.0).all(|w| w.is_none()));
         assert!(!b.serves_mass(70_000.0));
         assert_eq!(b.lowest_speed(55_000.0), Some(10.0));
     }

@@ -610,46 +610,6 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
 /// Format of the `_scenario.json` marker of a simulated fleet.
 pub const FLEET_FORMAT: &str = "fleetgeom-fleet/1";
 
-/// Checks that `out` may receive a simulated fleet: missing, empty, or a
-/// fleet of ours. Ours is a folder holding the `_scenario.json` marker, or
-/// one made by a version before the marker existed: at least one `line=`
-/// folder and nothing but `line=*` and `_tracks` folders, `_lines.json`,
-/// `_complete` (the demo's) and hidden files. Those names are all such a
-/// version wrote, and a folder of someone else's data is unlikely to hold
-/// only them; accepting it lets an old fleet be regenerated in place, and
-/// the marker is then written into it. Anything else is refused.
-pub fn check_fleet_folder(out: &Path) -> Result<(), OutputError> {
-    match check_ours(out, FolderKind::Fleet) {
-        Err(OutputError::NotOurs { .. }) if is_unmarked_fleet(out) => Ok(()),
-        r => r,
-    }
-}
-
-/// A fleet written before the `_scenario.json` marker (see [`check_fleet_folder`]).
-fn is_unmarked_fleet(dir: &Path) -> bool {
-    let Ok(rd) = std::fs::read_dir(dir) else {
-        return false;
-    };
-    let mut partitions = 0;
-    for e in rd {
-        let Ok(e) = e else { return false };
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Ok(t) = e.file_type() else { return false };
-        let ok = if t.is_dir() {
-            if name.starts_with("line=") {
-                partitions += 1;
-            }
-            name.starts_with("line=") || name == "_tracks"
-        } else {
-            t.is_file() && (name == "_lines.json" || name == "_complete" || name.starts_with('.'))
-        };
-        if !ok {
-            return false;
-        }
-    }
-    partitions > 0
-}
-
 /// The marker's text: the scenario as read (its whole definition, so the
 /// fleet says what made it), deterministic like everything else.
 fn fleet_marker(s: &Scenario) -> Result<String, ScenarioError> {
@@ -669,13 +629,14 @@ fn fleet_marker(s: &Scenario) -> Result<String, ScenarioError> {
 /// tracks under `out/_tracks/`, line geometry in `out/_lines.json` and the
 /// marker `out/_scenario.json` (the leading underscore keeps dataset readers
 /// such as pyarrow from taking them for data files). `out` must be new,
-/// empty or a fleet of ours ([`check_fleet_folder`]); the marker is written
+/// empty or a fleet of ours (`data::outputs::check_ours`, which also knows a
+/// fleet made before the marker existed); the marker is written
 /// first, so an interrupted run leaves a folder still known as ours.
 /// `progress` counts the runs as they finish.
 pub fn generate(s: &Scenario, out: &Path, progress: &dyn Progress) -> Result<Generated, ScenarioError> {
     // a Scenario may also be built or edited in code: its ids become paths
     s.check().map_err(ScenarioError::Invalid)?;
-    check_fleet_folder(out)?;
+    check_ours(out, FolderKind::Fleet)?;
     crate::data::table::write_bytes_atomic(&out.join(FolderKind::Fleet.marker()), fleet_marker(s)?.as_bytes())?;
     let nights = s.nights();
     let vehicles = vehicle_params(s)?;

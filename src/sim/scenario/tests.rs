@@ -162,13 +162,13 @@ fn a_fleet_is_written_only_into_a_new_empty_or_own_folder() {
     std::fs::create_dir_all(old.join("line=l1/date=2026-12-01/vehicle=v1")).unwrap();
     std::fs::create_dir_all(old.join("_tracks")).unwrap();
     std::fs::write(old.join("_lines.json"), "{}").unwrap();
-    assert!(check_fleet_folder(&old).is_ok());
+    assert!(check_ours(&old, FolderKind::Fleet).is_ok());
     std::fs::write(old.join("notes.txt"), "mine").unwrap();
-    assert!(check_fleet_folder(&old).is_err());
+    assert!(check_ours(&old, FolderKind::Fleet).is_err());
     // only hidden files and underscored names, no partition: not a fleet
     let bare = d.path().join("bare");
     std::fs::create_dir_all(bare.join("_tracks")).unwrap();
-    assert!(check_fleet_folder(&bare).is_err());
+    assert!(check_ours(&bare, FolderKind::Fleet).is_err());
     // a new folder gets the marker and the recording; writing again is accepted
     let fleet = d.path().join("fleet");
     let gen = generate(&s, &fleet, &NoProgress).unwrap();
