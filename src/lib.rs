@@ -24,6 +24,7 @@ pub mod engine;
 #[cfg(feature = "gpu")]
 pub mod gpu;
 pub mod ident;
+pub mod ingest;
 pub mod kernel;
 pub mod nightly;
 pub mod report;

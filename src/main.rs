@@ -59,6 +59,8 @@ enum Command {
     Bank(cli::bank::BankCommand),
     /// Score a model on recordings with truth: RMS, resolving power, fit, lag, warning test (thesis 3.4).
     Validate(cli::validate::ValidateArgs),
+    /// Raw logger runs (IMU, GNSS, odometer) onto the network's tracks, into a Fleet dataset.
+    Ingest(cli::ingest::IngestArgs),
     /// Network-wide nightly assessment: estimate every run, fuse the passes per line, grade, list defects, trend.
     Nightly(cli::nightly::NightlyArgs),
     /// Accuracy evaluation: simulate the eval scenarios, fit every method, score on held-out track, write docs/accuracy.md.
@@ -122,6 +124,7 @@ fn run(args: Cli) -> anyhow::Result<ExitCode> {
         Command::Uncertainty(a) => cli::uncertainty::run(a, &g),
         Command::Bench(a) => cli::bench::run(a),
         Command::Bank(c) => cli::bank::run(c, &g),
+        Command::Ingest(a) => cli::ingest::run(a, &g),
         Command::Nightly(a) => cli::nightly::run(a, &g),
         Command::Accuracy(a) => cli::accuracy::run(a, &g),
         #[cfg(feature = "cluster")]

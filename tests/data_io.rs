@@ -34,6 +34,7 @@ fn sample_recording(n: usize) -> Recording {
             date: "2026-12-01".into(),
             run_id: "r001".into(),
             sensors,
+            ..RecordingMeta::default()
         },
         x_reported: Some(x.iter().map(|v| v * 1.001).collect()),
         speed: vec![20.0; n],

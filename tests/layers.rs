@@ -15,7 +15,7 @@ const LAYERS: &[(&str, &[&str])] = &[
     ("compute", &["compute", "gpu"]),
     ("identification", &["ident", "synthetic"]),
     ("analysis", &["assess", "uncertainty", "report"]),
-    ("workflows", &["banks", "nightly", "accuracy", "engine"]),
+    ("workflows", &["banks", "nightly", "accuracy", "engine", "ingest"]),
 ];
 
 fn layer_of(module: &str) -> Option<usize> {

@@ -607,6 +607,7 @@ fn base_recording(n: usize) -> Recording {
             date: "2026-12-01".into(),
             run_id: "r1".into(),
             sensors,
+            ..RecordingMeta::default()
         },
         x_reported: Some(x.iter().map(|v| v + 0.3).collect()),
         speed: vec![25.0; n],

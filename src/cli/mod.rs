@@ -15,6 +15,7 @@ pub mod cluster;
 pub mod demo;
 pub mod estimate;
 pub mod fit;
+pub mod ingest;
 pub mod nightly;
 pub mod peers;
 pub mod progress;

@@ -4,7 +4,7 @@ use super::progress::Bars;
 use super::{check_range, usage, Globals};
 use anyhow::Result;
 use clap::Args;
-use fleetgeom::data::outputs::{FolderKind, Inputs};
+use fleetgeom::data::outputs::{canonical_target, FolderKind, Inputs};
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -46,12 +46,26 @@ pub struct SimulateArgs {
     /// Recording file (single run) or Fleet folder (scenario).
     #[arg(long)]
     out: PathBuf,
+    /// With --scenario: also write every run as a car's logger would (run.json, imu, gnss and odometer tables, one folder per run: drifting clock, jitter, mounting errors, GNSS noise, a tunnel) and the network they run on (network.geojson), the input of `fleetgeom ingest`.
+    #[arg(long, requires = "scenario")]
+    raw: Option<PathBuf>,
 }
 
 pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
     use fleetgeom::sim::scenario::{generate, Scenario};
     if let Some(path) = &a.scenario {
         Inputs::new([path.as_path()]).check_folder(&a.out, FolderKind::Fleet)?;
+        if let Some(raw) = &a.raw {
+            Inputs::new([path.as_path()]).check_folder(raw, FolderKind::Raw)?;
+            let (r, o) = (canonical_target(raw), canonical_target(&a.out));
+            if r.starts_with(&o) || o.starts_with(&r) {
+                usage!(
+                    "--raw {} and --out {}: give two separate folders",
+                    raw.display(),
+                    a.out.display()
+                );
+            }
+        }
         let s = Scenario::load(path)?;
         let started = std::time::Instant::now();
         let gen = generate(&s, &a.out, &Bars::new(g.quiet))?;
@@ -63,6 +77,15 @@ pub fn run(a: SimulateArgs, g: &Globals) -> Result<()> {
             a.out.display(),
             started.elapsed().as_secs_f64()
         );
+        if let Some(raw) = &a.raw {
+            let lines: Vec<(String, f64)> = s.lines.iter().map(|l| (l.id.clone(), l.length_m)).collect();
+            let runs = fleetgeom::sim::raw::raw_fleet(&lines, &gen.recordings, raw, a.seed)?;
+            println!(
+                "raw form: {} runs and their network under {}",
+                runs.len(),
+                raw.display()
+            );
+        }
         return Ok(());
     }
     let (Some(track), Some(vehicle)) = (&a.track, &a.vehicle) else {

@@ -37,6 +37,8 @@ pub enum DataError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: not a readable Parquet file ({msg})")]
     Parquet { path: PathBuf, msg: String },
+    #[error("{path}: not readable CSV ({msg})")]
+    Csv { path: PathBuf, msg: String },
     #[error("{path}: the file holds no rows")]
     Empty { path: PathBuf },
     #[error("{path}: missing column `{column}`")]

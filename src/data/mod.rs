@@ -4,8 +4,10 @@
 mod error;
 mod fleet;
 pub mod footprint;
+pub mod network;
 pub mod outputs;
 pub mod plausible;
+pub mod raw;
 mod recording;
 mod recording_file;
 pub mod resample;

@@ -58,6 +58,8 @@ pub enum FolderKind {
     Demo,
     /// The recordings' estimates written by `estimate --out`.
     Estimates,
+    /// Simulated raw runs and their network (`simulate --raw`).
+    Raw,
 }
 
 impl FolderKind {
@@ -70,17 +72,19 @@ impl FolderKind {
             FolderKind::Night | FolderKind::Nights => "summary.json",
             FolderKind::Demo => "demo.json",
             FolderKind::Estimates => "_estimates.json",
+            FolderKind::Raw => "network.geojson",
         }
     }
 
     fn describe(self) -> &'static str {
         match self {
             FolderKind::Bank => "a fleetgeom model bank",
-            FolderKind::Fleet => "a fleetgeom simulated fleet",
+            FolderKind::Fleet => "a fleetgeom fleet",
             FolderKind::Night => "a fleetgeom night",
             FolderKind::Nights => "a fleetgeom folder of nights",
             FolderKind::Demo => "a fleetgeom demo folder",
             FolderKind::Estimates => "a fleetgeom estimates folder",
+            FolderKind::Raw => "a fleetgeom folder of simulated raw runs",
         }
     }
 }

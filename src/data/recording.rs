@@ -76,6 +76,15 @@ pub struct RecordingMeta {
     pub run_id: String,
     /// Sensor name -> position relative to the car-body centre.
     pub sensors: BTreeMap<String, SensorPosition>,
+    /// The track within the line (DESIGN.md "Network"); None: track `1`.
+    pub track: Option<String>,
+    /// The car's end that leads, `A` or `B`; None: A.
+    pub leading_end: Option<String>,
+    /// When `t = 0` was, RFC 3339 UTC (runs that came in through `ingest`).
+    pub start_utc: Option<String>,
+    /// The mounting deviations `ingest` estimated, JSON: sensor name ->
+    /// `[roll, pitch, yaw]` in degrees.
+    pub mounting: Option<String>,
 }
 
 /// Where a sensor sits, in m relative to the car-body centre (x forward,

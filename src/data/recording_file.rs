@@ -27,6 +27,17 @@ pub fn write_recording(path: &Path, rec: &Recording) -> Result<(), DataError> {
         "sensors".into(),
         serde_json::to_string(&m.sensors).map_err(|e| DataError::meta(path, "sensors", e.to_string()))?,
     );
+    let optional = [
+        ("track", &m.track),
+        ("leading_end", &m.leading_end),
+        ("start_utc", &m.start_utc),
+        ("mounting", &m.mounting),
+    ];
+    for (key, value) in optional {
+        if let Some(v) = value {
+            meta.insert(key.into(), v.clone());
+        }
+    }
     let mut cols = vec![Column::new("t", &rec.t), Column::new("x", &rec.x)];
     if let Some(xr) = &rec.x_reported {
         cols.push(Column::new("x_reported", xr));
@@ -97,6 +108,15 @@ pub fn read_recording(path: &Path, projection: Projection) -> Result<Recording, 
                 meta.sample_rate_hz,
                 1.0 / dt
             ),
+        ));
+    }
+    if meta.direction == "decreasing" {
+        // ingest writes such runs as the contract says; the jobs that read
+        // recordings all assume x grows, so none reads them yet
+        return Err(DataError::meta(
+            path,
+            "direction",
+            "a run in decreasing chainage; this version assesses runs in increasing chainage only",
         ));
     }
     let x = t.take("x")?;
@@ -173,6 +193,10 @@ fn read_meta(t: &Table) -> Result<RecordingMeta, DataError> {
         date: s("date"),
         run_id: s("run_id"),
         sensors: read_sensors(t),
+        track: t.meta.get("track").cloned(),
+        leading_end: t.meta.get("leading_end").cloned(),
+        start_utc: t.meta.get("start_utc").cloned(),
+        mounting: t.meta.get("mounting").cloned(),
     })
 }
 

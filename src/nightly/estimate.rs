@@ -69,6 +69,17 @@ pub(super) fn estimate_chunk(
                         path: rel_path(root, &path).into(),
                         reason: "not in the scan".into(),
                     })?;
+                if let Some(track) = rec.meta.track.as_deref().filter(|t| *t != "1") {
+                    // the tracks of a line share its km: fused together they
+                    // would mix two tracks' irregularities into one profile
+                    return Err(Failure {
+                        path: rel_path(root, &path).into(),
+                        reason: format!(
+                            "on track `{track}` of line `{}`: the nightly job assesses track 1 of each line only so far",
+                            rec.meta.line
+                        ),
+                    });
+                }
                 let bank = banks.for_type(&rec.meta.vehicle_type).map_err(|reason| Failure {
                     path: rel_path(root, &path).into(),
                     reason,

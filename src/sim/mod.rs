@@ -24,6 +24,7 @@
 mod integrate;
 mod motion;
 mod output;
+pub mod raw;
 mod run;
 pub mod scenario;
 mod sensors;

@@ -50,6 +50,7 @@ pub(super) fn recording(
             .zip(pos)
             .map(|(s, p)| (s.channel(), (*p).into()))
             .collect(),
+        ..RecordingMeta::default()
     };
     if let Some((name, k)) = acc
         .iter()
