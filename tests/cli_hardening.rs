@@ -154,7 +154,10 @@ fn fixture() -> &'static Path {
         std::fs::write(d.join("bank/bank.json"), bank.to_string()).unwrap();
         std::fs::write(d.join("scen.toml"), format!("{LINES}{SCHEDULE}")).unwrap();
         std::fs::write(d.join("bankscen.toml"), format!("{LINES}{SCHEDULE}{BANK_TABLE}")).unwrap();
-        must(d, &["simulate", "--scenario", "scen.toml", "--out", "fleet"]);
+        must(
+            d,
+            &["simulate", "--scenario", "scen.toml", "--out", "fleet", "--raw", "raw"],
+        );
         for (a, b) in [("a", "rec.parquet"), ("b", "rec2.parquet")] {
             std::fs::create_dir(d.join(a)).unwrap();
             std::fs::copy(d.join(b), d.join(a).join("run.parquet")).unwrap();
@@ -1622,6 +1625,24 @@ fn writers() -> Vec<Writer> {
             File,
             Some("bank/bank.json"),
             Some("bank"),
+        ),
+        w(
+            "simulate --scenario scen.toml --out fleet2 --raw OUT",
+            Folder("raw"),
+            Some("scen.toml"),
+            None,
+        ),
+        w(
+            "ingest --network raw/network.geojson --raw raw --out OUT",
+            Folder("fleet"),
+            Some("raw/network.geojson"),
+            Some("raw"),
+        ),
+        w(
+            "ingest --network raw/network.geojson --raw raw --out fleet2 --json OUT",
+            File,
+            Some("raw/network.geojson"),
+            Some("raw"),
         ),
         w(
             "bank build --scenario bankscen.toml --out OUT",

@@ -160,6 +160,7 @@ fn a_single_frequency_run_lands_on_its_track_within_a_metre() {
         let est = &run["mounting_deg"][&name];
         for k in 0..3 {
             let e = est[k].as_f64().unwrap();
+            eprintln!("{name} angle {k}: {e:.3} degrees against {}", want[k]);
             assert!(
                 (e - want[k]).abs() <= 0.5,
                 "{name} angle {k}: {e:.2} against {}",
@@ -168,6 +169,7 @@ fn a_single_frequency_run_lands_on_its_track_within_a_metre() {
         }
     }
     let drift = run["clock_drift_ppm"].as_f64().unwrap();
+    eprintln!("clock drift {drift:.1} ppm against 6000");
     assert!((drift - 6000.0).abs() < 50.0, "clock drift {drift} ppm against 6000");
 }
 
@@ -183,9 +185,6 @@ fn a_run_against_the_km_with_end_b_leading_and_rtk_is_placed_to_a_third_of_a_met
         fix: 4,
         deviation_deg: deviations(),
         odometer_scale: None,
-        // without sensor noise the channels are compared for what ingest
-        // does to them: rotation, resampling, the travel frame
-        imu_noise: 0.0,
         seed: 6,
         ..RawSpec::default()
     };

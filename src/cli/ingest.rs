@@ -72,8 +72,8 @@ pub fn run(a: IngestArgs, g: &Globals) -> Result<()> {
 
 fn print_table(s: &IngestSummary) {
     println!(
-        "{:<16} {:>4} {:>9} {:>6} {:>8} {:>9} {:>9} {:>7}  placed on",
-        "run", "lead", "km", "fix %", "sigma m", "drift ppm", "filled", "gaps s"
+        "{:<10} {:<16} {:>4} {:>9} {:>6} {:>8} {:>9} {:>7} {:>7}  placed on",
+        "date", "run", "lead", "km", "fix %", "sigma m", "drift ppm", "filled", "gaps s"
     );
     for r in &s.runs {
         let tracks: Vec<String> = r
@@ -82,7 +82,8 @@ fn print_table(s: &IngestSummary) {
             .map(|p| format!("{}/{} {:.3}-{:.3} km", p.line, p.track, p.from_m / 1e3, p.to_m / 1e3))
             .collect();
         println!(
-            "{:<16} {:>4} {:>9.3} {:>6.1} {:>8.2} {:>9.0} {:>9} {:>7.1}  {}",
+            "{:<10} {:<16} {:>4} {:>9.3} {:>6.1} {:>8.2} {:>9.0} {:>7} {:>7.1}  {}",
+            r.date,
             r.run_id,
             r.leading_end,
             r.km(),
@@ -92,6 +93,19 @@ fn print_table(s: &IngestSummary) {
             r.samples_filled,
             r.gap_s,
             tracks.join(", ")
+        );
+    }
+    let kept: Vec<&str> = s
+        .runs
+        .iter()
+        .filter(|r| !r.yaw_kept.is_empty())
+        .map(|r| r.run_id.as_str())
+        .collect();
+    if !kept.is_empty() {
+        println!(
+            "note: {} of {} runs changed speed too little to fix their sensors' yaw: roll and pitch are estimated from gravity, yaw is the nominal one (`yaw_kept` in --json)",
+            kept.len(),
+            s.runs.len()
         );
     }
     println!(

@@ -310,10 +310,14 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<Placed
     let mut channels = BTreeMap::new();
     let mut sensors = BTreeMap::new();
     let mut mounting_deg = BTreeMap::new();
+    let mut yaw_kept = Vec::new();
     for (name, mount) in &info.sensors {
         let f = &forces[name];
-        let m = estimate_mounting(&mount.rotation, f, &a_travel, &a_left, u, &stretch_of, half)
-            .map_err(|e| run_error(dir, format!("sensor `{name}`: mounting: {e}")))?;
+        let (m, yaw_estimated) = estimate_mounting(&mount.rotation, f, &a_travel, &a_left, u, &stretch_of, half)
+            .map_err(|e| run_error(dir, format!("sensor `{name}`: {e}")))?;
+        if !yaw_estimated {
+            yaw_kept.push(name.clone());
+        }
         let r = mat_mul(&mount.rotation, &m.deviation);
         let travel_name = travel_name(name, u);
         let [lon, lat, vert] = travel_channels(&r, f, u);
@@ -354,6 +358,7 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<Placed
         if u > 0.0 { "A" } else { "B" },
         short,
     );
+    let report = RunReport { yaw_kept, ..report };
     Ok(PlacedRun {
         rate_hz,
         utc: times.iter().map(|t| t + base).collect(),
@@ -493,7 +498,9 @@ fn left_acceleration(network: &Network, pl: &Placement) -> Vec<f64> {
 
 /// +1 when end A leads, -1 when end B does: the car body's x force (from
 /// the nominal mounting) follows dv/dt with end A leading and opposes it
-/// with end B; None when the run's accelerations are too small to tell.
+/// with end B. Both are averaged over 5 s, which leaves the slow changes of
+/// speed and takes out the vibration; None when the run's speed changes
+/// too little to tell (under 0.02 m/s^2 rms, or a correlation under 0.5).
 fn leading_sign(
     nominal: &Mat3,
     f: &[Vec<f64>; 3],
@@ -501,7 +508,7 @@ fn leading_sign(
     stretch_of: &[usize],
     rate_hz: f64,
 ) -> Option<f64> {
-    let half = (rate_hz / 2.0).round().max(1.0) as usize;
+    let half = (2.5 * rate_hz).round().max(1.0) as usize;
     let fx: Vec<f64> = (0..a_travel.len())
         .map(|i| nominal[0][0] * f[0][i] + nominal[0][1] * f[1][i] + nominal[0][2] * f[2][i])
         .collect();
@@ -517,8 +524,7 @@ fn leading_sign(
     }
     let rms_a = (sxx / a.len() as f64).sqrt();
     let corr = sxy / (sxx * syy).sqrt();
-    // 0.05 m/s^2 of spread is a few seconds of braking at any speed
-    (rms_a > 0.05 && corr.abs() > 0.5).then_some(corr.signum())
+    (rms_a > 0.02 && corr.abs() > 0.5).then_some(corr.signum())
 }
 
 /// Moving means that do not reach across stretches.
@@ -538,7 +544,9 @@ fn mean_within(x: &[f64], stretch_of: &[usize], half: usize) -> Vec<f64> {
 }
 
 /// The mounting of one sensor from its low-passed force against the body
-/// force the motion implies, sampled every half second.
+/// force the motion implies, sampled every half second, and whether its
+/// yaw was estimated: a run without enough speed change (or curve) to fix
+/// yaw gets its tilt from gravity alone, yaw kept at the nominal.
 fn estimate_mounting(
     nominal: &Mat3,
     f: &[Vec<f64>; 3],
@@ -547,7 +555,7 @@ fn estimate_mounting(
     u: f64,
     stretch_of: &[usize],
     half: usize,
-) -> Result<mounting::Mounting, mounting::MountingError> {
+) -> Result<(mounting::Mounting, bool), mounting::MountingError> {
     let fs: Vec<Vec<f64>> = f.iter().map(|c| mean_within(c, stretch_of, half)).collect();
     let ax = mean_within(a_travel, stretch_of, half);
     let ay = mean_within(a_left, stretch_of, half);
@@ -565,7 +573,12 @@ fn estimate_mounting(
             sensor.push([fs[0][i], fs[1][i], fs[2][i]]);
         }
     }
-    mounting::estimate(nominal, &body, &sensor)
+    match mounting::estimate(nominal, &body, &sensor) {
+        Err(mounting::MountingError::YawNotObservable { .. }) => {
+            mounting::estimate_tilt(nominal, &sensor).map(|m| (m, false))
+        }
+        other => other.map(|m| (m, true)),
+    }
 }
 
 /// `[lon, lat, vert]` in the travel frame from a sensor's axes: body force

@@ -139,6 +139,61 @@ pub fn estimate(nominal: &Mat3, body_expected: &[[f64; 3]], sensor: &[[f64; 3]])
     })
 }
 
+/// The tilt alone, for a run whose accelerations cannot fix yaw (no
+/// speed change, no curve): the smallest rotation that turns the mean
+/// sensor vector onto the nominal mounting's vertical (Rodrigues' formula),
+/// so roll and pitch are estimated from gravity and yaw stays at the
+/// nominal (its angle comes out second-order small, not estimated).
+pub fn estimate_tilt(nominal: &Mat3, sensor: &[[f64; 3]]) -> Result<Mounting, MountingError> {
+    check_rotation(nominal)?;
+    if sensor.is_empty() {
+        return Err(MountingError::TooFewPairs { pairs: 0 });
+    }
+    let mut mean = [0.0; 3];
+    for (row, v) in sensor.iter().enumerate() {
+        check_vector("sensor", row, v)?;
+        for k in 0..3 {
+            mean[k] += v[k] / sensor.len() as f64;
+        }
+    }
+    let g = dot(&mean, &mean).sqrt();
+    if g < 1.0 {
+        return Err(MountingError::NoSignal);
+    }
+    let from = mean.map(|v| v / g);
+    // the body's z axis in the nominally mounted sensor's frame
+    let to = mul_transposed(nominal, &[0.0, 0.0, 1.0]);
+    let k = [
+        from[1] * to[2] - from[2] * to[1],
+        from[2] * to[0] - from[0] * to[2],
+        from[0] * to[1] - from[1] * to[0],
+    ];
+    let c = dot(&from, &to);
+    if c <= 0.0 {
+        return Err(MountingError::Parallel);
+    }
+    let kx = [[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]];
+    let deviation: Mat3 = std::array::from_fn(|i| {
+        std::array::from_fn(|j| {
+            let k2: f64 = (0..3).map(|m| kx[i][m] * kx[m][j]).sum();
+            f64::from(u8::from(i == j)) + kx[i][j] + k2 / (1.0 + c)
+        })
+    });
+    let residual: f64 = sensor
+        .iter()
+        .map(|v| {
+            let e = sub(&to.map(|t| t * g), &mul(&deviation, v));
+            dot(&e, &e)
+        })
+        .sum();
+    Ok(Mounting {
+        deviation,
+        angles_deg: angles_zyx(&deviation).map(f64::to_degrees),
+        residual_rms: (residual / sensor.len() as f64).sqrt(),
+        pairs: sensor.len(),
+    })
+}
+
 /// Centred moving mean over `half` samples each side, the window shrinking
 /// at the ends; non-finite samples are left out of every window (a window
 /// with none finite gives NaN).
@@ -511,5 +566,25 @@ mod tests {
         }
         assert!(moving_mean(&[f64::NAN, f64::NAN], 0)[0].is_nan());
         assert_eq!(moving_mean(&[1.0, 2.0, 3.0], 0), vec![1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn tilt_alone_recovers_roll_and_pitch_from_gravity() {
+        let nominal = rotation_zyx(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let truth = rotation_zyx(2f64.to_radians(), (-3f64).to_radians(), 0.0);
+        // a level car at constant speed: the body reads g on z only
+        let body = [0.0, 0.0, 9.81];
+        let dn: Mat3 =
+            std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| nominal[i][k] * truth[k][j]).sum()));
+        let s = mul_transposed(&dn, &body);
+        let m = estimate_tilt(&nominal, &[s; 10]).unwrap();
+        let [roll, pitch, yaw] = m.angles_deg;
+        assert!(
+            (roll - 2.0).abs() < 0.01 && (pitch + 3.0).abs() < 0.01,
+            "{:?}",
+            m.angles_deg
+        );
+        assert!(yaw.abs() < 0.1, "yaw {yaw} should stay near the nominal");
+        assert!(m.residual_rms < 1e-9);
     }
 }

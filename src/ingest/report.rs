@@ -50,6 +50,8 @@ pub struct RunReport {
     pub dir: PathBuf,
     pub run_id: String,
     pub vehicle_id: String,
+    /// run.json's `date`.
+    pub date: String,
     pub leading_end: String,
     /// Share of the GNSS rows with a fix.
     pub fix_coverage: f64,
@@ -63,6 +65,10 @@ pub struct RunReport {
     pub clock_outliers: usize,
     /// Sensor -> [roll, pitch, yaw] off the nominal mounting, degrees.
     pub mounting_deg: BTreeMap<String, [f64; 3]>,
+    /// Sensors whose yaw the run could not fix (too little speed change
+    /// and no curve): their tilt is estimated from gravity, yaw is the
+    /// nominal's.
+    pub yaw_kept: Vec<String>,
     pub rate_hz: f64,
     /// Single dropped samples filled.
     pub samples_filled: usize,
@@ -92,6 +98,7 @@ impl RunReport {
             dir: raw.dir.clone(),
             run_id: raw.info.run_id.clone(),
             vehicle_id: raw.info.vehicle_id.clone(),
+            date: raw.info.date.clone(),
             leading_end: leading_end.into(),
             fix_coverage,
             sigma_median_m: s.get(s.len() / 2).copied().unwrap_or(f64::NAN),
@@ -100,6 +107,7 @@ impl RunReport {
             clock_rms_ms: 1e3 * clock.residual_rms_s,
             clock_outliers: clock.outliers,
             mounting_deg: mounting_deg.clone(),
+            yaw_kept: Vec::new(),
             rate_hz: plan.rate_hz,
             samples_filled: plan.filled,
             gaps: plan.gaps,

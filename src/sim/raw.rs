@@ -58,7 +58,9 @@ pub struct RawSpec {
     pub jitter_s: f64,
     pub drop_share: f64,
     pub gaps_s: Vec<[f64; 2]>,
-    /// Accelerometer noise, m/s^2 rms per axis.
+    /// Accelerometer noise added to every axis, m/s^2 rms. The recording's
+    /// channels already carry their sensors' noise (`noise_ug_rthz`), so
+    /// the default adds none: the raw run is the same run, not a noisier one.
     pub imu_noise: f64,
     /// Each sensor's nominal mounting and its true deviation from it, as
     /// `[roll, pitch, yaw]` degrees (DESIGN.md: true = nominal Rz Ry Rx).
@@ -96,7 +98,7 @@ impl Default for RawSpec {
             jitter_s: 0.0005,
             drop_share: 0.005,
             gaps_s: Vec::new(),
-            imu_noise: 0.02,
+            imu_noise: 0.0,
             nominal: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
             deviation_deg: BTreeMap::new(),
             antenna: [0.0, 0.0, 4.0],
@@ -451,7 +453,7 @@ pub const NETWORK_FILE: &str = "network.geojson";
 
 /// The raw form of simulated recordings, as a railway's loggers would
 /// deliver them: one raw run folder per recording under
-/// `out/<run_id>/` (run ids are unique within a fleet) and the network as
+/// `out/<date>/<run_id>/` and the network as
 /// `out/network.geojson`. Each line of `lines` (id, length in m) becomes a
 /// straight double track ([`double_track`]) whose km 0 is the line's
 /// chainage 0, the lines 5 km apart; every run is laid on track 1 from its
@@ -512,7 +514,7 @@ pub fn raw_fleet(
                 run: rec.meta.run_id.clone(),
                 source,
             })?;
-            raw.dir = out.join(&rec.meta.run_id);
+            raw.dir = out.join(&rec.meta.date).join(&rec.meta.run_id);
             crate::data::raw::write_raw_run(&raw.dir, &raw)?;
             Ok(raw.dir)
         })
