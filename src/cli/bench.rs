@@ -46,6 +46,11 @@ pub struct BenchArgs {
     #[cfg(feature = "cluster")]
     #[arg(long, requires = "fleet", value_name = "df://HOST:PORT|local")]
     cluster: Option<String>,
+    /// A folder of raw runs with their network.geojson (as `simulate --raw` writes them): times
+    /// `ingest` of it (median of --reps: km/s and seconds per stage) beside the nightly job on what
+    /// it ingested (with --bank).
+    #[arg(long, value_name = "DIR")]
+    raw: Option<PathBuf>,
     /// The bank for the nightly-job and refit throughput cases.
     #[arg(long)]
     bank: Option<PathBuf>,
@@ -56,8 +61,8 @@ pub struct BenchArgs {
 
 pub fn run(a: BenchArgs) -> Result<()> {
     use super::peers::{backend_cases, filter_vs_scipy, fit_vs_numpy, model_vs_scipy};
-    if a.bank.is_some() && a.fleet.is_none() && a.scale_fleet.is_none() {
-        super::usage!("--bank needs --fleet or --scale-fleet");
+    if a.bank.is_some() && a.fleet.is_none() && a.scale_fleet.is_none() && a.raw.is_none() {
+        super::usage!("--bank needs --fleet, --scale-fleet or --raw");
     }
     // the scale fleet is read too: the results may not go into it
     let inputs = Inputs::new(
@@ -65,6 +70,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
             .iter()
             .chain(&a.bank)
             .chain(&a.scale_fleet)
+            .chain(&a.raw)
             .map(PathBuf::as_path),
     );
     inputs.check_file(&a.json)?;
@@ -141,6 +147,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     if let Some(sc) = &scale {
         cases.extend(sc.cases());
+    }
+    if let Some(raw) = &a.raw {
+        eprintln!("ingest of {} ...", raw.display());
+        cases.extend(ingest_cases(raw, a.bank.as_deref(), a.reps)?);
     }
     #[cfg(feature = "cluster")]
     if let (Some(url), Some(fleet), Some(bank)) = (&a.cluster, &a.fleet, &a.bank) {
@@ -432,4 +442,86 @@ fn scale_night(dir: &Path, bank: &Path, reps: usize) -> Result<ScaleNight> {
         }),
         pyarrow_error: read_error,
     })
+}
+
+/// `ingest` of the raw runs in `raw` (median wall time of `reps`, into a
+/// scratch fleet of ours that is removed), with the seconds each stage
+/// took over all runs; with a bank, the nightly job on the ingested fleet
+/// is the peer, so the ratio says whether a night is ingested faster than
+/// it is assessed.
+fn ingest_cases(raw: &Path, bank: Option<&Path>, reps: usize) -> Result<Vec<super::peers::Case>> {
+    use super::peers::Case;
+    use fleetgeom::batch::NoProgress;
+    use fleetgeom::ingest::{ingest_all, IngestParams};
+    use fleetgeom::nightly::{nightly_throughput, NightlyConfig, NightlyParams};
+    let network = fleetgeom::data::network::read_network(&raw.join(fleetgeom::sim::raw::NETWORK_FILE))?;
+    let scratch = std::env::temp_dir().join(format!(".fleetgeom-bench-ingest-{}", std::process::id()));
+    let fleet = scratch.join("fleet");
+    let mut walls = Vec::new();
+    let mut last = None;
+    for _ in 0..reps.max(1) {
+        let _ = std::fs::remove_dir_all(&scratch);
+        let t0 = std::time::Instant::now();
+        let summary = ingest_all(&network, raw, &fleet, &IngestParams::default(), &NoProgress)?;
+        walls.push(t0.elapsed().as_secs_f64());
+        last = Some(summary);
+    }
+    walls.sort_by(f64::total_cmp);
+    let wall = walls[walls.len() / 2];
+    let summary = last.unwrap_or_default();
+    if summary.runs.is_empty() {
+        let _ = std::fs::remove_dir_all(&scratch);
+        anyhow::bail!("{}: no raw run could be ingested", raw.display());
+    }
+    let km = summary.km();
+    let st = summary.stage_s();
+    let share = |v: f64| 100.0 * v / st.total().max(1e-12);
+    let mut case = Case {
+        name: "ingest (raw runs to recordings)".into(),
+        size: format!("{} runs, {:.1} km", summary.runs.len(), km),
+        ours: format!(
+            "{:.0} km/s; stages (share of {:.2} s over the runs): read {:.0} %, clock {:.0} %, position {:.0} %, resample {:.0} %, mounting {:.0} %, write {:.0} %",
+            km / wall,
+            st.total(),
+            share(st.read),
+            share(st.clock),
+            share(st.position),
+            share(st.resample),
+            share(st.mounting),
+            share(st.write)
+        ),
+        ours_median_s: wall,
+        peer: None,
+        peer_median_s: None,
+        speedup: None,
+        note: format!("{} runs failed", summary.failed.len()),
+    };
+    if let Some(bank) = bank {
+        let cfg = NightlyConfig {
+            fleet: fleet.clone(),
+            bank: bank.to_path_buf(),
+            out: scratch.join("nights"),
+            filter: fleetgeom::data::FleetFilter::default(),
+            limits: None,
+            params: NightlyParams::default(),
+        };
+        let mut nights = Vec::new();
+        let mut runs = 0;
+        for _ in 0..reps.max(1) {
+            let _ = std::fs::remove_dir_all(&cfg.out);
+            let t = nightly_throughput(&cfg, &compute::CpuBackend)?;
+            nights.push(t.seconds);
+            runs = t.runs;
+        }
+        nights.sort_by(f64::total_cmp);
+        let night = nights[nights.len() / 2];
+        case.peer = Some(format!(
+            "the nightly job on the ingested fleet (CPU): {:.0} km/s over {runs} runs",
+            km / night
+        ));
+        case.peer_median_s = Some(night);
+        case.speedup = Some(night / wall);
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+    Ok(vec![case])
 }

@@ -252,7 +252,7 @@ fn check_rotation(r: &Mat3) -> Result<(), String> {
 fn table_path(dir: &Path, stem: &str) -> Result<PathBuf, DataError> {
     optional_table_path(dir, stem).ok_or_else(|| {
         DataError::io(
-            &dir.join(format!("{stem}.parquet")),
+            dir.join(format!("{stem}.parquet")),
             std::io::Error::new(
                 std::io::ErrorKind::NotFound,
                 format!("the run has neither {stem}.parquet nor {stem}.csv"),

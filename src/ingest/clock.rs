@@ -233,26 +233,7 @@ fn median(v: &mut [f64]) -> Option<f64> {
 mod tests {
     use super::*;
 
-    /// splitmix64 (Steele, Lea & Flood 2014) with Box-Muller normals.
-    struct Rng(u64);
-
-    impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let u1 = self.uniform().max(1e-300);
-            let u2 = self.uniform();
-            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-        }
-    }
+    use crate::rng::Rng;
 
     const UTC0: f64 = 1_700_000_000.0;
 
@@ -261,7 +242,7 @@ mod tests {
     /// noise, and `outlier_share` of the rows off by +-1 s. Returns (t,
     /// stamped utc, true utc).
     fn gnss_log(rate: f64, offset: f64, rows: usize, outlier_share: f64, seed: u64) -> [Vec<f64>; 3] {
-        let mut rng = Rng(seed);
+        let mut rng = Rng::new(seed);
         let t: Vec<f64> = (0..rows).map(|i| 37.25 + i as f64 / rate).collect();
         let truth: Vec<f64> = t.iter().map(|ti| UTC0 + offset + rate * ti).collect();
         let stamped = truth

@@ -25,7 +25,8 @@ pub mod position;
 mod report;
 pub mod resample;
 
-pub use report::{IngestSummary, PieceReport, RunReport};
+use report::Lap;
+pub use report::{IngestSummary, PieceReport, RunReport, StageSeconds};
 
 use crate::batch::{Failure, Progress};
 use crate::data::footprint::{read_shape, FileShape, MemoryError, MemoryNeed};
@@ -179,14 +180,18 @@ fn imu_cost(dir: &Path) -> Option<(FileShape, f64)> {
 
 /// Ingests the raw run in `dir` into `fleet`.
 pub fn ingest_run(network: &Network, dir: &Path, fleet: &Path, p: &IngestParams) -> Result<RunReport, IngestError> {
+    let mut lap = Lap::start();
     let raw = read_raw_run(dir)?;
-    let placed = place_run(network, &raw, p)?;
+    let read = lap.next();
+    let placed = place_run(network, &raw, p, &mut lap)?;
     let mut report = placed.report.clone();
     for (k, piece) in placed.pieces.iter().enumerate() {
         let rec = placed.recording(network, &raw, piece, k);
         let path = write_to_fleet(fleet, &rec)?;
         report.pieces.push(PieceReport::of(&rec, path));
     }
+    report.stage_s.read = read;
+    report.stage_s.write = lap.next();
     Ok(report)
 }
 
@@ -219,7 +224,7 @@ struct PlacedRun {
 }
 
 /// All stages but writing.
-fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<PlacedRun, IngestError> {
+fn place_run(network: &Network, raw: &RawRun, p: &IngestParams, lap: &mut Lap) -> Result<PlacedRun, IngestError> {
     let dir = raw.dir.as_path();
     let info = &raw.info;
     let vehicle = crate::vehicle::preset(&info.vehicle_type).map_err(|e| run_error(dir, e))?;
@@ -230,6 +235,10 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<Placed
     let clock = clock::fit_clock(&g.t, &g.utc_s).map_err(|e| run_error(dir, format!("gnss clock: {e}")))?;
     let base = clock.to_utc(raw.imu.t[0]).floor();
     let imu_tau: Vec<f64> = raw.imu.t.iter().map(|t| clock.to_utc(*t) - base).collect();
+    let mut stage_s = StageSeconds {
+        clock: lap.next(),
+        ..StageSeconds::default()
+    };
 
     // 2. the uniform grid
     let rate_hz = match p.rate_hz {
@@ -239,6 +248,7 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<Placed
             .round(),
     };
     let plan = resample::plan(&imu_tau, rate_hz, p.min_piece_s).map_err(|e| run_error(dir, e))?;
+    stage_s.resample = lap.next();
     if plan.stretches.is_empty() {
         return Err(run_error(
             dir,
@@ -283,9 +293,11 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<Placed
     };
     let placement = position::place(network, &fixes, odometer, None::<AlongAcc>, &times, &params)
         .map_err(|e| run_error(dir, format!("positioning: {e}")))?;
+    stage_s.position = lap.next();
 
     // 4. the sensors' axes on the grid, the leading end and the mounting
     let forces = resample_forces(raw, &imu_tau, &plan, rate_hz);
+    stage_s.resample += lap.next();
     let a_travel = along_acceleration(&placement, &stretch_of, rate_hz);
     let a_left = left_acceleration(network, &placement);
     let first = info
@@ -358,7 +370,12 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams) -> Result<Placed
         if u > 0.0 { "A" } else { "B" },
         short,
     );
-    let report = RunReport { yaw_kept, ..report };
+    stage_s.mounting = lap.next();
+    let report = RunReport {
+        yaw_kept,
+        stage_s,
+        ..report
+    };
     Ok(PlacedRun {
         rate_hz,
         utc: times.iter().map(|t| t + base).collect(),
@@ -586,9 +603,8 @@ fn estimate_mounting(
 fn travel_channels(r: &Mat3, f: &[Vec<f64>; 3], u: f64) -> [Vec<f64>; 3] {
     let n = f[0].len();
     let mut out = [Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n)];
-    for i in 0..n {
-        let s = [f[0][i], f[1][i], f[2][i]];
-        let b = |row: usize| r[row][0] * s[0] + r[row][1] * s[1] + r[row][2] * s[2];
+    for ((x, y), z) in f[0].iter().zip(&f[1]).zip(&f[2]) {
+        let b = |row: usize| r[row][0] * x + r[row][1] * y + r[row][2] * z;
         out[0].push(u * b(0));
         out[1].push(u * b(1));
         out[2].push(b(2) - GRAVITY);

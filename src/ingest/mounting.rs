@@ -329,26 +329,7 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    /// splitmix64 (Steele, Lea & Flood 2014) with Box-Muller normals.
-    struct Rng(u64);
-
-    impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let u1 = self.uniform().max(1e-300);
-            let u2 = self.uniform();
-            (-2.0 * u1.ln()).sqrt() * (2.0 * PI * u2).cos()
-        }
-    }
+    use crate::rng::Rng;
 
     const G: f64 = 9.80665;
     const RATE: f64 = 100.0;
@@ -389,7 +370,7 @@ mod tests {
     /// track) and what a sensor mounted at `nominal x deviation` reads with
     /// vibration, both averaged over 1 s as `estimate`'s callers do.
     fn run(accel: impl Fn(f64) -> f64, seconds: f64, deviation: &Mat3, seed: u64) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
-        let mut rng = Rng(seed);
+        let mut rng = Rng::new(seed);
         let n = (seconds * RATE) as usize;
         let truth = matmul(&NOMINAL, deviation);
         let body: Vec<[f64; 3]> = (0..n).map(|i| [accel(i as f64 / RATE), 0.0, G]).collect();
@@ -518,7 +499,7 @@ mod tests {
         let deviation = rotation_zyx(0.05, -0.07, 0.09);
         let (mut body, sensor) = run(|_| 0.0, 60.0, &deviation, 22);
         // A speed-derived expectation is never exactly level: 0.02 m/s^2.
-        let mut rng = Rng(23);
+        let mut rng = Rng::new(23);
         body.iter_mut().for_each(|b| b[0] += 0.02 * rng.normal());
         let err = estimate(&NOMINAL, &body, &sensor).unwrap_err();
         eprintln!("{err}");
@@ -550,7 +531,7 @@ mod tests {
 
     #[test]
     fn moving_mean_matches_the_definition() {
-        let mut rng = Rng(24);
+        let mut rng = Rng::new(24);
         let mut x: Vec<f64> = (0..200).map(|_| rng.normal()).collect();
         x[17] = f64::NAN;
         x[150] = f64::INFINITY;

@@ -1051,23 +1051,7 @@ mod tests {
     const RADIUS: f64 = 20_000.0;
     const PSI0: f64 = 0.3;
 
-    /// Seeded normal numbers: splitmix64 and Box-Muller.
-    struct Gauss(u64);
-
-    impl Gauss {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            (((z ^ (z >> 31)) >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-
-        fn normal(&mut self) -> f64 {
-            let (u1, u2) = (self.uniform(), self.uniform());
-            (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-        }
-    }
+    use crate::rng::Rng;
 
     /// Local metres (east, north) of the point at u along track 1's
     /// centreline, `off` m to its left.
@@ -1261,7 +1245,7 @@ mod tests {
     /// Fixes at 10 Hz: white noise plus a wandering bias (Gauss-Markov, 60 s)
     /// per axis, outliers, none in the tunnel; speed with 0.1 m/s noise.
     fn fixes(sc: &Scenario, g: &Gnss, seed: u64) -> Vec<Fix> {
-        let mut rng = Gauss(seed);
+        let mut rng = Rng::new(seed);
         let (mx, my) = metres_per_degree(ORIGIN[1]);
         let (tau, dt): (f64, f64) = (60.0, 0.1);
         let phi: f64 = (-dt / tau).exp();
@@ -1411,7 +1395,7 @@ mod tests {
     fn accelerometer_alone_bridges_the_tunnel() {
         let sc = forward();
         let fx = fixes(&sc, &SINGLE, 14);
-        let mut rng = Gauss(15);
+        let mut rng = Rng::new(15);
         // 100 Hz, the true dv/dt plus a grade's 0.05 m/s^2 and 0.05 m/s^2 of noise.
         let at: Vec<f64> = (0..sc.motion.len() - 1).map(|k| sc.motion[k].0).collect();
         let acc: Vec<f64> = (0..at.len())

@@ -44,6 +44,55 @@ impl PieceReport {
     }
 }
 
+/// Seconds a run spent in each stage (summed over runs, the work a night
+/// of runs gives each stage).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct StageSeconds {
+    /// run.json and the tables, parsed and checked.
+    pub read: f64,
+    /// The logger's clock against GNSS time.
+    pub clock: f64,
+    /// Matching the fixes to the tracks and smoothing along the path.
+    pub position: f64,
+    /// The IMU onto the uniform grid.
+    pub resample: f64,
+    /// The leading end, each sensor's mounting, the travel frame.
+    pub mounting: f64,
+    /// The recordings written.
+    pub write: f64,
+}
+
+impl StageSeconds {
+    pub fn total(&self) -> f64 {
+        self.read + self.clock + self.position + self.resample + self.mounting + self.write
+    }
+
+    fn add(&mut self, o: &StageSeconds) {
+        self.read += o.read;
+        self.clock += o.clock;
+        self.position += o.position;
+        self.resample += o.resample;
+        self.mounting += o.mounting;
+        self.write += o.write;
+    }
+}
+
+/// Time since the last lap, s.
+pub(super) struct Lap(std::time::Instant);
+
+impl Lap {
+    pub(super) fn start() -> Lap {
+        Lap(std::time::Instant::now())
+    }
+
+    pub(super) fn next(&mut self) -> f64 {
+        let now = std::time::Instant::now();
+        let s = (now - self.0).as_secs_f64();
+        self.0 = now;
+        s
+    }
+}
+
 /// One raw run ingested.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct RunReport {
@@ -77,6 +126,7 @@ pub struct RunReport {
     pub gap_s: f64,
     /// Stretches on one track too short to write.
     pub short_pieces: usize,
+    pub stage_s: StageSeconds,
     pub pieces: Vec<PieceReport>,
 }
 
@@ -113,6 +163,7 @@ impl RunReport {
             gaps: plan.gaps,
             gap_s: plan.gap_s,
             short_pieces,
+            stage_s: StageSeconds::default(),
             pieces: Vec::new(),
         }
     }
@@ -134,5 +185,14 @@ pub struct IngestSummary {
 impl IngestSummary {
     pub fn km(&self) -> f64 {
         self.runs.iter().map(RunReport::km).sum()
+    }
+
+    /// Each stage's seconds over every run ingested.
+    pub fn stage_s(&self) -> StageSeconds {
+        let mut t = StageSeconds::default();
+        for r in &self.runs {
+            t.add(&r.stage_s);
+        }
+        t
     }
 }

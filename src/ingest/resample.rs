@@ -415,32 +415,13 @@ mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    /// splitmix64 (Steele, Lea & Flood 2014) with Box-Muller normals.
-    struct Rng(u64);
-
-    impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let u1 = self.uniform().max(1e-300);
-            let u2 = self.uniform();
-            (-2.0 * u1.ln()).sqrt() * (2.0 * PI * u2).cos()
-        }
-    }
+    use crate::rng::Rng;
 
     /// Stamps of a logger at `rate` Hz for `seconds`, from 0.0013 s (off
     /// the output lattice), each `jitter_s` rms off its slot, with a share
     /// `drops` of single samples missing (never two in a row).
     fn stamps(rate: f64, seconds: f64, jitter_s: f64, drops: f64, seed: u64) -> Vec<f64> {
-        let mut rng = Rng(seed);
+        let mut rng = Rng::new(seed);
         let mut t = Vec::new();
         let mut dropped_last = false;
         for k in 0..(seconds * rate) as usize {
