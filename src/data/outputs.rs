@@ -324,7 +324,7 @@ fn is_unmarked_fleet(entries: &[Entry]) -> bool {
 }
 
 /// The folders the demo writes into its own.
-const DEMO_PARTS: [&str; 4] = ["fleet", "bank", "nights", "single-pass"];
+const DEMO_PARTS: [&str; 6] = ["fleet", "raw", "ingested", "bank", "nights", "single-pass"];
 
 /// A demo folder made before the `demo.json` marker: nothing but the demo's
 /// four folders and hidden files, its `fleet` one of ours. Accepted so that

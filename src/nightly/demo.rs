@@ -1,12 +1,14 @@
-//! `fleetgeom demo`: the main job on the built-in sample, end to end. It
-//! simulates the demo fleet (or reuses it), builds the bank (or reuses it),
-//! runs every night, and checks the result against what the scenario
+//! `fleetgeom demo`: the main job on the built-in sample, end to end, from
+//! where users start. It simulates the demo fleet (or reuses it), writes
+//! its runs as the cars' loggers would and ingests them onto the network
+//! (`ingest`), builds the bank (or reuses it), runs every night on the
+//! ingested fleet, and checks the result against what the scenario
 //! planted: each planted defect found at its chainage, false defects
 //! counted, and the fused profile's error against the truth next to a
 //! single pass's.
 //!
 //! Layer: workflows (nightly). It drives the other workflows end to end: may import the
-//! simulator, the bank builder (`banks::build`), the data layer and
+//! simulator, the bank builder (`banks::build`), `ingest`, the data layer and
 //! the nightly job; nothing above (the CLI calls it).
 
 use super::select::PerFused;
@@ -41,6 +43,12 @@ pub enum DemoError {
     Nightly(#[from] NightlyError),
     #[error(transparent)]
     Data(#[from] crate::data::DataError),
+    #[error(transparent)]
+    Network(#[from] crate::data::network::NetworkError),
+    #[error(transparent)]
+    Memory(#[from] crate::data::footprint::MemoryError),
+    #[error("{path}: the demo's raw run could not be ingested: {reason}")]
+    Ingest { path: PathBuf, reason: String },
 }
 
 /// One planted defect and what the last night reported near it.
@@ -103,6 +111,11 @@ pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> R
         generate(&scenario, &fleet, &Nested(progress))?;
         crate::data::table::write_bytes_atomic(&marker, b"demo fleet complete\n")?;
     }
+    let ingested = out.join("ingested");
+    if !ingested.join("_complete").exists() {
+        progress.note("writing the runs as loggers would and ingesting them");
+        ingest_demo(&scenario, &fleet, &out.join("raw"), &ingested, progress)?;
+    }
     let bank = out.join("bank");
     if !bank.join("bank.json").exists() {
         progress.note("building the model bank");
@@ -112,7 +125,7 @@ pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> R
     // the nights' own bars (one per chunk of files) would hide the demo's line
     let nights_dir = out.join("nights");
     let cfg = |fleet_filter: FleetFilter, dir: PathBuf| NightlyConfig {
-        fleet: fleet.clone(),
+        fleet: ingested.clone(),
         bank: bank.clone(),
         out: dir,
         filter: fleet_filter,
@@ -203,6 +216,46 @@ pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> R
         errors,
         report: night.join("report.html"),
     })
+}
+
+/// The demo fleet's runs in the raw form a logger writes (`raw`, with the
+/// network) and ingested from it (`ingested`): the nights run on what
+/// `ingest` made, as a railway's would. Leftovers of an interrupted demo
+/// go first, but only from folders of ours.
+fn ingest_demo(
+    scenario: &Scenario,
+    fleet: &Path,
+    raw: &Path,
+    ingested: &Path,
+    progress: &dyn Progress,
+) -> Result<(), DemoError> {
+    use crate::ingest::{ingest_all, IngestParams};
+    for (dir, kind) in [(raw, FolderKind::Raw), (ingested, FolderKind::Fleet)] {
+        check_ours(dir, kind)?;
+        if dir.exists() {
+            std::fs::remove_dir_all(dir).map_err(|source| DemoError::Io {
+                path: dir.to_path_buf(),
+                source,
+            })?;
+        }
+    }
+    let lines: Vec<(String, f64)> = scenario.lines.iter().map(|l| (l.id.clone(), l.length_m)).collect();
+    let recordings: Vec<PathBuf> = crate::data::scan_fleet(fleet, &FleetFilter::default())?
+        .entries
+        .into_iter()
+        .map(|e| e.path)
+        .collect();
+    crate::sim::raw::raw_fleet(&lines, &recordings, raw, 1)?;
+    let network = crate::data::network::read_network(&raw.join(crate::sim::raw::NETWORK_FILE))?;
+    let summary = ingest_all(&network, raw, ingested, &IngestParams::default(), &Nested(progress))?;
+    if let Some(f) = summary.failed.first() {
+        return Err(DemoError::Ingest {
+            path: f.path.clone(),
+            reason: f.reason.clone(),
+        });
+    }
+    crate::data::table::write_bytes_atomic(&ingested.join("_complete"), b"demo fleet ingested\n")?;
+    Ok(())
 }
 
 /// (line, peak_m, peak_mm, limit class) rows of a defects.csv.
