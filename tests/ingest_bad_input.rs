@@ -121,6 +121,14 @@ fn bad_runs_are_named_and_skipped_and_the_good_ones_go_on() {
     cases.push(("off-network", "not on the network"));
     write(root, "unknown-vehicle", |r| r.info.vehicle_type = "zeppelin".into());
     cases.push(("unknown-vehicle", "zeppelin"));
+    // a copy of the good run in another folder: the same recording name
+    let copy = root.join("raw/twin-of-good");
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in std::fs::read_dir(root.join("raw/good")).unwrap() {
+        let f = f.unwrap().path();
+        std::fs::copy(&f, copy.join(f.file_name().unwrap())).unwrap();
+    }
+    cases.push(("twin-of-good", "the same date, vehicle and run id"));
     write(root, "bad-rotation", |r| {
         r.info.sensors.values_mut().for_each(|s| s.rotation[0][0] = 2.0)
     });

@@ -193,7 +193,8 @@ fn read_gnss(path: &Path) -> Result<GnssRows, DataError> {
     })
 }
 
-fn read_run_info(path: &Path) -> Result<RunInfo, DataError> {
+/// Reads and checks a run's `run.json`.
+pub fn read_run_info(path: &Path) -> Result<RunInfo, DataError> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
     let info: RunInfo =
         serde_json::from_str(&text).map_err(|e| DataError::meta(path, "run.json", format!("not a raw run: {e}")))?;

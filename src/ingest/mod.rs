@@ -94,6 +94,7 @@ pub fn ingest_all(
 ) -> Result<IngestSummary, MemoryError> {
     let (dirs, passed_over) = find_raw_runs(raw);
     memory_need(&dirs).check("ingest", p.memory_limit)?;
+    let (dirs, clashes) = one_per_recording_name(dirs);
     progress.start("ingesting raw runs", Some(dirs.len() as u64));
     let results: Vec<(PathBuf, Result<RunReport, IngestError>)> = dirs
         .par_iter()
@@ -109,6 +110,7 @@ pub fn ingest_all(
             .into_iter()
             .map(|(path, reason)| Failure { path, reason })
             .collect(),
+        failed: clashes,
         ..IngestSummary::default()
     };
     for (dir, r) in results {
@@ -121,6 +123,38 @@ pub fn ingest_all(
         }
     }
     Ok(summary)
+}
+
+/// Keeps the first of the runs whose recordings would have the same name
+/// (the same date, vehicle and run id in `run.json`; a fleet's file is
+/// `line=/date=/vehicle=/<run_id>.parquet`), so that no run's recording is
+/// written over another's; the others are listed as failed. A run whose
+/// run.json cannot be read is kept, to fail with its reason.
+fn one_per_recording_name(dirs: Vec<PathBuf>) -> (Vec<PathBuf>, Vec<Failure>) {
+    let mut first: BTreeMap<(String, String, String), PathBuf> = BTreeMap::new();
+    let mut kept = Vec::new();
+    let mut clashes = Vec::new();
+    for d in dirs {
+        let Ok(info) = crate::data::raw::read_run_info(&d.join(crate::data::raw::RUN_JSON)) else {
+            kept.push(d);
+            continue;
+        };
+        let key = (info.date, info.vehicle_id, info.run_id);
+        match first.get(&key) {
+            Some(other) => clashes.push(Failure {
+                reason: format!(
+                    "the same date, vehicle and run id as {}: its recordings would be written over that run's",
+                    other.display()
+                ),
+                path: d,
+            }),
+            None => {
+                first.insert(key, d.clone());
+                kept.push(d);
+            }
+        }
+    }
+    (kept, clashes)
 }
 
 /// Bytes held per IMU value while a run is ingested: the value as read,
