@@ -123,20 +123,7 @@ pub fn estimate(nominal: &Mat3, body_expected: &[[f64; 3]], sensor: &[[f64; 3]])
     if spread_mps2 < MIN_SPREAD_MPS2 {
         return Err(MountingError::YawNotObservable { spread_mps2 });
     }
-    let residual: f64 = in_nominal
-        .iter()
-        .zip(sensor)
-        .map(|(bn, s)| {
-            let e = sub(bn, &mul(&deviation, s));
-            dot(&e, &e)
-        })
-        .sum();
-    Ok(Mounting {
-        deviation,
-        angles_deg: angles_zyx(&deviation).map(f64::to_degrees),
-        residual_rms: (residual / sensor.len() as f64).sqrt(),
-        pairs: sensor.len(),
-    })
+    Ok(Mounting::new(deviation, &in_nominal, sensor))
 }
 
 /// The tilt alone, for a run whose accelerations cannot fix yaw (no
@@ -179,19 +166,29 @@ pub fn estimate_tilt(nominal: &Mat3, sensor: &[[f64; 3]]) -> Result<Mounting, Mo
             f64::from(u8::from(i == j)) + kx[i][j] + k2 / (1.0 + c)
         })
     });
-    let residual: f64 = sensor
-        .iter()
-        .map(|v| {
-            let e = sub(&to.map(|t| t * g), &mul(&deviation, v));
-            dot(&e, &e)
-        })
-        .sum();
-    Ok(Mounting {
-        deviation,
-        angles_deg: angles_zyx(&deviation).map(f64::to_degrees),
-        residual_rms: (residual / sensor.len() as f64).sqrt(),
-        pairs: sensor.len(),
-    })
+    let vertical = vec![to.map(|t| t * g); sensor.len()];
+    Ok(Mounting::new(deviation, &vertical, sensor))
+}
+
+impl Mounting {
+    /// The deviation with its angles and its residual over the pairs
+    /// (`target[i]` against the deviation applied to `sensor[i]`).
+    fn new(deviation: Mat3, target: &[[f64; 3]], sensor: &[[f64; 3]]) -> Mounting {
+        let residual: f64 = target
+            .iter()
+            .zip(sensor)
+            .map(|(b, s)| {
+                let e = sub(b, &mul(&deviation, s));
+                dot(&e, &e)
+            })
+            .sum();
+        Mounting {
+            deviation,
+            angles_deg: angles_zyx(&deviation).map(f64::to_degrees),
+            residual_rms: (residual / sensor.len() as f64).sqrt(),
+            pairs: sensor.len(),
+        }
+    }
 }
 
 /// Centred moving mean over `half` samples each side, the window shrinking
