@@ -9,6 +9,7 @@
 
 use fleetgeom::data::network::Network;
 use fleetgeom::data::raw::write_raw_run;
+use fleetgeom::data::resample::interp;
 use fleetgeom::data::table::Table;
 use fleetgeom::data::{Recording, Track};
 use fleetgeom::sim::raw::{double_track, raw_run, RawSpec, RawTruth};
@@ -220,10 +221,4 @@ fn a_run_against_the_km_with_end_b_leading_and_rtk_is_placed_to_a_third_of_a_met
 fn rms_of(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
     (s / n.max(1) as f64).sqrt()
-}
-
-fn interp(x: &[f64], y: &[f64], at: f64) -> f64 {
-    let i = x.partition_point(|v| *v <= at).clamp(1, x.len() - 1);
-    let f = (at - x[i - 1]) / (x[i] - x[i - 1]);
-    y[i - 1] + f * (y[i] - y[i - 1])
 }

@@ -324,9 +324,9 @@ fn sub(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::f64::consts::PI;
-
+    use crate::data::raw::mat_mul;
     use crate::rng::Rng;
+    use std::f64::consts::PI;
 
     const G: f64 = 9.80665;
     const RATE: f64 = 100.0;
@@ -335,10 +335,6 @@ mod tests {
         (0..9)
             .map(|k| (a[k / 3][k % 3] - b[k / 3][k % 3]).abs())
             .fold(0.0, f64::max)
-    }
-
-    fn matmul(a: &Mat3, b: &Mat3) -> Mat3 {
-        std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum()))
     }
 
     /// A sensor turned 90 degrees about z and then upside down: its x is
@@ -369,7 +365,7 @@ mod tests {
     fn run(accel: impl Fn(f64) -> f64, seconds: f64, deviation: &Mat3, seed: u64) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
         let mut rng = Rng::new(seed);
         let n = (seconds * RATE) as usize;
-        let truth = matmul(&NOMINAL, deviation);
+        let truth = mat_mul(&NOMINAL, deviation);
         let body: Vec<[f64; 3]> = (0..n).map(|i| [accel(i as f64 / RATE), 0.0, G]).collect();
         let shake: Vec<Vec<f64>> = (0..3).map(|_| vibration(&mut rng, n)).collect();
         let raw: Vec<[f64; 3]> = body
@@ -412,7 +408,7 @@ mod tests {
         let rx = [[1.0, 0.0, 0.0], [0.0, a.cos(), -a.sin()], [0.0, a.sin(), a.cos()]];
         let ry = [[b.cos(), 0.0, b.sin()], [0.0, 1.0, 0.0], [-b.sin(), 0.0, b.cos()]];
         let rz = [[c.cos(), -c.sin(), 0.0], [c.sin(), c.cos(), 0.0], [0.0, 0.0, 1.0]];
-        assert!(max_diff(&rotation_zyx(a, b, c), &matmul(&rz, &matmul(&ry, &rx))) < 1e-15);
+        assert!(max_diff(&rotation_zyx(a, b, c), &mat_mul(&rz, &mat_mul(&ry, &rx))) < 1e-15);
     }
 
     #[test]

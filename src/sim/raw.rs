@@ -24,6 +24,7 @@ use crate::data::network::{metres_per_degree, Network};
 use crate::data::raw::{
     mat_mul, rotation_zyx, GnssRows, ImuRows, OdometerRows, RawRun, RunInfo, SensorMount, RAW_FORMAT,
 };
+use crate::data::resample::interp;
 use crate::data::Recording;
 use crate::rng::Rng;
 use std::collections::BTreeMap;
@@ -128,7 +129,8 @@ pub struct RawTruth {
 }
 
 impl RawTruth {
-    /// The true chainage at GNSS time `utc`, linear between samples.
+    /// The true chainage at GNSS time `utc`, linear between samples (NaN
+    /// outside the run).
     pub fn x_at(&self, utc: f64) -> f64 {
         interp(&self.t, &self.x, utc - self.utc0)
     }
@@ -379,19 +381,6 @@ fn sinc(x: f64) -> f64 {
     } else {
         (PI * x).sin() / (PI * x)
     }
-}
-
-/// Linear interpolation of `y(x)` at `at` (x increasing), held at the ends.
-fn interp(x: &[f64], y: &[f64], at: f64) -> f64 {
-    let i = x.partition_point(|v| *v <= at);
-    if i == 0 {
-        return y[0];
-    }
-    if i >= x.len() {
-        return y[x.len() - 1];
-    }
-    let f = (at - x[i - 1]) / (x[i] - x[i - 1]);
-    y[i - 1] + f * (y[i] - y[i - 1])
 }
 
 /// A straight double-track line for raw runs to be laid on: tracks `1` and
