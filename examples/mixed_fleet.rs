@@ -71,6 +71,7 @@ fn main() -> Result<()> {
             std::fs::remove_dir_all(&out)?;
         }
         let cfg = NightlyConfig {
+            network: None,
             fleet: sub.join("fleet"),
             bank: banks[0].clone(),
             out: out.clone(),

@@ -299,6 +299,7 @@ fn estimates_name_the_bank_and_cell_model(s: &Setup) {
     );
     // The nightly summary: each run's models are cells of the bank it was given.
     let cfg = fleetgeom::nightly::NightlyConfig {
+        network: None,
         fleet: s.path("fleet_all"),
         bank: s.path("bank_new"),
         out: s.path("nights"),

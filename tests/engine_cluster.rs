@@ -93,6 +93,7 @@ fn same_files(local: &Path, remote: &Path) {
 
 fn night(f: &engine_common::Fleet, out: &str) -> NightlyConfig {
     NightlyConfig {
+        network: None,
         fleet: f.fleet.clone(),
         bank: f.bank.clone(),
         out: f.root.join(out),

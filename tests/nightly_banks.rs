@@ -130,6 +130,7 @@ fn build() -> Fleet {
 
 fn config(f: &Fleet, bank: &Path, out: &str) -> NightlyConfig {
     NightlyConfig {
+        network: None,
         fleet: f.fleet.clone(),
         bank: bank.to_path_buf(),
         out: f.root.join(out),

@@ -282,6 +282,7 @@ fn build() -> Fleet {
 
 fn config(f: &Fleet, out: &Path, vehicle: Option<&str>, date: Option<&str>) -> NightlyConfig {
     NightlyConfig {
+        network: None,
         fleet: f.fleet.clone(),
         bank: f.bank.clone(),
         out: out.to_path_buf(),

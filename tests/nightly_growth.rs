@@ -134,6 +134,7 @@ fn a_deepening_dip_is_growing_and_a_stable_one_persisting() {
     .unwrap();
     let out = root.join("out");
     let config = NightlyConfig {
+        network: None,
         fleet,
         bank,
         out: out.clone(),

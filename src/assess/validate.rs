@@ -113,8 +113,10 @@ pub fn validate_with_grey_margin(
 
 /// The part of a recording's chainage inside the validation window, if any.
 fn window(rec: &Recording, cfg: &ValidateConfig) -> Option<(f64, f64)> {
-    let lo = cfg.from_m.unwrap_or(f64::NEG_INFINITY).max(rec.x[0]);
-    let hi = cfg.to_m.unwrap_or(f64::INFINITY).min(rec.x[rec.x.len() - 1]);
+    // x runs either way (a run in decreasing chainage ends lowest)
+    let (first, last) = (rec.x[0], rec.x[rec.x.len() - 1]);
+    let lo = cfg.from_m.unwrap_or(f64::NEG_INFINITY).max(first.min(last));
+    let hi = cfg.to_m.unwrap_or(f64::INFINITY).min(first.max(last));
     (hi > lo).then_some((lo, hi))
 }
 
@@ -234,7 +236,7 @@ pub fn score_with_grey_margin(
             .collect();
         for r in ranges {
             let x = rec.x[r.clone()].to_vec();
-            let step_m = (x[x.len() - 1] - x[0]) / (x.len() - 1) as f64;
+            let step_m = (x[x.len() - 1] - x[0]).abs() / (x.len() - 1) as f64;
             stretches.push(Stretch {
                 actual: targets.iter().map(|t| t[r.clone()].to_vec()).collect(),
                 estimate: (0..model.outputs.len())

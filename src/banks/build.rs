@@ -584,6 +584,7 @@ pub fn build_bank(
                 date: "2000-01-01".into(),
                 run_id: Some(format!("cal-{mass:.0}kg-{speed:.1}mps")),
                 direction: "up".into(),
+                track: None,
                 speed_mps: Some(speed),
                 speed_points: None,
                 start_m: Some(RUN_START_M),

@@ -498,6 +498,7 @@ fn ingest_cases(raw: &Path, bank: Option<&Path>, reps: usize) -> Result<Vec<supe
     };
     if let Some(bank) = bank {
         let cfg = NightlyConfig {
+            network: None,
             fleet: fleet.clone(),
             bank: bank.to_path_buf(),
             out: scratch.join("nights"),

@@ -38,6 +38,7 @@ fn finished(r: Result<Vec<NightBrief>, NightlyError>) -> Result<()> {
 pub fn cluster_cases(cluster: &str, fleet: &Path, bank: &Path, reps: usize) -> Result<Vec<Case>> {
     let scratch = std::env::temp_dir().join(format!("fleetgeom-bench-cluster-{}", std::process::id()));
     let cfg = |name: &str| NightlyConfig {
+        network: None,
         fleet: fleet.to_path_buf(),
         bank: bank.to_path_buf(),
         out: scratch.join(name),

@@ -34,6 +34,11 @@ pub struct NightlyArgs {
     /// Limits file (TOML) with [grading] and [defects] tables.
     #[arg(long)]
     limits: Option<PathBuf>,
+    /// Network (GeoJSON, as `ingest` takes it): segments and defects get their address on it (km and
+    /// lon/lat columns) and defects.geojson places each defect on its line's track. Without it, the
+    /// fleet's _lines.json places track 1 of each line.
+    #[arg(long, value_name = "FILE.geojson")]
+    network: Option<PathBuf>,
     #[command(flatten)]
     device: DeviceArg,
     /// Run the map (read, mask, estimate, blend: nearly all the work) on a Ballista cluster of
@@ -53,6 +58,9 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     let mut inputs = Inputs::new(std::iter::once(a.fleet.as_path()).chain(a.bank.iter().map(PathBuf::as_path)));
     if let Some(l) = &a.limits {
         inputs.add(l);
+    }
+    if let Some(n) = &a.network {
+        inputs.add(n);
     }
     inputs.check_folder(&a.out, FolderKind::Nights)?;
     if let Some(d) = a
@@ -80,6 +88,7 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     let first = banks.next().unwrap_or_default();
     let other_banks: Vec<PathBuf> = banks.collect();
     let cfg = NightlyConfig {
+        network: a.network,
         fleet: a.fleet,
         bank: first,
         out: a.out,
@@ -146,12 +155,16 @@ fn night_line(n: &fleetgeom::nightly::NightBrief) -> String {
             n.defects
         ),
     };
+    let lines = if n.lines > n.distinct_lines {
+        format!("{} lines ({} tracks)", n.distinct_lines, n.lines)
+    } else {
+        format!("{} lines", n.lines)
+    };
     format!(
-        "{}: {} runs used, {} files not used, {} lines, {graded} -> {}",
+        "{}: {} runs used, {} files not used, {lines}, {graded} -> {}",
         n.date,
         n.runs_used,
         n.runs_failed,
-        n.lines,
         n.folder.display()
     )
 }

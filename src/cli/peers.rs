@@ -475,6 +475,7 @@ pub fn fleet_cases(fleet: &Path, bank: &Path, backends: &[&dyn fleetgeom::comput
     for b in backends {
         let scratch = std::env::temp_dir().join(format!("fleetgeom-bench-nightly-{}", std::process::id()));
         let cfg = NightlyConfig {
+            network: None,
             fleet: fleet.to_path_buf(),
             bank: bank.to_path_buf(),
             out: scratch.clone(),

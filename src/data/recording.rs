@@ -87,6 +87,20 @@ pub struct RecordingMeta {
     pub mounting: Option<String>,
 }
 
+impl RecordingMeta {
+    /// Whether the run's `x` decreases (DESIGN.md "Running direction and the
+    /// track frame"): metadata `direction = decreasing`. Any other value, the
+    /// older `up` or none, is a run in increasing chainage.
+    pub fn is_decreasing(&self) -> bool {
+        self.direction == "decreasing"
+    }
+
+    /// The track within the line: metadata `track`, else `"1"`.
+    pub fn track_or_default(&self) -> &str {
+        self.track.as_deref().unwrap_or("1")
+    }
+}
+
 /// Where a sensor sits, in m relative to the car-body centre (x forward,
 /// y left, z up). Files give `[x, y]` for a sensor on the floor, whose
 /// height the file does not state, or `[x, y, z]`.

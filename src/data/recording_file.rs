@@ -1,7 +1,7 @@
 //! Recording files (DESIGN.md, "Files"): one run of one vehicle.
 
 use super::plausible::{self, check_column, check_meta};
-use super::table::{check_non_decreasing, check_uniform, write_table, Column, Table};
+use super::table::{check_non_decreasing, check_non_increasing, check_uniform, write_table, Column, Table};
 use super::{DataError, Recording, RecordingMeta, SensorPosition, Truth};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -110,18 +110,14 @@ pub fn read_recording(path: &Path, projection: Projection) -> Result<Recording, 
             ),
         ));
     }
-    if meta.direction == "decreasing" {
-        // ingest writes such runs as the contract says; the jobs that read
-        // recordings all assume x grows, so none reads them yet
-        return Err(DataError::meta(
-            path,
-            "direction",
-            "a run in decreasing chainage; this version assesses runs in increasing chainage only",
-        ));
-    }
     let x = t.take("x")?;
     check_column(path, "x", &x, plausible::CHAINAGE)?;
-    check_non_decreasing(path, "x", &x)?;
+    // DESIGN.md "Running direction": x runs the way `direction` says
+    if meta.is_decreasing() {
+        check_non_increasing(path, "x", &x)?;
+    } else {
+        check_non_decreasing(path, "x", &x)?;
+    }
     let x_reported = if t.has("x_reported") {
         let v = t.take("x_reported")?;
         check_column(path, "x_reported", &v, plausible::CHAINAGE)?;

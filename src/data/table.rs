@@ -146,7 +146,7 @@ pub struct Table {
 }
 
 impl Table {
-    /// Reads the named columns (all when `wanted` is None); columns listed in
+    /// Reads the named columns (every number column when `wanted` is None); columns listed in
     /// `optional` may be absent. Row groups decode in parallel.
     pub fn read(path: &Path, wanted: Option<&[&str]>, optional: &[&str]) -> Result<Table, DataError> {
         // The Parquet decoder panics on some damaged files instead of
@@ -175,7 +175,13 @@ impl Table {
             ArrowReaderMetadata::load(&file, ArrowReaderOptions::new()).map_err(|e| DataError::parquet(path, e))?;
         let schema = meta.schema().clone();
         let names: Vec<String> = match wanted {
-            None => schema.fields().iter().map(|f| f.name().clone()).collect(),
+            // every number column; text (a fused profile's `line`, `track`) is not a table's
+            None => schema
+                .fields()
+                .iter()
+                .filter(|f| matches!(f.data_type(), DataType::Float64 | DataType::Float32))
+                .map(|f| f.name().clone())
+                .collect(),
             Some(w) => {
                 let mut names = Vec::new();
                 for n in w {
@@ -418,6 +424,24 @@ pub fn check_non_decreasing(path: &Path, column: &str, values: &[f64]) -> Result
             column: column.to_string(),
             row: i + 1,
             what: format!("decreases ({} after {})", values[i + 1], values[i]),
+        }),
+    }
+}
+
+/// [`check_non_decreasing`] the other way: each value at most the one before.
+pub fn check_non_increasing(path: &Path, column: &str, values: &[f64]) -> Result<(), DataError> {
+    check_finite(path, column, values)?;
+    match values.windows(2).position(|w| w[1] > w[0]) {
+        None => Ok(()),
+        Some(i) => Err(DataError::BadValue {
+            path: path.to_path_buf(),
+            column: column.to_string(),
+            row: i + 1,
+            what: format!(
+                "increases ({} after {}) in a run whose direction is `decreasing`",
+                values[i + 1],
+                values[i]
+            ),
         }),
     }
 }

@@ -743,6 +743,8 @@ struct RunMeta {
     not_finite: std::collections::BTreeMap<String, usize>,
     vehicle_type: String,
     band_accuracy: Option<Vec<(f64, crate::uncertainty::bank::BandAccuracy)>>,
+    track: String,
+    decreasing: bool,
 }
 
 /// One recording as a row of [`runs_schema`]: its run, or why it failed.
@@ -765,6 +767,8 @@ fn run_row(key: &RunKey, fleet: &Path, run: Option<&RunResult>, failure: Option<
                 not_finite: r.not_finite.clone(),
                 vehicle_type: r.vehicle_type.clone(),
                 band_accuracy: r.band_accuracy.clone(),
+                track: r.track.clone(),
+                decreasing: r.decreasing,
             };
             let json = serde_json::to_string(&meta).map_err(|e| {
                 DataFusionError::Execution(format!("{}: cannot encode the run: {e}", key.path.display()))
@@ -864,6 +868,8 @@ pub fn decode_runs(batches: &[RecordBatch]) -> Result<(Vec<RunResult>, Vec<Failu
                 not_finite: m.not_finite,
                 vehicle_type: m.vehicle_type,
                 band_accuracy: m.band_accuracy,
+                track: m.track,
+                decreasing: m.decreasing,
                 pos,
                 values,
             });
@@ -946,6 +952,8 @@ mod tests {
             not_finite: [("m.json".to_string(), 1)].into_iter().collect(),
             vehicle_type: "e2".into(),
             band_accuracy: Some(vec![(0.75, band)]),
+            track: "2".into(),
+            decreasing: true,
             pos: vec![0.0, 0.25, f64::MIN_POSITIVE],
             values: vec![vec![f64::NAN, 1.0, -0.0], vec![2.0, f64::NAN, 3.0], vec![4.0, 5.0, 6.0]],
         };

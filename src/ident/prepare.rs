@@ -306,10 +306,15 @@ fn distance_steps(rec: &Recording, step_m: f64, name: &str) -> Result<Interpolat
     Ok(Interpolation::new(&run, grid))
 }
 
-/// Band-passes a signal sampled at chainages `x` (non-decreasing, with
-/// possible stops) by going to a uniform 0.25 m grid and back.
+/// Band-passes a signal sampled at chainages `x` (monotonic either way,
+/// with possible stops) by going to a uniform 0.25 m grid and back.
 pub fn band_in_distance(x: &[f64], v: &[f64], lo: f64, hi: f64) -> Vec<f64> {
     const DX: f64 = 0.25;
+    if x.len() >= 2 && x[x.len() - 1] < x[0] {
+        // a run in decreasing chainage: the same filter along -x
+        let flipped: Vec<f64> = x.iter().map(|x| -x).collect();
+        return band_in_distance(&flipped, v, lo, hi);
+    }
     if x.len() < 2 || x[x.len() - 1] - x[0] < 2.0 * hi {
         return vec![0.0; v.len()];
     }

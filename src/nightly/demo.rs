@@ -125,6 +125,7 @@ pub fn run_demo(out: &Path, backend: &dyn Backend, progress: &dyn Progress) -> R
     // the nights' own bars (one per chunk of files) would hide the demo's line
     let nights_dir = out.join("nights");
     let cfg = |fleet_filter: FleetFilter, dir: PathBuf| NightlyConfig {
+        network: None,
         fleet: ingested.clone(),
         bank: bank.clone(),
         out: dir,
@@ -285,7 +286,7 @@ fn read_defects(path: &Path) -> Vec<(String, f64, f64, String)> {
 /// D1 RMS error of a fused profile against the truth track, per fused
 /// output, and the most passes at any point.
 pub fn d1_errors(path: &Path, track: &crate::data::Track) -> (Option<PerFused<f64>>, usize) {
-    let Ok(mut t) = Table::read(path, None, &[]) else {
+    let Ok(mut t) = Table::read(path, Some(&["x", "I_ll", "I_vl", "I_e", "passes"]), &[]) else {
         return (None, 0);
     };
     let Ok(x) = t.take("x") else {

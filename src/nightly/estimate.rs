@@ -69,17 +69,6 @@ pub(super) fn estimate_chunk(
                         path: rel_path(root, &path).into(),
                         reason: "not in the scan".into(),
                     })?;
-                if let Some(track) = rec.meta.track.as_deref().filter(|t| *t != "1") {
-                    // the tracks of a line share its km: fused together they
-                    // would mix two tracks' irregularities into one profile
-                    return Err(Failure {
-                        path: rel_path(root, &path).into(),
-                        reason: format!(
-                            "on track `{track}` of line `{}`: the nightly job assesses track 1 of each line only so far",
-                            rec.meta.line
-                        ),
-                    });
-                }
                 let bank = banks.for_type(&rec.meta.vehicle_type).map_err(|reason| Failure {
                     path: rel_path(root, &path).into(),
                     reason,
@@ -214,8 +203,9 @@ fn prepare_run(
     }
     let sat = mask::dilate(&sat, guard);
     let pos = rec.x_reported.as_deref().unwrap_or(&rec.x);
+    let way = if rec.meta.is_decreasing() { -1.0 } else { 1.0 };
     let gap = mask::dilate(
-        &mask::position_jumps(pos, &rec.speed, 1.0 / fs, p.gap_tolerance_m),
+        &mask::position_jumps(pos, &rec.speed, way / fs, p.gap_tolerance_m),
         guard,
     );
     let fault = sat
@@ -377,6 +367,11 @@ fn combine(
             masked_m += d;
         }
     }
+    let mut values: Vec<Vec<f64>> = values.into_array().into();
+    let mut pos = pos;
+    if pr.rec.meta.is_decreasing() {
+        to_track_frame(&mut pos, &mut values);
+    }
     let e = &pr.entry;
     let name = |c: usize| format!("{prefix}{}", bank.models[c].0);
     // the run's models' band accuracies with their shares; none unless every model used has one
@@ -404,14 +399,39 @@ fn combine(
         not_finite: not_finite.into_iter().map(|(c, k)| (name(c), k)).collect(),
         vehicle_type,
         band_accuracy: accuracy.filter(|a| !a.is_empty()),
+        track: pr.rec.meta.track_or_default().to_string(),
+        decreasing: pr.rec.meta.is_decreasing(),
         pos,
-        values: values.into_array().into(),
+        values,
     })
+}
+
+/// A pass in decreasing chainage put into the track frame (DESIGN.md
+/// "Running direction and the track frame"), its samples turned round so
+/// that its positions grow like every other pass's. Its car's left rail is
+/// the track's right rail, seen from the other side: its lateral and its
+/// level change sign, and the track's left rail stands the level above the
+/// right one, `I_vl = vert_left(car) - level(car)`. Lateral: the graded
+/// track takes the two rails' alignment as one (`GAUGE_NOTE`), so the
+/// car's left-rail alignment, turned round, is the track's.
+pub(super) fn to_track_frame(pos: &mut [f64], values: &mut [Vec<f64>]) {
+    let c = PerFused::CHANNEL;
+    pos.reverse();
+    for v in values.iter_mut() {
+        v.reverse();
+    }
+    let n = pos.len();
+    for k in 0..n {
+        let level = values[c.level][k];
+        values[c.lat_left][k] = -values[c.lat_left][k];
+        values[c.vert_left][k] -= level;
+        values[c.level][k] = -level;
+    }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::median;
+    use super::{median, to_track_frame};
     use crate::rng::Rng;
 
     /// The selection gives the bits of the middle of a total-order sort,
@@ -433,5 +453,31 @@ mod tests {
             assert_eq!(median(&mut v).to_bits(), want.to_bits(), "n = {m}");
         }
         assert!(median(&mut []).is_nan());
+    }
+
+    /// A pass in decreasing chainage over a track whose rails carry known
+    /// irregularities (the same alignment on both, as the graded track
+    /// takes it) reads, in its travel frame, the rails swapped and turned
+    /// round; put into the track frame it gives the track's own I_ll, I_vl
+    /// and I_e at increasing positions.
+    #[test]
+    fn a_decreasing_pass_turned_into_the_track_frame_reads_the_track() {
+        let xs: Vec<f64> = (0..50).map(|k| k as f64 * 0.5).collect();
+        let lat = |x: f64| (0.3 * x).sin();
+        let vl = |x: f64| (0.2 * x).cos() + 0.1 * x;
+        let vr = |x: f64| (0.5 * x).sin() - 0.05 * x;
+        // the car's samples, last chainage first
+        let mut pos: Vec<f64> = xs.iter().rev().copied().collect();
+        let car_lat: Vec<f64> = pos.iter().map(|&x| -lat(x)).collect();
+        let car_vl: Vec<f64> = pos.iter().map(|&x| vr(x)).collect();
+        let car_level: Vec<f64> = pos.iter().map(|&x| vr(x) - vl(x)).collect();
+        let mut values = vec![car_lat, car_vl, car_level];
+        to_track_frame(&mut pos, &mut values);
+        assert_eq!(pos, xs);
+        for (k, &x) in xs.iter().enumerate() {
+            assert!((values[0][k] - lat(x)).abs() < 1e-12);
+            assert!((values[1][k] - vl(x)).abs() < 1e-12);
+            assert!((values[2][k] - (vl(x) - vr(x))).abs() < 1e-12);
+        }
     }
 }

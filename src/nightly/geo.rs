@@ -5,7 +5,12 @@
 //! leg measured on the sphere (haversine, mean Earth radius 6,371,008.8 m,
 //! IUGG) and interpolated linearly in lon/lat inside the leg.
 //!
-//! Layer: workflows (nightly). Reads one fleet file; imports nothing of the crate.
+//! With `nightly --network FILE` the network (DESIGN.md "Network") places
+//! the night's rows instead: a row's `x` is its address's km x 1000 on its
+//! line and track, as `ingest` writes recordings ([`Geometry`]).
+//!
+//! Layer: workflows (nightly). Reads one fleet file; imports the data
+//! layer's network.
 
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -80,6 +85,42 @@ impl Polyline {
         let f = if c1 > c0 { (d - c0) / (c1 - c0) } else { 0.0 };
         let (a, b) = (self.points[j - 1], self.points[j]);
         Some([a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])])
+    }
+}
+
+/// What places the night's rows on the map: the fleet's line polylines
+/// (track `1` of each line, chainage along the polyline) or a network
+/// (every track, `x` = km x 1000).
+#[derive(Debug, Clone)]
+pub enum Geometry {
+    Lines(BTreeMap<String, Polyline>),
+    Network(crate::data::network::Network),
+}
+
+impl Geometry {
+    /// `[lon, lat]` of chainage `x_m` on `track` of `line`, or why it has
+    /// none (in words for the night's notes, after "line L[ track T]: ").
+    pub fn place(&self, line: &str, track: &str, x_m: f64) -> Result<[f64; 2], String> {
+        match self {
+            Geometry::Lines(lines) => {
+                let p = lines.get(line).filter(|_| track == "1").ok_or("no geometry")?;
+                p.locate(x_m).ok_or_else(|| "lies off the geometry".to_string())
+            }
+            Geometry::Network(net) => {
+                let i = net.find(line, track).ok_or("not in the network")?;
+                let along = x_m - 1000.0 * net.tracks[i].km_start;
+                if !(0.0..=net.length_m(i)).contains(&along) {
+                    return Err("lies off the network's track".into());
+                }
+                Ok(net.position(i, along))
+            }
+        }
+    }
+
+    /// Whether the rows are placed on a network (they then carry km and
+    /// lon/lat columns).
+    pub fn is_network(&self) -> bool {
+        matches!(self, Geometry::Network(_))
     }
 }
 

@@ -89,6 +89,7 @@ pub fn place_line(
 /// gone: only their counts are read).
 pub fn grade_line(
     line: &str,
+    track_id: &str,
     placed: Placed,
     runs: &[RunResult],
     p: &NightlyParams,
@@ -105,7 +106,8 @@ pub fn grade_line(
         speed_kmh,
         fusion_note,
     } = placed;
-    let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("line {line}: {n}")).collect();
+    let named = super::place_name(line, track_id);
+    let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("{named}: {n}")).collect();
     let track = line_track(&fused, dx, limits.grading.segment_m);
     let grades = || grade(&track, &limits.grading);
     let detected = || detect_defects(&track, speed_kmh, &limits.defects);
@@ -117,7 +119,8 @@ pub fn grade_line(
         rayon::join(grades, detected)
     };
     let grades = grades.map_err(|e| NightlyError::Assess {
-        line: line.into(),
+        // the error says `line ...` itself
+        line: named["line ".len()..].to_string(),
         what: e.to_string(),
     })?;
     let segments = grades
@@ -133,6 +136,7 @@ pub fn grade_line(
             let overall = cl.iter().copied().max().unwrap_or(QualityClass::E);
             SegmentRow {
                 line: line.into(),
+                track: track_id.into(),
                 start_m: g.start_m,
                 end_m: g.end_m,
                 sd,
@@ -165,6 +169,7 @@ pub fn grade_line(
                         passes_seeing(&d1, d.parameter, d.start_m, d.end_m, d.peak_m, limit, dx);
                     DefectRow {
                         line: line.into(),
+                        track: track_id.into(),
                         parameter: d.parameter,
                         start_m: d.start_m,
                         end_m: d.end_m,
@@ -184,7 +189,7 @@ pub fn grade_line(
                 .collect()
         }
         Err(e) => {
-            notes.push(format!("line {line}: defects not assessed: {e}"));
+            notes.push(format!("{named}: defects not assessed: {e}"));
             Vec::new()
         }
     };
@@ -195,6 +200,7 @@ pub fn grade_line(
     times.add("grade", t_grade.elapsed().as_secs_f64());
     Ok(LineResult {
         line: line.into(),
+        track: track_id.into(),
         runs: Vec::new(),
         corrections,
         sigmas,

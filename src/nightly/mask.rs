@@ -83,7 +83,8 @@ pub fn clipped(acc: &[f64], fraction: f64, min_run: usize) -> Vec<bool> {
 }
 
 /// Samples after which the reported position jumps: the step differs from
-/// speed x dt by more than `tolerance_m` (positioning lost and regained).
+/// speed x dt by more than `tolerance_m` (positioning lost and regained);
+/// `dt` is negative for a run in decreasing chainage.
 pub fn position_jumps(pos: &[f64], speed: &[f64], dt: f64, tolerance_m: f64) -> Vec<bool> {
     let mut out = vec![false; pos.len()];
     for k in 1..pos.len() {

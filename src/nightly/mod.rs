@@ -73,6 +73,9 @@ pub enum NightlyError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("line {line}: {what}")]
     Assess { line: String, what: String },
+    /// `--network` could not be read (the message names the file).
+    #[error("{0}")]
+    Network(String),
     #[error(transparent)]
     Output(#[from] OutputError),
     /// The nights' estimated peak memory is over the limit (`memory`):
@@ -88,6 +91,16 @@ pub enum NightlyError {
     /// job): nothing of the night is written.
     #[error("{0}")]
     Map(String),
+}
+
+/// How messages name a line's track: `line L` for track `1` (a line of one
+/// track, as before tracks were told), `line L track T` for any other.
+pub fn place_name(line: &str, track: &str) -> String {
+    if track == "1" {
+        format!("line {line}")
+    } else {
+        format!("line {line} track {track}")
+    }
 }
 
 /// `<date>: nothing graded: <why>` for each night that graded nothing, on one line.
@@ -197,6 +210,9 @@ pub struct NightlyConfig {
     pub out: PathBuf,
     pub filter: FleetFilter,
     pub limits: Option<PathBuf>,
+    /// The network (DESIGN.md "Network") the night's rows are placed on:
+    /// km and lon/lat columns, `defects.geojson` (`geo::Geometry`).
+    pub network: Option<PathBuf>,
     pub params: NightlyParams,
 }
 
@@ -229,6 +245,12 @@ pub struct RunResult {
     /// The band accuracies of the run's models, each with its mean weight
     /// over the run; None when one of them has none (`fusion::fuse_bands`).
     pub band_accuracy: Option<Vec<(f64, crate::uncertainty::bank::BandAccuracy)>>,
+    /// The track of the line the run was on (metadata `track`, else `"1"`).
+    pub track: String,
+    /// Whether the run went in decreasing chainage: its `pos` and `values`
+    /// are then turned round into the track frame
+    /// (`estimate::to_track_frame`).
+    pub decreasing: bool,
     /// Reported chainage (`x_reported`, else `x`) of each sample, m (emptied
     /// once the run's line is assessed: `Night::runs` keeps no samples).
     pub pos: Vec<f64>,
@@ -240,6 +262,8 @@ pub struct RunResult {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SegmentRow {
     pub line: String,
+    /// The track within the line (`"1"` for runs without one).
+    pub track: String,
     pub start_m: f64,
     pub end_m: f64,
     /// Standard deviation in D1 per SD_PARAMS, mm (twist mm/m).
@@ -259,6 +283,8 @@ pub struct SegmentRow {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct DefectRow {
     pub line: String,
+    /// The track within the line (`"1"` for runs without one).
+    pub track: String,
     pub parameter: DefectParameter,
     pub start_m: f64,
     pub end_m: f64,
@@ -316,10 +342,13 @@ impl std::fmt::Display for DefectStatus {
     }
 }
 
-/// A line's results for the night.
+/// A line's results for the night, for one of its tracks (a line of
+/// several tracks is assessed per track).
 #[derive(Debug, Clone)]
 pub struct LineResult {
     pub line: String,
+    /// The track within the line (`"1"` for runs without one).
+    pub track: String,
     /// Indices into `Night::runs`, in run order.
     pub runs: Vec<usize>,
     pub corrections: Vec<Correction>,
@@ -409,10 +438,13 @@ pub struct NightBrief {
     pub folder: PathBuf,
     pub runs_used: usize,
     pub runs_failed: usize,
+    /// Line tracks assessed (a line of two tracks counts twice).
     pub lines: usize,
+    /// Distinct lines among them.
+    pub distinct_lines: usize,
     pub defects: usize,
     pub failures: Vec<Failure>,
-    /// Lines with at least one graded segment.
+    /// Line tracks with at least one graded segment.
     pub lines_graded: usize,
     pub coverage: Coverage,
     /// Why nothing was graded, when no segment was (then `run_nightly`
@@ -503,7 +535,7 @@ pub fn run_nightly_on(
 pub struct NightPlan {
     bank: Banks,
     limits: Limits,
-    geometry: Option<BTreeMap<String, geo::Polyline>>,
+    geometry: Option<geo::Geometry>,
     notes: Vec<String>,
     layout_failures: Vec<Failure>,
     by_date: BTreeMap<String, Vec<FleetEntry>>,
@@ -521,12 +553,17 @@ impl NightPlan {
         let limits = Limits::load(cfg.limits.as_deref())?;
         let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
         let mut notes = Vec::new();
-        let geometry = match geo::load_lines(&cfg.fleet) {
-            Ok(g) => g,
-            Err(e) => {
-                notes.push(format!("line geometry not used: {e}"));
-                None
-            }
+        let geometry = match &cfg.network {
+            Some(path) => Some(geo::Geometry::Network(
+                crate::data::network::read_network(path).map_err(|e| NightlyError::Network(e.to_string()))?,
+            )),
+            None => match geo::load_lines(&cfg.fleet) {
+                Ok(g) => g.map(geo::Geometry::Lines),
+                Err(e) => {
+                    notes.push(format!("line geometry not used: {e}"));
+                    None
+                }
+            },
         };
         let mut layout_failures: Vec<Failure> = scan
             .rejected
@@ -604,6 +641,12 @@ impl NightPlan {
                 runs_used: night.runs.len(),
                 runs_failed: night.failed.len(),
                 lines: night.lines.len(),
+                distinct_lines: night
+                    .lines
+                    .iter()
+                    .map(|l| l.line.as_str())
+                    .collect::<std::collections::BTreeSet<_>>()
+                    .len(),
                 defects: night.lines.iter().map(|l| l.defects.len()).sum(),
                 failures: night.failed.clone(),
                 lines_graded: night.lines.iter().filter(|l| l.coverage.segments_graded > 0).count(),
@@ -734,6 +777,7 @@ pub(super) fn rel_path(root: &Path, p: &Path) -> String {
 /// samples dropped: what grading the line needs, and the files that failed.
 struct PlacedLine {
     line: String,
+    track: String,
     runs: Vec<RunResult>,
     failed: Vec<Failure>,
     /// None when no run of the line could be used.
@@ -764,46 +808,66 @@ pub fn assess_night(
     }
     let (past, mut notes) = times.time("trend", || trend::past_nights(&cfg.out, date));
     let today = trend::days_from_civil(date).unwrap_or(0);
-    let place = |line: &str, line_entries: &[FleetEntry], times: &mut StageTimes| -> Result<PlacedLine, NightlyError> {
-        let (mut runs, mut failed) = (Vec::new(), Vec::new());
-        match on {
-            MapOn::Here(backend) => {
-                for chunk in line_entries.chunks(p.batch_runs.max(1)) {
-                    let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, times);
-                    runs.extend(ok);
-                    failed.extend(bad);
+    // a line's runs are estimated together, then placed per track: the
+    // tracks of a line share its km, but each has its own irregularities
+    let place =
+        |line: &str, line_entries: &[FleetEntry], times: &mut StageTimes| -> Result<Vec<PlacedLine>, NightlyError> {
+            let (mut runs, mut failed) = (Vec::new(), Vec::new());
+            match on {
+                MapOn::Here(backend) => {
+                    for chunk in line_entries.chunks(p.batch_runs.max(1)) {
+                        let (ok, bad) = estimate_chunk(&cfg.fleet, chunk, bank, p, backend, progress, times);
+                        runs.extend(ok);
+                        failed.extend(bad);
+                    }
+                }
+                MapOn::Remote(map) => {
+                    (runs, failed) = map.estimate_line(line_entries, times)?;
+                    failed.sort_by(|a, b| a.path.cmp(&b.path));
                 }
             }
-            MapOn::Remote(map) => {
-                (runs, failed) = map.estimate_line(line_entries, times)?;
-                failed.sort_by(|a, b| a.path.cmp(&b.path));
+            let mut by_track: BTreeMap<String, Vec<RunResult>> = BTreeMap::new();
+            for r in runs {
+                by_track.entry(r.track.clone()).or_default().push(r);
             }
-        }
-        let mut placed = None;
-        if !runs.is_empty() {
-            runs.sort_by(|a, b| a.id.cmp(&b.id));
-            let members: Vec<&RunResult> = runs.iter().collect();
-            placed = Some(line::place_line(line, &members, p, times));
-            // the samples were needed by the line only; the rest of the run stays
-            for r in runs.iter_mut() {
-                r.pos = Vec::new();
-                r.values = Vec::new();
+            let mut out = Vec::new();
+            for (track, mut runs) in by_track {
+                runs.sort_by(|a, b| a.id.cmp(&b.id));
+                let members: Vec<&RunResult> = runs.iter().collect();
+                let placed = Some(line::place_line(line, &members, p, times));
+                // the samples were needed by the line only; the rest of the run stays
+                for r in runs.iter_mut() {
+                    r.pos = Vec::new();
+                    r.values = Vec::new();
+                }
+                out.push(PlacedLine {
+                    line: line.to_string(),
+                    track,
+                    runs,
+                    failed: Vec::new(),
+                    placed,
+                });
             }
-        }
-        Ok(PlacedLine {
-            line: line.to_string(),
-            runs,
-            failed,
-            placed,
-        })
-    };
+            // the line's unusable files go with its first track (or alone)
+            match out.first_mut() {
+                Some(first) => first.failed = failed,
+                None => out.push(PlacedLine {
+                    line: line.to_string(),
+                    track: "1".into(),
+                    runs: Vec::new(),
+                    failed,
+                    placed: None,
+                }),
+            }
+            Ok(out)
+        };
     let mut runs: Vec<RunResult> = Vec::new();
     let mut failed = Vec::new();
     let mut lines = Vec::new();
     let mut grade = |pl: PlacedLine, times: &mut StageTimes| {
         failed.extend(pl.failed);
         match pl.placed {
-            Some(Ok(placed)) => match line::grade_line(&pl.line, placed, &pl.runs, p, limits, times) {
+            Some(Ok(placed)) => match line::grade_line(&pl.line, &pl.track, placed, &pl.runs, p, limits, times) {
                 Ok(mut lr) => {
                     lr.runs = (runs.len()..runs.len() + pl.runs.len()).collect();
                     times.time("trend", || trend::segment_trends(&mut lr.segments, &past, today));
@@ -817,26 +881,31 @@ pub fn assess_night(
         runs.extend(pl.runs);
     };
     // line i is placed while line i - 1 is graded
-    let mut waiting: Option<PlacedLine> = None;
+    let mut waiting: Vec<PlacedLine> = Vec::new();
     for (line, line_entries) in &by_line {
         let (mut ta, mut tb) = (StageTimes::new(), StageTimes::new());
+        let previous = std::mem::take(&mut waiting);
         let (_, next) = rayon::join(
-            || waiting.take().map(|pl| grade(pl, &mut tb)),
+            || {
+                for pl in previous {
+                    grade(pl, &mut tb);
+                }
+            },
             || place(line, line_entries, &mut ta),
         );
         times.merge(&ta);
         times.merge(&tb);
-        waiting = Some(next?);
+        waiting = next?;
     }
-    if let Some(pl) = waiting.take() {
+    for pl in waiting {
         grade(pl, &mut times);
     }
     let t_trend = std::time::Instant::now();
     let previous = past.last();
     let mut all: Vec<DefectRow> = lines.iter().flat_map(|l| l.defects.clone()).collect();
-    let covered = |line: &str, s: f64, e: f64| {
+    let covered = |line: &str, track: &str, s: f64, e: f64| {
         lines.iter().any(|l| {
-            l.line == line && {
+            l.line == line && l.track == track && {
                 let f = &l.fused;
                 let at = |x: f64| {
                     let i = (x / p.dx_m).round() as i64 - f.k0;

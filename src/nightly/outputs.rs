@@ -1,20 +1,26 @@
 //! The files of a night, `OUT/<date>/`:
 //!
-//! - `estimates/<line>.parquet`: fused profile, columns `x` (m), `I_ll`,
+//! - `estimates/<line>.parquet` (track `1`; another track T of the line:
+//!   `estimates/<line>.track-<T>.parquet`): fused profile, columns `x` (m), `I_ll`,
 //!   `I_vl`, `I_e` (mm), `I_ll_se`, `I_vl_se`, `I_e_se` (standard error, mm;
-//!   null with a single pass), `passes`; null where no pass covers the point.
+//!   null with a single pass), `passes`; null where no pass covers the
+//!   point; `line` and `track` on every row.
 //! - `segments.parquet`: `line`, `start_m`, `end_m`, per parameter P of
 //!   longitudinal_level, alignment, cross_level, twist: `sd_P` (D1, mm;
 //!   twist mm/m), `class_P` (A-E), `d_sd_P` (change since the previous
-//!   night), `rate_P` (per day); `overall`, `nights`.
+//!   night), `rate_P` (per day); `overall`, `nights`, `track`; with
+//!   `--network`, also `km_start`, `km_end` and `lon`, `lat` of the
+//!   segment's middle (null where it is off the network).
 //! - `defects.parquet` and `defects.csv`: `line`, `start_m`, `end_m`,
 //!   `parameter`, `peak_m`, `peak_mm`, `limit_class`, `passes_seen`,
 //!   `passes`, `first_seen`, `status`, `previous_peak_mm`, `peak_se_mm`
 //!   (standard error of the peak, `trend::peak_se`; null with one pass),
 //!   `growth_mm_per_day` (change of |peak| since the previous night, per
 //!   day), `growth_threshold_mm` (the change beyond which it is growing,
-//!   `trend::GrowthRule`); the last two null for a new defect.
-//! - `defects.geojson` when the fleet has a line geometry.
+//!   `trend::GrowthRule`); the last two null for a new defect; `track`; with
+//!   `--network`, also `km`, `lon`, `lat` of the peak.
+//! - `defects.geojson` when the fleet has a line geometry or the night a
+//!   network.
 //! - `summary.json` and `report.html`.
 //!
 //! The night is written to a hidden temporary folder and renamed into place
@@ -28,7 +34,7 @@
 //! types; nothing above. (`sim::scenario::is_calendar_date` is borrowed
 //! from the simulator for the date check of a night's folder name.)
 
-use super::geo::Polyline;
+use super::geo::Geometry;
 use super::select::{PerFused, FUSED_OUTPUTS};
 use super::table::{write_mixed, Col};
 use super::timing::{peak_rss_mb, StageTimes};
@@ -37,8 +43,8 @@ use crate::assess::defects::LimitClass;
 use crate::data::outputs::{check_ours, FolderKind, FolderLock};
 use crate::data::table::{write_arrays, write_bytes_atomic};
 use crate::sim::scenario::is_calendar_date;
-use arrow::array::{ArrayRef, Float64Array};
-use arrow::datatypes::{DataType, Field};
+use arrow::array::{ArrayRef, DictionaryArray, Float64Array, Int32Array, StringArray};
+use arrow::datatypes::{DataType, Field, Int32Type};
 use rayon::prelude::*;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
@@ -72,7 +78,7 @@ pub fn write_night(
     out: &Path,
     night: &Night,
     limits: &Limits,
-    geometry: Option<&BTreeMap<String, Polyline>>,
+    geometry: Option<&Geometry>,
     _held: &FolderLock,
 ) -> Result<Written, NightlyError> {
     let dest = out.join(&night.date);
@@ -156,6 +162,17 @@ fn leftover(name: &str) -> Option<(&str, &str)> {
     ok.then_some((kind, date))
 }
 
+/// The fused profile's file name in `estimates/`: `<line>.parquet` for
+/// track `1` (as before tracks were told), `<line>.track-<T>.parquet` for
+/// another track.
+pub fn fused_file_name(line: &str, track: &str) -> String {
+    if track == "1" {
+        format!("{line}.parquet")
+    } else {
+        format!("{line}.track-{track}.parquet")
+    }
+}
+
 /// `estimates/<line>.parquet`: the line's fused profile and its standard
 /// errors on the grid, with the passes per point.
 fn write_fused(dir: &Path, night: &Night, l: &super::LineResult, dx: f64) -> Result<(), NightlyError> {
@@ -181,17 +198,34 @@ fn write_fused(dir: &Path, night: &Night, l: &super::LineResult, dx: f64) -> Res
         "passes",
         Float64Array::from_iter_values(f.passes.iter().map(|p| *p as f64)),
     ));
-    let (fields, arrays): (Vec<Field>, Vec<ArrayRef>) =
+    let (mut fields, mut arrays): (Vec<Field>, Vec<ArrayRef>) =
         cols.into_iter().map(|(f, a)| (f, Arc::new(a) as ArrayRef)).unzip();
+    // every row names its line and track; one dictionary entry each, so a
+    // long line's profile grows by its keys only
+    for (name, value) in [("line", &l.line), ("track", &l.track)] {
+        let keys = Int32Array::from(vec![0; n]);
+        let dict = DictionaryArray::<Int32Type>::try_new(keys, Arc::new(StringArray::from(vec![value.as_str()])))
+            .map_err(|e| NightlyError::Assess {
+                line: l.line.clone(),
+                what: e.to_string(),
+            })?;
+        fields.push(Field::new(
+            name,
+            DataType::Dictionary(Box::new(DataType::Int32), Box::new(DataType::Utf8)),
+            false,
+        ));
+        arrays.push(Arc::new(dict));
+    }
     let mut meta = BTreeMap::new();
     meta.insert("fleetgeom.kind".to_string(), "fused_profile".to_string());
     meta.insert("fleetgeom.schema".to_string(), "1".to_string());
     meta.insert("line".to_string(), l.line.clone());
+    meta.insert("track".to_string(), l.track.clone());
     meta.insert("date".to_string(), night.date.clone());
     meta.insert("dx_m".to_string(), format!("{dx}"));
     meta.insert("note".to_string(), GAUGE_NOTE.to_string());
     write_arrays(
-        &dir.join("estimates").join(format!("{}.parquet", l.line)),
+        &dir.join("estimates").join(fused_file_name(&l.line, &l.track)),
         fields,
         arrays,
         &meta,
@@ -203,7 +237,7 @@ fn write_files(
     dir: &Path,
     night: &Night,
     limits: &Limits,
-    geometry: Option<&BTreeMap<String, Polyline>>,
+    geometry: Option<&Geometry>,
 ) -> Result<(StageTimes, Option<f64>), NightlyError> {
     let t_write = Instant::now();
     let dx = limits_dx(night);
@@ -230,6 +264,29 @@ fn write_files(
         "nights".into(),
         Col::Num(segs.iter().map(|s| s.nights as f64).collect()),
     ));
+    cols.push((
+        "track".into(),
+        Col::Text(segs.iter().map(|s| s.track.clone()).collect()),
+    ));
+    if let Some(g) = geometry.filter(|g| g.is_network()) {
+        let mid: Vec<[f64; 2]> = segs
+            .iter()
+            .map(|s| {
+                g.place(&s.line, &s.track, 0.5 * (s.start_m + s.end_m))
+                    .unwrap_or([f64::NAN; 2])
+            })
+            .collect();
+        cols.push((
+            "km_start".into(),
+            Col::Num(segs.iter().map(|s| s.start_m / 1000.0).collect()),
+        ));
+        cols.push((
+            "km_end".into(),
+            Col::Num(segs.iter().map(|s| s.end_m / 1000.0).collect()),
+        ));
+        cols.push(("lon".into(), Col::Num(mid.iter().map(|p| p[0]).collect())));
+        cols.push(("lat".into(), Col::Num(mid.iter().map(|p| p[1]).collect())));
+    }
     let named: Vec<(&str, Col)> = cols.iter().map(|(n, c)| (n.as_str(), c.clone())).collect();
     let mut meta = BTreeMap::new();
     meta.insert("date".to_string(), night.date.clone());
@@ -237,8 +294,13 @@ fn write_files(
     write_mixed(&dir.join("segments.parquet"), &named, &meta)?;
 
     let defects: Vec<&DefectRow> = night.lines.iter().flat_map(|l| &l.defects).collect();
-    write_mixed(&dir.join("defects.parquet"), &defect_columns(&defects), &meta)?;
-    write_bytes_atomic(&dir.join("defects.csv"), defects_csv(&defects).as_bytes())?;
+    let mut defect_cols = defect_columns(&defects);
+    let on_network = geometry.filter(|g| g.is_network());
+    if let Some(g) = on_network {
+        defect_cols.extend(network_columns(&defects, g));
+    }
+    write_mixed(&dir.join("defects.parquet"), &defect_cols, &meta)?;
+    write_bytes_atomic(&dir.join("defects.csv"), defects_csv(&defects, on_network).as_bytes())?;
     let mut geo_notes = Vec::new();
     if let Some(g) = geometry {
         let (text, missing) = defects_geojson(&defects, g);
@@ -291,12 +353,29 @@ fn defect_columns(d: &[&DefectRow]) -> Vec<(&'static str, Col)> {
         ("peak_se_mm", n(&|r| r.peak_se_mm)),
         ("growth_mm_per_day", n(&|r| r.growth_mm_per_day)),
         ("growth_threshold_mm", n(&|r| r.growth_threshold_mm)),
+        ("track", t(&|r| r.track.clone())),
+    ]
+}
+
+/// The defects' address on the network: `km` of the peak and its `lon`,
+/// `lat` (NaN, written null, where the network does not hold the place).
+fn network_columns(d: &[&DefectRow], g: &Geometry) -> Vec<(&'static str, Col)> {
+    let at: Vec<[f64; 2]> = d
+        .iter()
+        .map(|r| g.place(&r.line, &r.track, r.peak_m).unwrap_or([f64::NAN; 2]))
+        .collect();
+    vec![
+        ("km", Col::Num(d.iter().map(|r| r.peak_m / 1000.0).collect())),
+        ("lon", Col::Num(at.iter().map(|p| p[0]).collect())),
+        ("lat", Col::Num(at.iter().map(|p| p[1]).collect())),
     ]
 }
 
 /// CSV with a header; numbers at 0.01 m / 0.01 mm, empty when unknown;
 /// text fields quoted when they hold a comma, quote or newline (RFC 4180).
-pub fn defects_csv(d: &[&DefectRow]) -> String {
+/// The columns are the Parquet file's, in its order; with a network, `km`
+/// at 0.00001 km (1 cm) and `lon`, `lat` at 1e-7 degrees.
+pub fn defects_csv(d: &[&DefectRow], network: Option<&Geometry>) -> String {
     let q = |s: &str| {
         if s.contains([',', '"', '\n']) {
             format!("\"{}\"", s.replace('"', "\"\""))
@@ -311,14 +390,25 @@ pub fn defects_csv(d: &[&DefectRow]) -> String {
             String::new()
         }
     };
+    let g = |v: f64, places: usize| {
+        if v.is_finite() {
+            format!("{v:.places$}")
+        } else {
+            String::new()
+        }
+    };
     let mut out = String::from(
         "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,previous_peak_mm,\
-         peak_se_mm,growth_mm_per_day,growth_threshold_mm\n",
+         peak_se_mm,growth_mm_per_day,growth_threshold_mm,track",
     );
+    if network.is_some() {
+        out.push_str(",km,lon,lat");
+    }
+    out.push('\n');
     for r in d {
-        let _ = writeln!(
+        let _ = write!(
             out,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             q(&r.line),
             f(r.start_m),
             f(r.end_m),
@@ -333,41 +423,49 @@ pub fn defects_csv(d: &[&DefectRow]) -> String {
             f(r.previous_peak_mm),
             f(r.peak_se_mm),
             f(r.growth_mm_per_day),
-            f(r.growth_threshold_mm)
+            f(r.growth_threshold_mm),
+            q(&r.track)
         );
+        if let Some(net) = network {
+            let [lon, lat] = net.place(&r.line, &r.track, r.peak_m).unwrap_or([f64::NAN; 2]);
+            let _ = write!(out, ",{},{},{}", g(r.peak_m / 1000.0, 5), g(lon, 7), g(lat, 7));
+        }
+        out.push('\n');
     }
     out
 }
 
 /// A FeatureCollection of Points at each defect's peak; the notes name
-/// defects that could not be placed (line without geometry, off its ends).
-pub fn defects_geojson(d: &[&DefectRow], lines: &BTreeMap<String, Polyline>) -> (String, Vec<String>) {
+/// defects that could not be placed (no geometry for the line or track,
+/// off its ends).
+pub fn defects_geojson(d: &[&DefectRow], geometry: &Geometry) -> (String, Vec<String>) {
     let mut features = Vec::new();
     let mut notes = Vec::new();
     for r in d {
-        let Some(p) = lines.get(&r.line) else {
-            notes.push(format!(
-                "line {}: no geometry, defect at {:.1} m not placed",
-                r.line, r.peak_m
-            ));
-            continue;
+        let [lon, lat] = match geometry.place(&r.line, &r.track, r.peak_m) {
+            Ok(p) => p,
+            Err(why) => {
+                notes.push(format!(
+                    "{}: defect at {:.1} m not placed: {why}",
+                    super::place_name(&r.line, &r.track),
+                    r.peak_m
+                ));
+                continue;
+            }
         };
-        let Some([lon, lat]) = p.locate(r.peak_m) else {
-            notes.push(format!(
-                "line {}: defect at {:.1} m lies off the geometry",
-                r.line, r.peak_m
-            ));
-            continue;
-        };
+        let mut properties = json!({
+            "line": r.line, "track": r.track, "parameter": r.parameter, "start_m": r.start_m, "end_m": r.end_m,
+            "peak_m": r.peak_m, "peak_mm": r.peak_mm, "limit_class": r.limit_class,
+            "passes_seen": r.passes_seen, "first_seen": r.first_seen, "status": r.status,
+            "growth_mm_per_day": r.growth_mm_per_day,
+        });
+        if geometry.is_network() {
+            properties["km"] = json!(r.peak_m / 1000.0);
+        }
         features.push(json!({
             "type": "Feature",
             "geometry": {"type": "Point", "coordinates": [lon, lat]},
-            "properties": {
-                "line": r.line, "parameter": r.parameter, "start_m": r.start_m, "end_m": r.end_m,
-                "peak_m": r.peak_m, "peak_mm": r.peak_mm, "limit_class": r.limit_class,
-                "passes_seen": r.passes_seen, "first_seen": r.first_seen, "status": r.status,
-                "growth_mm_per_day": r.growth_mm_per_day,
-            }
+            "properties": properties,
         }));
     }
     let fc = json!({"type": "FeatureCollection", "features": features});
@@ -400,7 +498,9 @@ fn summary_json(
         for (j, &ri) in l.runs.iter().enumerate() {
             let r = &night.runs[ri];
             runs_used.push(json!({
-                "run": r.id, "path": r.path, "line": r.line, "vehicle": r.vehicle,
+                "run": r.id, "path": r.path, "line": r.line, "track": r.track,
+                "direction": if r.decreasing { "decreasing" } else { "increasing" },
+                "vehicle": r.vehicle,
                 "mass_kg": r.mass_kg, "median_speed_mps": r.median_speed_mps,
                 "masked_share": r.counts.share(), "masked": r.counts,
                 "estimated_m": r.estimated_m, "masked_m": r.masked_m,
@@ -448,9 +548,16 @@ fn summary_json(
         let covered: Vec<usize> = (0..l.fused.passes.len()).filter(|&i| l.fused.passes[i] > 0).collect();
         let dx = l.dx_m;
         let span = |i: Option<&usize>| i.map_or(f64::NAN, |i| (l.fused.k0 + *i as i64) as f64 * dx);
+        // a line's track 1 under the line's id, as before tracks were told
+        let key = if l.track == "1" {
+            l.line.clone()
+        } else {
+            format!("{} track {}", l.line, l.track)
+        };
         lines.insert(
-            l.line.clone(),
+            key,
             json!({
+                "line": l.line, "track": l.track,
                 "passes": l.runs.len(),
                 "from_m": span(covered.first()), "to_m": span(covered.last()),
                 "speed_band_kmh": l.speed_kmh,
@@ -468,7 +575,7 @@ fn summary_json(
     let vanished: Vec<Value> = night
         .vanished
         .iter()
-        .map(|d| json!({"line": d.line, "parameter": d.parameter, "start_m": d.start_m, "end_m": d.end_m, "peak_mm": d.peak_mm, "first_seen": d.first_seen}))
+        .map(|d| json!({"line": d.line, "track": d.track, "parameter": d.parameter, "start_m": d.start_m, "end_m": d.end_m, "peak_mm": d.peak_mm, "first_seen": d.first_seen}))
         .collect();
     let mut notes = Vec::new();
     if let Some(why) = &night.nothing_graded {
@@ -576,6 +683,7 @@ mod tests {
         use crate::assess::defects::DefectParameter;
         let row = |status, previous: f64, se: f64, growth: f64, threshold: f64| DefectRow {
             line: "north".into(),
+            track: "1".into(),
             parameter: DefectParameter::LongitudinalLevelLeft,
             start_m: 1202.0,
             end_m: 1203.5,
@@ -593,22 +701,22 @@ mod tests {
         };
         let new = row(DefectStatus::New, f64::NAN, f64::NAN, f64::NAN, f64::NAN);
         let grown = row(DefectStatus::Growing, -14.886, 0.4962, 1.558, 1.3211);
-        let csv = defects_csv(&[&new, &grown]);
+        let csv = defects_csv(&[&new, &grown], None);
         let lines: Vec<&str> = csv.lines().collect();
-        // the columns written before growth was judged, unchanged and first
+        // the columns written before growth was judged, unchanged and first; then the track
         assert_eq!(
             lines[0],
             "line,start_m,end_m,parameter,peak_m,peak_mm,limit_class,passes_seen,passes,first_seen,status,\
-             previous_peak_mm,peak_se_mm,growth_mm_per_day,growth_threshold_mm"
+             previous_peak_mm,peak_se_mm,growth_mm_per_day,growth_threshold_mm,track"
         );
         // a new defect of a single pass: all four unknown, empty
         assert_eq!(
             lines[1],
-            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,new,,,,"
+            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,new,,,,,1"
         );
         assert_eq!(
             lines[2],
-            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,growing,-14.89,0.50,1.56,1.32"
+            "north,1202.00,1203.50,longitudinal_level_left,1202.75,-16.44,AL,3,3,2026-12-01,growing,-14.89,0.50,1.56,1.32,1"
         );
         let names: Vec<&str> = defect_columns(&[&grown]).iter().map(|c| c.0).collect();
         assert_eq!(

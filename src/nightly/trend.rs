@@ -42,14 +42,23 @@ pub fn days_from_civil(date: &str) -> Option<i64> {
 pub struct PastNight {
     pub date: String,
     pub day: i64,
-    /// `(line, start_m) -> sd per SD_PARAMS`.
-    pub segments: BTreeMap<(String, i64), [f64; 4]>,
+    /// `(line, track, start_m) -> sd per SD_PARAMS`.
+    pub segments: BTreeMap<(String, String, i64), [f64; 4]>,
     pub defects: Vec<DefectRow>,
 }
 
 /// Segment key on a millimetre grid of its start.
-pub fn seg_key(line: &str, start_m: f64) -> (String, i64) {
-    (line.to_string(), (start_m * 1000.0).round() as i64)
+pub fn seg_key(line: &str, track: &str, start_m: f64) -> (String, String, i64) {
+    (line.to_string(), track.to_string(), (start_m * 1000.0).round() as i64)
+}
+
+/// The `track` column of an earlier night's table; a night written before
+/// tracks were told has none, and every row of it is on track `1`.
+fn tracks(t: &BTreeMap<String, super::table::Col>, path: &Path, rows: usize) -> Result<Vec<String>, String> {
+    if t.get("track").is_none() {
+        return Ok(vec!["1".to_string(); rows]);
+    }
+    text(t, path, "track").map(|v| v.to_vec()).map_err(|e| e.to_string())
 }
 
 /// Complete nights (a `summary.json` present) dated before `date`, oldest
@@ -91,6 +100,7 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
     let t = read_mixed(&sp).map_err(|e| e.to_string())?;
     let lines = text(&t, &sp, "line").map_err(|e| e.to_string())?;
     let starts = num(&t, &sp, "start_m").map_err(|e| e.to_string())?;
+    let seg_tracks = tracks(&t, &sp, lines.len())?;
     let sds: Vec<&[f64]> = SD_PARAMS
         .iter()
         .map(|p| num(&t, &sp, &format!("sd_{p}")))
@@ -99,7 +109,7 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
     let mut segments = BTreeMap::new();
     for i in 0..lines.len() {
         segments.insert(
-            seg_key(&lines[i], starts[i]),
+            seg_key(&lines[i], &seg_tracks[i], starts[i]),
             [sds[0][i], sds[1][i], sds[2][i], sds[3][i]],
         );
     }
@@ -108,6 +118,7 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
     let g = |n: &str| num(&t, &dp, n).map_err(|e| e.to_string());
     let s = |n: &str| text(&t, &dp, n).map_err(|e| e.to_string());
     let (line, param, class, first) = (s("line")?, s("parameter")?, s("limit_class")?, s("first_seen")?);
+    let track = tracks(&t, &dp, line.len())?;
     // the texts are ours; any other is a file we did not write
     let unknown = |col: &str, v: &str| format!("{}: {col} `{v}` is not one this job writes", dp.display());
     let (start, end, peak_m, peak, seen, passes) = (
@@ -128,6 +139,7 @@ fn read_night(date: &str, dir: &Path) -> Result<PastNight, String> {
         .map(|i| {
             Ok(DefectRow {
                 line: line[i].clone(),
+                track: track[i].clone(),
                 parameter: DefectParameter::from_name(&param[i]).ok_or_else(|| unknown("parameter", &param[i]))?,
                 start_m: start[i],
                 end_m: end[i],
@@ -175,7 +187,7 @@ pub fn slope(points: &[(f64, f64)]) -> f64 {
 /// Fills the trend columns of tonight's segments.
 pub fn segment_trends(rows: &mut [SegmentRow], past: &[PastNight], today: i64) {
     for r in rows.iter_mut() {
-        let key = seg_key(&r.line, r.start_m);
+        let key = seg_key(&r.line, &r.track, r.start_m);
         let hist: Vec<(f64, [f64; 4])> = past
             .iter()
             .filter_map(|n| n.segments.get(&key).map(|s| (n.day as f64, *s)))
@@ -302,21 +314,21 @@ impl GrowthRule {
 }
 
 /// Matches tonight's defects to the previous night's, one to one: a pair
-/// needs the same line and parameter, peaks of the same sign (a dip is not
+/// needs the same line, track and parameter, peaks of the same sign (a dip is not
 /// the overshoot beside it) and spans that overlap once widened by
 /// `tol_m`; pairs are taken greedily by peak distance. Sets status (`new`,
 /// `growing` when |peak| rose by more than `rule`'s threshold,
 /// `persisting`), first_seen, previous_peak_mm, the growth per day since
 /// the previous night and the threshold, and returns the previous night's
-/// defects on covered track not found again (`covered(line, start, end)`
-/// says whether tonight assessed that span).
+/// defects on covered track not found again (`covered(line, track, start,
+/// end)` says whether tonight assessed that span).
 pub fn match_defects(
     rows: &mut [DefectRow],
     previous: Option<&PastNight>,
     date: &str,
     tol_m: f64,
     rule: &GrowthRule,
-    covered: impl Fn(&str, f64, f64) -> bool,
+    covered: impl Fn(&str, &str, f64, f64) -> bool,
 ) -> Vec<DefectRow> {
     let prev: &[DefectRow] = previous.map_or(&[], |p| p.defects.as_slice());
     // past nights are dated before tonight: at least one day between
@@ -328,6 +340,7 @@ pub fn match_defects(
     for (i, r) in rows.iter().enumerate() {
         for (j, p) in prev.iter().enumerate() {
             if p.line == r.line
+                && p.track == r.track
                 && p.parameter == r.parameter
                 && p.peak_mm.signum() == r.peak_mm.signum()
                 && overlaps((p.start_m, p.end_m), (r.start_m, r.end_m), tol_m)
@@ -370,7 +383,7 @@ pub fn match_defects(
     }
     prev.iter()
         .zip(&used)
-        .filter(|(p, u)| !**u && covered(&p.line, p.start_m, p.end_m))
+        .filter(|(p, u)| !**u && covered(&p.line, &p.track, p.start_m, p.end_m))
         .map(|(p, _)| {
             let mut v = p.clone();
             v.status = DefectStatus::Vanished;

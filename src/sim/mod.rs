@@ -134,9 +134,13 @@ pub struct RunConfig {
     pub seed: u64,
     pub vehicle_id: String,
     pub line: String,
+    /// `increasing` (the older `up` means the same) or `decreasing`: the
+    /// leading wheelset runs from `start_m` down to `start_m - length_m`.
     pub direction: String,
     pub date: String,
     pub run_id: String,
+    /// The track within the line (recording metadata `track`); None: left out (track `1`).
+    pub track: Option<String>,
 }
 
 impl Default for RunConfig {
@@ -163,6 +167,7 @@ impl Default for RunConfig {
             direction: "up".into(),
             date: "2000-01-01".into(),
             run_id: "run-1".into(),
+            track: None,
         }
     }
 }
@@ -182,6 +187,63 @@ impl RunConfig {
 /// checks (`run`), the integration with the sensors' readings (`sensors`),
 /// the recording (`output`).
 pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Result<Recording, SimError> {
+    match run.direction.as_str() {
+        "decreasing" => simulate_decreasing(track, vehicle, run),
+        "increasing" | "up" => simulate_increasing(track, vehicle, run),
+        other => Err(run::cfg(
+            "direction",
+            &format!("`{other}`: `increasing` or `decreasing` (the older `up` means increasing)"),
+        )),
+    }
+}
+
+/// A run in decreasing chainage (DESIGN.md "Running direction and the
+/// track frame") is the same physics as a run in increasing chainage over
+/// the track as the car sees it: the track turned round (a chainage `x`
+/// becomes `x0 + x_end - x`) with its rails swapped, lateral positive to
+/// the car's left. That run is simulated, and its positions are turned
+/// back; its channels and truth stay in the travel frame.
+fn simulate_decreasing(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Result<Recording, SimError> {
+    let n = track.len();
+    if n < 2 {
+        return Err(run::cfg("track", "needs at least two samples and a positive step"));
+    }
+    let (t0, t1) = (track.x(0), track.x(n - 1));
+    if run.start_m > t1 || run.start_m - run.length_m < t0 {
+        return Err(SimError::TrackTooShort {
+            from_m: t0,
+            to_m: t1,
+            need_from_m: run.start_m - run.length_m,
+            need_to_m: run.start_m,
+        });
+    }
+    let flip = t0 + t1;
+    let turned = |v: &[f64], sign: f64| -> Vec<f64> { v.iter().rev().map(|x| sign * x).collect() };
+    let seen = Track {
+        x0: track.x0,
+        dx: track.dx,
+        lat_left: turned(&track.lat_right, -1.0),
+        lat_right: turned(&track.lat_left, -1.0),
+        vert_left: turned(&track.vert_right, 1.0),
+        vert_right: turned(&track.vert_left, 1.0),
+        meta: track.meta.clone(),
+    };
+    let mut forward = run.clone();
+    forward.direction = "increasing".into();
+    forward.start_m = flip - run.start_m;
+    forward.speed_points = run
+        .speed_points
+        .as_ref()
+        .map(|p| p.iter().map(|&[x, v]| [flip - x, v]).collect());
+    let mut rec = simulate_increasing(&seen, vehicle, &forward)?;
+    for x in rec.x.iter_mut().chain(rec.x_reported.iter_mut().flatten()) {
+        *x = flip - *x;
+    }
+    rec.meta.direction = "decreasing".into();
+    Ok(rec)
+}
+
+fn simulate_increasing(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Result<Recording, SimError> {
     let (plan, cutoff) = run::check_on_track(track, run)?;
     let model = Model::new(vehicle, run.added_mass_kg(), plan.dt)?;
     let mut motion = Motion::new(run.speed_profile()?, run.stop_dwell_s, run.start_m)?;

@@ -45,6 +45,7 @@ pub(super) fn recording(
         direction: run.direction.clone(),
         date: run.date.clone(),
         run_id: run.run_id.clone(),
+        track: run.track.clone(),
         sensors: sensors
             .iter()
             .zip(pos)

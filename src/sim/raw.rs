@@ -272,9 +272,10 @@ pub fn raw_run(rec: &Recording, network: &Network, spec: &RawSpec) -> Result<(Ra
             h.push(0.9 + 0.2 * rng.uniform());
         }
         odometer.t.push(logger(tau));
+        // cumulative distance, whichever way the run goes
         odometer
             .distance_m
-            .push((1.0 + scale) * (interp(&rec.t, &rec.x, tau) - x0));
+            .push((1.0 + scale) * (interp(&rec.t, &rec.x, tau) - x0).abs());
     }
     let info = RunInfo {
         format: RAW_FORMAT.into(),
@@ -445,9 +446,10 @@ pub const NETWORK_FILE: &str = "network.geojson";
 /// `out/<date>/<run_id>/` and the network as
 /// `out/network.geojson`. Each line of `lines` (id, length in m) becomes a
 /// straight double track ([`double_track`]) whose km 0 is the line's
-/// chainage 0, the lines 5 km apart; every run is laid on track 1 from its
-/// own first chainage, in increasing km with end A leading (how the
-/// simulator drives), its sensors mounted up to 3 degrees off about each
+/// chainage 0, the lines 5 km apart; every run is laid on its recording's
+/// track (`1` when it names none) from its own first chainage, the way its
+/// chainage runs, with end A leading (how the simulator drives), its
+/// sensors mounted up to 3 degrees off about each
 /// axis (drawn from `seed`), with a tunnel of 350 m at 60 % of each line.
 /// Returns the run folders written.
 pub fn raw_fleet(
@@ -476,9 +478,10 @@ pub fn raw_fleet(
         .enumerate()
         .map(|(i, path)| {
             let rec = crate::data::read_recording(path, crate::data::Projection::All)?;
-            let track = network.find(&rec.meta.line, "1").ok_or_else(|| {
+            let on = rec.meta.track_or_default();
+            let track = network.find(&rec.meta.line, on).ok_or_else(|| {
                 ScenarioError::Invalid(format!(
-                    "{}: line `{}` is not in the network",
+                    "{}: track `{on}` of line `{}` is not in the network",
                     path.display(),
                     rec.meta.line
                 ))

@@ -120,7 +120,13 @@ impl RunConfig {
         )?;
         within("stop_dwell_s", self.stop_dwell_s, limits::DWELL_S, " s")?;
         let (dt, decim) = step_for(fs);
-        let motion = Motion::new(self.speed_profile()?, self.stop_dwell_s, self.start_m)?;
+        let mut profile = self.speed_profile()?;
+        if self.direction == "decreasing" {
+            // the same motion measured the way the run goes: chainages
+            // turned round about the start
+            profile = profile.iter().map(|&[x, v]| [2.0 * self.start_m - x, v]).collect();
+        }
+        let motion = Motion::new(profile, self.stop_dwell_s, self.start_m)?;
         let duration = motion.travel_time(self.start_m + self.length_m);
         let samples = (duration * fs).floor() + 1.0;
         let [fewest, most] = limits::SAMPLES;

@@ -141,16 +141,23 @@ pub struct RunSpec {
     pub date: String,
     #[serde(default)]
     pub run_id: Option<String>,
+    /// `increasing` (default; the older `up` means the same) or `decreasing`.
     #[serde(default = "default_direction")]
     pub direction: String,
+    /// The track of the line the run is on (recording metadata `track`);
+    /// each track of a line has its own irregularities (`Scenario::track_of`).
+    /// Default: track `1`, left out of the metadata.
+    #[serde(default)]
+    pub track: Option<String>,
     #[serde(default)]
     pub speed_mps: Option<f64>,
     #[serde(default)]
     pub speed_points: Option<Vec<[f64; 2]>>,
-    /// Default: 30 m, inside the line's fade-in, where the run starts at rest.
+    /// Default: 30 m, inside the line's fade-in, where the run starts at
+    /// rest; a run in decreasing chainage starts 50 m before the line's end.
     #[serde(default)]
     pub start_m: Option<f64>,
-    /// Default: the rest of the line less 50 m.
+    /// Default: the rest of the line less 50 m (decreasing: down to 30 m).
     #[serde(default)]
     pub length_m: Option<f64>,
     #[serde(default = "default_rate")]
@@ -192,7 +199,26 @@ pub struct Schedule {
     pub odometry_scale_error: f64,
     #[serde(default)]
     pub odometry_jitter_m: f64,
+    /// The directions the runs of a night take in turn (run k of a vehicle
+    /// on a line: `directions[k % len]`); default `["increasing"]`.
+    #[serde(default = "increasing_only")]
+    pub directions: Vec<String>,
     pub seed: u64,
+}
+
+fn increasing_only() -> Vec<String> {
+    vec!["increasing".into()]
+}
+
+/// Whether `d` names a running direction: `increasing`, `decreasing` or
+/// the older `up` (increasing).
+fn check_direction(d: &str) -> Result<(), String> {
+    match d {
+        "increasing" | "decreasing" | "up" => Ok(()),
+        other => Err(format!(
+            "direction `{other}`: `increasing` or `decreasing` (the older `up` means increasing)"
+        )),
+    }
 }
 
 fn one() -> usize {
@@ -365,9 +391,17 @@ impl Scenario {
         if runs.is_empty() {
             return Err("no runs: give [[run]] entries or a [schedule]".into());
         }
-        // Every line's track is held for every night while the runs simulate.
+        // Every track of every line is held for every night while the runs simulate.
         let nights = self.nights().len() as f64;
-        let track_samples: f64 = self.lines.iter().map(|l| (l.length_m / l.dx_m + 1.0) * nights).sum();
+        let track_ids: BTreeSet<(&str, &str)> = runs.iter().map(|r| (r.line.as_str(), run_track(r))).collect();
+        let track_samples: f64 = self
+            .lines
+            .iter()
+            .map(|l| {
+                let tracks = track_ids.iter().filter(|(line, t)| *line == l.id && *t != "1").count() + 1;
+                (l.length_m / l.dx_m + 1.0) * nights * tracks as f64
+            })
+            .sum();
         if track_samples > crate::track::MAX_SYNTH_SAMPLES as f64 {
             return Err(format!(
                 "the lines' tracks over {nights} nights hold {track_samples:.3e} samples, at most {:.3e}: \
@@ -394,6 +428,10 @@ impl Scenario {
                 .iter()
                 .find(|v| v.id == r.vehicle)
                 .ok_or_else(|| format!("{at}: unknown vehicle `{}`", r.vehicle))?;
+            check_direction(&r.direction).map_err(|e| format!("{at}: {e}"))?;
+            if let Some(t) = &r.track {
+                check_component(t).map_err(|e| format!("{at}: track {e}"))?;
+            }
             let cfg = run_config(self, r, vehicle);
             cfg.check().map_err(|e| match e {
                 SimError::Config { field, reason } => format!("{at}: {field}: {reason}"),
@@ -401,11 +439,16 @@ impl Scenario {
             })?;
             // the synthesized track's last sample
             let end = (line.length_m / line.dx_m + 1e-9).floor() * line.dx_m;
-            if cfg.start_m < 0.0 || cfg.start_m + cfg.length_m > end {
+            let (from, to) = if r.direction == "decreasing" {
+                (cfg.start_m - cfg.length_m, cfg.start_m)
+            } else {
+                (cfg.start_m, cfg.start_m + cfg.length_m)
+            };
+            if from < 0.0 || to > end {
                 return Err(format!(
                     "{at}: runs from {} to {} m, but line `{}` covers 0 to {end} m",
                     cfg.start_m,
-                    cfg.start_m + cfg.length_m,
+                    if r.direction == "decreasing" { from } else { to },
                     line.id
                 ));
             }
@@ -432,6 +475,12 @@ impl Scenario {
                 "runs_per_night {} gives {runs} runs; between 1 run per night and {MAX_RUNS} runs in all",
                 s.runs_per_night
             ));
+        }
+        if s.directions.is_empty() {
+            return Err("directions is empty: give `increasing`, `decreasing` or both".into());
+        }
+        for d in &s.directions {
+            check_direction(d)?;
         }
         if !(0.0..=0.5).contains(&s.speed_variation) {
             return Err(format!("speed_variation {} is outside 0..0.5", s.speed_variation));
@@ -470,13 +519,19 @@ impl Scenario {
                     for v in &self.vehicles {
                         for k in 0..s.runs_per_night {
                             let speed = s.speed_mps[0] + (s.speed_mps[1] - s.speed_mps[0]) * rng.uniform();
-                            let start = 30.0;
+                            let direction = s.directions[k % s.directions.len()].clone();
+                            // both ways over the same stretch, 30 m to 50 m before the end
+                            let (start, way) = if direction == "decreasing" {
+                                (line.length_m - 50.0, -1.0)
+                            } else {
+                                (30.0, 1.0)
+                            };
                             let length = line.length_m - 80.0;
                             // Speed wanders along the run by up to +/- speed_variation.
                             let points: Vec<[f64; 2]> = (0..=4)
                                 .map(|i| {
                                     let f = 1.0 + s.speed_variation * (2.0 * rng.uniform() - 1.0);
-                                    [start + length * i as f64 / 4.0, speed * f]
+                                    [start + way * length * i as f64 / 4.0, speed * f]
                                 })
                                 .collect();
                             let pax = s.passengers[0]
@@ -486,7 +541,8 @@ impl Scenario {
                                 vehicle: v.id.clone(),
                                 date: night.clone(),
                                 run_id: Some(format!("{}-{}-{}", v.id, line.id, k + 1)),
-                                direction: default_direction(),
+                                direction,
+                                track: None,
                                 speed_mps: None,
                                 speed_points: Some(points),
                                 start_m: Some(start),
@@ -522,15 +578,31 @@ impl Scenario {
 
     /// The track of a line on a given night (index into [`Scenario::nights`]).
     pub fn track(&self, line: &LineSpec, night: usize) -> Result<Track, ScenarioError> {
+        self.track_of(line, "1", night)
+    }
+
+    /// Track `track_id` of a line on a given night. Track `1` is drawn from
+    /// the line's seed; another track from a seed derived from it and the
+    /// track's name, so the tracks of a line differ but share its spectrum
+    /// and its planted defects (at the same chainages).
+    pub fn track_of(&self, line: &LineSpec, track_id: &str, night: usize) -> Result<Track, ScenarioError> {
         let err = |source| ScenarioError::Track {
             line: line.id.clone(),
             source,
+        };
+        let seed = if track_id == "1" {
+            line.seed
+        } else {
+            let name = track_id
+                .bytes()
+                .fold(0u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64));
+            Rng::derive(line.seed, name).next_u64()
         };
         let mut t = synthesize(&SynthConfig {
             spectrum: line.spectrum,
             length_m: line.length_m,
             dx_m: line.dx_m,
-            seed: line.seed,
+            seed,
             wavelength_min_m: line.wavelength_min_m,
             wavelength_max_m: line.wavelength_max_m,
         })
@@ -542,6 +614,9 @@ impl Scenario {
         fade_in(&mut t, line.run_in_m);
         apply_defects(&mut t, &defects).map_err(err)?;
         t.meta.insert("line".into(), line.id.clone());
+        if track_id != "1" {
+            t.meta.insert("track".into(), track_id.to_string());
+        }
         t.meta
             .insert("defects".into(), serde_json::to_string(&defects).unwrap_or_default());
         Ok(t)
@@ -583,12 +658,18 @@ pub struct Generated {
 /// The run configuration the simulator takes for one scenario run.
 pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig {
     let line = s.lines.iter().find(|l| l.id == r.line).expect("checked line");
-    let start = r.start_m.unwrap_or(30.0);
+    let (start, length) = if r.direction == "decreasing" {
+        let start = r.start_m.unwrap_or(line.length_m - 50.0);
+        (start, r.length_m.unwrap_or(start - 30.0))
+    } else {
+        let start = r.start_m.unwrap_or(30.0);
+        (start, r.length_m.unwrap_or(line.length_m - start - 50.0))
+    };
     RunConfig {
         speed_mps: r.speed_mps,
         speed_points: r.speed_points.clone(),
         start_m: start,
-        length_m: r.length_m.unwrap_or(line.length_m - start - 50.0),
+        length_m: length,
         sample_rate_hz: r.sample_rate_hz,
         passengers: r.passengers.unwrap_or(vehicle.passengers),
         extra_mass_kg: r.extra_mass_kg,
@@ -603,6 +684,7 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
         direction: r.direction.clone(),
         date: r.date.clone(),
         run_id: r.run_id.clone().unwrap_or_default(),
+        track: r.track.clone(),
         ..RunConfig::default()
     }
 }
@@ -642,8 +724,14 @@ pub fn generate(s: &Scenario, out: &Path, progress: &dyn Progress) -> Result<Gen
     let vehicles = vehicle_params(s)?;
     let tracks = tracks_of(s, &nights)?;
     let mut gen = Generated::default();
-    for ((line, k), t) in &tracks {
-        let p = out.join("_tracks").join(format!("{line}_{}.parquet", nights[*k]));
+    for ((line, track, k), t) in &tracks {
+        // track 1 as before tracks were told
+        let name = if track == "1" {
+            format!("{line}_{}.parquet", nights[*k])
+        } else {
+            format!("{line}.track-{track}_{}.parquet", nights[*k])
+        };
+        let p = out.join("_tracks").join(name);
         write_track(&p, t)?;
         gen.tracks.push(p);
     }
@@ -755,12 +843,24 @@ fn vehicle_params(s: &Scenario) -> Result<BTreeMap<String, VehicleParams>, Scena
         .collect()
 }
 
-/// Every line's track on every night, keyed by (line id, night index).
-fn tracks_of(s: &Scenario, nights: &[String]) -> Result<BTreeMap<(String, usize), Track>, ScenarioError> {
+/// Track key: (line id, track id, night index).
+type TrackKey = (String, String, usize);
+
+/// The track id of a run (`1` when it names none).
+fn run_track(r: &RunSpec) -> &str {
+    r.track.as_deref().unwrap_or("1")
+}
+
+/// Every track some run is on (and track `1` of every line), on every
+/// night.
+fn tracks_of(s: &Scenario, nights: &[String]) -> Result<BTreeMap<TrackKey, Track>, ScenarioError> {
+    let mut wanted: BTreeSet<(String, String)> = s.lines.iter().map(|l| (l.id.clone(), "1".to_string())).collect();
+    wanted.extend(s.all_runs().iter().map(|r| (r.line.clone(), run_track(r).to_string())));
     let mut tracks = BTreeMap::new();
-    for line in &s.lines {
+    for (line_id, track_id) in wanted {
+        let line = s.line(&line_id).expect("checked line");
         for k in 0..nights.len() {
-            tracks.insert((line.id.clone(), k), s.track(line, k)?);
+            tracks.insert((line_id.clone(), track_id.clone(), k), s.track_of(line, &track_id, k)?);
         }
     }
     Ok(tracks)
@@ -770,12 +870,12 @@ fn simulate_one(
     s: &Scenario,
     r: &RunSpec,
     nights: &[String],
-    tracks: &BTreeMap<(String, usize), Track>,
+    tracks: &BTreeMap<TrackKey, Track>,
     vehicles: &BTreeMap<String, VehicleParams>,
 ) -> Result<Recording, ScenarioError> {
     let v = s.vehicles.iter().find(|v| v.id == r.vehicle).expect("checked vehicle");
     let night = nights.iter().position(|n| *n == r.date).expect("night of run");
-    let track = &tracks[&(r.line.clone(), night)];
+    let track = &tracks[&(r.line.clone(), run_track(r).to_string(), night)];
     let cfg = run_config(s, r, v);
     simulate(track, &vehicles[&v.id], &cfg).map_err(|source| ScenarioError::Sim {
         run: cfg.run_id.clone(),

@@ -575,3 +575,52 @@ fn rates_up_to_1000_hz_run_every_layout() {
         }
     }
 }
+
+/// A run in decreasing chainage (DESIGN.md "Running direction and the
+/// track frame") over a track with an irregularity under its left rail
+/// only: its x falls from `start_m` by `length_m`, its truth is the track
+/// in its travel frame (the track's left rail is the car's right one), and
+/// its accelerometers' two sides read what an increasing run's read on
+/// the other side.
+#[test]
+fn a_decreasing_run_sees_the_track_turned_round() {
+    let t = track(700.0, 0.25, |c, x| if c == 2 { rough(2.0, 0.4, x) } else { 0.0 });
+    let p = preset("e2").unwrap();
+    let rms = |v: &[f64]| (v.iter().skip(400).map(|a| a * a).sum::<f64>() / (v.len() - 400) as f64).sqrt();
+    let run = |direction: &str, start_m: f64| RunConfig {
+        speed_mps: Some(20.0),
+        start_m,
+        length_m: 400.0,
+        direction: direction.into(),
+        ..RunConfig::default()
+    };
+    let up = simulate(&t, &p, &run("increasing", 150.0)).unwrap();
+    let down = simulate(&t, &p, &run("decreasing", 550.0)).unwrap();
+    assert_eq!(down.meta.direction, "decreasing");
+    assert!((down.x[0] - 550.0).abs() < 1e-9, "{}", down.x[0]);
+    assert!(down.x.windows(2).all(|w| w[1] <= w[0]));
+    assert!(
+        (down.x[down.len() - 1] - 150.0).abs() < 0.5,
+        "{}",
+        down.x[down.len() - 1]
+    );
+    let truth = down.truth.as_ref().unwrap();
+    for (k, &x) in down.x.iter().enumerate().step_by(37) {
+        let at = t.at(x);
+        assert!((truth.vert_right[k] - at[2]).abs() < 1e-9, "vert_right at {x}");
+        assert!(truth.vert_left[k].abs() < 1e-12 && truth.lat_left[k].abs() < 1e-12);
+    }
+    let (l_up, r_up) = (rms(&up.acc["acc_vert_left"]), rms(&up.acc["acc_vert_right"]));
+    let (l_down, r_down) = (rms(&down.acc["acc_vert_left"]), rms(&down.acc["acc_vert_right"]));
+    // the same rail under the other side of the car: the sides' responses swap
+    assert!(
+        (l_up / r_up - 1.0).abs() > 0.1,
+        "the sides differ: left {l_up}, right {r_up}"
+    );
+    assert!((r_down / l_up - 1.0).abs() < 0.05, "{r_down} against {l_up}");
+    assert!((l_down / r_up - 1.0).abs() < 0.05, "{l_down} against {r_up}");
+    assert!(matches!(
+        simulate(&t, &p, &run("sideways", 150.0)),
+        Err(SimError::Config { .. })
+    ));
+}

@@ -74,6 +74,7 @@ fn only_complete_earlier_nights_are_read() {
     // trend over the two nights and tonight (day 4 after the first): 1.0, 1.4, 1.8
     let mut rows = vec![SegmentRow {
         line: "a".into(),
+        track: "1".into(),
         start_m: 200.0,
         end_m: 400.0,
         sd: [1.8; 4],
@@ -93,6 +94,7 @@ fn only_complete_earlier_nights_are_read() {
 fn defect(line: &str, param: DefectParameter, start: f64, end: f64, peak: f64) -> DefectRow {
     DefectRow {
         line: line.into(),
+        track: "1".into(),
         parameter: param,
         start_m: start,
         end_m: end,
@@ -144,7 +146,7 @@ fn defects_match_by_parameter_and_overlap() {
         defect("a", LlLeft, 96.0, 98.0, 7.0),     // overshoot beside the dip: new
     ];
     let rule = GrowthRule::default();
-    let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, &rule, |_, s, _| s < 800.0);
+    let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, &rule, |_, _, s, _| s < 800.0);
     assert_eq!(now[0].status, DefectStatus::Growing);
     assert_eq!(now[0].first_seen, "2026-01-01");
     assert_eq!(now[0].previous_peak_mm, -15.0);
@@ -154,7 +156,7 @@ fn defects_match_by_parameter_and_overlap() {
     assert_eq!(now[3].status, DefectStatus::New, "opposite sign must not match");
     // the defect at 900 m lies outside tonight's coverage: not vanished
     assert!(gone.is_empty());
-    let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, &rule, |_, _, _| true);
+    let gone = match_defects(&mut now, Some(&prev), "2026-01-02", 2.0, &rule, |_, _, _, _| true);
     assert_eq!(gone.len(), 1);
     assert_eq!(gone[0].start_m, 900.0);
 }
@@ -179,7 +181,7 @@ fn judged(
     let mut now = vec![defect("a", param, 100.5, 104.5, peak_now)];
     now[0].peak_se_mm = se_now;
     let date = format!("2026-01-{:02}", 1 + days);
-    match_defects(&mut now, Some(&prev), &date, 2.0, rule, |_, _, _| true);
+    match_defects(&mut now, Some(&prev), &date, 2.0, rule, |_, _, _, _| true);
     (now[0].status, now[0].growth_mm_per_day, now[0].growth_threshold_mm)
 }
 
@@ -242,7 +244,7 @@ fn growth_is_judged_against_the_two_nights_standard_errors() {
     assert!((t - 2.0 * 0.58_f64.sqrt()).abs() < 1e-12, "{t}");
     // a new defect has no growth and no threshold
     let mut now = vec![defect("a", LlLeft, 100.0, 104.0, -15.0)];
-    match_defects(&mut now, None, "2026-01-02", 2.0, &rule, |_, _, _| true);
+    match_defects(&mut now, None, "2026-01-02", 2.0, &rule, |_, _, _, _| true);
     assert_eq!(now[0].status, DefectStatus::New);
     assert!(now[0].growth_mm_per_day.is_nan() && now[0].growth_threshold_mm.is_nan());
 }
@@ -378,7 +380,7 @@ fn the_peaks_standard_error_is_read_back_and_old_nights_still_load() {
         "2026-01-03",
         2.0,
         &GrowthRule::default(),
-        |_, _, _| true,
+        |_, _, _, _| true,
     );
     assert_eq!(now[0].status, DefectStatus::Growing);
     assert_eq!(now[0].growth_threshold_mm, 1.0);

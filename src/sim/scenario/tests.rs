@@ -283,3 +283,60 @@ fn ensure_fleet_builds_once_reuses_the_finished_fleet_and_refuses_other_folders(
     refused(&fleet, &s);
     assert_eq!(listing(&fleet).len(), built.len() - 1);
 }
+
+/// Runs name their direction and track: a decreasing run starts near the
+/// line's end by default and its stretch is checked against the line; an
+/// unknown direction or an unsafe track name is refused in one line; a
+/// run on track 2 is drawn on irregularities of its own.
+#[test]
+fn runs_take_a_direction_and_a_track() {
+    let s = Scenario::from_toml(&tiny(
+        "date = \"2026-01-01\"\ndirection = \"decreasing\"\ntrack = \"2\"",
+    ))
+    .unwrap();
+    let r = &s.all_runs()[0];
+    let cfg = run_config(&s, r, &s.vehicles[0]);
+    assert_eq!((cfg.start_m, cfg.length_m), (650.0, 620.0));
+    assert_eq!(cfg.track.as_deref(), Some("2"));
+    let line = &s.lines[0];
+    let (t1, t2) = (s.track_of(line, "1", 0).unwrap(), s.track_of(line, "2", 0).unwrap());
+    assert_eq!(t1.vert_left, s.track(line, 0).unwrap().vert_left);
+    assert_ne!(t1.vert_left, t2.vert_left);
+    let e = load_error(&tiny("date = \"2026-01-01\"\ndirection = \"sideways\""));
+    assert!(e.contains("direction `sideways`"), "{e}");
+    let e = load_error(&tiny("date = \"2026-01-01\"\ntrack = \"../2\""));
+    assert!(e.contains("track"), "{e}");
+    let e = load_error(&tiny(
+        "date = \"2026-01-01\"\ndirection = \"decreasing\"\nstart_m = 600.0\nlength_m = 650.0",
+    ));
+    assert!(e.contains("covers 0 to 700"), "{e}");
+}
+
+/// A schedule's `directions` are taken in turn by a vehicle's runs of a
+/// night on a line, both over the same stretch.
+#[test]
+fn a_schedule_draws_the_directions_in_turn() {
+    let text = "name = \"s\"\n[[line]]\nid = \"l1\"\nlength_m = 900.0\nspectrum = \"erri-low\"\nseed = 3\n\
+                [[vehicle]]\nid = \"v1\"\npreset = \"e2\"\n\
+                [schedule]\nnights = [\"2026-01-01\"]\nruns_per_night = 3\nspeed_mps = [20.0, 25.0]\n\
+                directions = [\"increasing\", \"decreasing\"]\nseed = 1\n";
+    let s = Scenario::from_toml(text).unwrap();
+    let runs = s.all_runs();
+    let dirs: Vec<&str> = runs.iter().map(|r| r.direction.as_str()).collect();
+    assert_eq!(dirs, ["increasing", "decreasing", "increasing"]);
+    assert_eq!(runs[1].start_m, Some(850.0));
+    let p = runs[1].speed_points.as_ref().unwrap();
+    assert!(
+        p.windows(2).all(|w| w[1][0] < w[0][0]) && p[p.len() - 1][0] == 30.0,
+        "{p:?}"
+    );
+    let recs = simulate_runs(&s, &|_| true, &NoProgress).unwrap();
+    let down = &recs[1].1;
+    assert_eq!(down.meta.direction, "decreasing");
+    assert!(down.x[0] > down.x[down.len() - 1]);
+    let bad = text.replace("[\"increasing\", \"decreasing\"]", "[]");
+    assert!(Scenario::from_toml(&bad)
+        .unwrap_err()
+        .to_string()
+        .contains("directions is empty"));
+}
