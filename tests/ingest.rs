@@ -75,8 +75,7 @@ fn ingest(args: &[&Path]) -> Output {
     c.output().unwrap()
 }
 
-/// The pieces written for a run, read as tables (a decreasing run is not
-/// read by `read_recording` yet), in file order.
+/// The pieces written for a run, read as tables, in file order.
 fn pieces(fleet: &Path) -> Vec<Table> {
     let walk =
         fleetgeom::data::walk::walk_folder(fleet, |_, _| true, |p| p.extension().is_some_and(|e| e == "parquet"));
@@ -221,4 +220,145 @@ fn a_run_against_the_km_with_end_b_leading_and_rtk_is_placed_to_a_third_of_a_met
 fn rms_of(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
     (s / n.max(1) as f64).sqrt()
+}
+
+/// A simulated run of `length_m` with the given speed profile (m from 50).
+fn simulated_with(run_id: &str, seed: u64, points: Vec<[f64; 2]>, length_m: f64) -> Recording {
+    let veh = fleetgeom::vehicle::preset("e2").unwrap();
+    let rc = RunConfig {
+        speed_points: Some(points),
+        start_m: 50.0,
+        length_m,
+        sample_rate_hz: 200.0,
+        noise_ug_rthz: 30.0,
+        seed,
+        vehicle_id: "car-7".into(),
+        line: "sim".into(),
+        date: "2027-01-01".into(),
+        run_id: run_id.into(),
+        ..RunConfig::default()
+    };
+    simulate(&track(seed, length_m + 200.0), &veh, &rc).unwrap()
+}
+
+/// A shuttle: out along track 1 with end A leading, slowing to a stand of
+/// 20 s, and back with end B leading, in one raw run (one logger, one
+/// clock, one odometer counting on). It is cut at the stand into two legs,
+/// each ingested on its own: the first increasing with end A leading, the
+/// second decreasing with end B leading, both placed within a metre.
+#[test]
+fn a_run_that_reverses_is_ingested_leg_by_leg() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let net = network();
+    let track1 = net.find("west", "1").unwrap();
+    let g = fleetgeom::vehicle::preset("e2").unwrap().geometry;
+    let lead_m = g.semi_bogie_spacing + g.semi_wheelbase;
+    let out = simulated_with(
+        "shuttle",
+        8,
+        vec![[50.0, 12.0], [500.0, 25.0], [1700.0, 25.0], [2050.0, 2.0]],
+        2000.0,
+    );
+    let back = simulated_with(
+        "shuttle",
+        9,
+        vec![[50.0, 2.0], [400.0, 25.0], [1600.0, 25.0], [2050.0, 12.0]],
+        2000.0,
+    );
+    let stand_s = 20.0;
+    let first = RawSpec {
+        track: track1,
+        along0_m: 800.0,
+        deviation_deg: deviations(),
+        seed: 11,
+        ..RawSpec::default()
+    };
+    let t1 = (out.len() - 1) as f64 / out.meta.sample_rate_hz;
+    let (mut raw, truth1) = raw_run(&out, &net, &first).unwrap();
+    // the way back: the train's other end leads, its leading wheelset at
+    // the far end of the car from where the way out ended
+    let along_end = 800.0 + (out.x[out.len() - 1] - out.x[0]);
+    let second = RawSpec {
+        along0_m: along_end - 2.0 * lead_m,
+        sign: -1.0,
+        leading_end: 'B',
+        utc0: first.utc0 + t1 + stand_s,
+        clock_offset_s: first.clock_offset_s + (1.0 + first.clock_drift) * (t1 + stand_s),
+        seed: 12,
+        ..first.clone()
+    };
+    let (raw2, truth2) = raw_run(&back, &net, &second).unwrap();
+    // the stand: fixes at rest where the way out ended, no IMU rows
+    let [lon, lat] = net.position(track1, along_end - lead_m);
+    for k in 1..(10.0 * stand_s) as usize {
+        let tau = t1 + 0.1 * k as f64;
+        let g = &mut raw.gnss;
+        g.t.push(first.clock_offset_s + (1.0 + first.clock_drift) * tau);
+        g.utc_s.push(first.utc0 + tau);
+        g.lat.push(lat);
+        g.lon.push(lon);
+        g.speed_mps.push(0.0);
+        g.fix.push(1);
+        if let Some(h) = g.hdop.as_mut() {
+            h.push(1.0);
+        }
+    }
+    raw.imu.t.extend(&raw2.imu.t);
+    for (name, axes) in raw.imu.axes.iter_mut() {
+        for (a, b) in axes.iter_mut().zip(&raw2.imu.axes[name]) {
+            a.extend(b);
+        }
+    }
+    let g2 = &raw2.gnss;
+    raw.gnss.t.extend(&g2.t);
+    raw.gnss.utc_s.extend(&g2.utc_s);
+    raw.gnss.lat.extend(&g2.lat);
+    raw.gnss.lon.extend(&g2.lon);
+    raw.gnss.speed_mps.extend(&g2.speed_mps);
+    raw.gnss.fix.extend(&g2.fix);
+    if let (Some(h), Some(h2)) = (raw.gnss.hdop.as_mut(), g2.hdop.as_ref()) {
+        h.extend(h2);
+    }
+    let (odo, odo2) = (raw.odometer.as_mut().unwrap(), raw2.odometer.as_ref().unwrap());
+    let counted = *odo.distance_m.last().unwrap();
+    odo.t.extend(&odo2.t);
+    odo.distance_m.extend(odo2.distance_m.iter().map(|d| counted + d));
+    raw.dir = root.join("raw/shuttle");
+    write_raw_run(&raw.dir, &raw).unwrap();
+    let net_path = root.join("net.geojson");
+    std::fs::write(&net_path, net.to_geojson()).unwrap();
+    let o = ingest(&[
+        &net_path,
+        &root.join("raw"),
+        &root.join("fleet"),
+        &root.join("report.json"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("shuttle 1/2") && stdout.contains("shuttle 2/2"),
+        "{stdout}"
+    );
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(root.join("report.json")).unwrap()).unwrap();
+    let legs = report["runs"].as_array().unwrap();
+    assert_eq!(legs.len(), 2, "{report}");
+    for (leg, (lead, direction, truth)) in legs
+        .iter()
+        .zip([("A", "increasing", &truth1), ("B", "decreasing", &truth2)])
+    {
+        assert_eq!(leg["leading_end"], lead, "{leg}");
+        assert_eq!(leg["legs"], 2);
+        for piece in leg["pieces"].as_array().unwrap() {
+            assert_eq!(piece["direction"], direction, "{piece}");
+            assert_eq!(piece["track"], "1", "{piece}");
+            let t = Table::read(Path::new(piece["file"].as_str().unwrap()), None, &[]).unwrap();
+            let (rms, worst, n) = x_error(&t, truth);
+            eprintln!("leg {lead}: {n} samples, x error rms {rms:.3} m, worst {worst:.3} m");
+            assert!(
+                rms <= 1.0 && worst < 3.0,
+                "leg {lead}: x error {rms:.3} m RMS, worst {worst:.3} m"
+            );
+        }
+    }
 }

@@ -81,10 +81,16 @@ fn print_table(s: &IngestSummary) {
             .iter()
             .map(|p| format!("{}/{} {:.3}-{:.3} km", p.line, p.track, p.from_m / 1e3, p.to_m / 1e3))
             .collect();
+        // a run that reverses has a row per leg
+        let run = if r.legs > 1 {
+            format!("{} {}/{}", r.run_id, r.leg, r.legs)
+        } else {
+            r.run_id.clone()
+        };
         println!(
             "{:<10} {:<16} {:>4} {:>9.3} {:>6.1} {:>8.2} {:>9.0} {:>7} {:>7.1}  {}",
             r.date,
-            r.run_id,
+            run,
             r.leading_end,
             r.km(),
             100.0 * r.fix_coverage,
@@ -108,10 +114,12 @@ fn print_table(s: &IngestSummary) {
             s.runs.len()
         );
     }
-    println!(
-        "{} runs ingested, {:.1} km; {} failed",
-        s.runs.len(),
-        s.km(),
-        s.failed.len()
-    );
+    let legs = s.runs.len();
+    let runs = s.runs.iter().filter(|r| r.leg == 1).count();
+    let counted = if legs > runs {
+        format!("{runs} runs ({legs} legs: some reverse)")
+    } else {
+        format!("{runs} runs")
+    };
+    println!("{counted} ingested, {:.1} km; {} failed", s.km(), s.failed.len());
 }

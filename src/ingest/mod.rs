@@ -16,6 +16,9 @@
 //! 5. **writing**: the channels in the travel frame, 1 g off the vertical,
 //!    `x` at the leading wheelset, one recording per stretch on one track.
 //!
+//! A run that reverses is cut at its standstills into legs first
+//! (`reversal`), and each leg goes through the stages on its own.
+//!
 //! Layer: workflows (ingest). May import the domain (vehicle presets) and
 //! the data layer; nothing above.
 
@@ -24,6 +27,7 @@ pub mod mounting;
 pub mod position;
 mod report;
 pub mod resample;
+pub mod reversal;
 
 use report::Lap;
 pub use report::{IngestSummary, PieceReport, RunReport, StageSeconds};
@@ -96,7 +100,7 @@ pub fn ingest_all(
     memory_need(&dirs).check("ingest", p.memory_limit)?;
     let (dirs, clashes) = one_per_recording_name(dirs);
     progress.start("ingesting raw runs", Some(dirs.len() as u64));
-    let results: Vec<(PathBuf, Result<RunReport, IngestError>)> = dirs
+    let results: Vec<(PathBuf, Result<Vec<RunReport>, IngestError>)> = dirs
         .par_iter()
         .map(|d| {
             let r = ingest_run(network, d, fleet, p);
@@ -115,7 +119,7 @@ pub fn ingest_all(
     };
     for (dir, r) in results {
         match r {
-            Ok(report) => summary.runs.push(report),
+            Ok(reports) => summary.runs.extend(reports),
             Err(e) => summary.failed.push(Failure {
                 path: dir,
                 reason: e.to_string(),
@@ -212,21 +216,51 @@ fn imu_cost(dir: &Path) -> Option<(FileShape, f64)> {
     Some((shape, bytes))
 }
 
-/// Ingests the raw run in `dir` into `fleet`.
-pub fn ingest_run(network: &Network, dir: &Path, fleet: &Path, p: &IngestParams) -> Result<RunReport, IngestError> {
+/// Ingests the raw run in `dir` into `fleet`: one report per leg (a run
+/// that reverses is ingested leg by leg, `reversal`), the run's recordings
+/// numbered across its legs.
+pub fn ingest_run(
+    network: &Network,
+    dir: &Path,
+    fleet: &Path,
+    p: &IngestParams,
+) -> Result<Vec<RunReport>, IngestError> {
     let mut lap = Lap::start();
     let raw = read_raw_run(dir)?;
     let read = lap.next();
-    let placed = place_run(network, &raw, p, &mut lap)?;
-    let mut report = placed.report.clone();
-    for (k, piece) in placed.pieces.iter().enumerate() {
-        let rec = placed.recording(network, &raw, piece, k);
-        let path = write_to_fleet(fleet, &rec)?;
-        report.pieces.push(PieceReport::of(&rec, path));
+    let cuts = reversal::reversals(&raw.gnss);
+    let legs = reversal::legs(&raw, &cuts);
+    let mut placed = Vec::with_capacity(legs.len());
+    for (i, leg) in legs.iter().enumerate() {
+        let leg_placed = place_run(network, leg, p, &mut lap).map_err(|e| match e {
+            IngestError::Run { dir, what } if legs.len() > 1 => IngestError::Run {
+                dir,
+                what: format!("leg {} of {} (the run reverses): {what}", i + 1, legs.len()),
+            },
+            e => e,
+        })?;
+        placed.push(leg_placed);
     }
-    report.stage_s.read = read;
-    report.stage_s.write = lap.next();
-    Ok(report)
+    let pieces: usize = placed.iter().map(|p| p.pieces.len()).sum();
+    let mut reports = Vec::with_capacity(legs.len());
+    let mut k = 0;
+    for (i, (leg, placed)) in legs.iter().zip(&placed).enumerate() {
+        let mut report = placed.report.clone();
+        report.leg = i + 1;
+        report.legs = legs.len();
+        for piece in &placed.pieces {
+            let rec = placed.recording(network, leg, piece, k, pieces);
+            let path = write_to_fleet(fleet, &rec)?;
+            report.pieces.push(PieceReport::of(&rec, path));
+            k += 1;
+        }
+        reports.push(report);
+    }
+    reports[0].stage_s.read = read;
+    if let Some(last) = reports.last_mut() {
+        last.stage_s.write = lap.next();
+    }
+    Ok(reports)
 }
 
 /// One stretch of samples on one track, in one direction.
@@ -425,13 +459,14 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams, lap: &mut Lap) -
 }
 
 impl PlacedRun {
-    /// Piece `k` of the run as a recording (`<run_id>` when the run is one
-    /// piece, `<run_id>.<k>` from 1 otherwise).
-    fn recording(&self, network: &Network, raw: &RawRun, piece: &Piece, k: usize) -> Recording {
+    /// Piece `k` of the run's `pieces` (over all its legs) as a recording
+    /// (`<run_id>` when the run is one piece, `<run_id>.<k>` from 1
+    /// otherwise).
+    fn recording(&self, network: &Network, raw: &RawRun, piece: &Piece, k: usize, pieces: usize) -> Recording {
         let info = &raw.info;
         let track = &network.tracks[piece.track];
         let range = piece.from..piece.to;
-        let run_id = if self.pieces.len() == 1 {
+        let run_id = if pieces == 1 {
             info.run_id.clone()
         } else {
             format!("{}.{}", info.run_id, k + 1)

@@ -101,6 +101,10 @@ pub struct RunReport {
     pub vehicle_id: String,
     /// run.json's `date`.
     pub date: String,
+    /// Which leg of the run this is, from 1, of `legs` (a run that
+    /// reverses is ingested leg by leg; 1 of 1 otherwise).
+    pub leg: usize,
+    pub legs: usize,
     pub leading_end: String,
     /// Share of the GNSS rows with a fix.
     pub fix_coverage: f64,
@@ -149,6 +153,8 @@ impl RunReport {
             run_id: raw.info.run_id.clone(),
             vehicle_id: raw.info.vehicle_id.clone(),
             date: raw.info.date.clone(),
+            leg: 1,
+            legs: 1,
             leading_end: leading_end.into(),
             fix_coverage,
             sigma_median_m: s.get(s.len() / 2).copied().unwrap_or(f64::NAN),

@@ -9,7 +9,8 @@
 //!   rotated off its nominal mounting, reading specific force with gravity;
 //! - GNSS fixes of the antenna on the network with white noise and a slowly
 //!   wandering bias (a first-order Gauss-Markov process per axis), tunnels
-//!   without fixes, and a few wrong time stamps;
+//!   without fixes, stretches of RTK fixed or float solutions, and a few
+//!   wrong time stamps;
 //! - an odometer whose scale is off.
 //!
 //! The run is laid on one track of a network from a chosen place, in either
@@ -80,6 +81,10 @@ pub struct RawSpec {
     pub bias_time_s: f64,
     pub stamp_outliers: f64,
     pub tunnels_m: Vec<[f64; 2]>,
+    /// Stretches along the track where the receiver has a better solution
+    /// than `fix`: `(from, to, quality)` in m along, quality 4 (RTK fixed,
+    /// 2 cm) or 5 (RTK float, 0.3 m of noise and a third of the bias).
+    pub rtk_m: Vec<(f64, f64, u8)>,
     /// The odometer's scale error (0.015: reads 1.5 % long); None: no odometer.
     pub odometer_scale: Option<f64>,
     pub seed: u64,
@@ -110,6 +115,7 @@ impl Default for RawSpec {
             bias_time_s: 120.0,
             stamp_outliers: 0.01,
             tunnels_m: Vec::new(),
+            rtk_m: Vec::new(),
             odometer_scale: Some(0.015),
             seed: 1,
         }
@@ -244,13 +250,18 @@ pub fn raw_run(rec: &Recording, network: &Network, spec: &RawSpec) -> Result<(Ra
         }
         let in_tunnel = spec.tunnels_m.iter().any(|w| along >= w[0] && along <= w[1]);
         let [lon, lat] = network.position(spec.track, along);
-        let (east, north) = if spec.fix == 4 {
-            (0.02 * rng.normal(), 0.02 * rng.normal())
-        } else {
-            (
+        let quality = spec
+            .rtk_m
+            .iter()
+            .find(|(from, to, _)| along >= *from && along <= *to)
+            .map_or(spec.fix, |s| s.2);
+        let (east, north) = match quality {
+            4 => (0.02 * rng.normal(), 0.02 * rng.normal()),
+            5 => (bias[0] / 3.0 + 0.3 * rng.normal(), bias[1] / 3.0 + 0.3 * rng.normal()),
+            _ => (
                 bias[0] + spec.gnss_noise_m * rng.normal(),
                 bias[1] + spec.gnss_noise_m * rng.normal(),
-            )
+            ),
         };
         let (m_per_deg_lon, m_per_deg_lat) = metres_per_degree(lat);
         let stamp_off = if rng.uniform() < spec.stamp_outliers { 1.0 } else { 0.0 };
@@ -266,7 +277,7 @@ pub fn raw_run(rec: &Recording, network: &Network, spec: &RawSpec) -> Result<(Ra
             gnss.lon.push(lon + east / m_per_deg_lon);
             let v = interp(&rec.t, &rec.speed, tau);
             gnss.speed_mps.push((v + 0.05 * rng.normal()).max(0.0));
-            gnss.fix.push(spec.fix);
+            gnss.fix.push(quality);
         }
         if let Some(h) = gnss.hdop.as_mut() {
             h.push(0.9 + 0.2 * rng.uniform());
@@ -448,9 +459,11 @@ pub const NETWORK_FILE: &str = "network.geojson";
 /// straight double track ([`double_track`]) whose km 0 is the line's
 /// chainage 0, the lines 5 km apart; every run is laid on its recording's
 /// track (`1` when it names none) from its own first chainage, the way its
-/// chainage runs, with end A leading (how the simulator drives), its
+/// chainage runs, every other run with end B leading (the car's dynamics
+/// are the same either way; its body axes turn round), its
 /// sensors mounted up to 3 degrees off about each
-/// axis (drawn from `seed`), with a tunnel of 350 m at 60 % of each line.
+/// axis (drawn from `seed`), with a tunnel of 350 m at 60 % of each line,
+/// 300 m of RTK fixed at 20 % and 300 m of RTK float at 40 %.
 /// Returns the run folders written.
 pub fn raw_fleet(
     lines: &[(String, f64)],
@@ -496,9 +509,16 @@ pub fn raw_fleet(
             let spec = RawSpec {
                 track,
                 along0_m: rec.x[0],
+                // a car runs either end first: every other run leads with end B
+                leading_end: if i % 2 == 1 { 'B' } else { 'A' },
                 imu_rate_hz: rec.meta.sample_rate_hz,
                 deviation_deg,
                 tunnels_m: vec![[0.6 * length, 0.6 * length + 350.0]],
+                // a station with RTK fixed, and a stretch of RTK float
+                rtk_m: vec![
+                    (0.2 * length, 0.2 * length + 300.0, 4),
+                    (0.4 * length, 0.4 * length + 300.0, 5),
+                ],
                 seed: rng.next_u64(),
                 ..RawSpec::default()
             };
