@@ -498,6 +498,22 @@ fn cases() -> Vec<Case> {
             &["model.json", "vehicle type `e2` already has a bank"],
         ),
         case(
+            "ingest --device gpu",
+            &[
+                "ingest",
+                "--network",
+                "net.geojson",
+                "--raw",
+                "raw",
+                "--out",
+                "ingested",
+                "--device",
+                "gpu",
+            ],
+            2,
+            &["--device gpu", "no GPU stage"],
+        ),
+        case(
             "nightly --network missing",
             &[
                 "nightly",

@@ -122,7 +122,7 @@ fn the_cluster_gives_the_local_nights_banks_and_results() {
     assert_eq!(decoded_runs(), mapped, "the local night went to the cluster");
     let local = f.root.join("nights-local");
     std::fs::rename(&cfg.out, &local).unwrap();
-    let b = run_nightly_cluster(&cfg, &[], &addr, &NoProgress);
+    let b = run_nightly_cluster(&cfg, &[], &addr, u64::MAX, &NoProgress);
     assert_eq!(
         decoded_runs() - mapped,
         recordings,

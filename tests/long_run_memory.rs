@@ -61,7 +61,7 @@ fn a_long_run_is_refused_over_the_limit_and_peaks_under_it_within() {
     for e in scan.entries {
         by_date.entry(e.date.clone()).or_default().push(e);
     }
-    let need = night_need(&by_date, &NightlyParams::default()).total().ceil() as u64;
+    let need = night_need(&by_date, &NightlyParams::default(), true).total().ceil() as u64;
     let file_mb = std::fs::metadata(&file).unwrap().len() as f64 / 1e6;
 
     // below the estimate: one line naming the file, exit 1, nothing written
@@ -112,7 +112,24 @@ fn every_command_that_reads_recordings_refuses_a_job_over_the_limit() {
     let out = outputs.path().join("out");
     let o = out.to_str().unwrap();
     let json = format!("{o}.json");
-    let cases: [&[&str]; 5] = [
+    // with its map on a cluster, the night's reduce is checked here before
+    // the cluster (none listens at this address) is asked for anything
+    #[cfg(feature = "cluster")]
+    let remote: &[&str] = &[
+        "nightly",
+        "--fleet",
+        fl,
+        "--bank",
+        m,
+        "--out",
+        o,
+        "--cluster",
+        "df://127.0.0.1:9",
+    ];
+    #[cfg(not(feature = "cluster"))]
+    let remote: &[&str] = &["nightly", "--fleet", fl, "--bank", m, "--out", o];
+    let cases: [&[&str]; 6] = [
+        remote,
         &["estimate", "--model", m, "--data", f, "--out", o],
         &["validate", "--model", m, "--data", f, "--json", &json],
         &["fit", "--data", f, "--out", &json],

@@ -66,14 +66,14 @@ pub fn cluster_cases(cluster: &str, fleet: &Path, bank: &Path, reps: usize) -> R
             let rt = runtime()?;
             let url = start_local(&rt, executors, slots)?;
             let s = time("cluster", &|c| {
-                run_nightly_cluster(c, &[], &ClusterAddr::new(url.as_str()), &NoProgress)
+                run_nightly_cluster(c, &[], &ClusterAddr::new(url.as_str()), u64::MAX, &NoProgress)
             });
             through.push((format!("{executors} executor(s) x {slots} tasks, in this process"), s));
             rt.shutdown_background();
         }
     } else {
         let s = time("cluster", &|c| {
-            run_nightly_cluster(c, &[], &ClusterAddr::new(cluster), &NoProgress)
+            run_nightly_cluster(c, &[], &ClusterAddr::new(cluster), u64::MAX, &NoProgress)
         });
         through.push((format!("cluster {cluster}"), s));
     }

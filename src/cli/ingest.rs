@@ -29,9 +29,17 @@ pub struct IngestArgs {
     /// Report of every run (JSON: placement, fix coverage, uncertainty, clock, mounting, gaps).
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Where the work runs. Every stage of ingest (clock, matching, smoothing, resampling, mounting)
+    /// runs on the CPU, so auto and cpu are the same, and gpu is refused rather than quietly run on
+    /// the CPU.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "cpu", "gpu"])]
+    device: String,
 }
 
 pub fn run(a: IngestArgs, g: &Globals) -> Result<()> {
+    if a.device == "gpu" {
+        super::usage!("--device gpu: ingest has no GPU stage; its work runs on the CPU (--device cpu or auto)");
+    }
     if let Some(r) = a.rate {
         check_range("--rate", r, 1.0, 10_000.0, " Hz")?;
     }

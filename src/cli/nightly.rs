@@ -105,7 +105,7 @@ pub fn run(a: NightlyArgs, g: &Globals) -> Result<()> {
     let bars = Bars::new(g.quiet);
     let outcome = match &remote {
         #[cfg(feature = "cluster")]
-        Some(addr) => fleetgeom::engine::nightly::run_nightly_cluster(&cfg, &other_banks, addr, &bars),
+        Some(addr) => fleetgeom::engine::nightly::run_nightly_cluster(&cfg, &other_banks, addr, g.memory_limit, &bars),
         _ => {
             // the device starts while the banks load and the fleet is scanned
             let (device, plan) = std::thread::scope(|s| {

@@ -16,7 +16,7 @@ use super::{runtime, EngineError};
 use crate::batch::{Failure, Progress};
 use crate::data::FleetEntry;
 use crate::nightly::timing::StageTimes;
-use crate::nightly::{run_nightly_on, MapOn, NightBrief, NightlyConfig, NightlyError, RunMap, RunResult};
+use crate::nightly::{MapOn, NightBrief, NightPlan, NightlyConfig, NightlyError, RunMap, RunResult};
 use datafusion::prelude::SessionContext;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -26,17 +26,24 @@ use std::sync::Arc;
 /// results are the local job's; a cluster that is down is one line at once
 /// ([`super::cluster::CONNECT_TIMEOUT`]), and so is one with no executor
 /// for the wait ([`Remote::job`]), before anything of the night is written.
+///
+/// The plan is read and its memory on this machine (the runs' results and
+/// the reduce, `NightPlan::check_reduce_memory`) checked against
+/// `memory_limit` bytes before the cluster is asked for anything.
 pub fn run_nightly_cluster(
     cfg: &NightlyConfig,
     other_banks: &[PathBuf],
     addr: &ClusterAddr,
+    memory_limit: u64,
     progress: &dyn Progress,
 ) -> Result<Vec<NightBrief>, NightlyError> {
+    let plan = NightPlan::load(cfg, other_banks)?;
+    plan.check_reduce_memory(&cfg.params, memory_limit)?;
     let map = ClusterMap::connect(cfg, other_banks, addr).map_err(|e| match e {
         EngineError::Nightly(n) => n,
         other => NightlyError::Map(other.to_string()),
     })?;
-    run_nightly_on(cfg, other_banks, MapOn::Remote(&map), progress)
+    plan.run(cfg, MapOn::Remote(&map), progress)
 }
 
 /// A connected client and what every plan of the night carries.

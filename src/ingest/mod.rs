@@ -229,7 +229,8 @@ pub fn ingest_run(
     let raw = read_raw_run(dir)?;
     let read = lap.next();
     let cuts = reversal::reversals(&raw.gnss);
-    let legs = reversal::legs(&raw, &cuts);
+    // the legs own their rows: the run is not held twice
+    let legs = reversal::legs(raw, &cuts);
     let mut placed = Vec::with_capacity(legs.len());
     for (i, leg) in legs.iter().enumerate() {
         let leg_placed = place_run(network, leg, p, &mut lap).map_err(|e| match e {

@@ -69,7 +69,7 @@ fn displacement(g: &GnssRows, from: f64, to: f64) -> Option<[f64; 2]> {
     let fixed = |i: &usize| g.fix[*i] > 0 && g.lat[*i].is_finite() && g.lon[*i].is_finite();
     let mut inside = (0..g.t.len()).filter(|&i| g.t[i] >= from && g.t[i] <= to).filter(fixed);
     let first = inside.next()?;
-    let last = inside.last()?;
+    let last = inside.next_back()?;
     let (m_lon, m_lat) = metres_per_degree(0.5 * (g.lat[first] + g.lat[last]));
     Some([
         (g.lon[last] - g.lon[first]) * m_lon,
@@ -79,9 +79,9 @@ fn displacement(g: &GnssRows, from: f64, to: f64) -> Option<[f64; 2]> {
 
 /// The run cut at `cuts` (logger times, increasing) into legs, each with
 /// the rows of its own time span; one leg, the run itself, without cuts.
-pub fn legs(raw: &RawRun, cuts: &[f64]) -> Vec<RawRun> {
+pub fn legs(raw: RawRun, cuts: &[f64]) -> Vec<RawRun> {
     if cuts.is_empty() {
-        return vec![raw.clone()];
+        return vec![raw];
     }
     let mut bounds = vec![f64::NEG_INFINITY];
     bounds.extend_from_slice(cuts);

@@ -420,13 +420,15 @@ pub(super) fn to_track_frame(pos: &mut [f64], values: &mut [Vec<f64>]) {
     for v in values.iter_mut() {
         v.reverse();
     }
-    let n = pos.len();
-    for k in 0..n {
-        let level = values[c.level][k];
-        values[c.lat_left][k] = -values[c.lat_left][k];
-        values[c.vert_left][k] -= level;
-        values[c.level][k] = -level;
+    for v in values[c.lat_left].iter_mut() {
+        *v = -*v;
     }
+    let (vert, level) = (c.vert_left, c.level);
+    let level_values = std::mem::take(&mut values[level]);
+    for (v, l) in values[vert].iter_mut().zip(&level_values) {
+        *v -= l;
+    }
+    values[level] = level_values.iter().map(|l| -l).collect();
 }
 
 #[cfg(test)]

@@ -39,9 +39,12 @@ struct LineCost {
 }
 
 /// The peak memory of the nights of `by_date` with `p`, from the footers
-/// of their recordings. A file whose footer cannot be read is left out
-/// (the job lists it as skipped when it fails to read it).
-pub fn night_need(by_date: &BTreeMap<String, Vec<FleetEntry>>, p: &NightlyParams) -> MemoryNeed {
+/// of their recordings, on the machine that runs the reduce (alignment,
+/// fusion, grading); with `map_here` the map (read, estimate, blend) runs
+/// there too, otherwise on a cluster, whose results arrive as batches that
+/// are decoded into the runs. A file whose footer cannot be read is left
+/// out (the job lists it as skipped when it fails to read it).
+pub fn night_need(by_date: &BTreeMap<String, Vec<FleetEntry>>, p: &NightlyParams, map_here: bool) -> MemoryNeed {
     let mut need = MemoryNeed::default();
     for entries in by_date.values() {
         let mut by_line: BTreeMap<&str, Vec<FileShape>> = BTreeMap::new();
@@ -52,7 +55,7 @@ pub fn night_need(by_date: &BTreeMap<String, Vec<FleetEntry>>, p: &NightlyParams
         }
         let mut before = 0.0;
         for shapes in by_line.values() {
-            let cost = line_cost(shapes, p, &mut need);
+            let cost = line_cost(shapes, p, map_here, &mut need);
             need.held(cost.placing + before);
             before = cost.grading;
         }
@@ -61,13 +64,25 @@ pub fn night_need(by_date: &BTreeMap<String, Vec<FleetEntry>>, p: &NightlyParams
 }
 
 /// One line's cost, each of its files added to `need` with its own.
-fn line_cost(shapes: &[FileShape], p: &NightlyParams, need: &mut MemoryNeed) -> LineCost {
+fn line_cost(shapes: &[FileShape], p: &NightlyParams, map_here: bool, need: &mut MemoryNeed) -> LineCost {
     let rows = |s: &FileShape| s.rows as f64;
-    let estimating = |s: &FileShape| estimate_bytes(s) + BLEND_BYTES_PER_ROW * rows(s);
-    let chunk = shapes
-        .chunks(p.batch_runs.max(1))
-        .map(|c| c.iter().map(estimating).sum::<f64>())
-        .fold(0.0, f64::max);
+    // a cluster's results come as batches of the runs' samples, held while
+    // they are decoded
+    let estimating = |s: &FileShape| {
+        if map_here {
+            estimate_bytes(s) + BLEND_BYTES_PER_ROW * rows(s)
+        } else {
+            RESULT_BYTES_PER_ROW * rows(s)
+        }
+    };
+    let chunk = if map_here {
+        shapes
+            .chunks(p.batch_runs.max(1))
+            .map(|c| c.iter().map(estimating).sum::<f64>())
+            .fold(0.0, f64::max)
+    } else {
+        shapes.iter().map(estimating).sum::<f64>()
+    };
     let results: f64 = shapes.iter().map(|s| RESULT_BYTES_PER_ROW * rows(s)).sum();
     let profiles: f64 = shapes
         .iter()

@@ -608,7 +608,13 @@ impl NightPlan {
     /// ([`memory::night_need`], from the recordings' footers) is over
     /// `limit` bytes; reads no data and writes nothing.
     pub fn check_memory(&self, params: &NightlyParams, limit: u64) -> Result<(), NightlyError> {
-        Ok(memory::night_need(&self.by_date, params).check("nightly", limit)?)
+        Ok(memory::night_need(&self.by_date, params, true).check("nightly", limit)?)
+    }
+
+    /// [`NightPlan::check_memory`] for a night whose map runs on a cluster:
+    /// what this machine holds is the runs' results and the reduce.
+    pub fn check_reduce_memory(&self, params: &NightlyParams, limit: u64) -> Result<(), NightlyError> {
+        Ok(memory::night_need(&self.by_date, params, false).check("nightly --cluster", limit)?)
     }
 
     /// Assesses and writes every night of the plan, under the output
