@@ -42,21 +42,12 @@ fn track(seed: u64, length_m: f64) -> Track {
 /// A run that speeds up, cruises and slows down (the accelerations the
 /// mounting needs), 3.5 km at 200 Hz.
 fn simulated(run_id: &str, seed: u64) -> Recording {
-    let veh = fleetgeom::vehicle::preset("e2").unwrap();
-    let rc = RunConfig {
-        speed_points: Some(vec![[50.0, 12.0], [600.0, 30.0], [3000.0, 30.0], [3550.0, 12.0]]),
-        start_m: 50.0,
-        length_m: 3500.0,
-        sample_rate_hz: 200.0,
-        noise_ug_rthz: 30.0,
+    simulated_with(
+        run_id,
         seed,
-        vehicle_id: "car-7".into(),
-        line: "sim".into(),
-        date: "2027-01-01".into(),
-        run_id: run_id.into(),
-        ..RunConfig::default()
-    };
-    simulate(&track(seed, 3700.0), &veh, &rc).unwrap()
+        vec![[50.0, 12.0], [600.0, 30.0], [3000.0, 30.0], [3550.0, 12.0]],
+        3500.0,
+    )
 }
 
 fn deviations() -> BTreeMap<String, [f64; 3]> {

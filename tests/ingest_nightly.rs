@@ -28,26 +28,34 @@ fn run(dir: &Path, args: &[&str]) {
     );
 }
 
+/// `scenario` simulated into `root/fleet` and its raw form `root/raw`, the
+/// demo's bank built into `root/bank`, and the raw runs ingested into
+/// `root/ingested`.
+fn simulate_bank_ingest(root: &Path, scenario: &Path) {
+    let s = scenario.to_str().unwrap();
+    run(root, &["simulate", "--scenario", s, "--out", "fleet", "--raw", "raw"]);
+    let demo = demo_scenario();
+    run(
+        root,
+        &["bank", "build", "--scenario", demo.to_str().unwrap(), "--out", "bank"],
+    );
+    let ingest = [
+        "ingest",
+        "--network",
+        "raw/network.geojson",
+        "--raw",
+        "raw",
+        "--out",
+        "ingested",
+    ];
+    run(root, &ingest);
+}
+
 #[test]
 fn ingested_runs_assess_within_a_tenth_of_the_ideal_recordings() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let scenario = demo_scenario();
-    let s = scenario.to_str().unwrap();
-    run(root, &["simulate", "--scenario", s, "--out", "fleet", "--raw", "raw"]);
-    run(root, &["bank", "build", "--scenario", s, "--out", "bank"]);
-    run(
-        root,
-        &[
-            "ingest",
-            "--network",
-            "raw/network.geojson",
-            "--raw",
-            "raw",
-            "--out",
-            "ingested",
-        ],
-    );
+    simulate_bank_ingest(root, &demo_scenario());
     for (fleet, out) in [("fleet", "ideal"), ("ingested", "ingest")] {
         run(root, &["nightly", "--fleet", fleet, "--bank", "bank", "--out", out]);
     }
@@ -108,25 +116,9 @@ fn errors(root: &Path, out: &str, line: &str, track: &str, night: &str) -> Vec<(
 fn both_directions_on_both_tracks_assess_per_track_in_the_track_frame() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path();
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios/both-ways.toml");
-    let s = scenario.to_str().unwrap();
-    let demo = demo_scenario();
-    run(root, &["simulate", "--scenario", s, "--out", "fleet", "--raw", "raw"]);
-    run(
+    simulate_bank_ingest(
         root,
-        &["bank", "build", "--scenario", demo.to_str().unwrap(), "--out", "bank"],
-    );
-    run(
-        root,
-        &[
-            "ingest",
-            "--network",
-            "raw/network.geojson",
-            "--raw",
-            "raw",
-            "--out",
-            "ingested",
-        ],
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("datasets/scenarios/both-ways.toml"),
     );
     // the increasing passes alone, as a fleet of their own
     let night = "2026-12-01";

@@ -585,6 +585,7 @@ pub fn build_bank(
                 run_id: Some(format!("cal-{mass:.0}kg-{speed:.1}mps")),
                 direction: "up".into(),
                 track: None,
+                leading_end: None,
                 speed_mps: Some(speed),
                 speed_points: None,
                 start_m: Some(RUN_START_M),

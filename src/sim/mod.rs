@@ -141,6 +141,10 @@ pub struct RunConfig {
     pub run_id: String,
     /// The track within the line (recording metadata `track`); None: left out (track `1`).
     pub track: Option<String>,
+    /// The car's end that leads, `A` or `B` (metadata `leading_end`); None:
+    /// A, left out. With B the car runs turned round: its sensors sit where
+    /// `run::turned_round` puts them.
+    pub leading_end: Option<String>,
 }
 
 impl Default for RunConfig {
@@ -168,6 +172,7 @@ impl Default for RunConfig {
             date: "2000-01-01".into(),
             run_id: "run-1".into(),
             track: None,
+            leading_end: None,
         }
     }
 }

@@ -46,6 +46,7 @@ pub(super) fn recording(
         date: run.date.clone(),
         run_id: run.run_id.clone(),
         track: run.track.clone(),
+        leading_end: run.leading_end.clone(),
         sensors: sensors
             .iter()
             .zip(pos)

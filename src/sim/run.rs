@@ -216,6 +216,11 @@ pub(super) fn run_sensors(run: &RunConfig, vehicle: &VehicleParams) -> Result<Ve
         }
         (None, None) => default_sensors(vehicle),
     };
+    let sensors = match run.leading_end.as_deref() {
+        None | Some("A") => sensors,
+        Some("B") => sensors.iter().map(turned_round).collect::<Result<_, _>>()?,
+        Some(other) => return Err(cfg("leading_end", &format!("`{other}`: `A` or `B`"))),
+    };
     if sensors.is_empty() {
         return Err(cfg("sensors", "needs at least one sensor"));
     }
@@ -229,4 +234,41 @@ pub(super) fn run_sensors(run: &RunConfig, vehicle: &VehicleParams) -> Result<Ve
         }
     }
     Ok(sensors)
+}
+
+/// A sensor of the car as the travel frame sees it when end B leads: the
+/// car is turned round under it, so its position's x and y change sign, a
+/// sensor on the leading bogie is on the trailing one and the reverse, and
+/// its place's `left` and `right` trade names (DESIGN.md "Raw run": the
+/// names `ingest` gives such a sensor). Its channels are then read in the
+/// travel frame like any other's. The trailing wheelsets' axle boxes are
+/// not modelled, so an axle-box sensor cannot lead with end B.
+fn turned_round(s: &SensorSpec) -> Result<SensorSpec, SimError> {
+    use crate::vehicle::Mount;
+    let mount = match s.mount {
+        Mount::Car => Mount::Car,
+        Mount::BogieFront => Mount::BogieRear,
+        Mount::BogieRear => Mount::BogieFront,
+        Mount::AxleFront => {
+            return Err(cfg(
+                "leading_end",
+                &format!(
+                    "B with the axle-box sensor {}: with end B leading it rides on a trailing wheelset, whose axle boxes are not modelled",
+                    s.channel()
+                ),
+            ))
+        }
+    };
+    let place = s
+        .place
+        .replace("left", "\u{0}")
+        .replace("right", "left")
+        .replace('\u{0}', "right");
+    Ok(SensorSpec {
+        place,
+        mount,
+        x: -s.x,
+        y: -s.y,
+        ..s.clone()
+    })
 }

@@ -149,6 +149,10 @@ pub struct RunSpec {
     /// Default: track `1`, left out of the metadata.
     #[serde(default)]
     pub track: Option<String>,
+    /// `A` (default) or `B`: the car's end that leads; with B its sensors
+    /// ride over the trailing bogie (`RunConfig::leading_end`).
+    #[serde(default)]
+    pub leading_end: Option<String>,
     #[serde(default)]
     pub speed_mps: Option<f64>,
     #[serde(default)]
@@ -432,6 +436,9 @@ impl Scenario {
             if let Some(t) = &r.track {
                 check_component(t).map_err(|e| format!("{at}: track {e}"))?;
             }
+            if let Some(e) = r.leading_end.as_deref().filter(|e| !matches!(*e, "A" | "B")) {
+                return Err(format!("{at}: leading_end `{e}`: `A` or `B`"));
+            }
             let cfg = run_config(self, r, vehicle);
             cfg.check().map_err(|e| match e {
                 SimError::Config { field, reason } => format!("{at}: {field}: {reason}"),
@@ -543,6 +550,7 @@ impl Scenario {
                                 run_id: Some(format!("{}-{}-{}", v.id, line.id, k + 1)),
                                 direction,
                                 track: None,
+                                leading_end: None,
                                 speed_mps: None,
                                 speed_points: Some(points),
                                 start_m: Some(start),
@@ -685,6 +693,7 @@ pub fn run_config(s: &Scenario, r: &RunSpec, vehicle: &VehicleSpec) -> RunConfig
         date: r.date.clone(),
         run_id: r.run_id.clone().unwrap_or_default(),
         track: r.track.clone(),
+        leading_end: r.leading_end.clone(),
         ..RunConfig::default()
     }
 }

@@ -624,3 +624,55 @@ fn a_decreasing_run_sees_the_track_turned_round() {
         Err(SimError::Config { .. })
     ));
 }
+
+/// With end B leading the car runs turned round: the thesis's sensors,
+/// over the leading bogie with end A leading, ride over the trailing one,
+/// their sides trade names, and the metadata says so. The sensor on the
+/// travel frame's right then reads, over the same track at the same speed,
+/// what the right sensor over the leading bogie read, later by about the
+/// time the car takes to run the 17.5 m between the bogies (within 10 %:
+/// the body's pitch reads with the other sign at the rear).
+#[test]
+fn a_run_with_end_b_leading_reads_over_the_trailing_bogie() {
+    let t = track(900.0, 0.25, |c, x| rough(2.0, 0.1 * c as f64, x));
+    let p = preset("e2").unwrap();
+    let run = |end: Option<&str>| RunConfig {
+        speed_mps: Some(20.0),
+        start_m: 100.0,
+        length_m: 600.0,
+        leading_end: end.map(String::from),
+        ..RunConfig::default()
+    };
+    let a = simulate(&t, &p, &run(None)).unwrap();
+    let b = simulate(&t, &p, &run(Some("B"))).unwrap();
+    assert_eq!(b.meta.leading_end.as_deref(), Some("B"));
+    let right = b.meta.sensors["acc_vert_right"];
+    assert!(right.x < -8.0 && right.y < 0.0, "{right:?}");
+    let (ya, yb) = (&a.acc["acc_vert_right"], &b.acc["acc_vert_right"]);
+    let fs = a.meta.sample_rate_hz;
+    let corr = |lag: usize| -> f64 {
+        let n = ya.len() - lag - 400;
+        let (s, sa, sb) = (400..400 + n).fold((0.0, 0.0, 0.0), |(s, sa, sb), k| {
+            (
+                s + ya[k] * yb[k + lag],
+                sa + ya[k] * ya[k],
+                sb + yb[k + lag] * yb[k + lag],
+            )
+        });
+        s / (sa * sb).sqrt()
+    };
+    let expected = (2.0 * p.geometry.semi_bogie_spacing / 20.0 * fs).round() as usize;
+    let best = (0..2 * expected).max_by(|&i, &j| corr(i).total_cmp(&corr(j))).unwrap();
+    assert!(
+        // not a pure delay: the body's pitch reads with the other sign at the rear
+        (best as f64 - expected as f64).abs() <= 0.1 * expected as f64 && corr(best) > 0.8,
+        "best lag {best} samples against {expected}: corr {:.3} there, {:.3} at 0",
+        corr(best),
+        corr(0)
+    );
+    let mut axle = run(Some("B"));
+    axle.layout = Some("axle-box".into());
+    let e = simulate(&t, &p, &axle).unwrap_err().to_string();
+    assert!(e.contains("trailing wheelset"), "{e}");
+    assert!(simulate(&t, &p, &run(Some("C"))).is_err());
+}
