@@ -133,6 +133,11 @@ fn bad_runs_are_named_and_skipped_and_the_good_ones_go_on() {
         r.info.sensors.values_mut().for_each(|s| s.rotation[0][0] = 2.0)
     });
     cases.push(("bad-rotation", "rotation"));
+    // ids that would name files outside the fleet
+    write(root, "escaping-run-id", |r| r.info.run_id = "../../escaped".into());
+    cases.push(("escaping-run-id", "run_id"));
+    write(root, "escaping-vehicle", |r| r.info.vehicle_id = "a/b".into());
+    cases.push(("escaping-vehicle", "vehicle_id"));
 
     let o = ingest(root, &net, "fleet");
     let stderr = String::from_utf8_lossy(&o.stderr);
@@ -149,6 +154,7 @@ fn bad_runs_are_named_and_skipped_and_the_good_ones_go_on() {
     let written = fleetgeom::data::scan_fleet(&root.join("fleet"), &Default::default()).unwrap();
     assert_eq!(written.entries.len(), 1, "only the good run is written");
     assert!(written.entries[0].path.ends_with("good.parquet"));
+    assert!(!root.join("escaped.parquet").exists() && !dir.path().join("../escaped.parquet").exists());
 }
 
 #[test]

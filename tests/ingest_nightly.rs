@@ -82,23 +82,39 @@ fn ingested_runs_assess_within_a_tenth_of_the_ideal_recordings() {
     );
 }
 
-/// D1 RMS errors of a night's fused profile of `line` track `track`
-/// against that track's truth, per fused output, in the track frame.
-fn errors(root: &Path, out: &str, line: &str, track: &str, night: &str) -> Vec<(String, f64)> {
-    let (est, truth) = if track == "1" {
-        (format!("{line}.parquet"), format!("{line}_{night}.parquet"))
+/// The file stem of a line's track as the README names it: `<line>` for
+/// track 1, `<line>.track-<T>` for another (fused profiles in
+/// `estimates/`, true tracks in `_tracks/`).
+fn stem(line: &str, track: &str) -> String {
+    if track == "1" {
+        line.to_string()
     } else {
-        (
-            format!("{line}.track-{track}.parquet"),
-            format!("{line}.track-{track}_{night}.parquet"),
-        )
-    };
-    let truth = read_track(&root.join("fleet/_tracks").join(truth)).unwrap();
-    let (e, _) = d1_errors(&root.join(out).join(night).join("estimates").join(est), &truth);
+        format!("{line}.track-{track}")
+    }
+}
+
+/// D1 RMS errors of a night's fused profile of `line` track `track`
+/// against the truth of track `truth_track` (the same one, unless a test
+/// scores it against another), per fused output, in the track frame.
+fn errors_against(
+    root: &Path,
+    out: &str,
+    line: &str,
+    track: &str,
+    truth_track: &str,
+    night: &str,
+) -> Vec<(String, f64)> {
+    let truth = read_track(&root.join(format!("fleet/_tracks/{}_{night}.parquet", stem(line, truth_track)))).unwrap();
+    let est = root.join(format!("{out}/{night}/estimates/{}.parquet", stem(line, track)));
+    let (e, _) = d1_errors(&est, &truth);
     e.unwrap_or_else(|| panic!("{out}: no fused profile of {line} track {track}"))
         .iter()
         .map(|(o, v)| (o.symbol().to_string(), *v))
         .collect()
+}
+
+fn errors(root: &Path, out: &str, line: &str, track: &str, night: &str) -> Vec<(String, f64)> {
+    errors_against(root, out, line, track, track, night)
 }
 
 /// Both directions on both tracks of a double-track line
@@ -186,22 +202,7 @@ fn both_directions_on_both_tracks_assess_per_track_in_the_track_frame() {
         // scored against the other track's truth the profile is far off:
         // the tracks were assessed apart
         let other = if track == "1" { "2" } else { "1" };
-        let mixed = {
-            let truth_name = if other == "1" {
-                format!("west_{night}.parquet")
-            } else {
-                format!("west.track-{other}_{night}.parquet")
-            };
-            let truth = read_track(&root.join("fleet/_tracks").join(truth_name)).unwrap();
-            let est = if track == "1" {
-                "west.parquet".to_string()
-            } else {
-                "west.track-2.parquet".to_string()
-            };
-            d1_errors(&root.join(format!("ideal/{night}/estimates/{est}")), &truth)
-                .0
-                .unwrap()
-        };
+        let mixed = errors_against(root, "ideal", "west", track, other, night);
         for ((o, a), (_, m)) in ideal.iter().zip(mixed.iter()) {
             assert!(
                 *m > 1.5 * a,

@@ -747,6 +747,28 @@ fn nightly_refuses_what_it_cannot_do_safely() {
         stdout.starts_with(&format!("{}: 0 runs used", NIGHTS[0])) && stdout.contains("NOTHING GRADED"),
         "{stdout}"
     );
+
+    // a recording whose track would name a fused profile outside the
+    // night's folder is not used, and nothing is written there
+    let escaping = f.root.join("fleet-escaping");
+    let scan = fleetgeom::data::scan_fleet(&f.fleet, &FleetFilter::default()).unwrap();
+    let mut rec = fleetgeom::data::read_recording(&scan.entries[0].path, fleetgeom::data::Projection::All).unwrap();
+    rec.meta.track = Some("../../escaped".into());
+    write_to_fleet(&escaping, &rec).unwrap();
+    let mut c = config(&f, &f.root.join("out-escaping"), None, None);
+    c.fleet = escaping;
+    let e = run_nightly(&c, &CpuBackend, &NoProgress).unwrap_err();
+    let NightlyError::NothingGraded { nights } = &e else {
+        panic!("not NothingGraded: {e}");
+    };
+    assert!(
+        nights[0].failures[0]
+            .reason
+            .contains("metadata track `../../escaped` may not start with a dot"),
+        "{:?}",
+        nights[0].failures
+    );
+    assert!(!f.root.join("escaped.parquet").exists());
 }
 
 /// Ids from a scenario become path parts; folders that are not ours are

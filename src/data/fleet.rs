@@ -102,6 +102,17 @@ fn is_date(s: &str) -> bool {
             .all(|(i, c)| i == 4 || i == 7 || c.is_ascii_digit())
 }
 
+/// The stem of a file holding one track of a line (a night's fused
+/// profile, a simulated fleet's true track): `<line>` for track `1`, as
+/// before tracks were told, `<line>.track-<T>` for another track.
+pub fn line_track_stem(line: &str, track: &str) -> String {
+    if track == "1" {
+        line.to_string()
+    } else {
+        format!("{line}.track-{track}")
+    }
+}
+
 /// The path a recording takes inside a fleet folder.
 pub fn fleet_path(root: &Path, meta: &RecordingMeta) -> PathBuf {
     root.join(format!("line={}", meta.line))

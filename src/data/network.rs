@@ -65,6 +65,15 @@ pub enum NetworkError {
         field: &'static str,
         value: String,
     },
+    /// A line or track id that cannot name a folder or file of the
+    /// recordings and nights made from it.
+    #[error("network {}: {feature}: property `{field}` {why}: it names output files", path.display())]
+    BadId {
+        path: PathBuf,
+        feature: String,
+        field: &'static str,
+        why: crate::data::outputs::BadComponent,
+    },
     #[error("network {}: {feature}: property `km_start` is {value}, not a finite number", path.display())]
     BadKmStart {
         path: PathBuf,
@@ -545,7 +554,15 @@ fn string_property(path: &Path, feature: &str, props: &Value, field: &'static st
             feature: feature.into(),
             field,
         }),
-        Some(Value::String(s)) => Ok(s.clone()),
+        Some(Value::String(s)) => match crate::data::outputs::check_component(s) {
+            Ok(()) => Ok(s.clone()),
+            Err(why) => Err(NetworkError::BadId {
+                path: path.to_path_buf(),
+                feature: feature.into(),
+                field,
+                why,
+            }),
+        },
         Some(v) => Err(NetworkError::NotString {
             path: path.to_path_buf(),
             feature: feature.into(),
@@ -959,6 +976,14 @@ mod tests {
                 one(r#""line": "M", "track": "2", "km_start": "3""#, GOOD_GEOM),
                 "`km_start` is \"3\", not a finite number",
             ),
+            (
+                one(r#""line": "../M", "track": "1", "km_start": 1"#, GOOD_GEOM),
+                "property `line` `../M` may not start with a dot: it names output files",
+            ),
+            (
+                one(r#""line": "M", "track": "a/b", "km_start": 1"#, GOOD_GEOM),
+                "property `track` `a/b` holds '/'",
+            ),
         ];
         for (err, want) in &cases {
             let msg = err.to_string();
@@ -970,6 +995,7 @@ mod tests {
         assert!(matches!(cases[6].0, E::TooFewVertices { count: 1, .. }));
         assert!(matches!(cases[7].0, E::BadCoordinate { vertex: 1, .. }));
         assert!(matches!(cases[14].0, E::MissingProperty { field: "km_start", .. }));
+        assert!(matches!(cases[16].0, E::BadId { field: "line", .. }));
         let nan = Network::from_tracks(vec![NetTrack {
             points: vec![[11.0, 48.0], [f64::NAN, 48.0]],
             ..track("L", "1", 0.0, &[])

@@ -205,6 +205,20 @@ pub fn read_run_info(path: &Path) -> Result<RunInfo, DataError> {
             format!("is `{}`, expected `{RAW_FORMAT}`", info.format),
         ));
     }
+    // they name the recordings' partition folders and files
+    for (field, id) in [
+        ("run_id", &info.run_id),
+        ("vehicle_id", &info.vehicle_id),
+        ("date", &info.date),
+    ] {
+        if let Err(why) = super::outputs::check_component(id) {
+            return Err(DataError::meta(
+                path,
+                field,
+                format!("{why}: it names the recordings' files"),
+            ));
+        }
+    }
     if !(info.mass_kg.is_finite() && info.mass_kg > 0.0) {
         return Err(DataError::meta(
             path,

@@ -69,6 +69,13 @@ pub(super) fn estimate_chunk(
                         path: rel_path(root, &path).into(),
                         reason: "not in the scan".into(),
                     })?;
+                // the track names the line's fused profile file
+                if let Err(why) = crate::data::outputs::check_component(rec.meta.track_or_default()) {
+                    return Err(Failure {
+                        path: rel_path(root, &path).into(),
+                        reason: format!("metadata track {why}: it cannot name an output file"),
+                    });
+                }
                 let bank = banks.for_type(&rec.meta.vehicle_type).map_err(|reason| Failure {
                     path: rel_path(root, &path).into(),
                     reason,

@@ -106,8 +106,8 @@ pub fn grade_line(
         speed_kmh,
         fusion_note,
     } = placed;
-    let named = super::place_name(line, track_id);
-    let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("{named}: {n}")).collect();
+    let label = super::line_label(line, track_id);
+    let mut notes: Vec<String> = fusion_note.into_iter().map(|n| format!("line {label}: {n}")).collect();
     let track = line_track(&fused, dx, limits.grading.segment_m);
     let grades = || grade(&track, &limits.grading);
     let detected = || detect_defects(&track, speed_kmh, &limits.defects);
@@ -119,8 +119,7 @@ pub fn grade_line(
         rayon::join(grades, detected)
     };
     let grades = grades.map_err(|e| NightlyError::Assess {
-        // the error says `line ...` itself
-        line: named["line ".len()..].to_string(),
+        line: label.clone(),
         what: e.to_string(),
     })?;
     let segments = grades
@@ -189,7 +188,7 @@ pub fn grade_line(
                 .collect()
         }
         Err(e) => {
-            notes.push(format!("{named}: defects not assessed: {e}"));
+            notes.push(format!("line {label}: defects not assessed: {e}"));
             Vec::new()
         }
     };

@@ -66,8 +66,8 @@ pub fn night_need(by_date: &BTreeMap<String, Vec<FleetEntry>>, p: &NightlyParams
 /// One line's cost, each of its files added to `need` with its own.
 fn line_cost(shapes: &[FileShape], p: &NightlyParams, map_here: bool, need: &mut MemoryNeed) -> LineCost {
     let rows = |s: &FileShape| s.rows as f64;
-    // a cluster's results come as batches of the runs' samples, held while
-    // they are decoded
+    // here a file is read and estimated; from a cluster its results arrive
+    // as batches of the run's samples, held while they are decoded
     let estimating = |s: &FileShape| {
         if map_here {
             estimate_bytes(s) + BLEND_BYTES_PER_ROW * rows(s)
@@ -75,15 +75,16 @@ fn line_cost(shapes: &[FileShape], p: &NightlyParams, map_here: bool, need: &mut
             RESULT_BYTES_PER_ROW * rows(s)
         }
     };
+    let results: f64 = shapes.iter().map(|s| RESULT_BYTES_PER_ROW * rows(s)).sum();
+    // here the line is estimated in chunks; a cluster's whole line arrives at once
     let chunk = if map_here {
         shapes
             .chunks(p.batch_runs.max(1))
             .map(|c| c.iter().map(estimating).sum::<f64>())
             .fold(0.0, f64::max)
     } else {
-        shapes.iter().map(estimating).sum::<f64>()
+        results
     };
-    let results: f64 = shapes.iter().map(|s| RESULT_BYTES_PER_ROW * rows(s)).sum();
     let profiles: f64 = shapes
         .iter()
         .map(|s| PROFILE_BYTES_PER_POINT * s.grid_points(p.dx_m))

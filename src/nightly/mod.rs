@@ -74,8 +74,8 @@ pub enum NightlyError {
     #[error("line {line}: {what}")]
     Assess { line: String, what: String },
     /// `--network` could not be read (the message names the file).
-    #[error("{0}")]
-    Network(String),
+    #[error(transparent)]
+    Network(#[from] crate::data::network::NetworkError),
     #[error(transparent)]
     Output(#[from] OutputError),
     /// The nights' estimated peak memory is over the limit (`memory`):
@@ -93,13 +93,14 @@ pub enum NightlyError {
     Map(String),
 }
 
-/// How messages name a line's track: `line L` for track `1` (a line of one
-/// track, as before tracks were told), `line L track T` for any other.
-pub fn place_name(line: &str, track: &str) -> String {
+/// How messages, headings and the summary's keys name a line's track: `L`
+/// for track `1` (a line of one track, as before tracks were told), `L
+/// track T` for any other; messages put `line ` before it.
+pub fn line_label(line: &str, track: &str) -> String {
     if track == "1" {
-        format!("line {line}")
+        line.to_string()
     } else {
-        format!("line {line} track {track}")
+        format!("{line} track {track}")
     }
 }
 
@@ -554,9 +555,7 @@ impl NightPlan {
         let scan = scan_fleet(&cfg.fleet, &cfg.filter)?;
         let mut notes = Vec::new();
         let geometry = match &cfg.network {
-            Some(path) => Some(geo::Geometry::Network(
-                crate::data::network::read_network(path).map_err(|e| NightlyError::Network(e.to_string()))?,
-            )),
+            Some(path) => Some(geo::Geometry::Network(crate::data::network::read_network(path)?)),
             None => match geo::load_lines(&cfg.fleet) {
                 Ok(g) => g.map(geo::Geometry::Lines),
                 Err(e) => {

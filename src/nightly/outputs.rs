@@ -162,15 +162,11 @@ fn leftover(name: &str) -> Option<(&str, &str)> {
     ok.then_some((kind, date))
 }
 
-/// The fused profile's file name in `estimates/`: `<line>.parquet` for
-/// track `1` (as before tracks were told), `<line>.track-<T>.parquet` for
-/// another track.
+/// The fused profile's file name in `estimates/`
+/// (`data::line_track_stem`: `<line>.parquet` for track `1`,
+/// `<line>.track-<T>.parquet` for another track).
 pub fn fused_file_name(line: &str, track: &str) -> String {
-    if track == "1" {
-        format!("{line}.parquet")
-    } else {
-        format!("{line}.track-{track}.parquet")
-    }
+    format!("{}.parquet", crate::data::line_track_stem(line, track))
 }
 
 /// `estimates/<line>.parquet`: the line's fused profile and its standard
@@ -294,16 +290,18 @@ fn write_files(
     write_mixed(&dir.join("segments.parquet"), &named, &meta)?;
 
     let defects: Vec<&DefectRow> = night.lines.iter().flat_map(|l| &l.defects).collect();
+    // each defect placed once, for the Parquet and CSV files and the GeoJSON
+    let places = geometry.map(|g| DefectPlaces::of(&defects, g));
+    let on_network = places.as_ref().filter(|p| p.on_network);
     let mut defect_cols = defect_columns(&defects);
-    let on_network = geometry.filter(|g| g.is_network());
-    if let Some(g) = on_network {
-        defect_cols.extend(network_columns(&defects, g));
+    if let Some(p) = on_network {
+        defect_cols.extend(network_columns(&defects, p));
     }
     write_mixed(&dir.join("defects.parquet"), &defect_cols, &meta)?;
     write_bytes_atomic(&dir.join("defects.csv"), defects_csv(&defects, on_network).as_bytes())?;
     let mut geo_notes = Vec::new();
-    if let Some(g) = geometry {
-        let (text, missing) = defects_geojson(&defects, g);
+    if let Some(p) = &places {
+        let (text, missing) = defects_geojson(&defects, p);
         write_bytes_atomic(&dir.join("defects.geojson"), text.as_bytes())?;
         geo_notes = missing;
     }
@@ -357,13 +355,32 @@ fn defect_columns(d: &[&DefectRow]) -> Vec<(&'static str, Col)> {
     ]
 }
 
+/// Where each defect's peak lies (`Geometry::place`), in the defects'
+/// order, or why it has no place; and whether that is on a network (the
+/// rows then carry `km`, `lon`, `lat`).
+pub struct DefectPlaces {
+    pub at: Vec<Result<[f64; 2], String>>,
+    pub on_network: bool,
+}
+
+impl DefectPlaces {
+    pub fn of(d: &[&DefectRow], g: &Geometry) -> DefectPlaces {
+        DefectPlaces {
+            at: d.iter().map(|r| g.place(&r.line, &r.track, r.peak_m)).collect(),
+            on_network: g.is_network(),
+        }
+    }
+
+    /// `[lon, lat]` of defect `i`, NaN (written null or empty) without a place.
+    fn lon_lat(&self, i: usize) -> [f64; 2] {
+        self.at[i].clone().unwrap_or([f64::NAN; 2])
+    }
+}
+
 /// The defects' address on the network: `km` of the peak and its `lon`,
 /// `lat` (NaN, written null, where the network does not hold the place).
-fn network_columns(d: &[&DefectRow], g: &Geometry) -> Vec<(&'static str, Col)> {
-    let at: Vec<[f64; 2]> = d
-        .iter()
-        .map(|r| g.place(&r.line, &r.track, r.peak_m).unwrap_or([f64::NAN; 2]))
-        .collect();
+fn network_columns(d: &[&DefectRow], p: &DefectPlaces) -> Vec<(&'static str, Col)> {
+    let at: Vec<[f64; 2]> = (0..d.len()).map(|i| p.lon_lat(i)).collect();
     vec![
         ("km", Col::Num(d.iter().map(|r| r.peak_m / 1000.0).collect())),
         ("lon", Col::Num(at.iter().map(|p| p[0]).collect())),
@@ -375,7 +392,7 @@ fn network_columns(d: &[&DefectRow], g: &Geometry) -> Vec<(&'static str, Col)> {
 /// text fields quoted when they hold a comma, quote or newline (RFC 4180).
 /// The columns are the Parquet file's, in its order; with a network, `km`
 /// at 0.00001 km (1 cm) and `lon`, `lat` at 1e-7 degrees.
-pub fn defects_csv(d: &[&DefectRow], network: Option<&Geometry>) -> String {
+pub fn defects_csv(d: &[&DefectRow], network: Option<&DefectPlaces>) -> String {
     let q = |s: &str| {
         if s.contains([',', '"', '\n']) {
             format!("\"{}\"", s.replace('"', "\"\""))
@@ -405,7 +422,7 @@ pub fn defects_csv(d: &[&DefectRow], network: Option<&Geometry>) -> String {
         out.push_str(",km,lon,lat");
     }
     out.push('\n');
-    for r in d {
+    for (i, r) in d.iter().enumerate() {
         let _ = write!(
             out,
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
@@ -426,8 +443,8 @@ pub fn defects_csv(d: &[&DefectRow], network: Option<&Geometry>) -> String {
             f(r.growth_threshold_mm),
             q(&r.track)
         );
-        if let Some(net) = network {
-            let [lon, lat] = net.place(&r.line, &r.track, r.peak_m).unwrap_or([f64::NAN; 2]);
+        if let Some(places) = network {
+            let [lon, lat] = places.lon_lat(i);
             let _ = write!(out, ",{},{},{}", g(r.peak_m / 1000.0, 5), g(lon, 7), g(lat, 7));
         }
         out.push('\n');
@@ -438,16 +455,16 @@ pub fn defects_csv(d: &[&DefectRow], network: Option<&Geometry>) -> String {
 /// A FeatureCollection of Points at each defect's peak; the notes name
 /// defects that could not be placed (no geometry for the line or track,
 /// off its ends).
-pub fn defects_geojson(d: &[&DefectRow], geometry: &Geometry) -> (String, Vec<String>) {
+pub fn defects_geojson(d: &[&DefectRow], places: &DefectPlaces) -> (String, Vec<String>) {
     let mut features = Vec::new();
     let mut notes = Vec::new();
-    for r in d {
-        let [lon, lat] = match geometry.place(&r.line, &r.track, r.peak_m) {
-            Ok(p) => p,
+    for (r, at) in d.iter().zip(&places.at) {
+        let [lon, lat] = match at {
+            Ok(p) => *p,
             Err(why) => {
                 notes.push(format!(
-                    "{}: defect at {:.1} m not placed: {why}",
-                    super::place_name(&r.line, &r.track),
+                    "line {}: defect at {:.1} m not placed: {why}",
+                    super::line_label(&r.line, &r.track),
                     r.peak_m
                 ));
                 continue;
@@ -459,7 +476,7 @@ pub fn defects_geojson(d: &[&DefectRow], geometry: &Geometry) -> (String, Vec<St
             "passes_seen": r.passes_seen, "first_seen": r.first_seen, "status": r.status,
             "growth_mm_per_day": r.growth_mm_per_day,
         });
-        if geometry.is_network() {
+        if places.on_network {
             properties["km"] = json!(r.peak_m / 1000.0);
         }
         features.push(json!({
@@ -549,13 +566,8 @@ fn summary_json(
         let dx = l.dx_m;
         let span = |i: Option<&usize>| i.map_or(f64::NAN, |i| (l.fused.k0 + *i as i64) as f64 * dx);
         // a line's track 1 under the line's id, as before tracks were told
-        let key = if l.track == "1" {
-            l.line.clone()
-        } else {
-            format!("{} track {}", l.line, l.track)
-        };
         lines.insert(
-            key,
+            super::line_label(&l.line, &l.track),
             json!({
                 "line": l.line, "track": l.track,
                 "passes": l.runs.len(),

@@ -95,11 +95,7 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
     }
     let _ = write!(h, "<p>{}</p>", coverage_text(&night.coverage));
     for l in &night.lines {
-        let _ = write!(
-            h,
-            "<h2>{}</h2>",
-            escape(&capitalised(&super::place_name(&l.line, &l.track)))
-        );
+        let _ = write!(h, "<h2>Line {}</h2>", escape(&super::line_label(&l.line, &l.track)));
         let _ = write!(
             h,
             "<p>{} passes; defect limits of the {:.0} km/h speed band (median run speed). {}</p>",
@@ -258,11 +254,4 @@ pub fn night_html(night: &Night, _limits: &Limits, dx: f64, geo_notes: &[String]
     }
     h.push_str("</body></html>\n");
     h
-}
-
-/// `line a` -> `Line a`, for headings.
-fn capitalised(s: &str) -> String {
-    let mut c = s.chars();
-    c.next()
-        .map_or_else(String::new, |f| f.to_uppercase().chain(c).collect())
 }

@@ -192,13 +192,33 @@ impl RunConfig {
 /// checks (`run`), the integration with the sensors' readings (`sensors`),
 /// the recording (`output`).
 pub fn simulate(track: &Track, vehicle: &VehicleParams, run: &RunConfig) -> Result<Recording, SimError> {
-    match run.direction.as_str() {
-        "decreasing" => simulate_decreasing(track, vehicle, run),
-        "increasing" | "up" => simulate_increasing(track, vehicle, run),
-        other => Err(run::cfg(
-            "direction",
-            &format!("`{other}`: `increasing` or `decreasing` (the older `up` means increasing)"),
+    if run.decreasing()? {
+        simulate_decreasing(track, vehicle, run)
+    } else {
+        simulate_increasing(track, vehicle, run)
+    }
+}
+
+/// Whether `direction` runs against the km: `decreasing` does;
+/// `increasing` and the older `up` do not; any other is refused, in words
+/// that name the value.
+pub fn is_decreasing(direction: &str) -> Result<bool, String> {
+    match direction {
+        "decreasing" => Ok(true),
+        "increasing" | "up" => Ok(false),
+        other => Err(format!(
+            "direction `{other}`: `increasing` or `decreasing` (the older `up` means increasing)"
         )),
+    }
+}
+
+impl RunConfig {
+    /// [`is_decreasing`] of the run's `direction`.
+    pub fn decreasing(&self) -> Result<bool, SimError> {
+        is_decreasing(&self.direction).map_err(|reason| SimError::Config {
+            field: "direction".into(),
+            reason,
+        })
     }
 }
 

@@ -459,8 +459,10 @@ pub const NETWORK_FILE: &str = "network.geojson";
 /// straight double track ([`double_track`]) whose km 0 is the line's
 /// chainage 0, the lines 5 km apart; every run is laid on its recording's
 /// track (`1` when it names none) from its own first chainage, the way its
-/// chainage runs, every other run with end B leading (the car's dynamics
-/// are the same either way; its body axes turn round), its
+/// chainage runs, with its recording's leading end, else every other run
+/// with end B leading (a recording that names none has its sensors where
+/// the travel frame puts them, so either end may be the one over them: the
+/// body axes turn round), its
 /// sensors mounted up to 3 degrees off about each
 /// axis (drawn from `seed`), with a tunnel of 350 m at 60 % of each line,
 /// 300 m of RTK fixed at 20 % and 300 m of RTK float at 40 %.
@@ -509,8 +511,14 @@ pub fn raw_fleet(
             let spec = RawSpec {
                 track,
                 along0_m: rec.x[0],
-                // a car runs either end first: every other run leads with end B
-                leading_end: if i % 2 == 1 { 'B' } else { 'A' },
+                // the recording's own leading end; else, as a car runs
+                // either end first, every other run leads with end B
+                leading_end: match rec.meta.leading_end.as_deref() {
+                    Some("B") => 'B',
+                    Some(_) => 'A',
+                    None if i % 2 == 1 => 'B',
+                    None => 'A',
+                },
                 imu_rate_hz: rec.meta.sample_rate_hz,
                 deviation_deg,
                 tunnels_m: vec![[0.6 * length, 0.6 * length + 350.0]],

@@ -121,7 +121,7 @@ impl RunConfig {
         within("stop_dwell_s", self.stop_dwell_s, limits::DWELL_S, " s")?;
         let (dt, decim) = step_for(fs);
         let mut profile = self.speed_profile()?;
-        if self.direction == "decreasing" {
+        if self.decreasing()? {
             // the same motion measured the way the run goes: chainages
             // turned round about the start
             profile = profile.iter().map(|&[x, v]| [2.0 * self.start_m - x, v]).collect();

@@ -214,17 +214,6 @@ fn increasing_only() -> Vec<String> {
     vec!["increasing".into()]
 }
 
-/// Whether `d` names a running direction: `increasing`, `decreasing` or
-/// the older `up` (increasing).
-fn check_direction(d: &str) -> Result<(), String> {
-    match d {
-        "increasing" | "decreasing" | "up" => Ok(()),
-        other => Err(format!(
-            "direction `{other}`: `increasing` or `decreasing` (the older `up` means increasing)"
-        )),
-    }
-}
-
 fn one() -> usize {
     1
 }
@@ -432,7 +421,7 @@ impl Scenario {
                 .iter()
                 .find(|v| v.id == r.vehicle)
                 .ok_or_else(|| format!("{at}: unknown vehicle `{}`", r.vehicle))?;
-            check_direction(&r.direction).map_err(|e| format!("{at}: {e}"))?;
+            super::is_decreasing(&r.direction).map_err(|e| format!("{at}: {e}"))?;
             if let Some(t) = &r.track {
                 check_component(t).map_err(|e| format!("{at}: track {e}"))?;
             }
@@ -487,7 +476,7 @@ impl Scenario {
             return Err("directions is empty: give `increasing`, `decreasing` or both".into());
         }
         for d in &s.directions {
-            check_direction(d)?;
+            super::is_decreasing(d)?;
         }
         if !(0.0..=0.5).contains(&s.speed_variation) {
             return Err(format!("speed_variation {} is outside 0..0.5", s.speed_variation));
@@ -734,12 +723,7 @@ pub fn generate(s: &Scenario, out: &Path, progress: &dyn Progress) -> Result<Gen
     let tracks = tracks_of(s, &nights)?;
     let mut gen = Generated::default();
     for ((line, track, k), t) in &tracks {
-        // track 1 as before tracks were told
-        let name = if track == "1" {
-            format!("{line}_{}.parquet", nights[*k])
-        } else {
-            format!("{line}.track-{track}_{}.parquet", nights[*k])
-        };
+        let name = format!("{}_{}.parquet", crate::data::line_track_stem(line, track), nights[*k]);
         let p = out.join("_tracks").join(name);
         write_track(&p, t)?;
         gen.tracks.push(p);
