@@ -849,7 +849,7 @@ struct Belief {
     p: Matrix,
 }
 
-/// One scalar measurement z = h . x + noise (variance r), Joseph-form
+/// One scalar measurement z = h . x + noise (variance r), covariance
 /// update; returns false (and changes nothing) when the innovation fails the gate.
 fn update(b: &mut Belief, h: &Vector, z: f64, r: f64, gate: Option<f64>) -> bool {
     let ph: Vector = mul_vec(&b.p, h);
@@ -858,21 +858,15 @@ fn update(b: &mut Belief, h: &Vector, z: f64, r: f64, gate: Option<f64>) -> bool
     if gate.is_some_and(|g| nu * nu > g * g * s) {
         return false;
     }
-    let k: Vector = ph.map(|v| v / s);
-    let mut ikh = identity();
+    // The Joseph form (I - KH) P (I - KH)' + K r K' with K = P h / s is,
+    // for one scalar measurement, exactly P - (P h)(P h)' / s: computed so,
+    // it stays symmetric and costs N^2 rather than two N^3 products.
     for i in 0..N {
-        b.x[i] += k[i] * nu;
+        b.x[i] += ph[i] / s * nu;
         for j in 0..N {
-            ikh[i][j] -= k[i] * h[j];
+            b.p[i][j] -= ph[i] * ph[j] / s;
         }
     }
-    let mut p = mul(&mul(&ikh, &b.p), &transpose(&ikh));
-    for i in 0..N {
-        for j in 0..N {
-            p[i][j] += k[i] * r * k[j];
-        }
-    }
-    b.p = p;
     true
 }
 
@@ -914,7 +908,8 @@ fn predict(b: &Belief, t0: f64, t1: f64, acc: Option<&AccTrack>, p: &PositionPar
         x[S] += ds;
         x[V] += dv;
     }
-    let mut q = mul(&mul(&f, &b.p), &transpose(&f));
+    // F P F' = F (F P)' for symmetric P: both products skip F's zeros
+    let mut q = mul(&f, &transpose(&mul(&f, &b.p)));
     q[S][S] += q_acc * dt.powi(3) / 3.0;
     q[S][V] += q_acc * dt * dt / 2.0;
     q[V][S] += q_acc * dt * dt / 2.0;
@@ -962,7 +957,7 @@ fn smooth(
     times: &[f64],
     p: &PositionParams,
 ) -> Smoothed {
-    let steps = steps(fixes, times);
+    let steps = steps(fixes, &filter_times(times));
     let mut predicted: Vec<Belief> = Vec::with_capacity(steps.len());
     let mut filtered: Vec<Belief> = Vec::with_capacity(steps.len());
     let mut transitions: Vec<Matrix> = Vec::with_capacity(steps.len());
@@ -1004,18 +999,68 @@ fn smooth(
         filtered.push(belief);
     }
     let smoothed = rts(&predicted, &filtered, &transitions);
+    let mu = smoothed[smoothed.len() - 1].x[MU];
+    let at_steps: Vec<(f64, &Belief)> = steps.iter().map(|st| st.t).zip(&smoothed).collect();
+    read_off(&at_steps, times, mu)
+}
+
+/// The filter's longest step between two output times, s. Between fixes
+/// the filter only integrates the odometer and the along acceleration,
+/// both smooth on this scale, so the output times in between are read off
+/// the smoothed s and v by cubic Hermite interpolation, whose error is
+/// under a dt^2 / 8 (1.3 mm at 1 m/s^2); a step at every output time (50 Hz
+/// or more) cost five times as much for no gain.
+const FILTER_STEP_S: f64 = 0.1;
+
+/// The output times the filter steps on: the first, the last, and none
+/// closer than `FILTER_STEP_S` to the one before (to a nanosecond: time
+/// stamps k / rate differ in their last bits).
+fn filter_times(times: &[f64]) -> Vec<f64> {
+    let mut kept: Vec<f64> = Vec::with_capacity(times.len());
+    for (k, &t) in times.iter().enumerate() {
+        if k + 1 == times.len() || kept.last().is_none_or(|&last| t - last >= FILTER_STEP_S - 1e-9) {
+            kept.push(t);
+        }
+    }
+    kept
+}
+
+/// s, v and sigma at `times` from the smoothed beliefs at the filter's
+/// steps (in time order, each output time within their span).
+fn read_off(at_steps: &[(f64, &Belief)], times: &[f64], mu: f64) -> Smoothed {
     let mut out = Smoothed {
-        s: Vec::new(),
-        v: Vec::new(),
-        sigma_m: Vec::new(),
-        mu: smoothed[smoothed.len() - 1].x[MU],
+        s: Vec::with_capacity(times.len()),
+        v: Vec::with_capacity(times.len()),
+        sigma_m: Vec::with_capacity(times.len()),
+        mu,
     };
-    for (step, b) in steps.iter().zip(&smoothed) {
-        if step.fix.is_none() {
+    let sigma = |b: &Belief| b.p[S][S].max(0.0).sqrt();
+    let mut k = 0;
+    for &t in times {
+        while k + 2 < at_steps.len() && at_steps[k + 1].0 <= t {
+            k += 1;
+        }
+        let ((t0, b0), (t1, b1)) = (at_steps[k], at_steps[(k + 1).min(at_steps.len() - 1)]);
+        let h = t1 - t0;
+        if h <= 0.0 || t <= t0 {
+            let b = if t >= t1 { b1 } else { b0 };
             out.s.push(b.x[S]);
             out.v.push(b.x[V]);
-            out.sigma_m.push(b.p[S][S].max(0.0).sqrt());
+            out.sigma_m.push(sigma(b));
+            continue;
         }
+        let r = ((t - t0) / h).min(1.0);
+        let (r2, r3) = (r * r, r * r * r);
+        let (h00, h10, h01, h11) = (
+            2.0 * r3 - 3.0 * r2 + 1.0,
+            r3 - 2.0 * r2 + r,
+            3.0 * r2 - 2.0 * r3,
+            r3 - r2,
+        );
+        let (s0, v0, s1, v1) = (b0.x[S], b0.x[V], b1.x[S], b1.x[V]);
+        out.s.push(h00 * s0 + h10 * h * v0 + h01 * s1 + h11 * h * v1);
+        out.v.push(v0 + r * (v1 - v0));
+        out.sigma_m.push(sigma(b0) + r * (sigma(b1) - sigma(b0)));
     }
     out
 }
@@ -1563,5 +1608,50 @@ mod tests {
         assert_eq!(path.locate(130.0), (1, 270.0));
         assert_eq!(path.locate(500.0), (1, 240.0));
         assert_eq!(path.locate(-5.0), (0, 50.0));
+    }
+
+    #[test]
+    fn the_filter_steps_at_most_every_tenth_of_a_second_and_keeps_both_ends() {
+        let times: Vec<f64> = (0..=1003).map(|k| k as f64 * 0.02).collect();
+        let kept = filter_times(&times);
+        assert_eq!((kept[0], *kept.last().unwrap()), (0.0, times[1003]));
+        assert!(kept.windows(2).all(|w| w[1] > w[0]));
+        assert!(kept[..kept.len() - 1]
+            .windows(2)
+            .all(|w| w[1] - w[0] >= FILTER_STEP_S - 1e-9));
+        // every fifth output time, and the last
+        assert_eq!(kept.len(), 1003 / 5 + 2);
+    }
+
+    #[test]
+    fn output_times_between_steps_are_read_off_exactly_for_a_cubic_run() {
+        // s = 3 + 20 t + 0.4 t^2 - 0.05 t^3: Hermite interpolation from exact
+        // s and v at the steps is exact for a cubic
+        let s = |t: f64| 3.0 + 20.0 * t + 0.4 * t * t - 0.05 * t.powi(3);
+        let v = |t: f64| 20.0 + 0.8 * t - 0.15 * t * t;
+        let belief = |t: f64, sigma: f64| {
+            let mut p = [[0.0; N]; N];
+            p[S][S] = sigma * sigma;
+            let mut x = [0.0; N];
+            (x[S], x[V]) = (s(t), v(t));
+            Belief { x, p }
+        };
+        let step_t = [0.0, 0.13, 0.13, 0.2, 0.45, 0.5];
+        let beliefs: Vec<Belief> = step_t.iter().map(|&t| belief(t, 1.0 + t)).collect();
+        let at: Vec<(f64, &Belief)> = step_t.iter().copied().zip(&beliefs).collect();
+        let times: Vec<f64> = (0..=25).map(|k| k as f64 * 0.02).collect();
+        let out = read_off(&at, &times, 0.5);
+        for (k, &t) in times.iter().enumerate() {
+            assert!(
+                (out.s[k] - s(t)).abs() < 1e-12,
+                "s at {t}: {} against {}",
+                out.s[k],
+                s(t)
+            );
+            // speed and sigma are interpolated linearly
+            assert!((out.v[k] - v(t)).abs() < 0.01, "v at {t}");
+            assert!((out.sigma_m[k] - (1.0 + t)).abs() < 1e-12, "sigma at {t}");
+        }
+        assert_eq!(out.mu, 0.5);
     }
 }
