@@ -80,7 +80,7 @@ fn deviation_grows_with_mass_difference_and_bank_covers_range() {
     // Every grid condition selects a cell.
     for mass in [52000.0, 53000.0, 56000.0, 59999.0, 60000.0] {
         for speed in [25.0, 27.0, 30.0] {
-            assert!(bank.select(mass, speed).is_some(), "({mass}, {speed}) not covered");
+            assert!(bank.select(mass, speed, "A").is_some(), "({mass}, {speed}) not covered");
         }
     }
     assert!(

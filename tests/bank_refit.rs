@@ -81,6 +81,7 @@ fn write_bank(dir: &Path, old: &fleetgeom::ident::Model) {
         nominal_mass_kg: 52_000.0,
         nominal_speed_mps: nom,
         band_accuracy: None,
+        leading_end: None,
     };
     let bank = Bank {
         kind: BankKind::Grid,
@@ -385,7 +386,7 @@ fn plain_grams_of_each_cells_stretches(reverse: bool) {
             .iter()
             .map(|&v| {
                 (v >= MIN_SPEED_MPS)
-                    .then(|| lb.bank.select(r.meta.mass_kg, v))
+                    .then(|| lb.bank.select(r.meta.mass_kg, v, "A"))
                     .flatten()
             })
             .collect();

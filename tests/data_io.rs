@@ -84,6 +84,8 @@ fn track_round_trip() {
         lat_right: (0..n).map(|i| (i as f64 * 0.2).sin()).collect(),
         vert_left: (0..n).map(|i| (i as f64 * 0.3).sin()).collect(),
         vert_right: (0..n).map(|i| (i as f64 * 0.4).sin()).collect(),
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta,
     };
     write_track(&p, &tr).unwrap();
@@ -96,6 +98,75 @@ fn track_round_trip() {
         .unwrap_err()
         .to_string()
         .contains("fleetgeom.kind"));
+}
+
+/// A curved, canted track keeps its shape through its file; a straight,
+/// level one is written without the two columns, as older files are, and
+/// reads back straight; one shape column without the other is refused.
+#[test]
+fn a_curved_track_keeps_its_shape_and_a_straight_one_writes_no_shape_columns() {
+    let dir = tempfile::tempdir().unwrap();
+    let n = 800;
+    let mut tr = Track {
+        x0: 10.0,
+        dx: 0.5,
+        lat_left: vec![0.1; n],
+        lat_right: vec![0.2; n],
+        vert_left: vec![0.3; n],
+        vert_right: vec![0.4; n],
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
+        meta: BTreeMap::new(),
+    };
+    let straight = dir.path().join("straight.parquet");
+    write_track(&straight, &tr).unwrap();
+    let cols = |p: &std::path::Path| -> Vec<String> {
+        let f = std::fs::File::open(p).unwrap();
+        let r = parquet::file::reader::SerializedFileReader::new(f).unwrap();
+        use parquet::file::reader::FileReader;
+        r.metadata()
+            .file_metadata()
+            .schema_descr()
+            .columns()
+            .iter()
+            .map(|c| c.name().to_string())
+            .collect()
+    };
+    assert!(!cols(&straight).iter().any(|c| c == "curvature" || c == "cant_mm"));
+    assert!(read_track(&straight).unwrap().is_straight());
+
+    tr.curvature = (0..n).map(|i| -1.0 / 900.0 * (i as f64 / n as f64)).collect();
+    tr.cant_mm = (0..n).map(|i| 90.0 * (i as f64 / n as f64)).collect();
+    let curved = dir.path().join("curved.parquet");
+    write_track(&curved, &tr).unwrap();
+    let back = read_track(&curved).unwrap();
+    assert_eq!(
+        (back.curvature.clone(), back.cant_mm.clone()),
+        (tr.curvature.clone(), tr.cant_mm.clone())
+    );
+    assert_eq!(back.shape_at(10.0 + 0.5 * 400.0), (tr.curvature[400], tr.cant_mm[400]));
+
+    // a cant without its curvature: the file is refused, naming the column
+    let x: Vec<f64> = (0..n).map(|i| tr.x(i)).collect();
+    let half = dir.path().join("half.parquet");
+    let mut meta = BTreeMap::new();
+    meta.insert("fleetgeom.kind".to_string(), "track".to_string());
+    meta.insert("fleetgeom.schema".to_string(), "1".to_string());
+    fleetgeom::data::table::write_table(
+        &half,
+        &[
+            fleetgeom::data::table::Column::new("x", &x),
+            fleetgeom::data::table::Column::new("lat_left", &tr.lat_left),
+            fleetgeom::data::table::Column::new("lat_right", &tr.lat_right),
+            fleetgeom::data::table::Column::new("vert_left", &tr.vert_left),
+            fleetgeom::data::table::Column::new("vert_right", &tr.vert_right),
+            fleetgeom::data::table::Column::new("cant_mm", &tr.cant_mm),
+        ],
+        &meta,
+    )
+    .unwrap();
+    let e = read_track(&half).unwrap_err().to_string();
+    assert!(e.contains("curvature") && e.contains("half.parquet"), "{e}");
 }
 
 /// Writes a recording, then lets `spoil` change one column or metadata item.

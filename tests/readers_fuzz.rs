@@ -704,6 +704,8 @@ fn track_reader_survives_damage() {
         lat_right: wave(0.2),
         vert_left: wave(0.3),
         vert_right: wave(0.4),
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta: BTreeMap::from([("spectrum".to_string(), "fra4".to_string())]),
     };
     write_track(&valid, &track).unwrap();
@@ -753,6 +755,7 @@ fn bank_readers_survive_damage() {
         nominal_mass_kg: 52_000.0,
         nominal_speed_mps: nominal,
         band_accuracy: None,
+        leading_end: None,
     };
     let bank = Bank {
         kind: BankKind::Grid,

@@ -375,6 +375,8 @@ mod tests {
             lat_right: vec![],
             vert_left: vec![],
             vert_right: vec![],
+            curvature: Vec::new(),
+            cant_mm: Vec::new(),
             meta: BTreeMap::new(),
         };
         for i in 0..n {

@@ -13,13 +13,13 @@ use crate::data::outputs::{FolderKind, Inputs};
 use crate::data::table::{write_bytes_atomic, write_folder_atomic};
 use crate::ident::config::StructureSpec;
 use crate::ident::fit::{FitConfig, MIN_SPEED_MPS};
-use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, Model, Output, TargetBand};
+use crate::ident::{fit, thesis_inputs, thesis_outputs, IdentError, InputExpr, Model, Output, TargetBand};
 use crate::sim::scenario::{run_config, RunSpec, Scenario};
 use crate::sim::simulate;
-use crate::uncertainty::bank::{band_rms, d1_bands, select_cells, AxisCell, BandAccuracy, Bank};
+use crate::uncertainty::bank::{band_rms, d1_bands, select_cells, AxisCell, BandAccuracy, Bank, BankKind};
 use crate::uncertainty::report::{analyse, UncertaintyReport};
 use crate::uncertainty::thesis_standards_mm;
-use crate::vehicle::preset;
+use crate::vehicle::{preset, swap_sides};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -60,6 +60,13 @@ pub struct BankSpec {
     /// compare it with the bank.
     #[serde(default)]
     pub lpv: Option<[usize; 2]>,
+    /// Fit a set of cells for each of these leading ends (`"A"`, `"B"`):
+    /// with end B leading the sensors ride over the trailing bogie. The
+    /// cells' ranges come from the first end's study and are shared.
+    /// Absent: one set, fitted with end A leading, that serves runs led by
+    /// either end.
+    #[serde(default)]
+    pub leading_ends: Option<Vec<String>>,
 }
 
 fn default_rate() -> f64 {
@@ -197,6 +204,17 @@ struct SpecContext {
 // best checked by building the FitConfig here and calling it, keeping only
 // the bank-specific bounds below.
 fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static str, String)> {
+    if let Some(ends) = &spec.leading_ends {
+        if ends.is_empty() {
+            return Err(("leading_ends", "empty: name `A`, `B` or both, or leave it out".into()));
+        }
+        if let Some(bad) = ends.iter().find(|e| !matches!(e.as_str(), "A" | "B")) {
+            return Err(("leading_ends", format!("`{bad}`: `A` or `B`")));
+        }
+        if ends.len() == 2 && ends[0] == ends[1] {
+            return Err(("leading_ends", format!("`{}` twice", ends[0])));
+        }
+    }
     let empty = ctx.empty_car_body_kg;
     check_grid(
         &mut spec.masses_kg,
@@ -387,15 +405,24 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
     // after the simulations: the fit's own ranges (`FitConfig::check`).
     let lpv = spec.lpv.map(|[s, m]| (s, m));
     for orders in [None, lpv] {
-        fit_config(spec, orders)
+        fit_config(spec, orders, None)
             .check_ref()
             .map_err(|e| (fit_field(&e), e.to_string()))?;
     }
     Ok(())
 }
 
-/// The fit of one grid point (`lpv_orders` None) or of the LPV model.
-fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>) -> FitConfig {
+/// The fit of one grid point (`lpv_orders` None) or of the LPV model, for
+/// runs led by `end`: with end B leading the car's sensors are named from
+/// the other side (`swap_sides`), and the models read them so.
+fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>, end: Option<&str>) -> FitConfig {
+    let inputs = match end {
+        Some("B") => thesis_inputs()
+            .iter()
+            .map(|e| InputExpr::parse(&swap_sides(e.text())).expect("a built-in expression, mirrored"))
+            .collect(),
+        _ => thesis_inputs(),
+    };
     FitConfig {
         from_m: Some(FIT_FROM_M),
         rate_hz: Some(spec.sample_rate_hz),
@@ -403,7 +430,7 @@ fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>) -> FitConfig 
         target_band: spec.target_band,
         stabilise: true,
         lpv_orders,
-        ..spec.structure.fit_config(thesis_inputs(), thesis_outputs())
+        ..spec.structure.fit_config(inputs, thesis_outputs())
     }
 }
 
@@ -576,39 +603,53 @@ pub fn build_bank(
     let track = scenario.track(line, 0)?;
     let (mi, si) = (spec.masses_kg.len() / 2, spec.speeds_mps.len() / 2);
     // A calibration run at one condition on a given track.
-    let simulate_at =
-        |track: &crate::data::Track, mass: f64, speed: f64| -> Result<crate::data::Recording, BuildError> {
-            let run = RunSpec {
-                line: line.id.clone(),
-                vehicle: vehicle.id.clone(),
-                date: "2000-01-01".into(),
-                run_id: Some(format!("cal-{mass:.0}kg-{speed:.1}mps")),
-                direction: "up".into(),
-                track: None,
-                leading_end: None,
-                speed_mps: Some(speed),
-                speed_points: None,
-                start_m: Some(RUN_START_M),
-                length_m: Some(spec.length_m),
-                sample_rate_hz: 200.0,
-                passengers: Some(0),
-                extra_mass_kg: mass - empty,
-                noise_ug_rthz: spec.noise_ug_rthz,
-                odometry_scale_error: 0.0,
-                odometry_jitter_m: 0.0,
-                seed: spec.seed,
-            };
-            let cfg = run_config(&scenario, &run, vehicle);
-            let rec =
-                simulate(track, &params, &cfg).map_err(|e| BuildError::Invalid(format!("{}: {e}", cfg.run_id)))?;
-            progress.note(&cfg.run_id);
-            Ok(rec)
+    // the first end's cells are studied, the others fitted in the same ranges
+    let ends: Vec<Option<&str>> = match &spec.leading_ends {
+        Some(e) => e.iter().map(|e| Some(e.as_str())).collect(),
+        None => vec![None],
+    };
+    let simulate_end = |track: &crate::data::Track,
+                        mass: f64,
+                        speed: f64,
+                        end: Option<&str>|
+     -> Result<crate::data::Recording, BuildError> {
+        let led = end.map_or(String::new(), |e| format!("-end{e}"));
+        let run = RunSpec {
+            line: line.id.clone(),
+            vehicle: vehicle.id.clone(),
+            date: "2000-01-01".into(),
+            run_id: Some(format!("cal-{mass:.0}kg-{speed:.1}mps{led}")),
+            direction: "up".into(),
+            track: None,
+            leading_end: end.map(String::from),
+            speed_mps: Some(speed),
+            speed_points: None,
+            start_m: Some(RUN_START_M),
+            length_m: Some(spec.length_m),
+            sample_rate_hz: 200.0,
+            passengers: Some(0),
+            extra_mass_kg: mass - empty,
+            noise_ug_rthz: spec.noise_ug_rthz,
+            odometry_scale_error: 0.0,
+            odometry_jitter_m: 0.0,
+            seed: spec.seed,
         };
-    let fit_recs =
-        |recs: &[(String, crate::data::Recording)], lpv_orders: Option<(usize, usize)>| -> Result<Model, BuildError> {
-            let fc = fit_config(&spec, lpv_orders);
-            Ok(fit(recs, &fc, backend)?)
-        };
+        let cfg = run_config(&scenario, &run, vehicle);
+        let rec = simulate(track, &params, &cfg).map_err(|e| BuildError::Invalid(format!("{}: {e}", cfg.run_id)))?;
+        progress.note(&cfg.run_id);
+        Ok(rec)
+    };
+    let simulate_at = |track: &crate::data::Track, mass: f64, speed: f64| simulate_end(track, mass, speed, ends[0]);
+    let fit_end = |recs: &[(String, crate::data::Recording)],
+                   lpv_orders: Option<(usize, usize)>,
+                   end: Option<&str>|
+     -> Result<Model, BuildError> {
+        let fc = fit_config(&spec, lpv_orders, end);
+        Ok(fit(recs, &fc, backend)?)
+    };
+    let fit_recs = |recs: &[(String, crate::data::Recording)], lpv_orders: Option<(usize, usize)>| {
+        fit_end(recs, lpv_orders, ends[0])
+    };
     // Every grid point that an axis study or a cell needs, fitted once.
     let fit_at = |mass: f64, speed: f64| -> Result<Model, BuildError> {
         let rec = simulate_at(&track, mass, speed)?;
@@ -686,35 +727,66 @@ pub fn build_bank(
         .collect::<Result<_, _>>()?;
     let mut models = models;
     models.extend(extra);
-    let name = |i: usize, j: usize| format!("model_m{i}_s{j}.json");
-    let mut bank = Bank::from_axes(&mass_cells, &speed_cells, |a, b| {
-        name(mass_cells[a].nominal_index, speed_cells[b].nominal_index)
-    });
+    let name = |i: usize, j: usize, end: Option<&str>| match end {
+        Some(e) => format!("model_m{i}_s{j}_end{e}.json"),
+        None => format!("model_m{i}_s{j}.json"),
+    };
+    let keys: Vec<(usize, usize)> = mass_cells
+        .iter()
+        .flat_map(|m| speed_cells.iter().map(move |s| (m.nominal_index, s.nominal_index)))
+        .collect();
+    // the other ends' models, at each cell's nominal condition
+    // (end index, mass index, speed index) of every model, end by end
+    let every: Vec<(usize, usize, usize)> = (0..ends.len())
+        .flat_map(|e| keys.iter().map(move |&(i, j)| (e, i, j)))
+        .collect();
+    let other_models: BTreeMap<(usize, usize, usize), Model> = every[keys.len()..]
+        .par_iter()
+        .map(|&(e, i, j)| {
+            let rec = simulate_end(&track, spec.masses_kg[i], spec.speeds_mps[j], ends[e])?;
+            Ok(((e, i, j), fit_end(&[(rec.meta.run_id.clone(), rec)], None, ends[e])?))
+        })
+        .collect::<Result<_, BuildError>>()?;
+    let model_of = |e: usize, i: usize, j: usize| -> &Model {
+        match e {
+            0 => &models[&(i, j)],
+            _ => &other_models[&(e, i, j)],
+        }
+    };
+    let mut bank = Bank {
+        kind: BankKind::Grid,
+        cells: Vec::new(),
+    };
+    for &end in &ends {
+        let mut one = Bank::from_axes(&mass_cells, &speed_cells, |a, b| {
+            name(mass_cells[a].nominal_index, speed_cells[b].nominal_index, end)
+        });
+        for c in one.cells.iter_mut() {
+            c.leading_end = end.map(String::from);
+        }
+        bank.cells.extend(one.cells);
+    }
     // Fresh runs over another stretch of track: for the cells' band
     // accuracies and for the LPV comparison.
     let mut other = line.clone();
     other.seed = line.seed.wrapping_add(1000);
     let vtrack = scenario.track(&other, 0)?;
-    // Each cell's model scored per D1 band at its own nominal condition,
-    // for the nightly job's fusion of mixed fleets.
-    let keys: Vec<(usize, usize)> = mass_cells
-        .iter()
-        .flat_map(|m| speed_cells.iter().map(move |s| (m.nominal_index, s.nominal_index)))
-        .collect();
-    let accuracies: Vec<BandAccuracy> = keys
+    // Each cell's model scored per D1 band at its own nominal condition
+    // and leading end, for the nightly job's fusion of mixed fleets.
+    let accuracies: Vec<BandAccuracy> = every
         .par_iter()
-        .map(|&(i, j)| -> Result<BandAccuracy, BuildError> {
-            let rec = simulate_at(&vtrack, spec.masses_kg[i], spec.speeds_mps[j])?;
+        .map(|&(e, i, j)| -> Result<BandAccuracy, BuildError> {
+            let rec = simulate_end(&vtrack, spec.masses_kg[i], spec.speeds_mps[j], ends[e])?;
             band_accuracy(
-                &models[&(i, j)],
+                model_of(e, i, j),
                 &[(rec.meta.run_id.clone(), rec)],
                 Some(FIT_FROM_M),
                 backend,
             )
-            .map_err(|why| BuildError::Invalid(format!("band accuracy of {}: {why}", name(i, j))))
+            .map_err(|why| BuildError::Invalid(format!("band accuracy of {}: {why}", name(i, j, ends[e]))))
         })
         .collect::<Result<_, _>>()?;
-    // `from_axes` lists the cells mass-major, as `keys`
+    // `from_axes` lists the cells mass-major, as `keys`, one end after the other
     for (cell, acc) in bank.cells.iter_mut().zip(accuracies) {
         cell.band_accuracy = Some(acc);
     }
@@ -778,11 +850,8 @@ pub fn build_bank(
     };
     // Written to a sibling folder, then renamed: a night never sees half a bank.
     write_folder_atomic(out, FolderKind::Bank, |tmp| -> Result<(), BuildError> {
-        for m in &mass_cells {
-            for s in &speed_cells {
-                let k = (m.nominal_index, s.nominal_index);
-                models[&k].save(&tmp.join(name(k.0, k.1)))?;
-            }
+        for &(e, i, j) in &every {
+            model_of(e, i, j).save(&tmp.join(name(i, j, ends[e])))?;
         }
         let bank_json = serde_json::to_string_pretty(&bank).map_err(|e| BuildError::Invalid(e.to_string()))?;
         write_bytes_atomic(&tmp.join("bank.json"), bank_json.as_bytes())?;

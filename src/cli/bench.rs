@@ -480,12 +480,13 @@ fn ingest_cases(raw: &Path, bank: Option<&Path>, reps: usize) -> Result<Vec<supe
         name: "ingest (raw runs to recordings)".into(),
         size: format!("{} runs, {:.1} km", summary.runs.len(), km),
         ours: format!(
-            "{:.0} km/s; stages (share of {:.2} s over the runs): read {:.0} %, clock {:.0} %, position {:.0} %, resample {:.0} %, mounting {:.0} %, write {:.0} %",
+            "{:.0} km/s; stages (share of {:.2} s over the runs): read {:.0} %, clock {:.0} %, matching {:.0} %, smoothing {:.0} %, resample {:.0} %, mounting {:.0} %, write {:.0} %",
             km / wall,
             st.total(),
             share(st.read),
             share(st.clock),
-            share(st.position),
+            share(st.matching),
+            share(st.smoothing),
             share(st.resample),
             share(st.mounting),
             share(st.write)

@@ -9,6 +9,7 @@ use fleetgeom::data::footprint::batches_within;
 use fleetgeom::data::outputs::{check_distinct, FolderKind, Inputs};
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::{self, Model};
+use fleetgeom::uncertainty::bank::run_end;
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -74,8 +75,13 @@ pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
         let Some(b) = &bank else { return Ok(0) };
         let moving: Vec<f64> = r.speed.iter().copied().filter(|v| *v >= 1.0).collect();
         let v = moving.iter().sum::<f64>() / moving.len().max(1) as f64;
-        b.select(r.meta.mass_kg, v)
-            .with_context(|| format!("mass {} kg at {v:.1} m/s is outside the bank's cells", r.meta.mass_kg))
+        let end = run_end(r.meta.leading_end.as_deref());
+        b.select(r.meta.mass_kg, v, end).with_context(|| {
+            format!(
+                "mass {} kg at {v:.1} m/s, led by end {end}, is outside the bank's cells",
+                r.meta.mass_kg
+            )
+        })
     };
     let bars = Bars::new(g.quiet);
     let mut failed = found.skipped;

@@ -14,6 +14,11 @@ pub struct Track {
     pub lat_right: Vec<f64>,
     pub vert_left: Vec<f64>,
     pub vert_right: Vec<f64>,
+    /// Horizontal curvature, 1/m, positive to the left facing increasing
+    /// chainage (`track::shape`); empty: straight.
+    pub curvature: Vec<f64>,
+    /// Cant (the outer rail raised), mm; empty: level.
+    pub cant_mm: Vec<f64>,
     /// Free-form provenance written to the file's metadata (spectrum, seed, ...).
     pub meta: BTreeMap<String, String>,
 }
@@ -30,6 +35,43 @@ impl Track {
     /// Chainage of sample `i`, m.
     pub fn x(&self, i: usize) -> f64 {
         self.x0 + self.dx * i as f64
+    }
+
+    /// Curvature (1/m) and cant (mm) at chainage `x`, linearly interpolated
+    /// and clamped to the ends; `(0, 0)` on a straight, level track.
+    pub fn shape_at(&self, x: f64) -> (f64, f64) {
+        let n = self.curvature.len().min(self.cant_mm.len());
+        if n == 0 {
+            return (0.0, 0.0);
+        }
+        let s = ((x - self.x0) / self.dx).clamp(0.0, (n - 1) as f64);
+        let i = (s.floor() as usize).min(n.saturating_sub(2));
+        let f = if n > 1 { s - i as f64 } else { 0.0 };
+        let j = (i + 1).min(n - 1);
+        let lerp = |c: &[f64]| c[i] + f * (c[j] - c[i]);
+        (lerp(&self.curvature), lerp(&self.cant_mm))
+    }
+
+    /// [`Track::shape_at`] with the slopes along the chainage: `(curvature,
+    /// its slope in 1/m^2, cant in mm, its slope in mm/m)`, from one lookup
+    /// (the simulator asks at every body and every step).
+    pub fn shape_slopes_at(&self, x: f64) -> [f64; 4] {
+        let n = self.curvature.len().min(self.cant_mm.len());
+        if n < 2 {
+            let (k, h) = self.shape_at(x);
+            return [k, 0.0, h, 0.0];
+        }
+        let s = ((x - self.x0) / self.dx).clamp(0.0, (n - 1) as f64);
+        let i = (s.floor() as usize).min(n - 2);
+        let f = s - i as f64;
+        let at = |c: &[f64]| (c[i] + f * (c[i + 1] - c[i]), (c[i + 1] - c[i]) / self.dx);
+        let ((k, dk), (h, dh)) = (at(&self.curvature), at(&self.cant_mm));
+        [k, dk, h, dh]
+    }
+
+    /// Whether the track has a shape (curvature or cant) at all.
+    pub fn is_straight(&self) -> bool {
+        self.curvature.is_empty() && self.cant_mm.is_empty()
     }
 
     /// Linear interpolation of the four channels at chainage `x` (m), clamped

@@ -8,6 +8,10 @@ use std::path::Path;
 
 /// Acceleration channels every recording must carry.
 pub const REQUIRED_ACC: [&str; 3] = ["acc_lat_left", "acc_vert_left", "acc_vert_right"];
+/// [`REQUIRED_ACC`] of a car led by end B (metadata `leading_end = B`): its
+/// sensors are named in the travel frame (DESIGN.md "Raw run", `sensors`),
+/// so the lateral sensor on the car's left side is the travel frame's right.
+pub const REQUIRED_ACC_END_B: [&str; 3] = ["acc_lat_right", "acc_vert_right", "acc_vert_left"];
 pub const TRUTH_COLUMNS: [&str; 4] = ["irr_lat_left", "irr_lat_right", "irr_vert_left", "irr_vert_right"];
 
 pub fn write_recording(path: &Path, rec: &Recording) -> Result<(), DataError> {
@@ -76,12 +80,16 @@ pub fn read_recording(path: &Path, projection: Projection) -> Result<Recording, 
     let probe = Table::read(path, Some(&[]), &[])?;
     probe.expect_kind("recording")?;
     let all: Vec<String> = parquet_columns(path)?;
+    let required = match probe.meta.get("leading_end").map(String::as_str) {
+        Some("B") => REQUIRED_ACC_END_B,
+        _ => REQUIRED_ACC,
+    };
     let mut wanted: Vec<&str> = vec!["t", "x", "speed"];
-    wanted.extend(REQUIRED_ACC);
+    wanted.extend(required);
     let extra_acc: Vec<&str> = all
         .iter()
         .map(|s| s.as_str())
-        .filter(|c| c.starts_with("acc_") && !REQUIRED_ACC.contains(c))
+        .filter(|c| c.starts_with("acc_") && !required.contains(c))
         .collect();
     wanted.extend(&extra_acc);
     let mut optional = vec!["x_reported"];

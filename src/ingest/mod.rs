@@ -362,7 +362,10 @@ fn place_run(network: &Network, raw: &RawRun, p: &IngestParams, lap: &mut Lap) -
     };
     let placement = position::place(network, &fixes, odometer, None::<AlongAcc>, &times, &params)
         .map_err(|e| run_error(dir, format!("positioning: {e}")))?;
-    stage_s.position = lap.next();
+    // the lap holds both halves; the placement says where matching ended
+    let positioning = lap.next();
+    stage_s.matching = placement.matching_s.min(positioning);
+    stage_s.smoothing = positioning - stage_s.matching;
 
     // 4. the sensors' axes on the grid, the leading end and the mounting
     let forces = resample_forces(raw, &imu_tau, &plan, rate_hz);

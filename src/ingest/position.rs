@@ -183,6 +183,10 @@ pub struct Placement {
     pub track_of_fix: Vec<Option<usize>>,
     /// Odometer metres per path metre, when an odometer was given.
     pub odometer_scale: Option<f64>,
+    /// Seconds spent matching the fixes to the tracks (the HMM and the
+    /// path), and smoothing along the path (the filter and the smoother).
+    pub matching_s: f64,
+    pub smoothing_s: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -220,6 +224,7 @@ pub fn place(
     times: &[f64],
     params: &PositionParams,
 ) -> Result<Placement, PositionError> {
+    let start = std::time::Instant::now();
     check_params(params)?;
     check_inputs(fixes, odometer, acc, times)?;
     let usable = usable_fixes(network, fixes, params)?;
@@ -234,6 +239,7 @@ pub fn place(
     for (u, c) in usable.iter().zip(&chosen) {
         track_of_fix[u.index] = c.map(|c| u.candidates[c].track);
     }
+    let matched = std::time::Instant::now();
     let odo = odometer.map(OdometerTrack::new);
     let acc = acc.map(AccTrack::new);
     let smoothed = smooth(&measurements, odo.as_ref(), acc.as_ref(), times, params);
@@ -245,6 +251,8 @@ pub fn place(
         sigma_m: smoothed.sigma_m,
         track_of_fix,
         odometer_scale: odo.map(|_| 1.0 / (1.0 + smoothed.mu / 1000.0)),
+        matching_s: (matched - start).as_secs_f64(),
+        smoothing_s: matched.elapsed().as_secs_f64(),
     })
 }
 

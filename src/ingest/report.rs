@@ -52,8 +52,10 @@ pub struct StageSeconds {
     pub read: f64,
     /// The logger's clock against GNSS time.
     pub clock: f64,
-    /// Matching the fixes to the tracks and smoothing along the path.
-    pub position: f64,
+    /// Matching the fixes to the tracks (the HMM and the path).
+    pub matching: f64,
+    /// Smoothing the position along the path (Kalman filter and RTS smoother).
+    pub smoothing: f64,
     /// The IMU onto the uniform grid.
     pub resample: f64,
     /// The leading end, each sensor's mounting, the travel frame.
@@ -64,13 +66,14 @@ pub struct StageSeconds {
 
 impl StageSeconds {
     pub fn total(&self) -> f64 {
-        self.read + self.clock + self.position + self.resample + self.mounting + self.write
+        self.read + self.clock + self.matching + self.smoothing + self.resample + self.mounting + self.write
     }
 
     fn add(&mut self, o: &StageSeconds) {
         self.read += o.read;
         self.clock += o.clock;
-        self.position += o.position;
+        self.matching += o.matching;
+        self.smoothing += o.smoothing;
         self.resample += o.resample;
         self.mounting += o.mounting;
         self.write += o.write;

@@ -15,7 +15,7 @@ use crate::batch::{run_each, Failure, Progress};
 use crate::compute::Backend;
 use crate::data::{read_recording, FleetEntry, Projection, Recording};
 use crate::ident::{Estimate, IdentError};
-use crate::uncertainty::bank::BandAccuracy;
+use crate::uncertainty::bank::{run_end, BandAccuracy};
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -185,8 +185,9 @@ fn prepare_run(
     p: &NightlyParams,
 ) -> Result<Prep, String> {
     let mass = rec.meta.mass_kg;
-    if !bank.serves_mass(mass) {
-        return Err(format!("mass {mass} kg is outside every cell of the bank"));
+    let end = run_end(rec.meta.leading_end.as_deref());
+    if let Some(why) = bank.refuses(mass, end) {
+        return Err(why);
     }
     if rec.len() < 2 {
         return Err("fewer than two samples".into());
@@ -229,7 +230,7 @@ fn prepare_run(
         })
         .collect();
     let mut needed = BTreeSet::new();
-    for w in bank.weights(mass, &rec.speed, p.zone_mps).flatten() {
+    for w in bank.weights(mass, end, &rec.speed, p.zone_mps).flatten() {
         needed.extend(w.iter().filter(|(_, x)| *x > 0.0).map(|(c, _)| *c));
     }
     if needed.is_empty() {
@@ -289,7 +290,8 @@ fn combine(
     let mass = pr.rec.meta.mass_kg;
     let fs = pr.rec.meta.sample_rate_hz;
     let t0 = pr.rec.t[0];
-    let floor = p.min_speed_mps.max(bank.lowest_speed(mass).unwrap_or(0.0));
+    let end = run_end(pr.rec.meta.leading_end.as_deref());
+    let floor = p.min_speed_mps.max(bank.lowest_speed(mass, end).unwrap_or(0.0));
     let mut counts = MaskCounts {
         samples: n,
         ..Default::default()
@@ -298,7 +300,7 @@ fn combine(
     let mut share: BTreeMap<usize, f64> = BTreeMap::new();
     let mut not_finite: BTreeMap<usize, usize> = BTreeMap::new();
     let mut used = 0usize;
-    let blender = bank.bank.blender(mass, p.zone_mps);
+    let blender = bank.bank.blender(mass, p.zone_mps, end);
     for k in 0..n {
         let i = (((first.t[k] - t0) * fs).round().max(0.0) as usize).min(pr.rec.len() - 1);
         let v = first.speed[k];

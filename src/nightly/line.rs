@@ -233,6 +233,8 @@ pub fn line_track(f: &Fused, dx: f64, segment_m: f64) -> Track {
         lat_right: ll,
         vert_left: padded(pad, f.values[1].iter().copied()),
         vert_right: padded(pad, f.values[1].iter().zip(&f.values[2]).map(|(v, e)| v - e)),
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta: BTreeMap::new(),
     }
 }

@@ -247,6 +247,7 @@ impl LoadedBank {
                     nominal_mass_kg: 0.0,
                     nominal_speed_mps: 0.0,
                     band_accuracy: None,
+                    leading_end: None,
                 }],
             };
             (bank, path.parent().unwrap_or(Path::new(".")).to_path_buf())
@@ -289,25 +290,43 @@ impl LoadedBank {
         Ok(LoadedBank { bank, models, grid })
     }
 
-    /// Lowest speed any cell of the mass row serves, m/s.
-    pub fn lowest_speed(&self, mass_kg: f64) -> Option<f64> {
+    /// Lowest speed any cell of the mass row for runs led by `end` serves, m/s.
+    pub fn lowest_speed(&self, mass_kg: f64, end: &str) -> Option<f64> {
         self.bank
             .cells
             .iter()
             .filter(|c| c.mass_kg[0] <= mass_kg && mass_kg <= c.mass_kg[1])
+            .filter(|c| c.leading_end.as_deref().is_none_or(|e| e == end))
             .map(|c| c.speed_mps[0])
             .min_by(f64::total_cmp)
     }
 
-    /// Whether some cell serves this mass at all.
-    pub fn serves_mass(&self, mass_kg: f64) -> bool {
-        self.lowest_speed(mass_kg).is_some()
+    /// Why no cell serves a run of this mass led by `end`, if none does.
+    pub fn refuses(&self, mass_kg: f64, end: &str) -> Option<String> {
+        if self.lowest_speed(mass_kg, end).is_some() {
+            return None;
+        }
+        let ends = self.bank.leading_ends();
+        Some(if !ends.is_empty() && !ends.contains(&end) {
+            format!(
+                "leading end {end}: the bank's cells serve runs led by end {} only",
+                ends.join(" or ")
+            )
+        } else {
+            format!("mass {mass_kg} kg is outside every cell of the bank")
+        })
     }
 
     /// Blend weights at each speed sample (`zone_mps` wide blending zones),
     /// one at a time: a long run's would take 48 bytes a sample.
-    pub fn weights<'a>(&self, mass_kg: f64, speed: &'a [f64], zone_mps: f64) -> impl Iterator<Item = Weights> + 'a {
-        let blender = self.bank.blender(mass_kg, zone_mps);
+    pub fn weights<'a>(
+        &self,
+        mass_kg: f64,
+        end: &str,
+        speed: &'a [f64],
+        zone_mps: f64,
+    ) -> impl Iterator<Item = Weights> + 'a {
+        let blender = self.bank.blender(mass_kg, zone_mps, end);
         speed.iter().map(move |v| blender.as_ref().and_then(|b| b.at(*v)))
     }
 }
@@ -373,6 +392,7 @@ mod tests {
             nominal_mass_kg: 55_000.0,
             nominal_speed_mps: 0.5 * (lo + hi),
             band_accuracy: None,
+            leading_end: None,
         };
         LoadedBank {
             bank: Bank {
@@ -389,7 +409,7 @@ mod tests {
         let b = two_cell_bank();
         // speed ramps through the 20 m/s border; zone 2 m/s: 19..21 mixes
         let speed: Vec<f64> = (0..=100).map(|k| 15.0 + 0.1 * k as f64).collect();
-        let w: Vec<Weights> = b.weights(55_000.0, &speed, 2.0).collect();
+        let w: Vec<Weights> = b.weights(55_000.0, "A", &speed, 2.0).collect();
         let share_b = |k: usize| {
             w[k].as_ref()
                 .map(|v| v.iter().filter(|(c, _)| *c == 1).map(|(_, x)| x).sum::<f64>())
@@ -402,8 +422,8 @@ mod tests {
             // 0.1 m/s steps over a 2 m/s zone: at most 0.05 per step
             assert!((share_b(k) - share_b(k - 1)).abs() <= 0.05 + 1e-9, "step at {v}");
         }
-        assert!(b.weights(55_000.0, &[5.0], 2.0).all(|w| w.is_none()));
-        assert!(!b.serves_mass(70_000.0));
-        assert_eq!(b.lowest_speed(55_000.0), Some(10.0));
+        assert!(b.weights(55_000.0, "A", &[5.0], 2.0).all(|w| w.is_none()));
+        assert!(b.refuses(70_000.0, "A").is_some_and(|w| w.contains("mass 70000 kg")));
+        assert_eq!(b.lowest_speed(55_000.0, "A"), Some(10.0));
     }
 }

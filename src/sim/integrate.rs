@@ -7,7 +7,8 @@
 use super::motion::Motion;
 use super::{SimError, MAX_DURATION_S};
 use crate::data::Track;
-use crate::vehicle::{Inputs, Model, RailInput, State};
+use crate::track::shape::{roll, RAIL_CENTRES_M};
+use crate::vehicle::{wheelset, Inputs, Model, RailInput, State, CAR, G, NB};
 
 /// Largest integrator step, s: keeps RK4 well inside its stability region
 /// for the wheel-on-rail vertical modes (about 70 Hz, damped) and creep.
@@ -47,7 +48,92 @@ fn inputs(track: &Track, model: &Model, x: f64, v: f64, accel: f64) -> Inputs {
     for (r, off) in inp.rails.iter_mut().zip(model.offsets) {
         *r = rail_input(track, x - off, v);
     }
+    if !track.is_straight() {
+        shaped(track, model, x, v, accel, &mut inp);
+    }
     inp
+}
+
+/// Half the distance between the rails' running centres, m.
+const HALF_RAILS_M: f64 = 0.5 * RAIL_CENTRES_M;
+
+/// What a curve adds to the inputs with the leading wheelset at `x`. The
+/// model's frame follows the track at the car body's centre, rolled by the
+/// cant there (the bodies' coordinates stay small against it): every body
+/// is pushed by the frame's curving and by the cant's share of gravity at
+/// its own chainage, each wheelset's rails sit off the frame's axis by the
+/// curve's versine, turned by its tangent and rolled by the twist of a
+/// transition, and the wheels' creepages see the frame turning.
+fn shaped(track: &Track, model: &Model, x: f64, v: f64, accel: f64, inp: &mut Inputs) {
+    let offsets = model.body_offsets();
+    let xc = x - offsets[CAR];
+    // one lookup per body: curvature, cant and their slopes
+    let at: [[f64; 4]; NB] = std::array::from_fn(|b| track.shape_slopes_at(x - offsets[b]));
+    let [kc, dkc, hc, _] = at[CAR];
+    let phic = roll(kc, hc);
+    let (sphi, cphi) = phic.sin_cos();
+    // the frame turns at v kappa; in a transition that turning accelerates
+    let yaw = -(accel * kc + v * v * dkc);
+    for (b, [kb, ..]) in at.iter().enumerate() {
+        inp.frame[b] = [
+            -(v * v * kb * cphi + G * sphi),
+            G * (1.0 - cphi) + v * v * kb * sphi,
+            yaw,
+        ];
+    }
+    // the rails' roll and its slope along the chainage
+    let roll_slope = |[k, _, h, dh]: [f64; 4]| {
+        let s = h * 1e-3 / RAIL_CENTRES_M;
+        let slope = dh * 1e-3 / (RAIL_CENTRES_M * (1.0 - s * s).max(1e-12).sqrt());
+        let signed = if k > 0.0 {
+            -slope
+        } else if k < 0.0 {
+            slope
+        } else {
+            0.0
+        };
+        (roll(k, h), signed)
+    };
+    let (_, dphic) = roll_slope(at[CAR]);
+    for (j, (r, off)) in inp.rails.iter_mut().zip(model.offsets).enumerate() {
+        let d = offsets[CAR] - off;
+        let kw = at[wheelset(j)][0];
+        // the centreline at d ahead of the frame's origin, off its axis
+        // (exact where the curvature is linear, as along a clothoid), and
+        // its rate as the frame moves on; the rails' roll there against
+        // the frame's
+        let [km, dkm, ..] = track.shape_slopes_at(xc + 0.5 * d);
+        let y = d * d / 6.0 * (kc + 2.0 * km);
+        let dy = v * d * d / 6.0 * (dkc + 2.0 * dkm);
+        let (phiw, dphiw) = roll_slope(at[wheelset(j)]);
+        let (z, dz) = (HALF_RAILS_M * (phiw - phic), v * HALF_RAILS_M * (dphiw - dphic));
+        for k in [0, 1] {
+            r.pos[k] += y;
+            r.rate[k] += dy;
+        }
+        for (k, s) in [(2, 1.0), (3, -1.0)] {
+            r.pos[k] += s * z;
+            r.rate[k] += s * dz;
+        }
+        r.yaw = 0.5 * d * (kc + kw);
+        r.kappa = kw;
+    }
+}
+
+/// The lateral specific force of the model's frame at a sensor on body
+/// `body` at `p` (relative to its centre), and its vertical one less 1 g,
+/// m/s^2, with the leading wheelset at `x`: a curve's cant deficiency
+/// `v^2 kappa cos(phi) + g sin(phi)` and the extra load; zero on straight,
+/// level track.
+pub(super) fn frame_at_sensor(track: &Track, model: &Model, x: f64, v: f64, (body, p): &(usize, [f64; 3])) -> [f64; 2] {
+    if track.is_straight() {
+        return [0.0; 2];
+    }
+    let offsets = model.body_offsets();
+    let (kc, hc) = track.shape_at(x - offsets[CAR]);
+    let (sphi, cphi) = roll(kc, hc).sin_cos();
+    let ks = track.shape_at(x - offsets[*body] + p[0]).0;
+    [v * v * ks * cphi + G * sphi, G * cphi - v * v * ks * sphi - G]
 }
 
 /// Fixed-step RK4 from static equilibrium; calls `obs` at every step and
@@ -81,11 +167,12 @@ pub(crate) fn integrate(
         let xm = 0.5 * (x0 + x1) - 0.125 * accel * dt * dt;
         let vm = 0.5 * (v0 + v1);
         let (in0, c0) = match next {
-            Some((rails, c)) => (
+            Some((rails, frame, c)) => (
                 Inputs {
                     speed: v0,
                     accel,
                     rails,
+                    frame,
                 },
                 c,
             ),
@@ -93,7 +180,7 @@ pub(crate) fn integrate(
         };
         let (inm, cm) = (inputs(track, model, xm, vm, accel), model.creep_speed(vm));
         let (in1, c1) = (inputs(track, model, x1, v1, accel), model.creep_speed(v1));
-        next = Some((in1.rails, c1));
+        next = Some((in1.rails, in1.frame, c1));
         model.deriv_at(&s, &in0, c0, &mut k1);
         let view = StepView {
             t,

@@ -251,6 +251,9 @@ fn simulate_decreasing(track: &Track, vehicle: &VehicleParams, run: &RunConfig) 
         lat_right: turned(&track.lat_left, -1.0),
         vert_left: turned(&track.vert_right, 1.0),
         vert_right: turned(&track.vert_left, 1.0),
+        // a left curve seen from the other way is a right curve
+        curvature: turned(&track.curvature, -1.0),
+        cant_mm: turned(&track.cant_mm, 1.0),
         meta: track.meta.clone(),
     };
     let mut forward = run.clone();

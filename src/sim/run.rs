@@ -259,11 +259,7 @@ fn turned_round(s: &SensorSpec) -> Result<SensorSpec, SimError> {
             ))
         }
     };
-    let place = s
-        .place
-        .replace("left", "\u{0}")
-        .replace("right", "left")
-        .replace('\u{0}', "right");
+    let place = crate::vehicle::swap_sides(&s.place);
     Ok(SensorSpec {
         place,
         mount,

@@ -11,6 +11,7 @@ use crate::batch::Progress;
 use crate::data::outputs::{check_component, check_ours, FolderKind, OutputError};
 use crate::data::{write_to_fleet, write_track, DataError, Recording, Track};
 use crate::rng::Rng;
+use crate::track::shape::{check_curves, lay_out, CurveSpec};
 use crate::track::{apply_defects, synthesize, Defect, Spectrum, SynthConfig, TrackError};
 use crate::vehicle::{preset, SensorSpec, VehicleError, VehicleParams};
 use rayon::prelude::*;
@@ -105,6 +106,10 @@ pub struct LineSpec {
     /// a run starting there begins in static equilibrium without a transient.
     #[serde(default = "default_run_in")]
     pub run_in_m: f64,
+    /// Horizontal curves with their cant (`[[line.curve]]`); none: straight
+    /// and level. Every track of the line follows them.
+    #[serde(default, rename = "curve")]
+    pub curves: Vec<CurveSpec>,
 }
 
 fn default_run_in() -> f64 {
@@ -300,6 +305,8 @@ impl Scenario {
             if !seen.insert(l.id.as_str()) {
                 return Err(format!("line {}: id `{}` is used twice", k + 1, l.id));
             }
+            check_curves(&l.curves, l.length_m)
+                .map_err(|(c, why)| format!("line `{}`: curve {}: {why}", l.id, c + 1))?;
         }
         let mut seen = BTreeSet::new();
         for (k, v) in self.vehicles.iter().enumerate() {
@@ -610,6 +617,7 @@ impl Scenario {
         }
         fade_in(&mut t, line.run_in_m);
         apply_defects(&mut t, &defects).map_err(err)?;
+        lay_out(&mut t, &line.curves);
         t.meta.insert("line".into(), line.id.clone());
         if track_id != "1" {
             t.meta.insert("track".into(), track_id.to_string());

@@ -6,7 +6,7 @@
 //! Layer: simulation (a test-data generator beside the analysis layer). May
 //! import the vehicle model, the track and data types; nothing above.
 
-use super::integrate::integrate;
+use super::integrate::{frame_at_sensor, integrate};
 use super::motion::Motion;
 use super::run::Plan;
 use super::{RunConfig, SimError};
@@ -51,7 +51,8 @@ pub(super) fn read_sensors(
         let out_step = until_out == 0;
         until_out = if out_step { decim - 1 } else { until_out - 1 };
         for (i, sp) in sensors.iter().enumerate() {
-            let a = read_mounted(sp.direction, &mounts[i], sv.state, sv.deriv, sv.accel);
+            let frame = frame_at_sensor(track, model, sv.x, sv.v, &mounts[i]);
+            let a = read_mounted(sp.direction, &mounts[i], sv.state, sv.deriv, sv.accel, frame);
             if n == 0 {
                 filters[i].settle(a);
             }

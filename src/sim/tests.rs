@@ -18,6 +18,8 @@ fn track(len_m: f64, dx: f64, f: impl Fn(usize, f64) -> f64) -> Track {
         lat_right: ch(1),
         vert_left: ch(2),
         vert_right: ch(3),
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta: BTreeMap::new(),
     }
 }
@@ -675,4 +677,63 @@ fn a_run_with_end_b_leading_reads_over_the_trailing_bogie() {
     let e = simulate(&t, &p, &axle).unwrap_err().to_string();
     assert!(e.contains("trailing wheelset"), "{e}");
     assert!(simulate(&t, &p, &run(Some("C"))).is_err());
+}
+
+/// On a steady curve the car-body floor reads the cant deficiency
+/// `v^2 / R - g h / 1.5`, enlarged by the body's roll on its suspension (a
+/// passenger car's roll coefficient is about 1.1-1.4; the bound is
+/// 1.0-1.6x), and about nothing at the balancing speed; the same curve to
+/// the other side reads the other sign.
+#[test]
+fn a_steady_curve_reads_the_cant_deficiency_on_the_car_floor() {
+    use crate::track::shape::{cant_deficiency, lay_out, CurveSpec};
+    use crate::vehicle::{Direction, Mount, G};
+    let mut t = track(2600.0, 0.25, |_, _| 0.0);
+    let curve = |radius_m: f64| CurveSpec {
+        start_m: 400.0,
+        transition_m: 120.0,
+        arc_m: 1200.0,
+        radius_m,
+        cant_mm: 90.0,
+    };
+    let p = preset("e2").unwrap();
+    let floor = on(Mount::Car, "floor", Direction::Lat, 0.0, 0.0);
+    // the mean over the arc, once the entry's transient has gone
+    let on_arc = |t: &Track, v: f64| {
+        let run = RunConfig {
+            speed_mps: Some(v),
+            start_m: 50.0,
+            length_m: 2300.0,
+            sample_rate_hz: 50.0,
+            sensors: Some(vec![floor.clone()]),
+            ..RunConfig::default()
+        };
+        let rec = simulate(t, &p, &run).unwrap();
+        let a = &rec.acc[&floor.channel()];
+        let on: Vec<f64> = rec
+            .x
+            .iter()
+            .zip(a)
+            .filter(|(x, _)| (900.0..1500.0).contains(*x))
+            .map(|(_, a)| *a)
+            .collect();
+        on.iter().sum::<f64>() / on.len() as f64
+    };
+    lay_out(&mut t, &[curve(900.0)]);
+    let deficiency = cant_deficiency(30.0, 1.0 / 900.0, 90.0, G);
+    let at_30 = on_arc(&t, 30.0);
+    let balance = (G * 0.09 * 900.0 / 1.5f64).sqrt();
+    let at_balance = on_arc(&t, balance);
+    eprintln!(
+        "floor lateral at 30 m/s: {at_30:.4} m/s^2 against a cant deficiency of {deficiency:.4} ({:.3}x); at the balancing {balance:.2} m/s: {at_balance:.4}",
+        at_30 / deficiency
+    );
+    assert!(
+        (1.0..=1.6).contains(&(at_30 / deficiency)),
+        "{at_30} against {deficiency}"
+    );
+    assert!(at_balance.abs() <= 0.05, "{at_balance} at the balancing speed");
+    lay_out(&mut t, &[curve(-900.0)]);
+    let right = on_arc(&t, 30.0);
+    assert!((right + at_30).abs() <= 0.02 * at_30, "right {right}, left {at_30}");
 }

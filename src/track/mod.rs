@@ -10,6 +10,7 @@ pub mod defects;
 mod fft;
 #[cfg(test)]
 mod serde_test;
+pub mod shape;
 pub mod spectrum;
 pub mod synth;
 pub mod welch;

@@ -180,6 +180,8 @@ pub fn synthesize(cfg: &SynthConfig) -> Result<Track, TrackError> {
         lat_right: combine(&alignment, &gauge, -1.0),
         vert_left: combine(&profile, &cross_level, 1.0),
         vert_right: combine(&profile, &cross_level, -1.0),
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta,
     })
 }

@@ -181,6 +181,17 @@ pub struct BankCell {
     /// measured, which then fuse with per-pass weights only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub band_accuracy: Option<BandAccuracy>,
+    /// The car's end leading in the runs the model serves (`A` or `B`):
+    /// with end B leading the sensors sit over the trailing bogie, and the
+    /// car answers the track differently. Absent: the model serves runs led
+    /// by either end (banks built before `[bank] leading_ends`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub leading_end: Option<String>,
+}
+
+/// The leading end a run counts as: its metadata's, `A` when it has none.
+pub fn run_end(leading_end: Option<&str>) -> &str {
+    leading_end.unwrap_or("A")
 }
 
 /// Bands across D1 (3-25 m) that a model's validation error is measured in:
@@ -341,6 +352,7 @@ impl Bank {
                     nominal_mass_kg: m.nominal,
                     nominal_speed_mps: s.nominal,
                     band_accuracy: None,
+                    leading_end: None,
                 });
             }
         }
@@ -357,9 +369,23 @@ impl Bank {
         Ok(bank)
     }
 
-    /// Groups cells into mass rows (each sorted by speed).
-    fn rows(&self) -> Vec<Row> {
-        let mut order: Vec<usize> = (0..self.cells.len()).collect();
+    /// Whether cell `c` serves runs led by `end` (`run_end`).
+    fn serves_end(&self, c: usize, end: &str) -> bool {
+        self.cells[c].leading_end.as_deref().is_none_or(|e| e == end)
+    }
+
+    /// The leading ends the cells name, in order (empty when none does).
+    pub fn leading_ends(&self) -> Vec<&str> {
+        let mut ends: Vec<&str> = self.cells.iter().filter_map(|c| c.leading_end.as_deref()).collect();
+        ends.sort();
+        ends.dedup();
+        ends
+    }
+
+    /// Groups the cells serving runs led by `end` into mass rows (each
+    /// sorted by speed).
+    fn rows(&self, end: &str) -> Vec<Row> {
+        let mut order: Vec<usize> = (0..self.cells.len()).filter(|&c| self.serves_end(c, end)).collect();
         order.sort_by(|&a, &b| {
             let (ca, cb) = (&self.cells[a], &self.cells[b]);
             ca.mass_kg[0]
@@ -421,8 +447,25 @@ impl Bank {
             if let Some(Err(why)) = c.band_accuracy.as_ref().map(BandAccuracy::check) {
                 return bad(&why);
             }
+            match c.leading_end.as_deref() {
+                None | Some("A") | Some("B") => {}
+                Some(other) => return bad(&format!("leading_end `{other}`: `A` or `B`")),
+            }
+            if c.leading_end.is_none() && self.cells.iter().any(|d| d.leading_end.is_some()) {
+                return bad("no leading_end, where other cells name one: every cell names one, or none does");
+            }
         }
-        let rows = self.rows();
+        let ends = self.leading_ends();
+        for end in if ends.is_empty() { vec!["A"] } else { ends } {
+            self.validate_rows(end)?;
+        }
+        Ok(())
+    }
+
+    /// The cells of one leading end follow each other without gaps or
+    /// overlaps, in mass and in speed.
+    fn validate_rows(&self, end: &str) -> Result<(), BankError> {
+        let rows = self.rows(end);
         for w in rows.windows(2) {
             if !same(w[0].hi, w[1].lo) {
                 return Err(BankError::NotContiguous {
@@ -455,10 +498,11 @@ impl Bank {
         rows.iter().rev().find(|r| r.lo <= mass_kg).or(Some(first))
     }
 
-    /// Index of the cell serving `(mass_kg, speed_mps)`; `None` outside the bank.
-    /// A condition on a shared border goes to the upper cell.
-    pub fn select(&self, mass_kg: f64, speed_mps: f64) -> Option<usize> {
-        Some(self.blend(mass_kg, speed_mps, 0.0)?[0].0)
+    /// Index of the cell serving `(mass_kg, speed_mps)` for a run led by
+    /// `end` (`run_end`); `None` outside the bank. A condition on a shared
+    /// border goes to the upper cell.
+    pub fn select(&self, mass_kg: f64, speed_mps: f64, end: &str) -> Option<usize> {
+        Some(self.blend(mass_kg, speed_mps, 0.0, end)?[0].0)
     }
 
     /// Weights (summing to 1) of the cells to mix at `(mass_kg, speed_mps)`
@@ -468,14 +512,14 @@ impl Bank {
     /// narrowed where a neighbouring cell is shorter than it, so zones never
     /// overlap. Mass is not blended: it is constant during a run. `None`
     /// outside the bank; `zone_mps <= 0` gives hard switching.
-    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64) -> Option<Blend> {
-        self.blender(mass_kg, zone_mps)?.at(speed_mps)
+    pub fn blend(&self, mass_kg: f64, speed_mps: f64, zone_mps: f64, end: &str) -> Option<Blend> {
+        self.blender(mass_kg, zone_mps, end)?.at(speed_mps)
     }
 
-    /// [`Bank::blend`] for one mass, its row of cells found once: a run has
-    /// one mass and a weight per sample.
-    pub fn blender(&self, mass_kg: f64, zone_mps: f64) -> Option<Blender> {
-        let rows = self.rows();
+    /// [`Bank::blend`] for one mass and leading end, its row of cells found
+    /// once: a run has one mass, one leading end and a weight per sample.
+    pub fn blender(&self, mass_kg: f64, zone_mps: f64, end: &str) -> Option<Blender> {
+        let rows = self.rows(end);
         let row = Self::row_of(&rows, mass_kg)?;
         let speeds = |k: usize| row.cells.iter().map(|&i| self.cells[i].speed_mps[k]).collect();
         Some(Blender {

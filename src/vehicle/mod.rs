@@ -9,13 +9,13 @@ mod modes;
 mod params;
 mod sensors;
 
-pub(crate) use model::{Inputs, Model, RailInput, State};
+pub(crate) use model::{wheelset, Inputs, Model, RailInput, State, CAR, G, NB};
 pub use modes::{critical_speed, modes, Mode, CRITICAL_SPEED_SEARCH_MPS};
 pub use params::{
     preset, BodyParams, ContactModel, Damper, Geometry, Kalker, Primary, RailSupport, Secondary, VehicleParams,
     WheelRail, YawDamper, PRESETS,
 };
-pub use sensors::{default_sensors, layout, layout_inputs, Direction, Layout, Mount, SensorSpec, LAYOUTS};
+pub use sensors::{default_sensors, layout, layout_inputs, swap_sides, Direction, Layout, Mount, SensorSpec, LAYOUTS};
 pub(crate) use sensors::{read_mounted, AntiAlias};
 
 /// Errors from building or analysing a vehicle.

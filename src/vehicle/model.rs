@@ -52,6 +52,12 @@ pub(crate) const fn wheelset(j: usize) -> usize {
 pub(crate) struct RailInput {
     pub pos: [f64; 4],
     pub rate: [f64; 4],
+    /// The rails' direction at the wheelset against the model's frame, rad
+    /// (a curve's tangent turns along the car).
+    pub yaw: f64,
+    /// The track's curvature at the wheelset, 1/m: the frame turns at
+    /// speed x curvature, which the wheels' creepages see.
+    pub kappa: f64,
 }
 
 /// Everything outside the vehicle at one instant.
@@ -62,6 +68,12 @@ pub(crate) struct Inputs {
     /// Forward acceleration of the moving frame, m/s^2.
     pub accel: f64,
     pub rails: [RailInput; NW],
+    /// Per body, what the model's frame (following the track at the car
+    /// body's centre, rolled by its cant) adds to it: lateral and vertical
+    /// force per unit mass (curving and the cant's share of gravity), m/s^2,
+    /// and yaw moment per unit yaw inertia (the frame's turning
+    /// accelerating in a transition), rad/s^2. Zero on straight, level track.
+    pub frame: [[f64; 3]; NB],
 }
 
 #[derive(Debug, Clone)]
@@ -501,6 +513,10 @@ impl Model {
             let o = body * 6;
             f[o + 2] -= self.mass[o] * G;
             f[o] -= self.mass[o] * inp.accel;
+            let [lat, vert, yaw] = inp.frame[body];
+            f[o + 1] += self.mass[o] * lat;
+            f[o + 2] += self.mass[o] * vert;
+            f[o + 5] += self.mass[o + 5] * yaw;
         }
         ds[MAXW0..].iter_mut().for_each(|d| *d = 0.0);
         for e in &self.elements {
@@ -584,13 +600,17 @@ impl Model {
             (-(self.rail_k[1] * w[0] + self.rail_c[1] * dw[0])).max(0.0),
             (-(self.rail_k[1] * w[1] + self.rail_c[1] * dw[1])).max(0.0),
         ];
-        // Creepages with speed regularised (`creep_speed`).
+        // Creepages with speed regularised (`creep_speed`). In a curve the
+        // frame turns at v kappa: the outer wheel must roll further (the
+        // wheelset's pure-rolling offset is -b kappa r0 / lambda), and the
+        // angle of attack is taken against the rails' own direction.
+        let kappa = r.kappa;
         let xi_x = [
-            -(b * dpsi) / ve - kin * lam * y_rel / r0,
-            (b * dpsi) / ve + kin * lam * y_rel / r0,
+            -(b * dpsi) / ve - kin * lam * y_rel / r0 - kin * b * kappa,
+            (b * dpsi) / ve + kin * lam * y_rel / r0 + kin * b * kappa,
         ];
-        let xi_y = (dy + r0 * dphi) / ve - kin * psi;
-        let xi_sp = dpsi / ve;
+        let xi_y = (dy + r0 * dphi) / ve - kin * (psi - r.yaw);
+        let xi_sp = dpsi / ve + kin * kappa;
         let [f11, f22, f23, f33] = self.f;
         let grav = -(n[0] + n[1]) * self.eps * y_rel / b;
         let flange = [
@@ -653,6 +673,20 @@ impl Model {
         f[o + 5] += mz_sum - spin * dphi;
     }
 
+    /// Chainage of each body's centre behind the leading wheelset, m, in
+    /// body order.
+    pub(crate) fn body_offsets(&self) -> [f64; NB] {
+        let o = self.offsets;
+        let mut b = [0.0; NB];
+        b[CAR] = 0.25 * (o[0] + o[1] + o[2] + o[3]);
+        b[bogie(0)] = 0.5 * (o[0] + o[1]);
+        b[bogie(1)] = 0.5 * (o[2] + o[3]);
+        for (j, off) in o.iter().enumerate() {
+            b[wheelset(j)] = *off;
+        }
+        b
+    }
+
     /// Static equilibrium under gravity for the given (frozen) inputs, found
     /// from the one on perfect track so that Newton starts with all wheels
     /// loaded, through a ramp of scaled inputs (flange contact and saturated
@@ -663,6 +697,7 @@ impl Model {
     pub fn equilibrium(&self, inp: &Inputs) -> Result<State, VehicleError> {
         let flat = Inputs {
             rails: Default::default(),
+            frame: [[0.0; 3]; NB],
             ..*inp
         };
         let base = self.newton(&flat, [0.0; NS])?;
@@ -676,6 +711,11 @@ impl Model {
             for r in scaled.rails.iter_mut() {
                 r.pos.iter_mut().for_each(|v| *v *= f);
                 r.rate = [0.0; 4];
+                r.yaw *= f;
+                r.kappa *= f;
+            }
+            for b in scaled.frame.iter_mut() {
+                b.iter_mut().for_each(|v| *v *= f);
             }
             match self.newton(&scaled, s) {
                 Ok(next) => s = next,

@@ -299,6 +299,15 @@ pub fn layout(name: &str, params: &VehicleParams) -> Option<Layout> {
     })
 }
 
+/// `left` and `right` swapped in a sensor's place or a channel name: the
+/// names a car's sensors take when its other end leads (DESIGN.md "Raw
+/// run", `sensors`).
+pub fn swap_sides(name: &str) -> String {
+    name.replace("left", "\u{0}")
+        .replace("right", "left")
+        .replace('\u{0}', "right")
+}
+
 /// The thesis's final layout (its Figure 3.4 c).
 pub fn default_sensors(params: &VehicleParams) -> Vec<SensorSpec> {
     layout("thesis", params).expect("built-in layout").sensors
@@ -313,26 +322,34 @@ pub(crate) fn read_mounted(
     state: &State,
     deriv: &State,
     train_accel: f64,
+    frame: [f64; 2],
 ) -> f64 {
     let q = &state[body * 6..body * 6 + 6];
     let acc = &deriv[NQ + body * 6..NQ + body * 6 + 6];
-    specific_force(dir, p, q, acc, train_accel)
+    specific_force(dir, p, q, acc, train_accel, frame)
 }
 
 /// Specific force along the body-fixed sensing axis at `p`, m/s^2, with the
 /// static 1 g taken out of vertical channels. `q` and `acc` are the
 /// mounting body's coordinates and accelerations, `p` relative to its
-/// centre; `train_accel` the forward acceleration.
-fn specific_force(dir: Direction, p: &[f64; 3], q: &[f64], acc: &[f64], train_accel: f64) -> f64 {
+/// centre; `train_accel` the forward acceleration; `frame` the lateral
+/// specific force of the model's frame at the sensor and its vertical one
+/// less 1 g (a curve's cant deficiency, and its extra load; zero on
+/// straight, level track: `sim::integrate::frame_at_sensor`).
+fn specific_force(dir: Direction, p: &[f64; 3], q: &[f64], acc: &[f64], train_accel: f64, frame: [f64; 2]) -> f64 {
+    let [fy, fz] = frame;
     let (phi, theta, psi) = (q[3], q[4], q[5]);
     let ax = acc[0] + acc[4] * p[2] - acc[5] * p[1];
     let ay = acc[1] + acc[5] * p[0] - acc[3] * p[2];
     let az = acc[2] + acc[3] * p[1] - acc[4] * p[0];
     match dir {
         // Body y axis in the track frame is (-psi, 1, phi).
-        Direction::Lat => ay + phi.sin() * (G + az) - psi * (train_accel + ax),
+        Direction::Lat => ay + fy + phi.sin() * (G + fz + az) - psi * (train_accel + ax),
         // Body z axis is (theta, -phi, 1); gravity's share is g cos(phi) cos(theta).
-        Direction::Vert => az + theta * (train_accel + ax) - phi * ay + G * (phi.cos() * theta.cos() - 1.0),
+        Direction::Vert => {
+            let tilt = phi.cos() * theta.cos();
+            az + theta * (train_accel + ax) - phi * (ay + fy) + G * (tilt - 1.0) + fz * tilt
+        }
     }
 }
 
@@ -503,7 +520,7 @@ mod tests {
                 let rel = [x - centre[0], y - centre[1], 0.15];
                 for t in [0.05, 0.31, 0.77] {
                     let (s, d) = state_at(t);
-                    let got = read_mounted(dir, &m, &s, &d, 0.0);
+                    let got = read_mounted(dir, &m, &s, &d, 0.0, [0.0; 2]);
                     let q = |t: f64| std::array::from_fn::<f64, 6, _>(|k| motion(body, k, t));
                     let h = 2e-4;
                     let (p0, ey, ez) = exact_point(&q(t), &centre, &rel);
@@ -522,8 +539,8 @@ mod tests {
                     assert!((got - want).abs() < 1e-4, "{mount:?} {dir:?} t {t}: {got} vs {want}");
                     // The car body moves otherwise: a reading of the wrong
                     // body, or at the car-relative arm, would not match.
-                    let wrong = read_mounted(dir, &(CAR, sp.position(&params)), &s, &d, 0.0);
-                    let arm = read_mounted(dir, &(body, sp.position(&params)), &s, &d, 0.0);
+                    let wrong = read_mounted(dir, &(CAR, sp.position(&params)), &s, &d, 0.0, [0.0; 2]);
+                    let arm = read_mounted(dir, &(body, sp.position(&params)), &s, &d, 0.0, [0.0; 2]);
                     assert!(
                         (wrong - want).abs() > 1e-3 && (arm - want).abs() > 1e-3,
                         "{mount:?} {dir:?}"
@@ -620,9 +637,9 @@ mod tests {
         let p = [5.0, 1.0, -0.5];
         let mut q = [0.0; 6];
         let acc = [0.0; 6];
-        assert_eq!(specific_force(Direction::Vert, &p, &q, &acc, 0.0), 0.0);
+        assert_eq!(specific_force(Direction::Vert, &p, &q, &acc, 0.0, [0.0; 2]), 0.0);
         q[3] = 0.01;
-        let lat = specific_force(Direction::Lat, &p, &q, &acc, 0.0);
+        let lat = specific_force(Direction::Lat, &p, &q, &acc, 0.0, [0.0; 2]);
         assert!((lat - G * 0.01f64.sin()).abs() < 1e-12);
     }
 }

@@ -25,6 +25,8 @@ fn flat_track(n: usize, dx: f64, x0: f64) -> Track {
         lat_right: vec![0.0; n],
         vert_left: vec![0.0; n],
         vert_right: vec![0.0; n],
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta: BTreeMap::new(),
     }
 }

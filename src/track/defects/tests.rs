@@ -13,6 +13,8 @@ fn flat(length_m: f64, dx: f64) -> Track {
         lat_right: vec![0.0; n],
         vert_left: vec![0.0; n],
         vert_right: vec![0.0; n],
+        curvature: Vec::new(),
+        cant_mm: Vec::new(),
         meta: BTreeMap::new(),
     }
 }

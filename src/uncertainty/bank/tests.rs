@@ -115,7 +115,9 @@ fn bank_covers_its_range_without_gaps_or_overlaps() {
         for j in 0..=150 {
             let m = m0 + (m1 - m0) * i as f64 / 200.0;
             let v = v0 + (v1 - v0) * j as f64 / 150.0;
-            let k = bank.select(m, v).unwrap_or_else(|| panic!("gap at {m} kg, {v} m/s"));
+            let k = bank
+                .select(m, v, "A")
+                .unwrap_or_else(|| panic!("gap at {m} kg, {v} m/s"));
             let c = &bank.cells[k];
             assert!(c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1]);
             let on_border = borders_m.contains(&m) || borders_v.contains(&v);
@@ -127,9 +129,9 @@ fn bank_covers_its_range_without_gaps_or_overlaps() {
             assert!(on_border || holders == 1, "overlap at {m} kg, {v} m/s");
         }
     }
-    assert_eq!(bank.select(51_999.0, 10.0), None);
-    assert_eq!(bank.select(60_000.0, 75.1), None);
-    assert_eq!(bank.select(f64::NAN, 10.0), None);
+    assert_eq!(bank.select(51_999.0, 10.0, "A"), None);
+    assert_eq!(bank.select(60_000.0, 75.1, "A"), None);
+    assert_eq!(bank.select(f64::NAN, 10.0, "A"), None);
 }
 
 #[test]
@@ -144,7 +146,7 @@ fn blend_weights_sum_to_one_and_are_continuous() {
         let mut prev: Option<f64> = None;
         let mut v = 0.0;
         while v <= 75.0 {
-            let w = bank.blend(m, v, zone).unwrap();
+            let w = bank.blend(m, v, zone, "A").unwrap();
             let sum: f64 = w.iter().map(|p| p.1).sum();
             assert!((sum - 1.0).abs() < 1e-12, "sum {sum} at {v}");
             assert!(w.iter().all(|p| (0.0..=1.0).contains(&p.1)));
@@ -157,19 +159,19 @@ fn blend_weights_sum_to_one_and_are_continuous() {
         }
     }
     // Hard switching away from borders, half-half on a border.
-    let k = bank.select(60_000.0, 30.0).unwrap();
+    let k = bank.select(60_000.0, 30.0, "A").unwrap();
     let mid = 0.5 * (bank.cells[k].speed_mps[0] + bank.cells[k].speed_mps[1]);
     assert_eq!(
-        *bank.blend(60_000.0, mid, zone).unwrap(),
-        [(bank.select(60_000.0, mid).unwrap(), 1.0)]
+        *bank.blend(60_000.0, mid, zone, "A").unwrap(),
+        [(bank.select(60_000.0, mid, "A").unwrap(), 1.0)]
     );
     let b = bank.cells[k].speed_mps[0];
     if b > 0.0 {
-        let w = bank.blend(60_000.0, b, zone).unwrap();
+        let w = bank.blend(60_000.0, b, zone, "A").unwrap();
         assert_eq!(w.len(), 2);
         assert!((w[0].1 - 0.5).abs() < 1e-12 && (w[1].1 - 0.5).abs() < 1e-12);
     }
-    assert_eq!(bank.blend(60_000.0, 80.0, zone), None);
+    assert_eq!(bank.blend(60_000.0, 80.0, zone, "A"), None);
 }
 
 #[test]
@@ -193,9 +195,9 @@ fn without_a_zone_the_blender_gives_the_cell_holding_the_speed() {
                     c.mass_kg[0] <= m && m <= c.mass_kg[1] && c.speed_mps[0] <= v && v <= c.speed_mps[1]
                 })
                 .max_by(|&a, &b| bank.cells[a].speed_mps[0].total_cmp(&bank.cells[b].speed_mps[0]));
-            let picked = bank.blend(m, v, 0.0).map(|w| w.to_vec());
+            let picked = bank.blend(m, v, 0.0, "A").map(|w| w.to_vec());
             assert_eq!(picked, holding.map(|c| vec![(c, 1.0)]), "{m} kg, {v} m/s");
-            assert_eq!(bank.select(m, v), holding, "{m} kg, {v} m/s");
+            assert_eq!(bank.select(m, v, "A"), holding, "{m} kg, {v} m/s");
         }
     }
 }
