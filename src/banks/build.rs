@@ -413,13 +413,29 @@ fn check_spec(spec: &mut BankSpec, ctx: &SpecContext) -> Result<(), (&'static st
 }
 
 /// The fit of one grid point (`lpv_orders` None) or of the LPV model, for
-/// runs led by `end`: with end B leading the car's sensors are named from
-/// the other side (`swap_sides`), and the models read them so.
+/// runs led by `end`. A car led by end B names its sensors in the travel
+/// frame (DESIGN.md "Raw run", `sensors`): the vertical pair keeps its
+/// names, each still over the rail it names, and the one lateral sensor,
+/// on the car's left, is the travel frame's right
+/// (`data::REQUIRED_ACC_END_B`). Its models read them so.
 fn fit_config(spec: &BankSpec, lpv_orders: Option<(usize, usize)>, end: Option<&str>) -> FitConfig {
     let inputs = match end {
         Some("B") => thesis_inputs()
             .iter()
-            .map(|e| InputExpr::parse(&swap_sides(e.text())).expect("a built-in expression, mirrored"))
+            .map(|e| {
+                let text: Vec<String> = e
+                    .text()
+                    .split_whitespace()
+                    .map(|t| {
+                        if t.starts_with("acc_lat_") {
+                            swap_sides(t)
+                        } else {
+                            t.to_string()
+                        }
+                    })
+                    .collect();
+                InputExpr::parse(&text.join(" ")).expect("a built-in expression, its lateral mirrored")
+            })
             .collect(),
         _ => thesis_inputs(),
     };
