@@ -16,26 +16,11 @@
 //! there on this line), which the models, fitted on tangent track, read as
 //! irregularity.
 
+mod cli_common;
+
+use cli_common::{run, within};
 use fleetgeom::data::read_track;
 use fleetgeom::nightly::demo::d1_errors;
-use std::path::Path;
-use std::process::Command;
-
-fn run(dir: &Path, args: &[&str]) -> String {
-    let o = Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
-        .current_dir(dir)
-        .arg("--quiet")
-        .args(args)
-        .output()
-        .unwrap();
-    assert!(
-        o.status.success(),
-        "{args:?}: {}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 /// Balancing speed of a curve, m/s: v^2 / R = g h / 1.5.
 fn balancing(radius_m: f64, cant_mm: f64) -> f64 {
@@ -122,16 +107,5 @@ fn a_bank_fitted_on_tangent_track_estimates_a_curved_line_as_well_as_a_straight_
     let inner = &d1[400..d1.len() - 400];
     let design_mm = 1e3 * (inner.iter().map(|v| v * v).sum::<f64>() / inner.len() as f64).sqrt();
     eprintln!("design alignment in D1: {design_mm:.3} mm RMS");
-    let mut over = Vec::new();
-    for ((o, s), (_, c)) in straight.iter().zip(curved.iter()) {
-        let ratio = c / s;
-        eprintln!(
-            "{}: D1 RMS error {s:.3} mm straight, {c:.3} mm curved ({ratio:.3}x)",
-            o.symbol()
-        );
-        if ratio > 1.10 {
-            over.push(format!("{}: {ratio:.3}x", o.symbol()));
-        }
-    }
-    assert!(over.is_empty(), "over 1.10x: {over:?}");
+    within(&straight, &curved, ["straight", "curved"], 1.10);
 }

@@ -12,30 +12,11 @@
 //! come (its lateral sensor is not where they read it). A bank fitted for
 //! end A alone lists the B-led runs as not used, naming their leading end.
 
+mod cli_common;
+
+use cli_common::{fleetgeom, run, within};
 use fleetgeom::data::read_track;
 use fleetgeom::nightly::demo::d1_errors;
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn fleetgeom(dir: &Path, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fleetgeom"))
-        .current_dir(dir)
-        .arg("--quiet")
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn run(dir: &Path, args: &[&str]) -> String {
-    let o = fleetgeom(dir, args);
-    assert!(
-        o.status.success(),
-        "{args:?}: {}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 /// One line, one car, the demo's bank grid; night 1 led by end A, night 2
 /// by end B, the runs otherwise the same.
@@ -117,50 +98,21 @@ fn a_run_led_by_end_b_is_estimated_with_its_own_cells_as_well_as_one_led_by_end_
         e.unwrap()
     };
     let (a, b) = (error("night", "2026-12-01"), error("night", "2026-12-02"));
-    let mut over = Vec::new();
-    for ((o, a), (_, b)) in a.iter().zip(b.iter()) {
-        let ratio = b / a;
-        eprintln!(
-            "{}: D1 RMS error {a:.3} mm led by A, {b:.3} mm led by B with its own cells ({ratio:.3}x)",
-            o.symbol()
-        );
-        if ratio > 1.30 {
-            over.push(format!("{}: {ratio:.3}x", o.symbol()));
-        }
-    }
-    assert!(over.is_empty(), "over 1.30x: {over:?}");
+    within(&a, &b, ["led by A", "led by B with its own cells"], 1.30);
 
     // a bank for end A alone: the A night as before, the B night's runs
     // not used, each named with its leading end, and nothing graded
-    run(
-        root,
-        &[
-            "nightly",
-            "--fleet",
-            "fleet",
-            "--bank",
-            "bank-a",
-            "--out",
-            "night-a",
-            "--date",
-            "2026-12-01",
-        ],
-    );
+    let with_a_only = |out: &str, date: &str| {
+        fleetgeom(
+            root,
+            &[
+                "nightly", "--fleet", "fleet", "--bank", "bank-a", "--out", out, "--date", date,
+            ],
+        )
+    };
+    assert!(with_a_only("night-a", "2026-12-01").status.success());
     assert!(root.join("night-a/2026-12-01/estimates/a.parquet").exists());
-    let o = fleetgeom(
-        root,
-        &[
-            "nightly",
-            "--fleet",
-            "fleet",
-            "--bank",
-            "bank-a",
-            "--out",
-            "night-b",
-            "--date",
-            "2026-12-02",
-        ],
-    );
+    let o = with_a_only("night-b", "2026-12-02");
     let said = format!(
         "{}{}",
         String::from_utf8_lossy(&o.stdout),
