@@ -943,4 +943,21 @@ mod tests {
         assert_eq!(spec.masses_kg, [52_000.0, 55_000.0, 58_000.0, 61_000.0]);
         assert_eq!(spec.speeds_mps, [20.0, 25.0, 31.0, 36.0]);
     }
+
+    #[test]
+    fn leading_ends_are_a_or_b_once_each() {
+        let (mut spec, ctx) = shipped("demo.toml");
+        for (ends, says) in [
+            (vec![], "empty"),
+            (vec!["C"], "`C`: `A` or `B`"),
+            (vec!["B", "B"], "`B` twice"),
+        ] {
+            spec.leading_ends = Some(ends.iter().map(|e| e.to_string()).collect());
+            let (field, why) = check_spec(&mut spec, &ctx).unwrap_err();
+            assert_eq!(field, "leading_ends");
+            assert!(why.contains(says), "{why}");
+        }
+        spec.leading_ends = Some(vec!["B".into(), "A".into()]);
+        assert!(check_spec(&mut spec, &ctx).is_ok());
+    }
 }

@@ -340,3 +340,18 @@ fn a_schedule_draws_the_directions_in_turn() {
         .to_string()
         .contains("directions is empty"));
 }
+
+#[test]
+fn a_bad_curve_is_refused_naming_the_line_the_curve_and_the_field() {
+    let curve = |radius: f64, start: f64| {
+        format!("[[line.curve]]\nstart_m = {start}\ntransition_m = 50.0\narc_m = 100.0\nradius_m = {radius}\ncant_mm = 80.0\n")
+    };
+    // the curves belong to the line: they go right after its keys
+    let with = |curves: &str| tiny("date = \"2026-12-01\"").replacen("seed = 3\n", &format!("seed = 3\n{curves}"), 1);
+    let e = load_error(&with(&curve(90.0, 100.0)));
+    assert!(e.contains("line `l1`: curve 1: radius_m = 90"), "{e}");
+    let e = load_error(&with(&(curve(600.0, 100.0) + &curve(-800.0, 250.0))));
+    assert!(e.contains("curve 2: starts at 250"), "{e}");
+    let e = load_error(&with(&curve(600.0, 600.0)));
+    assert!(e.contains("outside the line"), "{e}");
+}
