@@ -19,7 +19,7 @@ use crate::ident::fit::{prepare, solve_designs, GridChannels, MIN_SPEED_MPS};
 use crate::ident::Model;
 use crate::kernel::gram::{LagSums, SumsScratch};
 use crate::kernel::LagGram;
-use crate::uncertainty::bank::{run_end, Bank};
+use crate::uncertainty::bank::Bank;
 use rayon::prelude::*;
 use serde::{Serialize, Serializer};
 use std::path::{Path, PathBuf};
@@ -303,9 +303,7 @@ pub fn run_sums(lb: &LoadedBank, name: &str, r: &Recording) -> Result<Vec<Option
     };
     // The run's mass is constant, so its mass row is found once;
     // with no blending zone the row gives `Bank::select`'s cell.
-    let row = lb
-        .bank
-        .blender(r.meta.mass_kg, 0.0, run_end(r.meta.leading_end.as_deref()));
+    let row = lb.bank.blender(r.meta.mass_kg, 0.0, r.meta.leading_end_or_default());
     let cell: Vec<Option<usize>> = g
         .speed
         .iter()
@@ -568,10 +566,7 @@ pub fn refit_on(
     let mut held_by_cell: Vec<Vec<(String, Recording)>> = lb.models.iter().map(|_| Vec::new()).collect();
     for (name, r) in hold {
         let v = r.speed.iter().sum::<f64>() / r.speed.len().max(1) as f64;
-        if let Some(c) = lb
-            .bank
-            .select(r.meta.mass_kg, v, run_end(r.meta.leading_end.as_deref()))
-        {
+        if let Some(c) = lb.bank.select(r.meta.mass_kg, v, r.meta.leading_end_or_default()) {
             if lb.bank.cells[c].mass_kg[0] <= r.meta.mass_kg {
                 held_by_cell[c].push((name, r));
             }

@@ -9,7 +9,6 @@ use fleetgeom::data::footprint::batches_within;
 use fleetgeom::data::outputs::{check_distinct, FolderKind, Inputs};
 use fleetgeom::data::{read_recording, Projection};
 use fleetgeom::ident::{self, Model};
-use fleetgeom::uncertainty::bank::run_end;
 use std::path::{Path, PathBuf};
 
 #[derive(Args)]
@@ -75,7 +74,7 @@ pub fn run(a: EstimateArgs, g: &Globals) -> Result<()> {
         let Some(b) = &bank else { return Ok(0) };
         let moving: Vec<f64> = r.speed.iter().copied().filter(|v| *v >= 1.0).collect();
         let v = moving.iter().sum::<f64>() / moving.len().max(1) as f64;
-        let end = run_end(r.meta.leading_end.as_deref());
+        let end = r.meta.leading_end_or_default();
         b.select(r.meta.mass_kg, v, end).with_context(|| {
             format!(
                 "mass {} kg at {v:.1} m/s, led by end {end}, is outside the bank's cells",

@@ -56,6 +56,19 @@ pub const IRREGULARITY: Plausible = Plausible {
     unit: "mm",
 };
 
+/// Curvature, 1/m: +-0.01 (a 100 m radius, tighter than any line's).
+pub const CURVATURE: Plausible = Plausible {
+    lo: -0.01,
+    hi: 0.01,
+    unit: "1/m",
+};
+/// Cant, mm: 0 to 250 (EN 13803 allows 180).
+pub const CANT: Plausible = Plausible {
+    lo: 0.0,
+    hi: 250.0,
+    unit: "mm",
+};
+
 /// Chainage `x`, `x_reported`, m: +-10 000 km, longer than any railway line
 /// (the Trans-Siberian is 9 289 km).
 pub const CHAINAGE: Plausible = Plausible {

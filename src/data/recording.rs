@@ -40,33 +40,27 @@ impl Track {
     /// Curvature (1/m) and cant (mm) at chainage `x`, linearly interpolated
     /// and clamped to the ends; `(0, 0)` on a straight, level track.
     pub fn shape_at(&self, x: f64) -> (f64, f64) {
-        let n = self.curvature.len().min(self.cant_mm.len());
-        if n == 0 {
-            return (0.0, 0.0);
-        }
-        let s = ((x - self.x0) / self.dx).clamp(0.0, (n - 1) as f64);
-        let i = (s.floor() as usize).min(n.saturating_sub(2));
-        let f = if n > 1 { s - i as f64 } else { 0.0 };
-        let j = (i + 1).min(n - 1);
-        let lerp = |c: &[f64]| c[i] + f * (c[j] - c[i]);
-        (lerp(&self.curvature), lerp(&self.cant_mm))
+        let [k, _, h, _] = self.shape_slopes_at(x);
+        (k, h)
     }
 
-    /// [`Track::shape_at`] with the slopes along the chainage: `(curvature,
-    /// its slope in 1/m^2, cant in mm, its slope in mm/m)`, from one lookup
+    /// [`Track::shape_at`] with the slopes along the chainage: `[curvature,
+    /// its slope in 1/m^2, cant in mm, its slope in mm/m]`, from one lookup
     /// (the simulator asks at every body and every step).
     pub fn shape_slopes_at(&self, x: f64) -> [f64; 4] {
         let n = self.curvature.len().min(self.cant_mm.len());
-        if n < 2 {
-            let (k, h) = self.shape_at(x);
-            return [k, 0.0, h, 0.0];
+        match n {
+            0 => [0.0; 4],
+            1 => [self.curvature[0], 0.0, self.cant_mm[0], 0.0],
+            _ => {
+                let s = ((x - self.x0) / self.dx).clamp(0.0, (n - 1) as f64);
+                let i = (s.floor() as usize).min(n - 2);
+                let f = s - i as f64;
+                let at = |c: &[f64]| (c[i] + f * (c[i + 1] - c[i]), (c[i + 1] - c[i]) / self.dx);
+                let ((k, dk), (h, dh)) = (at(&self.curvature), at(&self.cant_mm));
+                [k, dk, h, dh]
+            }
         }
-        let s = ((x - self.x0) / self.dx).clamp(0.0, (n - 1) as f64);
-        let i = (s.floor() as usize).min(n - 2);
-        let f = s - i as f64;
-        let at = |c: &[f64]| (c[i] + f * (c[i + 1] - c[i]), (c[i + 1] - c[i]) / self.dx);
-        let ((k, dk), (h, dh)) = (at(&self.curvature), at(&self.cant_mm));
-        [k, dk, h, dh]
     }
 
     /// Whether the track has a shape (curvature or cant) at all.
@@ -140,6 +134,12 @@ impl RecordingMeta {
     /// The track within the line: metadata `track`, else `"1"`.
     pub fn track_or_default(&self) -> &str {
         self.track.as_deref().unwrap_or("1")
+    }
+
+    /// The car's end that led: metadata `leading_end`, else `"A"` (a bank's
+    /// cells are picked by it).
+    pub fn leading_end_or_default(&self) -> &str {
+        self.leading_end.as_deref().unwrap_or("A")
     }
 }
 

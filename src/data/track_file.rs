@@ -1,7 +1,7 @@
 //! Track files (DESIGN.md, "Files"): `x` on a uniform grid and the four rail
 //! positions in mm.
 
-use super::plausible::{self, check_column, Plausible};
+use super::plausible::{self, check_column};
 use super::table::{check_uniform, write_table, Column, Table};
 use super::{DataError, Track};
 use std::path::Path;
@@ -9,19 +9,6 @@ use std::path::Path;
 pub const TRACK_COLUMNS: [&str; 4] = ["lat_left", "lat_right", "vert_left", "vert_right"];
 /// The track's shape (`track::shape`), optional: 1/m positive left, and mm.
 pub const SHAPE_COLUMNS: [&str; 2] = ["curvature", "cant_mm"];
-
-/// Curvature, 1/m: +-0.01 (a 100 m radius, tighter than any line's).
-const CURVATURE: Plausible = Plausible {
-    lo: -0.01,
-    hi: 0.01,
-    unit: "1/m",
-};
-/// Cant, mm: 0 to 250 (EN 13803 allows 180).
-const CANT: Plausible = Plausible {
-    lo: 0.0,
-    hi: 250.0,
-    unit: "mm",
-};
 
 pub fn write_track(path: &Path, track: &Track) -> Result<(), DataError> {
     let x: Vec<f64> = (0..track.len()).map(|i| track.x(i)).collect();
@@ -65,7 +52,7 @@ pub fn read_track(path: &Path) -> Result<Track, DataError> {
     }
     // older files, and straight level tracks, have neither shape column
     let mut shape = Vec::with_capacity(2);
-    for (name, range) in SHAPE_COLUMNS.into_iter().zip([CURVATURE, CANT]) {
+    for (name, range) in SHAPE_COLUMNS.into_iter().zip([plausible::CURVATURE, plausible::CANT]) {
         let v = if t.has(name) { t.take(name)? } else { Vec::new() };
         check_column(path, name, &v, range)?;
         shape.push(v);

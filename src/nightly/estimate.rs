@@ -15,7 +15,7 @@ use crate::batch::{run_each, Failure, Progress};
 use crate::compute::Backend;
 use crate::data::{read_recording, FleetEntry, Projection, Recording};
 use crate::ident::{Estimate, IdentError};
-use crate::uncertainty::bank::{run_end, BandAccuracy};
+use crate::uncertainty::bank::BandAccuracy;
 use rayon::prelude::*;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -185,7 +185,7 @@ fn prepare_run(
     p: &NightlyParams,
 ) -> Result<Prep, String> {
     let mass = rec.meta.mass_kg;
-    let end = run_end(rec.meta.leading_end.as_deref());
+    let end = rec.meta.leading_end_or_default();
     if let Some(why) = bank.refuses(mass, end) {
         return Err(why);
     }
@@ -290,7 +290,7 @@ fn combine(
     let mass = pr.rec.meta.mass_kg;
     let fs = pr.rec.meta.sample_rate_hz;
     let t0 = pr.rec.t[0];
-    let end = run_end(pr.rec.meta.leading_end.as_deref());
+    let end = pr.rec.meta.leading_end_or_default();
     let floor = p.min_speed_mps.max(bank.lowest_speed(mass, end).unwrap_or(0.0));
     let mut counts = MaskCounts {
         samples: n,

@@ -296,7 +296,7 @@ impl LoadedBank {
             .cells
             .iter()
             .filter(|c| c.mass_kg[0] <= mass_kg && mass_kg <= c.mass_kg[1])
-            .filter(|c| c.leading_end.as_deref().is_none_or(|e| e == end))
+            .filter(|c| c.serves_end(end))
             .map(|c| c.speed_mps[0])
             .min_by(f64::total_cmp)
     }

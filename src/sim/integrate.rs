@@ -7,7 +7,7 @@
 use super::motion::Motion;
 use super::{SimError, MAX_DURATION_S};
 use crate::data::Track;
-use crate::track::shape::{roll, RAIL_CENTRES_M};
+use crate::track::shape::{roll, roll_and_slope, RAIL_CENTRES_M};
 use crate::vehicle::{wheelset, Inputs, Model, RailInput, State, CAR, G, NB};
 
 /// Largest integrator step, s: keeps RK4 well inside its stability region
@@ -82,18 +82,7 @@ fn shaped(track: &Track, model: &Model, x: f64, v: f64, accel: f64, inp: &mut In
         ];
     }
     // the rails' roll and its slope along the chainage
-    let roll_slope = |[k, _, h, dh]: [f64; 4]| {
-        let s = h * 1e-3 / RAIL_CENTRES_M;
-        let slope = dh * 1e-3 / (RAIL_CENTRES_M * (1.0 - s * s).max(1e-12).sqrt());
-        let signed = if k > 0.0 {
-            -slope
-        } else if k < 0.0 {
-            slope
-        } else {
-            0.0
-        };
-        (roll(k, h), signed)
-    };
+    let roll_slope = |[k, _, h, dh]: [f64; 4]| roll_and_slope(k, h, dh);
     let (_, dphic) = roll_slope(at[CAR]);
     for (j, (r, off)) in inp.rails.iter_mut().zip(model.offsets).enumerate() {
         let d = offsets[CAR] - off;

@@ -683,7 +683,8 @@ fn a_run_with_end_b_leading_reads_over_the_trailing_bogie() {
 /// `v^2 / R - g h / 1.5`, enlarged by the body's roll on its suspension (a
 /// passenger car's roll coefficient is about 1.1-1.4; the bound is
 /// 1.0-1.6x), and about nothing at the balancing speed; the same curve to
-/// the other side reads the other sign.
+/// the other side, or run the other way, reads the other sign, and a car
+/// led by end B reads the same on its floor's centre.
 #[test]
 fn a_steady_curve_reads_the_cant_deficiency_on_the_car_floor() {
     use crate::track::shape::{cant_deficiency, lay_out, CurveSpec};
@@ -698,9 +699,10 @@ fn a_steady_curve_reads_the_cant_deficiency_on_the_car_floor() {
     };
     let p = preset("e2").unwrap();
     let floor = on(Mount::Car, "floor", Direction::Lat, 0.0, 0.0);
-    // the mean over the arc, once the entry's transient has gone
-    let on_arc = |t: &Track, v: f64| {
-        let run = RunConfig {
+    // the mean over the arc, once the entry's transient has gone, of a run
+    // in increasing chainage led by end A, or as `way` changes it
+    let on_arc_as = |t: &Track, v: f64, way: &dyn Fn(&mut RunConfig)| {
+        let mut run = RunConfig {
             speed_mps: Some(v),
             start_m: 50.0,
             length_m: 2300.0,
@@ -708,6 +710,7 @@ fn a_steady_curve_reads_the_cant_deficiency_on_the_car_floor() {
             sensors: Some(vec![floor.clone()]),
             ..RunConfig::default()
         };
+        way(&mut run);
         let rec = simulate(t, &p, &run).unwrap();
         let a = &rec.acc[&floor.channel()];
         let on: Vec<f64> = rec
@@ -719,6 +722,7 @@ fn a_steady_curve_reads_the_cant_deficiency_on_the_car_floor() {
             .collect();
         on.iter().sum::<f64>() / on.len() as f64
     };
+    let on_arc = |t: &Track, v: f64| on_arc_as(t, v, &|_| {});
     lay_out(&mut t, &[curve(900.0)]);
     let deficiency = cant_deficiency(30.0, 1.0 / 900.0, 90.0, G);
     let at_30 = on_arc(&t, 30.0);
@@ -733,6 +737,18 @@ fn a_steady_curve_reads_the_cant_deficiency_on_the_car_floor() {
         "{at_30} against {deficiency}"
     );
     assert!(at_balance.abs() <= 0.05, "{at_balance} at the balancing speed");
+    // run the other way, the left curve is a right one in the travel frame;
+    // led by end B, the floor's centre reads as with end A
+    let back = on_arc_as(&t, 30.0, &|r| {
+        r.direction = "decreasing".into();
+        r.start_m = 2550.0;
+    });
+    assert!((back + at_30).abs() <= 0.02 * at_30, "back {back}, forth {at_30}");
+    let led_by_b = on_arc_as(&t, 30.0, &|r| r.leading_end = Some("B".into()));
+    assert!(
+        (led_by_b - at_30).abs() <= 0.02 * at_30,
+        "end B {led_by_b}, end A {at_30}"
+    );
     lay_out(&mut t, &[curve(-900.0)]);
     let right = on_arc(&t, 30.0);
     assert!((right + at_30).abs() <= 0.02 * at_30, "right {right}, left {at_30}");

@@ -157,14 +157,23 @@ pub fn lay_out(track: &mut Track, curves: &[CurveSpec]) {
 /// on a curve of curvature `kappa`: the outer rail is raised, so a left
 /// curve rolls the plane to the left (negative).
 pub fn roll(kappa: f64, h_mm: f64) -> f64 {
-    let s = (h_mm * 1e-3 / RAIL_CENTRES_M).clamp(-1.0, 1.0).asin();
-    if kappa > 0.0 {
-        -s
+    roll_and_slope(kappa, h_mm, 0.0).0
+}
+
+/// [`roll`] and its slope along the chainage, rad/m, where the cant
+/// changes by `dh_mm` mm per metre.
+pub fn roll_and_slope(kappa: f64, h_mm: f64, dh_mm: f64) -> (f64, f64) {
+    let s = (h_mm * 1e-3 / RAIL_CENTRES_M).clamp(-1.0, 1.0);
+    let slope = dh_mm * 1e-3 / (RAIL_CENTRES_M * (1.0 - s * s).max(1e-12).sqrt());
+    // the outer rail is raised: a left curve rolls the plane left
+    let side = if kappa > 0.0 {
+        -1.0
     } else if kappa < 0.0 {
-        s
+        1.0
     } else {
         0.0
-    }
+    };
+    (side * s.asin(), side * slope)
 }
 
 /// The cant deficiency at speed `v` (m/s) on a curve of curvature `kappa`

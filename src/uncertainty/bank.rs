@@ -189,9 +189,12 @@ pub struct BankCell {
     pub leading_end: Option<String>,
 }
 
-/// The leading end a run counts as: its metadata's, `A` when it has none.
-pub fn run_end(leading_end: Option<&str>) -> &str {
-    leading_end.unwrap_or("A")
+impl BankCell {
+    /// Whether the cell serves runs led by `end`: a cell that
+    /// names no end serves either.
+    pub fn serves_end(&self, end: &str) -> bool {
+        self.leading_end.as_deref().is_none_or(|e| e == end)
+    }
 }
 
 /// Bands across D1 (3-25 m) that a model's validation error is measured in:
@@ -369,11 +372,6 @@ impl Bank {
         Ok(bank)
     }
 
-    /// Whether cell `c` serves runs led by `end` (`run_end`).
-    fn serves_end(&self, c: usize, end: &str) -> bool {
-        self.cells[c].leading_end.as_deref().is_none_or(|e| e == end)
-    }
-
     /// The leading ends the cells name, in order (empty when none does).
     pub fn leading_ends(&self) -> Vec<&str> {
         let mut ends: Vec<&str> = self.cells.iter().filter_map(|c| c.leading_end.as_deref()).collect();
@@ -385,7 +383,9 @@ impl Bank {
     /// Groups the cells serving runs led by `end` into mass rows (each
     /// sorted by speed).
     fn rows(&self, end: &str) -> Vec<Row> {
-        let mut order: Vec<usize> = (0..self.cells.len()).filter(|&c| self.serves_end(c, end)).collect();
+        let mut order: Vec<usize> = (0..self.cells.len())
+            .filter(|&c| self.cells[c].serves_end(end))
+            .collect();
         order.sort_by(|&a, &b| {
             let (ca, cb) = (&self.cells[a], &self.cells[b]);
             ca.mass_kg[0]
@@ -413,6 +413,7 @@ impl Bank {
         if self.cells.is_empty() {
             return Err(BankError::Empty);
         }
+        let some_named = self.cells.iter().any(|c| c.leading_end.is_some());
         for c in &self.cells {
             let bad = |why: &str| {
                 Err(BankError::InvalidCell {
@@ -451,7 +452,7 @@ impl Bank {
                 None | Some("A") | Some("B") => {}
                 Some(other) => return bad(&format!("leading_end `{other}`: `A` or `B`")),
             }
-            if c.leading_end.is_none() && self.cells.iter().any(|d| d.leading_end.is_some()) {
+            if c.leading_end.is_none() && some_named {
                 return bad("no leading_end, where other cells name one: every cell names one, or none does");
             }
         }
@@ -499,7 +500,7 @@ impl Bank {
     }
 
     /// Index of the cell serving `(mass_kg, speed_mps)` for a run led by
-    /// `end` (`run_end`); `None` outside the bank. A condition on a shared
+    /// `end` (`RecordingMeta::leading_end_or_default`); `None` outside the bank. A condition on a shared
     /// border goes to the upper cell.
     pub fn select(&self, mass_kg: f64, speed_mps: f64, end: &str) -> Option<usize> {
         Some(self.blend(mass_kg, speed_mps, 0.0, end)?[0].0)
